@@ -1,0 +1,1 @@
+"""Data layer: file formats, datasets, synthetic scenes and transforms (imports nothing above it)."""

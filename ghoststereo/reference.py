@@ -1,0 +1,147 @@
+"""Pure-PyTorch definitions of the three fused ops.
+
+Each function here is the readable specification of what the matching op in
+``ghoststereo.ops`` computes, with the same signature. They run on any device
+(CPU, CUDA, meta) and are differentiable through ordinary autograd. The
+argument checks live here too so that both paths reject bad input with the
+same message.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "gwc_volume",
+    "topk_regression",
+    "context_upsample",
+    "check_gwc_volume_args",
+    "check_topk_regression_args",
+    "check_context_upsample_args",
+    "NORM_EPS",
+]
+
+# CGI-Stereo's convention: divide by (norm + eps), the eps outside the root, so
+# an all-zero vector maps to zero instead of NaN.
+NORM_EPS = 1e-5
+
+
+def _check_float(name: str, t: torch.Tensor) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
+    if not t.is_floating_point():
+        raise ValueError(f"{name}: expected a floating-point tensor (float32, float64, bfloat16 or float16), got {t.dtype}")
+
+
+def _check_rank(name: str, t: torch.Tensor, rank: int, layout: str) -> None:
+    if t.dim() != rank:
+        raise ValueError(f"{name}: expected a {rank}-D tensor {layout}, got shape {tuple(t.shape)}")
+
+
+def check_gwc_volume_args(left, right, max_disp, num_groups) -> None:
+    _check_float("left", left)
+    _check_float("right", right)
+    _check_rank("left", left, 4, "(B, C, H, W)")
+    _check_rank("right", right, 4, "(B, C, H, W)")
+    if left.shape != right.shape:
+        raise ValueError(f"right: expected the same shape as left {tuple(left.shape)}, got {tuple(right.shape)}")
+    if left.dtype != right.dtype:
+        raise ValueError(f"right: expected the same dtype as left ({left.dtype}), got {right.dtype}")
+    if left.device != right.device:
+        raise ValueError(f"right: expected the same device as left ({left.device}), got {right.device}")
+    if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp < 1:
+        raise ValueError(f"max_disp: expected an integer >= 1, got {max_disp!r}")
+    if isinstance(num_groups, bool) or not isinstance(num_groups, int) or num_groups < 1:
+        raise ValueError(f"num_groups: expected an integer >= 1, got {num_groups!r}")
+    channels = left.shape[1]
+    if channels % num_groups != 0:
+        raise ValueError(f"num_groups: expected a divisor of the channel count C={channels}, got {num_groups}")
+
+
+def check_topk_regression_args(cost, k) -> None:
+    _check_float("cost", cost)
+    _check_rank("cost", cost, 4, "(B, D, H, W)")
+    depth = cost.shape[1]
+    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= depth:
+        raise ValueError(f"k: expected an integer in [1, D={depth}], got {k!r}")
+
+
+def check_context_upsample_args(disp, weights) -> int:
+    """Validate and return the integer upsampling factor s."""
+    _check_float("disp", disp)
+    _check_float("weights", weights)
+    _check_rank("disp", disp, 4, "(B, 1, h, w)")
+    _check_rank("weights", weights, 4, "(B, 9, s*h, s*w)")
+    if disp.shape[1] != 1:
+        raise ValueError(f"disp: expected 1 channel (B, 1, h, w), got shape {tuple(disp.shape)}")
+    if weights.shape[1] != 9:
+        raise ValueError(f"weights: expected 9 channels (B, 9, s*h, s*w), got shape {tuple(weights.shape)}")
+    if weights.shape[0] != disp.shape[0]:
+        raise ValueError(f"weights: expected batch size {disp.shape[0]} like disp, got {weights.shape[0]}")
+    if weights.dtype != disp.dtype:
+        raise ValueError(f"weights: expected the same dtype as disp ({disp.dtype}), got {weights.dtype}")
+    if weights.device != disp.device:
+        raise ValueError(f"weights: expected the same device as disp ({disp.device}), got {weights.device}")
+    h, w = disp.shape[2], disp.shape[3]
+    big_h, big_w = weights.shape[2], weights.shape[3]
+    if h < 1 or w < 1 or big_h % h != 0 or big_w % w != 0 or big_h // h != big_w // w or big_h // h < 1:
+        raise ValueError(
+            "weights: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size "
+            f"(h, w) = ({h}, {w}), got ({big_h}, {big_w})"
+        )
+    return big_h // h
+
+
+def _normalize_groups(x: torch.Tensor, num_groups: int) -> torch.Tensor:
+    b, c, h, w = x.shape
+    g = x.reshape(b, num_groups, c // num_groups, h, w)
+    norm = torch.linalg.vector_norm(g, dim=2, keepdim=True)
+    return (g / (norm + NORM_EPS)).reshape(b, c, h, w)
+
+
+def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int,
+               normalize: bool = False) -> torch.Tensor:
+    """Group-wise correlation cost volume (GwcNet), (B, C, H, W) x2 -> (B, G, D, H, W).
+
+    out[b, g, d, y, x] = mean over the C/G channels c of group g of
+    L[b, c, y, x] * R[b, c, y, x - d] for x >= d, and 0 for x < d.
+    With ``normalize`` each group's C/G-vector is first divided by (its L2 norm + 1e-5).
+    """
+    check_gwc_volume_args(left, right, max_disp, num_groups)
+    if normalize:
+        left = _normalize_groups(left, num_groups)
+        right = _normalize_groups(right, num_groups)
+    b, c, h, w = left.shape
+    cpg = c // num_groups
+    out = left.new_zeros((b, num_groups, max_disp, h, w))
+    for d in range(min(max_disp, w)):
+        prod = left[:, :, :, d:] * right[:, :, :, : w - d]
+        out[:, :, d, :, d:] = prod.reshape(b, num_groups, cpg, h, w - d).mean(dim=2)
+    return out
+
+
+def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
+    """Top-k softmax disparity regression (CoEx), (B, D, H, W) -> (B, 1, H, W).
+
+    At each pixel: softmax over the k largest costs, weighted sum of their bin
+    indices 0..D-1. k = D is the full soft-argmax.
+    """
+    check_topk_regression_args(cost, k)
+    values, index = torch.topk(cost, k, dim=1)
+    prob = torch.softmax(values, dim=1)
+    return (prob * index.to(cost.dtype)).sum(dim=1, keepdim=True)
+
+
+def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Learned 3x3 context upsampling (CGI-Stereo), (B,1,h,w), (B,9,sh,sw) -> (B,1,sh,sw).
+
+    out[b, 0, Y, X] = sum_k weights[b, k, Y, X] * disp[b, 0, Y//s + k//3 - 1, X//s + k%3 - 1],
+    zero outside the map (F.unfold tap order, nearest mapping).
+    """
+    s = check_context_upsample_args(disp, weights)
+    b, _, h, w = disp.shape
+    taps = F.unfold(disp, kernel_size=3, padding=1).reshape(b, 9, h, w)
+    # repeat_interleave is the exact Y -> Y // s mapping; interpolate's float scale is not.
+    taps = taps.repeat_interleave(s, dim=2).repeat_interleave(s, dim=3)
+    return (taps * weights).sum(dim=1, keepdim=True)
