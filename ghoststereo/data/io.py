@@ -1,0 +1,337 @@
+"""File formats of the stereo benchmarks: PFM, KITTI 16-bit PNG disparity, images, calibration files.
+
+Everything here is numpy + Pillow only, so evaluation code can read ground truth without
+torch-level imports. Disparity is always left-referenced, in pixels, float32.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from typing import Dict, Tuple, Union
+
+import numpy as np
+from PIL import Image
+
+PathLike = Union[str, os.PathLike]
+
+__all__ = [
+    "read_pfm",
+    "write_pfm",
+    "read_kitti_disparity",
+    "write_kitti_disparity",
+    "read_image",
+    "read_calib",
+    "read_kitti_calib",
+    "read_disparity",
+]
+
+
+def _require_file(path: PathLike, what: str) -> str:
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{what}: expected a file at {path!r}, found none")
+    return path
+
+
+# --------------------------------------------------------------------------- PFM
+
+
+def _pfm_header(data: bytes, path: str) -> Tuple[list, int]:
+    """The four header tokens (type, width, height, scale) and the offset just past the scale line.
+
+    Tokens are whitespace separated; a '#' starts a comment that runs to the end of its line
+    (some writers put one after the type line). Exactly one whitespace byte ends the scale token.
+    """
+    tokens = []
+    i, n = 0, len(data)
+    while len(tokens) < 4:
+        while i < n and data[i : i + 1].isspace():
+            i += 1
+        if i >= n:
+            raise ValueError(f"path: {path!r} is not a PFM file (header ends after {len(tokens)} of 4 fields)")
+        if data[i : i + 1] == b"#":
+            while i < n and data[i : i + 1] not in (b"\n", b"\r"):
+                i += 1
+            continue
+        j = i
+        while j < n and not data[j : j + 1].isspace() and data[j : j + 1] != b"#":
+            j += 1
+        tokens.append(data[i:j])
+        i = j
+        if len(tokens) == 1 and tokens[0] not in (b"Pf", b"PF"):
+            raise ValueError(f"path: {path!r} is not a PFM file (magic {tokens[0][:8]!r}, expected b'Pf' or b'PF')")
+    if i < n and data[i : i + 1].isspace():
+        i += 1
+    return tokens, i
+
+
+def read_pfm(path: PathLike) -> np.ndarray:
+    """Read a PFM file as float32, top row first: (H, W) for ``Pf``, (H, W, 3) for ``PF``.
+
+    Both byte orders are read (negative scale = little-endian). The magnitude of the scale is
+    ignored (all benchmark files store 1). +inf values (unknown ground truth) are kept as they are.
+    """
+    path = _require_file(path, "path")
+    with open(path, "rb") as fh:
+        data = fh.read()
+    tokens, offset = _pfm_header(data, path)
+    channels = 3 if tokens[0] == b"PF" else 1
+    try:
+        width, height, scale = int(tokens[1]), int(tokens[2]), float(tokens[3])
+    except ValueError as exc:
+        raise ValueError(f"path: {path!r} has a malformed PFM header {tokens!r}") from exc
+    if width <= 0 or height <= 0:
+        raise ValueError(f"path: {path!r} has PFM size {width}x{height}, expected positive width and height")
+    if scale == 0 or not np.isfinite(scale):
+        raise ValueError(f"path: {path!r} has PFM scale {scale}, expected a non-zero number (its sign is the byte order)")
+    expected = width * height * channels * 4
+    payload = data[offset:]
+    # A '\r\n' line end leaves one stray whitespace byte before the samples.
+    while len(payload) > expected and payload[:1].isspace():
+        payload = payload[1:]
+    if len(payload) < expected:
+        raise ValueError(f"path: {path!r} is truncated: {len(payload)} data bytes, expected {expected} for {width}x{height}x{channels}")
+    dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
+    arr = np.frombuffer(payload[:expected], dtype=dtype).reshape(height, width, channels)
+    arr = np.flipud(arr).astype(np.float32)  # rows are stored bottom to top; astype copies to native order
+    return arr[:, :, 0] if channels == 1 else arr
+
+
+def write_pfm(path: PathLike, array) -> None:
+    """Write (H, W) / (H, W, 1) as ``Pf`` or (H, W, 3) as ``PF``: little-endian (scale -1), rows bottom to top."""
+    arr = np.asarray(array.detach().cpu().numpy() if hasattr(array, "detach") else array)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim == 2:
+        magic = b"Pf"
+    elif arr.ndim == 3 and arr.shape[2] == 3:
+        magic = b"PF"
+    else:
+        raise ValueError(f"array: expected shape (H, W), (H, W, 1) or (H, W, 3), got {arr.shape}")
+    if arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"array: expected a non-empty image, got shape {arr.shape}")
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool):
+        raise ValueError(f"array: expected numeric data, got dtype {arr.dtype}")
+    h, w = arr.shape[:2]
+    body = np.ascontiguousarray(np.flipud(arr).astype("<f4"))
+    with open(os.fspath(path), "wb") as fh:
+        fh.write(magic + b"\n" + f"{w} {h}\n".encode("ascii") + b"-1.0\n")
+        fh.write(body.tobytes())
+
+
+# --------------------------------------------------------------------------- KITTI disparity PNG
+
+
+def read_kitti_disparity(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
+    """Read a KITTI 16-bit disparity PNG: ``disp = value / 256`` (float32 px), ``valid = value > 0``.
+
+    An 8-bit file is refused: reading one as disparity is a classic silent protocol error.
+    """
+    path = _require_file(path, "path")
+    with Image.open(path) as im:
+        mode = im.mode
+        raw = np.array(im)
+    if mode not in ("I;16", "I;16B", "I;16L", "I") or raw.ndim != 2:
+        raise ValueError(f"path: {path!r} is a {mode} image, expected a single-channel 16-bit PNG (KITTI disparity)")
+    raw = raw.astype(np.int64)
+    if raw.min() < 0 or raw.max() > 65535:
+        raise ValueError(f"path: {path!r} has values outside the uint16 range")
+    valid = raw > 0
+    disp = (raw.astype(np.float32) / 256.0).astype(np.float32)
+    return disp, valid
+
+
+def write_kitti_disparity(path: PathLike, disp) -> None:
+    """Write a KITTI 16-bit PNG: ``uint16(round(d * 256))``; non-finite or <= 0 becomes 0 (invalid), clipped to 65535."""
+    d = np.asarray(disp.detach().cpu().numpy() if hasattr(disp, "detach") else disp)
+    if d.ndim == 3 and d.shape[0] == 1:
+        d = d[0]
+    if d.ndim != 2:
+        raise ValueError(f"disp: expected shape (H, W), got {d.shape}")
+    d = d.astype(np.float64)
+    bad = ~np.isfinite(d) | (d <= 0)
+    d = np.where(bad, 0.0, d)
+    value = np.clip(np.round(d * 256.0), 0, 65535).astype(np.uint16)
+    # A tiny positive disparity would round to 0 and silently become "invalid"; keep it valid.
+    value[(~bad) & (value == 0)] = 1
+    Image.fromarray(value).save(os.fspath(path), format="PNG")
+
+
+def read_disparity(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
+    """Read ground truth by extension: ``.pfm`` (inf / non-finite = unknown), 16-bit ``.png`` (KITTI rule), ``.npy``.
+
+    Returns ``(disp, valid)``: disp float32 (H, W) with unknown pixels set to +inf for PFM/NPY and 0 for PNG,
+    valid = finite and > 0.
+    """
+    path = os.fspath(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".pfm":
+        disp = read_pfm(path)
+    elif ext == ".png":
+        return read_kitti_disparity(path)
+    elif ext == ".npy":
+        disp = np.load(_require_file(path, "path"), allow_pickle=False)
+    else:
+        raise ValueError(f"path: {path!r} has extension {ext!r}, expected .pfm, .png (16-bit) or .npy")
+    if disp.ndim != 2:
+        raise ValueError(f"path: {path!r} holds shape {disp.shape}, expected a single-channel (H, W) disparity")
+    disp = disp.astype(np.float32)
+    valid = np.isfinite(disp) & (disp > 0)
+    return disp, valid
+
+
+# --------------------------------------------------------------------------- images
+
+
+def _to_uint8_rgb(im: Image.Image, path: str) -> np.ndarray:
+    mode = im.mode
+    if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
+        # 16-bit grey (PNG/TIFF/PGM); mode "I" is treated as 16-bit, its usual source.
+        v = np.array(im).astype(np.float64)
+        grey = np.clip(np.round(v / 257.0), 0, 255).astype(np.uint8)
+        return np.repeat(grey[:, :, None], 3, axis=2)
+    if mode == "F":
+        v = np.nan_to_num(np.array(im).astype(np.float64), nan=0.0)
+        scale = 255.0 if v.max(initial=0.0) <= 1.0 else 1.0  # float images are [0, 1] by convention
+        grey = np.clip(np.round(v * scale), 0, 255).astype(np.uint8)
+        return np.repeat(grey[:, :, None], 3, axis=2)
+    if mode in ("P", "PA"):
+        im = im.convert("RGBA")
+    elif mode not in ("RGB",):
+        # "1", "L", "LA", "RGBA", "RGBX", "CMYK", "YCbCr", "LAB", "HSV", ...: Pillow's own conversion;
+        # alpha is dropped, not composited (stereo views carry no meaningful transparency).
+        im = im.convert("RGBA") if "A" in mode else im.convert("RGB")
+    arr = np.array(im)
+    if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.dtype != np.uint8:
+        raise ValueError(f"path: {path!r} decoded to shape {arr.shape} {arr.dtype}, expected an RGB image")
+    return np.ascontiguousarray(arr[:, :, :3])
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """Read any common image as RGB uint8 (H, W, 3).
+
+    Grey and 1-bit are replicated to three channels, palette images expanded, alpha dropped,
+    16-bit grey scaled by 1/257 (16-bit RGB is reduced to its high byte by Pillow), float
+    images in [0, 1] scaled by 255. EXIF orientation is deliberately ignored: rotating one view of
+    a rectified pair would break it.
+    """
+    path = _require_file(path, "path")
+    with Image.open(path) as im:
+        im.load()
+        return _to_uint8_rgb(im, path)
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+def _parse_number(text: str):
+    try:
+        value = float(text)
+    except ValueError:
+        return text
+    if value.is_integer() and re.fullmatch(r"[+-]?\d+", text.strip()):
+        return int(value)
+    return value
+
+
+def _parse_matrix(text: str, key: str, path: str) -> np.ndarray:
+    body = text.strip().lstrip("[").rstrip("]")
+    rows = [r.split() for r in body.split(";")]
+    try:
+        mat = np.array([[float(x) for x in r] for r in rows], dtype=np.float64)
+    except ValueError as exc:
+        raise ValueError(f"path: {path!r} has a malformed matrix for {key!r}: {text!r}") from exc
+    if mat.shape != (3, 3):
+        raise ValueError(f"path: {path!r} has {key!r} of shape {mat.shape}, expected a 3x3 matrix")
+    return mat
+
+
+def read_calib(path: PathLike) -> Dict[str, object]:
+    """Parse a Middlebury 2014 / ETH3D two-view ``calib.txt``.
+
+    Keys (units: pixels, and the file's baseline unit: millimetres for Middlebury and ETH3D):
+
+    - ``cam0``, ``cam1``: 3x3 float64 intrinsics of the left / right view.
+    - ``f`` (= ``fx``), ``fy``, ``cx``, ``cy``: from ``cam0``; ``cx1``: principal point x of ``cam1``.
+    - ``doffs``: x-difference of the principal points (``cx1 - cx``), derived if the file lacks it.
+    - ``baseline``, ``width``, ``height``, ``ndisp``, ``isint``, ``vmin``, ``vmax``, ``dyavg``, ``dymax``:
+      as in the file (int where written as an integer), when present.
+    - any other ``key=value`` line, as a number when it parses as one, else as the string.
+
+    Depth in the baseline's unit: ``Z = baseline * f / (d + doffs)``.
+    """
+    path = _require_file(path, "path")
+    out: Dict[str, object] = {}
+    with open(path, "r", encoding="utf-8", errors="replace") as fh:
+        for lineno, line in enumerate(fh, 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            if "=" not in line:
+                raise ValueError(f"path: {path!r} line {lineno}: expected 'key=value', got {line!r}")
+            key, value = (s.strip() for s in line.split("=", 1))
+            if value.startswith("["):
+                out[key] = _parse_matrix(value, key, path)
+            else:
+                out[key] = _parse_number(value)
+    if "cam0" not in out:
+        raise ValueError(f"path: {path!r} has no 'cam0=[...]' line, expected a Middlebury/ETH3D calib.txt")
+    cam0 = out["cam0"]
+    out["f"] = out["fx"] = float(cam0[0, 0])
+    out["fy"] = float(cam0[1, 1])
+    out["cx"] = float(cam0[0, 2])
+    out["cy"] = float(cam0[1, 2])
+    if "cam1" in out:
+        out["cx1"] = float(out["cam1"][0, 2])
+        if "doffs" not in out:
+            out["doffs"] = out["cx1"] - out["cx"]
+    for key in ("doffs", "baseline", "dyavg", "dymax"):
+        if key in out and isinstance(out[key], (int, float)):
+            out[key] = float(out[key])
+    return out
+
+
+def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3)) -> Dict[str, object]:
+    """Parse a KITTI calibration file: ``calib_cam_to_cam.txt`` (``P_rect_02:``) or a per-frame file (``P2:``).
+
+    ``cams`` picks the rectified left/right cameras (2, 3 = the colour pair used by the stereo benchmarks).
+    Keys: every line as a float64 array (``P_rect_02`` as 3x4 when it has 12 values), plus
+    ``P_left``/``P_right`` (3x4), ``f`` (px, fx of the left), ``fy``, ``cx``, ``cy`` (px),
+    ``baseline`` (metres, from the projection matrices' x translations), ``doffs`` (px, cx_right - cx_left, 0
+    for KITTI). Depth in metres: ``Z = f * baseline / d``.
+    """
+    path = _require_file(path, "path")
+    raw: Dict[str, np.ndarray] = {}
+    with open(path, "r", encoding="utf-8", errors="replace") as fh:
+        for line in fh:
+            if ":" not in line:
+                continue
+            key, value = line.split(":", 1)
+            try:
+                nums = np.array([float(x) for x in value.split()], dtype=np.float64)
+            except ValueError:
+                continue  # e.g. "calib_time: 09-Jan-2012 13:57:47"
+            raw[key.strip()] = nums.reshape(3, 4) if nums.size == 12 and key.strip().startswith("P") else nums
+    mats = []
+    for cam in cams:
+        for key in (f"P_rect_{cam:02d}", f"P{cam}"):
+            if key in raw and raw[key].shape == (3, 4):
+                mats.append(raw[key])
+                break
+        else:
+            raise ValueError(f"path: {path!r} has no 'P_rect_{cam:02d}:' or 'P{cam}:' line with 12 values")
+    pl, pr = mats
+    out: Dict[str, object] = dict(raw)
+    out["P_left"], out["P_right"] = pl, pr
+    f = float(pl[0, 0])
+    if f <= 0:
+        raise ValueError(f"path: {path!r} has focal length {f}, expected > 0")
+    out["f"] = out["fx"] = f
+    out["fy"] = float(pl[1, 1])
+    out["cx"] = float(pl[0, 2])
+    out["cy"] = float(pl[1, 2])
+    # P = K [I | t] in the rectified frame: P[0,3] = fx * t_x, so the baseline is the difference of t_x.
+    out["baseline"] = float(pl[0, 3] / pl[0, 0] - pr[0, 3] / pr[0, 0])
+    out["doffs"] = float(pr[0, 2] - pl[0, 2])
+    return out
