@@ -1,0 +1,100 @@
+"""Classical baseline: OpenCV semi-global block matching, and KITTI-style hole filling.
+
+``sgbm`` returns float32 left-referenced disparity in px with ``+inf`` where OpenCV found no
+estimate (uniqueness / left-right check failures, and the left border: for columns
+x < min_disparity + num_disparities the full search range runs off the right image, and OpenCV
+leaves most of those pixels invalid).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SGBM_MODES", "sgbm", "sgbm_left_border", "fill_holes"]
+
+SGBM_MODES = ("sgbm", "3way", "hh")
+
+
+def _gray_or_color(img: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        raise ValueError(f"{name}: expected a uint8 image, got {a.dtype}")
+    if a.ndim == 3 and a.shape[2] == 4:
+        a = a[:, :, :3]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise ValueError(f"{name}: expected an HxW or HxWx3 image, got shape {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+def sgbm_left_border(max_disp: int, min_disp: int = 0) -> int:
+    """Width in px of the left band where SGBM cannot search the full range (num_disparities + min_disp)."""
+    return int(np.ceil(max_disp / 16.0)) * 16 + min_disp
+
+
+def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm",
+         min_disp: int = 0, uniqueness: int = 10, speckle_window: int = 100, speckle_range: int = 2,
+         disp12_max_diff: int = 1) -> np.ndarray:
+    """OpenCV StereoSGBM with the usual defaults; returns float32 HxW disparity, ``inf`` = no estimate.
+
+    ``num_disparities`` is ``max_disp`` rounded up to a multiple of 16; P1 = 8 * cn * block^2 and
+    P2 = 32 * cn * block^2 (cn = 3 colour channels); ``mode`` 'sgbm' (5 directions), '3way'
+    (OpenCV's faster MODE_SGBM_3WAY) or 'hh' (full 8 directions). OpenCV's fixed-point int16 output
+    is divided by 16.
+    """
+    import cv2  # optional dependency (extra "demo")
+
+    l = _gray_or_color(left, "left")
+    r = _gray_or_color(right, "right")
+    if l.shape != r.shape:
+        raise ValueError(f"right: expected the same shape as left {l.shape}, got {r.shape}")
+    if not isinstance(max_disp, (int, np.integer)) or max_disp < 1:
+        raise ValueError(f"max_disp: expected an integer >= 1, got {max_disp!r}")
+    if not isinstance(block_size, (int, np.integer)) or block_size < 1 or block_size % 2 == 0:
+        raise ValueError(f"block_size: expected an odd integer >= 1, got {block_size!r}")
+    if mode not in SGBM_MODES:
+        raise ValueError(f"mode: expected one of {SGBM_MODES}, got {mode!r}")
+    cv_mode = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+               "hh": cv2.STEREO_SGBM_MODE_HH}[mode]
+    num = int(np.ceil(max_disp / 16.0)) * 16
+    cn = 1 if l.ndim == 2 else 3
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=int(min_disp), numDisparities=num, blockSize=int(block_size),
+        P1=8 * cn * block_size ** 2, P2=32 * cn * block_size ** 2, disp12MaxDiff=disp12_max_diff,
+        uniquenessRatio=uniqueness, speckleWindowSize=speckle_window, speckleRange=speckle_range,
+        mode=cv_mode)
+    raw = matcher.compute(l, r)  # int16, disparity * 16; invalid = (min_disp - 1) * 16
+    disp = raw.astype(np.float32) / 16.0
+    disp[raw < min_disp * 16] = np.inf
+    return disp
+
+
+def _fill_rows(d: np.ndarray) -> np.ndarray:
+    out = d.copy()
+    for row in out:
+        bad = ~np.isfinite(row)
+        if not bad.any() or bad.all():
+            continue
+        # run boundaries of invalid pixels
+        edges = np.diff(np.concatenate([[0], bad.view(np.int8), [0]]))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        for s, e in zip(starts, ends):
+            lv = row[s - 1] if s > 0 else np.inf
+            rv = row[e] if e < row.size else np.inf
+            row[s:e] = min(lv, rv)  # the farther (smaller-disparity) neighbour: occlusions are background
+    return out
+
+
+def fill_holes(disp) -> np.ndarray:
+    """KITTI-devkit-style background interpolation: every run of unknown (non-finite) pixels on a
+    row takes the smaller of its two valid neighbours (the only one at an image border). Rows with
+    no valid pixel are then filled the same way along columns; an all-unknown map becomes 0.
+    The result has no unknown pixel."""
+    d = np.asarray(disp, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disp: expected an HxW map, got shape {d.shape}")
+    out = _fill_rows(d)
+    if not np.isfinite(out).all():
+        out = _fill_rows(out.T).T
+    out = np.ascontiguousarray(out)
+    out[~np.isfinite(out)] = 0.0
+    return out

@@ -1,0 +1,231 @@
+"""The ``ghoststereo`` command: predict, demo, bench, export, train, evaluate.
+
+Exit codes: 0 success; 1 bad input or a failed run (unreadable or mismatched images, missing
+checkpoint, no CUDA); 2 bad command-line usage (unknown flag, unknown format name); 130 interrupted.
+Every failure prints exactly one line on stderr starting with ``error:`` and no traceback
+(set ``GHOSTSTEREO_DEBUG=1`` to get the traceback as well).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import traceback
+from pathlib import Path
+from typing import List, Optional
+
+__all__ = ["main", "build_parser"]
+
+EXIT_INPUT = 1
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one 'error:' line instead of argparse's usage block
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _formats(text: str):
+    from ghoststereo.predict import parse_formats
+
+    try:
+        return parse_formats(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("format: ")) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ghoststereo", description="Ghost-Stereo stereo matching: disparity, depth and point clouds from rectified pairs.")
+    p.add_argument("--version", action="version", version=f"ghoststereo {__import__('ghoststereo').__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    pr = sub.add_parser("predict", help="disparity for one pair, two folders, two glob patterns or a list file",
+                        description="Disparity (left-referenced, px) for rectified pairs. LEFT/RIGHT: two image files, two "
+                                    "folders (pairs matched by file name), or two quoted glob patterns (matched in sorted order).")
+    pr.add_argument("left", nargs="?", metavar="LEFT")
+    pr.add_argument("right", nargs="?", metavar="RIGHT")
+    pr.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
+    pr.add_argument("-o", "--output", metavar="OUT", default="disparity", help="output folder (default: ./disparity)")
+    pr.add_argument("--format", type=_formats, default=("pfm", "png16", "npy", "color"), metavar="LIST",
+                    help="comma-separated subset of pfm,png16,npy,color (default: all four)")
+    pr.add_argument("--method", choices=("ghoststereo", "sgbm"), default="ghoststereo")
+    pr.add_argument("--checkpoint", metavar="FILE", help=".safetensors model or training .pt checkpoint")
+    pr.add_argument("--max-disp", type=_positive_int, metavar="N",
+                    help="disparity search range in px (untrained model / SGBM; default 192)")
+    pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
+    pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply)")
+    pr.add_argument("--focal", type=float, metavar="PX", help="focal length in px (instead of --calib)")
+    pr.add_argument("--baseline", type=float, metavar="B", help="baseline; depth comes out in its unit (instead of --calib)")
+    pr.add_argument("--doffs", type=float, default=0.0, metavar="PX", help="principal-point x offset cx_right - cx_left (default 0)")
+    pr.add_argument("--cx", type=float, metavar="PX", help="principal point x (default: image centre)")
+    pr.add_argument("--cy", type=float, metavar="PX", help="principal point y (default: image centre)")
+    pr.add_argument("--ply", action="store_true", help="also write NAME.ply (x y z red green blue), needs a calibration")
+    pr.add_argument("--ply-ascii", action="store_true", help="write the PLY as ASCII instead of binary little-endian")
+    pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
+
+    de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
+    de.add_argument("-o", "--output", metavar="OUT", default="ghoststereo_demo", help="output folder (default: ./ghoststereo_demo)")
+    de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale so the longer side is at most N px")
+    de.add_argument("--checkpoint", metavar="FILE")
+    de.add_argument("--device", default="cpu")
+    de.add_argument("--threads", type=_positive_int, metavar="N")
+    de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
+
+    be = sub.add_parser("bench", help="latency of the whole model and of the three ops, fused vs reference")
+    be.add_argument("--json", action="store_true", help="one JSON object on stdout, progress on stderr")
+    be.add_argument("--quick", action="store_true", help="small inputs and one repeat (a smoke test, not the paper's sizes)")
+    be.add_argument("--threads", type=_positive_int, metavar="N")
+    be.add_argument("--repeat", type=_positive_int, metavar="N", help="timed runs per measurement, median reported (default 5)")
+    be.add_argument("--warmup", type=int, metavar="N", help="untimed runs first (default 1)")
+    be.add_argument("--no-model", action="store_true", help="per-op latency only")
+
+    ex = sub.add_parser("export", help="export to ONNX with the plain-tensor reference ops")
+    ex.add_argument("--onnx", required=True, metavar="FILE")
+    ex.add_argument("--height", type=_positive_int, default=384, metavar="H", help="input height, multiple of 32 (default 384)")
+    ex.add_argument("--width", type=_positive_int, default=1248, metavar="W", help="input width, multiple of 32 (default 1248)")
+    ex.add_argument("--checkpoint", metavar="FILE")
+    ex.add_argument("--max-disp", type=_positive_int, metavar="N")
+    ex.add_argument("--opset", type=_positive_int, default=17)
+
+    sub.add_parser("train", help="train (options: ghoststereo train --help)", add_help=False)
+    sub.add_parser("evaluate", help="evaluate on a benchmark (options: ghoststereo evaluate --help)", add_help=False)
+    return p
+
+
+def _set_threads(n: Optional[int]) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def _calibration(args):
+    from ghoststereo import geometry
+
+    if args.calib:
+        if args.focal is not None or args.baseline is not None:
+            raise ValueError("calib: give either --calib FILE or --focal/--baseline, not both")
+        return geometry.load_calibration(args.calib)
+    if args.focal is None and args.baseline is None:
+        return None
+    if args.focal is None or args.baseline is None:
+        raise ValueError("calib: --focal and --baseline go together")
+    if args.focal <= 0 or args.baseline <= 0:
+        raise ValueError("calib: --focal and --baseline must be positive")
+
+    def for_size(shape):
+        h, w = shape
+        return geometry.Calibration(fx=args.focal, baseline=args.baseline, doffs=args.doffs, unit="baseline unit",
+                                    cx=(w - 1) / 2 if args.cx is None else args.cx,
+                                    cy=(h - 1) / 2 if args.cy is None else args.cy)
+    return for_size
+
+
+def _cmd_predict(args) -> int:
+    from ghoststereo import predict
+
+    pairs = predict.discover_pairs(args.left, args.right, args.list)
+    calib = _calibration(args)
+    if args.ply and calib is None:
+        raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
+    predict.precheck_pairs(pairs)
+    _set_threads(args.threads)
+    if args.method == "sgbm":
+        if args.checkpoint:
+            raise ValueError("checkpoint: --method sgbm takes no checkpoint")
+        method = predict.sgbm_method(args.max_disp)
+        for note in method.notes:
+            print(note, file=sys.stderr)
+    else:
+        method = predict.ghoststereo_method(predict.build_model(args.checkpoint, args.max_disp, args.device))
+    predict.run(pairs, Path(args.output), method, args.format, calib=calib, ply=args.ply,
+                ply_binary=not args.ply_ascii, progress=not args.no_progress)
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from ghoststereo import demo
+
+    _set_threads(args.threads)
+    return demo.main(out_dir=args.output, max_size=args.max_size, checkpoint=args.checkpoint,
+                     device=args.device, as_json=args.json)
+
+
+def _cmd_bench(args) -> int:
+    from ghoststereo import bench
+
+    return bench.main(as_json=args.json, quick=args.quick, threads=args.threads, repeat=args.repeat,
+                      warmup=args.warmup, model=not args.no_model)
+
+
+def _cmd_export(args) -> int:
+    from ghoststereo import export
+
+    info = export.export_onnx(args.onnx, height=args.height, width=args.width, checkpoint=args.checkpoint,
+                              max_disp=args.max_disp, opset=args.opset)
+    print(f"wrote {info['path']} (inputs left, right: 1x3x{args.height}x{args.width} ImageNet-normalised float32; "
+          f"output disparity 1x{args.height}x{args.width} px; opset {info['opset']})")
+    return 0
+
+
+def _dispatch(argv: List[str]) -> int:
+    if argv and argv[0] in ("train", "evaluate"):
+        if argv[0] == "train":
+            from ghoststereo.train import main as sub_main
+        else:
+            from ghoststereo.evaluate import main as sub_main
+        return int(sub_main(argv[1:]) or 0)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help(sys.stdout)
+        raise UsageError("ghoststereo: expected a command (predict, demo, bench, export, train, evaluate)")
+    return {"predict": _cmd_predict, "demo": _cmd_demo, "bench": _cmd_bench, "export": _cmd_export}[args.command](args)
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
+    try:
+        return _dispatch(argv)
+    except SystemExit as exc:  # --help / --version, or a sub-main that exits itself
+        code = exc.code
+        if code is None:
+            return 0
+        if isinstance(code, int):
+            return code
+        print(f"error: {code}", file=sys.stderr)
+        return EXIT_INPUT
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except Exception as exc:  # a bug: still one line, the traceback on request
+        if debug:
+            traceback.print_exc()
+        print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with GHOSTSTEREO_DEBUG=1 for the traceback",
+              file=sys.stderr)
+        return EXIT_INPUT

@@ -1,0 +1,235 @@
+"""Disparity -> depth -> point cloud, PLY files and stereo calibration.
+
+Conventions (see ARCHITECTURE.md, "File formats"): disparity is left-referenced, the right-image
+match of left pixel x is x - d, and depth is Z = f * B / (d + doffs). Z comes out in the unit of
+the baseline B (millimetres for Middlebury/ETH3D calib.txt, metres for KITTI), f and doffs are in
+pixels. Non-finite values mark unknown disparity everywhere in this module.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Dict, Optional, Tuple, Union
+
+import numpy as np
+
+__all__ = [
+    "Calibration", "disparity_to_depth", "disparity_to_points", "write_ply", "read_ply",
+    "calibration_from_middlebury", "calibration_from_kitti", "load_calibration",
+]
+
+PathLike = Union[str, Path]
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Rectified stereo calibration of the left camera.
+
+    ``fx, fy, cx, cy`` and ``doffs`` (x-difference of the principal points, right minus left
+    convention of Middlebury: Z = f B / (d + doffs)) are in pixels; ``baseline`` is in ``unit``.
+    """
+
+    fx: float
+    baseline: float
+    cx: float
+    cy: float
+    fy: Optional[float] = None
+    doffs: float = 0.0
+    unit: str = "mm"
+
+    def __post_init__(self):
+        if not np.isfinite(self.fx) or self.fx <= 0:
+            raise ValueError(f"fx: expected a positive focal length in pixels, got {self.fx}")
+        if not np.isfinite(self.baseline) or self.baseline <= 0:
+            raise ValueError(f"baseline: expected a positive baseline, got {self.baseline}")
+
+    @property
+    def focal_y(self) -> float:
+        return self.fx if self.fy is None else self.fy
+
+    def scaled(self, factor: float) -> "Calibration":
+        """Calibration of the same rig after resizing the images by ``factor`` (0.5 = half size)."""
+        if factor <= 0:
+            raise ValueError(f"factor: expected a positive scale, got {factor}")
+        return replace(self, fx=self.fx * factor, fy=None if self.fy is None else self.fy * factor,
+                       cx=self.cx * factor, cy=self.cy * factor, doffs=self.doffs * factor)
+
+
+def disparity_to_depth(disp, focal_px: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
+    """Depth Z = focal_px * baseline / (disp + doffs), in the unit of ``baseline``.
+
+    ``disp`` and ``doffs`` are in pixels, ``focal_px`` in pixels. Pixels whose disparity is not
+    finite, or where ``disp + doffs <= 0`` (a point at or beyond infinity), get ``+inf``.
+    """
+    if focal_px <= 0:
+        raise ValueError(f"focal_px: expected a positive focal length in pixels, got {focal_px}")
+    if baseline <= 0:
+        raise ValueError(f"baseline: expected a positive baseline, got {baseline}")
+    d = np.asarray(disp, dtype=np.float64) + float(doffs)
+    ok = np.isfinite(d) & (d > 0)
+    depth = np.full(d.shape, np.inf, dtype=np.float64)
+    depth[ok] = focal_px * baseline / d[ok]
+    return depth.astype(np.float32)
+
+
+def disparity_to_points(disp, calib: Calibration, image=None, valid=None,
+                        max_depth: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Back-project a left disparity map into 3-D points in the left camera frame.
+
+    Returns ``(points (N,3) float32 [x right, y down, z forward] in calib.unit, colors (N,3) uint8)``.
+    Dropped: non-finite or non-positive ``disp + doffs``, pixels whose match ``x - d`` falls
+    left of the right image (x - d < 0), pixels outside ``valid`` and, if given, beyond ``max_depth``.
+    Without ``image`` the colour is mid-grey.
+    """
+    d = np.asarray(disp, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"disp: expected an HxW disparity map, got shape {d.shape}")
+    h, w = d.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    keep = np.isfinite(d) & (d + calib.doffs > 0) & (xs - d >= 0)
+    if valid is not None:
+        valid = np.asarray(valid, dtype=bool)
+        if valid.shape != d.shape:
+            raise ValueError(f"valid: expected shape {d.shape} like disp, got {valid.shape}")
+        keep &= valid
+    z = np.zeros_like(d)
+    z[keep] = calib.fx * calib.baseline / (d[keep] + calib.doffs)
+    if max_depth is not None:
+        keep &= z <= max_depth
+    z = z[keep]
+    x = (xs[keep] - calib.cx) * z / calib.fx
+    y = (ys[keep] - calib.cy) * z / calib.focal_y
+    points = np.stack([x, y, z], axis=1).astype(np.float32)
+    if image is None:
+        colors = np.full((points.shape[0], 3), 128, dtype=np.uint8)
+    else:
+        img = np.asarray(image)
+        if img.shape[:2] != d.shape:
+            raise ValueError(f"image: expected {h}x{w} like disp, got shape {img.shape}")
+        if img.ndim == 2:
+            img = np.repeat(img[:, :, None], 3, axis=2)
+        if img.dtype != np.uint8:
+            raise ValueError(f"image: expected uint8 colours, got {img.dtype}")
+        colors = np.ascontiguousarray(img[:, :, :3][keep])
+    return points, colors
+
+
+def write_ply(path: PathLike, points, colors=None, binary: bool = True) -> None:
+    """Write a PLY point cloud with vertex properties ``x y z`` (float32) and ``red green blue`` (uint8).
+
+    ``binary=True`` writes ``binary_little_endian``, otherwise ``ascii``.
+    """
+    pts = np.asarray(points, dtype=np.float32)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points: expected an (N, 3) array, got shape {pts.shape}")
+    if colors is None:
+        cols = np.full(pts.shape, 128, dtype=np.uint8)
+    else:
+        cols = np.asarray(colors)
+        if cols.shape != pts.shape:
+            raise ValueError(f"colors: expected shape {pts.shape} like points, got {cols.shape}")
+        cols = cols.astype(np.uint8)
+    fmt = "binary_little_endian" if binary else "ascii"
+    header = (
+        f"ply\nformat {fmt} 1.0\ncomment written by ghoststereo\nelement vertex {len(pts)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        if binary:
+            rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                            ("r", "u1"), ("g", "u1"), ("b", "u1")])
+            rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+            rec["r"], rec["g"], rec["b"] = cols[:, 0], cols[:, 1], cols[:, 2]
+            f.write(rec.tobytes())
+        else:
+            lines = [f"{p[0]:.9g} {p[1]:.9g} {p[2]:.9g} {c[0]} {c[1]} {c[2]}\n" for p, c in zip(pts, cols)]
+            f.write("".join(lines).encode("ascii"))
+
+
+def read_ply(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
+    """Read back a PLY written by :func:`write_ply` -> (points (N,3) float32, colors (N,3) uint8)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        raise ValueError(f"path: {path} is not a PLY file")
+    header = data[:end].decode("ascii").splitlines()
+    body = data[end + len(b"end_header\n"):]
+    fmt = next(line.split()[1] for line in header if line.startswith("format"))
+    n = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
+    if fmt == "binary_little_endian":
+        rec = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                         ("r", "u1"), ("g", "u1"), ("b", "u1")], count=n)
+        pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+        cols = np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
+    elif fmt == "ascii":
+        table = np.loadtxt(body.decode("ascii").splitlines(), ndmin=2) if n else np.zeros((0, 6))
+        pts, cols = table[:, :3].astype(np.float32), table[:, 3:6].astype(np.uint8)
+    else:
+        raise ValueError(f"path: unsupported PLY format {fmt!r}")
+    return pts.astype(np.float32), cols.astype(np.uint8)
+
+
+# ---- calibration -------------------------------------------------------------------------------
+
+def _numbers(value) -> np.ndarray:
+    """Numbers out of a calib value: an array, a list, or text such as ``[f 0 cx; 0 f cy; 0 0 1]``."""
+    if isinstance(value, str):
+        return np.array([float(t) for t in re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", value)])
+    return np.asarray(value, dtype=np.float64).ravel()
+
+
+def calibration_from_middlebury(calib: Dict) -> Calibration:
+    """Middlebury 2014 / ETH3D ``calib.txt`` (keys cam0, doffs, baseline; baseline in mm)."""
+    if "cam0" not in calib:
+        raise ValueError("calib: expected a 'cam0' entry (Middlebury/ETH3D calib.txt)")
+    k = _numbers(calib["cam0"])
+    if k.size != 9:
+        raise ValueError(f"calib: expected cam0 to be a 3x3 matrix, got {k.size} numbers")
+    if "baseline" not in calib:
+        raise ValueError("calib: expected a 'baseline' entry (Middlebury/ETH3D calib.txt)")
+    doffs = float(_numbers(calib["doffs"])[0]) if "doffs" in calib else 0.0
+    if "cam1" in calib and "doffs" not in calib:
+        doffs = float(_numbers(calib["cam1"])[2] - k[2])
+    return Calibration(fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5]),
+                       baseline=float(_numbers(calib["baseline"])[0]), doffs=doffs, unit="mm")
+
+
+def calibration_from_kitti(calib: Dict, left: str = "2", right: str = "3") -> Calibration:
+    """KITTI projection matrices: ``P2/P3`` (odometry/object calib) or ``P_rect_02/P_rect_03`` (cam_to_cam).
+
+    Baseline = (P_left[0,3] - P_right[0,3]) / fx, in metres; rectified cameras share cx, so doffs = 0.
+    """
+    for kl, kr in ((f"P{left}", f"P{right}"), (f"P_rect_0{left}", f"P_rect_0{right}")):
+        if kl in calib and kr in calib:
+            pl, pr = _numbers(calib[kl]), _numbers(calib[kr])
+            if pl.size != 12 or pr.size != 12:
+                raise ValueError(f"calib: expected 3x4 projection matrices for {kl}/{kr}")
+            pl, pr = pl.reshape(3, 4), pr.reshape(3, 4)
+            fx = float(pl[0, 0])
+            baseline = (pl[0, 3] - pr[0, 3]) / fx
+            return Calibration(fx=fx, fy=float(pl[1, 1]), cx=float(pl[0, 2]), cy=float(pl[1, 2]),
+                               baseline=float(abs(baseline)), doffs=float(pr[0, 2] - pl[0, 2]), unit="m")
+    raise ValueError(f"calib: expected KITTI projection matrices P{left}/P{right} or P_rect_0{left}/P_rect_0{right}")
+
+
+def load_calibration(path: PathLike) -> Calibration:
+    """Read a Middlebury/ETH3D ``calib.txt`` or a KITTI calibration file (told apart by a ``cam0=`` line)."""
+    from ghoststereo.data import io
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"calib: file not found: {path}")
+    try:
+        text = p.read_text(errors="replace")
+    except OSError as exc:
+        raise ValueError(f"calib: cannot read {path}: {exc}") from exc
+    if re.search(r"^\s*cam0\s*=", text, flags=re.M):
+        return calibration_from_middlebury(io.read_calib(p))
+    if re.search(r"^\s*(P2|P_rect_02)\s*:", text, flags=re.M):
+        return calibration_from_kitti(io.read_kitti_calib(p))
+    raise ValueError(f"calib: {path} is neither a Middlebury/ETH3D calib.txt (cam0=...) nor a KITTI calib (P2:/P_rect_02:)")

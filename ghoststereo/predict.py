@@ -1,0 +1,340 @@
+"""Run a stereo method on image pairs and write the disparity in the formats other tools read.
+
+Pairs come from two files, two folders (matched by file name), two glob patterns (matched in
+sorted order) or a list file (``LEFT RIGHT`` per line, relative to the list's folder). For a
+left image ``NAME.ext`` the outputs are ``OUT/NAME.pfm`` (``Pf``, little-endian, +inf = no
+estimate), ``OUT/NAME.png`` (KITTI uint16, round(d * 256), 0 = no estimate), ``OUT/NAME.npy``
+(float32 HxW), ``OUT/NAME_color.png`` (fixed colour map, see ``visualize``) and, with a
+calibration, ``OUT/NAME.ply``. Every file is written to a temporary name and renamed only when all
+of that pair's outputs are complete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ghoststereo import geometry, visualize
+
+__all__ = [
+    "FORMATS", "IMAGE_EXTENSIONS", "UNTRAINED_SEED", "default_checkpoint_path", "parse_formats",
+    "discover_pairs", "build_model", "predict_pair", "write_outputs", "output_paths", "run",
+]
+
+FORMATS = ("pfm", "png16", "npy", "color")
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
+UNTRAINED_SEED = 0
+DEFAULT_MAX_DISP = 192
+
+
+def default_checkpoint_path() -> Optional[Path]:
+    """The best weights shipped with the package, or ``None`` while there are none.
+
+    predict, demo and evaluate fall back to this when no ``--checkpoint`` is given; once trained
+    weights ship (e.g. via a future ``ghoststereo.load_pretrained()``), return their path here.
+    """
+    return None
+
+
+UNTRAINED_WARNING = (
+    "WARNING: no checkpoint given and none ships with ghoststereo yet: the network runs with "
+    f"UNTRAINED weights (random init, seed {UNTRAINED_SEED}); its disparity is reproducible but meaningless. "
+    "Pass --checkpoint FILE (.safetensors or training .pt), or use --method sgbm."
+)
+
+
+def parse_formats(text: str) -> Tuple[str, ...]:
+    names = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not names:
+        raise ValueError(f"format: expected a comma-separated list from {','.join(FORMATS)}, got {text!r}")
+    bad = [n for n in names if n not in FORMATS]
+    if bad:
+        raise ValueError(f"format: unknown format {bad[0]!r}, expected a comma-separated list from {','.join(FORMATS)}")
+    return tuple(dict.fromkeys(names))
+
+
+# ---- pair discovery ----------------------------------------------------------------------------
+
+def _is_pattern(s: str) -> bool:
+    return any(c in s for c in "*?[")
+
+
+def _images_in(folder: Path) -> Dict[str, Path]:
+    return {p.name: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS}
+
+
+def discover_pairs(left: Optional[str] = None, right: Optional[str] = None,
+                   list_file: Optional[str] = None) -> List[Tuple[Path, Path]]:
+    """Resolve the user's arguments into (left, right) file pairs; raises ValueError with the reason."""
+    if list_file is not None:
+        if left is not None or right is not None:
+            raise ValueError("list: give either LEFT RIGHT or --list FILE, not both")
+        lf = Path(list_file)
+        if not lf.is_file():
+            raise ValueError(f"list: file not found: {list_file}")
+        pairs = []
+        for n, line in enumerate(lf.read_text().splitlines(), 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.split()
+            if len(parts) != 2:
+                raise ValueError(f"list: {list_file} line {n}: expected 'LEFT RIGHT', got {line!r}")
+            pairs.append(tuple((lf.parent / p) if not Path(p).is_absolute() else Path(p) for p in parts))
+        if not pairs:
+            raise ValueError(f"list: {list_file} names no pair")
+        return pairs
+    if left is None or right is None:
+        raise ValueError("pairs: expected LEFT and RIGHT (files, folders or glob patterns) or --list FILE")
+    if _is_pattern(left) or _is_pattern(right):
+        ls, rs = sorted(glob.glob(left)), sorted(glob.glob(right))
+        if not ls:
+            raise ValueError(f"left: pattern {left!r} matches no file")
+        if len(ls) != len(rs):
+            raise ValueError(f"right: pattern {right!r} matches {len(rs)} files, expected {len(ls)} like the left pattern")
+        return [(Path(a), Path(b)) for a, b in zip(ls, rs)]
+    lp, rp = Path(left), Path(right)
+    if lp.is_dir() or rp.is_dir():
+        if not (lp.is_dir() and rp.is_dir()):
+            raise ValueError(f"right: expected a folder like left ({left}), got {right}" if lp.is_dir()
+                             else f"left: expected a folder like right ({right}), got {left}")
+        li, ri = _images_in(lp), _images_in(rp)
+        if not li:
+            raise ValueError(f"left: folder {left} holds no image ({', '.join(IMAGE_EXTENSIONS)})")
+        missing = [n for n in li if n not in ri]
+        if missing:
+            raise ValueError(f"right: folder {right} has no {missing[0]!r} to pair with {lp / missing[0]}"
+                             + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+        return [(li[n], ri[n]) for n in li]
+    for name, p in (("left", lp), ("right", rp)):
+        if not p.exists():
+            raise ValueError(f"{name}: file not found: {p}")
+    return [(lp, rp)]
+
+
+def output_names(pairs: Sequence[Tuple[Path, Path]]) -> List[str]:
+    """``NAME`` of each left ``NAME.ext``; where names collide (``scene/im0.png``) the folder is prefixed."""
+    stems = [p[0].stem for p in pairs]
+    counts: Dict[str, int] = {}
+    for s in stems:
+        counts[s] = counts.get(s, 0) + 1
+    names = [f"{p[0].parent.name}_{s}" if counts[s] > 1 else s for p, s in zip(pairs, stems)]
+    if len(set(names)) != len(names):
+        names = [f"{i:05d}_{n}" for i, n in enumerate(names)]
+    return names
+
+
+def output_paths(out_dir: Path, name: str, formats: Iterable[str], ply: bool = False) -> Dict[str, Path]:
+    suffix = {"pfm": ".pfm", "png16": ".png", "npy": ".npy", "color": "_color.png"}
+    paths = {f: out_dir / f"{name}{suffix[f]}" for f in formats}
+    if ply:
+        paths["ply"] = out_dir / f"{name}.ply"
+    return paths
+
+
+# ---- model ---------------------------------------------------------------------------------------
+
+def resolve_device(device: str):
+    import torch
+
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise ValueError(f"device: expected 'cpu' or 'cuda', got {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("device: 'cuda' requested but this torch build has no usable CUDA device; use --device cpu")
+    return torch.device(device)
+
+
+def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None, device: str = "cpu",
+                use_fused_ops: bool = True, warn: Callable[[str], None] = None):
+    """The network in eval mode: from ``checkpoint``, else ``default_checkpoint_path()``, else untrained
+    (seeded random init, announced through ``warn``, default: stderr)."""
+    import torch
+    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model
+
+    warn = warn or (lambda msg: print(msg, file=sys.stderr))
+    dev = resolve_device(device)
+    if max_disp is not None and (not isinstance(max_disp, int) or max_disp < 4 or max_disp % 4):
+        raise ValueError(f"max_disp: expected a positive multiple of 4, got {max_disp!r}")
+    path = checkpoint if checkpoint is not None else default_checkpoint_path()
+    if path is not None:
+        if not Path(path).is_file():
+            raise ValueError(f"checkpoint: file not found: {path}")
+        model = load_model(str(path), map_location="cpu")
+        if max_disp is not None and getattr(getattr(model, "config", None), "max_disp", max_disp) != max_disp:
+            warn(f"warning: --max-disp {max_disp} ignored, the checkpoint was built with max_disp {model.config.max_disp}")
+    else:
+        warn(UNTRAINED_WARNING)
+        # a private RNG stream so the untrained weights are the same on every run and the caller's RNG is untouched
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(UNTRAINED_SEED)
+            model = GhostStereo(GhostStereoConfig(max_disp=max_disp or DEFAULT_MAX_DISP, use_fused_ops=use_fused_ops))
+    return model.to(dev).eval()
+
+
+def model_max_disp(model) -> int:
+    return int(getattr(getattr(model, "config", None), "max_disp", DEFAULT_MAX_DISP))
+
+
+# ---- running ----------------------------------------------------------------------------------
+
+@dataclass
+class Method:
+    """What turns a (left, right) uint8 pair into HxW float32 disparity (inf = no estimate)."""
+
+    name: str
+    fn: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    max_disp: int
+    notes: List[str] = field(default_factory=list)
+
+
+def ghoststereo_method(model) -> Method:
+    import torch
+
+    def fn(left, right):
+        with torch.inference_mode():
+            return np.asarray(model.infer(left, right), dtype=np.float32)
+
+    return Method("ghoststereo", fn, model_max_disp(model))
+
+
+def sgbm_method(max_disp: Optional[int] = None) -> Method:
+    from ghoststereo import classical
+
+    md = max_disp or DEFAULT_MAX_DISP
+    border = classical.sgbm_left_border(md)
+    return Method("sgbm", lambda l, r: classical.sgbm(l, r, max_disp=md), md,
+                  [f"SGBM: numDisparities {border}, block 5; the leftmost {border} columns get no or partial search, "
+                   "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"])
+
+
+def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.ndarray, np.ndarray]:
+    """Read a pair and run the method -> (disparity float32 HxW, left image uint8 HxWx3)."""
+    from ghoststereo.data import io
+
+    left = _read(io, left_path, "left")
+    right = _read(io, right_path, "right")
+    if left.shape != right.shape:
+        raise ValueError(f"right: {right_path} is {right.shape[1]}x{right.shape[0]} but left {left_path} is "
+                         f"{left.shape[1]}x{left.shape[0]}; a rectified pair needs equal sizes")
+    disp = method.fn(left, right)
+    if disp.shape != left.shape[:2]:
+        raise RuntimeError(f"{method.name} returned shape {disp.shape} for a {left.shape[:2]} image")
+    return disp.astype(np.float32, copy=False), left
+
+
+def _read(io, path: Path, what: str) -> np.ndarray:
+    try:
+        return io.read_image(path)
+    except FileNotFoundError:
+        raise ValueError(f"{what}: file not found: {path}") from None
+    except (OSError, ValueError, SyntaxError) as exc:  # PIL raises these for corrupt/unknown files
+        raise ValueError(f"{what}: cannot read image {path}: {exc}") from None
+
+
+def _write_npy(path, arr):
+    with open(path, "wb") as f:
+        np.save(f, arr)
+
+
+def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.ndarray] = None,
+                  vmax: float = DEFAULT_MAX_DISP, calib: Optional[geometry.Calibration] = None,
+                  ply_binary: bool = True) -> None:
+    """Write every requested file next to its final name first, then rename them all; on any failure
+    the temporary files are removed and no final file of this set is created or replaced."""
+    from ghoststereo.data import io
+
+    writers = {
+        "pfm": lambda p: io.write_pfm(p, disp),
+        "png16": lambda p: io.write_kitti_disparity(p, disp),
+        "npy": lambda p: _write_npy(p, disp.astype(np.float32)),
+        "color": lambda p: visualize.save_png(p, visualize.colorize_disparity(disp, 0.0, vmax),
+                                              visualize.disparity_png_metadata(0.0, vmax)),
+        "ply": lambda p: geometry.write_ply(p, *geometry.disparity_to_points(disp, calib, left), binary=ply_binary),
+    }
+    if "ply" in paths and calib is None:
+        raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal and --baseline)")
+    temps: Dict[str, str] = {}
+    try:
+        for key, final in paths.items():
+            final.parent.mkdir(parents=True, exist_ok=True)
+            tmp = visualize.temp_file_beside(final)
+            temps[key] = tmp
+            writers[key](tmp)
+        for key, final in paths.items():
+            os.replace(temps[key], final)
+            temps.pop(key)
+    finally:
+        for tmp in temps.values():
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
+    """Catch unreadable files and size mismatches from the headers before any output is written."""
+    from PIL import Image
+
+    for lp, rp in pairs:
+        sizes = []
+        for what, p in (("left", lp), ("right", rp)):
+            if not p.is_file():
+                raise ValueError(f"{what}: file not found: {p}")
+            try:
+                with Image.open(p) as im:
+                    sizes.append(im.size)
+            except (OSError, ValueError, SyntaxError) as exc:
+                raise ValueError(f"{what}: cannot read image {p}: {exc}") from None
+        if sizes[0] != sizes[1]:
+            raise ValueError(f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
+                             f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes")
+
+
+def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, formats: Sequence[str],
+        calib=None, ply: bool = False, ply_binary: bool = True, progress: bool = True,
+        log: Callable[[str], None] = None) -> List[Dict[str, Path]]:
+    """Predict every pair and write its files; returns the written paths per pair.
+
+    ``calib`` is a ``geometry.Calibration`` or a function ``(H, W) -> Calibration`` (for flags that
+    leave the principal point at the image centre)."""
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    if ply and calib is None:
+        raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal and --baseline)")
+    precheck_pairs(pairs)
+    out_dir = Path(out_dir)
+    names = output_names(pairs)
+    written = []
+    it = zip(pairs, names)
+    bar = None
+    if progress and len(pairs) > 1:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pairs), unit="pair", file=sys.stderr)
+    try:
+        for (lp, rp), name in it:
+            t0 = time.perf_counter()
+            disp, left = predict_pair(method, lp, rp)
+            dt = time.perf_counter() - t0
+            paths = output_paths(out_dir, name, formats, ply)
+            pair_calib = calib(disp.shape) if callable(calib) else calib
+            write_outputs(paths, disp, left, vmax=method.max_disp, calib=pair_calib, ply_binary=ply_binary)
+            written.append(paths)
+            if bar is not None:
+                bar.update(1)
+            else:
+                finite = np.isfinite(disp)
+                log(f"{lp.name}: {disp.shape[1]}x{disp.shape[0]} {method.name} in {dt:.2f} s, disparity "
+                    f"{np.nanmin(np.where(finite, disp, np.nan)) if finite.any() else float('nan'):.2f}.."
+                    f"{np.nanmax(np.where(finite, disp, np.nan)) if finite.any() else float('nan'):.2f} px, "
+                    f"{100 * (1 - finite.mean()):.1f} % without estimate -> "
+                    + ", ".join(str(p) for p in paths.values()))
+    finally:
+        if bar is not None:
+            bar.close()
+    return written
