@@ -1,0 +1,376 @@
+"""Protocol-exact evaluation: per-image rows, summary, timing, predictions in each benchmark's format.
+
+``evaluate(predictor, dataset, protocol)`` scores any predictor ``(left_uint8, right_uint8) -> (H, W)``
+disparity (a GhostStereo model is wrapped through its ``infer``) on raw dataset items
+``{"left", "right", "disp", "valid", "name", optional "noc"}``. ``main(argv)`` is
+``ghoststereo evaluate``. Every number printed comes with the protocol's one-line description.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ghoststereo import metrics
+
+__all__ = ["Predictor", "EvalResult", "as_predictor", "evaluate", "save_prediction", "halve_resolution",
+           "SAVE_FORMATS", "DATASET_FORMATS", "main"]
+
+Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+SAVE_FORMATS = ("kitti", "middlebury", "eth3d", "pfm")
+DATASET_FORMATS = {"kitti12": "kitti", "kitti15": "kitti", "middlebury": "middlebury", "eth3d": "eth3d",
+                   "sceneflow": "pfm", "folder": "pfm", "synthetic": "pfm", "motorcycle": "pfm"}
+DATASETS = tuple(DATASET_FORMATS)
+
+
+def as_predictor(model_or_fn, device: Optional[str] = None) -> Predictor:
+    """A GhostStereo-like object (has ``infer``) or a plain callable -> ``(left, right) -> (H, W) float32``."""
+    if hasattr(model_or_fn, "infer"):
+        model = model_or_fn
+
+        def predict(left, right):
+            return model.infer(left, right) if device is None else model.infer(left, right, device=device)
+
+        return predict
+    if callable(model_or_fn):
+        return model_or_fn
+    raise ValueError(f"predictor: expected a model with .infer or a callable (left, right) -> disparity, "
+                     f"got {type(model_or_fn).__name__}")
+
+
+@dataclass
+class EvalResult:
+    """Rows (one per image: name, metrics, pixels, seconds), the protocol's summary and the timing setup."""
+
+    protocol: metrics.Protocol
+    rows: List[Dict[str, Any]]
+    summary: Dict[str, Any]
+    threads: int
+    device: str
+    warmup: int = 0
+    saved: List[str] = field(default_factory=list)
+
+    @property
+    def seconds(self) -> List[float]:
+        return [r["seconds"] for r in self.rows]
+
+    def timing_line(self) -> str:
+        s = self.seconds
+        if not s:
+            return "time per image: no images"
+        return (f"time per image: mean {statistics.fmean(s):.4f} s, median {statistics.median(s):.4f} s over "
+                f"{len(s)} image(s) (device {self.device}, {self.threads} thread(s), {self.warmup} untimed warm-up "
+                f"run(s), wall-clock of the predictor call incl. padding and copies)")
+
+    def format_rows(self) -> str:
+        names = self.protocol.metrics
+        width = max([len("image")] + [len(str(r["name"])) for r in self.rows])
+        lines = [f"{'image':<{width}}  " + "  ".join(f"{n:>8}" for n in names) + f"  {'pixels':>9}  {'seconds':>8}"]
+        for r in self.rows:
+            lines.append(f"{str(r['name']):<{width}}  " + "  ".join(_fmt(r[n]) for n in names)
+                         + f"  {r['pixels']:>9d}  {r['seconds']:>8.4f}")
+        return "\n".join(lines)
+
+    def format_summary(self) -> str:
+        names = self.protocol.metrics
+        avg = "per-image mean" if self.protocol.averaging == "per_image" else "pooled"
+        lines = ["summary (" + avg + f", {self.summary['images']} image(s) scored, "
+                 f"{self.summary['images_empty']} without valid pixels)",
+                 "  ".join(f"{n:>8}" for n in names),
+                 "  ".join(_fmt(self.summary[n]) for n in names)]
+        return "\n".join(lines)
+
+    def report(self) -> str:
+        return "\n".join([f"protocol: {self.protocol.describe()}", self.format_rows(), "",
+                          f"protocol: {self.protocol.describe()}", self.format_summary(), self.timing_line()])
+
+    def to_csv(self, path: str) -> None:
+        names = list(self.protocol.metrics)
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["name"] + names + ["pixels", "seconds"])
+            for r in self.rows:
+                w.writerow([r["name"]] + [repr(float(r[n])) for n in names] + [r["pixels"], f"{r['seconds']:.6f}"])
+
+
+def _fmt(v: float) -> str:
+    return f"{v:>8.4f}" if math.isfinite(v) else f"{str(v):>8}"
+
+
+def _safe_name(name: str) -> str:
+    parts = [p for p in str(name).replace("\\", "/").split("/") if p not in ("", ".", "..")]
+    if not parts:
+        raise ValueError(f"name: cannot build a file name from {name!r}")
+    return os.path.join(*parts)
+
+
+def save_prediction(out_dir: str, name: str, disp: np.ndarray, fmt: str, seconds: Optional[float] = None,
+                    method: str = "GhostStereo") -> str:
+    """Write one prediction in a benchmark's own layout and return its path.
+
+    kitti: ``disp_0/<name>.png`` 16-bit (round(d * 256), 0 = invalid), the KITTI submission folder;
+    middlebury: ``<name>/disp0<method>.pfm`` + ``<name>/time<method>.txt`` (MiddEval3);
+    eth3d: ``<name>.pfm`` + ``<name>.txt`` holding ``runtime <seconds>`` (ETH3D two-view);
+    pfm: ``<name>.pfm`` (SceneFlow, folder, synthetic; names with '/' become subfolders).
+    """
+    from ghoststereo.data.io import write_kitti_disparity, write_pfm
+
+    if fmt not in SAVE_FORMATS:
+        raise ValueError(f"fmt: expected one of {SAVE_FORMATS}, got {fmt!r}")
+    disp = np.asarray(disp, dtype=np.float32)
+    rel = _safe_name(name)
+    if fmt == "kitti":
+        path = os.path.join(out_dir, "disp_0", rel + ".png")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        write_kitti_disparity(path, disp)
+        return path
+    if fmt == "middlebury":
+        folder = os.path.join(out_dir, rel)
+        os.makedirs(folder, exist_ok=True)
+        path = os.path.join(folder, f"disp0{method}.pfm")
+        write_pfm(path, disp)
+        if seconds is not None:
+            with open(os.path.join(folder, f"time{method}.txt"), "w") as f:
+                f.write(f"{seconds:.6f}\n")
+        return path
+    path = os.path.join(out_dir, rel + ".pfm")
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    write_pfm(path, disp)
+    if fmt == "eth3d" and seconds is not None:
+        with open(os.path.join(out_dir, rel + ".txt"), "w") as f:
+            f.write(f"runtime {seconds:.6f}\n")
+    return path
+
+
+def halve_resolution(item: Dict[str, Any]) -> Dict[str, Any]:
+    """Full (F) -> half resolution: images 2x2 box-averaged, disparity sampled at even pixels and divided by 2.
+
+    Disparity is sampled, not averaged, so +inf (unknown) never leaks into neighbours; a pixel's
+    mask bits are those of the sampled pixel. Odd sizes drop the last row/column. This is a
+    fallback: MiddEval3's own H images are the reference for the Middlebury protocol.
+    """
+    out = dict(item)
+    h, w = np.asarray(item["left"]).shape[:2]
+    h2, w2 = h // 2, w // 2
+    for key in ("left", "right"):
+        img = np.asarray(item[key])[: 2 * h2, : 2 * w2].astype(np.float32)
+        img = img.reshape(h2, 2, w2, 2, *img.shape[2:]).mean(axis=(1, 3))
+        out[key] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    if item.get("disp") is not None:
+        out["disp"] = np.asarray(item["disp"], dtype=np.float32)[: 2 * h2 : 2, : 2 * w2 : 2] / 2.0
+    for key in ("valid", "noc"):
+        if item.get(key) is not None:
+            out[key] = np.asarray(item[key], dtype=bool)[: 2 * h2 : 2, : 2 * w2 : 2]
+    return out
+
+
+def _array(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[int] = None,
+             save_predictions: Optional[str] = None, save_format: str = "pfm", method: str = "GhostStereo",
+             halve: bool = False, warmup: int = 0, progress: bool = False, device: str = "cpu",
+             csv_path: Optional[str] = None) -> EvalResult:
+    """Score ``predictor`` on ``dataset`` under ``protocol``.
+
+    predictor: a model with ``infer`` or a callable ``(left_uint8 HxWx3, right_uint8) -> (H, W)``.
+    dataset: indexable raw items (uint8 images, float32 disparity, bool valid, name, optional noc).
+    halve: evaluate at half resolution (see :func:`halve_resolution`), for Middlebury F data.
+    warmup: untimed predictor calls on the first pair before timing (first-call allocations).
+    """
+    if not isinstance(protocol, metrics.Protocol):
+        raise ValueError(f"protocol: expected a metrics.Protocol, got {type(protocol).__name__}")
+    if limit is not None and limit < 1:
+        raise ValueError(f"limit: expected an integer >= 1, got {limit}")
+    if save_predictions is not None and save_format not in SAVE_FORMATS:
+        raise ValueError(f"save_format: expected one of {SAVE_FORMATS}, got {save_format!r}")
+    predict = as_predictor(predictor)
+    n = len(dataset) if limit is None else min(limit, len(dataset))
+    acc = metrics.MetricAccumulator(protocol)
+    rows: List[Dict[str, Any]] = []
+    saved: List[str] = []
+
+    iterator = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="evaluate", file=sys.stderr, dynamic_ncols=True)
+    for i in iterator:
+        item = dataset[i]
+        if halve:
+            item = halve_resolution(item)
+        left, right = _array(item["left"]), _array(item["right"])
+        gt = _array(item["disp"]).astype(np.float32) if item.get("disp") is not None else None
+        if left.dtype != np.uint8 or right.dtype != np.uint8:
+            raise ValueError(f"dataset: expected raw uint8 images (no transform), got {left.dtype}/{right.dtype}")
+        if i == 0:
+            for _ in range(warmup):
+                predict(left, right)
+        start = time.perf_counter()
+        pred = _array(predict(left, right)).astype(np.float32)
+        seconds = time.perf_counter() - start
+        pred = np.squeeze(pred)
+        if pred.shape != left.shape[:2]:
+            raise ValueError(f"predictor: returned shape {pred.shape} for image {item.get('name', i)!r}, "
+                             f"expected the image shape {left.shape[:2]}")
+        name = str(item.get("name", i))
+        if item.get("disp") is None:
+            # A split without ground truth (e.g. KITTI test): predictions and timing only.
+            row = {"name": name, **{m: math.nan for m in protocol.metrics}, "pixels": 0, "seconds": seconds}
+            rows.append(row)
+            if save_predictions:
+                saved.append(save_prediction(save_predictions, name, pred, save_format, seconds, method))
+            continue
+        valid = item.get("valid")
+        noc = item.get("noc")
+        row = acc.update(pred, gt, valid=None if valid is None else _array(valid).astype(bool),
+                         noc=None if noc is None else _array(noc).astype(bool), name=name)
+        row["seconds"] = seconds
+        rows.append(row)
+        if save_predictions:
+            saved.append(save_prediction(save_predictions, name, pred, save_format, seconds, method))
+    result = EvalResult(protocol, rows, acc.summary(), torch.get_num_threads(), str(device), warmup, saved)
+    if csv_path:
+        result.to_csv(csv_path)
+    return result
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ghoststereo evaluate",
+                                description="Evaluate under a benchmark's protocol (printed with every number).")
+    p.add_argument("--dataset", required=True, choices=DATASETS)
+    p.add_argument("--root", help="dataset root (not needed for synthetic)")
+    p.add_argument("--checkpoint", help="weights: safetensors from save_model or a training checkpoint (.pt)")
+    p.add_argument("--csv", help="write per-image rows to this CSV file")
+    p.add_argument("--save-predictions", metavar="DIR",
+                   help="write predictions in the dataset's format (KITTI disp_0/*.png 16-bit, PFM otherwise)")
+    p.add_argument("--max-disp", type=float,
+                   help="override the protocol's upper bound of the mask 0 < gt < max_disp (0: no bound)")
+    p.add_argument("--inclusive", action="store_true", help="use gt <= max_disp")
+    p.add_argument("--pixels", choices=["all", "noc"], help="override the protocol's pixel set")
+    p.add_argument("--averaging", choices=["per_image", "pooled"], help="override the protocol's averaging")
+    p.add_argument("--split", help="dataset split passed to build_dataset (KITTI: all/train/val/test, default "
+                                   "all; SceneFlow: test by default; Middlebury/ETH3D: train/test)")
+    p.add_argument("--resolution", default="H", choices=["F", "H", "Q"],
+                   help="Middlebury resolution to load (default H, the protocol's half resolution)")
+    p.add_argument("--halve", action="store_true",
+                   help="downsample loaded data by 2 (images box-averaged, disparity sampled and / 2); "
+                        "use with --resolution F for a half-resolution Middlebury evaluation from F data")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, help="torch intra-op threads")
+    p.add_argument("--limit", type=int, help="evaluate the first N images only (synthetic: number of scenes, "
+                                             "default 16)")
+    p.add_argument("--seed", type=int, default=12345, help="synthetic scenes' seed")
+    p.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"),
+                   help="synthetic scene size")
+    p.add_argument("--warmup", type=int, default=1, help="untimed warm-up calls before timing")
+    p.add_argument("--method", default="GhostStereo", help="method name in Middlebury file names")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _load_predictor(args):
+    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model
+
+    if args.checkpoint:
+        if not os.path.isfile(args.checkpoint):
+            raise ValueError(f"checkpoint: file not found: {args.checkpoint}")
+        model = load_model(args.checkpoint)
+    else:
+        bar = "!" * 78
+        print(f"{bar}\nWARNING: no --checkpoint given: evaluating an UNTRAINED network with random weights.\n"
+              f"The numbers below measure nothing but the pipeline.\n{bar}", file=sys.stderr)
+        torch.manual_seed(0)
+        model = GhostStereo(GhostStereoConfig())
+    model.to(torch.device(args.device)).eval()
+    return model
+
+
+def _build_eval_set(args):
+    from ghoststereo.data.datasets import build_dataset
+
+    kwargs: Dict[str, Any] = {}
+    if args.dataset == "synthetic":
+        kwargs = {"length": args.limit or 16, "size": tuple(args.size), "seed": args.seed}
+    if args.dataset == "middlebury":
+        kwargs["resolution"] = args.resolution
+    split = args.split or {"kitti12": "all", "kitti15": "all", "sceneflow": "test"}.get(args.dataset)
+    if split:
+        kwargs["split"] = split
+    return build_dataset(args.dataset, args.root, **kwargs)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    overrides: Dict[str, Any] = {}
+    if args.max_disp is not None:
+        overrides["max_disp"] = None if args.max_disp == 0 else args.max_disp
+    if args.inclusive:
+        overrides["inclusive"] = True
+    if args.pixels:
+        overrides["pixels"] = args.pixels
+    if args.averaging:
+        overrides["averaging"] = args.averaging
+    if args.dataset == "middlebury":
+        res = {"F": "full (F)", "H": "half (H)", "Q": "quarter (Q)"}[args.resolution]
+        if args.halve:
+            res = {"F": "half (F downsampled by 2)", "H": "quarter (H downsampled by 2)",
+                   "Q": "eighth (Q downsampled by 2)"}[args.resolution]
+        overrides["resolution"] = res
+    elif args.halve:
+        overrides["resolution"] = "half (downsampled by 2)"
+    try:
+        if args.dataset == "motorcycle":
+            # scikit-image's Middlebury pair ships without a noc mask: Middlebury's bad-2.0 over all known pixels.
+            protocol = metrics.get_protocol("middlebury", name="motorcycle", pixels="all",
+                                            resolution="quarter (scikit-image copy, 741x500)")
+            protocol = protocol.with_(**overrides) if overrides else protocol
+        else:
+            protocol = metrics.get_protocol(args.dataset, **overrides)
+        dataset = _build_eval_set(args)
+        model = _load_predictor(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"ghoststereo evaluate: error: {e}", file=sys.stderr)
+        return 2
+    if args.dataset == "middlebury" and args.resolution != "H" and not (args.resolution == "F" and args.halve):
+        print(f"note: the Middlebury protocol is half resolution; this run scores {protocol.resolution}",
+              file=sys.stderr)
+    print(f"protocol: {protocol.describe()}")
+    result = evaluate(model, dataset, protocol, limit=None if args.dataset == "synthetic" else args.limit,
+                      save_predictions=args.save_predictions, save_format=DATASET_FORMATS[args.dataset],
+                      method=args.method, halve=args.halve, warmup=args.warmup, progress=not args.no_progress,
+                      device=args.device, csv_path=args.csv)
+    print(result.format_rows())
+    print()
+    print(f"protocol: {protocol.describe()}")
+    print(result.format_summary())
+    print(result.timing_line())
+    if args.csv:
+        print(f"per-image rows: {args.csv}")
+    if args.save_predictions:
+        print(f"predictions ({DATASET_FORMATS[args.dataset]} format): {args.save_predictions}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
