@@ -161,13 +161,14 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
 
     warn = warn or (lambda msg: print(msg, file=sys.stderr))
     dev = resolve_device(device)
-    if max_disp is not None and (not isinstance(max_disp, int) or max_disp < 4 or max_disp % 4):
-        raise ValueError(f"max_disp: expected a positive multiple of 4, got {max_disp!r}")
     path = checkpoint if checkpoint is not None else default_checkpoint_path()
     if path is not None:
         if not Path(path).is_file():
             raise ValueError(f"checkpoint: file not found: {path}")
-        model = load_model(str(path), map_location="cpu")
+        try:
+            model = load_model(str(path), map_location="cpu")
+        except Exception as exc:  # unpickling / safetensors / state-dict errors all mean "not a usable checkpoint"
+            raise ValueError(f"checkpoint: cannot load {path}: {exc}") from None
         if max_disp is not None and getattr(getattr(model, "config", None), "max_disp", max_disp) != max_disp:
             warn(f"warning: --max-disp {max_disp} ignored, the checkpoint was built with max_disp {model.config.max_disp}")
     else:

@@ -109,19 +109,19 @@ def colorbar(width: int, vmin: float = 0.0, vmax: float = 192.0, height: int = 4
 
 def side_by_side(images: Sequence[np.ndarray], labels: Optional[Sequence[str]] = None,
                  columns: Optional[int] = None, gap: int = 4) -> np.ndarray:
-    """Tile RGB images (each optionally captioned) in a grid of ``columns``; cells are top-left aligned."""
+    """Tile RGB images (each optionally captioned) in a grid of ``columns``; each row as tall as its tallest tile, each column as wide as its widest; tiles top-left aligned."""
     if not images:
         raise ValueError("images: expected at least one image")
     tiles = [label(im, labels[i]) if labels else np.asarray(im) for i, im in enumerate(images)]
     tiles = [np.repeat(t[:, :, None], 3, axis=2) if t.ndim == 2 else t[:, :, :3] for t in tiles]
     cols = columns or len(tiles)
     rows = (len(tiles) + cols - 1) // cols
-    cell_h = max(t.shape[0] for t in tiles)
-    cell_w = max(t.shape[1] for t in tiles)
-    out = np.full((rows * cell_h + (rows - 1) * gap, cols * cell_w + (cols - 1) * gap, 3), 255, np.uint8)
+    row_h = [max(t.shape[0] for t in tiles[r * cols:(r + 1) * cols]) for r in range(rows)]
+    col_w = [max(t.shape[1] for t in tiles[c::cols]) for c in range(cols)]
+    out = np.full((sum(row_h) + (rows - 1) * gap, sum(col_w) + (cols - 1) * gap, 3), 255, np.uint8)
     for i, t in enumerate(tiles):
         r, c = divmod(i, cols)
-        y, x = r * (cell_h + gap), c * (cell_w + gap)
+        y, x = sum(row_h[:r]) + r * gap, sum(col_w[:c]) + c * gap
         out[y:y + t.shape[0], x:x + t.shape[1]] = t
     return out
 

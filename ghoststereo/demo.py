@@ -1,0 +1,171 @@
+"""``ghoststereo demo``: the network and OpenCV SGBM on the real Middlebury 2014 Motorcycle pair.
+
+The pair ships inside scikit-image (quarter resolution, 741 x 500, ground truth with +inf where
+unknown), so the demo needs no download. Scores: EPE and bad-2.0 over every pixel with finite
+ground truth (occluded pixels included: the shipped pair has no occlusion mask), full demo
+resolution, missing predictions counted as errors (for EPE of SGBM's raw output, which has holes,
+the EPE is over the pixels it estimated and its coverage is given beside it).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+
+from ghoststereo import classical, geometry, visualize
+
+__all__ = ["load_motorcycle", "score", "main"]
+
+SGBM_FULL_RES_MAX_DISP = 64  # finite ground truth of the shipped pair spans 7.2 .. 59.9 px
+
+
+def _motorcycle() -> Tuple[np.ndarray, np.ndarray, np.ndarray, geometry.Calibration]:
+    from ghoststereo.data.datasets import motorcycle_pair
+
+    left, right, gt, valid, calib = motorcycle_pair()
+    gt = np.where(valid, gt, np.inf).astype(np.float32)
+    h, w = gt.shape
+    # the data layer gives f, doffs, baseline; the principal point is not published for this size: centre
+    cal = geometry.Calibration(fx=float(calib["f"]), baseline=float(calib["baseline"]), cx=(w - 1) / 2,
+                               cy=(h - 1) / 2, doffs=float(calib.get("doffs", 0.0)),
+                               unit=str(calib.get("baseline_unit", "mm")))
+    return left, right, gt, cal
+
+
+def _resize_image(img: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+    from PIL import Image
+
+    return np.array(Image.fromarray(img).resize(size, Image.BOX))  # area average: no aliasing
+
+
+def _resize_disparity(disp: np.ndarray, size: Tuple[int, int], factor: float) -> np.ndarray:
+    # nearest sampling keeps unknown (+inf) pixels unknown instead of blending them into neighbours
+    w, h = size
+    ys = np.minimum(((np.arange(h) + 0.5) * disp.shape[0] / h).astype(int), disp.shape[0] - 1)
+    xs = np.minimum(((np.arange(w) + 0.5) * disp.shape[1] / w).astype(int), disp.shape[1] - 1)
+    return (disp[ys][:, xs] * factor).astype(np.float32)
+
+
+def load_motorcycle(max_size: Optional[int] = None):
+    """(left, right, gt, calib, factor): the shipped pair, downscaled so its longer side <= max_size."""
+    left, right, gt, calib = _motorcycle()
+    factor = 1.0
+    if max_size is not None and max(left.shape[:2]) > max_size:
+        factor = max_size / max(left.shape[:2])
+        size = (max(1, round(left.shape[1] * factor)), max(1, round(left.shape[0] * factor)))
+        factor = size[0] / left.shape[1]
+        left, right = _resize_image(left, size), _resize_image(right, size)
+        gt = _resize_disparity(gt, size, factor)
+        calib = calib.scaled(factor)
+    return left, right, gt, calib, factor
+
+
+def score(pred: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
+    """EPE and bad-2.0 (%) over finite ground truth; predictions that are not finite count as errors."""
+    from ghoststereo import metrics
+
+    valid = np.isfinite(gt)
+    est = valid & np.isfinite(pred)
+    return {
+        "bad2.0_percent": float(metrics.bad(pred, gt, valid, 2.0)),
+        "epe_px": float(metrics.epe(pred, gt, valid)),
+        "epe_estimated_px": float(metrics.epe(pred, gt, est)) if est.any() else float("nan"),
+        "bad2.0_estimated_percent": float(metrics.bad(pred, gt, est, 2.0)) if est.any() else float("nan"),
+        "coverage_percent": float(100.0 * est.sum() / max(valid.sum(), 1)),
+    }
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def main(out_dir="ghoststereo_demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
+         device: str = "cpu", as_json: bool = False) -> int:
+    import torch
+
+    from ghoststereo import predict
+
+    say = (lambda m: print(m, file=sys.stderr)) if as_json else print
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    left, right, gt, calib, factor = load_motorcycle(max_size)
+    h, w = gt.shape
+    valid = np.isfinite(gt)
+    say(f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
+        + (f" (downscaled x{factor:.3f})" if factor != 1 else "")
+        + f"; ground truth on {100 * valid.mean():.1f} % of pixels, {np.min(gt[valid]):.1f} .. {np.max(gt[valid]):.1f} px")
+
+    ckpt = checkpoint if checkpoint is not None else predict.default_checkpoint_path()
+    trained = ckpt is not None
+    if not trained:
+        say("No trained GhostStereo checkpoint ships with this package yet: the network below has UNTRAINED "
+            "weights, so its scores show the pipeline, not the method. Pass --checkpoint FILE for real weights.")
+    model = predict.build_model(ckpt, None, device, warn=lambda m: print(m, file=sys.stderr))
+    results = {}
+    gs_disp, gs_time = _timed(lambda: predict.ghoststereo_method(model).fn(left, right))
+    results["ghoststereo"] = dict(score(gs_disp, gt), seconds=gs_time, trained=trained,
+                                  checkpoint=None if ckpt is None else str(ckpt), max_disp=predict.model_max_disp(model))
+
+    sgbm_max = int(np.ceil(SGBM_FULL_RES_MAX_DISP * factor / 16.0)) * 16
+    sg_disp, sg_time = _timed(lambda: classical.sgbm(left, right, max_disp=sgbm_max, block_size=5))
+    filled, fill_time = _timed(lambda: classical.fill_holes(sg_disp))
+    results["sgbm"] = dict(score(sg_disp, gt), seconds=sg_time, num_disparities=sgbm_max, block_size=5)
+    results["sgbm_filled"] = dict(score(filled, gt), seconds=sg_time + fill_time)
+
+    vmax = float(sgbm_max)
+    images = {"ghoststereo": gs_disp, "sgbm": sg_disp, "sgbm_filled": filled, "gt": gt}
+    meta = visualize.disparity_png_metadata(0.0, vmax)
+    for name, disp in images.items():
+        visualize.save_png(out / f"{name}_color.png", visualize.colorize_disparity(disp, 0.0, vmax), meta)
+    errors = {k: visualize.error_map(images[k], gt) for k in ("ghoststereo", "sgbm", "sgbm_filled")}
+    for name, err in errors.items():
+        visualize.save_png(out / f"{name}_error.png", err)
+
+    def caption(k, title):
+        r = results[k]
+        epe = f", EPE {r['epe_px']:.2f} px" if np.isfinite(r["epe_px"]) else ""
+        return f"{title}: bad-2.0 {r['bad2.0_percent']:.1f} %{epe}"
+
+    gs_title = "GhostStereo" + ("" if trained else " (UNTRAINED)")
+    tiles = [left, visualize.colorize_disparity(gt, 0, vmax), right,
+             visualize.colorize_disparity(gs_disp, 0, vmax), visualize.colorize_disparity(sg_disp, 0, vmax),
+             visualize.colorize_disparity(filled, 0, vmax),
+             errors["ghoststereo"], errors["sgbm"], errors["sgbm_filled"]]
+    sgbm_raw = results["sgbm"]
+    labels = ["left", "ground truth (black: unknown)", "right", gs_title,
+              f"SGBM raw: {sgbm_raw['coverage_percent']:.0f} % estimated", "SGBM + hole filling",
+              caption("ghoststereo", "error"), caption("sgbm", "error (holes count)"), caption("sgbm_filled", "error")]
+    grid = visualize.side_by_side(tiles, labels, columns=3)
+    legend = visualize.label(visualize.colorbar(min(grid.shape[1], 3 * w), 0, vmax),
+                             "disparity colour map (px); error: <0.5 <1 <2 <4 <8 >=8 px, magenta = missing")
+    panel = visualize.side_by_side([grid, legend], columns=1)
+    visualize.save_png(out / "panel.png", panel, meta)
+
+    threads = torch.get_num_threads()
+    protocol = (f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
+                f"{w} x {h}, one image, missing predictions counted as errors")
+    rows = [("GhostStereo" + ("" if trained else " (untrained)"), "ghoststereo"),
+            (f"SGBM raw (numDisparities {sgbm_max}, block 5)", "sgbm"), ("SGBM + hole filling", "sgbm_filled")]
+    say(f"\nscores: {protocol}")
+    say(f"{'method':<42} {'bad-2.0 %':>9} {'EPE px':>8} {'estimated %':>11} {'time s':>7}")
+    for title, key in rows:
+        r = results[key]
+        say(f"{title:<42} {r['bad2.0_percent']:>9.2f} {r['epe_px']:>8.2f} {r['coverage_percent']:>11.1f} {r['seconds']:>7.2f}")
+    say(f"SGBM raw on the pixels it estimated: bad-2.0 {sgbm_raw['bad2.0_estimated_percent']:.2f} %, "
+        f"EPE {sgbm_raw['epe_estimated_px']:.2f} px (EPE is infinite when holes count)")
+    say(f"timing: one run each, {device}, float32, {threads} torch threads; the network's time includes its first-call setup")
+    say(f"wrote {out / 'panel.png'} and the colour / error maps in {out}/")
+    summary = {"image": "middlebury2014/Motorcycle (scikit-image copy)", "width": w, "height": h,
+               "scale": factor, "protocol": protocol, "device": device, "threads": threads,
+               "results": results, "panel": str(out / "panel.png")}
+    (out / "scores.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
+    if as_json:
+        print(json.dumps(summary))
+    return 0
