@@ -1,0 +1,7 @@
+"""The Ghost-Stereo network: GhostNet encoder, U-decoder, Ghost-CVE, Ghost-CVA, regression, upsampling."""
+
+from ghoststereo.models.ghost_stereo import VARIANTS, GhostStereo, GhostStereoConfig
+from ghoststereo.models.ghostnet import GhostNetEncoder
+from ghoststereo.models.serialization import load_model, save_model
+
+__all__ = ["GhostStereo", "GhostStereoConfig", "GhostNetEncoder", "VARIANTS", "save_model", "load_model"]

@@ -1,0 +1,190 @@
+"""3D building blocks of Ghost-CVE and Ghost-CVA: Ghost3D module, SE3D, Ghost3D-Bottleneck, CGF.
+
+``Conv3d`` is ``nn.Conv3d`` with one switch, ``force_onednn``: PyTorch's CPU dispatch sends
+small dense 3D convolutions (batch 1, N*C*D*H <= 20480, kernel <= 3) to
+``aten::slow_conv3d_forward``, roughly 10x slower than oneDNN on the coarse hourglass levels.
+With the switch on, float32 CPU inputs go through ``torch.mkldnn_convolution`` (same math,
+differentiable); everything else takes the ordinary path.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Tuple
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ghoststereo.models.blocks2d import BasicConv, LEAKY_SLOPE
+from ghoststereo.models.ghostnet import make_divisible
+
+__all__ = [
+    "Conv3d",
+    "BasicConv3d",
+    "DeconvBnAct3d",
+    "Ghost3D",
+    "SE3D",
+    "Ghost3DBottleneck",
+    "CGF",
+    "set_force_onednn",
+]
+
+Size3 = int | Tuple[int, int, int]
+
+
+class Conv3d(nn.Conv3d):
+    """``nn.Conv3d`` that can bypass PyTorch's slow_conv3d choice on CPU (see module doc)."""
+
+    force_onednn: bool = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (self.force_onednn and x.device.type == "cpu" and x.dtype == torch.float32
+                and self.weight.dtype == torch.float32 and self.padding_mode == "zeros"
+                and not torch.is_autocast_enabled("cpu")):
+            return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
+                                            self.dilation, self.groups)
+        return super().forward(x)
+
+
+def set_force_onednn(module: nn.Module, enabled: bool) -> None:
+    """Switch every :class:`Conv3d` below ``module`` (an instance attribute, no global state)."""
+    for m in module.modules():
+        if isinstance(m, Conv3d):
+            m.force_onednn = bool(enabled)
+
+
+class BasicConv3d(nn.Module):
+    """Conv3d (no bias) + BN3d + LeakyReLU(0.01)."""
+
+    def __init__(self, in_chs: int, out_chs: int, kernel_size: Size3 = 3, stride: Size3 = 1,
+                 padding: Size3 | None = None):
+        super().__init__()
+        if padding is None:
+            ks = (kernel_size,) * 3 if isinstance(kernel_size, int) else tuple(kernel_size)
+            padding = tuple(k // 2 for k in ks)
+        self.conv = Conv3d(in_chs, out_chs, kernel_size, stride, padding, bias=False)
+        self.bn = nn.BatchNorm3d(out_chs)
+        self.act = nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.bn(self.conv(x)))
+
+
+class DeconvBnAct3d(nn.Module):
+    """4x4x4 stride-2 transposed conv3d: exact 2x upsampling in D, H and W (+ BN + LeakyReLU unless ``last``)."""
+
+    def __init__(self, in_chs: int, out_chs: int, last: bool = False):
+        super().__init__()
+        self.conv = nn.ConvTranspose3d(in_chs, out_chs, 4, 2, 1, bias=False)
+        self.bn = nn.Identity() if last else nn.BatchNorm3d(out_chs)
+        self.act = nn.Identity() if last else nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.bn(self.conv(x)))
+
+
+class Ghost3D(nn.Module):
+    """Ghost3D module: ceil(out/2) maps by a 1x1x1 conv, as many more by a depthwise kxkxk conv on them."""
+
+    def __init__(self, in_chs: int, out_chs: int, relu: bool = True, dw_size: int = 3):
+        super().__init__()
+        self.out_chs = out_chs
+        init_chs = math.ceil(out_chs / 2)
+        self.primary_conv = nn.Sequential(
+            Conv3d(in_chs, init_chs, 1, bias=False),
+            nn.BatchNorm3d(init_chs),
+            nn.ReLU(inplace=True) if relu else nn.Identity(),
+        )
+        self.cheap_operation = nn.Sequential(
+            Conv3d(init_chs, init_chs, dw_size, 1, dw_size // 2, groups=init_chs, bias=False),
+            nn.BatchNorm3d(init_chs),
+            nn.ReLU(inplace=True) if relu else nn.Identity(),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x1 = self.primary_conv(x)
+        x2 = self.cheap_operation(x1)
+        out = torch.cat([x1, x2], dim=1)
+        return out if out.shape[1] == self.out_chs else out[:, : self.out_chs]
+
+
+class SE3D(nn.Module):
+    """Squeeze-excitation over (D, H, W): mean, 1x1x1 to max(4, C/4 rounded to 4), ReLU, 1x1x1, hard-sigmoid."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        rd = max(4, make_divisible(channels / 4, 4))
+        self.conv_reduce = nn.Conv3d(channels, rd, 1, bias=True)
+        self.act1 = nn.ReLU(inplace=True)
+        self.conv_expand = nn.Conv3d(rd, channels, 1, bias=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        s = x.mean((2, 3, 4), keepdim=True)
+        s = self.conv_expand(self.act1(self.conv_reduce(s)))
+        return x * F.hardsigmoid(s)
+
+
+class Ghost3DBottleneck(nn.Module):
+    """Ghost3D(in->mid, ReLU) -> [depthwise stride-2] -> [SE3D] -> Ghost3D(mid->out, linear) + shortcut.
+
+    The shortcut is the identity when shapes allow, else depthwise conv(stride) + BN3d + 1x1x1 + BN3d.
+    No activation after the sum, as in GhostNet.
+    """
+
+    def __init__(self, in_chs: int, mid_chs: int, out_chs: int, stride: int = 1, se: bool = True,
+                 dw_size: int = 3):
+        super().__init__()
+        pad = dw_size // 2
+        self.ghost1 = Ghost3D(in_chs, mid_chs, relu=True, dw_size=dw_size)
+        if stride > 1:
+            self.conv_dw = Conv3d(mid_chs, mid_chs, dw_size, stride, pad, groups=mid_chs, bias=False)
+            self.bn_dw = nn.BatchNorm3d(mid_chs)
+        else:
+            self.conv_dw = None
+            self.bn_dw = None
+        self.se = SE3D(mid_chs) if se else None
+        self.ghost2 = Ghost3D(mid_chs, out_chs, relu=False, dw_size=dw_size)
+        if in_chs == out_chs and stride == 1:
+            self.shortcut = nn.Sequential()
+        else:
+            self.shortcut = nn.Sequential(
+                Conv3d(in_chs, in_chs, dw_size, stride, pad, groups=in_chs, bias=False),
+                nn.BatchNorm3d(in_chs),
+                Conv3d(in_chs, out_chs, 1, bias=False),
+                nn.BatchNorm3d(out_chs),
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shortcut = self.shortcut(x)
+        x = self.ghost1(x)
+        if self.conv_dw is not None:
+            x = self.bn_dw(self.conv_dw(x))
+        if self.se is not None:
+            x = self.se(x)
+        return self.ghost2(x) + shortcut
+
+
+class CGF(nn.Module):
+    """Context-geometry fusion (CGI-Stereo): gate the cost volume with image features of the same scale.
+
+    s = image features projected to the cost channels and broadcast along D;
+    out = agg(sigmoid(att(s + cost)) * s + cost).
+    """
+
+    def __init__(self, cost_chs: int, image_chs: int):
+        super().__init__()
+        self.semantic = nn.Sequential(
+            BasicConv(image_chs, image_chs // 2, 1),
+            nn.Conv2d(image_chs // 2, cost_chs, 1, bias=True),
+        )
+        self.att = nn.Sequential(
+            BasicConv3d(cost_chs, cost_chs, (1, 5, 5), 1, (0, 2, 2)),
+            Conv3d(cost_chs, cost_chs, 1, bias=False),
+        )
+        self.agg = BasicConv3d(cost_chs, cost_chs, (1, 5, 5), 1, (0, 2, 2))
+
+    def forward(self, cost: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+        s = self.semantic(image).unsqueeze(2)
+        att = self.att(s + cost)
+        return self.agg(torch.sigmoid(att) * s + cost)

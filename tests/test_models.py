@@ -1,0 +1,427 @@
+"""Ghost-Stereo network: shapes, GhostNet key layout and weight loading, variants, parity, infer."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ghoststereo import ops, reference
+from ghoststereo.data.transforms import normalize
+from ghoststereo.models import GhostStereo, GhostStereoConfig
+from ghoststereo.models.blocks3d import CGF, Conv3d, Ghost3DBottleneck
+from ghoststereo.models.ghost_stereo import GhostCVA, GhostCVE, PlainHourglass, VolumeStem
+from ghoststereo.models.ghostnet import GhostNetEncoder
+
+H, W = 64, 128
+
+
+def _pair(b=1, h=H, w=W, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(b, 3, h, w, generator=g), torch.randn(b, 3, h, w, generator=g)
+
+
+def _randomize_bn(model, seed=0):
+    """Non-trivial BN statistics so that eval-mode tests exercise them."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+    return model
+
+
+@pytest.fixture(scope="module")
+def full_model():
+    torch.manual_seed(0)
+    return _randomize_bn(GhostStereo(GhostStereoConfig())).eval()
+
+
+# ----------------------------------------------------------------------------------------------
+# timm ghostnet_100 layout, written out independently of ghostnet.py from timm's table:
+# (kernel, mid, out, se, stride) per bottleneck; SE reduce width = make_divisible(mid/4, 4).
+_TIMM_CFG = [
+    [(3, 16, 16, 0, 1)],
+    [(3, 48, 24, 0, 2)],
+    [(3, 72, 24, 0, 1)],
+    [(5, 72, 40, 1, 2)],
+    [(5, 120, 40, 1, 1)],
+    [(3, 240, 80, 0, 2)],
+    [(3, 200, 80, 0, 1), (3, 184, 80, 0, 1), (3, 184, 80, 0, 1), (3, 480, 112, 1, 1), (3, 672, 112, 1, 1)],
+    [(5, 672, 160, 1, 2)],
+    [(5, 960, 160, 0, 1), (5, 960, 160, 1, 1), (5, 960, 160, 0, 1), (5, 960, 160, 1, 1)],
+]
+_SE_RD = {72: 20, 120: 32, 480: 120, 672: 168, 960: 240}
+
+
+def _bn(prefix, c):
+    return {f"{prefix}.weight": (c,), f"{prefix}.bias": (c,), f"{prefix}.running_mean": (c,),
+            f"{prefix}.running_var": (c,), f"{prefix}.num_batches_tracked": ()}
+
+
+def _ghost(prefix, cin, cout):
+    init = math.ceil(cout / 2)
+    keys = {f"{prefix}.primary_conv.0.weight": (init, cin, 1, 1)}
+    keys.update(_bn(f"{prefix}.primary_conv.1", init))
+    keys[f"{prefix}.cheap_operation.0.weight"] = (init, 1, 3, 3)
+    keys.update(_bn(f"{prefix}.cheap_operation.1", init))
+    return keys
+
+
+def expected_encoder_keys(last_block=8):
+    keys = {"conv_stem.weight": (16, 3, 3, 3)}
+    keys.update(_bn("bn1", 16))
+    cin = 16
+    for i, stage in enumerate(_TIMM_CFG[: last_block + 1]):
+        for j, (k, mid, out, se, s) in enumerate(stage):
+            p = f"blocks.{i}.{j}"
+            keys.update(_ghost(f"{p}.ghost1", cin, mid))
+            if s == 2:
+                keys[f"{p}.conv_dw.weight"] = (mid, 1, k, k)
+                keys.update(_bn(f"{p}.bn_dw", mid))
+            if se:
+                rd = _SE_RD[mid]
+                keys.update({f"{p}.se.conv_reduce.weight": (rd, mid, 1, 1), f"{p}.se.conv_reduce.bias": (rd,),
+                             f"{p}.se.conv_expand.weight": (mid, rd, 1, 1), f"{p}.se.conv_expand.bias": (mid,)})
+            keys.update(_ghost(f"{p}.ghost2", mid, out))
+            if s == 2 or cin != out:
+                keys[f"{p}.shortcut.0.weight"] = (cin, 1, k, k)
+                keys.update(_bn(f"{p}.shortcut.1", cin))
+                keys[f"{p}.shortcut.2.weight"] = (out, cin, 1, 1)
+                keys.update(_bn(f"{p}.shortcut.3", out))
+            cin = out
+    return keys
+
+
+def timm_checkpoint(seed=0):
+    """A stand-in for timm's ghostnet_100 ImageNet state dict: every key, with random values."""
+    keys = expected_encoder_keys()
+    keys.update({"blocks.9.0.conv.weight": (960, 160, 1, 1)})
+    keys.update(_bn("blocks.9.0.bn1", 960))
+    keys.update({"conv_head.weight": (1280, 960, 1, 1), "conv_head.bias": (1280,),
+                 "classifier.weight": (1000, 1280), "classifier.bias": (1000,)})
+    g = torch.Generator().manual_seed(seed)
+    return {k: (torch.randint(0, 100, (), generator=g) if not s else torch.randn(s, generator=g))
+            for k, s in keys.items()}
+
+
+def test_encoder_key_names_and_shapes_match_timm_ghostnet_100():
+    enc = GhostNetEncoder()
+    got = {k: tuple(v.shape) for k, v in enc.state_dict().items()}
+    want = expected_encoder_keys()
+    assert sorted(got) == sorted(want)
+    assert got == want
+    # 16 bottlenecks x 24 ghost keys + 4 stride-2 depthwise (6) + 7 SE (4) + 5 conv shortcuts (12)
+    # + conv_stem + bn1 (6)
+    assert len(want) == 16 * 24 + 4 * 6 + 7 * 4 + 5 * 12 + 6 == 502
+    assert sum(p.numel() for p in enc.parameters()) == pytest.approx(2.52e6, rel=0.01)
+
+
+def test_encoder_timm_taps_drop_last_stage_and_change_widths():
+    enc = GhostNetEncoder(taps=(1, 3, 5, 7))
+    assert enc.out_channels == (24, 40, 80, 160)
+    assert {k: tuple(v.shape) for k, v in enc.state_dict().items()} == expected_encoder_keys(last_block=7)
+    assert GhostNetEncoder().out_channels == (24, 40, 112, 160)
+
+
+@pytest.mark.parametrize("fmt", ["pt", "safetensors"])
+def test_load_backbone_weights_from_local_file(tmp_path, fmt):
+    state = timm_checkpoint()
+    path = tmp_path / f"ghostnet_100.{fmt}"
+    if fmt == "pt":
+        torch.save(state, path)
+    else:
+        from safetensors.torch import save_file
+        save_file(state, str(path))
+    model = GhostStereo(GhostStereoConfig())
+    report = model.load_backbone_weights(path)
+    own = model.encoder.state_dict()
+    for k, v in own.items():
+        assert torch.equal(v, state[k]), k
+    assert sorted(report["ignored"]) == sorted(k for k in state if k.startswith(("blocks.9.", "conv_head.", "classifier.")))
+    assert len(report["loaded"]) == len(own)
+
+
+def test_load_backbone_weights_reports_missing_unexpected_and_shape(tmp_path):
+    enc = GhostNetEncoder()
+    state = timm_checkpoint()
+    del state["blocks.3.0.se.conv_reduce.bias"]
+    state["blocks.2.0.extra.weight"] = torch.zeros(3)
+    path = tmp_path / "bad.pt"
+    torch.save(state, path)
+    before = {k: v.clone() for k, v in enc.state_dict().items()}
+    with pytest.raises(ValueError) as err:
+        enc.load_backbone_weights(path)
+    msg = str(err.value)
+    assert "1 missing keys: blocks.3.0.se.conv_reduce.bias" in msg
+    assert "1 unexpected keys: blocks.2.0.extra.weight" in msg
+    assert all(torch.equal(before[k], v) for k, v in enc.state_dict().items())  # nothing half-loaded
+
+    state = timm_checkpoint()
+    state["conv_stem.weight"] = torch.zeros(16, 3, 5, 5)
+    torch.save(state, path)
+    with pytest.raises(ValueError, match=r"conv_stem.weight: file \(16, 3, 5, 5\) vs model \(16, 3, 3, 3\)"):
+        enc.load_backbone_weights(path)
+    with pytest.raises(ValueError, match="path"):
+        enc.load_backbone_weights(tmp_path / "nope.pt")
+
+
+# ----------------------------------------------------------------------------------------------
+def test_shapes_at_every_stage(full_model):
+    m = full_model
+    left, right = _pair()
+    b, h4, w4, d = 1, H // 4, W // 4, 48
+    with torch.no_grad():
+        feats = m.encoder(torch.cat([left, right]))
+        assert [tuple(f.shape) for f in feats] == [(2, 24, h4, w4), (2, 40, h4 // 2, w4 // 2),
+                                                    (2, 112, h4 // 4, w4 // 4), (2, 160, h4 // 8, w4 // 8)]
+        dec = m.decoder(feats)
+        assert [tuple(f.shape) for f in dec] == [(2, 48, h4, w4), (2, 80, h4 // 2, w4 // 2),
+                                                  (2, 224, h4 // 4, w4 // 4), (2, 160, h4 // 8, w4 // 8)]
+        s2, s4 = m.stem(torch.cat([left, right]))
+        assert tuple(s2.shape) == (2, 32, H // 2, W // 2) and tuple(s4.shape) == (2, 48, h4, w4)
+        fused = torch.cat([dec[0], s4], 1)
+        match = m.descriptor(fused)
+        assert tuple(match.shape) == (2, 48, h4, w4)
+        vol = ops.gwc_volume(match[:1], match[1:], d, 8, normalize=True)
+        assert tuple(vol.shape) == (b, 8, d, h4, w4)
+        vol = m.cve(vol, fused[:1])
+        assert tuple(vol.shape) == (b, 8, d, h4, w4)
+        cva = m.cva
+        d1 = cva.down1(vol)
+        d2 = cva.down2(d1)
+        d3 = cva.down3(d2)
+        assert tuple(d1.shape) == (b, 16, d // 2, h4 // 2, w4 // 2)
+        assert tuple(d2.shape) == (b, 32, d // 4, h4 // 4, w4 // 4)
+        assert tuple(d3.shape) == (b, 48, d // 8, h4 // 8, w4 // 8)
+        cost = cva(vol, [x[:1] for x in dec])
+        assert tuple(cost.shape) == (b, 1, d, h4, w4)
+        w9 = m.head(fused[:1], s2[:1])
+        assert tuple(w9.shape) == (b, 9, H, W)
+        torch.testing.assert_close(w9.sum(1), torch.ones(b, H, W))
+        out = m(left, right)
+    assert tuple(out.shape) == (b, H, W)
+    assert torch.isfinite(out).all()
+    # top-2 regression over bin indices, times 4: within [0, 4 * (D - 1)]
+    assert out.min() >= 0 and out.max() <= 4 * (d - 1) + 1e-4
+
+
+def test_train_mode_returns_full_and_quarter_in_full_res_pixels():
+    torch.manual_seed(1)
+    m = GhostStereo(GhostStereoConfig()).train()
+    left, right = _pair(b=2)
+    full, quarter = m(left, right)
+    assert tuple(full.shape) == (2, H, W) and tuple(quarter.shape) == (2, H // 4, W // 4)
+    # the quarter map is 4 x disp4 and the full map upsamples it with convex weights, so the
+    # full map lies within the range of the quarter map (plus zero from the border padding)
+    assert quarter.max() <= 4 * 47 + 1e-4
+    assert full.max() <= quarter.max() + 1e-4 and full.min() >= -1e-6
+    (full.mean() + quarter.mean()).backward()
+    grads = [p.grad for p in m.parameters() if p.requires_grad]
+    assert all(g is not None for g in grads)
+    assert m.encoder.conv_stem.weight.grad.abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------------------------
+def _n(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_variants_build_run_and_parameter_counts_differ_as_expected():
+    counts, models = {}, {}
+    left, right = _pair()
+    for v in ("baseline", "cve", "cva", "full"):
+        torch.manual_seed(0)
+        m = GhostStereo(GhostStereoConfig(variant=v)).eval()
+        with torch.no_grad():
+            out = m(left, right)
+        assert tuple(out.shape) == (1, H, W) and torch.isfinite(out).all()
+        counts[v], models[v] = _n(m), m
+    assert isinstance(models["baseline"].cve, VolumeStem) and isinstance(models["baseline"].cva, PlainHourglass)
+    assert isinstance(models["cve"].cve, GhostCVE) and isinstance(models["cve"].cva, PlainHourglass)
+    assert isinstance(models["cva"].cve, VolumeStem) and isinstance(models["cva"].cva, GhostCVA)
+    assert isinstance(models["full"].cve, GhostCVE) and isinstance(models["full"].cva, GhostCVA)
+    # CGF and Ghost3D-Bottlenecks only where Ghost-CVA is on
+    for v, m in models.items():
+        n_cgf = sum(isinstance(x, CGF) for x in m.modules())
+        n_g3b = sum(isinstance(x, Ghost3DBottleneck) for x in m.modules())
+        assert (n_cgf, n_g3b) == ((3, 5) if v in ("cva", "full") else (0, 0)), v
+    # Ghost-CVE adds F2D (BasicConv 96->32 3x3 + 1x1 32->8) and the (1,5,5) 8->8 aggregation
+    cve_extra = (96 * 32 * 9 + 2 * 32 + 32 * 8) + (8 * 8 * 25 + 2 * 8)
+    assert counts["cve"] - counts["baseline"] == cve_extra
+    assert counts["full"] - counts["cva"] == cve_extra
+    # Ghost-CVA (with CGF) vs the plain hourglass: ~0.40 M vs ~0.36 M
+    assert _n(models["full"].cva) == pytest.approx(0.40e6, rel=0.02)
+    assert _n(models["baseline"].cva) == pytest.approx(0.36e6, rel=0.02)
+    assert counts["cva"] - counts["baseline"] == _n(models["full"].cva) - _n(models["baseline"].cva) > 0
+    assert counts["baseline"] < counts["cve"] < counts["cva"] < counts["full"]
+
+
+def test_full_variant_parameter_count_matches_architecture():
+    m = GhostStereo(GhostStereoConfig())
+    assert _n(m) == pytest.approx(4.14e6, rel=0.02)
+    # ARCHITECTURE.md: 2.58 M if the 1/32 stage keeps one block (blocks.8 dropped)
+    assert _n(m) - _n(m.encoder.blocks[8]) == pytest.approx(2.58e6, rel=0.02)
+
+
+def test_config_choices_change_the_network():
+    left, right = _pair()
+    for kw in (dict(feature_taps="timm"), dict(correlate="fused"), dict(cve_order="product_first"),
+               dict(se3d=False), dict(cva_channels=(8, 16, 24)), dict(cva_down_expansion=1.0),
+               dict(ghost3d_dw_size=5), dict(groups=4, k=3), dict(max_disp=96)):
+        m = GhostStereo(GhostStereoConfig(**kw)).eval()
+        with torch.no_grad():
+            out = m(left, right)
+        assert tuple(out.shape) == (1, H, W) and torch.isfinite(out).all(), kw
+    assert _n(GhostStereo(GhostStereoConfig(se3d=False))) < _n(GhostStereo(GhostStereoConfig()))
+    enc = GhostStereo(GhostStereoConfig(feature_taps="timm"))
+    assert len(enc.encoder.blocks) == 8 and enc.decoder.out_channels == (48, 80, 160, 160)
+
+
+def test_config_round_trip_and_validation():
+    cfg = GhostStereoConfig(variant="cva", max_disp=128, cva_channels=(8, 16, 24), use_fused_ops=False)
+    d = cfg.to_dict()
+    import json
+    assert GhostStereoConfig.from_dict(json.loads(json.dumps(d))) == cfg
+    with pytest.raises(ValueError, match="unknown GhostStereoConfig keys.*'bogus'"):
+        GhostStereoConfig.from_dict({**d, "bogus": 1})
+    with pytest.raises(ValueError, match="max_disp: expected a multiple of 32"):
+        GhostStereoConfig(max_disp=100)
+    with pytest.raises(ValueError, match="variant"):
+        GhostStereoConfig(variant="tiny")
+    with pytest.raises(ValueError, match="groups"):
+        GhostStereoConfig(groups=7)
+    with pytest.raises(ValueError, match="k: expected at most"):
+        GhostStereoConfig(max_disp=32, k=9)
+    with pytest.raises(ValueError, match="cve_order"):
+        GhostStereoConfig(cve_order="sideways")
+
+
+def test_forward_rejects_bad_sizes(full_model):
+    left, right = _pair()
+    with pytest.raises(ValueError, match="right: expected the same shape"):
+        full_model(left, right[..., :96])
+    with pytest.raises(ValueError, match="multiples of 32"):
+        full_model(left[..., :60, :], right[..., :60, :])
+
+
+# ----------------------------------------------------------------------------------------------
+def _twin(cfg_kw, **override):
+    torch.manual_seed(0)
+    a = _randomize_bn(GhostStereo(GhostStereoConfig(**cfg_kw)))
+    b = GhostStereo(GhostStereoConfig(**{**cfg_kw, **override}))
+    b.load_state_dict(a.state_dict())
+    return a, b
+
+
+def test_fused_and_reference_paths_agree_in_eval():
+    fused, ref = _twin({}, use_fused_ops=False)
+    assert fused._ops is ops and ref._ops is reference
+    left, right = _pair(seed=3)
+    with torch.no_grad():
+        a = fused.eval()(left, right)
+        b = ref.eval()(left, right)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def _grads(model, left, right):
+    model.train()
+    full, quarter = model(left, right)
+    (torch.nn.functional.smooth_l1_loss(full, torch.full_like(full, 20.0))
+     + 0.3 * torch.nn.functional.smooth_l1_loss(quarter, torch.full_like(quarter, 20.0))).backward()
+    return full.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}
+
+
+def test_fused_and_reference_paths_agree_in_training_gradients():
+    fused, ref = _twin({}, use_fused_ops=False)
+    left, right = _pair(b=2, seed=4)
+    out_a, ga = _grads(fused, left, right)
+    out_b, gb = _grads(ref, left, right)
+    torch.testing.assert_close(out_a, out_b, rtol=1e-4, atol=1e-4)
+    assert sum(g.abs().sum() for g in ga.values()) > 0
+    for k in ga:
+        torch.testing.assert_close(ga[k], gb[k], rtol=1e-3, atol=1e-4, msg=k)
+
+
+def test_onednn_conv3d_route_matches_default_dispatch():
+    fast, slow = _twin({"conv3d_onednn": True}, conv3d_onednn=False)
+    assert all(m.force_onednn for m in fast.modules() if isinstance(m, Conv3d))
+    assert not any(m.force_onednn for m in slow.modules() if isinstance(m, Conv3d))
+    left, right = _pair(seed=5)
+    with torch.no_grad():
+        torch.testing.assert_close(fast.eval()(left, right), slow.eval()(left, right), rtol=1e-4, atol=1e-4)
+    _, ga = _grads(fast, *_pair(b=2, seed=6))
+    _, gb = _grads(slow, *_pair(b=2, seed=6))
+    for k in ga:
+        torch.testing.assert_close(ga[k], gb[k], rtol=1e-3, atol=1e-4, msg=k)
+
+
+# ----------------------------------------------------------------------------------------------
+def _images(h, w, seed=0):
+    rng = np.random.default_rng(seed)
+    left = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    right = np.roll(left, -3, axis=1)
+    return left, right
+
+
+def test_infer_pad_zero_equals_forward(full_model):
+    left, right = _images(64, 96)
+    disp = full_model.infer(left, right)
+    assert disp.dtype == np.float32 and disp.shape == (64, 96)
+    to_t = lambda a: normalize(torch.from_numpy(a).permute(2, 0, 1).float() / 255)[None]
+    with torch.no_grad():
+        want = full_model(to_t(left), to_t(right))[0].numpy()
+    np.testing.assert_allclose(disp, want, rtol=1e-6, atol=1e-6)
+
+
+def test_infer_odd_size_pads_crops_and_accepts_grey_and_float():
+    torch.manual_seed(0)
+    m = GhostStereo(GhostStereoConfig(max_disp=32)).eval()
+    left, right = _images(33, 65)
+    disp = m.infer(left, right)
+    assert disp.shape == (33, 65) and np.isfinite(disp).all()
+    # the same crop of the padded forward: padding at the top and on the right (replicate)
+    lt = torch.from_numpy(left).permute(2, 0, 1).float() / 255
+    rt = torch.from_numpy(right).permute(2, 0, 1).float() / 255
+    pad = lambda t: torch.nn.functional.pad(normalize(t)[None], (0, 96 - 65, 64 - 33, 0), mode="replicate")
+    with torch.no_grad():
+        want = m(pad(lt), pad(rt))[0, 64 - 33:, :65].numpy()
+    np.testing.assert_allclose(disp, want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(m.infer(lt, rt), disp, rtol=1e-6, atol=1e-6)
+    grey = m.infer(left[..., 0], right[..., 0])
+    assert grey.shape == (33, 65)
+    m.train()
+    m.infer(left, right)
+    assert m.training  # infer restores the mode
+
+
+def test_infer_rejects_mismatched_sizes(full_model):
+    left, _ = _images(40, 60)
+    _, right = _images(40, 61)
+    with pytest.raises(ValueError, match="right_img: expected the same size"):
+        full_model.infer(left, right)
+
+
+@pytest.mark.parametrize("size", [(544, 960), (500, 741)])
+def test_infer_paper_sizes(full_model, size):
+    disp = full_model.infer(*_images(*size))
+    assert disp.shape == size and disp.dtype == np.float32 and np.isfinite(disp).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("size", [(512, 960), (375, 1242)])
+def test_infer_large_sizes(full_model, size):
+    disp = full_model.infer(*_images(*size))
+    assert disp.shape == size and disp.dtype == np.float32 and np.isfinite(disp).all()
+
+
+@pytest.mark.slow
+def test_torch_compile_eval_runs_and_matches(full_model):
+    compiled = torch.compile(full_model)
+    left, right = _pair()
+    with torch.no_grad():
+        out = compiled(left, right)
+        want = full_model(left, right)
+    torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-3)
