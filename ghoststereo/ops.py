@@ -1,10 +1,16 @@
-"""Fused CPU ops (thin Python face over ``torch.ops.ghoststereo``).
+"""Fused CPU ops: the Python face over ``torch.ops.ghoststereo``.
 
-PLACEHOLDER until the C++ extension lands: every op runs the reference path.
-The ops helper replaces this file with the real registration.
+``gwc_volume``, ``topk_regression`` and ``context_upsample`` have the signatures and the
+semantics of their definitions in :mod:`ghoststereo.reference`. On CPU tensors they run the
+C++ kernels of ``ghoststereo._C`` (forward and backward registered as ops of their own, with
+fake kernels for ``torch.compile`` and autograd formulas registered here). On any other
+device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
+reference; :func:`has_fused` tells which path is active.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 
@@ -12,19 +18,134 @@ from ghoststereo import reference
 
 __all__ = ["gwc_volume", "topk_regression", "context_upsample", "has_fused"]
 
+try:
+    from ghoststereo import _C  # noqa: F401  (importing it registers torch.ops.ghoststereo.*)
+except (ImportError, OSError) as exc:  # missing build, ABI mismatch, unresolved symbol
+    _FUSED = False
+    warnings.warn(
+        f"ghoststereo: the compiled extension ghoststereo._C could not be loaded ({exc}); "
+        "ghoststereo.ops falls back to the pure-PyTorch reference ops (slow). "
+        "Rebuild with `pip install --no-build-isolation -e .`.",
+        RuntimeWarning,
+        stacklevel=2,
+    )
+else:
+    _FUSED = True
+
 
 def has_fused() -> bool:
-    return False
+    """True when the C++ kernels are loaded and used for CPU tensors."""
+    return _FUSED
+
+
+def _on_fused_path(t: torch.Tensor) -> bool:
+    return _FUSED and t.device.type == "cpu"
 
 
 def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int,
                normalize: bool = False) -> torch.Tensor:
-    return reference.gwc_volume(left, right, max_disp, num_groups, normalize)
+    """Group-wise correlation volume, (B, C, H, W) x2 -> (B, G, D, H, W); see reference.gwc_volume."""
+    reference.check_gwc_volume_args(left, right, max_disp, num_groups)
+    if not _on_fused_path(left):
+        return reference.gwc_volume(left, right, max_disp, num_groups, normalize)
+    return torch.ops.ghoststereo.gwc_volume(left, right, max_disp, num_groups, bool(normalize))
 
 
 def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
-    return reference.topk_regression(cost, k)
+    """Top-k softmax regression, (B, D, H, W) -> (B, 1, H, W); see reference.topk_regression."""
+    reference.check_topk_regression_args(cost, k)
+    if not _on_fused_path(cost):
+        return reference.topk_regression(cost, k)
+    out, _ = torch.ops.ghoststereo.topk_regression(cost, k)
+    return out
 
 
 def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    return reference.context_upsample(disp, weights)
+    """3x3 context upsampling, (B,1,h,w), (B,9,sh,sw) -> (B,1,sh,sw); see reference.context_upsample."""
+    reference.check_context_upsample_args(disp, weights)
+    if not _on_fused_path(disp):
+        return reference.context_upsample(disp, weights)
+    return torch.ops.ghoststereo.context_upsample(disp, weights)
+
+
+if _FUSED:
+    # Fake kernels: shapes and dtypes only. The C++ kernels return contiguous tensors, so the
+    # fakes use new_empty(shape) (never empty_like, which would copy an input's strides).
+
+    @torch.library.register_fake("ghoststereo::gwc_volume")
+    def _gwc_volume_fake(left, right, max_disp, num_groups, normalize):
+        b, _, h, w = left.shape
+        return left.new_empty((b, num_groups, max_disp, h, w))
+
+    @torch.library.register_fake("ghoststereo::gwc_volume_backward")
+    def _gwc_volume_backward_fake(grad, left, right, max_disp, num_groups, normalize):
+        return left.new_empty(left.shape), right.new_empty(right.shape)
+
+    @torch.library.register_fake("ghoststereo::topk_regression")
+    def _topk_regression_fake(cost, k):
+        b, _, h, w = cost.shape
+        return cost.new_empty((b, 1, h, w)), cost.new_empty((b, k, h, w), dtype=torch.long)
+
+    @torch.library.register_fake("ghoststereo::topk_regression_backward")
+    def _topk_regression_backward_fake(grad, cost, out, indices):
+        return cost.new_empty(cost.shape)
+
+    @torch.library.register_fake("ghoststereo::context_upsample")
+    def _context_upsample_fake(disp, weights):
+        b, _, big_h, big_w = weights.shape
+        return disp.new_empty((b, 1, big_h, big_w))
+
+    @torch.library.register_fake("ghoststereo::context_upsample_backward")
+    def _context_upsample_backward_fake(grad, disp, weights):
+        return disp.new_empty(disp.shape), weights.new_empty(weights.shape)
+
+    # Autograd: every backward is one registered op, and setup_context saves only inputs and
+    # outputs (top-k returns its indices as an extra output for exactly this reason).
+
+    def _gwc_volume_setup(ctx, inputs, output):
+        left, right, max_disp, num_groups, normalize = inputs
+        ctx.save_for_backward(left, right)
+        ctx.args = (max_disp, num_groups, normalize)
+
+    def _gwc_volume_backward(ctx, grad):
+        left, right = ctx.saved_tensors
+        grad_left = grad_right = None
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            grad_left, grad_right = torch.ops.ghoststereo.gwc_volume_backward(grad, left, right, *ctx.args)
+        if not ctx.needs_input_grad[0]:
+            grad_left = None
+        if not ctx.needs_input_grad[1]:
+            grad_right = None
+        return grad_left, grad_right, None, None, None
+
+    torch.library.register_autograd(
+        "ghoststereo::gwc_volume", _gwc_volume_backward, setup_context=_gwc_volume_setup
+    )
+
+    def _topk_regression_setup(ctx, inputs, output):
+        cost, _ = inputs
+        out, indices = output
+        ctx.mark_non_differentiable(indices)
+        ctx.save_for_backward(cost, out, indices)
+
+    def _topk_regression_backward(ctx, grad_out, _grad_indices):
+        cost, out, indices = ctx.saved_tensors
+        return torch.ops.ghoststereo.topk_regression_backward(grad_out, cost, out, indices), None
+
+    torch.library.register_autograd(
+        "ghoststereo::topk_regression", _topk_regression_backward, setup_context=_topk_regression_setup
+    )
+
+    def _context_upsample_setup(ctx, inputs, output):
+        disp, weights = inputs
+        ctx.save_for_backward(disp, weights)
+
+    def _context_upsample_backward(ctx, grad):
+        disp, weights = ctx.saved_tensors
+        grad_disp, grad_weights = torch.ops.ghoststereo.context_upsample_backward(grad, disp, weights)
+        return (grad_disp if ctx.needs_input_grad[0] else None,
+                grad_weights if ctx.needs_input_grad[1] else None)
+
+    torch.library.register_autograd(
+        "ghoststereo::context_upsample", _context_upsample_backward, setup_context=_context_upsample_setup
+    )

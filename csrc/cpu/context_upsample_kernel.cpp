@@ -1,0 +1,240 @@
+// Learned 3x3 context upsampling (CGI-Stereo): out[Y, X] = sum_k w[k, Y, X] * disp[Y/s + ky - 1, X/s + kx - 1].
+//
+// Work item = one batch element and one low-resolution row y0: the nine tap rows of the
+// s output rows Y = s*y0 .. s*y0 + s - 1 are the same, so they are expanded once into a
+// small buffer (zeros outside the map) and every weight is read exactly once. The backward
+// sums g*w over each s x s block into a (B, h, 9, w) buffer (one writer per entry), and a
+// second pass gathers the nine neighbours' block sums into grad_disp: no atomics, a fixed
+// summation order, and nothing larger than the weights' own gradient.
+#include "../ghoststereo.h"
+
+#include <vector>
+
+namespace ghoststereo {
+namespace {
+
+// out[x] = sum_k w[k][x] * tap[k][x], k ascending.
+template <typename T>
+inline void weighted9_impl(const T* __restrict w, int64_t ldw, const T* __restrict tap, int64_t ldt, int64_t n,
+                           T* __restrict out) {
+  for (int64_t x = 0; x < n; ++x) out[x] = w[x] * tap[x];
+  for (int64_t k = 1; k < 9; ++k) {
+    const T* wk = w + k * ldw;
+    const T* tk = tap + k * ldt;
+    for (int64_t x = 0; x < n; ++x) out[x] += wk[x] * tk[x];
+  }
+}
+GS_CLONES void weighted9(const float* w, int64_t ldw, const float* tap, int64_t ldt, int64_t n, float* out) {
+  weighted9_impl(w, ldw, tap, ldt, n, out);
+}
+GS_CLONES void weighted9(const double* w, int64_t ldw, const double* tap, int64_t ldt, int64_t n, double* out) {
+  weighted9_impl(w, ldw, tap, ldt, n, out);
+}
+
+// a[x] = g[x] * b[x]
+template <typename T>
+inline void mul_row_impl(const T* __restrict g, const T* __restrict b, int64_t n, T* __restrict a) {
+  for (int64_t x = 0; x < n; ++x) a[x] = g[x] * b[x];
+}
+GS_CLONES void mul_row(const float* g, const float* b, int64_t n, float* a) { mul_row_impl(g, b, n, a); }
+GS_CLONES void mul_row(const double* g, const double* b, int64_t n, double* a) { mul_row_impl(g, b, n, a); }
+
+// tap[k][X] = disp[y0 + ky - 1][X / s + kx - 1] (0 outside), for the 9 taps k = 3 ky + kx.
+template <typename scalar_t, typename T>
+void expand_taps(const scalar_t* dp, int64_t h, int64_t w, int64_t s, int64_t y0, T* tap) {
+  const int64_t bw = s * w;
+  for (int64_t ky = 0; ky < 3; ++ky) {
+    const int64_t ys = y0 + ky - 1;
+    for (int64_t kx = 0; kx < 3; ++kx) {
+      T* t = tap + (ky * 3 + kx) * bw;
+      if (ys < 0 || ys >= h) {
+        for (int64_t X = 0; X < bw; ++X) t[X] = T(0);
+        continue;
+      }
+      const scalar_t* row = dp + ys * w;
+      for (int64_t xb = 0; xb < w; ++xb) {
+        const int64_t xs = xb + kx - 1;
+        const T v = (xs >= 0 && xs < w) ? static_cast<T>(row[xs]) : T(0);
+        for (int64_t i = 0; i < s; ++i) t[xb * s + i] = v;
+      }
+    }
+  }
+}
+
+struct UpShape {
+  int64_t B, h, w, s;
+};
+
+UpShape check_upsample_args(const at::Tensor& disp, const at::Tensor& weights) {
+  check_float_tensor(disp, "disp");
+  check_float_tensor(weights, "weights");
+  check_rank4(disp, "disp", "(B, 1, h, w)");
+  check_rank4(weights, "weights", "(B, 9, s*h, s*w)");
+  TORCH_CHECK_VALUE(disp.size(1) == 1, "disp: expected 1 channel (B, 1, h, w), got shape ", disp.sizes());
+  TORCH_CHECK_VALUE(weights.size(1) == 9, "weights: expected 9 channels (B, 9, s*h, s*w), got shape ",
+                    weights.sizes());
+  TORCH_CHECK_VALUE(weights.size(0) == disp.size(0), "weights: expected batch size ", disp.size(0),
+                    " like disp, got ", weights.size(0));
+  TORCH_CHECK_VALUE(weights.scalar_type() == disp.scalar_type(), "weights: expected the same dtype as disp (",
+                    disp.scalar_type(), "), got ", weights.scalar_type());
+  const int64_t h = disp.size(2), w = disp.size(3), bh = weights.size(2), bw = weights.size(3);
+  TORCH_CHECK_VALUE(h >= 1 && w >= 1 && bh % h == 0 && bw % w == 0 && bh / h == bw / w && bh / h >= 1,
+                    "weights: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size (h, w) = (",
+                    h, ", ", w, "), got (", bh, ", ", bw, ")");
+  return {disp.size(0), h, w, bh / h};
+}
+
+template <typename scalar_t>
+void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at::Tensor& out, const UpShape& u) {
+  using T = at::opmath_type<scalar_t>;
+  constexpr bool kDirect = std::is_same_v<scalar_t, T>;
+  const int64_t h = u.h, w = u.w, s = u.s, bh = s * h, bw = s * w;
+  const int64_t plane = bh * bw;
+  const scalar_t* dp = disp.const_data_ptr<scalar_t>();
+  const scalar_t* wp = weights.const_data_ptr<scalar_t>();
+  scalar_t* op = out.data_ptr<scalar_t>();
+  at::parallel_for(0, u.B * h, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> buf(9 * bw + (kDirect ? 0 : 10 * bw));
+    T* tap = buf.data();
+    T* wconv = tap + 9 * bw;
+    T* acc = wconv + 9 * bw;
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t b = item / h;
+      const int64_t y0 = item % h;
+      expand_taps(dp + b * h * w, h, w, s, y0, tap);
+      for (int64_t Y = y0 * s; Y < y0 * s + s; ++Y) {
+        const scalar_t* wrow = wp + b * 9 * plane + Y * bw;
+        scalar_t* orow = op + b * plane + Y * bw;
+        if constexpr (kDirect) {
+          weighted9(wrow, plane, tap, bw, bw, orow);
+        } else {
+          for (int64_t k = 0; k < 9; ++k)
+            for (int64_t X = 0; X < bw; ++X) wconv[k * bw + X] = static_cast<T>(wrow[k * plane + X]);
+          weighted9(wconv, bw, tap, bw, bw, acc);
+          for (int64_t X = 0; X < bw; ++X) orow[X] = static_cast<scalar_t>(acc[X]);
+        }
+      }
+    }
+  });
+}
+
+template <typename scalar_t>
+void upsample_backward_impl(const at::Tensor& grad, const at::Tensor& disp, const at::Tensor& weights,
+                            at::Tensor& gd, at::Tensor& gw, const UpShape& u) {
+  using T = at::opmath_type<scalar_t>;
+  constexpr bool kDirect = std::is_same_v<scalar_t, T>;
+  const int64_t h = u.h, w = u.w, s = u.s, bh = s * h, bw = s * w;
+  const int64_t plane = bh * bw;
+  const scalar_t* dp = disp.const_data_ptr<scalar_t>();
+  const scalar_t* wp = weights.const_data_ptr<scalar_t>();
+  const scalar_t* gp = grad.const_data_ptr<scalar_t>();
+  scalar_t* gdp = gd.data_ptr<scalar_t>();
+  scalar_t* gwp = gw.data_ptr<scalar_t>();
+  // blocks[b][y0][k][xb] = sum over the s x s block (y0, xb) of g * w[k].
+  std::vector<T> blocks(static_cast<size_t>(u.B * h * 9 * w));
+  T* blp = blocks.data();
+  at::parallel_for(0, u.B * h, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> buf(9 * bw + 2 * bw + (kDirect ? 0 : 2 * bw));
+    T* tap = buf.data();
+    T* prod = tap + 9 * bw;
+    T* gconv = prod + bw;
+    T* wconv = gconv + bw;
+    T* tmp = wconv + bw;
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t b = item / h;
+      const int64_t y0 = item % h;
+      expand_taps(dp + b * h * w, h, w, s, y0, tap);
+      T* bl = blp + item * 9 * w;
+      for (int64_t i = 0; i < 9 * w; ++i) bl[i] = T(0);
+      for (int64_t Y = y0 * s; Y < y0 * s + s; ++Y) {
+        const scalar_t* grow = gp + b * plane + Y * bw;
+        const T* g;
+        if constexpr (kDirect) {
+          g = grow;
+        } else {
+          for (int64_t X = 0; X < bw; ++X) gconv[X] = static_cast<T>(grow[X]);
+          g = gconv;
+        }
+        for (int64_t k = 0; k < 9; ++k) {
+          const scalar_t* wrow = wp + b * 9 * plane + k * plane + Y * bw;
+          scalar_t* gwrow = gwp + b * 9 * plane + k * plane + Y * bw;
+          const T* wk;
+          if constexpr (kDirect) {
+            mul_row(g, tap + k * bw, bw, gwrow);
+            wk = wrow;
+          } else {
+            mul_row(g, tap + k * bw, bw, tmp);
+            for (int64_t X = 0; X < bw; ++X) gwrow[X] = static_cast<scalar_t>(tmp[X]);
+            for (int64_t X = 0; X < bw; ++X) wconv[X] = static_cast<T>(wrow[X]);
+            wk = wconv;
+          }
+          mul_row(g, wk, bw, prod);
+          T* blk = bl + k * w;
+          for (int64_t xb = 0; xb < w; ++xb) {
+            T acc = blk[xb];
+            for (int64_t i = 0; i < s; ++i) acc += prod[xb * s + i];
+            blk[xb] = acc;
+          }
+        }
+      }
+    }
+  });
+  // grad_disp[y][x] = sum over the taps k of the block sum at (y - ky + 1, x - kx + 1).
+  at::parallel_for(0, u.B * h, 1, [&](int64_t begin, int64_t end) {
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t b = item / h;
+      const int64_t y = item % h;
+      scalar_t* dst = gdp + item * w;
+      for (int64_t x = 0; x < w; ++x) {
+        T acc = T(0);
+        for (int64_t ky = 0; ky < 3; ++ky) {
+          const int64_t ys = y - ky + 1;
+          if (ys < 0 || ys >= h) continue;
+          const T* bl = blp + (b * h + ys) * 9 * w;
+          for (int64_t kx = 0; kx < 3; ++kx) {
+            const int64_t xs = x - kx + 1;
+            if (xs < 0 || xs >= w) continue;
+            acc += bl[(ky * 3 + kx) * w + xs];
+          }
+        }
+        dst[x] = static_cast<scalar_t>(acc);
+      }
+    }
+  });
+}
+
+}  // namespace
+
+at::Tensor context_upsample_cpu(const at::Tensor& disp_in, const at::Tensor& weights_in) {
+  const UpShape u = check_upsample_args(disp_in, weights_in);
+  const at::Tensor disp = disp_in.contiguous();
+  const at::Tensor weights = weights_in.contiguous();
+  at::Tensor out = at::empty({u.B, 1, u.s * u.h, u.s * u.w}, disp.options());
+  if (out.numel() == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample", [&] {
+    upsample_forward_impl<scalar_t>(disp, weights, out, u);
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tensor& grad_in, const at::Tensor& disp_in,
+                                                                 const at::Tensor& weights_in) {
+  const UpShape u = check_upsample_args(disp_in, weights_in);
+  check_float_tensor(grad_in, "grad");
+  TORCH_CHECK_VALUE(grad_in.sizes() == at::IntArrayRef({u.B, 1, u.s * u.h, u.s * u.w}), "grad: expected shape (",
+                    u.B, ", 1, ", u.s * u.h, ", ", u.s * u.w, "), got ", grad_in.sizes());
+  TORCH_CHECK_VALUE(grad_in.scalar_type() == disp_in.scalar_type(), "grad: expected dtype ", disp_in.scalar_type(),
+                    ", got ", grad_in.scalar_type());
+  const at::Tensor disp = disp_in.contiguous();
+  const at::Tensor weights = weights_in.contiguous();
+  const at::Tensor grad = grad_in.contiguous();
+  at::Tensor gd = at::empty({u.B, 1, u.h, u.w}, disp.options());
+  at::Tensor gw = at::empty({u.B, 9, u.s * u.h, u.s * u.w}, weights.options());
+  if (gd.numel() == 0) return {gd, gw};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample_backward", [&] {
+    upsample_backward_impl<scalar_t>(grad, disp, weights, gd, gw, u);
+  });
+  return {gd, gw};
+}
+
+}  // namespace ghoststereo

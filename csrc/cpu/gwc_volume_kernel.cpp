@@ -1,0 +1,312 @@
+// Group-wise correlation cost volume (GwcNet), optionally on L2-normalised groups (CGI-Stereo).
+//
+// Work item = one (batch, group, image row). The item gathers its C/G input rows of left
+// and right (any strides, any float dtype) into a small opmath buffer, normalises them there
+// if asked, and writes all D output rows of that (b, g, y) once. Nothing B x C x D x H x W is
+// ever materialised, and the backward recomputes the normalisation from the saved inputs.
+// Each output element is produced by one item in a fixed order: bitwise the same result for
+// any thread count.
+#include "../ghoststereo.h"
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace ghoststereo {
+namespace {
+
+// ---- hot loops (opmath types only, cloned per ISA) ------------------------------------
+
+// acc[x] = sum_c l[c][x + d] * r[c][x] for x < w - d.
+template <typename T>
+inline void corr_row_impl(const T* __restrict l, const T* __restrict r, int64_t cpg, int64_t w, int64_t d,
+                          T* __restrict acc) {
+  const int64_t n = w - d;
+  const T* l0 = l + d;
+  for (int64_t x = 0; x < n; ++x) acc[x] = l0[x] * r[x];
+  for (int64_t c = 1; c < cpg; ++c) {
+    const T* lc = l + c * w + d;
+    const T* rc = r + c * w;
+    for (int64_t x = 0; x < n; ++x) acc[x] += lc[x] * rc[x];
+  }
+}
+GS_CLONES void corr_row(const float* l, const float* r, int64_t cpg, int64_t w, int64_t d, float* acc) {
+  corr_row_impl(l, r, cpg, w, d, acc);
+}
+GS_CLONES void corr_row(const double* l, const double* r, int64_t cpg, int64_t w, int64_t d, double* acc) {
+  corr_row_impl(l, r, cpg, w, d, acc);
+}
+
+// v[c][x] /= (||v[:, x]|| + eps) in place; the norms are left in nrm.
+template <typename T>
+inline void normalize_cols_impl(T* __restrict v, int64_t cpg, int64_t w, T* __restrict nrm) {
+  const T eps = static_cast<T>(kNormEps);
+  for (int64_t x = 0; x < w; ++x) nrm[x] = v[x] * v[x];
+  for (int64_t c = 1; c < cpg; ++c) {
+    const T* vc = v + c * w;
+    for (int64_t x = 0; x < w; ++x) nrm[x] += vc[x] * vc[x];
+  }
+  for (int64_t x = 0; x < w; ++x) nrm[x] = std::sqrt(nrm[x]);
+  for (int64_t c = 0; c < cpg; ++c) {
+    T* vc = v + c * w;
+    for (int64_t x = 0; x < w; ++x) vc[x] = vc[x] / (nrm[x] + eps);
+  }
+}
+GS_CLONES void normalize_cols(float* v, int64_t cpg, int64_t w, float* nrm) { normalize_cols_impl(v, cpg, w, nrm); }
+GS_CLONES void normalize_cols(double* v, int64_t cpg, int64_t w, double* nrm) {
+  normalize_cols_impl(v, cpg, w, nrm);
+}
+
+// dl[c][x] = sum_d g[d][x] r[c][x - d],  dr[c][x] = sum_d g[d][x + d] l[c][x + d]; d ascending.
+template <typename T>
+inline void corr_backward_impl(const T* __restrict g, const T* __restrict l, const T* __restrict r, int64_t cpg,
+                               int64_t w, int64_t nd, T* __restrict dl, T* __restrict dr) {
+  for (int64_t c = 0; c < cpg; ++c) {
+    T* dlc = dl + c * w;
+    T* drc = dr + c * w;
+    const T* lc = l + c * w;
+    const T* rc = r + c * w;
+    for (int64_t x = 0; x < w; ++x) {
+      dlc[x] = T(0);
+      drc[x] = T(0);
+    }
+    for (int64_t d = 0; d < nd; ++d) {
+      const T* gd = g + d * w + d;
+      const T* ld = lc + d;
+      T* dld = dlc + d;
+      const int64_t n = w - d;
+      for (int64_t x = 0; x < n; ++x) dld[x] += gd[x] * rc[x];
+      for (int64_t x = 0; x < n; ++x) drc[x] += gd[x] * ld[x];
+    }
+  }
+}
+GS_CLONES void corr_backward(const float* g, const float* l, const float* r, int64_t cpg, int64_t w, int64_t nd,
+                             float* dl, float* dr) {
+  corr_backward_impl(g, l, r, cpg, w, nd, dl, dr);
+}
+GS_CLONES void corr_backward(const double* g, const double* l, const double* r, int64_t cpg, int64_t w,
+                             int64_t nd, double* dl, double* dr) {
+  corr_backward_impl(g, l, r, cpg, w, nd, dl, dr);
+}
+
+// Chain rule through y = v / (||v|| + eps), in place on dy. Mirrors autograd of the
+// reference: the norm's gradient is taken as 0 where ||v|| = 0, so zero vectors give
+// dy / eps, never NaN.
+template <typename T>
+inline void normalize_backward_impl(T* __restrict dy, const T* __restrict v, const T* __restrict nrm, int64_t cpg,
+                                    int64_t w, T* __restrict tmp) {
+  const T eps = static_cast<T>(kNormEps);
+  for (int64_t x = 0; x < w; ++x) tmp[x] = dy[x] * v[x];
+  for (int64_t c = 1; c < cpg; ++c) {
+    const T* dyc = dy + c * w;
+    const T* vc = v + c * w;
+    for (int64_t x = 0; x < w; ++x) tmp[x] += dyc[x] * vc[x];
+  }
+  for (int64_t x = 0; x < w; ++x) {
+    const T den = nrm[x] + eps;
+    const T gn = -tmp[x] / (den * den);
+    tmp[x] = nrm[x] > T(0) ? gn / nrm[x] : T(0);
+  }
+  for (int64_t c = 0; c < cpg; ++c) {
+    T* dyc = dy + c * w;
+    const T* vc = v + c * w;
+    for (int64_t x = 0; x < w; ++x) dyc[x] = dyc[x] / (nrm[x] + eps) + vc[x] * tmp[x];
+  }
+}
+GS_CLONES void normalize_backward(float* dy, const float* v, const float* nrm, int64_t cpg, int64_t w, float* tmp) {
+  normalize_backward_impl(dy, v, nrm, cpg, w, tmp);
+}
+GS_CLONES void normalize_backward(double* dy, const double* v, const double* nrm, int64_t cpg, int64_t w,
+                                  double* tmp) {
+  normalize_backward_impl(dy, v, nrm, cpg, w, tmp);
+}
+
+// ---- gathers and stores (any dtype, any strides) ---------------------------------------
+
+// dst[c][x] = src[b, c0 + c, y, x] as opmath.
+template <typename scalar_t, typename T>
+inline void load_rows(const scalar_t* base, const int64_t* st, int64_t b, int64_t c0, int64_t nc, int64_t y,
+                      int64_t w, T* dst) {
+  for (int64_t c = 0; c < nc; ++c) {
+    const scalar_t* src = base + b * st[0] + (c0 + c) * st[1] + y * st[2];
+    T* out = dst + c * w;
+    if (st[3] == 1) {
+      for (int64_t x = 0; x < w; ++x) out[x] = static_cast<T>(src[x]);
+    } else {
+      for (int64_t x = 0; x < w; ++x) out[x] = static_cast<T>(src[x * st[3]]);
+    }
+  }
+}
+
+struct GwcShape {
+  int64_t B, C, H, W, G, D, cpg;
+};
+
+GwcShape check_gwc_args(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups) {
+  check_float_tensor(left, "left");
+  check_float_tensor(right, "right");
+  check_rank4(left, "left", "(B, C, H, W)");
+  check_rank4(right, "right", "(B, C, H, W)");
+  TORCH_CHECK_VALUE(left.sizes() == right.sizes(), "right: expected the same shape as left ", left.sizes(),
+                    ", got ", right.sizes());
+  TORCH_CHECK_VALUE(left.scalar_type() == right.scalar_type(), "right: expected the same dtype as left (",
+                    left.scalar_type(), "), got ", right.scalar_type());
+  TORCH_CHECK_VALUE(max_disp >= 1, "max_disp: expected an integer >= 1, got ", max_disp);
+  TORCH_CHECK_VALUE(num_groups >= 1, "num_groups: expected an integer >= 1, got ", num_groups);
+  const int64_t C = left.size(1);
+  TORCH_CHECK_VALUE(C % num_groups == 0, "num_groups: expected a divisor of the channel count C=", C, ", got ",
+                    num_groups);
+  return {left.size(0), C, left.size(2), left.size(3), num_groups, max_disp, C / num_groups};
+}
+
+template <typename scalar_t>
+void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
+                      bool normalize) {
+  using T = at::opmath_type<scalar_t>;
+  const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg;
+  const int64_t HW = H * W;
+  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
+  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
+  const scalar_t* lp = left.const_data_ptr<scalar_t>();
+  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  scalar_t* op = out.data_ptr<scalar_t>();
+  const T inv_div = static_cast<T>(cpg);
+  at::parallel_for(0, s.B * G * H, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> buf(2 * cpg * W + 2 * W);
+    T* lb = buf.data();
+    T* rb = lb + cpg * W;
+    T* acc = rb + cpg * W;
+    T* nrm = acc + W;
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t y = item % H;
+      const int64_t bg = item / H;
+      const int64_t g = bg % G;
+      const int64_t b = bg / G;
+      load_rows(lp, ls, b, g * cpg, cpg, y, W, lb);
+      load_rows(rp, rs, b, g * cpg, cpg, y, W, rb);
+      if (normalize) {
+        normalize_cols(lb, cpg, W, nrm);
+        normalize_cols(rb, cpg, W, nrm);
+      }
+      scalar_t* obase = op + bg * D * HW + y * W;
+      for (int64_t d = 0; d < D; ++d) {
+        scalar_t* o = obase + d * HW;
+        const int64_t nz = std::min(d, W);
+        for (int64_t x = 0; x < nz; ++x) o[x] = scalar_t(0);
+        if (d >= W) continue;
+        corr_row(lb, rb, cpg, W, d, acc);
+        scalar_t* od = o + d;
+        for (int64_t x = 0; x < W - d; ++x) od[x] = static_cast<scalar_t>(acc[x] / inv_div);
+      }
+    }
+  });
+}
+
+template <typename scalar_t>
+void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at::Tensor& right, at::Tensor& gl,
+                       at::Tensor& gr, const GwcShape& s, bool normalize) {
+  using T = at::opmath_type<scalar_t>;
+  const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg, C = s.C;
+  const int64_t nd = std::min(D, W);  // rows d >= W of the volume are constant zero
+  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
+  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
+  const int64_t gs[5] = {grad.stride(0), grad.stride(1), grad.stride(2), grad.stride(3), grad.stride(4)};
+  const scalar_t* lp = left.const_data_ptr<scalar_t>();
+  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  const scalar_t* gp = grad.const_data_ptr<scalar_t>();
+  scalar_t* glp = gl.data_ptr<scalar_t>();
+  scalar_t* grp = gr.data_ptr<scalar_t>();
+  const T div = static_cast<T>(cpg);
+  at::parallel_for(0, s.B * G * H, 1, [&](int64_t begin, int64_t end) {
+    const int64_t cw = cpg * W;
+    std::vector<T> buf(6 * cw + 3 * W + nd * W);
+    T* lraw = buf.data();
+    T* rraw = lraw + cw;
+    T* ln = rraw + cw;
+    T* rn = ln + cw;
+    T* dl = rn + cw;
+    T* dr = dl + cw;
+    T* nl = dr + cw;
+    T* nr = nl + W;
+    T* tmp = nr + W;
+    T* gb = tmp + W;
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t y = item % H;
+      const int64_t bg = item / H;
+      const int64_t g = bg % G;
+      const int64_t b = bg / G;
+      load_rows(lp, ls, b, g * cpg, cpg, y, W, lraw);
+      load_rows(rp, rs, b, g * cpg, cpg, y, W, rraw);
+      const T* lu = lraw;
+      const T* ru = rraw;
+      if (normalize) {
+        std::copy(lraw, lraw + cw, ln);
+        std::copy(rraw, rraw + cw, rn);
+        normalize_cols(ln, cpg, W, nl);
+        normalize_cols(rn, cpg, W, nr);
+        lu = ln;
+        ru = rn;
+      }
+      // The mean's 1/cpg goes onto the incoming gradient first, as autograd of the reference does.
+      for (int64_t d = 0; d < nd; ++d) {
+        const scalar_t* src = gp + b * gs[0] + g * gs[1] + d * gs[2] + y * gs[3];
+        T* dst = gb + d * W;
+        if (gs[4] == 1) {
+          for (int64_t x = 0; x < W; ++x) dst[x] = static_cast<T>(src[x]) / div;
+        } else {
+          for (int64_t x = 0; x < W; ++x) dst[x] = static_cast<T>(src[x * gs[4]]) / div;
+        }
+      }
+      corr_backward(gb, lu, ru, cpg, W, nd, dl, dr);
+      if (normalize) {
+        normalize_backward(dl, lraw, nl, cpg, W, tmp);
+        normalize_backward(dr, rraw, nr, cpg, W, tmp);
+      }
+      for (int64_t c = 0; c < cpg; ++c) {
+        const int64_t off = ((b * C + g * cpg + c) * H + y) * W;
+        scalar_t* ol = glp + off;
+        scalar_t* orr = grp + off;
+        const T* dlc = dl + c * W;
+        const T* drc = dr + c * W;
+        for (int64_t x = 0; x < W; ++x) ol[x] = static_cast<scalar_t>(dlc[x]);
+        for (int64_t x = 0; x < W; ++x) orr[x] = static_cast<scalar_t>(drc[x]);
+      }
+    }
+  });
+}
+
+}  // namespace
+
+at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups,
+                          bool normalize) {
+  const GwcShape s = check_gwc_args(left, right, max_disp, num_groups);
+  at::Tensor out = at::empty({s.B, s.G, s.D, s.H, s.W}, left.options().memory_format(at::MemoryFormat::Contiguous));
+  if (out.numel() == 0) return out;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume", [&] {
+    gwc_forward_impl<scalar_t>(left, right, out, s, normalize);
+  });
+  return out;
+}
+
+std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_cpu(const at::Tensor& grad, const at::Tensor& left,
+                                                           const at::Tensor& right, int64_t max_disp,
+                                                           int64_t num_groups, bool normalize) {
+  const GwcShape s = check_gwc_args(left, right, max_disp, num_groups);
+  check_float_tensor(grad, "grad");
+  TORCH_CHECK_VALUE(grad.dim() == 5 && grad.size(0) == s.B && grad.size(1) == s.G && grad.size(2) == s.D &&
+                        grad.size(3) == s.H && grad.size(4) == s.W,
+                    "grad: expected shape (B, G, D, H, W) = (", s.B, ", ", s.G, ", ", s.D, ", ", s.H, ", ", s.W,
+                    "), got ", grad.sizes());
+  TORCH_CHECK_VALUE(grad.scalar_type() == left.scalar_type(), "grad: expected dtype ", left.scalar_type(),
+                    ", got ", grad.scalar_type());
+  const auto opts = left.options().memory_format(at::MemoryFormat::Contiguous);
+  at::Tensor gl = at::empty({s.B, s.C, s.H, s.W}, opts);
+  at::Tensor gr = at::empty({s.B, s.C, s.H, s.W}, opts);
+  if (gl.numel() == 0) return {gl, gr};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume_backward", [&] {
+    gwc_backward_impl<scalar_t>(grad, left, right, gl, gr, s, normalize);
+  });
+  return {gl, gr};
+}
+
+}  // namespace ghoststereo

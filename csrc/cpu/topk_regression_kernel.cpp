@@ -1,0 +1,248 @@
+// Top-k softmax disparity regression (CoEx / CGI-Stereo).
+//
+// Work item = one batch element and a chunk of kChunk consecutive pixels. Selection keeps k
+// (value, index) lanes per pixel sorted best-first and inserts each disparity with a
+// branch-free compare-and-swap cascade over the chunk, so the pixel loop vectorises. "Best"
+// is torch.topk's order with a fixed tie rule: larger value first, NaN above everything, and
+// on equal values the lower index first.
+#include "../ghoststereo.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+namespace ghoststereo {
+namespace {
+
+constexpr int64_t kChunk = 64;
+
+template <typename T>
+inline void select_topk_impl(const T* __restrict src, int64_t ld, int64_t D, int64_t n, int64_t k,
+                             T* __restrict tv, int32_t* __restrict ti, T* __restrict cv, int32_t* __restrict ci) {
+  for (int64_t j = 0; j < k; ++j) {
+    for (int64_t x = 0; x < n; ++x) {
+      tv[j * kChunk + x] = -std::numeric_limits<T>::infinity();
+      ti[j * kChunk + x] = std::numeric_limits<int32_t>::max();  // loses to any real entry
+    }
+  }
+  for (int64_t d = 0; d < D; ++d) {
+    const T* row = src + d * ld;
+    const int32_t di = static_cast<int32_t>(d);
+    for (int64_t x = 0; x < n; ++x) {
+      cv[x] = row[x];
+      ci[x] = di;
+    }
+    for (int64_t j = 0; j < k; ++j) {
+      T* tvj = tv + j * kChunk;
+      int32_t* tij = ti + j * kChunk;
+      for (int64_t x = 0; x < n; ++x) {
+        const T v = cv[x], t = tvj[x];
+        const int32_t iv = ci[x], it = tij[x];
+        const bool vn = v != v, tn = t != t;
+        const bool take = (v > t) | (vn & !tn) | (((v == t) | (vn & tn)) & (iv < it));
+        tvj[x] = take ? v : t;
+        tij[x] = take ? iv : it;
+        cv[x] = take ? t : v;
+        ci[x] = take ? it : iv;
+      }
+    }
+  }
+}
+GS_CLONES void select_topk(const float* src, int64_t ld, int64_t D, int64_t n, int64_t k, float* tv, int32_t* ti,
+                           float* cv, int32_t* ci) {
+  select_topk_impl(src, ld, D, n, k, tv, ti, cv, ci);
+}
+GS_CLONES void select_topk(const double* src, int64_t ld, int64_t D, int64_t n, int64_t k, double* tv,
+                           int32_t* ti, double* cv, int32_t* ci) {
+  select_topk_impl(src, ld, D, n, k, tv, ti, cv, ci);
+}
+
+// row[x] = the gradient of the lane whose index is d, else 0; written once per element.
+template <typename T>
+inline void scatter_row_impl(const T* __restrict gj, const int32_t* __restrict ij, int64_t k, int64_t n,
+                             int32_t d, T* __restrict row) {
+  for (int64_t x = 0; x < n; ++x) row[x] = T(0);
+  for (int64_t j = 0; j < k; ++j) {
+    const T* g = gj + j * kChunk;
+    const int32_t* id = ij + j * kChunk;
+    for (int64_t x = 0; x < n; ++x) row[x] = id[x] == d ? g[x] : row[x];
+  }
+}
+GS_CLONES void scatter_row(const float* gj, const int32_t* ij, int64_t k, int64_t n, int32_t d, float* row) {
+  scatter_row_impl(gj, ij, k, n, d, row);
+}
+GS_CLONES void scatter_row(const double* gj, const int32_t* ij, int64_t k, int64_t n, int32_t d, double* row) {
+  scatter_row_impl(gj, ij, k, n, d, row);
+}
+
+// Softmax over the k lanes (sorted best-first, so lane 0 holds the max) and its index mean.
+template <typename T>
+inline void softmax_lanes(const T* tv, const int32_t* ti, int64_t k, int64_t x, T* prob, T& out) {
+  const T m = tv[x];
+  T sum = T(0);
+  for (int64_t j = 0; j < k; ++j) {
+    prob[j] = std::exp(tv[j * kChunk + x] - m);
+    sum += prob[j];
+  }
+  T acc = T(0);
+  for (int64_t j = 0; j < k; ++j) {
+    prob[j] = prob[j] / sum;
+    acc += prob[j] * static_cast<T>(ti[j * kChunk + x]);
+  }
+  out = acc;
+}
+
+void check_cost(const at::Tensor& cost) {
+  check_float_tensor(cost, "cost");
+  check_rank4(cost, "cost", "(B, D, H, W)");
+  TORCH_CHECK_VALUE(cost.size(1) < std::numeric_limits<int32_t>::max(), "cost: D must be below 2^31 - 1, got ",
+                    cost.size(1));
+}
+
+template <typename scalar_t>
+void topk_forward_impl(const at::Tensor& cost, int64_t k, at::Tensor& out, at::Tensor& idx) {
+  using T = at::opmath_type<scalar_t>;
+  const int64_t B = cost.size(0), D = cost.size(1), HW = cost.size(2) * cost.size(3);
+  const int64_t nchunk = (HW + kChunk - 1) / kChunk;
+  const scalar_t* cp = cost.const_data_ptr<scalar_t>();
+  scalar_t* op = out.data_ptr<scalar_t>();
+  int64_t* ip = idx.data_ptr<int64_t>();
+  at::parallel_for(0, B * nchunk, 1, [&](int64_t begin, int64_t end) {
+    constexpr bool kDirect = std::is_same_v<scalar_t, T>;
+    std::vector<T> vbuf(2 * k * kChunk + kChunk + k + (kDirect ? 0 : D * kChunk));
+    std::vector<int32_t> ibuf(k * kChunk + kChunk);
+    T* tv = vbuf.data();
+    T* cv = tv + k * kChunk;
+    T* prob = cv + kChunk;
+    T* conv = prob + k;
+    int32_t* ti = ibuf.data();
+    int32_t* ci = ti + k * kChunk;
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t b = item / nchunk;
+      const int64_t p0 = (item % nchunk) * kChunk;
+      const int64_t n = std::min(kChunk, HW - p0);
+      const scalar_t* src = cp + b * D * HW + p0;
+      if constexpr (kDirect) {
+        select_topk(src, HW, D, n, k, tv, ti, cv, ci);
+      } else {
+        for (int64_t d = 0; d < D; ++d)
+          for (int64_t x = 0; x < n; ++x) conv[d * kChunk + x] = static_cast<T>(src[d * HW + x]);
+        select_topk(conv, kChunk, D, n, k, tv, ti, cv, ci);
+      }
+      for (int64_t x = 0; x < n; ++x) {
+        T o;
+        softmax_lanes(tv, ti, k, x, prob, o);
+        op[b * HW + p0 + x] = static_cast<scalar_t>(o);
+      }
+      for (int64_t j = 0; j < k; ++j) {
+        int64_t* dst = ip + (b * k + j) * HW + p0;
+        const int32_t* s = ti + j * kChunk;
+        for (int64_t x = 0; x < n; ++x) dst[x] = s[x];
+      }
+    }
+  });
+}
+
+template <typename scalar_t>
+void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& out,
+                        const at::Tensor& idx, at::Tensor& gc) {
+  using T = at::opmath_type<scalar_t>;
+  const int64_t B = cost.size(0), D = cost.size(1), HW = cost.size(2) * cost.size(3);
+  const int64_t k = idx.size(1);
+  const int64_t nchunk = (HW + kChunk - 1) / kChunk;
+  const scalar_t* cp = cost.const_data_ptr<scalar_t>();
+  const scalar_t* gp = grad.const_data_ptr<scalar_t>();
+  const scalar_t* op = out.const_data_ptr<scalar_t>();
+  const int64_t* ip = idx.const_data_ptr<int64_t>();
+  scalar_t* gcp = gc.data_ptr<scalar_t>();
+  at::parallel_for(0, B * nchunk, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> vbuf(2 * k * kChunk + k + kChunk);
+    std::vector<int32_t> ibuf(k * kChunk);
+    T* tv = vbuf.data();
+    T* gj = tv + k * kChunk;
+    T* prob = gj + k * kChunk;
+    T* row = prob + k;
+    int32_t* ti = ibuf.data();
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t b = item / nchunk;
+      const int64_t p0 = (item % nchunk) * kChunk;
+      const int64_t n = std::min(kChunk, HW - p0);
+      const scalar_t* cb = cp + b * D * HW + p0;
+      for (int64_t j = 0; j < k; ++j) {
+        const int64_t* src = ip + (b * k + j) * HW + p0;
+        for (int64_t x = 0; x < n; ++x) {
+          const int64_t i = src[x];
+          TORCH_CHECK_VALUE(i >= 0 && i < D, "indices: expected values in [0, D=", D, "), got ", i);
+          ti[j * kChunk + x] = static_cast<int32_t>(i);
+          tv[j * kChunk + x] = static_cast<T>(cb[i * HW + x]);
+        }
+      }
+      // d out / d c_j = p_j (i_j - out): recompute p_j from the selected costs.
+      for (int64_t x = 0; x < n; ++x) {
+        T unused;
+        softmax_lanes(tv, ti, k, x, prob, unused);
+        const T g = static_cast<T>(gp[b * HW + p0 + x]);
+        const T o = static_cast<T>(op[b * HW + p0 + x]);
+        for (int64_t j = 0; j < k; ++j)
+          gj[j * kChunk + x] = g * (prob[j] * (static_cast<T>(ti[j * kChunk + x]) - o));
+      }
+      for (int64_t d = 0; d < D; ++d) {
+        scalar_t* dst = gcp + (b * D + d) * HW + p0;
+        if constexpr (std::is_same_v<scalar_t, T>) {
+          scatter_row(gj, ti, k, n, static_cast<int32_t>(d), dst);
+        } else {
+          scatter_row(gj, ti, k, n, static_cast<int32_t>(d), row);
+          for (int64_t x = 0; x < n; ++x) dst[x] = static_cast<scalar_t>(row[x]);
+        }
+      }
+    }
+  });
+}
+
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor> topk_regression_cpu(const at::Tensor& cost_in, int64_t k) {
+  check_cost(cost_in);
+  const int64_t D = cost_in.size(1);
+  TORCH_CHECK_VALUE(k >= 1 && k <= D, "k: expected an integer in [1, D=", D, "], got ", k);
+  const at::Tensor cost = cost_in.contiguous();
+  const int64_t B = cost.size(0), H = cost.size(2), W = cost.size(3);
+  at::Tensor out = at::empty({B, 1, H, W}, cost.options());
+  at::Tensor idx = at::empty({B, k, H, W}, cost.options().dtype(at::kLong));
+  if (out.numel() == 0) return {out, idx};
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression", [&] {
+    topk_forward_impl<scalar_t>(cost, k, out, idx);
+  });
+  return {out, idx};
+}
+
+at::Tensor topk_regression_backward_cpu(const at::Tensor& grad_in, const at::Tensor& cost_in,
+                                        const at::Tensor& out_in, const at::Tensor& idx_in) {
+  check_cost(cost_in);
+  check_float_tensor(grad_in, "grad");
+  check_float_tensor(out_in, "out");
+  const int64_t B = cost_in.size(0), D = cost_in.size(1), H = cost_in.size(2), W = cost_in.size(3);
+  TORCH_CHECK_VALUE(grad_in.sizes() == at::IntArrayRef({B, 1, H, W}), "grad: expected shape (", B, ", 1, ", H,
+                    ", ", W, "), got ", grad_in.sizes());
+  TORCH_CHECK_VALUE(out_in.sizes() == at::IntArrayRef({B, 1, H, W}), "out: expected shape (", B, ", 1, ", H,
+                    ", ", W, "), got ", out_in.sizes());
+  TORCH_CHECK_VALUE(idx_in.dim() == 4 && idx_in.size(0) == B && idx_in.size(1) >= 1 && idx_in.size(1) <= D &&
+                        idx_in.size(2) == H && idx_in.size(3) == W,
+                    "indices: expected shape (B, k, H, W) with 1 <= k <= D=", D, ", got ", idx_in.sizes());
+  TORCH_CHECK_VALUE(idx_in.scalar_type() == at::kLong, "indices: expected int64, got ", idx_in.scalar_type());
+  TORCH_CHECK_VALUE(grad_in.scalar_type() == cost_in.scalar_type() && out_in.scalar_type() == cost_in.scalar_type(),
+                    "grad: expected the dtype of cost (", cost_in.scalar_type(), "), got ", grad_in.scalar_type());
+  const at::Tensor cost = cost_in.contiguous();
+  const at::Tensor grad = grad_in.contiguous();
+  const at::Tensor out = out_in.contiguous();
+  const at::Tensor idx = idx_in.contiguous();
+  at::Tensor gc = at::empty({B, D, H, W}, cost.options());
+  if (gc.numel() == 0) return gc;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression_backward", [&] {
+    topk_backward_impl<scalar_t>(grad, cost, out, idx, gc);
+  });
+  return gc;
+}
+
+}  // namespace ghoststereo

@@ -1,0 +1,54 @@
+// Schema and CPU registration of every ghoststereo op, in one place.
+#include "ghoststereo.h"
+
+#include <torch/library.h>
+
+#ifdef GHOSTSTEREO_PYTHON_MODULE
+#include <Python.h>
+#endif
+
+namespace ghoststereo {
+
+void check_float_tensor(const at::Tensor& t, const char* name) {
+  TORCH_CHECK_VALUE(t.defined(), name, ": expected a tensor, got None");
+  TORCH_CHECK_VALUE(at::isFloatingType(t.scalar_type()), name,
+                    ": expected a floating-point tensor (float32, float64, bfloat16 or float16), got ",
+                    t.scalar_type());
+  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": the fused kernel runs on CPU tensors only, got device ",
+                    t.device());
+}
+
+void check_rank4(const at::Tensor& t, const char* name, const char* layout) {
+  TORCH_CHECK_VALUE(t.dim() == 4, name, ": expected a 4-D tensor ", layout, ", got shape ", t.sizes());
+}
+
+}  // namespace ghoststereo
+
+TORCH_LIBRARY(ghoststereo, m) {
+  m.def("gwc_volume(Tensor left, Tensor right, int max_disp, int num_groups, bool normalize) -> Tensor");
+  m.def(
+      "gwc_volume_backward(Tensor grad, Tensor left, Tensor right, int max_disp, int num_groups, "
+      "bool normalize) -> (Tensor, Tensor)");
+  // The indices are an extra output so that autograd's setup_context can save them.
+  m.def("topk_regression(Tensor cost, int k) -> (Tensor, Tensor)");
+  m.def("topk_regression_backward(Tensor grad, Tensor cost, Tensor out, Tensor indices) -> Tensor");
+  m.def("context_upsample(Tensor disp, Tensor weights) -> Tensor");
+  m.def("context_upsample_backward(Tensor grad, Tensor disp, Tensor weights) -> (Tensor, Tensor)");
+}
+
+TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
+  m.impl("gwc_volume", &ghoststereo::gwc_volume_cpu);
+  m.impl("gwc_volume_backward", &ghoststereo::gwc_volume_backward_cpu);
+  m.impl("topk_regression", &ghoststereo::topk_regression_cpu);
+  m.impl("topk_regression_backward", &ghoststereo::topk_regression_backward_cpu);
+  m.impl("context_upsample", &ghoststereo::context_upsample_cpu);
+  m.impl("context_upsample_backward", &ghoststereo::context_upsample_backward_cpu);
+}
+
+#ifdef GHOSTSTEREO_PYTHON_MODULE
+// An empty Python module: importing ghoststereo._C runs the static registration above.
+extern "C" PyMODINIT_FUNC PyInit__C(void) {
+  static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", "ghoststereo fused CPU ops", -1, nullptr};
+  return PyModule_Create(&module_def);
+}
+#endif

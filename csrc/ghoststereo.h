@@ -1,0 +1,43 @@
+// Shared declarations of the ghoststereo CPU kernels.
+#pragma once
+
+#include <ATen/ATen.h>
+#include <ATen/OpMathType.h>
+#include <ATen/Parallel.h>
+#include <c10/util/Exception.h>
+
+#include <cstdint>
+#include <tuple>
+
+// Runtime ISA dispatch for the hot inner loops: GCC compiles each marked function three
+// times (AVX-512, AVX2+FMA, baseline x86-64) and an ifunc resolver picks one at load time,
+// so one build is fast here and still runs on an older x86-64. Elsewhere: plain -O3 code.
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && !defined(GHOSTSTEREO_NO_CLONES)
+#define GS_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define GS_CLONES
+#endif
+
+namespace ghoststereo {
+
+// CGI-Stereo's convention: v / (||v|| + eps), eps outside the root.
+constexpr double kNormEps = 1e-5;
+
+void check_float_tensor(const at::Tensor& t, const char* name);
+void check_rank4(const at::Tensor& t, const char* name, const char* layout);
+
+at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp,
+                          int64_t num_groups, bool normalize);
+std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_cpu(const at::Tensor& grad, const at::Tensor& left,
+                                                           const at::Tensor& right, int64_t max_disp,
+                                                           int64_t num_groups, bool normalize);
+
+std::tuple<at::Tensor, at::Tensor> topk_regression_cpu(const at::Tensor& cost, int64_t k);
+at::Tensor topk_regression_backward_cpu(const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& out,
+                                        const at::Tensor& indices);
+
+at::Tensor context_upsample_cpu(const at::Tensor& disp, const at::Tensor& weights);
+std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tensor& grad, const at::Tensor& disp,
+                                                                 const at::Tensor& weights);
+
+}  // namespace ghoststereo
