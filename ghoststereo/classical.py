@@ -56,6 +56,9 @@ def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm
     cv_mode = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
                "hh": cv2.STEREO_SGBM_MODE_HH}[mode]
     num = int(np.ceil(max_disp / 16.0)) * 16
+    if num + min_disp >= l.shape[1]:
+        raise ValueError(f"max_disp: {max_disp} (numDisparities {num}) leaves no column with a full search on a "
+                         f"{l.shape[1]} px wide image; expected at most {(l.shape[1] - 1 - min_disp) // 16 * 16}")
     cn = 1 if l.ndim == 2 else 3
     matcher = cv2.StereoSGBM_create(
         minDisparity=int(min_disp), numDisparities=num, blockSize=int(block_size),

@@ -199,6 +199,12 @@ def _dispatch(argv: List[str]) -> int:
     return {"predict": _cmd_predict, "demo": _cmd_demo, "bench": _cmd_bench, "export": _cmd_export}[args.command](args)
 
 
+def _one_line(exc) -> str:
+    """The first non-empty line of an exception's message (some libraries raise multi-line essays)."""
+    lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
@@ -213,7 +219,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"error: {code}", file=sys.stderr)
         return EXIT_INPUT
     except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
@@ -221,11 +227,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     except (ValueError, FileNotFoundError, OSError) as exc:
         if debug:
             traceback.print_exc()
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_INPUT
     except Exception as exc:  # a bug: still one line, the traceback on request
         if debug:
             traceback.print_exc()
-        print(f"error: internal error ({type(exc).__name__}: {exc}); rerun with GHOSTSTEREO_DEBUG=1 for the traceback",
+        print(f"error: internal error ({type(exc).__name__}: {_one_line(exc)}); rerun with GHOSTSTEREO_DEBUG=1 for the traceback",
               file=sys.stderr)
         return EXIT_INPUT

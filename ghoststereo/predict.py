@@ -168,7 +168,8 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
         try:
             model = load_model(str(path), map_location="cpu")
         except Exception as exc:  # unpickling / safetensors / state-dict errors all mean "not a usable checkpoint"
-            raise ValueError(f"checkpoint: cannot load {path}: {exc}") from None
+            first = next((l.strip() for l in str(exc).splitlines() if l.strip()), "")
+            raise ValueError(f"checkpoint: cannot load {path}: {type(exc).__name__}: {first}") from None
         if max_disp is not None and getattr(getattr(model, "config", None), "max_disp", max_disp) != max_disp:
             warn(f"warning: --max-disp {max_disp} ignored, the checkpoint was built with max_disp {model.config.max_disp}")
     else:
@@ -206,12 +207,21 @@ def ghoststereo_method(model) -> Method:
     return Method("ghoststereo", fn, model_max_disp(model))
 
 
-def sgbm_method(max_disp: Optional[int] = None) -> Method:
+def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = None) -> Method:
     from ghoststereo import classical
 
+    log = log or (lambda msg: print(msg, file=sys.stderr))
     md = max_disp or DEFAULT_MAX_DISP
     border = classical.sgbm_left_border(md)
-    return Method("sgbm", lambda l, r: classical.sgbm(l, r, max_disp=md), md,
+
+    def fn(left, right):
+        width_cap = (left.shape[1] - 1) // 16 * 16
+        if classical.sgbm_left_border(md) > width_cap and width_cap >= 16:
+            log(f"note: SGBM search range lowered from {border} to {width_cap} px for a {left.shape[1]} px wide image")
+            return classical.sgbm(left, right, max_disp=width_cap)
+        return classical.sgbm(left, right, max_disp=md)
+
+    return Method("sgbm", fn, md,
                   [f"SGBM: numDisparities {border}, block 5; the leftmost {border} columns get no or partial search, "
                    "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"])
 

@@ -1,0 +1,209 @@
+"""End-to-end tests of ``ghoststereo predict`` and the CLI's error contract (one 'error:' line, exit code)."""
+
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ghoststereo import cli, predict
+from ghoststereo.data import io
+
+MAX_DISP = 32  # smallest the network accepts (multiple of 32): these tests are about I/O
+
+
+def _pair(tmp_path, h=40, w=70, shift=5, mode="RGB"):
+    rng = np.random.default_rng(0)
+    right = rng.integers(0, 256, (h, w + shift, 3), dtype=np.uint8)
+    left = right[:, :w].copy()  # left pixel x matches right x - shift (after the crop)
+    right = right[:, shift:shift + w].copy()
+    lp, rp = tmp_path / "scene_left.png", tmp_path / "scene_right.png"
+    if mode == "L":
+        Image.fromarray(left[:, :, 0]).save(lp)
+        Image.fromarray(right[:, :, 0]).save(rp)
+    else:
+        Image.fromarray(left).save(lp)
+        Image.fromarray(right).save(rp)
+    return lp, rp
+
+
+def _run(argv, capsys):
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def _error_line(err):
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert lines, "expected an error line on stderr"
+    assert lines[-1].startswith("error:"), err
+    assert "Traceback" not in err
+    return lines[-1]
+
+
+def test_predict_writes_all_formats_that_agree_with_model_infer(tmp_path, capsys):
+    lp, rp = _pair(tmp_path)
+    out = tmp_path / "out"
+    rc, _, err = _run(["predict", lp, rp, "-o", out, "--max-disp", MAX_DISP, "--format", "pfm,png16,npy,color"], capsys)
+    assert rc == 0, err
+    assert "UNTRAINED" in err
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["scene_left.npy", "scene_left.pfm", "scene_left.png", "scene_left_color.png"]
+
+    npy = np.load(out / "scene_left.npy")
+    assert npy.dtype == np.float32 and npy.shape == (40, 70)
+    pfm = io.read_pfm(out / "scene_left.pfm")
+    np.testing.assert_array_equal(pfm, npy)
+    kitti, valid = io.read_kitti_disparity(out / "scene_left.png")
+    assert valid.all() == bool((npy > 0).all())
+    np.testing.assert_allclose(kitti[valid], npy[valid], atol=0.5 / 256 + 1e-6)
+    with Image.open(out / "scene_left_color.png") as im:
+        assert im.size == (70, 40) and im.mode == "RGB"
+        assert im.text["disparity_vmin"] == "0" and im.text["disparity_vmax"] == str(MAX_DISP)
+
+    model = predict.build_model(None, MAX_DISP, "cpu", warn=lambda m: None)
+    expected = model.infer(io.read_image(lp), io.read_image(rp))
+    np.testing.assert_allclose(npy, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_predict_is_reproducible_and_grey_input_works(tmp_path, capsys):
+    lp, rp = _pair(tmp_path, mode="L")
+    for name in ("a", "b"):
+        rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / name, "--max-disp", MAX_DISP, "--format", "npy"], capsys)
+        assert rc == 0, err
+    np.testing.assert_array_equal(np.load(tmp_path / "a" / "scene_left.npy"), np.load(tmp_path / "b" / "scene_left.npy"))
+
+
+def test_predict_sgbm_finds_the_shift(tmp_path, capsys):
+    lp, rp = _pair(tmp_path, h=60, w=120, shift=7)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32,
+                       "--format", "npy,png16"], capsys)
+    assert rc == 0, err
+    d = np.load(tmp_path / "o" / "scene_left.npy")
+    est = np.isfinite(d)
+    assert est[:, 40:].mean() > 0.8
+    assert np.median(d[est]) == pytest.approx(7.0, abs=0.25)
+    _, valid = io.read_kitti_disparity(tmp_path / "o" / "scene_left.png")
+    np.testing.assert_array_equal(valid, est & (d > 0))
+
+
+def test_predict_with_checkpoint_file(tmp_path, capsys):
+    from ghoststereo.models import save_model
+
+    model = predict.build_model(None, MAX_DISP, "cpu", warn=lambda m: None)
+    for p in model.parameters():  # weights different from the untrained default
+        p.data.mul_(0.5)
+    ckpt = tmp_path / "w.safetensors"
+    save_model(model, ckpt)
+    lp, rp = _pair(tmp_path)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", ckpt, "--format", "npy"], capsys)
+    assert rc == 0, err
+    assert "UNTRAINED" not in err
+    np.testing.assert_allclose(np.load(tmp_path / "o" / "scene_left.npy"),
+                               model.infer(io.read_image(lp), io.read_image(rp)), rtol=1e-5, atol=1e-5)
+
+
+def _assert_nothing_written(out):
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_size_mismatch(tmp_path, capsys):
+    lp, _ = _pair(tmp_path)
+    rp = tmp_path / "small.png"
+    Image.fromarray(np.zeros((40, 60, 3), np.uint8)).save(rp)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--max-disp", MAX_DISP], capsys)
+    assert rc == cli.EXIT_INPUT
+    line = _error_line(err)
+    assert "60x40" in line and "70x40" in line and "equal sizes" in line
+    _assert_nothing_written(tmp_path / "o")
+
+
+def test_unreadable_and_missing_images(tmp_path, capsys):
+    lp, _ = _pair(tmp_path)
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
+    rc, _, err = _run(["predict", lp, bad, "-o", tmp_path / "o", "--max-disp", MAX_DISP], capsys)
+    assert rc == cli.EXIT_INPUT
+    assert "right: cannot read image" in _error_line(err) and "broken.png" in err
+    rc, _, err = _run(["predict", tmp_path / "nope.png", lp, "-o", tmp_path / "o"], capsys)
+    assert rc == cli.EXIT_INPUT
+    assert _error_line(err) == f"error: left: file not found: {tmp_path / 'nope.png'}"
+    _assert_nothing_written(tmp_path / "o")
+
+
+def test_missing_and_corrupt_checkpoint(tmp_path, capsys):
+    lp, rp = _pair(tmp_path)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", tmp_path / "none.pt"], capsys)
+    assert rc == cli.EXIT_INPUT
+    assert _error_line(err) == f"error: checkpoint: file not found: {tmp_path / 'none.pt'}"
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"garbage")
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", junk], capsys)
+    assert rc == cli.EXIT_INPUT
+    assert _error_line(err).startswith(f"error: checkpoint: cannot load {junk}")
+    _assert_nothing_written(tmp_path / "o")
+
+
+def test_bad_format_name_and_usage_errors(tmp_path, capsys):
+    lp, rp = _pair(tmp_path)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--format", "pfm,jpeg"], capsys)
+    assert rc == cli.EXIT_USAGE
+    line = _error_line(err)
+    assert "unknown format 'jpeg'" in line and "pfm,png16,npy,color" in line
+    assert len([l for l in err.splitlines() if l.strip()]) == 1
+    rc, _, err = _run(["predict", lp, rp, "--no-such-flag"], capsys)
+    assert rc == cli.EXIT_USAGE and "unrecognized arguments" in _error_line(err)
+    rc, _, err = _run([], capsys)
+    assert rc == cli.EXIT_USAGE and "expected a command" in _error_line(err)
+    rc, _, err = _run(["predict", lp, rp, "--max-disp", 100], capsys)
+    assert rc == cli.EXIT_INPUT and "multiple of 32" in _error_line(err)
+    _assert_nothing_written(tmp_path / "o")
+
+
+def test_ply_needs_calibration_and_cuda_must_exist(tmp_path, capsys, monkeypatch):
+    lp, rp = _pair(tmp_path)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--ply"], capsys)
+    assert rc == cli.EXIT_INPUT and "needs a calibration" in _error_line(err)
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--device", "cuda"], capsys)
+    assert rc == cli.EXIT_INPUT and "'cuda' requested" in _error_line(err)
+    _assert_nothing_written(tmp_path / "o")
+
+
+def test_failure_while_writing_leaves_no_partial_files(tmp_path, capsys, monkeypatch):
+    lp, rp = _pair(tmp_path)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "scene_left.npy").write_bytes(b"old")  # an earlier result must survive a failed run
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(predict.visualize, "colorize_disparity", boom)
+    rc, _, err = _run(["predict", lp, rp, "-o", out, "--method", "sgbm"], capsys)
+    assert rc == cli.EXIT_INPUT and _error_line(err) == "error: disk full"
+    assert sorted(p.name for p in out.iterdir()) == ["scene_left.npy"]
+    assert (out / "scene_left.npy").read_bytes() == b"old"
+
+
+def test_train_and_evaluate_dispatch_their_argv(monkeypatch):
+    seen = {}
+    for name in ("train", "evaluate"):
+        mod = types.ModuleType(f"ghoststereo.{name}")
+        mod.main = lambda argv, name=name: seen.setdefault(name, argv) and 3
+        monkeypatch.setitem(sys.modules, f"ghoststereo.{name}", mod)
+    assert cli.main(["train", "--epochs", "2", "--help"]) == 3
+    assert cli.main(["evaluate", "kitti15", "--root", "x"]) == 3
+    assert seen == {"train": ["--epochs", "2", "--help"], "evaluate": ["kitti15", "--root", "x"]}
+
+
+def test_python_dash_m_entry_point():
+    res = subprocess.run([sys.executable, "-m", "ghoststereo", "predict", "--help"], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "--format" in res.stdout and "--method" in res.stdout
