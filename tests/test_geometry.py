@@ -1,0 +1,132 @@
+"""Depth, point clouds, PLY files and calibration parsing against hand calculations."""
+
+import struct
+
+import numpy as np
+import pytest
+
+from ghoststereo import cli, geometry
+from ghoststereo.geometry import Calibration
+
+
+def test_depth_formula_by_hand():
+    # Middlebury units: f and doffs in px, baseline in mm -> depth in mm
+    d = np.array([[10.0, 0.0, np.inf], [-31.086, 68.914, np.nan]], np.float32)
+    z = geometry.disparity_to_depth(d, focal_px=994.978, baseline=193.001, doffs=31.086)
+    assert z[0, 0] == pytest.approx(994.978 * 193.001 / 41.086, rel=1e-6)  # 4673.81 mm
+    assert z[0, 1] == pytest.approx(994.978 * 193.001 / 31.086, rel=1e-6)
+    assert z[1, 1] == pytest.approx(994.978 * 193.001 / 100.0, rel=1e-6)  # 1920.32 mm
+    assert np.isinf(z[0, 2]) and np.isinf(z[1, 0]) and np.isinf(z[1, 2])  # unknown, and d + doffs <= 0
+    # KITTI: 721.5377 px * 0.5327 m / 40 px = 9.609 m
+    assert geometry.disparity_to_depth(np.array([40.0]), 721.5377, 0.5327)[0] == pytest.approx(9.60903, rel=1e-5)
+    with pytest.raises(ValueError, match="focal_px"):
+        geometry.disparity_to_depth(d, 0, 1)
+
+
+def test_points_by_hand_and_dropping_rules():
+    calib = Calibration(fx=100.0, baseline=0.5, cx=1.0, cy=0.5, doffs=0.0, unit="m")
+    disp = np.array([[1.0, 2.0, 10.0], [np.inf, 1.0, 0.0]], np.float32)
+    img = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
+    pts, cols = geometry.disparity_to_points(disp, calib, img)
+    # kept: (0,0) d=1 x-d=-1 dropped; (0,1) d=2 x-d=-1 dropped; (0,2) d=10 dropped; (1,0) inf dropped;
+    # (1,1) d=1 kept; (1,2) d=0 dropped (point at infinity)
+    assert pts.shape == (1, 3)
+    z = 100.0 * 0.5 / 1.0
+    np.testing.assert_allclose(pts[0], [(1 - 1.0) * z / 100, (1 - 0.5) * z / 100, z])
+    np.testing.assert_array_equal(cols[0], img[1, 1])
+    disp2 = np.array([[np.inf, 1.0, 2.0, 1.0]], np.float32)
+    pts2, cols2 = geometry.disparity_to_points(disp2, calib, valid=np.array([[True, False, True, True]]))
+    np.testing.assert_allclose(pts2[:, 2], [25.0, 50.0])  # x=2 (x - d = 0 is still inside) and x=3
+    np.testing.assert_allclose(pts2[:, 0], [(2 - 1) * 25 / 100, (3 - 1) * 50 / 100])
+    np.testing.assert_allclose(pts2[:, 1], [(0 - 0.5) * 25 / 100, (0 - 0.5) * 50 / 100])
+    assert (cols2 == 128).all()
+
+
+def _parse_binary_ply_by_hand(path):
+    data = path.read_bytes()
+    head, body = data.split(b"end_header\n", 1)
+    lines = head.decode().splitlines()
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    n = int([l for l in lines if l.startswith("element vertex")][0].split()[-1])
+    props = [l.split()[1:] for l in lines if l.startswith("property")]
+    assert props == [["float", "x"], ["float", "y"], ["float", "z"], ["uchar", "red"], ["uchar", "green"], ["uchar", "blue"]]
+    assert len(body) == n * 15
+    return [struct.unpack_from("<fffBBB", body, 15 * i) for i in range(n)]
+
+
+def test_ply_binary_and_ascii_parse_back(tmp_path):
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(50, 3)).astype(np.float32)
+    cols = rng.integers(0, 256, (50, 3), dtype=np.uint8)
+    geometry.write_ply(tmp_path / "b.ply", pts, cols, binary=True)
+    geometry.write_ply(tmp_path / "a.ply", pts, cols, binary=False)
+    rows = _parse_binary_ply_by_hand(tmp_path / "b.ply")
+    np.testing.assert_array_equal(np.array([r[:3] for r in rows], np.float32), pts)
+    np.testing.assert_array_equal(np.array([r[3:] for r in rows], np.uint8), cols)
+    text = (tmp_path / "a.ply").read_text().split("end_header\n")[1].split("\n")
+    first = text[0].split()
+    np.testing.assert_allclose([float(v) for v in first[:3]], pts[0], rtol=1e-7)
+    assert [int(v) for v in first[3:]] == list(cols[0])
+    for name in ("a.ply", "b.ply"):
+        p, c = geometry.read_ply(tmp_path / name)
+        np.testing.assert_allclose(p, pts, rtol=1e-7)
+        np.testing.assert_array_equal(c, cols)
+
+
+MIDDLEBURY = """cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]
+cam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]
+doffs=131.111
+baseline=193.001
+width=2964
+height=1988
+ndisp=280
+"""
+KITTI = """P0: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+P1: 7.215377e+02 0.000000e+00 6.095593e+02 -3.875744e+02 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00
+P2: 7.215377e+02 0.000000e+00 6.095593e+02 4.485728e+01 0.000000e+00 7.215377e+02 1.728540e+02 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03
+P3: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+02 1.728540e+02 2.199936e+00 0.000000e+00 0.000000e+00 1.000000e+00 2.729905e-03
+"""
+
+
+def test_calibration_files(tmp_path):
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY)
+    c = geometry.load_calibration(tmp_path / "calib.txt")
+    assert (c.fx, c.cx, c.cy, c.doffs, c.baseline, c.unit) == (3997.684, 1176.728, 1011.728, 131.111, 193.001, "mm")
+    (tmp_path / "000000.txt").write_text(KITTI)
+    k = geometry.load_calibration(tmp_path / "000000.txt")
+    assert k.fx == pytest.approx(721.5377) and k.cx == pytest.approx(609.5593) and k.unit == "m"
+    assert k.baseline == pytest.approx((44.85728 + 339.5242) / 721.5377, rel=1e-6)  # 0.5327 m
+    assert k.doffs == 0.0
+    (tmp_path / "junk.txt").write_text("hello\n")
+    with pytest.raises(ValueError, match="neither"):
+        geometry.load_calibration(tmp_path / "junk.txt")
+    half = c.scaled(0.5)
+    assert (half.fx, half.cx, half.doffs, half.baseline) == (3997.684 / 2, 1176.728 / 2, 131.111 / 2, 193.001)
+
+
+def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 256, (40, 110, 3), dtype=np.uint8)
+    Image.fromarray(base[:, 6:]).save(tmp_path / "l.png")
+    Image.fromarray(base[:, :-6]).save(tmp_path / "r.png")
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY)
+    rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "o"),
+                   "--method", "sgbm", "--max-disp", "32", "--format", "npy", "--calib", str(tmp_path / "calib.txt"), "--ply"])
+    assert rc == 0, capsys.readouterr().err
+    disp = np.load(tmp_path / "o" / "l.npy")
+    pts, cols = geometry.read_ply(tmp_path / "o" / "l.ply")
+    xs = np.arange(disp.shape[1])[None, :].repeat(disp.shape[0], 0)
+    keep = np.isfinite(disp) & (disp + 131.111 > 0) & (xs - disp >= 0)
+    assert len(pts) == keep.sum() > 0
+    np.testing.assert_allclose(np.sort(pts[:, 2]), np.sort(3997.684 * 193.001 / (disp[keep] + 131.111)), rtol=1e-5)
+    rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "f"),
+                   "--method", "sgbm", "--max-disp", "32", "--format", "npy", "--focal", "500", "--baseline", "0.1",
+                   "--ply", "--ply-ascii"])
+    assert rc == 0, capsys.readouterr().err
+    assert b"format ascii 1.0" in (tmp_path / "f" / "l.ply").read_bytes()[:100]
+    p2, _ = geometry.read_ply(tmp_path / "f" / "l.ply")
+    np.testing.assert_allclose(np.sort(p2[:, 2]), np.sort(500 * 0.1 / disp[np.isfinite(disp) & (disp > 0) & (xs - disp >= 0)]), rtol=1e-5)
+    rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--focal", "500", "--ply"])
+    assert rc == cli.EXIT_INPUT and "go together" in capsys.readouterr().err

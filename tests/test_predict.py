@@ -1,0 +1,112 @@
+"""Pair discovery, output naming and the atomic writers of ghoststereo.predict."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ghoststereo import cli, predict
+
+
+def _img(path, h=24, w=40, seed=0):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)).save(path)
+    return path
+
+
+def test_default_checkpoint_is_none_until_weights_ship():
+    assert predict.default_checkpoint_path() is None
+
+
+def test_single_pair_and_missing_file(tmp_path):
+    l, r = _img(tmp_path / "l.png"), _img(tmp_path / "r.png")
+    assert predict.discover_pairs(str(l), str(r)) == [(l, r)]
+    with pytest.raises(ValueError, match="right: file not found"):
+        predict.discover_pairs(str(l), str(tmp_path / "x.png"))
+
+
+def test_two_folders_match_by_name(tmp_path):
+    for n in ("000001_10.png", "000000_10.png"):
+        _img(tmp_path / "image_2" / n)
+        _img(tmp_path / "image_3" / n)
+    (tmp_path / "image_2" / "notes.txt").write_text("not an image")
+    pairs = predict.discover_pairs(str(tmp_path / "image_2"), str(tmp_path / "image_3"))
+    assert [(a.name, b.parent.name) for a, b in pairs] == [("000000_10.png", "image_3"), ("000001_10.png", "image_3")]
+    _img(tmp_path / "image_2" / "000002_10.png")
+    with pytest.raises(ValueError, match="has no '000002_10.png'"):
+        predict.discover_pairs(str(tmp_path / "image_2"), str(tmp_path / "image_3"))
+    with pytest.raises(ValueError, match="expected a folder like left"):
+        predict.discover_pairs(str(tmp_path / "image_2"), str(tmp_path / "image_3" / "000000_10.png"))
+
+
+def test_glob_patterns_pair_in_sorted_order_and_names_stay_unique(tmp_path):
+    for scene in ("Bicycle", "Adiron"):
+        _img(tmp_path / scene / "im0.png")
+        _img(tmp_path / scene / "im1.png")
+    pairs = predict.discover_pairs(str(tmp_path / "*" / "im0.png"), str(tmp_path / "*" / "im1.png"))
+    assert [p[0].parent.name for p in pairs] == ["Adiron", "Bicycle"]
+    assert all(a.parent == b.parent for a, b in pairs)
+    assert predict.output_names(pairs) == ["Adiron_im0", "Bicycle_im0"]
+    with pytest.raises(ValueError, match="matches 0 files, expected 2"):
+        predict.discover_pairs(str(tmp_path / "*" / "im0.png"), str(tmp_path / "*" / "im9.png"))
+    with pytest.raises(ValueError, match="matches no file"):
+        predict.discover_pairs(str(tmp_path / "*.jpg"), str(tmp_path / "*.png"))
+
+
+def test_list_file_relative_to_its_folder(tmp_path):
+    _img(tmp_path / "a" / "l.png")
+    _img(tmp_path / "a" / "r.png")
+    lst = tmp_path / "pairs.txt"
+    lst.write_text("# left right\na/l.png  a/r.png\n\n")
+    assert predict.discover_pairs(list_file=str(lst)) == [(tmp_path / "a" / "l.png", tmp_path / "a" / "r.png")]
+    lst.write_text("a/l.png\n")
+    with pytest.raises(ValueError, match="line 1: expected 'LEFT RIGHT'"):
+        predict.discover_pairs(list_file=str(lst))
+    with pytest.raises(ValueError, match="not both"):
+        predict.discover_pairs("x", "y", list_file=str(lst))
+
+
+def test_parse_formats():
+    assert predict.parse_formats("npy, pfm,npy") == ("npy", "pfm")
+    with pytest.raises(ValueError, match="unknown format 'exr'"):
+        predict.parse_formats("pfm,exr")
+    with pytest.raises(ValueError, match="comma-separated"):
+        predict.parse_formats(" , ")
+
+
+def test_many_pairs_through_the_cli_with_progress(tmp_path, capsys):
+    for n in ("b.png", "a.png", "c.png"):
+        _img(tmp_path / "L" / n, h=32, w=64, seed=1)
+        _img(tmp_path / "R" / n, h=32, w=64, seed=2)
+    rc = cli.main(["predict", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "o"),
+                   "--method", "sgbm", "--max-disp", "16", "--format", "npy,color"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "3/3" in err  # the progress bar
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [
+        "a.npy", "a_color.png", "b.npy", "b_color.png", "c.npy", "c_color.png"]
+
+
+def test_batch_precheck_stops_before_writing_anything(tmp_path, capsys):
+    _img(tmp_path / "L" / "a.png")
+    _img(tmp_path / "R" / "a.png")
+    _img(tmp_path / "L" / "b.png")
+    _img(tmp_path / "R" / "b.png", w=30)
+    rc = cli.main(["predict", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "o"), "--method", "sgbm"])
+    assert rc == cli.EXIT_INPUT
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: right:")
+    assert not (tmp_path / "o").exists()
+
+
+def test_write_outputs_cleans_temporaries_on_failure(tmp_path):
+    disp = np.full((8, 10), 3.5, np.float32)
+    paths = predict.output_paths(tmp_path, "x", ("pfm", "npy"), ply=True)
+    with pytest.raises(ValueError, match="needs a calibration"):
+        predict.write_outputs(paths, disp)
+    assert list(tmp_path.iterdir()) == []
+    paths = predict.output_paths(tmp_path, "x", ("pfm", "npy"))
+    predict.write_outputs(paths, disp)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.npy", "x.pfm"]
+    (tmp_path / "plain").write_bytes(b"")  # a file made the ordinary way sets the expected permissions
+    assert (tmp_path / "x.npy").stat().st_mode & 0o777 == (tmp_path / "plain").stat().st_mode & 0o777
