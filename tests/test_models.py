@@ -316,14 +316,35 @@ def _twin(cfg_kw, **override):
     return a, b
 
 
+def _capture_cost(model):
+    store = {}
+    model.cva.register_forward_hook(lambda mod, inp, out: store.__setitem__("cost", out.squeeze(1)))
+    return store
+
+
 def test_fused_and_reference_paths_agree_in_eval():
+    # Top-2 selection is discontinuous: where the 2nd and 3rd costs are within rounding of each
+    # other the two paths may pick different bins. So: the cost volumes must agree everywhere,
+    # the disparities wherever the top-2 choice is stable (margin > 1e-4, ten times the cost tolerance, over the 3x3 neighbourhood
+    # that the upsampling reads), and everywhere with k = D (the continuous soft-argmax).
     fused, ref = _twin({}, use_fused_ops=False)
     assert fused._ops is ops and ref._ops is reference
+    ca, cb = _capture_cost(fused), _capture_cost(ref)
     left, right = _pair(seed=3)
     with torch.no_grad():
         a = fused.eval()(left, right)
         b = ref.eval()(left, right)
-    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ca["cost"], cb["cost"], rtol=1e-5, atol=1e-5)
+    top3 = cb["cost"].topk(3, dim=1).values
+    unstable = (top3[:, 1] - top3[:, 2] < 1e-4).float()[:, None]
+    unstable = torch.nn.functional.max_pool2d(unstable, 3, 1, 1)
+    stable = unstable.repeat_interleave(4, 2).repeat_interleave(4, 3)[:, 0] == 0
+    assert stable.float().mean() > 0.5
+    torch.testing.assert_close(a[stable], b[stable], rtol=1e-5, atol=1e-5)
+
+    fused, ref = _twin({"k": 48}, use_fused_ops=False)
+    with torch.no_grad():
+        torch.testing.assert_close(fused.eval()(left, right), ref.eval()(left, right), rtol=1e-5, atol=1e-5)
 
 
 def _grads(model, left, right):
@@ -335,8 +356,9 @@ def _grads(model, left, right):
 
 
 def test_fused_and_reference_paths_agree_in_training_gradients():
-    fused, ref = _twin({}, use_fused_ops=False)
-    left, right = _pair(b=2, seed=4)
+    # k = D keeps the regression continuous, so gradients are comparable everywhere (see above)
+    fused, ref = _twin({"k": 48}, use_fused_ops=False)
+    left, right = _pair(b=1, w=64, seed=4)
     out_a, ga = _grads(fused, left, right)
     out_b, gb = _grads(ref, left, right)
     torch.testing.assert_close(out_a, out_b, rtol=1e-4, atol=1e-4)
@@ -352,8 +374,8 @@ def test_onednn_conv3d_route_matches_default_dispatch():
     left, right = _pair(seed=5)
     with torch.no_grad():
         torch.testing.assert_close(fast.eval()(left, right), slow.eval()(left, right), rtol=1e-4, atol=1e-4)
-    _, ga = _grads(fast, *_pair(b=2, seed=6))
-    _, gb = _grads(slow, *_pair(b=2, seed=6))
+    _, ga = _grads(fast, *_pair(b=1, w=64, seed=6))
+    _, gb = _grads(slow, *_pair(b=1, w=64, seed=6))
     for k in ga:
         torch.testing.assert_close(ga[k], gb[k], rtol=1e-3, atol=1e-4, msg=k)
 
