@@ -1,0 +1,64 @@
+"""``ghoststereo demo`` on the real Motorcycle pair, downscaled to keep CI fast."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+pytest.importorskip("cv2", reason="the demo's SGBM baseline needs opencv-python-headless (extra 'demo')")
+pytest.importorskip("skimage", reason="the demo pair ships with scikit-image (extra 'demo')")
+
+from ghoststereo import cli, demo  # noqa: E402
+
+
+def test_load_motorcycle_downscales_gt_and_calibration():
+    left, right, gt, calib, s = demo.load_motorcycle(200)
+    assert left.shape == right.shape == (135, 200, 3) and gt.shape == (135, 200)
+    assert s == pytest.approx(200 / 741)
+    valid = np.isfinite(gt)
+    assert 0.85 < valid.mean() < 0.97
+    assert 7.2 * s - 0.1 < gt[valid].min() and gt[valid].max() < 59.9 * s + 0.1
+    assert calib.fx == pytest.approx(994.978 * s) and calib.doffs == pytest.approx(31.086 * s)
+    full = demo.load_motorcycle(None)
+    assert full[0].shape == (500, 741, 3) and full[4] == 1.0
+
+
+def test_demo_cli_writes_pictures_and_scores(tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = cli.main(["demo", "-o", str(out), "--max-size", "192", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    assert "UNTRAINED" in captured.err and "No trained GhostStereo checkpoint" in captured.err
+    summary = json.loads(captured.out)
+    assert summary == json.loads((out / "scores.json").read_text())
+    assert (summary["width"], summary["height"]) == (192, 130)
+    res = summary["results"]
+    assert set(res) == {"ghoststereo", "sgbm", "sgbm_filled"}
+    for r in res.values():
+        assert {"bad2.0_percent", "epe_px", "coverage_percent", "seconds"} <= set(r)
+        assert 0 <= r["bad2.0_percent"] <= 100 and r["seconds"] > 0
+    assert res["ghoststereo"]["trained"] is False and res["ghoststereo"]["coverage_percent"] == 100
+    # SGBM: holes count as errors in the raw score, so hole filling can only help it here
+    assert res["sgbm"]["coverage_percent"] < 95
+    assert not np.isfinite(res["sgbm"]["epe_px"])  # missing estimates make EPE infinite, by the metrics contract
+    assert res["sgbm_filled"]["bad2.0_percent"] < res["sgbm"]["bad2.0_percent"] < 35
+    assert res["sgbm"]["bad2.0_estimated_percent"] < 15
+    for name in ("panel.png", "ghoststereo_color.png", "ghoststereo_error.png", "sgbm_color.png",
+                 "sgbm_error.png", "sgbm_filled_color.png", "sgbm_filled_error.png", "gt_color.png"):
+        with Image.open(out / name) as im:
+            assert im.mode == "RGB"
+            if name != "panel.png":
+                assert im.size == (192, 130)
+    with Image.open(out / "panel.png") as im:
+        assert im.width >= 3 * 192 and im.height >= 3 * 130
+
+
+def test_demo_score_counts_missing_predictions():
+    gt = np.array([[1.0, 2.0, 3.0, np.inf]])
+    pred = np.array([[1.5, np.inf, 9.0, 0.0]])
+    s = demo.score(pred, gt)
+    assert s["bad2.0_percent"] == pytest.approx(200 / 3)  # the hole and the 6 px error, of 3 valid
+    assert s["coverage_percent"] == pytest.approx(200 / 3)
+    assert s["epe_estimated_px"] == pytest.approx((0.5 + 6.0) / 2)
+    assert s["bad2.0_estimated_percent"] == pytest.approx(50.0)
