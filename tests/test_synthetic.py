@@ -1,0 +1,127 @@
+import numpy as np
+import pytest
+
+from ghoststereo.data.datasets import build_dataset
+from ghoststereo.data.synthetic import SyntheticStereo, procedural_textures, warp_right_to_left
+
+SIZE = (96, 192)
+MAXD = 64
+
+
+@pytest.fixture(scope="module")
+def plain():
+    return SyntheticStereo(6, size=SIZE, max_disp=MAXD, seed=3, photometric=False)
+
+
+def _warp_error(sample, disp=None):
+    img, inside = warp_right_to_left(sample["right"], sample["disp"] if disp is None else disp)
+    err = np.abs(img - sample["left"].astype(np.float32)).mean(axis=2)
+    return err, inside
+
+
+def test_sample_contents(plain):
+    s = plain[0]
+    assert s["left"].shape == s["right"].shape == SIZE + (3,) and s["left"].dtype == np.uint8
+    assert s["disp"].shape == SIZE and s["disp"].dtype == np.float32
+    assert s["valid"].all() and s["noc"].dtype == bool
+    assert 0.3 < s["noc"].mean() < 1.0
+    assert s["disp"].min() >= plain.min_disp and s["disp"].max() < MAXD
+    assert s["name"] == "synthetic_3_0" and len(plain) == 6
+    assert s["left"].std() > 10  # textured, not blank
+
+
+def test_deterministic_by_seed_and_index():
+    a = SyntheticStereo(4, size=SIZE, max_disp=MAXD, seed=7)
+    b = SyntheticStereo(4, size=SIZE, max_disp=MAXD, seed=7)
+    c = SyntheticStereo(4, size=SIZE, max_disp=MAXD, seed=8)
+    first = a[2]
+    _ = a[1]  # order of access must not matter
+    again = a[2]
+    other = b[2]
+    for k in ("left", "right", "disp", "noc"):
+        np.testing.assert_array_equal(first[k], again[k])
+        np.testing.assert_array_equal(first[k], other[k])
+    assert not np.array_equal(first["disp"], c[2]["disp"])
+    assert not np.array_equal(first["left"], a[3]["left"])
+    np.testing.assert_array_equal(a[-1]["disp"], a[3]["disp"])
+    with pytest.raises(IndexError):
+        a[4]
+
+
+def test_warping_right_by_gt_reproduces_left_on_noc(plain):
+    for i in range(len(plain)):
+        s = plain[i]
+        err, inside = _warp_error(s)
+        noc = s["noc"]
+        assert np.median(err[noc]) < 1.0, i
+        assert err[noc].mean() < 3.0, i
+        # the same check with a wrong disparity fails: the agreement is not a property of the textures
+        shifted, _ = _warp_error(s, s["disp"] + 2.0)
+        assert shifted[noc].mean() > 3 * err[noc].mean() + 1.0, i
+        occ = inside & ~noc
+        if occ.sum() > 200:
+            assert err[occ].mean() > 3 * err[noc].mean(), i
+
+
+def test_warping_is_sub_level_exact_with_smooth_textures():
+    smooth = [procedural_textures(1, size=128)[5]]  # low-frequency noise: interpolation error vanishes
+    ds = SyntheticStereo(3, size=SIZE, max_disp=MAXD, seed=1, photometric=False, textures=smooth)
+    for i in range(3):
+        s = ds[i]
+        err, _ = _warp_error(s)
+        assert err[s["noc"]].mean() < 0.6 and np.percentile(err[s["noc"]], 99) < 3.0
+
+
+def test_right_view_shows_nearest_layer(plain):
+    for i in range(3):
+        s = plain.render(i, right_disparity=True)
+        d, dr = s["disp"], s["disp_right"]
+        h, w = d.shape
+        rows = np.arange(h)[:, None]
+        xr = np.arange(w)[None, :] - d
+        inside = (xr >= 0) & (xr <= w - 1)
+        xi = np.clip(np.round(xr), 0, w - 1).astype(int)
+        seen = dr[rows, xi]
+        noc = s["noc"]
+        # visible points: the right view sees the same surface (same disparity up to the rounding of x)
+        assert np.abs(seen - d)[noc].max() < 1.0
+        # every left point that lands on a right pixel centre: the right view shows that point or
+        # something nearer (larger disparity), never a farther surface -- the z-buffer ordering
+        near = inside & (np.abs(xr - np.round(xr)) < 0.02)
+        assert (seen[near] < d[near] - 0.2).sum() <= max(1, 0.01 * near.sum())
+        hidden = near & (seen > d + 1.0)
+        assert hidden.sum() > 0 and not noc[hidden].any()
+
+
+def test_photometric_differences_between_views():
+    a = SyntheticStereo(2, size=SIZE, max_disp=MAXD, seed=5, photometric=True)
+    b = SyntheticStereo(2, size=SIZE, max_disp=MAXD, seed=5, photometric=False)
+    np.testing.assert_array_equal(a[0]["disp"], b[0]["disp"])
+    ea, _ = _warp_error(a[0])
+    eb, _ = _warp_error(b[0])
+    noc = a[0]["noc"]
+    assert ea[noc].mean() > eb[noc].mean() + 1.0
+
+
+def test_disparity_distribution_covers_range():
+    ds = SyntheticStereo(12, size=(64, 256), max_disp=192, seed=0)
+    d = np.concatenate([ds[i]["disp"].ravel() for i in range(len(ds))])
+    assert d.min() < 0.1 * 192 and d.max() > 0.6 * 192
+    assert np.median(d) < 0.5 * 192  # more mass at small and medium disparities
+
+
+def test_transform_and_factory():
+    ds = build_dataset("synthetic", length=3, size=(32, 48), max_disp=16,
+                       transform=lambda s: {**s, "tag": s["disp"].shape})
+    assert len(ds) == 3 and ds[0]["tag"] == (32, 48)
+
+
+def test_argument_checks():
+    with pytest.raises(ValueError, match="max_disp"):
+        SyntheticStereo(2, size=(32, 48), max_disp=64)
+    with pytest.raises(ValueError, match="size"):
+        SyntheticStereo(2, size=(4, 48), max_disp=2)
+    with pytest.raises(ValueError, match="length"):
+        SyntheticStereo(-1)
+    with pytest.raises(ValueError, match="textures"):
+        SyntheticStereo(2, size=(32, 48), max_disp=16, textures=[np.zeros((5, 5))])
