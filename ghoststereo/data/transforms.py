@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Tuple
+import os
+from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -70,3 +71,239 @@ def unpad(x: torch.Tensor, pads: Pads) -> torch.Tensor:
     top, bottom, left, right = pads
     h, w = x.shape[-2:]
     return x[..., top : h - bottom, left : w - right]
+
+
+# --------------------------------------------------------------------------- sample-dict transforms
+#
+# These act on the dicts the datasets return ({"left", "right": uint8 (H, W, 3), "disp": float32
+# (H, W), "valid"/"noc": bool (H, W), "name": str, ...}) and return a new dict.
+
+
+class _Random:
+    """Where a transform's randomness comes from.
+
+    ``seed`` given: a ``numpy.random.Generator`` seeded with it, so the stream is a pure function of
+    the seed (note that copies of one seeded instance in several DataLoader workers repeat the same
+    stream: build one per item, as ``ghoststereo.train`` does, or pass ``seed=None``).
+    ``seed=None``: seeded lazily from ``torch.initial_seed()``, which DataLoader makes distinct per
+    worker and per epoch, and which ``torch.manual_seed`` fixes in the main process.
+    ``rng``: use this generator as it is.
+    """
+
+    def __init__(self, seed: Optional[int] = None, rng: Optional[np.random.Generator] = None):
+        if rng is not None and not isinstance(rng, np.random.Generator):
+            raise ValueError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+        if seed is not None and (int(seed) != seed or seed < 0):
+            raise ValueError(f"seed: expected a non-negative integer or None, got {seed!r}")
+        self.seed = None if seed is None else int(seed)
+        self._gen = rng if rng is not None else (np.random.default_rng(self.seed) if seed is not None else None)
+        self._key = None
+
+    def __call__(self) -> np.random.Generator:
+        if self.seed is None and (self._gen is None or self._key is not None):
+            key = (os.getpid(), torch.initial_seed())
+            if key != self._key:
+                self._gen = np.random.default_rng(key[1] & 0xFFFFFFFFFFFFFFFF)
+                self._key = key
+        return self._gen
+
+
+def _check_sample(sample, name: str) -> None:
+    if not isinstance(sample, dict) or "left" not in sample or "right" not in sample:
+        raise ValueError(f"{name}: expected a sample dict with 'left' and 'right', got {type(sample).__name__}")
+
+
+class Compose:
+    """Apply transforms in order."""
+
+    def __init__(self, transforms: Sequence[Callable[[dict], dict]]):
+        for t in transforms:
+            if not callable(t):
+                raise ValueError(f"transforms: expected callables, got {type(t).__name__}")
+        self.transforms = list(transforms)
+
+    def __call__(self, sample: dict) -> dict:
+        for t in self.transforms:
+            sample = t(sample)
+        return sample
+
+    def __repr__(self) -> str:
+        return "Compose([" + ", ".join(repr(t) for t in self.transforms) + "])"
+
+
+class RandomCrop:
+    """Crop the same (h, w) window out of every per-pixel array of the sample (both views, disp,
+    valid, noc, ...: any numpy value whose first two dims are the image size).
+
+    An image smaller than the crop is first padded at the top and on the right (like
+    ``pad_to_multiple``) with zeros: black pixels, disparity 0, masks False, so padding is never scored.
+    Left-referenced disparity is unchanged by a crop taken at the same place in both views.
+    """
+
+    def __init__(self, h: int, w: int, seed: Optional[int] = None, rng: Optional[np.random.Generator] = None):
+        if int(h) != h or int(w) != w or h < 1 or w < 1:
+            raise ValueError(f"h, w: expected positive integers, got {h}, {w}")
+        self.h, self.w = int(h), int(w)
+        self._rng = _Random(seed, rng)
+
+    def __call__(self, sample: dict) -> dict:
+        _check_sample(sample, "sample")
+        H, W = sample["left"].shape[:2]
+        top, right = max(self.h - H, 0), max(self.w - W, 0)
+        Hp, Wp = H + top, W + right
+        rng = self._rng()
+        y0 = int(rng.integers(0, Hp - self.h + 1))
+        x0 = int(rng.integers(0, Wp - self.w + 1))
+        out = {}
+        for k, v in sample.items():
+            if isinstance(v, np.ndarray) and v.ndim >= 2 and v.shape[:2] == (H, W):
+                if top or right:
+                    v = np.pad(v, ((top, 0), (0, right)) + ((0, 0),) * (v.ndim - 2))
+                v = np.ascontiguousarray(v[y0 : y0 + self.h, x0 : x0 + self.w])
+            out[k] = v
+        return out
+
+    def __repr__(self) -> str:
+        return f"RandomCrop({self.h}, {self.w})"
+
+
+class PhotometricJitter:
+    """Colour augmentation drawn independently for each view (the paper's per-image jitter).
+
+    Per view: brightness factor, contrast (blend with the mean grey), saturation (blend with the
+    grey image; 0 = grey), gamma; applied in that order in float and rounded back to uint8.
+    Default ranges follow CGI-Stereo's loader. ``asymmetric=False`` draws one set for both views.
+    """
+
+    def __init__(self, brightness=(0.5, 2.0), contrast=(0.8, 1.2), saturation=(0.0, 1.4), gamma=(0.8, 1.2),
+                 asymmetric: bool = True, p: float = 1.0, seed: Optional[int] = None,
+                 rng: Optional[np.random.Generator] = None):
+        for name, r in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation), ("gamma", gamma)):
+            if len(r) != 2 or not 0 <= r[0] <= r[1] or (name in ("brightness", "gamma") and r[0] <= 0):
+                raise ValueError(f"{name}: expected a (low, high) range with 0 <= low <= high, got {r}")
+        if not 0 <= p <= 1:
+            raise ValueError(f"p: expected a probability in [0, 1], got {p}")
+        self.brightness, self.contrast, self.saturation, self.gamma = (tuple(map(float, r)) for r in
+                                                                       (brightness, contrast, saturation, gamma))
+        self.asymmetric, self.p = bool(asymmetric), float(p)
+        self._rng = _Random(seed, rng)
+
+    def _params(self, rng) -> Tuple[float, float, float, float]:
+        return (rng.uniform(*self.brightness), rng.uniform(*self.contrast),
+                rng.uniform(*self.saturation), rng.uniform(*self.gamma))
+
+    @staticmethod
+    def apply(image: np.ndarray, brightness: float, contrast: float, saturation: float, gamma: float) -> np.ndarray:
+        """One view: uint8 (H, W, 3) -> uint8 (H, W, 3)."""
+        x = image.astype(np.float32) * np.float32(brightness / 255.0)
+        x = np.clip(x, 0.0, 1.0)
+        grey = x @ np.array([0.299, 0.587, 0.114], np.float32)
+        x = (x - grey.mean()) * np.float32(contrast) + grey.mean()
+        x = np.clip(x, 0.0, 1.0)
+        grey = (x @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]
+        x = np.clip((x - grey) * np.float32(saturation) + grey, 0.0, 1.0)
+        x = x ** np.float32(gamma)
+        return (x * 255.0 + 0.5).astype(np.uint8)
+
+    def __call__(self, sample: dict) -> dict:
+        _check_sample(sample, "sample")
+        rng = self._rng()
+        if rng.random() >= self.p:
+            return dict(sample)
+        pl = self._params(rng)
+        pr = self._params(rng) if self.asymmetric else pl
+        out = dict(sample)
+        out["left"] = self.apply(sample["left"], *pl)
+        out["right"] = self.apply(sample["right"], *pr)
+        return out
+
+    def __repr__(self) -> str:
+        return (f"PhotometricJitter(brightness={self.brightness}, contrast={self.contrast}, "
+                f"saturation={self.saturation}, gamma={self.gamma}, asymmetric={self.asymmetric})")
+
+
+class RightOcclusion:
+    """With probability ``p``, paint ``count`` rectangles of the right view with its mean colour.
+
+    Teaches the network to rely on context where the right view cannot match (CGI-Stereo's
+    occlusion augmentation). The left-referenced ground truth is unchanged: those pixels still have a
+    true disparity, the right view just stops showing it.
+    """
+
+    def __init__(self, p: float = 0.5, size=(50, 100), count=(1, 1), seed: Optional[int] = None,
+                 rng: Optional[np.random.Generator] = None):
+        if not 0 <= p <= 1:
+            raise ValueError(f"p: expected a probability in [0, 1], got {p}")
+        if len(size) != 2 or not 1 <= size[0] <= size[1]:
+            raise ValueError(f"size: expected (low, high) side lengths with 1 <= low <= high, got {size}")
+        if len(count) != 2 or not 1 <= count[0] <= count[1]:
+            raise ValueError(f"count: expected (low, high) with 1 <= low <= high, got {count}")
+        self.p, self.size, self.count = float(p), (int(size[0]), int(size[1])), (int(count[0]), int(count[1]))
+        self._rng = _Random(seed, rng)
+
+    def __call__(self, sample: dict) -> dict:
+        _check_sample(sample, "sample")
+        rng = self._rng()
+        out = dict(sample)
+        if rng.random() >= self.p:
+            return out
+        right = np.array(sample["right"], copy=True)
+        H, W = right.shape[:2]
+        fill = right.reshape(-1, right.shape[-1]).mean(axis=0).round().astype(right.dtype)
+        for _ in range(int(rng.integers(self.count[0], self.count[1] + 1))):
+            ph = min(int(rng.integers(self.size[0], self.size[1] + 1)), H)
+            pw = min(int(rng.integers(self.size[0], self.size[1] + 1)), W)
+            y0 = int(rng.integers(0, H - ph + 1))
+            x0 = int(rng.integers(0, W - pw + 1))
+            right[y0 : y0 + ph, x0 : x0 + pw] = fill
+        out["right"] = right
+        return out
+
+    def __repr__(self) -> str:
+        return f"RightOcclusion(p={self.p}, size={self.size}, count={self.count})"
+
+
+class ToTensorNormalize:
+    """numpy sample -> tensors: left/right float32 (3, H, W) ImageNet-normalised, disp float32 (H, W)
+    with unknown pixels (not ``valid``: 0, inf, NaN) set to 0 so no inf reaches a loss, valid/noc
+    bool (H, W). Other keys pass through unchanged; samples without ground truth stay without it."""
+
+    def __call__(self, sample: dict) -> dict:
+        _check_sample(sample, "sample")
+        out = dict(sample)
+        out["left"] = normalize(image_to_tensor(sample["left"]))
+        out["right"] = normalize(image_to_tensor(sample["right"]))
+        if "disp" in sample:
+            disp = np.asarray(sample["disp"], dtype=np.float32)
+            valid = np.asarray(sample["valid"], bool) if "valid" in sample else np.isfinite(disp) & (disp > 0)
+            valid = valid & np.isfinite(disp)
+            out["disp"] = torch.from_numpy(np.where(valid, disp, np.float32(0)).astype(np.float32))
+            out["valid"] = torch.from_numpy(np.ascontiguousarray(valid))
+        if "noc" in sample:
+            out["noc"] = torch.from_numpy(np.ascontiguousarray(np.asarray(sample["noc"], bool)))
+        return out
+
+    def __repr__(self) -> str:
+        return "ToTensorNormalize()"
+
+
+def train_transform(crop: Tuple[int, int] = (256, 512), seed: Optional[int] = None, jitter: bool = True,
+                    occlusion: bool = True) -> Compose:
+    """The paper's training augmentation: random crop, per-view photometric jitter, right-view
+    occlusion patches, ImageNet normalisation. ``seed`` makes the whole chain a pure function of it."""
+    if len(crop) != 2:
+        raise ValueError(f"crop: expected (h, w), got {crop}")
+    seeds = np.random.SeedSequence(seed).spawn(3) if seed is not None else [None] * 3
+    rngs = [np.random.default_rng(s) if s is not None else None for s in seeds]
+    steps: List[Callable[[dict], dict]] = [RandomCrop(crop[0], crop[1], rng=rngs[0])]
+    if jitter:
+        steps.append(PhotometricJitter(rng=rngs[1]))
+    if occlusion:
+        steps.append(RightOcclusion(rng=rngs[2]))
+    steps.append(ToTensorNormalize())
+    return Compose(steps)
+
+
+def eval_transform() -> Compose:
+    """Evaluation: tensors and normalisation only, at full size (pad with ``pad_to_multiple`` in the model call)."""
+    return Compose([ToTensorNormalize()])
