@@ -25,12 +25,12 @@ void check_rank4(const at::Tensor& t, const char* name, const char* layout) {
 }  // namespace ghoststereo
 
 TORCH_LIBRARY(ghoststereo, m) {
-  m.def("gwc_volume(Tensor left, Tensor right, int max_disp, int num_groups, bool normalize) -> Tensor");
+  m.def("gwc_volume(Tensor left, Tensor right, int max_disp, int num_groups, bool normalize=False) -> Tensor");
   m.def(
       "gwc_volume_backward(Tensor grad, Tensor left, Tensor right, int max_disp, int num_groups, "
       "bool normalize) -> (Tensor, Tensor)");
   // The indices are an extra output so that autograd's setup_context can save them.
-  m.def("topk_regression(Tensor cost, int k) -> (Tensor, Tensor)");
+  m.def("topk_regression(Tensor cost, int k=2) -> (Tensor, Tensor)");
   m.def("topk_regression_backward(Tensor grad, Tensor cost, Tensor out, Tensor indices) -> Tensor");
   m.def("context_upsample(Tensor disp, Tensor weights) -> Tensor");
   m.def("context_upsample_backward(Tensor grad, Tensor disp, Tensor weights) -> (Tensor, Tensor)");

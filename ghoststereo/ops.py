@@ -73,7 +73,7 @@ if _FUSED:
     # fakes use new_empty(shape) (never empty_like, which would copy an input's strides).
 
     @torch.library.register_fake("ghoststereo::gwc_volume")
-    def _gwc_volume_fake(left, right, max_disp, num_groups, normalize):
+    def _gwc_volume_fake(left, right, max_disp, num_groups, normalize=False):
         b, _, h, w = left.shape
         return left.new_empty((b, num_groups, max_disp, h, w))
 
@@ -82,7 +82,7 @@ if _FUSED:
         return left.new_empty(left.shape), right.new_empty(right.shape)
 
     @torch.library.register_fake("ghoststereo::topk_regression")
-    def _topk_regression_fake(cost, k):
+    def _topk_regression_fake(cost, k=2):
         b, _, h, w = cost.shape
         return cost.new_empty((b, 1, h, w)), cost.new_empty((b, k, h, w), dtype=torch.long)
 

@@ -1,0 +1,431 @@
+"""Fused CPU ops against their reference definitions: values, gradients, registration, errors."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+from ghoststereo import ops, reference
+
+pytestmark = pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+
+TOL = {torch.float64: dict(rtol=1e-12, atol=1e-12), torch.float32: dict(rtol=1e-5, atol=1e-6)}
+
+
+def _layout(x: torch.Tensor, layout: str) -> torch.Tensor:
+    if layout == "contiguous":
+        return x
+    if layout == "channels_last":
+        return x.contiguous(memory_format=torch.channels_last)
+    if layout == "strided":  # every other column of a twice-as-wide tensor
+        wide = torch.repeat_interleave(x, 2, dim=3).clone()
+        wide[..., 1::2] = float("nan")  # would poison any read of the skipped columns
+        view = wide[..., ::2]
+        assert not view.is_contiguous()
+        return view
+    raise AssertionError(layout)
+
+
+def _tied_free_cost(b, d, h, w, dtype, gen):
+    # A random permutation of distinct values per pixel: no ties for top-k.
+    ranks = torch.argsort(torch.rand(b, d, h, w, generator=gen), dim=1).to(dtype)
+    return ranks * 0.37 + 0.01 * torch.rand(b, d, h, w, generator=gen).to(dtype)
+
+
+# ---------------------------------------------------------------------------- gwc_volume
+
+GWC_CASES = [
+    # (B, C, H, W, G, D)
+    (1, 8, 5, 7, 2, 4),
+    (2, 6, 3, 5, 6, 9),  # G = C, W < D
+    (1, 4, 4, 3, 1, 6),  # G = 1, W < D
+    (2, 12, 7, 9, 3, 12),
+]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("case", GWC_CASES)
+@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "strided"])
+def test_gwc_volume_matches_reference(dtype, case, normalize, layout):
+    b, c, h, w, g, d = case
+    gen = torch.Generator().manual_seed(hash((case, normalize, layout)) % 2**31)
+    left = torch.randn(b, c, h, w, generator=gen, dtype=dtype)
+    right = torch.randn(b, c, h, w, generator=gen, dtype=dtype)
+    expected = reference.gwc_volume(left, right, d, g, normalize)
+    got = ops.gwc_volume(_layout(left, layout), _layout(right, layout), d, g, normalize)
+    assert got.shape == (b, g, d, h, w) and got.dtype == dtype and got.is_contiguous()
+    torch.testing.assert_close(got, expected, **TOL[dtype])
+    for disp in range(d):  # x < d is exactly zero, also for d >= W
+        assert torch.all(got[:, :, disp, :, : min(disp, w)] == 0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("normalize", [False, True])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_gwc_volume_backward_matches_reference(dtype, normalize, layout):
+    gen = torch.Generator().manual_seed(3)
+    b, c, h, w, g, d = 2, 12, 5, 11, 4, 8
+    left = torch.randn(b, c, h, w, generator=gen, dtype=dtype)
+    right = torch.randn(b, c, h, w, generator=gen, dtype=dtype)
+    grad = torch.randn(b, g, d, h, w, generator=gen, dtype=dtype)
+
+    def grads(fn, l0, r0):
+        l1 = _layout(l0, layout).detach().requires_grad_()
+        r1 = _layout(r0, layout).detach().requires_grad_()
+        fn(l1, r1, d, g, normalize).backward(grad)
+        return l1.grad, r1.grad
+
+    for got, exp in zip(grads(ops.gwc_volume, left, right), grads(reference.gwc_volume, left, right)):
+        torch.testing.assert_close(got, exp, **TOL[dtype])
+
+
+def test_gwc_volume_only_one_input_requires_grad():
+    gen = torch.Generator().manual_seed(4)
+    left = torch.randn(1, 4, 3, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    right = torch.randn(1, 4, 3, 6, generator=gen, dtype=torch.float64)
+    ops.gwc_volume(left, right, 4, 2, True).sum().backward()
+    ref_left = left.detach().clone().requires_grad_()
+    reference.gwc_volume(ref_left, right, 4, 2, True).sum().backward()
+    torch.testing.assert_close(left.grad, ref_left.grad, **TOL[torch.float64])
+
+
+def test_gwc_volume_zero_vectors_give_zero_not_nan():
+    gen = torch.Generator().manual_seed(5)
+    left = torch.randn(1, 8, 3, 6, generator=gen, dtype=torch.float64)
+    right = torch.randn(1, 8, 3, 6, generator=gen, dtype=torch.float64)
+    left[:, :4, 1, :] = 0  # group 0 of row 1 is an all-zero vector in the left view
+    right[:, 4:, :, 2] = 0  # group 1 of column 2 in the right view
+    right[:, :, 0, :] = 0  # row 0: every group of the right view
+    lf, rf = left.clone().requires_grad_(), right.clone().requires_grad_()
+    out = ops.gwc_volume(lf, rf, 5, 2, normalize=True)
+    assert torch.isfinite(out).all()
+    assert torch.all(out[:, 0, :, 1, :] == 0) and torch.all(out[:, :, :, 0, :] == 0)
+    lr, rr = left.clone().requires_grad_(), right.clone().requires_grad_()
+    torch.testing.assert_close(out, reference.gwc_volume(lr, rr, 5, 2, normalize=True), **TOL[torch.float64])
+    grad = torch.randn(out.shape, generator=gen, dtype=torch.float64)
+    out.backward(grad)
+    reference.gwc_volume(lr, rr, 5, 2, normalize=True).backward(grad)
+    assert torch.isfinite(lf.grad).all() and torch.isfinite(rf.grad).all()
+    torch.testing.assert_close(lf.grad, lr.grad, **TOL[torch.float64])
+    torch.testing.assert_close(rf.grad, rr.grad, **TOL[torch.float64])
+
+
+# ------------------------------------------------------------------------ topk_regression
+
+TOPK_CASES = [(1, 7, 5, 9), (2, 12, 3, 4), (3, 5, 1, 1)]
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("case", TOPK_CASES)
+@pytest.mark.parametrize("k", ["1", "2", "D"])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "strided"])
+def test_topk_regression_matches_reference(dtype, case, k, layout):
+    b, d, h, w = case
+    kk = d if k == "D" else int(k)
+    gen = torch.Generator().manual_seed(hash((case, k, layout)) % 2**31)
+    cost = _tied_free_cost(b, d, h, w, dtype, gen)
+    expected = reference.topk_regression(cost, kk)
+    got = ops.topk_regression(_layout(cost, layout), kk)
+    assert got.shape == (b, 1, h, w) and got.dtype == dtype
+    torch.testing.assert_close(got, expected, **TOL[dtype])
+
+    c_ops = _layout(cost, layout).detach().requires_grad_()
+    c_ref = cost.detach().clone().requires_grad_()
+    grad = torch.randn(b, 1, h, w, generator=gen, dtype=dtype)
+    ops.topk_regression(c_ops, kk).backward(grad)
+    reference.topk_regression(c_ref, kk).backward(grad)
+    torch.testing.assert_close(c_ops.grad, c_ref.grad, **TOL[dtype])
+    # Gradient only into the k selected costs.
+    assert int((c_ops.grad != 0).sum(dim=1).max()) <= kk
+
+
+def test_topk_regression_ties_lower_index_wins():
+    cost = torch.zeros(1, 6, 2, 3)
+    cost[:, 4] = 1.0  # a unique maximum at index 4, then a five-way tie at 0
+    assert torch.all(ops.topk_regression(cost, 1) == 4)
+    # k = 2: {4, 0} with softmax weights (e / (e + 1), 1 / (e + 1)).
+    e = torch.exp(torch.tensor(1.0))
+    torch.testing.assert_close(ops.topk_regression(cost, 2), torch.full((1, 1, 2, 3), 4 * e / (e + 1)))
+    flat = torch.zeros(1, 5, 1, 2)
+    torch.testing.assert_close(ops.topk_regression(flat, 2), torch.full((1, 1, 1, 2), 0.5))
+    torch.testing.assert_close(ops.topk_regression(flat, 5), torch.full((1, 1, 1, 2), 2.0))
+
+
+# ----------------------------------------------------------------------- context_upsample
+
+UP_CASES = [(1, 3, 5, 1), (2, 4, 3, 2), (1, 5, 2, 4), (2, 1, 1, 3)]  # (B, h, w, s)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("case", UP_CASES)
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "strided"])
+def test_context_upsample_matches_reference(dtype, case, layout):
+    b, h, w, s = case
+    gen = torch.Generator().manual_seed(hash((case, layout)) % 2**31)
+    disp = torch.randn(b, 1, h, w, generator=gen, dtype=dtype)
+    weights = torch.randn(b, 9, s * h, s * w, generator=gen, dtype=dtype)
+    expected = reference.context_upsample(disp, weights)
+    d_ops = _layout(disp, layout).detach().requires_grad_()
+    w_ops = _layout(weights, layout).detach().requires_grad_()
+    got = ops.context_upsample(d_ops, w_ops)
+    assert got.shape == (b, 1, s * h, s * w) and got.dtype == dtype
+    torch.testing.assert_close(got, expected, **TOL[dtype])
+
+    d_ref = disp.detach().clone().requires_grad_()
+    w_ref = weights.detach().clone().requires_grad_()
+    grad = torch.randn(b, 1, s * h, s * w, generator=gen, dtype=dtype)
+    got.backward(grad)
+    reference.context_upsample(d_ref, w_ref).backward(grad)
+    torch.testing.assert_close(d_ops.grad, d_ref.grad, **TOL[dtype])
+    torch.testing.assert_close(w_ops.grad, w_ref.grad, **TOL[dtype])
+
+
+# --------------------------------------------------------------------------- gradcheck
+
+@pytest.mark.parametrize("normalize", [False, True])
+def test_gwc_volume_gradcheck(normalize):
+    gen = torch.Generator().manual_seed(6)
+    left = torch.randn(2, 6, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    right = torch.randn(2, 6, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 7, 2, normalize), (left, right))
+    assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 3, 6, normalize), (left, right))
+
+
+@pytest.mark.parametrize("k", [1, 2, 6])
+def test_topk_regression_gradcheck(k):
+    gen = torch.Generator().manual_seed(7)
+    cost = _tied_free_cost(2, 6, 3, 4, torch.float64, gen).requires_grad_()
+    assert gradcheck(lambda c: ops.topk_regression(c, k), (cost,))
+
+
+@pytest.mark.parametrize("s", [1, 2, 4])
+def test_context_upsample_gradcheck(s):
+    gen = torch.Generator().manual_seed(8)
+    disp = torch.randn(2, 1, 3, 2, generator=gen, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(2, 9, 3 * s, 2 * s, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert gradcheck(ops.context_upsample, (disp, weights))
+
+
+# ------------------------------------------------------------------- opcheck and compile
+
+def _opcheck_cases():
+    gen = torch.Generator().manual_seed(9)
+    left = torch.randn(2, 6, 3, 5, generator=gen)
+    right = torch.randn(2, 6, 3, 5, generator=gen)
+    cost = _tied_free_cost(2, 6, 3, 4, torch.float32, gen)
+    disp = torch.randn(1, 1, 3, 4, generator=gen)
+    weights = torch.randn(1, 9, 6, 8, generator=gen)
+    cost_out, cost_idx = torch.ops.ghoststereo.topk_regression(cost, 2)
+    g = torch.ops.ghoststereo
+    return [
+        ("gwc", g.gwc_volume.default, (left.requires_grad_(), right.requires_grad_(), 7, 2, True)),
+        ("gwc_cl", g.gwc_volume.default,
+         (left.detach().contiguous(memory_format=torch.channels_last), right.detach(), 4, 3, False)),
+        ("gwc_bwd", g.gwc_volume_backward.default,
+         (torch.randn(2, 2, 7, 3, 5, generator=gen), left.detach(), right.detach(), 7, 2, True)),
+        ("topk", g.topk_regression.default, (cost.clone().requires_grad_(), 2)),
+        ("topk_bwd", g.topk_regression_backward.default,
+         (torch.randn(2, 1, 3, 4, generator=gen), cost, cost_out, cost_idx)),
+        ("up", g.context_upsample.default, (disp.requires_grad_(), weights.requires_grad_())),
+        ("up_bwd", g.context_upsample_backward.default,
+         (torch.randn(1, 1, 6, 8, generator=gen), disp.detach(), weights.detach())),
+    ]
+
+
+@pytest.mark.parametrize("name,op,args", _opcheck_cases(), ids=lambda v: v if isinstance(v, str) else "")
+def test_opcheck(name, op, args):
+    torch.library.opcheck(op, args)
+
+
+def test_torch_compile_fullgraph():
+    def pipeline(left, right, weights):
+        volume = ops.gwc_volume(left, right, 6, 2, normalize=True)
+        disp = ops.topk_regression(volume.mean(dim=1), 2)
+        return ops.context_upsample(disp, weights)
+
+    gen = torch.Generator().manual_seed(10)
+    left = torch.randn(1, 4, 4, 6, generator=gen, requires_grad=True)
+    right = torch.randn(1, 4, 4, 6, generator=gen)
+    weights = torch.randn(1, 9, 8, 12, generator=gen).softmax(dim=1)
+    compiled = torch.compile(pipeline, fullgraph=True, backend="aot_eager")
+    got = compiled(left, right, weights)
+    expected = pipeline(left, right, weights)
+    torch.testing.assert_close(got, expected)
+    got.sum().backward()
+    grad_compiled = left.grad.clone()
+    left.grad = None
+    expected.sum().backward()
+    torch.testing.assert_close(grad_compiled, left.grad)
+
+
+# ------------------------------------------------------------------------- determinism
+
+def test_bitwise_identical_across_thread_counts():
+    gen = torch.Generator().manual_seed(11)
+    left = torch.randn(2, 16, 19, 37, generator=gen)
+    right = torch.randn(2, 16, 19, 37, generator=gen)
+    cost = torch.randn(2, 24, 19, 37, generator=gen)
+    disp = torch.randn(2, 1, 19, 37, generator=gen)
+    weights = torch.randn(2, 9, 76, 148, generator=gen)
+
+    def run():
+        l1, r1 = left.clone().requires_grad_(), right.clone().requires_grad_()
+        vol = ops.gwc_volume(l1, r1, 24, 4, normalize=True)
+        vol.backward(torch.ones_like(vol))
+        c1 = cost.clone().requires_grad_()
+        t = ops.topk_regression(c1, 2)
+        t.backward(torch.ones_like(t))
+        d1, w1 = disp.clone().requires_grad_(), weights.clone().requires_grad_()
+        u = ops.context_upsample(d1, w1)
+        u.backward(torch.ones_like(u))
+        return [vol, l1.grad, r1.grad, t, c1.grad, u, d1.grad, w1.grad]
+
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = run()
+        torch.set_num_threads(2)
+        two = run()
+    finally:
+        torch.set_num_threads(saved)
+    for a, b in zip(one, two):
+        assert torch.equal(a, b)
+
+
+# -------------------------------------------------------------------- reduced precision
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_inputs_accumulate_in_float32(dtype):
+    gen = torch.Generator().manual_seed(12)
+    left = torch.randn(1, 48, 5, 17, generator=gen).to(dtype)
+    right = torch.randn(1, 48, 5, 17, generator=gen).to(dtype)
+    # One rounding of the float32 result to the output dtype: within half an ulp (2^-8 bf16).
+    rtol = 2**-8 if dtype == torch.bfloat16 else 2**-11
+    for normalize in (False, True):
+        got = ops.gwc_volume(left, right, 9, 8, normalize)
+        assert got.dtype == dtype
+        expected = reference.gwc_volume(left.float(), right.float(), 9, 8, normalize)
+        torch.testing.assert_close(got.float(), expected, rtol=rtol, atol=1e-5)
+    cost = _tied_free_cost(1, 12, 4, 9, torch.float32, gen).to(dtype)
+    torch.testing.assert_close(ops.topk_regression(cost, 2).float(), reference.topk_regression(cost.float(), 2),
+                               rtol=rtol, atol=1e-5)
+    disp = torch.randn(1, 1, 4, 5, generator=gen).to(dtype)
+    weights = torch.randn(1, 9, 8, 10, generator=gen).to(dtype)
+    torch.testing.assert_close(ops.context_upsample(disp, weights).float(),
+                               reference.context_upsample(disp.float(), weights.float()), rtol=rtol, atol=1e-4)
+    # Backward runs in the same precision scheme.
+    lg = left.clone().requires_grad_()
+    ops.gwc_volume(lg, right, 9, 8, True).sum().backward()
+    lf = left.float().requires_grad_()
+    reference.gwc_volume(lf, right.float(), 9, 8, True).sum().backward()
+    assert lg.grad.dtype == dtype
+    torch.testing.assert_close(lg.grad.float(), lf.grad, rtol=rtol, atol=1e-3)
+
+
+# ----------------------------------------------------------------- other devices, fallback
+
+def test_meta_device_runs_reference_path():
+    left = torch.empty(2, 8, 5, 7, device="meta")
+    assert ops.gwc_volume(left, left, 4, 2, True).shape == (2, 2, 4, 5, 7)
+    assert ops.topk_regression(torch.empty(2, 6, 5, 7, device="meta"), 2).shape == (2, 1, 5, 7)
+    out = ops.context_upsample(torch.empty(2, 1, 5, 7, device="meta"), torch.empty(2, 9, 10, 14, device="meta"))
+    assert out.shape == (2, 1, 10, 14) and out.device.type == "meta"
+
+
+def test_fallback_when_extension_fails_to_import():
+    script = textwrap.dedent(
+        """
+        import sys, warnings
+        sys.modules["ghoststereo._C"] = None  # makes `from ghoststereo import _C` raise ImportError
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            from ghoststereo import ops
+            import ghoststereo.ops  # a second import must not warn again
+        import torch
+        from ghoststereo import reference
+        msgs = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+        assert len(msgs) == 1 and "falls back" in msgs[0], msgs
+        assert ops.has_fused() is False
+        x = torch.randn(1, 4, 3, 5)
+        assert torch.equal(ops.gwc_volume(x, x, 3, 2, True), reference.gwc_volume(x, x, 3, 2, True))
+        c = torch.randn(1, 5, 3, 4)
+        assert torch.equal(ops.topk_regression(c, 2), reference.topk_regression(c, 2))
+        print("FALLBACK_OK")
+        """
+    )
+    env = dict(os.environ)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "FALLBACK_OK" in res.stdout
+
+
+# ------------------------------------------------------------------------- bad input
+
+def _bad_inputs():
+    x = torch.randn(1, 8, 4, 6)
+    c = torch.randn(1, 6, 4, 5)
+    d = torch.randn(1, 1, 3, 4)
+    w = torch.randn(1, 9, 6, 8)
+    G = "gwc_volume"
+    T = "topk_regression"
+    U = "context_upsample"
+    return [
+        (G, (x[0], x[0], 4, 2), "left"),  # wrong rank
+        (G, (x, x[0], 4, 2), "right"),
+        (G, (x, torch.randn(1, 8, 4, 5), 4, 2), "right"),  # shape mismatch
+        (G, (x, x.double(), 4, 2), "right"),  # dtype mismatch
+        (G, (x, x, 4, 3), "num_groups"),  # C not divisible
+        (G, (x, x, 4, 0), "num_groups"),
+        (G, (x, x, 0, 2), "max_disp"),
+        (G, (x, x, -3, 2), "max_disp"),
+        (G, (x.long(), x.long(), 4, 2), "left"),  # integer dtype
+        (T, (c, 0), "k"),
+        (T, (c, 7), "k"),
+        (T, (c[0], 2), "cost"),
+        (T, (c.int(), 2), "cost"),
+        (U, (d, torch.randn(1, 8, 6, 8)), "weights"),  # not 9 channels
+        (U, (d, torch.randn(1, 9, 7, 8)), "weights"),  # not an integer multiple
+        (U, (d, torch.randn(1, 9, 6, 12)), "weights"),  # different factor in H and W
+        (U, (torch.randn(1, 2, 3, 4), w), "disp"),
+        (U, (d[0], w), "disp"),
+        (U, (d, w.double()), "weights"),
+        (U, (d.long(), w.long()), "disp"),
+        (U, (torch.randn(2, 1, 3, 4), w), "weights"),  # batch mismatch
+    ]
+
+
+@pytest.mark.parametrize("name,args,argname", _bad_inputs())
+def test_bad_input_raises_value_error_naming_the_argument(name, args, argname):
+    with pytest.raises(ValueError, match=argname):
+        getattr(ops, name)(*args)
+    # The registered op checks on its own too (TORCH_CHECK_VALUE), for callers of torch.ops.
+    with pytest.raises(ValueError, match=argname):
+        getattr(torch.ops.ghoststereo, name)(*args)
+
+
+def test_bad_input_device_mismatch():
+    x = torch.randn(1, 4, 3, 5)
+    with pytest.raises(ValueError, match="right"):
+        ops.gwc_volume(x, x.to("meta"), 2, 2)
+    with pytest.raises(ValueError, match="weights"):
+        ops.context_upsample(torch.randn(1, 1, 2, 2), torch.randn(1, 9, 4, 4, device="meta"))
+
+
+def test_backward_ops_check_their_inputs():
+    x = torch.randn(1, 4, 3, 5)
+    with pytest.raises(ValueError, match="grad"):
+        torch.ops.ghoststereo.gwc_volume_backward(torch.randn(1, 2, 3, 3, 4), x, x, 3, 2, False)
+    c = torch.randn(1, 5, 3, 4)
+    out, idx = torch.ops.ghoststereo.topk_regression(c, 2)
+    with pytest.raises(ValueError, match="indices"):
+        torch.ops.ghoststereo.topk_regression_backward(torch.randn(1, 1, 3, 4), c, out, idx + 5)
+    with pytest.raises(ValueError, match="grad"):
+        torch.ops.ghoststereo.context_upsample_backward(torch.randn(1, 1, 3, 3), torch.randn(1, 1, 2, 2),
+                                                        torch.randn(1, 9, 4, 4))
