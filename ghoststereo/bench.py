@@ -1,8 +1,8 @@
 """``ghoststereo bench``: latency of the whole network and of its three custom ops, fused vs reference.
 
 Both paths run in the same process on the same inputs and weights (seeded, untrained: latency
-does not depend on the weight values). Each number is the median of ``repeat`` timed runs after
-``warmup`` untimed ones, batch 1, float32, CPU, ``torch.get_num_threads()`` threads. The paper's
+does not depend on the weight values), fused and reference runs alternating. Each number is the
+median of ``repeat`` timed runs after ``warmup`` untimed ones, batch 1, float32, CPU, ``torch.get_num_threads()`` threads. The paper's
 figures are GPU (RTX 3090) times, printed beside ours only as the paper's claim, not as a
 comparable measurement.
 """
@@ -16,7 +16,7 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional
 
-__all__ = ["RESOLUTIONS", "QUICK_RESOLUTIONS", "time_call", "bench_ops", "bench_model", "run", "main"]
+__all__ = ["RESOLUTIONS", "QUICK_RESOLUTIONS", "time_call", "time_interleaved", "bench_ops", "bench_model", "run", "main"]
 
 # name, height, width (padded to a multiple of 32), the paper's RTX 3090 seconds per pair
 RESOLUTIONS = (("SceneFlow", 544, 960, 0.04), ("KITTI", 384, 1248, 0.037))
@@ -37,6 +37,21 @@ def time_call(fn: Callable[[], object], repeat: int, warmup: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def time_interleaved(fn_a: Callable[[], object], fn_b: Callable[[], object], repeat: int, warmup: int):
+    """Median seconds of ``fn_a`` and of ``fn_b``, timed alternately (a, b, a, b, ...) so that a change
+    in machine load during the run hits both paths alike instead of whichever ran second."""
+    for _ in range(warmup):
+        fn_a()
+        fn_b()
+    ta, tb = [], []
+    for _ in range(repeat):
+        for fn, times in ((fn_a, ta), (fn_b, tb)):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return statistics.median(ta), statistics.median(tb)
 
 
 def _row(fused: float, ref: float) -> Dict[str, float]:
@@ -66,8 +81,7 @@ def bench_ops(height: int, width: int, repeat: int, warmup: int, name: str = "")
     rows = []
     with torch.inference_mode():
         for op, shapes, call in cases:
-            fused = time_call(lambda: call(ops), repeat, warmup)
-            ref = time_call(lambda: call(reference), repeat, warmup)
+            fused, ref = time_interleaved(lambda: call(ops), lambda: call(reference), repeat, warmup)
             rows.append({"op": op, "resolution": name, "height": height, "width": width, "shapes": shapes,
                          **_row(fused, ref)})
     return rows
@@ -88,8 +102,8 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
     left = torch.randn(1, 3, height, width, generator=g)
     right = torch.randn(1, 3, height, width, generator=g)
     with torch.inference_mode():
-        fused = time_call(lambda: models[True](left, right), repeat, warmup)
-        ref = time_call(lambda: models[False](left, right), repeat, warmup)
+        fused, ref = time_interleaved(lambda: models[True](left, right), lambda: models[False](left, right),
+                                      repeat, warmup)
     return {"name": name, "height": height, "width": width, "max_disp": MAX_DISP, **_row(fused, ref),
             "paper_rtx3090_s": paper_s}
 

@@ -173,11 +173,11 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
         if max_disp is not None and getattr(getattr(model, "config", None), "max_disp", max_disp) != max_disp:
             warn(f"warning: --max-disp {max_disp} ignored, the checkpoint was built with max_disp {model.config.max_disp}")
     else:
-        warn(UNTRAINED_WARNING)
         # a private RNG stream so the untrained weights are the same on every run and the caller's RNG is untouched
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(UNTRAINED_SEED)
             model = GhostStereo(GhostStereoConfig(max_disp=max_disp or DEFAULT_MAX_DISP, use_fused_ops=use_fused_ops))
+        warn(UNTRAINED_WARNING)
     return model.to(dev).eval()
 
 

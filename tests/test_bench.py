@@ -19,6 +19,12 @@ def test_time_call_takes_the_median():
     assert len(calls) == 6
 
 
+def test_time_interleaved_alternates_the_two_paths():
+    order = []
+    a, b = bench.time_interleaved(lambda: order.append("a"), lambda: order.append("b"), repeat=3, warmup=1)
+    assert order == ["a", "b"] * 4 and a >= 0 and b >= 0
+
+
 def test_ops_only_json(capsys):
     res = bench.run(quick=True, model=False, log=lambda m: None)
     assert res["model"] == [] and res["dtype"] == "float32" and res["statistic"] == "median"
