@@ -31,6 +31,8 @@ import math
 from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 __all__ = ["SyntheticStereo", "photo_textures", "procedural_textures", "warp_right_to_left"]
@@ -152,8 +154,11 @@ class _Layer:
 
     def left_x(self, xr, y):
         """Solve ``x_l - d(x_l, y) = x_r`` for x_l (Newton; |dd/dx| <= 0.5 keeps it well posed)."""
-        xl = xr + self.disparity(xr, y)
-        for _ in range(2 if not (self.qx or self.qy) else 4):
+        if self.qx or self.qy:
+            xl, steps = xr + self.disparity(xr, y), 4
+        else:  # a plane: the closed form, with one Newton step that only matters where d is clipped
+            xl, steps = (xr + self.a - self.b * self.cx + self.c * (y - self.cy)) / (1.0 - self.b), 1
+        for _ in range(steps):
             f = xl - self.disparity(xl, y) - xr
             xl = xl - f / (1.0 - self.ddx(xl, y))
         return xl
@@ -191,25 +196,26 @@ class _Layer:
 
 
 def _build_atlas(textures: Sequence[np.ndarray]):
-    """All textures and their 2x box-filtered copies in one flat read-only (N, 3) array.
+    """All textures and their 2x box-filtered copies stacked in one (1, 3, Ha, Wa) float32 image.
 
     Strongly minified layers sample the filtered copy so the rendered views stay band-limited like a
-    real camera's (and warping between the views stays exact). Each texture gets one replicated
-    column and row so that the bilinear neighbours of any in-range coordinate exist.
+    real camera's (and warping between the views stays exact). Each texture gets a replicated row and
+    column of padding so bilinear reads at its last texel never touch its neighbour.
+    Returns ``(atlas, row_offset, width, height)``.
     """
     textures = list(textures) + [_halve(t) for t in textures]
-    chunks, off, ws, hs = [], [], [], []
+    wa = max(t.shape[1] for t in textures) + 1
+    rows, off, ws, hs = [], [], [], []
     total = 0
     for t in textures:
-        padded = np.pad(np.asarray(t, np.float32), ((0, 1), (0, 1), (0, 0)), mode="edge")
-        chunks.append(padded.reshape(-1, 3))
+        padded = np.pad(np.asarray(t, np.float32), ((0, 1), (0, wa - t.shape[1]), (0, 0)), mode="edge")
+        rows.append(padded)
         off.append(total)
         ws.append(t.shape[1])
         hs.append(t.shape[0])
-        total += padded.shape[0] * padded.shape[1]
-    atlas = np.concatenate(chunks, axis=0)
-    atlas.setflags(write=False)
-    return atlas, np.array(off, np.intp), np.array(ws, np.float32), np.array(hs, np.float32), np.array(ws, np.intp) + 1
+        total += padded.shape[0]
+    atlas = torch.from_numpy(np.ascontiguousarray(np.concatenate(rows, axis=0).transpose(2, 0, 1)))[None]
+    return atlas, np.array(off, np.float32), np.array(ws, np.float32), np.array(hs, np.float32)
 
 
 @functools.lru_cache(maxsize=1)
@@ -314,7 +320,7 @@ class SyntheticStereo(Dataset):
                     raise ValueError(f"textures: expected (H, W, 3) float arrays of at least 4x4, got shape {t.shape}")
         self._n_tex = len(self.photos) + len(self.patterns)
         atlas = _default_atlas() if textures is None else _build_atlas(tuple(self.photos))
-        self._atlas, self._atlas_off, self._atlas_w, self._atlas_h, self._atlas_stride = atlas
+        self._atlas, self._atlas_off, self._atlas_w, self._atlas_h = atlas
 
     def __len__(self) -> int:
         return self.length
@@ -420,9 +426,16 @@ class SyntheticStereo(Dataset):
                 angles = np.sort(rng.uniform(0, 2 * math.pi, size=n))
                 p["edges"] = [(math.cos(t), math.sin(t) * ra / rb, ra * rng.uniform(0.5, 1.0)) for t in angles]
         lay.shape = (str(kind), p)
-        reach = 1.5 * max(p["ra"], p["rb"]) * (1.5 if kind == "blob" else 1.0)
-        lay.box = (int(max(0, math.floor(cy - reach))), int(min(h, math.ceil(cy + reach) + 1)),
-                   int(max(0, math.floor(cx - reach))), int(min(w, math.ceil(cx + reach) + 1)))
+        # tight axis-aligned box of the rotated silhouette (+1 px): the rendering only visits it
+        c, sn = abs(p["cos"]), abs(p["sin"])
+        if kind in ("rect", "fence"):
+            ex, ey = p["ra"] * c + p["rb"] * sn, p["ra"] * sn + p["rb"] * c
+        else:
+            f = {"blob": 1.0 + sum(amp for _, amp, _ in p.get("harm", ())), "polygon": 1.2}.get(kind, 1.0)
+            ra, rb = f * p["ra"], f * p["rb"]
+            ex, ey = math.hypot(ra * c, rb * sn), math.hypot(ra * sn, rb * c)
+        lay.box = (int(max(0, math.floor(cy - ey - 1))), int(min(h, math.ceil(cy + ey) + 2)),
+                   int(max(0, math.floor(cx - ex - 1))), int(min(w, math.ceil(cx + ex) + 2)))
         self._appearance(rng, lay)
         return lay
 
@@ -450,24 +463,35 @@ class SyntheticStereo(Dataset):
             y0, y1, x0, x1 = lay.box
             if y1 <= y0 or x1 <= x0:
                 continue
-            if right:
-                corners_x = np.array([x0, x1, x0, x1], np.float32)
-                corners_y = np.array([y0, y0, y1, y1], np.float32)
-                dc = lay.disparity(corners_x, corners_y)
-                if lay.qx or lay.qy:
-                    x0r, x1r = 0, w
-                else:
-                    x0r = int(max(0, math.floor(x0 - dc.max()) - 1))
-                    x1r = int(min(w, math.ceil(x1 - dc.min()) + 2))
-                if x1r <= x0r:
-                    continue
+            corners = lay.disparity(np.array([x0, x1, x0, x1], np.float32), np.array([y0, y0, y1, y1], np.float32))
+            curved = bool(lay.qx or lay.qy)
+            # a plane that stays inside [lo, hi] over its silhouette's box needs no clipping (and outside
+            # the box the silhouette is empty, so the unclipped value is never used there)
+            plane = not curved and lay.lo <= corners.min() and corners.max() <= lay.hi
+            if right and not curved:
+                x0r = int(max(0, math.floor(x0 - corners.max()) - 1))
+                x1r = int(min(w, math.ceil(x1 - corners.min()) + 2))
+            elif right:
+                x0r, x1r = 0, w
             else:
                 x0r, x1r = x0, x1
+            if x1r <= x0r:
+                continue
             ys = np.arange(y0, y1, dtype=np.float32)[:, None]
             xs = np.arange(x0r, x1r, dtype=np.float32)[None, :]
-            ys, xs = np.broadcast_arrays(ys, xs)
-            xl = lay.left_x(xs, ys) if right else xs
-            d = lay.disparity(xl, ys)
+            if plane:
+                row = np.float32(lay.a - lay.b * lay.cx) + np.float32(lay.c) * (ys - np.float32(lay.cy))
+                if right:  # x_l = x_r + d(x_l) solved in closed form; then d = x_l - x_r
+                    inv = np.float32(1.0 / (1.0 - lay.b))
+                    xl = (row + xs) * inv
+                    d = xl - xs
+                else:
+                    xl = np.broadcast_to(xs, (y1 - y0, x1r - x0r))
+                    d = row + np.float32(lay.b) * xs
+            else:
+                ysf, xsf = np.broadcast_arrays(ys, xs)
+                xl = lay.left_x(xsf, ysf) if right else xsf
+                d = lay.disparity(xl, ysf)
             m = lay.covers(xl, ys)
             zwin = zbuf[y0:y1, x0r:x1r]
             m &= d > zwin
@@ -478,40 +502,28 @@ class SyntheticStereo(Dataset):
         return img, zbuf, ids
 
     def _shade(self, layers: List[_Layer], ids: np.ndarray, xl: np.ndarray) -> np.ndarray:
-        """Texture every pixel from its layer in one vectorised pass over the texture atlas."""
+        """Texture every pixel from its layer in one vectorised bilinear read of the texture atlas."""
         h, w = ids.shape
-        n = len(layers)
-        per_layer = np.array([[l.tex_a[0, 0], l.tex_a[0, 1], l.tex_a[1, 0], l.tex_a[1, 1], l.tex_t[0], l.tex_t[1],
-                               l.shade[0], l.shade[1], l.cx, l.cy, self._atlas_w[l.tex] - 1, self._atlas_h[l.tex] - 1]
-                              for l in layers], np.float32)
-        tex = np.array([l.tex for l in layers], np.int64)
-        gain = np.array([l.gain for l in layers], np.float32).reshape(n, 3)
-        bias = np.array([l.bias for l in layers], np.float32).reshape(n, 3)
-        idx = ids.ravel().astype(np.intp)
+        table = np.array([[l.tex_a[0, 0], l.tex_a[0, 1], l.tex_t[0], l.tex_a[1, 0], l.tex_a[1, 1], l.tex_t[1],
+                           self._atlas_w[l.tex] - 1, self._atlas_h[l.tex] - 1, self._atlas_off[l.tex],
+                           l.shade[0], l.shade[1], 1.0 - l.shade[0] * l.cx - l.shade[1] * l.cy,
+                           *l.gain, *l.bias] for l in layers], np.float32).T.copy()
+        p = np.take(table, ids.ravel().astype(np.intp), axis=1)  # (18, N): one contiguous row per parameter
         u = xl.ravel()
         v = np.repeat(np.arange(h, dtype=np.float32), w)
-        p = np.take(np.ascontiguousarray(per_layer.T), idx, axis=1).T  # columns contiguous: p[:, j] is one row
-        tu = _reflect(p[:, 0] * u + p[:, 1] * v + p[:, 4], p[:, 10])
-        tv = _reflect(p[:, 2] * u + p[:, 3] * v + p[:, 5], p[:, 11])
-        fu, fv = tu - np.floor(tu), tv - np.floor(tv)  # stays float32 (tu - int array would promote to float64)
-        u0, v0 = tu.astype(np.intp), tv.astype(np.intp)
-        tid = np.take(tex, idx)
-        stride = np.take(self._atlas_stride, tid)
-        i00 = np.take(self._atlas_off, tid) + v0 * stride + u0
-        i10 = i00 + stride
-        at = self._atlas
-        w11 = (fu * fv)[:, None]
-        w01 = fu[:, None] - w11
-        w10 = fv[:, None] - w11
-        w00 = 1.0 - fu[:, None] - w10
-        col = np.take(at, i00, axis=0) * w00
-        col += np.take(at, i00 + 1, axis=0) * w01
-        col += np.take(at, i10, axis=0) * w10
-        col += np.take(at, i10 + 1, axis=0) * w11
-        shading = (1.0 + p[:, 6] * (u - p[:, 8]) + p[:, 7] * (v - p[:, 9]))[:, None]
-        col *= np.take(gain, idx, axis=0) * shading
-        col += np.take(bias, idx, axis=0)
-        return col.reshape(h, w, 3)
+        tu = _reflect(p[0] * u + p[1] * v + p[2], p[6])
+        tv = _reflect(p[3] * u + p[4] * v + p[5], p[7]) + p[8]
+        ha, wa = self._atlas.shape[-2:]
+        grid = np.empty((1, h, w, 2), np.float32)
+        grid[0, :, :, 0] = (tu * np.float32(2.0 / (wa - 1)) - 1.0).reshape(h, w)
+        grid[0, :, :, 1] = (tv * np.float32(2.0 / (ha - 1)) - 1.0).reshape(h, w)
+        col = F.grid_sample(self._atlas, torch.from_numpy(grid), mode="bilinear", padding_mode="border",
+                            align_corners=True)[0].numpy().reshape(3, -1)
+        shading = p[9] * u + p[10] * v + p[11]
+        out = np.empty((h * w, 3), np.float32)
+        for c in range(3):
+            out[:, c] = (col[c] * p[12 + c] + p[15 + c]) * shading
+        return out.reshape(h, w, 3)
 
     def _photometric(self, rng, img: np.ndarray) -> np.ndarray:
         """Per-view camera response: colour balance, gain, bias, gamma (as a LUT), sensor noise; -> uint8."""
@@ -521,9 +533,8 @@ class SyntheticStereo(Dataset):
         sigma = np.float32(rng.uniform(0, 0.012) * math.sqrt(12.0))
         out = img * gain + bias
         out += (rng.random(img.shape[:2] + (1,), dtype=np.float32) - np.float32(0.5)) * sigma
-        q = _to_uint8(out)
         lut = np.clip(np.round(255.0 * (np.arange(256) / 255.0) ** gamma), 0, 255).astype(np.uint8)
-        return lut[q]
+        return np.take(lut, _to_uint8(out))
 
     def render(self, index: int, right_disparity: bool = False) -> dict:
         """The sample before ``transform``; ``right_disparity=True`` adds ``disp_right`` (the right view's
