@@ -125,3 +125,15 @@ def test_argument_checks():
         SyntheticStereo(-1)
     with pytest.raises(ValueError, match="textures"):
         SyntheticStereo(2, size=(32, 48), max_disp=16, textures=[np.zeros((5, 5))])
+
+
+def test_pickles_small_and_renders_the_same():
+    import pickle
+
+    ds = SyntheticStereo(3, size=(32, 64), max_disp=16, seed=2)
+    blob = pickle.dumps(ds)
+    assert len(blob) < 10_000  # the texture bank is rebuilt in a spawned worker, not shipped
+    copy = pickle.loads(blob)
+    np.testing.assert_array_equal(copy[1]["left"], ds[1]["left"])
+    custom = SyntheticStereo(2, size=(32, 64), max_disp=16, textures=[procedural_textures(0, size=32)[2]])
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(custom))[0]["right"], custom[0]["right"])

@@ -319,8 +319,26 @@ class SyntheticStereo(Dataset):
                 if t.ndim != 3 or t.shape[2] != 3 or min(t.shape[:2]) < 4:
                     raise ValueError(f"textures: expected (H, W, 3) float arrays of at least 4x4, got shape {t.shape}")
         self._n_tex = len(self.photos) + len(self.patterns)
-        atlas = _default_atlas() if textures is None else _build_atlas(tuple(self.photos))
+        self._custom = textures is not None
+        self._set_atlas(_default_atlas() if not self._custom else _build_atlas(tuple(self.photos)))
+
+    def _set_atlas(self, atlas) -> None:
         self._atlas, self._atlas_off, self._atlas_w, self._atlas_h = atlas
+
+    def __getstate__(self):
+        # DataLoader workers started with "spawn" receive a pickled copy: the default texture bank
+        # (~100 MB) is rebuilt there from scikit-image's files instead of being serialised
+        state = dict(self.__dict__)
+        if not self._custom:
+            for k in ("_atlas", "_atlas_off", "_atlas_w", "_atlas_h", "photos", "patterns"):
+                state.pop(k)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        if not self._custom:
+            self.photos, self.patterns = photo_textures(), list(_default_patterns())
+            self._set_atlas(_default_atlas())
 
     def __len__(self) -> int:
         return self.length
@@ -367,9 +385,13 @@ class SyntheticStereo(Dataset):
         lay = _Layer()
         lay.cx, lay.cy = w / 2.0, h / 2.0
         lay.lo, lay.hi = self.min_disp, self.max_disp - 1e-3
-        base = self.min_disp + (self.max_disp - self.min_disp) * rng.beta(1.0, 5.0)
-        lay.b = float(rng.uniform(-0.12, 0.12)) if rng.random() < 0.7 else 0.0
-        lay.c = float(rng.uniform(-0.05, 0.35)) if rng.random() < 0.6 else 0.0
+        base = self.min_disp + (self.max_disp - self.min_disp) * rng.beta(1.0, 7.0)
+        # slants scale with the disparity range per image size (the same look at any size / max_disp),
+        # capped so |dd/dx| stays small enough for a unique right-view inversion
+        sx = min(1.0, self.max_disp / 192.0 * 512.0 / w)
+        sy = min(1.0, self.max_disp / 192.0 * 256.0 / h)
+        lay.b = float(rng.uniform(-0.12, 0.12) * sx) if rng.random() < 0.7 else 0.0
+        lay.c = float(rng.uniform(-0.05, 0.3) * sy) if rng.random() < 0.6 else 0.0
         lay.qx = lay.qy = 0.0
         if self.curved and rng.random() < 0.4:
             amp = rng.uniform(-0.12, 0.12) * self.max_disp
@@ -396,8 +418,10 @@ class SyntheticStereo(Dataset):
         room = max(self.max_disp - 1.0 - behind, 0.0)
         lay.a = float(min(behind + 0.5 + room * rng.beta(1.0, 3.5), lay.hi))
         slant = rng.random() < 0.6
-        lay.b = float(rng.uniform(-0.2, 0.2)) if slant else 0.0
-        lay.c = float(rng.uniform(-0.2, 0.2)) if slant else 0.0
+        sx = min(1.0, self.max_disp / 192.0 * 512.0 / w)
+        sy = min(1.0, self.max_disp / 192.0 * 256.0 / h)
+        lay.b = float(rng.uniform(-0.2, 0.2) * sx) if slant else 0.0
+        lay.c = float(rng.uniform(-0.2, 0.2) * sy) if slant else 0.0
         lay.qx = lay.qy = 0.0
         theta = rng.uniform(0, math.pi)
         p = {"cx": cx, "cy": cy, "cos": math.cos(theta), "sin": math.sin(theta)}
