@@ -106,8 +106,10 @@ def test_random_crop_seeding():
     assert x == y
     with pytest.raises(ValueError, match="h, w"):
         RandomCrop(0, 5)
+    g1, g2 = torch.Generator().manual_seed(7), torch.Generator().manual_seed(7)
+    assert RandomCrop(8, 8, rng=g1)(s)["disp"][0, 0] == RandomCrop(8, 8, rng=g2)(s)["disp"][0, 0]
     with pytest.raises(ValueError, match="rng"):
-        RandomCrop(4, 4, rng=torch.Generator())
+        RandomCrop(4, 4, rng=42)
 
 
 # ------------------------------------------------------------------ photometric jitter

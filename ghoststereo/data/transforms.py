@@ -87,12 +87,15 @@ class _Random:
     stream: build one per item, as ``ghoststereo.train`` does, or pass ``seed=None``).
     ``seed=None``: seeded lazily from ``torch.initial_seed()``, which DataLoader makes distinct per
     worker and per epoch, and which ``torch.manual_seed`` fixes in the main process.
-    ``rng``: use this generator as it is.
+    ``rng``: a ``numpy.random.Generator`` used as it is, or a ``torch.Generator`` from which one
+    seed is drawn at construction.
     """
 
-    def __init__(self, seed: Optional[int] = None, rng: Optional[np.random.Generator] = None):
+    def __init__(self, seed: Optional[int] = None, rng=None):
+        if isinstance(rng, torch.Generator):  # a torch generator seeds a numpy stream (one draw, here)
+            rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=rng).item()))
         if rng is not None and not isinstance(rng, np.random.Generator):
-            raise ValueError(f"rng: expected a numpy.random.Generator, got {type(rng).__name__}")
+            raise ValueError(f"rng: expected a numpy.random.Generator or torch.Generator, got {type(rng).__name__}")
         if seed is not None and (int(seed) != seed or seed < 0):
             raise ValueError(f"seed: expected a non-negative integer or None, got {seed!r}")
         self.seed = None if seed is None else int(seed)
