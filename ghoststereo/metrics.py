@@ -39,7 +39,10 @@ __all__ = [
 
 def _to_numpy(x, name: str) -> np.ndarray:
     if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
+        x = x.detach()
+        if x.is_floating_point() and x.element_size() < 4:  # bfloat16 / float16 have no numpy dtype
+            x = x.float()
+        x = x.cpu().numpy()
     arr = np.asarray(x)
     while arr.ndim > 2 and arr.shape[0] == 1:
         arr = arr[0]
@@ -318,7 +321,10 @@ def _batch(x, name: str) -> list:
     if isinstance(x, (list, tuple)):
         return list(x)
     if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
+        x = x.detach()
+        if x.is_floating_point() and x.element_size() < 4:
+            x = x.float()
+        x = x.cpu().numpy()
     arr = np.asarray(x)
     if arr.ndim == 4 and arr.shape[1] == 1:
         arr = arr[:, 0]

@@ -40,6 +40,8 @@ def test_tensor_inputs_and_leading_dims():
     m = metrics.valid_mask(GT)
     a = metrics.epe(torch.from_numpy(PRED)[None], torch.from_numpy(GT)[None, None], torch.from_numpy(m))
     assert a == pytest.approx(metrics.epe(PRED, GT, m))
+    half = metrics.epe(torch.from_numpy(PRED).bfloat16(), GT, m)  # autocast output
+    assert half == pytest.approx(metrics.epe(PRED, GT, m), abs=0.5)
 
 
 def test_non_finite_prediction_counts_as_error():
