@@ -19,7 +19,7 @@ sampled by inverting ``x_r = x_l - d(x_l, y)`` (Newton, exact for planes), so oc
 disocclusions are geometrically correct. The left-view disparity is the ground truth; ``noc`` marks
 left pixels whose point is visible in the right view (both right pixels around ``x - d`` show the same
 layer and lie inside the image). Photometric differences (gain, gamma, bias, colour balance,
-noise) are applied per view after rendering.
+noise, a mild optical blur half the time) are applied per view after rendering.
 
 Every sample is a pure function of ``(seed, index)``.
 """
@@ -240,6 +240,21 @@ def _reflect(t: np.ndarray, last: np.ndarray) -> np.ndarray:
     return np.minimum(np.where(t > last, period - t, t), last)
 
 
+def _blur3(img: np.ndarray, t: np.float32) -> np.ndarray:
+    """Separable [t, 1 - 2t, t] blur (t <= 0.5) with edge replication."""
+    out = img * (1 - 2 * t)
+    out[1:] += t * img[:-1]
+    out[:-1] += t * img[1:]
+    out[0] += t * img[0]
+    out[-1] += t * img[-1]
+    res = out * (1 - 2 * t)
+    res[:, 1:] += t * out[:, :-1]
+    res[:, :-1] += t * out[:, 1:]
+    res[:, 0] += t * out[:, 0]
+    res[:, -1] += t * out[:, -1]
+    return res
+
+
 def _to_uint8(img: np.ndarray) -> np.ndarray:
     return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
@@ -278,7 +293,7 @@ class SyntheticStereo(Dataset):
         num_layers: inclusive range of foreground shapes per scene.
         thin: add thin bars and fences.
         curved: allow a quadratic term on the background surface.
-        photometric: per-view gain / gamma / bias / colour balance / noise (off = both views render
+        photometric: per-view blur / gain / gamma / bias / colour balance / noise (off = both views render
             the same radiance, which is what the warping test checks).
         min_disp: smallest disparity (> 0, so every pixel passes the ``0 < gt`` rule).
         textures: optional list of float32 RGB (H, W, 3) textures in [0, 1] replacing the default
@@ -550,11 +565,15 @@ class SyntheticStereo(Dataset):
         return out.reshape(h, w, 3)
 
     def _photometric(self, rng, img: np.ndarray) -> np.ndarray:
-        """Per-view camera response: colour balance, gain, bias, gamma (as a LUT), sensor noise; -> uint8."""
+        """Per-view camera response: optical blur (half the time), colour balance, gain, bias, gamma (as a
+        LUT), sensor noise; -> uint8."""
         gain = (rng.uniform(0.85, 1.15) * rng.uniform(0.93, 1.07, size=3)).astype(np.float32)
         bias = np.float32(rng.normal(0, 0.02))
         gamma = math.exp(rng.normal(0, 0.12))
         sigma = np.float32(rng.uniform(0, 0.012) * math.sqrt(12.0))
+        blur = rng.uniform(0.0, 0.5) if rng.random() < 0.5 else 0.0
+        if blur > 0:  # a 3-tap lens blur softens the aliased silhouette edges into mixed pixels
+            img = _blur3(img, np.float32(blur))
         out = img * gain + bias
         out += (rng.random(img.shape[:2] + (1,), dtype=np.float32) - np.float32(0.5)) * sigma
         lut = np.clip(np.round(255.0 * (np.arange(256) / 255.0) ** gamma), 0, 255).astype(np.uint8)
