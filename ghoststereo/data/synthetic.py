@@ -565,19 +565,25 @@ class SyntheticStereo(Dataset):
         return out.reshape(h, w, 3)
 
     def _photometric(self, rng, img: np.ndarray) -> np.ndarray:
-        """Per-view camera response: optical blur (half the time), colour balance, gain, bias, gamma (as a
-        LUT), sensor noise; -> uint8."""
-        gain = (rng.uniform(0.85, 1.15) * rng.uniform(0.93, 1.07, size=3)).astype(np.float32)
-        bias = np.float32(rng.normal(0, 0.02))
+        """Per-view camera response: optical blur (half the time), then colour balance, gain, bias and
+        gamma folded into one 256-entry table per channel, then sensor noise; -> uint8."""
+        gain = rng.uniform(0.85, 1.15) * rng.uniform(0.93, 1.07, size=3)
+        bias = rng.normal(0, 0.02)
         gamma = math.exp(rng.normal(0, 0.12))
-        sigma = np.float32(rng.uniform(0, 0.012) * math.sqrt(12.0))
+        amp = int(round(rng.uniform(0, 0.012) * math.sqrt(12.0) * 255 / 2))  # uniform noise of std <= 3 levels
         blur = rng.uniform(0.0, 0.5) if rng.random() < 0.5 else 0.0
         if blur > 0:  # a 3-tap lens blur softens the aliased silhouette edges into mixed pixels
             img = _blur3(img, np.float32(blur))
-        out = img * gain + bias
-        out += (rng.random(img.shape[:2] + (1,), dtype=np.float32) - np.float32(0.5)) * sigma
-        lut = np.clip(np.round(255.0 * (np.arange(256) / 255.0) ** gamma), 0, 255).astype(np.uint8)
-        return np.take(lut, _to_uint8(out))
+        levels = np.arange(256) / 255.0
+        tables = np.clip(levels[None, :] * gain[:, None] + bias, 0.0, 1.0) ** gamma  # (3, 256)
+        lut = np.clip(np.round(tables * 255.0), 0, 255).astype(np.uint8).ravel()
+        q = _to_uint8(img).astype(np.intp)
+        q += np.arange(3, dtype=np.intp) * 256  # channel c reads table c
+        out = np.take(lut, q)
+        if amp > 0:
+            noise = rng.integers(-amp, amp + 1, size=img.shape[:2] + (1,), dtype=np.int16)
+            out = np.clip(out.astype(np.int16) + noise, 0, 255).astype(np.uint8)
+        return out
 
     def render(self, index: int, right_disparity: bool = False) -> dict:
         """The sample before ``transform``; ``right_disparity=True`` adds ``disp_right`` (the right view's
