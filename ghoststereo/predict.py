@@ -170,6 +170,8 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
         except Exception as exc:  # unpickling / safetensors / state-dict errors all mean "not a usable checkpoint"
             first = next((l.strip() for l in str(exc).splitlines() if l.strip()), "")
             raise ValueError(f"checkpoint: cannot load {path}: {type(exc).__name__}: {first}") from None
+        # which op path runs is an inference choice, not part of the weights
+        model.config.use_fused_ops = use_fused_ops
         if max_disp is not None and getattr(getattr(model, "config", None), "max_disp", max_disp) != max_disp:
             warn(f"warning: --max-disp {max_disp} ignored, the checkpoint was built with max_disp {model.config.max_disp}")
     else:
