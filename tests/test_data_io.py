@@ -100,6 +100,14 @@ def test_kitti_disparity_rounding_and_invalid(tmp_path):
     np.testing.assert_allclose(disp[1, 2], 65535 / 256)
 
 
+def test_kitti_disparity_tiny_positive_stays_valid(tmp_path):
+    p = tmp_path / "t.png"
+    write_kitti_disparity(p, np.array([[0.001, 0.0]], np.float32))  # round(0.256) = 0 would mean "invalid"
+    disp, valid = read_kitti_disparity(p)
+    np.testing.assert_array_equal(valid, [[True, False]])
+    assert disp[0, 0] == pytest.approx(1 / 256)
+
+
 def test_kitti_disparity_round_trip_precision(tmp_path):
     rng = np.random.default_rng(1)
     d = rng.uniform(0.5, 250, size=(20, 30)).astype(np.float32)
