@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("left", nargs="?", metavar="LEFT")
     pr.add_argument("right", nargs="?", metavar="RIGHT")
     pr.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
-    pr.add_argument("-o", "--output", metavar="OUT", default="disparity", help="output folder (default: ./disparity)")
+    pr.add_argument("-o", "--output", metavar="OUT", default="out", help="output folder (default: ./out)")
     pr.add_argument("--format", type=_formats, default=("pfm", "png16", "npy", "color"), metavar="LIST",
                     help="comma-separated subset of pfm,png16,npy,color (default: all four)")
     pr.add_argument("--method", choices=("ghoststereo", "sgbm"), default="ghoststereo",
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
 
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
-    de.add_argument("-o", "--output", metavar="OUT", default="ghoststereo_demo", help="output folder (default: ./ghoststereo_demo)")
+    de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
     de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale so the longer side is at most N px")
     de.add_argument("--checkpoint", metavar="FILE", help="network weights (default: the best shipped, none yet)")
     de.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")

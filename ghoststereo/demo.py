@@ -86,7 +86,7 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-def main(out_dir="ghoststereo_demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
+def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
          device: str = "cpu", as_json: bool = False) -> int:
     import torch
 

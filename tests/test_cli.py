@@ -90,6 +90,23 @@ def test_predict_sgbm_finds_the_shift(tmp_path, capsys):
     np.testing.assert_array_equal(valid, est & (d > 0))
 
 
+def test_rgba_and_16_bit_inputs(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 256, (48, 100), dtype=np.uint16) * 257
+    Image.fromarray(base[:, 4:]).save(tmp_path / "g16_l.png")
+    Image.fromarray(base[:, :-4]).save(tmp_path / "g16_r.png")
+    rgba = np.dstack([np.repeat((base >> 8).astype(np.uint8)[:, :, None], 3, 2), np.full(base.shape, 255, np.uint8)])
+    Image.fromarray(rgba[:, 4:]).save(tmp_path / "rgba_l.png")
+    Image.fromarray(rgba[:, :-4]).save(tmp_path / "rgba_r.png")
+    for kind in ("g16", "rgba"):
+        rc, _, err = _run(["predict", tmp_path / f"{kind}_l.png", tmp_path / f"{kind}_r.png", "-o", tmp_path / "o",
+                           "--method", "sgbm", "--max-disp", 16, "--format", "npy"], capsys)
+        assert rc == 0, err
+    a, b = np.load(tmp_path / "o" / "g16_l.npy"), np.load(tmp_path / "o" / "rgba_l.npy")
+    np.testing.assert_array_equal(a, b)  # 16-bit grey is scaled to the same 8-bit image as the RGBA copy
+    assert np.median(a[np.isfinite(a)]) == pytest.approx(4.0, abs=0.25)
+
+
 def test_predict_with_checkpoint_file(tmp_path, capsys):
     from ghoststereo.models import save_model
 
