@@ -81,12 +81,13 @@ def _font(size: int = 14):
 
 
 def label(image: np.ndarray, text: str) -> np.ndarray:
-    """Put a caption bar above an RGB image."""
+    """Put a caption bar above an RGB image (text height 1/40 of the width, at least 14 px)."""
     img = np.asarray(image)
-    bar_h = 22
+    size = max(14, img.shape[1] // 40)  # readable on large pictures, 14 px minimum
+    bar_h = size + 8
     out = Image.new("RGB", (img.shape[1], img.shape[0] + bar_h), (255, 255, 255))
     out.paste(Image.fromarray(img), (0, bar_h))
-    ImageDraw.Draw(out).text((4, 3), text, fill=(0, 0, 0), font=_font())
+    ImageDraw.Draw(out).text((4, 3), text, fill=(0, 0, 0), font=_font(size))
     return np.asarray(out)
 
 
