@@ -84,6 +84,9 @@ def test_sceneflow_glob_layout_splits(tmp_path):
     assert any("Driving" in n for n in names) and any("Monkaa" in n for n in names)
     assert not any("TEST" in n for n in names)
     assert len(SceneFlow(tmp_path, split="test", render_pass="cleanpass")) == 1
+    # root may be one of the three datasets
+    things = tmp_path / "FlyingThings3D"
+    assert len(SceneFlow(things, split="train")) == 1 and len(SceneFlow(things, split="test")) == 1
 
 
 def test_sceneflow_list_file(tmp_path):

@@ -165,6 +165,7 @@ class SceneFlow(StereoDataset):
 
     def _from_layout(self, frames: str) -> None:
         frames = frames.lower()
+        root_name = os.path.basename(os.path.normpath(self.root)).lower()
         for dirpath, dirnames, filenames in os.walk(self.root):
             dirnames.sort()
             if os.path.basename(dirpath).lower() != "left":
@@ -174,7 +175,8 @@ class SceneFlow(StereoDataset):
             lower = [p.lower() for p in parts]
             if frames not in lower:
                 continue
-            is_things = any(p in ("flyingthings3d", "flyingthings") for p in lower)
+            # root may be the FlyingThings3D folder itself
+            is_things = any(p in ("flyingthings3d", "flyingthings") for p in lower + [root_name])
             in_test = "test" in lower
             if self.split == "test" and not (is_things and in_test):
                 continue
