@@ -321,6 +321,8 @@ def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, forma
         raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal and --baseline)")
     precheck_pairs(pairs)
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"output: {out_dir} exists and is not a folder")
     names = output_names(pairs)
     written = []
     it = zip(pairs, names)
