@@ -367,17 +367,53 @@ def test_fused_and_reference_paths_agree_in_training_gradients():
         torch.testing.assert_close(ga[k], gb[k], rtol=1e-3, atol=1e-4, msg=k)
 
 
-def test_onednn_conv3d_route_matches_default_dispatch():
-    fast, slow = _twin({"conv3d_onednn": True}, conv3d_onednn=False)
-    assert all(m.force_onednn for m in fast.modules() if isinstance(m, Conv3d))
+@pytest.mark.parametrize("fast_kw", [dict(conv3d_onednn=True, channels_last_3d=True),
+                                     dict(conv3d_onednn=True, channels_last_3d=False),
+                                     dict(conv3d_onednn=False, channels_last_3d=True)])
+def test_onednn_and_channels_last_3d_match_plain_dispatch_in_eval(fast_kw):
+    assert GhostStereoConfig().conv3d_onednn and GhostStereoConfig().channels_last_3d  # the defaults
+    fast, slow = _twin(fast_kw, conv3d_onednn=False, channels_last_3d=False)
+    assert all(m.force_onednn == fast_kw["conv3d_onednn"] for m in fast.modules() if isinstance(m, Conv3d))
     assert not any(m.force_onednn for m in slow.modules() if isinstance(m, Conv3d))
-    left, right = _pair(seed=5)
+    left, right = _pair(w=64, seed=5)
     with torch.no_grad():
         torch.testing.assert_close(fast.eval()(left, right), slow.eval()(left, right), rtol=1e-4, atol=1e-4)
-    _, ga = _grads(fast, *_pair(b=1, w=64, seed=6))
-    _, gb = _grads(slow, *_pair(b=1, w=64, seed=6))
+
+
+@pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last_3d])
+@pytest.mark.parametrize("shape,kernel,stride,padding,groups", [
+    ((1, 32, 6, 10, 12), 3, 1, 1, 1),       # small dense volume: PyTorch would pick slow_conv3d
+    ((1, 16, 8, 12, 16), 3, 2, 1, 16),      # depthwise stride 2
+    ((1, 8, 8, 12, 16), 1, 1, 0, 1),        # Ghost3D primary 1x1x1
+    ((1, 8, 8, 12, 16), (1, 5, 5), 1, (0, 2, 2), 1),
+])
+def test_conv3d_onednn_route_forward_and_backward(layout, shape, kernel, stride, padding, groups):
+    torch.manual_seed(0)
+    conv = Conv3d(shape[1], shape[1], kernel, stride, padding, groups=groups, bias=True)
+    x = torch.randn(shape).contiguous(memory_format=layout)
+    outs = []
+    for forced in (True, False):
+        conv.force_onednn = forced
+        xi = x.clone().requires_grad_(True)
+        y = conv(xi)
+        (y * torch.linspace(-1, 1, y.numel()).reshape(y.shape)).sum().backward()
+        outs.append((y.detach(), xi.grad, conv.weight.grad.clone(), conv.bias.grad.clone()))
+        conv.zero_grad()
+    for a, b in zip(*outs):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_channels_last_3d_training_gradients_match_in_float64():
+    # float64 takes PyTorch's native kernels in both layouts, so the only difference is the layout
+    fast, slow = _twin({"conv3d_onednn": False, "channels_last_3d": True, "k": 48}, channels_last_3d=False)
+    fast.double(), slow.double()
+    left, right = (t.double() for t in _pair(b=1, w=64, seed=6))
+    oa, ga = _grads(fast, left, right)
+    ob, gb = _grads(slow, left, right)
+    torch.testing.assert_close(oa, ob, rtol=1e-9, atol=1e-9)
     for k in ga:
-        torch.testing.assert_close(ga[k], gb[k], rtol=1e-3, atol=1e-4, msg=k)
+        torch.testing.assert_close(ga[k], gb[k], rtol=1e-7, atol=1e-9, msg=k)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -76,6 +76,9 @@ class GhostStereoConfig:
     se3d: SE3D in every Ghost3D-Bottleneck.
     ghost3d_dw_size: kernel of the Ghost3D cheap (depthwise) operation and bottleneck depthwise convs.
     conv3d_onednn: route 3D convs through oneDNN on CPU float32 (see blocks3d.Conv3d).
+    channels_last_3d: run the 3D part (cost volume to cost) in the channels_last_3d memory
+        format; oneDNN's depthwise and 1x1x1 convs on 8-16 channel volumes are several times
+        faster in that layout on CPU. Same math.
     """
 
     variant: str = "full"
@@ -92,6 +95,7 @@ class GhostStereoConfig:
     se3d: bool = True
     ghost3d_dw_size: int = 3
     conv3d_onednn: bool = True
+    channels_last_3d: bool = True
 
     def __post_init__(self) -> None:
         self.cva_channels = tuple(self.cva_channels)
@@ -123,7 +127,7 @@ class GhostStereoConfig:
                 raise ValueError(f"{name}: expected a positive number, got {v!r}")
         if self.ghost3d_dw_size % 2 != 1:
             raise ValueError(f"ghost3d_dw_size: expected an odd kernel size, got {self.ghost3d_dw_size}")
-        for name in ("use_fused_ops", "se3d", "conv3d_onednn"):
+        for name in ("use_fused_ops", "se3d", "conv3d_onednn", "channels_last_3d"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}: expected a bool, got {getattr(self, name)!r}")
         corr_chs = 48 if self.correlate == "descriptor" else 96
@@ -386,10 +390,12 @@ class GhostStereo(nn.Module):
         f = self._ops
         volume = f.gwc_volume(match[:b].contiguous(), match[b:].contiguous(), self.config.num_bins,
                               self.config.groups, normalize=True)
+        if self.config.channels_last_3d:
+            volume = volume.contiguous(memory_format=torch.channels_last_3d)
         fused_left = fused[:b]
         left_feats = [x[:b] for x in feats]
         volume = self.cve(volume, fused_left)
-        cost = self.cva(volume, left_feats).squeeze(1)
+        cost = self.cva(volume, left_feats).squeeze(1).contiguous()
         disp4 = f.topk_regression(cost, self.config.k)
         weights = self.head(fused_left, stem2[:b])
         full = f.context_upsample(disp4, weights).squeeze(1) * 4
