@@ -1,7 +1,8 @@
 """``ghoststereo export``: the network as an ONNX graph of plain tensor ops.
 
 The graph uses the reference op path (``use_fused_ops=False``: no custom C++ ops) and PyTorch's
-own 3-D convolution (``conv3d_onednn=False``), so any ONNX runtime can run it. Inputs ``left``
+own 3-D convolution (``conv3d_onednn=False``) in the default memory layout
+(``channels_last_3d=False`` where the config has it), so any ONNX runtime can run it. Inputs ``left``
 and ``right`` are (1, 3, H, W) float32, RGB in [0, 1] then ImageNet-normalised
 (``ghoststereo.data.transforms.normalize``), H and W multiples of 32 (pad at the top and the right
 with ``pad_to_multiple`` and crop the output back); output ``disparity`` is (1, H, W) float32 px.
@@ -20,6 +21,8 @@ from typing import Optional
 
 __all__ = ["export_model", "export_onnx", "onnx_op_types"]
 
+_CPU_ONLY_SWITCHES = ("use_fused_ops", "conv3d_onednn", "channels_last_3d")
+
 
 def export_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None):
     """The eval-mode network on the plain-tensor path, from ``checkpoint`` or seeded untrained weights."""
@@ -27,7 +30,10 @@ def export_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = Non
     from ghoststereo.models import GhostStereo, GhostStereoConfig
 
     src = predict.build_model(checkpoint, max_disp, "cpu")
-    cfg = dataclasses.replace(src.config, use_fused_ops=False, conv3d_onednn=False)
+    # CPU-speed switches that have no ONNX meaning (custom ops, oneDNN calls, memory layouts) go off;
+    # each is looked up so that a config without it still exports
+    off = {k: False for k in _CPU_ONLY_SWITCHES if hasattr(src.config, k)}
+    cfg = dataclasses.replace(src.config, **off)
     model = GhostStereo(cfg)
     model.load_state_dict(src.state_dict())
     return model.eval()

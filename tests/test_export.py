@@ -12,6 +12,7 @@ H, W, MAX_DISP = 64, 96, 32
 def test_export_model_uses_the_reference_path_and_same_weights():
     m = export.export_model(None, MAX_DISP)
     assert m.config.use_fused_ops is False and m.config.conv3d_onednn is False and not m.training
+    assert getattr(m.config, "channels_last_3d", False) is False
     src = predict.build_model(None, MAX_DISP, "cpu", warn=lambda s: None)
     for (k, a), (_, b) in zip(m.state_dict().items(), src.state_dict().items()):
         assert torch.equal(a, b), k
