@@ -87,9 +87,11 @@ class TrainConfig:
     # bookkeeping
     seed: int = _opt(0, "seed for initialisation, data order and augmentation")
     val_every: int = _opt(0, "validate every N steps (0: at the end of every epoch); always at the end")
+    val_at_start: bool = _opt(True, "validate the untrained network before step 1 (the baseline in the log)")
     checkpoint_dir: Optional[str] = _opt(None, "where last.pt / best.pt (and best.safetensors) go")
     checkpoint_every: int = _opt(0, "write last.pt every N steps (0: at the end of every epoch); always at the end")
-    export_best: bool = _opt(True, "also export the best weights as best.safetensors (models.save_model)")
+    export_best: bool = _opt(True, "also export the best weights as best.safetensors (models.save_model); "
+                                   "final.safetensors when there is no validation set")
     resume: Optional[str] = _opt(None, "resume exactly from this checkpoint (last.pt)")
     device: str = _opt("cpu", "cpu, cuda or cuda:N (under torchrun, cuda means cuda:LOCAL_RANK)")
     threads: Optional[int] = _opt(None, "torch intra-op threads per process")
@@ -523,7 +525,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     started = time.perf_counter()
     bar = tqdm(total=total_steps, initial=step, disable=not (cfg.progress and dist.main), dynamic_ncols=True,
                desc="train", file=sys.stderr)
-    if val_set is not None and step == 0 and not history:
+    if val_set is not None and cfg.val_at_start and step == 0 and not history:
         validate(0, 0)  # the untrained baseline, so the log shows what training bought
 
     loader_gen = torch.Generator()
@@ -570,6 +572,12 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         if in_epoch == steps_per_epoch:
             epoch, in_epoch = epoch + 1, 0
     bar.close()
+    if val_set is None and cfg.export_best and out_dir and dist.main:
+        # Nothing to rank by: export the final weights instead.
+        from ghoststereo.models import save_model
+
+        paths["final_safetensors"] = os.path.join(out_dir, "final.safetensors")
+        save_model(raw_model, paths["final_safetensors"])
 
     summary = {
         "steps": step,

@@ -1,0 +1,99 @@
+"""Training: config plumbing, a short run that learns, exact resume, safe checkpoints."""
+
+import json
+import math
+
+import pytest
+import torch
+
+from ghoststereo.models import load_model
+from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig, config_from_args, load_checkpoint, main, train
+
+# Tiny but real: synthetic scenes, 64 x 128 crops, max_disp 64 (the smallest the hourglass allows).
+TINY = dict(dataset="synthetic", synthetic_length=8, synthetic_size=[96, 160], crop=[64, 128], batch_size=2,
+            max_disp=64, val_length=4, seed=0, progress=False, threads=2)
+
+
+def test_config_file_then_flags(tmp_path, capsys):
+    path = tmp_path / "cfg.json"
+    path.write_text(json.dumps({"batch_size": 3, "crop": [64, 128], "model": {"k": 3}, "lr": 0.01}))
+    cfg = config_from_args(["--config", str(path), "--batch-size", "5", "--model", "groups=4",
+                            "--no-progress", "--milestones", "2", "4", "--milestone-unit", "step"])
+    assert cfg.batch_size == 5 and cfg.lr == 0.01 and cfg.crop == [64, 128]
+    assert cfg.model == {"k": 3, "groups": 4}
+    assert cfg.progress is False and cfg.milestones == [2, 4] and cfg.milestone_unit == "step"
+    defaults = TrainConfig()
+    assert (defaults.lr, defaults.betas, defaults.gamma, defaults.loss_weights) == (1e-3, [0.9, 0.999], 0.5, [1.0, 0.3])
+    assert defaults.milestones == [10, 14, 16, 18] and defaults.crop == [256, 512]
+
+    assert main(["--config", str(path), "--print-config"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["batch_size"] == 3 and printed["model"] == {"k": 3}
+
+    path.write_text(json.dumps({"batch_sise": 3}))
+    with pytest.raises(ValueError, match="batch_sise"):
+        config_from_args(["--config", str(path)])
+    with pytest.raises(ValueError, match="crop"):
+        TrainConfig.from_dict({"crop": [60, 128]})
+    with pytest.raises(ValueError, match="milestone_unit"):
+        TrainConfig.from_dict({"milestone_unit": "hour"})
+    with pytest.raises(ValueError, match="batch_size"):
+        train(TrainConfig.from_dict({**TINY, "batch_size": 16, "max_steps": 1}))
+    with pytest.raises(ValueError, match="model"):
+        train(TrainConfig.from_dict({**TINY, "model": {"no_such_field": 1}, "max_steps": 1}))
+
+
+@pytest.mark.slow
+def test_short_run_lowers_loss_and_validation_epe(tmp_path):
+    # Simple scenes (a slanted background and up to two shapes, no photometric differences) so that
+    # 40 steps on 2 cores show learning; validation scenes come from another seed.
+    easy = {"num_layers": [0, 2], "thin": False, "curved": False, "photometric": False}
+    cfg = TrainConfig.from_dict({**TINY, "synthetic_length": 80, "val_length": 8, "max_steps": 40, "val_every": 40,
+                                 "milestones": [20], "milestone_unit": "step", "jitter": False, "occlusion": False,
+                                 "dataset_options": easy, "val_options": easy,
+                                 "checkpoint_dir": str(tmp_path / "run")})
+    summary = train(cfg)
+    losses = summary["losses"]
+    assert len(losses) == 40 and all(math.isfinite(v) for v in losses)
+    first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
+    assert last < first, (first, last)
+
+    untrained, trained = summary["val"][0], summary["val"][-1]
+    assert untrained["step"] == 0 and trained["step"] == 40 and trained["images"] == 8
+    assert trained["epe"] < 0.75 * untrained["epe"], summary["val"]
+    assert summary["best_val_epe"] == pytest.approx(trained["epe"])
+
+    # best.pt, last.pt and best.safetensors are all loadable by models.load_model (safe loaders only).
+    for key in ("best", "last", "best_safetensors"):
+        model = load_model(summary["checkpoints"][key])
+        assert model.config.max_disp == 64
+    ckpt = load_checkpoint(summary["checkpoints"]["last"])
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["step"] == 40
+    assert ckpt["train_config"]["max_steps"] == 40 and ckpt["config"]["max_disp"] == 64
+    assert ckpt["scheduler"]["last_epoch"] == 40
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == pytest.approx(5e-4)
+    log = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(line)["step"] for line in log] == [0, 40]
+
+
+@pytest.mark.slow
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    # 3 scenes / batch 1 = 3 steps an epoch: stop mid-epoch (step 2), then cross the epoch boundary
+    # and an lr milestone (step 3) after resuming. Jitter and occlusion stay on: their seeding is tested too.
+    base = {**TINY, "synthetic_length": 3, "batch_size": 1, "crop": [64, 96], "val_every": 2, "val_length": 1,
+            "val_at_start": False, "milestones": [3], "milestone_unit": "step"}
+    full = train(TrainConfig.from_dict({**base, "max_steps": 4, "checkpoint_dir": str(tmp_path / "full")}))
+    first = train(TrainConfig.from_dict({**base, "max_steps": 2, "checkpoint_dir": str(tmp_path / "part")}))
+    assert first["losses"] == full["losses"][:2]
+    # A different global RNG state before resuming must not matter: it is restored from the checkpoint.
+    torch.manual_seed(1234)
+    resumed = train(TrainConfig.from_dict({**base, "max_steps": 4, "checkpoint_dir": str(tmp_path / "part"),
+                                           "resume": str(tmp_path / "part" / "last.pt")}))
+    assert len(resumed["losses"]) == 2 and resumed["losses"] == full["losses"][2:]
+    assert resumed["params_sha256"] == full["params_sha256"]
+    assert [v["step"] for v in resumed["val"]] == [2, 4]
+    assert resumed["val"][-1]["epe"] == full["val"][-1]["epe"]
+    ckpt = torch.load(tmp_path / "part" / "last.pt", map_location="cpu", weights_only=True)
+    assert ckpt["step"] == 4 and ckpt["epoch"] == 1 and ckpt["step_in_epoch"] == 1
+    assert ckpt["optimizer"]["param_groups"][0]["lr"] == pytest.approx(5e-4)
+    assert set(ckpt["rng"]) >= {"torch", "numpy", "python"}
