@@ -15,7 +15,8 @@
 namespace ghoststereo {
 namespace {
 
-constexpr int64_t kChunk = 64;
+constexpr int64_t kChunk = 256;
+constexpr int64_t kRowsLowp = 16;  // rows per conversion block of the bf16/fp16 backward
 
 template <typename T>
 inline void select_topk_impl(const T* __restrict src, int64_t ld, int64_t D, int64_t n, int64_t k,
@@ -58,27 +59,107 @@ GS_CLONES void select_topk(const double* src, int64_t ld, int64_t D, int64_t n, 
   select_topk_impl(src, ld, D, n, k, tv, ti, cv, ci);
 }
 
-// row[x] = the gradient of the lane whose index is d, else 0; written once per element.
+// k = 2, the network's case: the two lanes are seeded from rows 0 and 1, and every later
+// row has a larger index than both, so it only needs to beat a lane strictly to enter.
 template <typename T>
-inline void scatter_row_impl(const T* __restrict gj, const int32_t* __restrict ij, int64_t k, int64_t n,
-                             int32_t d, T* __restrict row) {
-  for (int64_t x = 0; x < n; ++x) row[x] = T(0);
-  for (int64_t j = 0; j < k; ++j) {
-    const T* g = gj + j * kChunk;
-    const int32_t* id = ij + j * kChunk;
-    for (int64_t x = 0; x < n; ++x) row[x] = id[x] == d ? g[x] : row[x];
+inline bool beats(T v, T t) {
+  return (v > t) | ((v != v) & (t == t));
+}
+template <typename T>
+inline void select_top2_impl(const T* __restrict src, int64_t ld, int64_t D, int64_t n, T* __restrict tv,
+                             int32_t* __restrict ti) {
+  T* __restrict t0 = tv;
+  T* __restrict t1 = tv + kChunk;
+  int32_t* __restrict i0 = ti;
+  int32_t* __restrict i1 = ti + kChunk;
+  const T* r0 = src;
+  const T* r1 = src + ld;
+  for (int64_t x = 0; x < n; ++x) {
+    const T a = r0[x], b = r1[x];
+    const bool sw = beats(b, a);
+    t0[x] = sw ? b : a;
+    t1[x] = sw ? a : b;
+    i0[x] = sw ? 1 : 0;
+    i1[x] = sw ? 0 : 1;
+  }
+  for (int64_t d = 2; d < D; ++d) {
+    const T* row = src + d * ld;
+    const int32_t di = static_cast<int32_t>(d);
+    for (int64_t x = 0; x < n; ++x) {
+      const T v = row[x], a = t0[x], b = t1[x];
+      const int32_t ia = i0[x], ib = i1[x];
+      const bool w0 = beats(v, a);
+      const bool w1 = beats(v, b);
+      const T nb = w1 ? v : b;
+      const int32_t nib = w1 ? di : ib;
+      t0[x] = w0 ? v : a;
+      i0[x] = w0 ? di : ia;
+      t1[x] = w0 ? a : nb;
+      i1[x] = w0 ? ia : nib;
+    }
   }
 }
-GS_CLONES void scatter_row(const float* gj, const int32_t* ij, int64_t k, int64_t n, int32_t d, float* row) {
-  scatter_row_impl(gj, ij, k, n, d, row);
+GS_CLONES void select_top2(const float* src, int64_t ld, int64_t D, int64_t n, float* tv, int32_t* ti) {
+  select_top2_impl(src, ld, D, n, tv, ti);
 }
-GS_CLONES void scatter_row(const double* gj, const int32_t* ij, int64_t k, int64_t n, int32_t d, double* row) {
-  scatter_row_impl(gj, ij, k, n, d, row);
+GS_CLONES void select_top2(const double* src, int64_t ld, int64_t D, int64_t n, double* tv, int32_t* ti) {
+  select_top2_impl(src, ld, D, n, tv, ti);
+}
+
+template <typename T>
+void select_any(const T* src, int64_t ld, int64_t D, int64_t n, int64_t k, T* tv, int32_t* ti, T* cv,
+                int32_t* ci) {
+  if (k == 2) {
+    select_top2(src, ld, D, n, tv, ti);
+  } else {
+    select_topk(src, ld, D, n, k, tv, ti, cv, ci);
+  }
+}
+
+// dst[d][x] = the gradient of the lane whose index is d, else 0, for every d: each element
+// is written once, with no read-modify-write of the (cold) output for k = 2.
+template <typename T>
+inline void scatter_rows_impl(const T* __restrict gj, const int32_t* __restrict ij, int64_t k, int64_t n,
+                              int64_t D, T* __restrict dst, int64_t ld) {
+  for (int64_t d = 0; d < D; ++d) {
+    T* __restrict row = dst + d * ld;
+    const int32_t di = static_cast<int32_t>(d);
+    if (k == 2) {
+      const T* g0 = gj;
+      const T* g1 = gj + kChunk;
+      const int32_t* i0 = ij;
+      const int32_t* i1 = ij + kChunk;
+      for (int64_t x = 0; x < n; ++x) row[x] = i0[x] == di ? g0[x] : (i1[x] == di ? g1[x] : T(0));
+      continue;
+    }
+    for (int64_t x = 0; x < n; ++x) row[x] = ij[x] == di ? gj[x] : T(0);
+    for (int64_t j = 1; j < k; ++j) {
+      const T* g = gj + j * kChunk;
+      const int32_t* id = ij + j * kChunk;
+      for (int64_t x = 0; x < n; ++x) row[x] = id[x] == di ? g[x] : row[x];
+    }
+  }
+}
+GS_CLONES void scatter_rows(const float* gj, const int32_t* ij, int64_t k, int64_t n, int64_t D, float* dst,
+                            int64_t ld) {
+  scatter_rows_impl(gj, ij, k, n, D, dst, ld);
+}
+GS_CLONES void scatter_rows(const double* gj, const int32_t* ij, int64_t k, int64_t n, int64_t D, double* dst,
+                            int64_t ld) {
+  scatter_rows_impl(gj, ij, k, n, D, dst, ld);
 }
 
 // Softmax over the k lanes (sorted best-first, so lane 0 holds the max) and its index mean.
 template <typename T>
 inline void softmax_lanes(const T* tv, const int32_t* ti, int64_t k, int64_t x, T* prob, T& out) {
+  if (k == 2) {  // same operations as the general loop, without the loops
+    const T e = std::exp(tv[kChunk + x] - tv[x]);
+    const T sum = T(1) + e;
+    prob[0] = T(1) / sum;
+    prob[1] = e / sum;
+    out = prob[0] * static_cast<T>(ti[x]) + prob[1] * static_cast<T>(ti[kChunk + x]);
+    return;
+  }
   const T m = tv[x];
   T sum = T(0);
   for (int64_t j = 0; j < k; ++j) {
@@ -124,11 +205,11 @@ void topk_forward_impl(const at::Tensor& cost, int64_t k, at::Tensor& out, at::T
       const int64_t n = std::min(kChunk, HW - p0);
       const scalar_t* src = cp + b * D * HW + p0;
       if constexpr (kDirect) {
-        select_topk(src, HW, D, n, k, tv, ti, cv, ci);
+        select_any(src, HW, D, n, k, tv, ti, cv, ci);
       } else {
         for (int64_t d = 0; d < D; ++d)
           for (int64_t x = 0; x < n; ++x) conv[d * kChunk + x] = static_cast<T>(src[d * HW + x]);
-        select_topk(conv, kChunk, D, n, k, tv, ti, cv, ci);
+        select_any(conv, kChunk, D, n, k, tv, ti, cv, ci);
       }
       for (int64_t x = 0; x < n; ++x) {
         T o;
@@ -157,13 +238,14 @@ void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at
   const int64_t* ip = idx.const_data_ptr<int64_t>();
   scalar_t* gcp = gc.data_ptr<scalar_t>();
   at::parallel_for(0, B * nchunk, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> vbuf(2 * k * kChunk + k + kChunk);
-    std::vector<int32_t> ibuf(k * kChunk);
+    std::vector<T> vbuf(2 * k * kChunk + k + kRowsLowp * kChunk);
+    std::vector<int32_t> ibuf(2 * k * kChunk);
     T* tv = vbuf.data();
     T* gj = tv + k * kChunk;
     T* prob = gj + k * kChunk;
     T* row = prob + k;
     int32_t* ti = ibuf.data();
+    int32_t* ts = ti + k * kChunk;
     for (int64_t item = begin; item < end; ++item) {
       const int64_t b = item / nchunk;
       const int64_t p0 = (item % nchunk) * kChunk;
@@ -187,13 +269,17 @@ void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at
         for (int64_t j = 0; j < k; ++j)
           gj[j * kChunk + x] = g * (prob[j] * (static_cast<T>(ti[j * kChunk + x]) - o));
       }
-      for (int64_t d = 0; d < D; ++d) {
-        scalar_t* dst = gcp + (b * D + d) * HW + p0;
-        if constexpr (std::is_same_v<scalar_t, T>) {
-          scatter_row(gj, ti, k, n, static_cast<int32_t>(d), dst);
-        } else {
-          scatter_row(gj, ti, k, n, static_cast<int32_t>(d), row);
-          for (int64_t x = 0; x < n; ++x) dst[x] = static_cast<scalar_t>(row[x]);
+      scalar_t* dst = gcp + b * D * HW + p0;
+      if constexpr (std::is_same_v<scalar_t, T>) {
+        scatter_rows(gj, ti, k, n, D, dst, HW);
+      } else {
+        for (int64_t d0 = 0; d0 < D; d0 += kRowsLowp) {
+          const int64_t nr = std::min(kRowsLowp, D - d0);
+          // Lanes hold absolute indices: shift them so that row d0 + r is row r of the buffer.
+          for (int64_t j = 0; j < k * kChunk; ++j) ts[j] = ti[j] - static_cast<int32_t>(d0);
+          scatter_rows(gj, ts, k, n, nr, row, kChunk);
+          for (int64_t r = 0; r < nr; ++r)
+            for (int64_t x = 0; x < n; ++x) dst[(d0 + r) * HW + x] = static_cast<scalar_t>(row[r * kChunk + x]);
         }
       }
     }
