@@ -97,3 +97,19 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     assert ckpt["step"] == 4 and ckpt["epoch"] == 1 and ckpt["step_in_epoch"] == 1
     assert ckpt["optimizer"]["param_groups"][0]["lr"] == pytest.approx(5e-4)
     assert set(ckpt["rng"]) >= {"torch", "numpy", "python"}
+
+
+@pytest.mark.slow
+def test_worker_count_and_bf16(tmp_path):
+    # Augmentation is seeded per (seed, epoch, index), so worker processes give the very same batches.
+    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
+            "val_at_start": False, "max_steps": 2}
+    in_process = train(TrainConfig.from_dict({**base, "num_workers": 0}))
+    workers = train(TrainConfig.from_dict({**base, "num_workers": 2}))
+    assert workers["losses"] == in_process["losses"]
+    assert workers["params_sha256"] == in_process["params_sha256"]
+    # bfloat16 autocast: same data, a nearby but not identical loss, finite weights and validation.
+    bf16 = train(TrainConfig.from_dict({**base, "bf16": True}))
+    assert bf16["losses"] != in_process["losses"]
+    assert bf16["losses"][0] == pytest.approx(in_process["losses"][0], rel=0.05)
+    assert math.isfinite(bf16["val"][-1]["epe"])
