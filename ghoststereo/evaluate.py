@@ -309,7 +309,8 @@ def _build_eval_set(args):
 
     kwargs: Dict[str, Any] = {}
     if args.dataset == "synthetic":
-        kwargs = {"length": args.limit or 16, "size": tuple(args.size), "seed": args.seed}
+        kwargs = {"length": args.limit or 16, "size": tuple(args.size), "seed": args.seed,
+                  "max_disp": args.max_disp or 192}
     if args.dataset == "middlebury":
         kwargs["resolution"] = args.resolution
     split = args.split or {"kitti12": "all", "kitti15": "all", "sceneflow": "test"}.get(args.dataset)
@@ -339,11 +340,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         overrides["resolution"] = res
     elif args.halve:
         overrides["resolution"] = "half (downsampled by 2)"
+    elif args.dataset == "synthetic":
+        overrides["resolution"] = f"full ({args.size[1]}x{args.size[0]} synthetic)"
+    elif args.dataset == "folder":
+        overrides["resolution"] = "full (as stored)"
     try:
         if args.dataset == "motorcycle":
             # scikit-image's Middlebury pair ships without a noc mask: Middlebury's bad-2.0 over all known pixels.
-            protocol = metrics.get_protocol("middlebury", name="motorcycle", pixels="all",
-                                            resolution="quarter (scikit-image copy, 741x500)")
+            protocol = metrics.get_protocol("middlebury").with_(
+                name="motorcycle", pixels="all", resolution="quarter (scikit-image copy, 741x500)")
             protocol = protocol.with_(**overrides) if overrides else protocol
         else:
             protocol = metrics.get_protocol(args.dataset, **overrides)
