@@ -46,6 +46,7 @@ GWC_CASES = [
     (2, 6, 3, 5, 6, 9),  # G = C, W < D
     (1, 4, 4, 3, 1, 6),  # G = 1, W < D
     (2, 12, 7, 9, 3, 12),
+    (1, 14, 3, 8, 2, 5),  # C/G = 7: the generic (not unrolled) channel loop
 ]
 
 
@@ -313,6 +314,10 @@ def test_low_precision_inputs_accumulate_in_float32(dtype):
         assert got.dtype == dtype
         expected = reference.gwc_volume(left.float(), right.float(), 9, 8, normalize)
         torch.testing.assert_close(got.float(), expected, rtol=rtol, atol=1e-5)
+    odd_l = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)  # C/G = 5: generic channel loop
+    odd_r = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)
+    torch.testing.assert_close(ops.gwc_volume(odd_l, odd_r, 4, 2).float(),
+                               reference.gwc_volume(odd_l.float(), odd_r.float(), 4, 2), rtol=rtol, atol=1e-5)
     cost = _tied_free_cost(1, 12, 4, 9, torch.float32, gen).to(dtype)
     torch.testing.assert_close(ops.topk_regression(cost, 2).float(), reference.topk_regression(cost.float(), 2),
                                rtol=rtol, atol=1e-5)

@@ -17,10 +17,34 @@ namespace {
 
 // ---- hot loops (opmath types only, cloned per ISA) ------------------------------------
 
-// acc[x] = sum_c l[c][x + d] * r[c][x] for x < w - d.
+// out[x] = inv * sum_c l[c][x + d] * r[c][x] for x < w - d, c ascending. The common group
+// sizes get a fixed-size channel loop, so that each x vector keeps its sum in a register and
+// goes straight to the output; other sizes accumulate in acc first.
+template <typename T, int CPG>
+inline void corr_row_fixed(const T* __restrict l, const T* __restrict r, int64_t w, int64_t d, T inv,
+                           T* __restrict out) {
+  const int64_t n = w - d;
+  const T* l0 = l + d;
+  for (int64_t x = 0; x < n; ++x) {
+    T s = l0[x] * r[x];
+    for (int c = 1; c < CPG; ++c) s += l0[c * w + x] * r[c * w + x];
+    out[x] = s * inv;
+  }
+}
 template <typename T>
-inline void corr_row_impl(const T* __restrict l, const T* __restrict r, int64_t cpg, int64_t w, int64_t d,
-                          T* __restrict acc) {
+inline void corr_row_impl(const T* __restrict l, const T* __restrict r, int64_t cpg, int64_t w, int64_t d, T inv,
+                          T* __restrict acc, T* __restrict out) {
+  switch (cpg) {
+    case 1: return corr_row_fixed<T, 1>(l, r, w, d, inv, out);
+    case 2: return corr_row_fixed<T, 2>(l, r, w, d, inv, out);
+    case 3: return corr_row_fixed<T, 3>(l, r, w, d, inv, out);
+    case 4: return corr_row_fixed<T, 4>(l, r, w, d, inv, out);
+    case 6: return corr_row_fixed<T, 6>(l, r, w, d, inv, out);
+    case 8: return corr_row_fixed<T, 8>(l, r, w, d, inv, out);
+    case 12: return corr_row_fixed<T, 12>(l, r, w, d, inv, out);
+    case 16: return corr_row_fixed<T, 16>(l, r, w, d, inv, out);
+    default: break;
+  }
   const int64_t n = w - d;
   const T* l0 = l + d;
   for (int64_t x = 0; x < n; ++x) acc[x] = l0[x] * r[x];
@@ -29,12 +53,15 @@ inline void corr_row_impl(const T* __restrict l, const T* __restrict r, int64_t 
     const T* rc = r + c * w;
     for (int64_t x = 0; x < n; ++x) acc[x] += lc[x] * rc[x];
   }
+  for (int64_t x = 0; x < n; ++x) out[x] = acc[x] * inv;
 }
-GS_CLONES void corr_row(const float* l, const float* r, int64_t cpg, int64_t w, int64_t d, float* acc) {
-  corr_row_impl(l, r, cpg, w, d, acc);
+GS_CLONES void corr_row(const float* l, const float* r, int64_t cpg, int64_t w, int64_t d, float inv, float* acc,
+                        float* out) {
+  corr_row_impl(l, r, cpg, w, d, inv, acc, out);
 }
-GS_CLONES void corr_row(const double* l, const double* r, int64_t cpg, int64_t w, int64_t d, double* acc) {
-  corr_row_impl(l, r, cpg, w, d, acc);
+GS_CLONES void corr_row(const double* l, const double* r, int64_t cpg, int64_t w, int64_t d, double inv,
+                        double* acc, double* out) {
+  corr_row_impl(l, r, cpg, w, d, inv, acc, out);
 }
 
 // v[c][x] /= (||v[:, x]|| + eps) in place; the norms are left in nrm.
@@ -170,7 +197,7 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
   const scalar_t* lp = left.const_data_ptr<scalar_t>();
   const scalar_t* rp = right.const_data_ptr<scalar_t>();
   scalar_t* op = out.data_ptr<scalar_t>();
-  const T inv_div = static_cast<T>(cpg);
+  const T inv = T(1) / static_cast<T>(cpg);  // the mean's 1/cpg
   at::parallel_for(0, s.B * G * H, 1, [&](int64_t begin, int64_t end) {
     std::vector<T> buf(2 * cpg * W + 2 * W);
     T* lb = buf.data();
@@ -194,9 +221,13 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
         const int64_t nz = std::min(d, W);
         for (int64_t x = 0; x < nz; ++x) o[x] = scalar_t(0);
         if (d >= W) continue;
-        corr_row(lb, rb, cpg, W, d, acc);
-        scalar_t* od = o + d;
-        for (int64_t x = 0; x < W - d; ++x) od[x] = static_cast<scalar_t>(acc[x] / inv_div);
+        if constexpr (std::is_same_v<scalar_t, T>) {
+          corr_row(lb, rb, cpg, W, d, inv, acc, o + d);
+        } else {
+          corr_row(lb, rb, cpg, W, d, inv, nrm, acc);  // nrm is free scratch by now
+          scalar_t* od = o + d;
+          for (int64_t x = 0; x < W - d; ++x) od[x] = static_cast<scalar_t>(acc[x]);
+        }
       }
     }
   });
@@ -216,7 +247,7 @@ void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at:
   const scalar_t* gp = grad.const_data_ptr<scalar_t>();
   scalar_t* glp = gl.data_ptr<scalar_t>();
   scalar_t* grp = gr.data_ptr<scalar_t>();
-  const T div = static_cast<T>(cpg);
+  const T inv = T(1) / static_cast<T>(cpg);
   at::parallel_for(0, s.B * G * H, 1, [&](int64_t begin, int64_t end) {
     const int64_t cw = cpg * W;
     std::vector<T> buf(6 * cw + 3 * W + nd * W);
@@ -252,9 +283,9 @@ void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at:
         const scalar_t* src = gp + b * gs[0] + g * gs[1] + d * gs[2] + y * gs[3];
         T* dst = gb + d * W;
         if (gs[4] == 1) {
-          for (int64_t x = 0; x < W; ++x) dst[x] = static_cast<T>(src[x]) / div;
+          for (int64_t x = 0; x < W; ++x) dst[x] = static_cast<T>(src[x]) * inv;
         } else {
-          for (int64_t x = 0; x < W; ++x) dst[x] = static_cast<T>(src[x * gs[4]]) / div;
+          for (int64_t x = 0; x < W; ++x) dst[x] = static_cast<T>(src[x * gs[4]]) * inv;
         }
       }
       corr_backward(gb, lu, ru, cpg, W, nd, dl, dr);
