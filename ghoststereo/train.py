@@ -337,12 +337,20 @@ def _atomic_save(obj, path: str) -> None:
 
 
 def _state_sha256(module: torch.nn.Module) -> str:
-    """Digest of every parameter's bytes, in name order: equal digests = bit-identical weights."""
+    """Digest of the state dict (parameters and BN buffers) in name order: equal digests = bit-identical."""
     h = hashlib.sha256()
-    for name, p in sorted(module.named_parameters()):
+    for name, t in sorted(module.state_dict().items()):
         h.update(name.encode())
-        h.update(p.detach().cpu().contiguous().numpy().tobytes())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()
+
+
+def _sync_buffers(module: torch.nn.Module, dist: "_Dist") -> None:
+    """Give every rank rank 0's BN statistics (what DDP broadcasts before each forward anyway), so that
+    validation shards and the saved weights use one model."""
+    if dist.enabled:
+        for b in module.buffers():
+            torch_dist.broadcast(b, 0)
 
 
 # --------------------------------------------------------------------------- validation
@@ -501,6 +509,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         nonlocal best_epe, best_step
         if val_set is None:
             return
+        _sync_buffers(raw_model, dist)
         res = _validate(raw_model, val_set, cfg, dist, device)
         res = {"step": step, "epoch": epoch, **res}
         history.append(res)
@@ -572,6 +581,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         if in_epoch == steps_per_epoch:
             epoch, in_epoch = epoch + 1, 0
     bar.close()
+    _sync_buffers(raw_model, dist)
     if val_set is None and cfg.export_best and out_dir and dist.main:
         # Nothing to rank by: export the final weights instead.
         from ghoststereo.models import save_model
