@@ -253,3 +253,18 @@ def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys):
     assert rc == 0 and "UNTRAINED" in out.err
     assert main(["--dataset", "kitti15", "--root", str(tmp_path / "missing"), "--no-progress"]) == 2
     assert "missing" in capsys.readouterr().err
+
+
+def test_kitti_test_split_writes_a_submission_without_scoring(tmp_path):
+    preds, _ = _case()
+    sub = tmp_path / "kitti" / "testing"
+    for key, frame in ((1, "000000_10"), (2, "000001_10")):
+        for folder in ("image_2", "image_3"):
+            _png(str(sub / folder / f"{frame}.png"), _image(key))
+    ds = build_dataset("kitti15", str(tmp_path / "kitti"), split="test")
+    res = evaluate(LookupPredictor(preds), ds, metrics.get_protocol("kitti15"),
+                   save_predictions=str(tmp_path / "sub"), save_format="kitti")
+    assert [r["pixels"] for r in res.rows] == [0, 0] and res.summary["images"] == 0
+    assert all(math.isnan(r["d1"]) for r in res.rows)
+    disp, valid = read_kitti_disparity(tmp_path / "sub" / "disp_0" / "000001_10.png")
+    np.testing.assert_allclose(disp, preds[2], atol=1 / 512)
