@@ -126,9 +126,12 @@ if _FUSED:
         cost, _ = inputs
         out, indices = output
         ctx.mark_non_differentiable(indices)
+        ctx.set_materialize_grads(False)  # no zero-filled gradient for the indices
         ctx.save_for_backward(cost, out, indices)
 
     def _topk_regression_backward(ctx, grad_out, _grad_indices):
+        if grad_out is None:
+            return None, None
         cost, out, indices = ctx.saved_tensors
         return torch.ops.ghoststereo.topk_regression_backward(grad_out, cost, out, indices), None
 

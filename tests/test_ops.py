@@ -266,6 +266,24 @@ def test_torch_compile_fullgraph():
     torch.testing.assert_close(grad_compiled, left.grad)
 
 
+@pytest.mark.slow
+def test_torch_compile_fullgraph_inductor():
+    """The default backend too: the ops stay opaque calls inside Inductor's generated code."""
+
+    def pipeline(left, right, weights):
+        volume = ops.gwc_volume(left, right, 6, 2, normalize=True)
+        disp = ops.topk_regression(volume.mean(dim=1) * 2.0, 2)
+        return ops.context_upsample(disp, weights)
+
+    gen = torch.Generator().manual_seed(13)
+    left = torch.randn(1, 4, 4, 6, generator=gen)
+    right = torch.randn(1, 4, 4, 6, generator=gen)
+    weights = torch.randn(1, 9, 8, 12, generator=gen).softmax(dim=1)
+    torch._dynamo.reset()
+    compiled = torch.compile(pipeline, fullgraph=True)
+    torch.testing.assert_close(compiled(left, right, weights), pipeline(left, right, weights))
+
+
 # ------------------------------------------------------------------------- determinism
 
 def test_bitwise_identical_across_thread_counts():
