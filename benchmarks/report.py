@@ -4,7 +4,9 @@
     THP_MEM_ALLOC_ENABLE=1 pytest benchmarks/ --benchmark-json=bench_thp.json
     python -m benchmarks.report bench.json [bench_thp.json ...]
 
-Times are medians in ms; the ratio is reference / fused (higher is better).
+Times are medians in ms (``--stat min`` for the fastest round, the better estimate when the
+cores are shared and rounds are slowed by other processes); the ratio is reference / fused
+(higher is better).
 """
 
 from __future__ import annotations
@@ -32,19 +34,19 @@ def _conditions(data: dict) -> str:
             + (", QUICK sizes" if m.get("quick") else ""))
 
 
-def table(data: dict) -> str:
+def table(data: dict, stat: str = "median") -> str:
     rows = defaultdict(dict)
     floors = {}
     for b in data["benchmarks"]:
         info = b.get("extra_info", {})
         if "impl" not in info:
             continue
-        median_ms = b["stats"]["median"] * 1e3
+        median_ms = b["stats"][stat] * 1e3
         if info["impl"] == "floor":
             floors[info["size"]] = median_ms
         else:
             rows[(info["op"], info["mode"], info["size"])][info["impl"]] = median_ms
-    lines = [f"Conditions: {_conditions(data)}", "",
+    lines = [f"Conditions: {_conditions(data)}; statistic: {stat} of the rounds", "",
              "| op | size | pass | reference ms | fused ms | reference / fused | target |",
              "|---|---|---|---:|---:|---:|---|"]
     for (op, mode, size), r in sorted(rows.items()):
@@ -71,12 +73,14 @@ def table(data: dict) -> str:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("json", nargs="+", help="pytest-benchmark JSON files (--benchmark-json)")
+    parser.add_argument("--stat", default="median", choices=["median", "min", "mean"],
+                        help="pytest-benchmark statistic to compare (default: median)")
     args = parser.parse_args(argv)
     for path in args.json:
         with open(path) as f:
             data = json.load(f)
         print(f"### {path}\n")
-        print(table(data))
+        print(table(data, args.stat))
         print()
 
 
