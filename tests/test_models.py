@@ -24,12 +24,17 @@ def _pair(b=1, h=H, w=W, seed=0):
 
 
 def _randomize_bn(model, seed=0):
-    """Non-trivial BN statistics so that eval-mode tests exercise them."""
+    """Non-trivial BN statistics and affine parameters, so that eval-mode tests exercise them and
+    training-mode SE gates do not sit on ReLU kinks (a squeeze right after a train-mode BN with
+    batch 1 returns exactly the BN bias, which is 0 at init)."""
     g = torch.Generator().manual_seed(seed)
-    for m in model.modules():
-        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
-            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
-            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
+                m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.1)
+                m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+                m.weight.copy_(torch.rand(m.weight.shape, generator=g) + 0.5)
+                m.bias.copy_(torch.randn(m.bias.shape, generator=g) * 0.1)
     return model
 
 
@@ -355,16 +360,20 @@ def _grads(model, left, right):
     return full.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}
 
 
-def test_fused_and_reference_paths_agree_in_training_gradients():
-    # k = D keeps the regression continuous, so gradients are comparable everywhere (see above)
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_fused_and_reference_paths_agree_in_training_gradients(dtype):
+    # k = D keeps the regression continuous, so gradients are comparable everywhere (see above);
+    # float64 makes the comparison tight (both paths support it), float32 is what training uses
     fused, ref = _twin({"k": 48}, use_fused_ops=False)
-    left, right = _pair(b=1, w=64, seed=4)
+    fused.to(dtype), ref.to(dtype)
+    left, right = (t.to(dtype) for t in _pair(b=1, w=64, seed=4))
     out_a, ga = _grads(fused, left, right)
     out_b, gb = _grads(ref, left, right)
-    torch.testing.assert_close(out_a, out_b, rtol=1e-4, atol=1e-4)
+    tol = dict(rtol=1e-9, atol=1e-10) if dtype == torch.float64 else dict(rtol=1e-3, atol=1e-4)
+    torch.testing.assert_close(out_a, out_b, **tol)
     assert sum(g.abs().sum() for g in ga.values()) > 0
     for k in ga:
-        torch.testing.assert_close(ga[k], gb[k], rtol=1e-3, atol=1e-4, msg=k)
+        torch.testing.assert_close(ga[k], gb[k], **tol, msg=k)
 
 
 @pytest.mark.parametrize("fast_kw", [dict(conv3d_onednn=True, channels_last_3d=True),

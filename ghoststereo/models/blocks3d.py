@@ -4,7 +4,8 @@
 small dense 3D convolutions (batch 1, N*C*D*H <= 20480, kernel <= 3) to
 ``aten::slow_conv3d_forward``, roughly 10x slower than oneDNN on the coarse hourglass levels.
 With the switch on, float32 CPU inputs go through ``torch.mkldnn_convolution`` (same math,
-differentiable); everything else takes the ordinary path.
+differentiable); everything else takes the ordinary path, and so does code being traced by
+``torch.compile`` (the op has no fake-tensor kernel; inductor chooses its own conv kernels).
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ class Conv3d(nn.Conv3d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (self.force_onednn and x.device.type == "cpu" and x.dtype == torch.float32
                 and self.weight.dtype == torch.float32 and self.padding_mode == "zeros"
-                and not torch.is_autocast_enabled("cpu")):
+                and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling()):
             return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
                                             self.dilation, self.groups)
         return super().forward(x)

@@ -317,7 +317,8 @@ class GhostStereo(nn.Module):
         config = GhostStereoConfig() if config is None else config
         if not isinstance(config, GhostStereoConfig):
             raise ValueError(f"config: expected a GhostStereoConfig, got {type(config).__name__}")
-        self.config = config
+        # a private copy: set_conv3d_onednn updates it, and configs may be shared between models
+        self.config = dataclasses.replace(config)
         parts = VARIANTS[config.variant]
         self.encoder = GhostNetEncoder(FEATURE_TAPS[config.feature_taps])
         self.decoder = UDecoder(self.encoder.out_channels)
