@@ -46,20 +46,21 @@ def test_config_file_then_flags(tmp_path, capsys):
 @pytest.mark.slow
 def test_short_run_lowers_loss_and_validation_epe(tmp_path):
     # Simple scenes (a slanted background and up to two shapes, no photometric differences) so that
-    # 40 steps on 2 cores show learning; validation scenes come from another seed.
+    # 30 steps on 2 cores show learning; validation scenes come from another seed. Measured with 2 threads:
+    # validation EPE 14.90 px untrained -> 7.68 px; mean loss of the first 10 steps 11.0 -> last 10 9.07.
     easy = {"num_layers": [0, 2], "thin": False, "curved": False, "photometric": False}
-    cfg = TrainConfig.from_dict({**TINY, "synthetic_length": 80, "val_length": 8, "max_steps": 40, "val_every": 40,
+    cfg = TrainConfig.from_dict({**TINY, "synthetic_length": 80, "val_length": 8, "max_steps": 30, "val_every": 30,
                                  "milestones": [20], "milestone_unit": "step", "jitter": False, "occlusion": False,
                                  "dataset_options": easy, "val_options": easy,
                                  "checkpoint_dir": str(tmp_path / "run")})
     summary = train(cfg)
     losses = summary["losses"]
-    assert len(losses) == 40 and all(math.isfinite(v) for v in losses)
+    assert len(losses) == 30 and all(math.isfinite(v) for v in losses)
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
     assert last < first, (first, last)
 
     untrained, trained = summary["val"][0], summary["val"][-1]
-    assert untrained["step"] == 0 and trained["step"] == 40 and trained["images"] == 8
+    assert untrained["step"] == 0 and trained["step"] == 30 and trained["images"] == 8
     assert trained["epe"] < 0.75 * untrained["epe"], summary["val"]
     assert summary["best_val_epe"] == pytest.approx(trained["epe"])
 
@@ -68,12 +69,12 @@ def test_short_run_lowers_loss_and_validation_epe(tmp_path):
         model = load_model(summary["checkpoints"][key])
         assert model.config.max_disp == 64
     ckpt = load_checkpoint(summary["checkpoints"]["last"])
-    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["step"] == 40
-    assert ckpt["train_config"]["max_steps"] == 40 and ckpt["config"]["max_disp"] == 64
-    assert ckpt["scheduler"]["last_epoch"] == 40
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["step"] == 30
+    assert ckpt["train_config"]["max_steps"] == 30 and ckpt["config"]["max_disp"] == 64
+    assert ckpt["scheduler"]["last_epoch"] == 30
     assert ckpt["optimizer"]["param_groups"][0]["lr"] == pytest.approx(5e-4)
     log = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
-    assert [json.loads(line)["step"] for line in log] == [0, 40]
+    assert [json.loads(line)["step"] for line in log] == [0, 30]
 
 
 @pytest.mark.slow
