@@ -271,6 +271,7 @@ def test_full_variant_parameter_count_matches_architecture():
     assert _n(m) - _n(m.encoder.blocks[8]) == pytest.approx(2.58e6, rel=0.02)
 
 
+@pytest.mark.slow
 def test_config_choices_change_the_network():
     left, right = _pair()
     for kw in (dict(feature_taps="timm"), dict(correlate="fused"), dict(cve_order="product_first"),
