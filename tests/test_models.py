@@ -12,7 +12,7 @@ from ghoststereo import ops, reference
 from ghoststereo.data.transforms import normalize
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import CGF, Conv3d, Ghost3DBottleneck
-from ghoststereo.models.ghost_stereo import GhostCVA, GhostCVE, PlainHourglass, VolumeStem
+from ghoststereo.models.ghost_stereo import GhostCVA, GhostCVE, PlainHourglass, VolumeStem, _same_device
 from ghoststereo.models.ghostnet import GhostNetEncoder
 
 H, W = 64, 128
@@ -470,6 +470,31 @@ def test_infer_rejects_mismatched_sizes(full_model):
     _, right = _images(40, 61)
     with pytest.raises(ValueError, match="right_img: expected the same size"):
         full_model.infer(left, right)
+
+
+@pytest.mark.parametrize("requested, actual, same", [
+    ("cuda", "cuda:0", True),  # torch.device("cuda") != torch.device("cuda:0"), yet model.cuda() gives cuda:0
+    ("cuda", "cuda:1", True),
+    ("cuda:0", "cuda:0", True),
+    ("cuda:1", "cuda:0", False),
+    ("cpu", "cuda:0", False),
+    ("cuda", "cpu", False),
+    ("cpu", "cpu", True),
+    ("cpu:0", "cpu", True),
+])
+def test_infer_device_comparison(requested, actual, same):
+    assert _same_device(torch.device(requested), torch.device(actual)) is same
+
+
+def test_infer_accepts_an_equivalent_device_name_and_rejects_another():
+    torch.manual_seed(0)
+    m = GhostStereo(GhostStereoConfig(max_disp=32)).eval()
+    left, right = _images(32, 64)
+    want = m.infer(left, right)
+    np.testing.assert_array_equal(m.infer(left, right, device="cpu:0"), want)
+    np.testing.assert_array_equal(m.infer(left, right, device=torch.device("cpu")), want)
+    with pytest.raises(ValueError, match="device: expected the model's device"):
+        m.infer(left, right, device="cuda")
 
 
 @pytest.mark.parametrize("size", [(544, 960), (500, 741)])

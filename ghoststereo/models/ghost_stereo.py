@@ -305,6 +305,16 @@ class UpsampleHead(nn.Module):
         return torch.softmax(self.spx(x), dim=1)
 
 
+def _same_device(requested: torch.device, actual: torch.device) -> bool:
+    """Whether ``requested`` names ``actual``: a bare ``cuda`` means "the current CUDA device", which
+    torch keeps apart from ``cuda:0`` (``torch.device('cuda') != torch.device('cuda:0')``), so the
+    index is compared only when the caller gave one."""
+    if requested.type != actual.type:
+        return False
+    # CPU tensors carry no index; "cpu:0" still names the one CPU device.
+    return requested.index is None or requested.index == (0 if actual.index is None else actual.index)
+
+
 class GhostStereo(nn.Module):
     """Ghost-Stereo. ``forward(left, right)`` on ImageNet-normalised (B,3,H,W), H and W multiples of 32.
 
@@ -420,8 +430,9 @@ class GhostStereo(nn.Module):
             )
         param_device = next(self.parameters()).device
         device = param_device if device is None else torch.device(device)
-        if device != param_device:
+        if not _same_device(device, param_device):
             raise ValueError(f"device: expected the model's device {param_device} (move the model first), got {device}")
+        device = param_device
         pair = normalize(torch.stack([left, right])).to(device)
         pair, pads = pad_to_multiple(pair, SIZE_MULTIPLE)
         was_training = self.training
