@@ -139,6 +139,19 @@ class TrainConfig:
             raise ValueError(f"loss_weights: expected two numbers (full quarter), got {self.loss_weights!r}")
         if not self.lr > 0:
             raise ValueError(f"lr: expected a positive number, got {self.lr!r}")
+        if not self.gamma > 0:
+            raise ValueError(f"gamma: expected a positive lr factor, got {self.gamma!r}")
+        if not self.weight_decay >= 0:
+            raise ValueError(f"weight_decay: expected a number >= 0, got {self.weight_decay!r}")
+        if self.threads is not None:
+            positive("threads")
+        try:
+            if not isinstance(self.device, str):
+                raise TypeError
+            torch.device(self.device)
+        except (RuntimeError, TypeError, ValueError):
+            raise ValueError(f"device: expected a torch device such as 'cpu', 'cuda' or 'cuda:1', "
+                             f"got {self.device!r}") from None
         if self.milestone_unit not in ("epoch", "step"):
             raise ValueError(f"milestone_unit: expected 'epoch' or 'step', got {self.milestone_unit!r}")
         if any(int(m) < 1 for m in self.milestones):
@@ -273,8 +286,21 @@ def _build_val_set(cfg: TrainConfig):
         # Another seed: scenes never seen in training.
         opts = {"length": cfg.val_length, "size": tuple(cfg.synthetic_size), "max_disp": cfg.max_disp,
                 "seed": cfg.seed + 1_000_003, **cfg.val_options}
-        return build_dataset("synthetic", cfg.val_root, **opts)
-    return build_dataset(name, cfg.val_root, **cfg.val_options)
+        return _require_gt(build_dataset("synthetic", cfg.val_root, **opts), name)
+    return _require_gt(build_dataset(name, cfg.val_root, **cfg.val_options), name)
+
+
+def _require_gt(val_set, name: str):
+    """Fail before training, not at the first validation, on a set that cannot be scored (e.g. a test split)."""
+    if len(val_set) == 0:
+        raise ValueError(f"val_dataset: {name!r} is empty")
+    has_gt = getattr(val_set, "has_gt", None)
+    if not isinstance(has_gt, bool):
+        has_gt = "disp" in val_set[0]
+    if not has_gt:
+        raise ValueError(f"val_dataset: {name!r} has no ground-truth disparity ('disp'); validate on a split "
+                         "with ground truth (e.g. KITTI split='val') or set no val_dataset")
+    return val_set
 
 
 # --------------------------------------------------------------------------- model and state

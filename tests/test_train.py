@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -41,6 +42,29 @@ def test_config_file_then_flags(tmp_path, capsys):
         train(TrainConfig.from_dict({**TINY, "batch_size": 16, "max_steps": 1}))
     with pytest.raises(ValueError, match="model"):
         train(TrainConfig.from_dict({**TINY, "model": {"no_such_field": 1}, "max_steps": 1}))
+
+
+@pytest.mark.parametrize("field, value", [("gamma", 0.0), ("gamma", -0.5), ("weight_decay", -1e-4),
+                                          ("threads", 0), ("threads", 1.5), ("device", "gpu"),
+                                          ("device", "cuda:x"), ("device", 0)])
+def test_config_rejects_bad_values_by_field(field, value):
+    with pytest.raises(ValueError, match=f"^{field}: expected"):
+        TrainConfig.from_dict({field: value})
+    for ok in ({"gamma": 0.1}, {"weight_decay": 0.0}, {"threads": 1}, {"threads": None}, {"device": "cuda:1"}):
+        TrainConfig.from_dict(ok)  # parses without CUDA; availability is checked when training starts
+
+
+def test_validation_set_without_ground_truth_fails_before_training(tmp_path):
+    from PIL import Image
+
+    for view in ("left", "right"):
+        (tmp_path / view).mkdir()
+        Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(tmp_path / view / "0001.png")
+    cfg = TrainConfig.from_dict({**TINY, "max_steps": 1, "val_dataset": "folder", "val_root": str(tmp_path),
+                                 "checkpoint_dir": str(tmp_path / "run")})
+    with pytest.raises(ValueError, match="val_dataset: 'folder' has no ground-truth disparity"):
+        train(cfg)
+    assert not (tmp_path / "run" / "last.pt").exists()  # nothing trained
 
 
 @pytest.mark.slow
