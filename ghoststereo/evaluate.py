@@ -288,12 +288,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_predictor(args):
-    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model
+    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, shipped_checkpoint_path
 
-    if args.checkpoint:
-        if not os.path.isfile(args.checkpoint):
-            raise ValueError(f"checkpoint: file not found: {args.checkpoint}")
-        model = load_model(args.checkpoint)
+    checkpoint = args.checkpoint or shipped_checkpoint_path()
+    if checkpoint:
+        if not os.path.isfile(checkpoint):
+            raise ValueError(f"checkpoint: file not found: {checkpoint}")
+        model = load_model(checkpoint)
     else:
         bar = "!" * 78
         print(f"{bar}\nWARNING: no --checkpoint given: evaluating an UNTRAINED network with random weights.\n"

@@ -38,10 +38,12 @@ DEFAULT_MAX_DISP = 192
 def default_checkpoint_path() -> Optional[Path]:
     """The best weights shipped with the package, or ``None`` while there are none.
 
-    predict, demo and evaluate fall back to this when no ``--checkpoint`` is given; once trained
-    weights ship (e.g. via a future ``ghoststereo.load_pretrained()``), return their path here.
+    predict, demo and evaluate fall back to this when no ``--checkpoint`` is given: the file that
+    ``ghoststereo.load_pretrained()`` reads, when this installation ships it.
     """
-    return None
+    from ghoststereo.models.pretrained import shipped_checkpoint_path
+
+    return shipped_checkpoint_path()
 
 
 UNTRAINED_WARNING = (

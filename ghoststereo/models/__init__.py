@@ -3,5 +3,6 @@
 from ghoststereo.models.ghost_stereo import VARIANTS, GhostStereo, GhostStereoConfig
 from ghoststereo.models.ghostnet import GhostNetEncoder
 from ghoststereo.models.serialization import load_model, save_model
+from ghoststereo.models.pretrained import load_pretrained, shipped_checkpoint_path
 
 __all__ = ["GhostStereo", "GhostStereoConfig", "GhostNetEncoder", "VARIANTS", "save_model", "load_model"]

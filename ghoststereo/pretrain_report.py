@@ -1,0 +1,356 @@
+"""Turn a synthetic pre-training run into the shipped weights and their provenance file.
+
+``python -m ghoststereo.pretrain_report export RUN_DIR [--checkpoint best.pt]`` reads a
+``ghoststereo train`` checkpoint directory and writes, into ``ghoststereo/weights/``:
+
+- ``ghoststereo_synthetic.safetensors``: float16 parameters (``models.pretrained.save_pretrained``);
+- ``ghoststereo_synthetic.json``: the training command(s) and config, package version and git commit,
+  generator version and seeds, steps, images seen, wall time, hardware, torch version, the synthetic
+  validation curve, and the Motorcycle scores of the exported file beside OpenCV SGBM, all measured
+  in this one run.
+
+``python -m ghoststereo.pretrain_report launch RUN_DIR [--resume]`` starts (or resumes from
+``RUN_DIR/last.pt``) the training detached from the terminal at the lowest CPU priority and records
+the command in ``RUN_DIR/launches.jsonl`` so that the export can state it.
+
+The Motorcycle pair (scikit-image's quarter-size Middlebury 2014 copy) is a test set: nothing here
+selects a checkpoint on it; ``best.pt`` is chosen by the run's synthetic validation EPE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import hashlib
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import torch
+
+from ghoststereo import classical, metrics
+
+__all__ = ["motorcycle_scores", "export", "launch", "main", "SGBM_SETTINGS"]
+
+SGBM_SETTINGS = {"mode": "3way", "block_size": 5, "max_disp": 64}
+_REPO = Path(__file__).resolve().parent.parent
+_PROTOCOL = ("Middlebury 2014 Motorcycle, scikit-image copy (quarter size, 741 x 500): every pixel with finite "
+             "ground truth (occluded pixels included, no mask ships), one image, full 741 x 500 resolution; "
+             "bad-t = % of those pixels with |d - gt| > t px")
+
+
+def _scores(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> Dict[str, float]:
+    est = valid & np.isfinite(pred)
+    out = {
+        "epe_px": metrics.epe(pred, gt, valid),
+        "bad1.0_percent": metrics.bad(pred, gt, valid, 1.0),
+        "bad2.0_percent": metrics.bad(pred, gt, valid, 2.0),
+        "coverage_percent": float(100.0 * est.sum() / max(int(valid.sum()), 1)),
+    }
+    if not est.all() and est.any():
+        out["epe_estimated_px"] = metrics.epe(pred, gt, est)
+        out["bad2.0_estimated_percent"] = metrics.bad(pred, gt, est, 2.0)
+    return {k: float(v) for k, v in out.items()}
+
+
+def untrained_network(max_disp: int = 192, seed: int = 0):
+    """The seeded random-init network (what predict/demo run without weights), RNG of the caller untouched."""
+    from ghoststereo.models import GhostStereo, GhostStereoConfig
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return GhostStereo(GhostStereoConfig(max_disp=max_disp)).eval()
+
+
+def motorcycle_scores(model, untrained: bool = True) -> Dict[str, Any]:
+    """The network (and, with ``untrained``, a seeded untrained one) beside SGBM on the Motorcycle pair.
+
+    SGBM is OpenCV's MODE_SGBM_3WAY, block 5, 64 disparities, scored twice: holes filled KITTI-style
+    (``classical.fill_holes``: the fair dense comparison) and with its holes counted as errors.
+    """
+    from ghoststereo.data.datasets import motorcycle_pair
+
+    left, right, gt, valid, _ = motorcycle_pair()
+    valid = valid & np.isfinite(gt)
+    results: Dict[str, Any] = {"protocol": _PROTOCOL, "pixels": int(valid.sum()), "threads": torch.get_num_threads()}
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        out = fn()
+        return out, time.perf_counter() - t0
+
+    with torch.inference_mode():
+        pred, sec = timed(lambda: np.asarray(model.infer(left, right), dtype=np.float32))
+    results["ghoststereo"] = dict(_scores(pred, gt, valid), seconds=sec)
+    if untrained:
+        net = untrained_network(int(model.config.max_disp))
+        with torch.inference_mode():
+            pred_u, sec = timed(lambda: np.asarray(net.infer(left, right), dtype=np.float32))
+        results["ghoststereo_untrained_seed0"] = dict(_scores(pred_u, gt, valid), seconds=sec)
+    raw, sec = timed(lambda: classical.sgbm(left, right, max_disp=SGBM_SETTINGS["max_disp"],
+                                            block_size=SGBM_SETTINGS["block_size"], mode=SGBM_SETTINGS["mode"]))
+    results["sgbm_3way_holes_as_errors"] = dict(_scores(raw, gt, valid), seconds=sec, **SGBM_SETTINGS)
+    filled, fsec = timed(lambda: classical.fill_holes(raw))
+    results["sgbm_3way_filled"] = dict(_scores(filled, gt, valid), seconds=sec + fsec, **SGBM_SETTINGS)
+    return results
+
+
+# --------------------------------------------------------------------------- provenance helpers
+
+
+def _git(*args: str) -> Optional[str]:
+    try:
+        r = subprocess.run(["git", *args], cwd=_REPO, capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() if r.returncode == 0 else None
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def hardware() -> Dict[str, Any]:
+    info: Dict[str, Any] = {"platform": platform.platform(), "python": platform.python_version(),
+                            "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=20).stdout
+    except (OSError, subprocess.SubprocessError):
+        out = ""
+    fields = {}
+    for line in out.splitlines():
+        if ":" in line:
+            k, v = line.split(":", 1)
+            fields[k.strip()] = v.strip()
+    info["cpu_model"] = fields.get("Model name")
+    info["cpus"] = fields.get("CPU(s)")
+    info["cores_per_socket"] = fields.get("Core(s) per socket")
+    info["sockets"] = fields.get("Socket(s)")
+    info["threads_per_core"] = fields.get("Thread(s) per core")
+    info["amx"] = "amx_bf16" in fields.get("Flags", "")
+    return info
+
+
+def _read_jsonl(path: Path) -> List[Dict[str, Any]]:
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line:
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return out
+
+
+def _parse_utc(text: str) -> float:
+    return datetime.datetime.fromisoformat(text).timestamp()
+
+
+def _wall_time(launches: List[Dict[str, Any]], run_dir: Path, checkpoint_mtime: float) -> Optional[float]:
+    """Seconds of training behind the checkpoint: each launch segment from its start to its log's last
+    write, the last one cut at the checkpoint's write (gaps between sessions are not counted)."""
+    total, seen = 0.0, False
+    for rec in launches:
+        start = _parse_utc(rec["started_utc"])
+        if start >= checkpoint_mtime:
+            break
+        log = Path(rec.get("log") or "")
+        log = log if log.is_absolute() else (Path(rec.get("cwd") or _REPO) / log)
+        end = os.path.getmtime(log) if log.is_file() else checkpoint_mtime
+        total += max(0.0, min(end, checkpoint_mtime) - start)
+        seen = True
+    return total if seen else None
+
+
+# --------------------------------------------------------------------------- export
+
+
+def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str | os.PathLike | None = None,
+           evaluate: bool = True) -> Dict[str, Any]:
+    """Write the float16 weights and the provenance JSON from ``RUN_DIR/checkpoint``; returns the provenance."""
+    import ghoststereo
+    from ghoststereo.models import load_model
+    from ghoststereo.models import pretrained
+    from ghoststereo.train import TrainConfig, _build_train_set, _build_val_set, load_checkpoint
+
+    run_dir = Path(run_dir)
+    ckpt_path = Path(checkpoint) if os.path.isabs(checkpoint) else run_dir / checkpoint
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"checkpoint: not found: {ckpt_path} (a ghoststereo train checkpoint directory "
+                                "holds last.pt and best.pt)")
+    out_dir = Path(out_dir) if out_dir is not None else pretrained.WEIGHTS_DIR
+    ckpt = load_checkpoint(str(ckpt_path))
+    model = load_model(str(ckpt_path)).eval()
+    cfg_dict = ckpt.get("train_config") or {}
+    cfg = TrainConfig.from_dict(cfg_dict)
+    world = int(ckpt.get("world_size", 1))
+    step = int(ckpt["step"])
+    weights_path = out_dir / pretrained.SHIPPED_WEIGHTS.name
+    pretrained.save_pretrained(model, weights_path, extra_metadata={
+        "source_checkpoint": ckpt_path.name, "step": str(step), "provenance": pretrained.SHIPPED_PROVENANCE.name})
+    shipped = pretrained.load_pretrained(weights_path)
+
+    launches = _read_jsonl(run_dir / "launches.jsonl")
+    mtime = os.path.getmtime(ckpt_path)
+    config_files = {}
+    for rec in launches:
+        argv = shlex.split(rec.get("command", ""))
+        if "--config" in argv and argv.index("--config") + 1 < len(argv):
+            p = Path(argv[argv.index("--config") + 1])
+            p = p if p.is_absolute() else Path(rec.get("cwd") or _REPO) / p
+            if p.is_file():
+                config_files[str(argv[argv.index("--config") + 1])] = json.loads(p.read_text())
+    curve = _read_jsonl(run_dir / "log.jsonl") or list(ckpt.get("history", []))
+    train_set = _build_train_set(cfg) if cfg.dataset == "synthetic" else None
+    val_set = _build_val_set(cfg)
+    synthetic_py = Path(__file__).resolve().parent / "data" / "synthetic.py"
+    params = sum(p.numel() for p in shipped.parameters())
+
+    prov: Dict[str, Any] = {
+        "format": "ghoststereo-provenance-1",
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "weights": {"file": weights_path.name, "sha256": _sha256(weights_path), "bytes": weights_path.stat().st_size,
+                    "parameter_dtype_on_disk": "float16", "buffers_dtype_on_disk": "float32",
+                    "dtype_after_load": "float32", "parameters": params, "model_config": shipped.config.to_dict()},
+        "source": {"run_dir": str(run_dir), "checkpoint": ckpt_path.name, "checkpoint_sha256": _sha256(ckpt_path),
+                   "selected_by": "lowest synthetic validation EPE (best.pt)" if ckpt_path.name == "best.pt"
+                   else f"explicitly chosen file {ckpt_path.name}",
+                   "best_val_epe_px": ckpt.get("best_val_epe"), "best_step": ckpt.get("best_step")},
+        "training": {
+            "commands": [{k: rec.get(k) for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit",
+                                                  "git_dirty", "torch")} for rec in launches],
+            "config_files": config_files,
+            "resolved_config": cfg_dict,
+            "steps": step,
+            "epoch": ckpt.get("epoch"),
+            "world_size": world,
+            "images_seen": step * cfg.batch_size * world,
+            "crop": cfg.crop,
+            "wall_time_s": _wall_time(launches, run_dir, mtime),
+            "wall_time_note": "from each launch to its log's last write, the last cut at the checkpoint's write; "
+                              "includes periodic validation and checkpointing; machine shared with other work",
+            "checkpoint_written_utc": datetime.datetime.fromtimestamp(mtime, datetime.timezone.utc)
+            .isoformat(timespec="seconds"),
+        },
+        "data": {
+            "generator": "ghoststereo.data.synthetic.SyntheticStereo",
+            "generator_source_sha256": _sha256(synthetic_py),
+            "generator_last_commit": _git("log", "-1", "--format=%H", "--", "ghoststereo/data/synthetic.py"),
+            "train": None if train_set is None else {"seed": train_set.seed, "length": len(train_set),
+                                                     "size": list(train_set.size), "max_disp": train_set.max_disp,
+                                                     "augmentation_seed": f"SeedSequence([{cfg.seed}, epoch, index])"},
+            "validation": None if val_set is None else {
+                "seed": getattr(val_set, "seed", None), "length": len(val_set),
+                "size": list(getattr(val_set, "size", [])), "limit": cfg.val_limit,
+                "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels"},
+            "test_set_note": "the Motorcycle pair is never trained on nor used to choose hyper-parameters or checkpoints",
+        },
+        "software": {"ghoststereo": ghoststereo.__version__, "git_commit_at_export": _git("rev-parse", "HEAD"),
+                     "git_dirty_at_export": bool(_git("status", "--porcelain", "ghoststereo")),
+                     "torch": torch.__version__, "numpy": np.__version__},
+        "hardware": dict(hardware(), torch_threads_training=cfg.threads),
+        "validation_curve": curve,
+    }
+    throughput = run_dir / "throughput.json"
+    if throughput.is_file():
+        prov["throughput_measurements"] = json.loads(throughput.read_text())
+    if evaluate:
+        prov["motorcycle"] = motorcycle_scores(shipped)
+        prov["motorcycle"]["evaluated_file"] = weights_path.name
+    prov_path = out_dir / pretrained.SHIPPED_PROVENANCE.name
+    tmp = prov_path.with_name(prov_path.name + ".tmp")
+    tmp.write_text(json.dumps(prov, indent=2, allow_nan=True) + "\n")
+    os.replace(tmp, prov_path)
+    return prov
+
+
+# --------------------------------------------------------------------------- launch
+
+
+def launch(run_dir: str | os.PathLike, config: str = "configs/pretrain_synthetic.json", resume: bool = False,
+           extra: Sequence[str] = ()) -> int:
+    """Start ``ghoststereo train`` detached (own session, nice 19), logging to RUN_DIR; returns its pid."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    argv = [sys.executable, "-m", "ghoststereo", "train", "--config", config, "--checkpoint-dir", str(run_dir)]
+    if resume:
+        last = run_dir / "last.pt"
+        if not last.is_file():
+            raise FileNotFoundError(f"resume: {last} not found")
+        argv += ["--resume", str(last)]
+    argv += list(extra)
+    n = len(_read_jsonl(run_dir / "launches.jsonl"))
+    log = run_dir / ("train.log" if n == 0 else f"train.{n}.log")
+    command = shlex.join(["python"] + argv[1:])
+    rec = {"command": command, "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+           "cwd": os.getcwd(), "log": str(log), "launcher": f"setsid nice -n 19 <command> > {log} 2>&1",
+           "resume": str(run_dir / "last.pt") if resume else None, "git_commit": _git("rev-parse", "HEAD"),
+           "git_dirty": bool(_git("status", "--porcelain", "ghoststereo")), "torch": torch.__version__}
+    with open(run_dir / "launches.jsonl", "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    with open(log, "ab") as out:
+        proc = subprocess.Popen(["nice", "-n", "19"] + argv, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+    return proc.pid
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m ghoststereo.pretrain_report",
+                                description="Ship the weights of a synthetic pre-training run, with provenance.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    e = sub.add_parser("export", help="write ghoststereo/weights/ghoststereo_synthetic.{safetensors,json}")
+    e.add_argument("run_dir", help="the --checkpoint-dir of the training run")
+    e.add_argument("--checkpoint", default="best.pt", help="file in RUN_DIR (default best.pt: best synthetic "
+                                                           "validation EPE)")
+    e.add_argument("--out-dir", help="where to write (default: the package's weights folder)")
+    e.add_argument("--no-evaluate", action="store_true", help="skip the Motorcycle scores")
+    e.add_argument("--threads", type=int, help="torch threads for the evaluation")
+    l = sub.add_parser("launch", help="start (or --resume) the training run detached, recording the command")
+    l.add_argument("run_dir")
+    l.add_argument("--config", default="configs/pretrain_synthetic.json")
+    l.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    args, extra = p.parse_known_args(argv)
+    try:
+        if args.cmd == "launch":
+            pid = launch(args.run_dir, args.config, args.resume, extra)
+            print(f"started pid {pid}; log and checkpoints in {args.run_dir}")
+            return 0
+        if extra:
+            p.error(f"unrecognized arguments: {' '.join(extra)}")
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        prov = export(args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"pretrain_report: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {prov['weights']['file']} ({prov['weights']['bytes'] / 1e6:.1f} MB) from {prov['source']['checkpoint']} "
+          f"at step {prov['training']['steps']} (validation EPE {prov['source']['best_val_epe_px']})")
+    if "motorcycle" in prov:
+        m = prov["motorcycle"]
+        print(f"Motorcycle: {m['protocol']}")
+        for key in ("ghoststereo", "ghoststereo_untrained_seed0", "sgbm_3way_filled", "sgbm_3way_holes_as_errors"):
+            r = m[key]
+            print(f"  {key:<28} EPE {r['epe_px']:7.2f} px  bad-1.0 {r['bad1.0_percent']:6.2f} %  "
+                  f"bad-2.0 {r['bad2.0_percent']:6.2f} %  coverage {r['coverage_percent']:5.1f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

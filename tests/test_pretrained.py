@@ -1,0 +1,164 @@
+"""The shipped weights, their loader, the default-checkpoint wiring and the export step."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, load_pretrained
+from ghoststereo.models import pretrained
+
+
+def _small_model(seed=0):
+    torch.manual_seed(seed)
+    model = GhostStereo(GhostStereoConfig(max_disp=64))
+    # non-trivial BN statistics, so the buffers' round trip is checked too
+    with torch.no_grad():
+        for name, b in model.named_buffers():
+            if b.is_floating_point():
+                b.copy_(torch.rand_like(b) + 0.5)
+    return model.eval()
+
+
+@pytest.fixture
+def no_shipped(monkeypatch, tmp_path):
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", tmp_path / "absent" / "ghoststereo_synthetic.safetensors")
+
+
+def test_float16_on_disk_float32_after_load(tmp_path):
+    from safetensors import safe_open
+
+    model = _small_model()
+    path = pretrained.save_pretrained(model, tmp_path / "w.safetensors", extra_metadata={"step": "7"})
+    params = {n for n, _ in model.named_parameters()}
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        dtypes = {k: f.get_tensor(k).dtype for k in f.keys()}
+    assert meta["step"] == "7" and meta[pretrained.DTYPE_METADATA_KEY] == "float16"
+    assert all(dtypes[n] == torch.float16 for n in params)
+    assert all(dtypes[n] in (torch.float32, torch.int64) for n in dtypes if n not in params)
+    assert (path.stat().st_mode & 0o044) == 0o044  # readable by everyone once installed
+
+    loaded = load_pretrained(path)
+    assert isinstance(loaded, GhostStereo) and not loaded.training
+    assert loaded.config.to_dict() == model.config.to_dict()
+    own = model.state_dict()
+    for name, t in loaded.state_dict().items():
+        if t.is_floating_point():
+            assert t.dtype == torch.float32, name
+            expected = own[name].half().float() if name in params else own[name]
+            assert torch.equal(t, expected), name
+        else:
+            assert torch.equal(t, own[name]), name
+    # the generic loader reads the same file into the same network
+    generic = load_model(path).state_dict()
+    assert all(torch.equal(generic[k], v) for k, v in loaded.state_dict().items())
+
+
+def test_missing_and_foreign_files(tmp_path, no_shipped):
+    from safetensors.torch import save_file
+
+    assert pretrained.shipped_checkpoint_path() is None
+    with pytest.raises(FileNotFoundError, match="no pretrained weights ship"):
+        load_pretrained()
+    missing = tmp_path / "nope.safetensors"
+    with pytest.raises(FileNotFoundError, match="nope.safetensors"):
+        load_pretrained(missing)
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"x": torch.zeros(2)}, str(foreign))
+    with pytest.raises(ValueError, match="ghoststereo_config"):
+        load_pretrained(foreign)
+    garbage = tmp_path / "garbage.safetensors"
+    garbage.write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="not a readable safetensors"):
+        load_pretrained(garbage)
+    with pytest.raises(ValueError, match=".safetensors"):
+        load_pretrained(__file__)
+
+
+def test_defaults_follow_the_shipped_file(tmp_path, monkeypatch, capsys, no_shipped):
+    from ghoststereo import evaluate, predict
+
+    args = argparse.Namespace(checkpoint=None, device="cpu")
+    assert predict.default_checkpoint_path() is None
+    predict.build_model(None, warn=lambda m: print(m))
+    evaluate._load_predictor(args)
+    out = capsys.readouterr()
+    assert "UNTRAINED" in out.out and "UNTRAINED" in out.err
+
+    model = _small_model(seed=3)
+    path = pretrained.save_pretrained(model, tmp_path / "shipped.safetensors")
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", path)
+    assert predict.default_checkpoint_path() == path
+    from_predict = predict.build_model(None, warn=lambda m: print(m))
+    from_evaluate = evaluate._load_predictor(args)
+    out = capsys.readouterr()
+    assert "UNTRAINED" not in out.out + out.err
+    ref = load_pretrained()
+    for m in (from_predict, from_evaluate):
+        assert m.config.max_disp == 64
+        for (name, a), b in zip(m.state_dict().items(), ref.state_dict().values()):
+            assert torch.equal(a, b), name
+
+
+def test_export_writes_weights_and_provenance(tmp_path):
+    from ghoststereo import pretrain_report
+    from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig
+
+    model = _small_model(seed=5)
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = TrainConfig(max_disp=64, batch_size=3, synthetic_length=20, val_length=4, synthetic_size=[64, 128],
+                      crop=[64, 96], seed=11, checkpoint_dir=str(run))
+    history = [{"step": 0, "epoch": 0, "epe": 9.0, "d1": 80.0, "images": 4},
+               {"step": 5, "epoch": 1, "epe": 4.0, "d1": 40.0, "images": 4}]
+    torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
+                "step": 5, "epoch": 1, "train_config": cfg.to_dict(), "best_val_epe": 4.0, "best_step": 5,
+                "history": history, "world_size": 2}, run / "best.pt")
+    (run / "log.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
+    (run / "launches.jsonl").write_text(json.dumps({"command": "python -m ghoststereo train --seed 11",
+                                                    "started_utc": "2000-01-01T00:00:00+00:00",
+                                                    "log": str(run / "missing.log")}) + "\n")
+    out = tmp_path / "weights"
+    rc = pretrain_report.main(["export", str(run), "--out-dir", str(out), "--no-evaluate"])
+    assert rc == 0
+    prov = json.loads((out / "ghoststereo_synthetic.json").read_text())
+    loaded = load_pretrained(out / "ghoststereo_synthetic.safetensors")
+    assert loaded.config.max_disp == 64
+    assert prov["training"]["steps"] == 5 and prov["training"]["images_seen"] == 5 * 3 * 2
+    assert prov["training"]["commands"][0]["command"] == "python -m ghoststereo train --seed 11"
+    assert prov["training"]["wall_time_s"] > 0
+    assert prov["data"]["train"]["seed"] == 11 and prov["data"]["validation"]["seed"] != 11
+    assert prov["validation_curve"] == history
+    assert prov["source"]["best_step"] == 5 and "motorcycle" not in prov
+    assert prov["weights"]["parameters"] == sum(p.numel() for p in model.parameters())
+    assert prov["hardware"]["torch"] == torch.__version__ and prov["software"]["ghoststereo"]
+    assert pretrain_report.main(["export", str(tmp_path / "nothing")]) == 2
+
+
+def _motorcycle_bad2(model) -> float:
+    from ghoststereo import metrics
+    from ghoststereo.data.datasets import motorcycle_pair
+
+    left, right, gt, valid, _ = motorcycle_pair()
+    with torch.inference_mode():
+        pred = model.infer(left, right)
+    return metrics.bad(pred, gt, valid & np.isfinite(gt), 2.0)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(pretrained.shipped_checkpoint_path() is None,
+                    reason="ghoststereo/weights/ghoststereo_synthetic.safetensors is not shipped in this checkout "
+                           "(export it with `python -m ghoststereo.pretrain_report export RUN_DIR`)")
+def test_shipped_weights_far_better_than_untrained():
+    from ghoststereo.pretrain_report import untrained_network
+
+    model = load_pretrained()
+    assert not model.training and model.config.max_disp == 192
+    assert all(t.dtype == torch.float32 for t in model.state_dict().values() if t.is_floating_point())
+    trained = _motorcycle_bad2(model)
+    untrained = _motorcycle_bad2(untrained_network(192, seed=0))
+    # a guard that file, loader and preprocessing agree; not a quality claim
+    assert trained <= untrained - 30.0, (trained, untrained)
