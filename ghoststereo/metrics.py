@@ -34,6 +34,7 @@ __all__ = [
     "evaluate_image",
     "evaluate_batch",
     "MetricAccumulator",
+    "summary_from_totals",
 ]
 
 
@@ -299,22 +300,47 @@ class MetricAccumulator:
             raise ValueError(f"valids, nocs, names: expected {b} entries each")
         return [self.update(p, g, v, n, nm) for p, g, v, n, nm in zip(preds, gts, valids, nocs, names)]
 
-    def summary(self) -> dict:
+    def totals(self) -> Dict[str, float]:
+        """The additive totals behind ``summary()``: per metric, the sum of the per-image values
+        (per-image averaging) or of the per-pixel numerators (pooled), plus ``images``,
+        ``images_empty`` and ``pixels``. Totals of disjoint shards (e.g. DDP ranks) add up
+        key by key; ``summary_from_totals`` turns the sum into the summary."""
         proto = self.protocol
         scored = [r for r in self._rows if r["pixels"] > 0]
-        out: dict = {}
+        out: Dict[str, float] = {}
         for n in proto.metrics:
-            kind = _metric_kind(n)[0]
             if proto.averaging == "pooled":
-                total = sum(r["pixels"] for r in scored)
-                out[n] = _value(kind, sum(r["_sums"][n] for r in scored), total)
+                out[n] = float(sum(r["_sums"][n] for r in scored))
             else:
-                out[n] = float(np.mean([r[n] for r in scored])) if scored else math.nan
+                out[n] = float(sum(r[n] for r in scored))
         out["images"] = len(scored)
         out["images_empty"] = len(self._rows) - len(scored)
         out["pixels"] = int(sum(r["pixels"] for r in scored))
-        out["protocol"] = proto.describe()
         return out
+
+    def summary(self) -> dict:
+        return summary_from_totals(self.protocol, self.totals())
+
+
+def summary_from_totals(protocol: Protocol, totals: Dict[str, float]) -> dict:
+    """``MetricAccumulator.summary()`` from its ``totals()`` (possibly summed over shards)."""
+    if not isinstance(protocol, Protocol):
+        raise ValueError(f"protocol: expected a Protocol, got {type(protocol).__name__}")
+    missing = [k for k in (*protocol.metrics, "images", "pixels") if k not in totals]
+    if missing:
+        raise ValueError(f"totals: expected the keys of MetricAccumulator.totals(), missing {missing}")
+    images, pixels = int(totals["images"]), int(totals["pixels"])
+    out: dict = {}
+    for n in protocol.metrics:
+        if protocol.averaging == "pooled":
+            out[n] = _value(_metric_kind(n)[0], float(totals[n]), pixels)
+        else:
+            out[n] = float(totals[n]) / images if images else math.nan
+    out["images"] = images
+    out["images_empty"] = int(totals.get("images_empty", 0))
+    out["pixels"] = pixels
+    out["protocol"] = protocol.describe()
+    return out
 
 
 def _batch(x, name: str) -> list:

@@ -130,3 +130,35 @@ def test_accumulator_batches_and_reset():
     assert len(acc) == 0 and math.isnan(acc.summary()["epe"])
     with pytest.raises(ValueError, match="protocol"):
         MetricAccumulator("sceneflow")
+
+
+@pytest.mark.parametrize("averaging", ["per_image", "pooled"])
+def test_totals_of_shards_add_up_to_the_whole_set(averaging):
+    # Three images of different sizes scored by two "ranks"; their totals summed key by key give the
+    # summary of one accumulator over all three (what a DDP all-reduce of the totals relies on).
+    rng = np.random.default_rng(3)
+    gts = [rng.uniform(1, 60, (h, w)).astype(np.float32) for h, w in ((4, 6), (5, 3), (2, 2))]
+    preds = [g + rng.normal(0, 4, g.shape).astype(np.float32) for g in gts]
+    gts.append(np.zeros((3, 3), np.float32))  # nothing to score
+    preds.append(np.zeros((3, 3), np.float32))
+    proto = Protocol(name="t", metrics=("epe", "d1", "bad2.0"), averaging=averaging)
+    whole, shard_a, shard_b = MetricAccumulator(proto), MetricAccumulator(proto), MetricAccumulator(proto)
+    for i, (p, g) in enumerate(zip(preds, gts)):
+        whole.update(p, g)
+        (shard_a if i % 2 == 0 else shard_b).update(p, g)
+    ta, tb = shard_a.totals(), shard_b.totals()
+    assert set(ta) == {"epe", "d1", "bad2.0", "images", "images_empty", "pixels"}
+    assert (ta["images"], tb["images"], tb["images_empty"]) == (2, 1, 1)
+    summed = {k: ta[k] + tb[k] for k in ta}
+    got, want = metrics.summary_from_totals(proto, summed), whole.summary()
+    assert got.keys() == want.keys() and got["images"] == 3 and got["images_empty"] == 1
+    for n in proto.metrics:
+        assert got[n] == pytest.approx(want[n], rel=1e-12)
+    rows = whole.rows[:3]
+    if averaging == "per_image":
+        assert want["epe"] == pytest.approx(sum(r["epe"] for r in rows) / 3, rel=1e-12)
+    else:
+        assert want["epe"] == pytest.approx(sum(r["epe"] * r["pixels"] for r in rows) / want["pixels"], rel=1e-12)
+    assert math.isnan(metrics.summary_from_totals(proto, MetricAccumulator(proto).totals())["epe"])
+    with pytest.raises(ValueError, match="totals"):
+        metrics.summary_from_totals(proto, {"epe": 1.0})
