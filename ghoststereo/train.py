@@ -195,11 +195,7 @@ def _init_distributed(device: str) -> _Dist:
 
 
 def _all_mean(values: Sequence[float], dist: _Dist, device) -> List[float]:
-    if not dist.enabled:
-        return [float(v) for v in values]
-    t = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
-    torch_dist.all_reduce(t)
-    return (t / dist.world).tolist()
+    return [v / dist.world for v in _all_sum(values, dist, device)]
 
 
 def _all_sum(values: Sequence[float], dist: _Dist, device) -> List[float]:
@@ -279,7 +275,7 @@ def _build_train_set(cfg: TrainConfig):
 def _build_val_set(cfg: TrainConfig):
     from ghoststereo.data.datasets import build_dataset
 
-    name = cfg.val_dataset or ("synthetic" if cfg.dataset == "synthetic" else None)
+    name = _val_name(cfg)
     if name is None:
         return None
     if name == "synthetic":
@@ -382,16 +378,27 @@ def _sync_buffers(module: torch.nn.Module, dist: "_Dist") -> None:
 # --------------------------------------------------------------------------- validation
 
 
+def _val_name(cfg: TrainConfig) -> Optional[str]:
+    return cfg.val_dataset or ("synthetic" if cfg.dataset == "synthetic" else None)
+
+
+def _val_protocol(cfg: TrainConfig) -> "metrics.Protocol":
+    """The SceneFlow rule at the training range: 0 < gt < max_disp, all pixels, per-image mean."""
+    return metrics.get_protocol("sceneflow", max_disp=cfg.max_disp, metrics=("epe", "d1"),
+                                resolution="as loaded").with_(name=f"validation on {_val_name(cfg)}")
+
+
 @torch.no_grad()
 def _validate(model, val_set, cfg: TrainConfig, dist: _Dist, device) -> Dict[str, float]:
-    """Per-image mean EPE / D1 over 0 < gt < max_disp (SceneFlow rule), sharded over ranks."""
+    """``_val_protocol`` EPE / D1 over the validation set, sharded over ranks (totals all-reduced)."""
     from ghoststereo.data.transforms import eval_transform
 
     transform = eval_transform()
+    protocol = _val_protocol(cfg)
+    acc = metrics.MetricAccumulator(protocol)
     n = len(val_set) if cfg.val_limit is None else min(cfg.val_limit, len(val_set))
     was_training = model.training
     model.eval()
-    sums = [0.0, 0.0, 0.0]  # epe, d1, images
     for i in range(dist.rank, n, dist.world):
         item = transform(val_set[i])
         left, pads = pad_to_multiple(item["left"][None].to(device), 32)
@@ -401,19 +408,12 @@ def _validate(model, val_set, cfg: TrainConfig, dist: _Dist, device) -> Dict[str
         if isinstance(pred, (tuple, list)):
             pred = pred[0]
         pred = unpad(pred.float(), pads)[0].cpu()
-        gt = item["disp"]
-        mask = disparity_mask(gt, cfg.max_disp, item.get("valid")).numpy()
-        if not mask.any():
-            continue
-        sums[0] += metrics.epe(pred, gt, mask)
-        sums[1] += metrics.d1(pred, gt, mask)
-        sums[2] += 1
+        acc.update(pred, item["disp"], valid=item.get("valid"), name=str(i))
     model.train(was_training)
-    total = _all_sum(sums, dist, device)
-    images = int(total[2])
-    if images == 0:
-        return {"epe": math.nan, "d1": math.nan, "images": 0}
-    return {"epe": total[0] / images, "d1": total[1] / images, "images": images}
+    local = acc.totals()
+    keys = sorted(local)
+    total = metrics.summary_from_totals(protocol, dict(zip(keys, _all_sum([local[k] for k in keys], dist, device))))
+    return {"epe": total["epe"], "d1": total["d1"], "images": total["images"]}
 
 
 # --------------------------------------------------------------------------- training
@@ -541,7 +541,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         history.append(res)
         if dist.main:
             bar.write(f"[val] step {step}: EPE {res['epe']:.4f} px, D1 {res['d1']:.2f} % over {res['images']} "
-                      f"image(s) (0 < gt < {cfg.max_disp}, all pixels, per-image mean)")
+                      f"image(s) ({_val_protocol(cfg).describe()})")
             if out_dir:
                 with open(os.path.join(out_dir, "log.jsonl"), "a") as f:
                     f.write(json.dumps(res) + "\n")

@@ -138,3 +138,61 @@ def test_worker_count_and_bf16(tmp_path):
     assert bf16["losses"] != in_process["losses"]
     assert bf16["losses"][0] == pytest.approx(in_process["losses"][0], rel=0.05)
     assert math.isfinite(bf16["val"][-1]["epe"])
+
+
+class _ConstantDisparity(torch.nn.Module):
+    """Predicts the same disparity everywhere: _validate's scoring is then checkable by hand."""
+
+    def __init__(self, value):
+        super().__init__()
+        self.value = torch.nn.Parameter(torch.tensor(float(value)))
+
+    def forward(self, left, right):
+        return self.value.expand(left.shape[0], *left.shape[2:]).clone()
+
+
+def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypatch):
+    from ghoststereo import metrics, train as train_mod
+    from ghoststereo.data.datasets import build_dataset
+    from ghoststereo.data.transforms import eval_transform
+
+    cfg = TrainConfig.from_dict({**TINY, "max_disp": 48})
+    items = list(build_dataset("synthetic", length=3, size=(32, 64), max_disp=48, seed=5))
+    items.append({**items[0], "disp": np.zeros_like(items[0]["disp"])})  # no pixel to score: skipped
+    model = _ConstantDisparity(7.0)
+    res = train_mod._validate(model, items, cfg, train_mod._Dist(), torch.device("cpu"))
+
+    proto = train_mod._val_protocol(cfg)
+    assert (proto.max_disp, proto.pixels, proto.averaging, proto.metrics) == (48, "all", "per_image", ("epe", "d1"))
+    acc = metrics.MetricAccumulator(proto)
+    for it in map(eval_transform(), items):
+        acc.update(torch.full(it["disp"].shape, 7.0), it["disp"], valid=it["valid"])
+    want = acc.summary()
+    assert res == {"epe": want["epe"], "d1": want["d1"], "images": 3}
+    # by hand, the per-image mean of |7 - gt| over 0 < gt < 48
+    by_hand = []
+    for it in items[:3]:
+        g = it["disp"][(it["disp"] > 0) & (it["disp"] < 48)].astype(np.float64)
+        by_hand.append(np.abs(7.0 - g).mean())
+    assert res["epe"] == pytest.approx(sum(by_hand) / 3, rel=1e-12)
+
+    # Two ranks: each scores its shard; the element-wise sum of their totals (the all-reduce) gives
+    # the single-process result.
+    local = {}
+
+    def record(rank):
+        def fake_all_sum(values, dist, device):
+            local[rank] = list(values)
+            return [float(v) for v in values]
+        return fake_all_sum
+
+    for rank in (0, 1):
+        monkeypatch.setattr(train_mod, "_all_sum", record(rank))
+        train_mod._validate(model, items, cfg, train_mod._Dist(rank=rank, world=2), torch.device("cpu"))
+    monkeypatch.setattr(train_mod, "_all_sum", lambda values, dist, device: [a + b for a, b in zip(local[0], local[1])])
+    sharded = train_mod._validate(model, items, cfg, train_mod._Dist(rank=0, world=2), torch.device("cpu"))
+    assert sharded["images"] == 3 and sharded["epe"] == pytest.approx(res["epe"], rel=1e-12)
+    assert sharded["d1"] == pytest.approx(res["d1"], rel=1e-12)
+    # _all_mean is _all_sum / world: two ranks with 2 and 6 give 4.
+    monkeypatch.setattr(train_mod, "_all_sum", lambda values, dist, device: [v + (v + 4.0) for v in values])
+    assert train_mod._all_mean([2.0], train_mod._Dist(rank=0, world=2), None) == [4.0]
