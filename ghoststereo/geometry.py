@@ -183,37 +183,49 @@ def _numbers(value) -> np.ndarray:
     return np.asarray(value, dtype=np.float64).ravel()
 
 
+def _from_keys(keys: Dict, unit: str) -> Calibration:
+    """The one place a Calibration is built: from the keys ``data.io`` derives (f, fy, cx, cy, baseline, doffs)."""
+    return Calibration(fx=float(keys["f"]), fy=float(keys["fy"]), cx=float(keys["cx"]), cy=float(keys["cy"]),
+                       baseline=float(keys["baseline"]), doffs=float(keys.get("doffs", 0.0)), unit=unit)
+
+
 def calibration_from_middlebury(calib: Dict) -> Calibration:
-    """Middlebury 2014 / ETH3D ``calib.txt`` (keys cam0, doffs, baseline; baseline in mm)."""
+    """Middlebury 2014 / ETH3D ``calib.txt`` values (keys cam0, doffs, baseline; baseline in mm), e.g. from
+    ``data.io.read_calib``; matrices may be arrays, lists or ``[a b c; ...]`` text. The derived values
+    (doffs from cam1 when the file lacks it) come from ``data.io.middlebury_calib_keys``."""
+    from ghoststereo.data import io
+
     if "cam0" not in calib:
         raise ValueError("calib: expected a 'cam0' entry (Middlebury/ETH3D calib.txt)")
-    k = _numbers(calib["cam0"])
-    if k.size != 9:
-        raise ValueError(f"calib: expected cam0 to be a 3x3 matrix, got {k.size} numbers")
     if "baseline" not in calib:
         raise ValueError("calib: expected a 'baseline' entry (Middlebury/ETH3D calib.txt)")
-    doffs = float(_numbers(calib["doffs"])[0]) if "doffs" in calib else 0.0
-    if "cam1" in calib and "doffs" not in calib:
-        doffs = float(_numbers(calib["cam1"])[2] - k[2])
-    return Calibration(fx=float(k[0]), fy=float(k[4]), cx=float(k[2]), cy=float(k[5]),
-                       baseline=float(_numbers(calib["baseline"])[0]), doffs=doffs, unit="mm")
+    values = {}
+    for key in ("cam0", "cam1"):
+        if key in calib:
+            k = _numbers(calib[key])
+            if k.size != 9:
+                raise ValueError(f"calib: expected {key} to be a 3x3 matrix, got {k.size} numbers")
+            values[key] = k.reshape(3, 3)
+    if "doffs" in calib:
+        values["doffs"] = float(_numbers(calib["doffs"])[0])
+    keys = io.middlebury_calib_keys(values)
+    keys["baseline"] = float(_numbers(calib["baseline"])[0])
+    return _from_keys(keys, "mm")
 
 
 def calibration_from_kitti(calib: Dict, left: str = "2", right: str = "3") -> Calibration:
-    """KITTI projection matrices: ``P2/P3`` (odometry/object calib) or ``P_rect_02/P_rect_03`` (cam_to_cam).
+    """KITTI projection matrices: ``P2/P3`` (odometry/object calib) or ``P_rect_02/P_rect_03`` (cam_to_cam),
+    e.g. from ``data.io.read_kitti_calib``. Focal, principal point, baseline (metres, from the x
+    translations) and doffs come from ``data.io.kitti_calib_keys``; swapped cameras give a negative
+    baseline and a ValueError rather than a silently mirrored rig."""
+    from ghoststereo.data import io
 
-    Baseline = (P_left[0,3] - P_right[0,3]) / fx, in metres; rectified cameras share cx, so doffs = 0.
-    """
     for kl, kr in ((f"P{left}", f"P{right}"), (f"P_rect_0{left}", f"P_rect_0{right}")):
         if kl in calib and kr in calib:
             pl, pr = _numbers(calib[kl]), _numbers(calib[kr])
             if pl.size != 12 or pr.size != 12:
                 raise ValueError(f"calib: expected 3x4 projection matrices for {kl}/{kr}")
-            pl, pr = pl.reshape(3, 4), pr.reshape(3, 4)
-            fx = float(pl[0, 0])
-            baseline = (pl[0, 3] - pr[0, 3]) / fx
-            return Calibration(fx=fx, fy=float(pl[1, 1]), cx=float(pl[0, 2]), cy=float(pl[1, 2]),
-                               baseline=float(abs(baseline)), doffs=float(pr[0, 2] - pl[0, 2]), unit="m")
+            return _from_keys(io.kitti_calib_keys(pl.reshape(3, 4), pr.reshape(3, 4)), "m")
     raise ValueError(f"calib: expected KITTI projection matrices P{left}/P{right} or P_rect_0{left}/P_rect_0{right}")
 
 
@@ -229,7 +241,10 @@ def load_calibration(path: PathLike) -> Calibration:
     except OSError as exc:
         raise ValueError(f"calib: cannot read {path}: {exc}") from exc
     if re.search(r"^\s*cam0\s*=", text, flags=re.M):
-        return calibration_from_middlebury(io.read_calib(p))
+        calib = io.read_calib(p)
+        if "baseline" not in calib:
+            raise ValueError("calib: expected a 'baseline' entry (Middlebury/ETH3D calib.txt)")
+        return _from_keys(calib, "mm")
     if re.search(r"^\s*(P2|P_rect_02)\s*:", text, flags=re.M):
-        return calibration_from_kitti(io.read_kitti_calib(p))
+        return _from_keys(io.read_kitti_calib(p), "m")
     raise ValueError(f"calib: {path} is neither a Middlebury/ETH3D calib.txt (cam0=...) nor a KITTI calib (P2:/P_rect_02:)")

@@ -104,6 +104,43 @@ def test_calibration_files(tmp_path):
     assert (half.fx, half.cx, half.doffs, half.baseline) == (3997.684 / 2, 1176.728 / 2, 131.111 / 2, 193.001)
 
 
+def test_calibration_is_built_from_the_io_derived_keys(tmp_path):
+    from ghoststereo.data import io
+
+    # The right camera's P3 with its own focal length: the baseline is t_x(left) - t_x(right) with each
+    # t_x = P[0,3] / P[0,0] (io's formula), not (P2[0,3] - P3[0,3]) / fx_left.
+    kitti = KITTI.replace("P3: 7.215377e+02", "P3: 7.300000e+02")
+    (tmp_path / "k.txt").write_text(kitti)
+    keys = io.read_kitti_calib(tmp_path / "k.txt")
+    k = geometry.load_calibration(tmp_path / "k.txt")
+    assert (k.fx, k.fy, k.cx, k.cy, k.baseline, k.doffs) == (
+        keys["f"], keys["fy"], keys["cx"], keys["cy"], keys["baseline"], keys["doffs"])
+    assert k.baseline == pytest.approx(44.85728 / 721.5377 + 339.5242 / 730.0, rel=1e-12)
+    assert geometry.calibration_from_kitti(keys) == k
+    assert geometry.calibration_from_kitti({key: str(v) for key, v in keys.items() if key in ("P2", "P3")}) == k
+
+    # Swapped cameras give a negative baseline: an error, not a silently mirrored rig (no abs()).
+    with pytest.raises(ValueError, match="baseline"):
+        geometry.calibration_from_kitti(keys, left="3", right="2")
+
+    # Middlebury / ETH3D: doffs from the file, else from cam1, by io's rule; text matrices accepted.
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY.replace("doffs=131.111\n", ""))
+    mk = io.read_calib(tmp_path / "calib.txt")
+    m = geometry.load_calibration(tmp_path / "calib.txt")
+    assert (m.fx, m.cx, m.cy, m.doffs, m.baseline) == (mk["f"], mk["cx"], mk["cy"], mk["doffs"], mk["baseline"])
+    assert m.doffs == pytest.approx(1307.839 - 1176.728)
+    text = {"cam0": "[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]",
+            "cam1": "[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]", "baseline": "193.001"}
+    assert geometry.calibration_from_middlebury(text) == m
+    assert geometry.calibration_from_middlebury({**text, "doffs": 5}).doffs == 5.0
+    assert geometry.calibration_from_middlebury({"cam0": text["cam0"], "baseline": 1.0}).doffs == 0.0
+    with pytest.raises(ValueError, match="baseline"):
+        geometry.calibration_from_middlebury({"cam0": text["cam0"]})
+    (tmp_path / "nob.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\n")
+    with pytest.raises(ValueError, match="baseline"):
+        geometry.load_calibration(tmp_path / "nob.txt")
+
+
 def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
     from PIL import Image
 

@@ -23,6 +23,8 @@ __all__ = [
     "read_image",
     "read_calib",
     "read_kitti_calib",
+    "middlebury_calib_keys",
+    "kitti_calib_keys",
     "read_disparity",
 ]
 
@@ -277,18 +279,35 @@ def read_calib(path: PathLike) -> Dict[str, object]:
                 out[key] = _parse_number(value)
     if "cam0" not in out:
         raise ValueError(f"path: {path!r} has no 'cam0=[...]' line, expected a Middlebury/ETH3D calib.txt")
-    cam0 = out["cam0"]
+    out.update(middlebury_calib_keys(out))
+    for key in ("baseline", "dyavg", "dymax"):
+        if key in out and isinstance(out[key], (int, float)):
+            out[key] = float(out[key])
+    return out
+
+
+def middlebury_calib_keys(values: Dict[str, object]) -> Dict[str, float]:
+    """The keys ``read_calib`` derives from ``cam0`` (3x3) and, if present, ``cam1`` and ``doffs``:
+    ``f`` (= ``fx``), ``fy``, ``cx``, ``cy``, ``cx1`` and ``doffs`` (the file's, else ``cx1 - cx``)."""
+    cam0 = np.asarray(values["cam0"], dtype=np.float64)
+    if cam0.shape != (3, 3):
+        raise ValueError(f"cam0: expected a 3x3 matrix, got shape {cam0.shape}")
+    out: Dict[str, float] = {}
     out["f"] = out["fx"] = float(cam0[0, 0])
     out["fy"] = float(cam0[1, 1])
     out["cx"] = float(cam0[0, 2])
     out["cy"] = float(cam0[1, 2])
-    if "cam1" in out:
-        out["cx1"] = float(out["cam1"][0, 2])
-        if "doffs" not in out:
-            out["doffs"] = out["cx1"] - out["cx"]
-    for key in ("doffs", "baseline", "dyavg", "dymax"):
-        if key in out and isinstance(out[key], (int, float)):
-            out[key] = float(out[key])
+    if "cam1" in values:
+        cam1 = np.asarray(values["cam1"], dtype=np.float64)
+        if cam1.shape != (3, 3):
+            raise ValueError(f"cam1: expected a 3x3 matrix, got shape {cam1.shape}")
+        out["cx1"] = float(cam1[0, 2])
+    if "doffs" in values:
+        if isinstance(values["doffs"], bool) or not isinstance(values["doffs"], (int, float, np.number)):
+            raise ValueError(f"doffs: expected a number of pixels, got {values['doffs']!r}")
+        out["doffs"] = float(values["doffs"])
+    elif "cx1" in out:
+        out["doffs"] = out["cx1"] - out["cx"]
     return out
 
 
@@ -324,10 +343,25 @@ def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3)) -> Dict[str
     pl, pr = mats
     out: Dict[str, object] = dict(raw)
     out["P_left"], out["P_right"] = pl, pr
-    f = float(pl[0, 0])
-    if f <= 0:
-        raise ValueError(f"path: {path!r} has focal length {f}, expected > 0")
-    out["f"] = out["fx"] = f
+    if not float(pl[0, 0]) > 0:
+        raise ValueError(f"path: {path!r} has focal length {float(pl[0, 0])}, expected > 0")
+    out.update(kitti_calib_keys(pl, pr))
+    return out
+
+
+def kitti_calib_keys(p_left, p_right) -> Dict[str, float]:
+    """The keys ``read_kitti_calib`` derives from the rectified 3x4 projection matrices of the left and
+    right camera: ``f`` (= ``fx``), ``fy``, ``cx``, ``cy`` (px), ``baseline`` (metres; positive when the
+    right camera is to the right) and ``doffs`` (px, ``cx_right - cx_left``)."""
+    pl = np.asarray(p_left, dtype=np.float64)
+    pr = np.asarray(p_right, dtype=np.float64)
+    for name, m in (("p_left", pl), ("p_right", pr)):
+        if m.shape != (3, 4):
+            raise ValueError(f"{name}: expected a 3x4 projection matrix, got shape {m.shape}")
+        if not m[0, 0] > 0:
+            raise ValueError(f"{name}: expected a positive focal length P[0,0], got {m[0, 0]}")
+    out: Dict[str, float] = {}
+    out["f"] = out["fx"] = float(pl[0, 0])
     out["fy"] = float(pl[1, 1])
     out["cx"] = float(pl[0, 2])
     out["cy"] = float(pl[1, 2])
