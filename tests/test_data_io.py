@@ -266,3 +266,30 @@ def test_read_kitti_calib_both_styles(tmp_path):
     assert read_kitti_calib(q)["baseline"] == pytest.approx(c["baseline"])
     with pytest.raises(ValueError, match="P_rect_01"):
         read_kitti_calib(p, cams=(0, 1))
+
+
+
+def test_derived_calib_keys_by_hand():
+    from ghoststereo.data.io import kitti_calib_keys, middlebury_calib_keys
+
+    pl = np.array([[700.0, 0, 600, 70.0], [0, 710, 170, 0], [0, 0, 1, 0]])
+    pr = np.array([[700.0, 0, 602, -280.0], [0, 710, 170, 0], [0, 0, 1, 0]])
+    k = kitti_calib_keys(pl, pr)
+    assert (k["f"], k["fy"], k["cx"], k["cy"], k["doffs"]) == (700.0, 710.0, 600.0, 170.0, 2.0)
+    assert k["baseline"] == pytest.approx(0.5)  # t_x 0.1 m - (-0.4 m)
+    assert kitti_calib_keys(pr, pl)["baseline"] == pytest.approx(-0.5)  # the sign is kept, never abs()
+    with pytest.raises(ValueError, match="p_right: expected a 3x4"):
+        kitti_calib_keys(pl, pr[:, :3])
+    with pytest.raises(ValueError, match="p_left: expected a positive focal"):
+        kitti_calib_keys(-pl, pr)
+    cam0 = np.array([[500.0, 0, 300], [0, 501, 200], [0, 0, 1]])
+    cam1 = cam0.copy()
+    cam1[0, 2] = 310
+    m = middlebury_calib_keys({"cam0": cam0, "cam1": cam1})
+    assert (m["f"], m["fy"], m["cx"], m["cy"], m["cx1"], m["doffs"]) == (500.0, 501.0, 300.0, 200.0, 310.0, 10.0)
+    assert middlebury_calib_keys({"cam0": cam0, "cam1": cam1, "doffs": 4})["doffs"] == 4.0
+    assert "doffs" not in middlebury_calib_keys({"cam0": cam0})
+    with pytest.raises(ValueError, match="doffs: expected a number"):
+        middlebury_calib_keys({"cam0": cam0, "doffs": "x"})
+    with pytest.raises(ValueError, match="cam1: expected a 3x3"):
+        middlebury_calib_keys({"cam0": cam0, "cam1": cam0[:2]})
