@@ -233,7 +233,7 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         "training": {
             "commands": [{k: rec.get(k) for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit",
                                                   "git_dirty", "torch")} for rec in launches],
-            "config_files": config_files,
+            "config_files_at_export": config_files,
             "resolved_config": cfg_dict,
             "steps": step,
             "epoch": ckpt.get("epoch"),
