@@ -21,13 +21,7 @@ EXIT_INPUT = 1
 EXIT_USAGE = 2
 
 
-class UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one 'error:' line instead of argparse's usage block
-        raise UsageError(f"{self.prog}: {message}")
+from ghoststereo._cli_util import OneLineParser as _Parser, UsageError  # noqa: E402  (shared with train/evaluate)
 
 
 def _positive_int(text: str) -> int:

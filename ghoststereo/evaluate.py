@@ -254,7 +254,9 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ghoststereo evaluate",
+    from ghoststereo._cli_util import OneLineParser
+
+    p = OneLineParser(prog="ghoststereo evaluate",
                                 description="Evaluate under a benchmark's protocol (printed with every number).")
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", help="dataset root (not needed for synthetic)")
@@ -263,7 +265,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-predictions", metavar="DIR",
                    help="write predictions in the dataset's format (KITTI disp_0/*.png 16-bit, PFM otherwise)")
     p.add_argument("--max-disp", type=float,
-                   help="override the protocol's upper bound of the mask 0 < gt < max_disp (0: no bound)")
+                   help="override the protocol's upper bound of the mask 0 < gt < max_disp (0: no bound); "
+                        "scoring only, it does not change the synthetic scenes (see --synthetic-max-disp)")
+    p.add_argument("--synthetic-max-disp", type=int, default=192, metavar="N",
+                   help="synthetic dataset only: largest disparity the generated scenes contain (default 192)")
     p.add_argument("--inclusive", action="store_true", help="use gt <= max_disp")
     p.add_argument("--pixels", choices=["all", "noc"], help="override the protocol's pixel set")
     p.add_argument("--averaging", choices=["per_image", "pooled"], help="override the protocol's averaging")
@@ -288,21 +293,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _load_predictor(args):
-    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, shipped_checkpoint_path
+    # the same construction as `ghoststereo predict`: shipped weights by default, a ValueError for a bad
+    # checkpoint or an unavailable device, seeded untrained weights on a private RNG stream otherwise
+    from ghoststereo.predict import build_model
 
-    checkpoint = args.checkpoint or shipped_checkpoint_path()
-    if checkpoint:
-        if not os.path.isfile(checkpoint):
-            raise ValueError(f"checkpoint: file not found: {checkpoint}")
-        model = load_model(checkpoint)
-    else:
-        bar = "!" * 78
-        print(f"{bar}\nWARNING: no --checkpoint given: evaluating an UNTRAINED network with random weights.\n"
-              f"The numbers below measure nothing but the pipeline.\n{bar}", file=sys.stderr)
-        torch.manual_seed(0)
-        model = GhostStereo(GhostStereoConfig())
-    model.to(torch.device(args.device)).eval()
-    return model
+    return build_model(args.checkpoint, device=args.device)
 
 
 def _build_eval_set(args):
@@ -311,7 +306,7 @@ def _build_eval_set(args):
     kwargs: Dict[str, Any] = {}
     if args.dataset == "synthetic":
         kwargs = {"length": args.limit or 16, "size": tuple(args.size), "seed": args.seed,
-                  "max_disp": args.max_disp or 192}
+                  "max_disp": args.synthetic_max_disp}
     if args.dataset == "middlebury":
         kwargs["resolution"] = args.resolution
     split = args.split or {"kitti12": "all", "kitti15": "all", "sceneflow": "test"}.get(args.dataset)
@@ -321,7 +316,11 @@ def _build_eval_set(args):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``ghoststereo evaluate``. Bad input raises ValueError and bad usage ``_cli_util.UsageError``;
+    ``cli.main`` turns them into one ``error:`` line with exit 1 and 2."""
     args = build_parser().parse_args(argv)
+    if args.synthetic_max_disp < 1:
+        raise ValueError(f"synthetic-max-disp: expected a positive integer, got {args.synthetic_max_disp}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     overrides: Dict[str, Any] = {}
@@ -345,19 +344,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         overrides["resolution"] = f"full ({args.size[1]}x{args.size[0]} synthetic)"
     elif args.dataset == "folder":
         overrides["resolution"] = "full (as stored)"
-    try:
-        if args.dataset == "motorcycle":
-            # scikit-image's Middlebury pair ships without a noc mask: Middlebury's bad-2.0 over all known pixels.
-            protocol = metrics.get_protocol("middlebury").with_(
-                name="motorcycle", pixels="all", resolution="quarter (scikit-image copy, 741x500)")
-            protocol = protocol.with_(**overrides) if overrides else protocol
-        else:
-            protocol = metrics.get_protocol(args.dataset, **overrides)
-        dataset = _build_eval_set(args)
-        model = _load_predictor(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"ghoststereo evaluate: error: {e}", file=sys.stderr)
-        return 2
+    if args.dataset == "motorcycle":
+        # scikit-image's Middlebury pair ships without a noc mask: Middlebury's bad-2.0 over all known pixels.
+        protocol = metrics.get_protocol("middlebury").with_(
+            name="motorcycle", pixels="all", resolution="quarter (scikit-image copy, 741x500)")
+        protocol = protocol.with_(**overrides) if overrides else protocol
+    else:
+        protocol = metrics.get_protocol(args.dataset, **overrides)
+    dataset = _build_eval_set(args)
+    model = _load_predictor(args)
     if args.dataset == "middlebury" and args.resolution != "H" and not (args.resolution == "F" and args.halve):
         print(f"note: the Middlebury protocol is half resolution; this run scores {protocol.resolution}",
               file=sys.stderr)
@@ -379,4 +374,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ghoststereo._cli_util import UsageError
+
+    try:
+        sys.exit(main())
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(1)

@@ -169,6 +169,8 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
             raise ValueError(f"checkpoint: file not found: {path}")
         try:
             model = load_model(str(path), map_location="cpu")
+        except ValueError:  # load_model's own one-line message already names the checkpoint
+            raise
         except Exception as exc:  # unpickling / safetensors / state-dict errors all mean "not a usable checkpoint"
             first = next((l.strip() for l in str(exc).splitlines() if l.strip()), "")
             raise ValueError(f"checkpoint: cannot load {path}: {type(exc).__name__}: {first}") from None

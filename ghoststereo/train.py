@@ -674,7 +674,9 @@ def _scalar_type(annotation) -> Any:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from ghoststereo._cli_util import OneLineParser
+
+    p = OneLineParser(
         prog="ghoststereo train",
         description="Train Ghost-Stereo. Settings come from --config (a JSON object of the fields below) "
                     "and flags; flags override the file. Run under torchrun for data-parallel training.")
@@ -714,12 +716,10 @@ def config_from_args(argv: Optional[Sequence[str]] = None) -> TrainConfig:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``ghoststereo train``. Bad input raises ValueError and bad usage ``_cli_util.UsageError``;
+    ``cli.main`` turns them into one ``error:`` line with exit 1 and 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        cfg = config_from_args(argv)
-    except ValueError as e:
-        print(f"ghoststereo train: error: {e}", file=sys.stderr)
-        return 2
+    cfg = config_from_args(argv)
     if "--print-config" in argv:
         print(json.dumps(cfg.to_dict(), indent=2))
         return 0
@@ -737,4 +737,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ghoststereo._cli_util import UsageError
+
+    try:
+        sys.exit(main())
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(1)

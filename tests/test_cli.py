@@ -160,7 +160,7 @@ def test_missing_and_corrupt_checkpoint(tmp_path, capsys):
     junk.write_bytes(b"garbage")
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", junk], capsys)
     assert rc == cli.EXIT_INPUT
-    assert _error_line(err).startswith(f"error: checkpoint: cannot load {junk}")
+    assert _error_line(err).startswith(f"error: checkpoint: cannot load '{junk}' as a ghoststereo model (")
     _assert_nothing_written(tmp_path / "o")
 
 
@@ -227,3 +227,47 @@ def test_python_dash_m_entry_point():
                          cwd=Path(__file__).resolve().parents[1], timeout=120)
     assert res.returncode == 0, res.stderr
     assert "--format" in res.stdout and "--method" in res.stdout
+
+
+@pytest.mark.parametrize("suffix, payload", [(".safetensors", b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!"),
+                                             (".pt", b"PK\x03\x04 this is not a torch zip archive")])
+def test_evaluate_corrupt_checkpoint_is_one_error_line(tmp_path, capsys, suffix, payload):
+    bad = tmp_path / f"bad{suffix}"
+    bad.write_bytes(payload)
+    rc, _, err = _run(["evaluate", "--dataset", "synthetic", "--limit", "1", "--size", "32", "64",
+                       "--synthetic-max-disp", "16", "--checkpoint", bad, "--no-progress"], capsys)
+    line = _error_line(err)
+    assert rc == cli.EXIT_INPUT
+    assert line.startswith("error: checkpoint: cannot load") and str(bad) in line
+    assert "internal error" not in err and "weights_only=False" not in err
+
+
+def test_predict_corrupt_checkpoint_names_it(tmp_path, capsys):
+    lp, rp = _pair(tmp_path)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage, not a checkpoint")
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", bad], capsys)
+    assert rc == cli.EXIT_INPUT and str(bad) in _error_line(err) and "weights_only=False" not in err
+
+
+@pytest.mark.parametrize("argv", [["train", "--no-such-flag"], ["evaluate", "--dataset", "no-such-set"],
+                                  ["evaluate"]])
+def test_train_evaluate_usage_errors_are_one_line_exit_2(capsys, argv):
+    rc, _, err = _run(argv, capsys)
+    assert rc == cli.EXIT_USAGE
+    assert len([l for l in err.splitlines() if l.strip()]) == 1 and err.startswith("error: ghoststereo ")
+    assert "usage:" not in err
+
+
+def test_train_evaluate_bad_input_exit_1(tmp_path, capsys):
+    rc, _, err = _run(["evaluate", "--dataset", "kitti15", "--root", tmp_path / "missing", "--no-progress"], capsys)
+    assert rc == cli.EXIT_INPUT and _error_line(err).startswith("error: ") and "missing" in err
+    assert "ghoststereo evaluate: error" not in err
+    rc, _, err = _run(["evaluate", "--dataset", "synthetic", "--device", "cuda", "--limit", "1", "--size", "32", "64",
+                       "--synthetic-max-disp", "16", "--no-progress"], capsys)
+    import torch
+    if not torch.cuda.is_available():
+        assert rc == cli.EXIT_INPUT and _error_line(err).startswith("error: device:")
+    rc, _, err = _run(["train", "--config", tmp_path / "nothing.json"], capsys)
+    assert rc == cli.EXIT_INPUT and _error_line(err).startswith("error: ") and "nothing.json" in err
+    assert "ghoststereo train: error" not in err

@@ -251,8 +251,8 @@ def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys):
                "--threads", "1"])
     out = capsys.readouterr()
     assert rc == 0 and "UNTRAINED" in out.err
-    assert main(["--dataset", "kitti15", "--root", str(tmp_path / "missing"), "--no-progress"]) == 2
-    assert "missing" in capsys.readouterr().err
+    with pytest.raises((ValueError, FileNotFoundError), match="missing"):
+        main(["--dataset", "kitti15", "--root", str(tmp_path / "missing"), "--no-progress"])
 
 
 def test_kitti_test_split_writes_a_submission_without_scoring(tmp_path):

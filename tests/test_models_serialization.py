@@ -98,3 +98,19 @@ def test_mac_counts_match_architecture_and_scale_with_area():
     # Ghost-CVA is cheaper than the plain hourglass it replaces
     assert mac_counts(GhostStereoConfig(variant="cve"))["cva"] > macs["cva"]
     assert "| total | 4.144 M |" in count_table(GhostStereoConfig())
+
+
+@pytest.mark.parametrize("name, payload", [("bad.safetensors", b"\xff" * 40), ("bad.pt", b"not a pickle"),
+                                           ("foreign.pt", None)])
+def test_unreadable_or_foreign_file_is_one_value_error(tmp_path, name, payload):
+    path = tmp_path / name
+    if payload is None:  # a pickle that needs code execution: refused, and we never advise weights_only=False
+        import argparse
+        torch.save({"model": argparse.Namespace(x=1), "config": {}}, path)
+    else:
+        path.write_bytes(payload)
+    with pytest.raises(ValueError) as info:
+        load_model(path)
+    msg = str(info.value)
+    assert msg.startswith(f"checkpoint: cannot load '{path}' as a ghoststereo model (")
+    assert "\n" not in msg and "weights_only=False" not in msg

@@ -50,15 +50,28 @@ def _read(path: str):
     return obj["model"], obj["config"]
 
 
+def _first_line(exc: BaseException) -> str:
+    for line in str(exc).splitlines():
+        line = line.strip()
+        if line and "weights_only" not in line:
+            return f"{type(exc).__name__}: {line}"
+    return type(exc).__name__
+
+
 def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> GhostStereo:
     """Rebuild a GhostStereo from ``save_model``'s file or a training checkpoint; returns it in eval mode."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"path: expected an existing model file, got {path!r}")
-    state, config = _read(path)
-    if isinstance(config, GhostStereoConfig):
-        config = config.to_dict()
-    model = GhostStereo(GhostStereoConfig.from_dict(dict(config)))
+    try:
+        state, config = _read(path)
+        if isinstance(config, GhostStereoConfig):
+            config = config.to_dict()
+        model = GhostStereo(GhostStereoConfig.from_dict(dict(config)))
+    except Exception as exc:
+        # safetensors/unpickling errors are multi-line and torch's advises weights_only=False,
+        # which would run code from the file: report one line of our own instead.
+        raise ValueError(f"checkpoint: cannot load {path!r} as a ghoststereo model ({_first_line(exc)})") from exc
     missing, unexpected = [], []
     own = model.state_dict()
     missing = sorted(k for k in own if k not in state)
@@ -68,5 +81,8 @@ def load_model(path: str | os.PathLike, map_location: str | torch.device = "cpu"
             f"path: state dict in {path!r} does not match the config's network: "
             f"{len(missing)} missing keys {missing[:10]}, {len(unexpected)} unexpected keys {unexpected[:10]}"
         )
-    model.load_state_dict(state, strict=True)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:  # tensor shapes differ from the config's network
+        raise ValueError(f"checkpoint: cannot load {path!r} as a ghoststereo model ({_first_line(exc)})") from exc
     return model.to(map_location).eval()
