@@ -149,6 +149,7 @@ def _motorcycle_bad2(model) -> float:
 
 
 @pytest.mark.slow
+@pytest.mark.shipped_weights
 @pytest.mark.skipif(pretrained.shipped_checkpoint_path() is None,
                     reason="ghoststereo/weights/ghoststereo_synthetic.safetensors is not shipped in this checkout "
                            "(export it with `python -m ghoststereo.pretrain_report export RUN_DIR`)")
