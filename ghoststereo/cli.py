@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
-    de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale so the longer side is at most N px")
+    de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale by the smallest integer factor that makes the longer side at most N px")
     de.add_argument("--checkpoint", metavar="FILE", help="network weights (default: the best shipped, none yet)")
     de.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     de.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch")

@@ -37,30 +37,27 @@ def _motorcycle() -> Tuple[np.ndarray, np.ndarray, np.ndarray, geometry.Calibrat
     return left, right, gt, cal
 
 
-def _resize_image(img: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
-    from PIL import Image
-
-    return np.array(Image.fromarray(img).resize(size, Image.BOX))  # area average: no aliasing
-
-
-def _resize_disparity(disp: np.ndarray, size: Tuple[int, int], factor: float) -> np.ndarray:
-    # nearest sampling keeps unknown (+inf) pixels unknown instead of blending them into neighbours
-    w, h = size
-    ys = np.minimum(((np.arange(h) + 0.5) * disp.shape[0] / h).astype(int), disp.shape[0] - 1)
-    xs = np.minimum(((np.arange(w) + 0.5) * disp.shape[1] / w).astype(int), disp.shape[1] - 1)
-    return (disp[ys][:, xs] * factor).astype(np.float32)
+def _downscale_image(img: np.ndarray, k: int) -> np.ndarray:
+    # k x k block mean (area average, no aliasing); downscale_disparity samples the GT at the same block centres
+    h, w = img.shape[0] // k, img.shape[1] // k
+    blocks = img[: k * h, : k * w].astype(np.float32).reshape(h, k, w, k, *img.shape[2:])
+    return np.clip(np.rint(blocks.mean(axis=(1, 3))), 0, 255).astype(np.uint8)
 
 
 def load_motorcycle(max_size: Optional[int] = None):
-    """(left, right, gt, calib, factor): the shipped pair, downscaled so its longer side <= max_size."""
+    """(left, right, gt, calib, factor): the shipped pair, downscaled by the smallest integer k that makes
+    its longer side <= max_size (factor = 1/k; k x k block means, GT through ``downscale_disparity``)."""
+    from ghoststereo.data.transforms import downscale_disparity
+
     left, right, gt, calib = _motorcycle()
     factor = 1.0
     if max_size is not None and max(left.shape[:2]) > max_size:
-        factor = max_size / max(left.shape[:2])
-        size = (max(1, round(left.shape[1] * factor)), max(1, round(left.shape[0] * factor)))
-        factor = size[0] / left.shape[1]
-        left, right = _resize_image(left, size), _resize_image(right, size)
-        gt = _resize_disparity(gt, size, factor)
+        k = -(-max(left.shape[:2]) // max_size)
+        if min(left.shape[:2]) // k < 1:
+            raise ValueError(f"max_size: expected at least {-(-max(left.shape[:2]) // min(left.shape[:2]))}, got {max_size}")
+        factor = 1.0 / k
+        left, right = _downscale_image(left, k), _downscale_image(right, k)
+        gt = downscale_disparity(gt, k)
         calib = calib.scaled(factor)
     return left, right, gt, calib, factor
 

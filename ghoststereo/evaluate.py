@@ -155,12 +155,15 @@ def save_prediction(out_dir: str, name: str, disp: np.ndarray, fmt: str, seconds
 
 
 def halve_resolution(item: Dict[str, Any]) -> Dict[str, Any]:
-    """Full (F) -> half resolution: images 2x2 box-averaged, disparity sampled at even pixels and divided by 2.
+    """Full (F) -> half resolution: images 2x2 box-averaged, disparity and masks through
+    :func:`ghoststereo.data.transforms.downscale_disparity` (sampled at each block's centre, so aligned
+    with the averaged images; unknown where any centre pixel is unknown) and the disparity divided by 2.
 
-    Disparity is sampled, not averaged, so +inf (unknown) never leaks into neighbours; a pixel's
-    mask bits are those of the sampled pixel. Odd sizes drop the last row/column. This is a
-    fallback: MiddEval3's own H images are the reference for the Middlebury protocol.
+    Odd sizes drop the last row/column. This is a fallback: MiddEval3's own H images are the reference
+    for the Middlebury protocol.
     """
+    from ghoststereo.data.transforms import downscale_disparity
+
     out = dict(item)
     h, w = np.asarray(item["left"]).shape[:2]
     h2, w2 = h // 2, w // 2
@@ -169,10 +172,11 @@ def halve_resolution(item: Dict[str, Any]) -> Dict[str, Any]:
         img = img.reshape(h2, 2, w2, 2, *img.shape[2:]).mean(axis=(1, 3))
         out[key] = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     if item.get("disp") is not None:
-        out["disp"] = np.asarray(item["disp"], dtype=np.float32)[: 2 * h2 : 2, : 2 * w2 : 2] / 2.0
+        out["disp"] = downscale_disparity(item["disp"], 2)
     for key in ("valid", "noc"):
         if item.get(key) is not None:
-            out[key] = np.asarray(item[key], dtype=bool)[: 2 * h2 : 2, : 2 * w2 : 2]
+            mask = np.asarray(item[key], dtype=bool)
+            out[key] = np.isfinite(downscale_disparity(np.where(mask, 0.0, np.inf), 2))
     return out
 
 
@@ -277,7 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", default="H", choices=["F", "H", "Q"],
                    help="Middlebury resolution to load (default H, the protocol's half resolution)")
     p.add_argument("--halve", action="store_true",
-                   help="downsample loaded data by 2 (images box-averaged, disparity sampled and / 2); "
+                   help="downsample loaded data by 2 (images 2x2 box-averaged, disparity at the blocks' centres and / 2); "
                         "use with --resolution F for a half-resolution Middlebury evaluation from F data")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, help="torch intra-op threads")

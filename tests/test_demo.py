@@ -10,12 +10,15 @@ pytest.importorskip("cv2", reason="the demo's SGBM baseline needs opencv-python-
 pytest.importorskip("skimage", reason="the demo pair ships with scikit-image (extra 'demo')")
 
 from ghoststereo import cli, demo  # noqa: E402
+from ghoststereo.data.transforms import downscale_disparity  # noqa: E402
 
 
 def test_load_motorcycle_downscales_gt_and_calibration():
     left, right, gt, calib, s = demo.load_motorcycle(200)
-    assert left.shape == right.shape == (135, 200, 3) and gt.shape == (135, 200)
-    assert s == pytest.approx(200 / 741)
+    # 741 px wide -> the smallest integer factor that fits 200 px is 4: 185 x 125
+    assert left.shape == right.shape == (125, 185, 3) and gt.shape == (125, 185)
+    assert s == 0.25
+    np.testing.assert_array_equal(gt, downscale_disparity(demo._motorcycle()[2], 4))
     valid = np.isfinite(gt)
     assert 0.85 < valid.mean() < 0.97
     assert 7.2 * s - 0.1 < gt[valid].min() and gt[valid].max() < 59.9 * s + 0.1
@@ -32,7 +35,7 @@ def test_demo_cli_writes_pictures_and_scores(tmp_path, capsys):
     assert "UNTRAINED" in captured.err and "No trained GhostStereo checkpoint" in captured.err
     summary = json.loads(captured.out)
     assert summary == json.loads((out / "scores.json").read_text())
-    assert (summary["width"], summary["height"]) == (192, 130)
+    assert (summary["width"], summary["height"]) == (185, 125)
     res = summary["results"]
     assert set(res) == {"ghoststereo", "sgbm", "sgbm_filled"}
     for r in res.values():
@@ -49,9 +52,9 @@ def test_demo_cli_writes_pictures_and_scores(tmp_path, capsys):
         with Image.open(out / name) as im:
             assert im.mode == "RGB"
             if name != "panel.png":
-                assert im.size == (192, 130)
+                assert im.size == (185, 125)
     with Image.open(out / "panel.png") as im:
-        assert im.width >= 3 * 192 and im.height >= 3 * 130
+        assert im.width >= 3 * 185 and im.height >= 3 * 125
 
 
 def test_demo_score_counts_missing_predictions():

@@ -193,8 +193,22 @@ def test_halve_resolution_by_hand():
     item = {"left": left, "right": left, "disp": disp, "valid": np.isfinite(disp), "name": "x"}
     half = halve_resolution(item)
     assert half["left"].shape == (2, 3, 3) and half["left"][0, 0, 0] == 100
-    np.testing.assert_array_equal(half["disp"], disp[::2, ::2] / 2)
-    assert np.isinf(half["disp"][0, 1]) and not half["valid"][0, 1]
+    # each half-res pixel is the mean of its 2x2 block's disparities / 2, like the box-averaged images
+    assert half["disp"][0, 0] == pytest.approx((0 + 1 + 6 + 7) / 4 / 2)
+    assert half["disp"][1, 2] == pytest.approx((16 + 17 + 22 + 23) / 4 / 2)
+    assert np.isinf(half["disp"][0, 1]) and not half["valid"][0, 1]  # the block holds the +inf at (0, 2)
+    assert half["valid"].sum() == 5
+
+
+def test_synthetic_max_disp_is_separate_from_the_scoring_bound():
+    from ghoststereo.evaluate import _build_eval_set, build_parser
+
+    args = build_parser().parse_args(["--dataset", "synthetic", "--max-disp", "8", "--synthetic-max-disp", "24",
+                                      "--limit", "2", "--size", "32", "64"])
+    ds = _build_eval_set(args)
+    gt = np.concatenate([np.asarray(ds[i]["disp"])[np.asarray(ds[i]["valid"])] for i in range(2)])
+    assert gt.max() > 8 and gt.max() <= 24  # the scenes use the generator's range, not the mask bound
+    assert "--synthetic-max-disp" in build_parser().format_help()
 
 
 def test_eth3d_runtime_file_and_bad_input(tmp_path):

@@ -209,3 +209,25 @@ def test_train_and_eval_transform():
     d = plain["disp"]
     y0, x0 = int(d[0, 0]) // 1000, int(d[0, 0]) % 1000
     torch.testing.assert_close(plain["left"], normalize(image_to_tensor(s["left"][y0:y0 + 32, x0:x0 + 32])))
+
+
+def test_downscale_disparity_by_hand():
+    from ghoststereo.data.transforms import downscale_disparity
+
+    disp = np.arange(20, dtype=np.float32).reshape(4, 5)
+    # k=2: 2x2 block centres (the blocks' means), the 5th column dropped like the images'
+    np.testing.assert_allclose(downscale_disparity(disp, 2), [[1.5, 2.5], [6.5, 7.5]])
+    d6 = np.arange(36, dtype=np.float32).reshape(6, 6)
+    # k=3: the block's centre pixel (1, 1) = 7 and (1, 4) = 10, divided by 3
+    np.testing.assert_allclose(downscale_disparity(d6, 3), [[7 / 3, 10 / 3], [25 / 3, 28 / 3]])
+    np.testing.assert_array_equal(downscale_disparity(disp, 1), disp)
+    disp[1, 1] = np.inf  # a centre pixel of block (0, 0) for k=2
+    out = downscale_disparity(disp, 2)
+    assert np.isinf(out[0, 0]) and np.isfinite(out[0, 1])
+    d6[0, 0] = np.inf  # not a centre pixel for k=3: the block stays known
+    assert np.isfinite(downscale_disparity(d6, 3)[0, 0])
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="factor"):
+            downscale_disparity(disp, bad)
+    with pytest.raises(ValueError, match="disp"):
+        downscale_disparity(np.zeros((1, 5)), 2)

@@ -73,6 +73,34 @@ def unpad(x: torch.Tensor, pads: Pads) -> torch.Tensor:
     return x[..., top : h - bottom, left : w - right]
 
 
+def downscale_disparity(disp: np.ndarray, factor: int) -> np.ndarray:
+    """Ground-truth disparity (H, W) for images downscaled by the integer ``factor`` k as k x k block means.
+
+    The images' output pixel (i, j) averages the block of rows k*i .. k*i+k-1 (columns likewise), whose
+    centre is the input position k*i + (k-1)/2. The disparity is sampled at that same centre: the input
+    pixel there for odd k, the mean of the 2 x 2 pixels around it for even k; then divided by k. An output
+    pixel is +inf (unknown) when any of those centre pixels is not finite, so unknown values never blend
+    into known ones. Rows/columns beyond the last full block are dropped, as for the images. To downscale a
+    bool mask the same way, pass ``np.where(mask, 0, np.inf)`` and take ``np.isfinite`` of the result.
+    """
+    if isinstance(factor, bool) or not isinstance(factor, (int, np.integer)) or factor < 1:
+        raise ValueError(f"factor: expected an integer >= 1, got {factor!r}")
+    disp = np.asarray(disp, dtype=np.float32)
+    if disp.ndim != 2:
+        raise ValueError(f"disp: expected an (H, W) array, got shape {disp.shape}")
+    k = int(factor)
+    h, w = disp.shape[0] // k, disp.shape[1] // k
+    if h == 0 or w == 0:
+        raise ValueError(f"disp: expected at least {k} x {k} pixels for factor {k}, got shape {disp.shape}")
+    lo, hi = (k - 1) // 2, k // 2  # the centre pixel(s) of a block: equal for odd k, adjacent for even k
+    taps = [disp[dy : dy + k * h : k, dx : dx + k * w : k] for dy in {lo, hi} for dx in {lo, hi}]
+    stack = np.stack(taps)
+    out = np.full((h, w), np.inf, dtype=np.float32)
+    known = np.isfinite(stack).all(axis=0)
+    out[known] = stack.mean(axis=0)[known] / k
+    return out
+
+
 # --------------------------------------------------------------------------- sample-dict transforms
 #
 # These act on the dicts the datasets return ({"left", "right": uint8 (H, W, 3), "disp": float32
