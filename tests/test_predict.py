@@ -15,8 +15,17 @@ def _img(path, h=24, w=40, seed=0):
     return path
 
 
-def test_default_checkpoint_is_none_until_weights_ship():
+def test_default_checkpoint_is_the_shipped_file_or_none(tmp_path, monkeypatch):
+    from ghoststereo.models import pretrained
+
+    # this installation: the shipped file when it is there, None otherwise
+    shipped = pretrained.SHIPPED_WEIGHTS
+    assert predict.default_checkpoint_path() == (shipped if shipped.is_file() else None)
+    absent = tmp_path / "absent.safetensors"
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", absent)
     assert predict.default_checkpoint_path() is None
+    absent.write_bytes(b"x")  # existence is the contract; loading it is build_model's job
+    assert predict.default_checkpoint_path() == absent
 
 
 def test_single_pair_and_missing_file(tmp_path):
