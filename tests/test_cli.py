@@ -44,7 +44,11 @@ def _error_line(err):
     return lines[-1]
 
 
-def test_predict_writes_all_formats_that_agree_with_model_infer(tmp_path, capsys):
+def test_predict_writes_all_formats_that_agree_with_model_infer(tmp_path, capsys, monkeypatch):
+    from ghoststereo.models import pretrained
+
+    # the untrained path is what is tested, whether or not this installation ships weights
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", tmp_path / "no_shipped.safetensors")
     lp, rp = _pair(tmp_path)
     out = tmp_path / "out"
     rc, _, err = _run(["predict", lp, rp, "-o", out, "--max-disp", MAX_DISP, "--format", "pfm,png16,npy,color"], capsys)

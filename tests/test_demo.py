@@ -27,7 +27,11 @@ def test_load_motorcycle_downscales_gt_and_calibration():
     assert full[0].shape == (500, 741, 3) and full[4] == 1.0
 
 
-def test_demo_cli_writes_pictures_and_scores(tmp_path, capsys):
+def test_demo_cli_writes_pictures_and_scores(tmp_path, capsys, monkeypatch):
+    from ghoststereo.models import pretrained
+
+    # the untrained path is what is tested, whether or not this installation ships weights
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", tmp_path / "no_shipped.safetensors")
     out = tmp_path / "demo"
     rc = cli.main(["demo", "-o", str(out), "--max-size", "192", "--json"])
     captured = capsys.readouterr()

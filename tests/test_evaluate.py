@@ -230,7 +230,11 @@ def test_eth3d_runtime_file_and_bad_input(tmp_path):
         evaluate(predictor, ds, "sceneflow")
 
 
-def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys):
+def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys, monkeypatch):
+    from ghoststereo.models import pretrained
+
+    # the untrained path is what is tested, whether or not this installation ships weights
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", tmp_path / "no_shipped.safetensors")
     torch = pytest.importorskip("torch")
     from ghoststereo.models import GhostStereo, GhostStereoConfig, save_model
 
