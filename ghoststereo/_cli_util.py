@@ -6,8 +6,10 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from typing import Callable, NoReturn
 
-__all__ = ["UsageError", "OneLineParser"]
+__all__ = ["UsageError", "OneLineParser", "exit_with"]
 
 
 class UsageError(Exception):
@@ -17,3 +19,16 @@ class UsageError(Exception):
 class OneLineParser(argparse.ArgumentParser):
     def error(self, message):  # one 'error:' line instead of argparse's usage block
         raise UsageError(f"{self.prog}: {message}")
+
+
+def exit_with(main: Callable[[], int]) -> NoReturn:
+    """Run a ``main`` as ``python -m`` does: usage errors exit 2, bad input exits 1, one ``error:`` line each."""
+    try:
+        code = main()
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 2
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        code = 1
+    sys.exit(code)
