@@ -286,17 +286,18 @@ def read_calib(path: PathLike) -> Dict[str, object]:
     return out
 
 
+def _intrinsics(m: np.ndarray) -> Dict[str, float]:
+    """f (= fx), fy, cx, cy in px from a camera or projection matrix's upper-left 3x3."""
+    return {"f": float(m[0, 0]), "fx": float(m[0, 0]), "fy": float(m[1, 1]), "cx": float(m[0, 2]), "cy": float(m[1, 2])}
+
+
 def middlebury_calib_keys(values: Dict[str, object]) -> Dict[str, float]:
     """The keys ``read_calib`` derives from ``cam0`` (3x3) and, if present, ``cam1`` and ``doffs``:
     ``f`` (= ``fx``), ``fy``, ``cx``, ``cy``, ``cx1`` and ``doffs`` (the file's, else ``cx1 - cx``)."""
     cam0 = np.asarray(values["cam0"], dtype=np.float64)
     if cam0.shape != (3, 3):
         raise ValueError(f"cam0: expected a 3x3 matrix, got shape {cam0.shape}")
-    out: Dict[str, float] = {}
-    out["f"] = out["fx"] = float(cam0[0, 0])
-    out["fy"] = float(cam0[1, 1])
-    out["cx"] = float(cam0[0, 2])
-    out["cy"] = float(cam0[1, 2])
+    out = _intrinsics(cam0)
     if "cam1" in values:
         cam1 = np.asarray(values["cam1"], dtype=np.float64)
         if cam1.shape != (3, 3):
@@ -360,11 +361,7 @@ def kitti_calib_keys(p_left, p_right) -> Dict[str, float]:
             raise ValueError(f"{name}: expected a 3x4 projection matrix, got shape {m.shape}")
         if not m[0, 0] > 0:
             raise ValueError(f"{name}: expected a positive focal length P[0,0], got {m[0, 0]}")
-    out: Dict[str, float] = {}
-    out["f"] = out["fx"] = float(pl[0, 0])
-    out["fy"] = float(pl[1, 1])
-    out["cx"] = float(pl[0, 2])
-    out["cy"] = float(pl[1, 2])
+    out = _intrinsics(pl)
     # P = K [I | t] in the rectified frame: P[0,3] = fx * t_x, so the baseline is the difference of t_x.
     out["baseline"] = float(pl[0, 3] / pl[0, 0] - pr[0, 3] / pr[0, 0])
     out["doffs"] = float(pr[0, 2] - pl[0, 2])
