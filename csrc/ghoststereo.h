@@ -26,6 +26,12 @@ constexpr double kNormEps = 1e-5;
 void check_float_tensor(const at::Tensor& t, const char* name);
 void check_rank4(const at::Tensor& t, const char* name, const char* layout);
 
+// memory.cpp: huge-page hint for a fresh large output; streaming row stores and their fence.
+void advise_huge_pages(const at::Tensor& t);
+void stream_store(float* dst, const float* src, int64_t n);
+void stream_store(double* dst, const double* src, int64_t n);
+void stream_fence();
+
 at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp,
                           int64_t num_groups, bool normalize);
 std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_cpu(const at::Tensor& grad, const at::Tensor& left,

@@ -231,6 +231,7 @@ std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tenso
   at::Tensor gd = at::empty({u.B, 1, u.h, u.w}, disp.options());
   at::Tensor gw = at::empty({u.B, 9, u.s * u.h, u.s * u.w}, weights.options());
   if (gd.numel() == 0) return {gd, gw};
+  advise_huge_pages(gw);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample_backward", [&] {
     upsample_backward_impl<scalar_t>(grad, disp, weights, gd, gw, u);
   });

@@ -1,9 +1,10 @@
 // Group-wise correlation cost volume (GwcNet), optionally on L2-normalised groups (CGI-Stereo).
 //
-// Work item = one (batch, group, image row). The item gathers its C/G input rows of left
-// and right (any strides, any float dtype) into a small opmath buffer, normalises them there
-// if asked, and writes all D output rows of that (b, g, y) once. Nothing B x C x D x H x W is
-// ever materialised, and the backward recomputes the normalisation from the saved inputs.
+// Forward work item = one (batch, group, block of kRowBlock image rows). The item gathers its
+// C/G input rows of left and right (any strides, any float dtype) into a small opmath buffer,
+// normalises them there if asked, and streams each of the D output planes' rows of the block
+// out once. Nothing B x C x D x H x W is ever materialised, and the backward (one item per
+// (batch, group, row)) recomputes the normalisation from the saved inputs.
 // Each output element is produced by one item in a fixed order: bitwise the same result for
 // any thread count.
 #include "../ghoststereo.h"
@@ -186,50 +187,64 @@ GwcShape check_gwc_args(const at::Tensor& left, const at::Tensor& right, int64_t
   return {left.size(0), C, left.size(2), left.size(3), num_groups, max_disp, C / num_groups};
 }
 
+// Rows of one output plane that a forward item produces together: each (d) plane then
+// receives kRowBlock * W contiguous values per item, one long streaming write instead of
+// kRowBlock short ones whose partial cache lines would be flushed half-written.
+constexpr int64_t kRowBlock = 8;
+
 template <typename scalar_t>
 void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
                       bool normalize) {
   using T = at::opmath_type<scalar_t>;
   const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg;
   const int64_t HW = H * W;
+  const int64_t nblk = (H + kRowBlock - 1) / kRowBlock;
   const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
   const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
   const scalar_t* lp = left.const_data_ptr<scalar_t>();
   const scalar_t* rp = right.const_data_ptr<scalar_t>();
   scalar_t* op = out.data_ptr<scalar_t>();
   const T inv = T(1) / static_cast<T>(cpg);  // the mean's 1/cpg
-  at::parallel_for(0, s.B * G * H, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> buf(2 * cpg * W + 2 * W);
+  at::parallel_for(0, s.B * G * nblk, 1, [&](int64_t begin, int64_t end) {
+    const int64_t cw = cpg * W;
+    std::vector<T> buf(2 * kRowBlock * cw + 2 * W + kRowBlock * W);
     T* lb = buf.data();
-    T* rb = lb + cpg * W;
-    T* acc = rb + cpg * W;
+    T* rb = lb + kRowBlock * cw;
+    T* acc = rb + kRowBlock * cw;
     T* nrm = acc + W;
+    T* rows = nrm + W;  // kRowBlock output rows of one plane, staged in L1
     for (int64_t item = begin; item < end; ++item) {
-      const int64_t y = item % H;
-      const int64_t bg = item / H;
+      const int64_t blk = item % nblk;
+      const int64_t bg = item / nblk;
       const int64_t g = bg % G;
       const int64_t b = bg / G;
-      load_rows(lp, ls, b, g * cpg, cpg, y, W, lb);
-      load_rows(rp, rs, b, g * cpg, cpg, y, W, rb);
-      if (normalize) {
-        normalize_cols(lb, cpg, W, nrm);
-        normalize_cols(rb, cpg, W, nrm);
+      const int64_t y0 = blk * kRowBlock;
+      const int64_t ny = std::min(kRowBlock, H - y0);
+      for (int64_t r = 0; r < ny; ++r) {
+        load_rows(lp, ls, b, g * cpg, cpg, y0 + r, W, lb + r * cw);
+        load_rows(rp, rs, b, g * cpg, cpg, y0 + r, W, rb + r * cw);
+        if (normalize) {
+          normalize_cols(lb + r * cw, cpg, W, nrm);
+          normalize_cols(rb + r * cw, cpg, W, nrm);
+        }
       }
-      scalar_t* obase = op + bg * D * HW + y * W;
+      scalar_t* obase = op + bg * D * HW + y0 * W;
       for (int64_t d = 0; d < D; ++d) {
-        scalar_t* o = obase + d * HW;
         const int64_t nz = std::min(d, W);
-        for (int64_t x = 0; x < nz; ++x) o[x] = scalar_t(0);
-        if (d >= W) continue;
+        for (int64_t r = 0; r < ny; ++r) {
+          T* row = rows + r * W;
+          for (int64_t x = 0; x < nz; ++x) row[x] = T(0);
+          if (d < W) corr_row(lb + r * cw, rb + r * cw, cpg, W, d, inv, acc, row + d);
+        }
+        scalar_t* o = obase + d * HW;
         if constexpr (std::is_same_v<scalar_t, T>) {
-          corr_row(lb, rb, cpg, W, d, inv, acc, o + d);
+          stream_store(o, rows, ny * W);
         } else {
-          corr_row(lb, rb, cpg, W, d, inv, nrm, acc);  // nrm is free scratch by now
-          scalar_t* od = o + d;
-          for (int64_t x = 0; x < W - d; ++x) od[x] = static_cast<scalar_t>(acc[x]);
+          for (int64_t i = 0; i < ny * W; ++i) o[i] = static_cast<scalar_t>(rows[i]);
         }
       }
     }
+    stream_fence();
   });
 }
 
@@ -313,6 +328,7 @@ at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64
   const GwcShape s = check_gwc_args(left, right, max_disp, num_groups);
   at::Tensor out = at::empty({s.B, s.G, s.D, s.H, s.W}, left.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
+  advise_huge_pages(out);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume", [&] {
     gwc_forward_impl<scalar_t>(left, right, out, s, normalize);
   });

@@ -16,7 +16,7 @@ namespace ghoststereo {
 namespace {
 
 constexpr int64_t kChunk = 256;
-constexpr int64_t kRowsLowp = 16;  // rows per conversion block of the bf16/fp16 backward
+constexpr int64_t kRowBlock = 16;  // rows per staged block of the backward's gradient
 
 template <typename T>
 inline void select_topk_impl(const T* __restrict src, int64_t ld, int64_t D, int64_t n, int64_t k,
@@ -238,7 +238,7 @@ void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at
   const int64_t* ip = idx.const_data_ptr<int64_t>();
   scalar_t* gcp = gc.data_ptr<scalar_t>();
   at::parallel_for(0, B * nchunk, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> vbuf(2 * k * kChunk + k + kRowsLowp * kChunk);
+    std::vector<T> vbuf(2 * k * kChunk + k + kRowBlock * kChunk);
     std::vector<int32_t> ibuf(2 * k * kChunk);
     T* tv = vbuf.data();
     T* gj = tv + k * kChunk;
@@ -271,10 +271,17 @@ void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at
       }
       scalar_t* dst = gcp + b * D * HW + p0;
       if constexpr (std::is_same_v<scalar_t, T>) {
-        scatter_rows(gj, ti, k, n, D, dst, HW);
+        // Staged in L1 a block of rows at a time, then streamed out: the (B, D, H, W) gradient
+        // is the one large write of the backward, and it is cold.
+        for (int64_t d0 = 0; d0 < D; d0 += kRowBlock) {
+          const int64_t nr = std::min(kRowBlock, D - d0);
+          for (int64_t j = 0; j < k * kChunk; ++j) ts[j] = ti[j] - static_cast<int32_t>(d0);
+          scatter_rows(gj, ts, k, n, nr, row, kChunk);
+          for (int64_t r = 0; r < nr; ++r) stream_store(dst + (d0 + r) * HW, row + r * kChunk, n);
+        }
       } else {
-        for (int64_t d0 = 0; d0 < D; d0 += kRowsLowp) {
-          const int64_t nr = std::min(kRowsLowp, D - d0);
+        for (int64_t d0 = 0; d0 < D; d0 += kRowBlock) {
+          const int64_t nr = std::min(kRowBlock, D - d0);
           // Lanes hold absolute indices: shift them so that row d0 + r is row r of the buffer.
           for (int64_t j = 0; j < k * kChunk; ++j) ts[j] = ti[j] - static_cast<int32_t>(d0);
           scatter_rows(gj, ts, k, n, nr, row, kChunk);
@@ -283,6 +290,7 @@ void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at
         }
       }
     }
+    stream_fence();
   });
 }
 
@@ -325,6 +333,7 @@ at::Tensor topk_regression_backward_cpu(const at::Tensor& grad_in, const at::Ten
   const at::Tensor idx = idx_in.contiguous();
   at::Tensor gc = at::empty({B, D, H, W}, cost.options());
   if (gc.numel() == 0) return gc;
+  advise_huge_pages(gc);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression_backward", [&] {
     topk_backward_impl<scalar_t>(grad, cost, out, idx, gc);
   });
