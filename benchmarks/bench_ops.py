@@ -9,7 +9,9 @@ Sizes are the network's at 1/4 resolution: SceneFlow 544x960 -> 136x240, KITTI 3
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 
 import pytest
 import torch
@@ -104,11 +106,31 @@ def test_context_upsample(benchmark, impl, mode, size):
          op="context_upsample (x4)", size=size)
 
 
+def _huge_page_empty(n: int) -> torch.Tensor:
+    """torch.empty(n) with the same transparent-huge-page hint the fused kernels give their outputs."""
+    t = torch.empty(n)
+    if sys.platform.startswith("linux"):
+        huge, madv_hugepage = 2 << 20, 14
+        begin = t.data_ptr()
+        lo = (begin + huge - 1) // huge * huge
+        hi = (begin + 4 * n) // huge * huge
+        if hi > lo:
+            ctypes.CDLL(None).madvise(ctypes.c_void_p(lo), ctypes.c_size_t(hi - lo), ctypes.c_int(madv_hugepage))
+    return t
+
+
 @pytest.mark.parametrize("size", list(SIZES))
-def test_gwc_output_floor(benchmark, size):
-    """Allocate and write once a tensor of the gwc output's size: what no gwc forward can beat."""
+@pytest.mark.parametrize("pages", ["default", "huge"])
+def test_gwc_output_floor(benchmark, size, pages):
+    """Allocate and write once a tensor of the gwc output's size: what no gwc forward can beat.
+
+    ``huge`` gives the fresh tensor the kernels' own MADV_HUGEPAGE hint first, so that the floor
+    and the fused forward pay for the same kind of page faults.
+    """
     h, w = SIZES[size]
     n = G * D * h * w
+    alloc = torch.empty if pages == "default" else _huge_page_empty
     benchmark.group = f"gwc_volume floor {size}"
-    benchmark.extra_info.update(impl="floor", mode="fwd", op="gwc output write", size=size, bytes=4 * n)
-    benchmark.pedantic(lambda: torch.empty(n).fill_(0), rounds=1 if QUICK else 20, iterations=1, warmup_rounds=1)
+    benchmark.extra_info.update(impl="floor", pages=pages, mode="fwd", op="gwc output write", size=size,
+                                bytes=4 * n)
+    benchmark.pedantic(lambda: alloc(n).fill_(0), rounds=1 if QUICK else 20, iterations=1, warmup_rounds=1)

@@ -43,7 +43,7 @@ def table(data: dict, stat: str = "median") -> str:
             continue
         median_ms = b["stats"][stat] * 1e3
         if info["impl"] == "floor":
-            floors[info["size"]] = median_ms
+            floors[(info["size"], info.get("pages", "default"))] = median_ms
         else:
             rows[(info["op"], info["mode"], info["size"])][info["impl"]] = median_ms
     lines = [f"Conditions: {_conditions(data)}; statistic: {stat} of the rounds", "",
@@ -60,12 +60,13 @@ def table(data: dict, stat: str = "median") -> str:
     if floors:
         lines += ["", "| gwc forward vs write floor | size | floor ms | fused (normalize) ms | fused / floor | "
                       f"target <= {FLOOR_TARGET:g}x |", "|---|---|---:|---:|---:|---|"]
-        for size, floor in sorted(floors.items()):
+        for (size, pages), floor in sorted(floors.items()):
             fused = rows.get(("gwc_volume (normalize)", "fwd", size), {}).get("fused")
             if fused is None:
                 continue
             ratio = fused / floor
-            lines.append(f"| empty(n).fill_(0) | {size} | {floor:.2f} | {fused:.2f} | {ratio:.2f}x | "
+            what = "empty(n).fill_(0)" if pages == "default" else "empty(n), MADV_HUGEPAGE, fill_(0)"
+            lines.append(f"| {what} | {size} | {floor:.2f} | {fused:.2f} | {ratio:.2f}x | "
                          f"{'met' if ratio <= FLOOR_TARGET else 'MISSED'} |")
     return "\n".join(lines)
 
