@@ -93,6 +93,8 @@ class TrainConfig:
     export_best: bool = _opt(True, "also export the best weights as best.safetensors (models.save_model); "
                                    "final.safetensors when there is no validation set")
     resume: Optional[str] = _opt(None, "resume exactly from this checkpoint (last.pt)")
+    reschedule: bool = _opt(False, "with resume: lr, milestones and gamma come from this config, not the "
+                                   "checkpoint (the lr at the resumed step follows the new schedule)")
     device: str = _opt("cpu", "cpu, cuda or cuda:N (under torchrun, cuda means cuda:LOCAL_RANK)")
     threads: Optional[int] = _opt(None, "torch intra-op threads per process")
     bf16: bool = _opt(False, "bfloat16 autocast for the forward pass (loss in float32)")
@@ -156,6 +158,8 @@ class TrainConfig:
             raise ValueError(f"milestone_unit: expected 'epoch' or 'step', got {self.milestone_unit!r}")
         if any(int(m) < 1 for m in self.milestones):
             raise ValueError(f"milestones: expected positive integers, got {self.milestones!r}")
+        if self.reschedule and not self.resume:
+            raise ValueError("reschedule: only applies when resuming (set resume to a last.pt)")
         for name in ("dataset_options", "val_options", "model"):
             if not isinstance(getattr(self, name), dict):
                 raise ValueError(f"{name}: expected a dict, got {type(getattr(self, name)).__name__}")
@@ -453,6 +457,20 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             torch_dist.destroy_process_group()
 
 
+def _reschedule(optimizer, scheduler, lr: float, milestones: List[int], gamma: float, step: int) -> None:
+    """Replace a resumed MultiStepLR schedule: the lr becomes lr * gamma ** (milestones passed by step)."""
+    from collections import Counter
+
+    now = lr * gamma ** sum(1 for m in milestones if m <= step)
+    scheduler.milestones = Counter(milestones)
+    scheduler.gamma = gamma
+    scheduler.base_lrs = [lr for _ in optimizer.param_groups]
+    for group in optimizer.param_groups:
+        group["initial_lr"] = lr
+        group["lr"] = now
+    scheduler._last_lr = [now for _ in optimizer.param_groups]
+
+
 def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     from tqdm import tqdm
 
@@ -494,6 +512,8 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         step = int(ckpt["step"])
+        if cfg.reschedule:
+            _reschedule(optimizer, scheduler, cfg.lr, milestones, cfg.gamma, step)
         best_epe = float(ckpt.get("best_val_epe", math.inf))
         best_step = ckpt.get("best_step")
         history = list(ckpt.get("history", []))

@@ -124,6 +124,27 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     assert set(ckpt["rng"]) >= {"torch", "numpy", "python"}
 
 
+def test_resume_with_a_new_schedule(tmp_path):
+    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
+            "val_at_start": False, "milestones": [10], "milestone_unit": "step", "threads": 1,
+            "checkpoint_dir": str(tmp_path / "run"), "checkpoint_every": 1}
+    train(TrainConfig.from_dict({**base, "max_steps": 2}))
+    last = str(tmp_path / "run" / "last.pt")
+    lr_at = lambda: torch.load(last, map_location="cpu", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
+    assert lr_at() == pytest.approx(1e-3)
+    # Without reschedule the checkpoint's schedule wins over the config's.
+    train(TrainConfig.from_dict({**base, "max_steps": 3, "resume": last, "lr": 0.1, "milestones": [1]}))
+    assert lr_at() == pytest.approx(1e-3)
+    # With it: two milestones already passed at step 3 (1 and 2), the third (4) is crossed after resuming.
+    train(TrainConfig.from_dict({**base, "max_steps": 4, "resume": last, "reschedule": True, "lr": 0.1,
+                                 "milestones": [1, 2, 4], "gamma": 0.1}))
+    assert lr_at() == pytest.approx(1e-4)
+    ckpt = torch.load(last, map_location="cpu", weights_only=True)
+    assert sorted(ckpt["scheduler"]["milestones"]) == [1, 2, 4] and ckpt["scheduler"]["gamma"] == 0.1
+    with pytest.raises(ValueError, match="reschedule"):
+        TrainConfig.from_dict({**base, "reschedule": True})
+
+
 @pytest.mark.slow
 def test_worker_count_and_bf16(tmp_path):
     # Augmentation is seeded per (seed, epoch, index), so worker processes give the very same batches.
