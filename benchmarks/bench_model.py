@@ -3,7 +3,9 @@
     pytest benchmarks/bench_model.py --benchmark-only                 # full sizes, 2 threads
     GHOSTSTEREO_BENCH_QUICK=1 pytest benchmarks/bench_model.py ...     # tiny inputs, for CI
 
-Inference: batch 1, float32, 544x960 and 384x1248 (quick: 64x128). bf16 autocast inference
+Inference: batch 1, float32, 544x960 and 384x1248 (quick: 64x128), timing the inference copy that
+predict runs (``models.inference.optimize_for_inference``: BN folded, channels-last, exact) for both
+paths alike; ``test_infer_fp32_as_trained`` times the unfolded network for comparison. bf16 autocast inference
 records the max |disparity difference| against float32 in ``extra_info``. Training: one step
 (forward + backward + Adam) at 256x512, batch 2 (quick: 64x128, batch 1).
 ``extra_info["peak_rss_mb"]`` is the process's RSS high-water mark after the test (PyTorch's
@@ -22,6 +24,7 @@ import pytest
 import torch
 
 from ghoststereo.models import GhostStereo, GhostStereoConfig
+from ghoststereo.models.inference import optimize_for_inference
 
 QUICK = os.environ.get("GHOSTSTEREO_BENCH_QUICK", "") not in ("", "0")
 THREADS = int(os.environ.get("GHOSTSTEREO_BENCH_THREADS", "2"))
@@ -49,10 +52,7 @@ def _info(benchmark, **kw):
     benchmark.extra_info.update(threads=THREADS, quick=QUICK, **kw)
 
 
-@pytest.mark.parametrize("path", sorted(PATHS))
-@pytest.mark.parametrize("size", INFER_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
-def test_infer_fp32(benchmark, size, path):
-    model = _model(PATHS[path]).eval()
+def _time_infer(benchmark, model, size, **info):
     left, right = _pair(1, *size)
 
     def run():
@@ -61,7 +61,18 @@ def test_infer_fp32(benchmark, size, path):
 
     run()  # warm-up: oneDNN primitive creation
     benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
-    _info(benchmark, size=list(size), dtype="float32", batch=1, peak_rss_mb=_peak_rss_mb())
+    _info(benchmark, size=list(size), dtype="float32", batch=1, peak_rss_mb=_peak_rss_mb(), **info)
+
+
+@pytest.mark.parametrize("path", sorted(PATHS))
+@pytest.mark.parametrize("size", INFER_SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def test_infer_fp32(benchmark, size, path):
+    _time_infer(benchmark, optimize_for_inference(_model(PATHS[path]).eval()), size, inference_rewrites=True)
+
+
+@pytest.mark.parametrize("size", INFER_SIZES[:1], ids=lambda s: f"{s[0]}x{s[1]}")
+def test_infer_fp32_as_trained(benchmark, size):
+    _time_infer(benchmark, _model(True).eval(), size, inference_rewrites=False)
 
 
 @pytest.mark.parametrize("size", INFER_SIZES[:1], ids=lambda s: f"{s[0]}x{s[1]}")

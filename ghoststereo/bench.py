@@ -5,6 +5,11 @@ does not depend on the weight values), fused and reference runs alternating. Eac
 median of ``repeat`` timed runs after ``warmup`` untimed ones, batch 1, float32, CPU, ``torch.get_num_threads()`` threads. The paper's
 figures are GPU (RTX 3090) times, printed beside ours only as the paper's claim, not as a
 comparable measurement.
+
+The whole-model numbers time the inference copy that predict runs, ``models.inference.
+optimize_for_inference`` (BatchNorm folded into the convs, channels-last layouts, fewer copies in
+the Ghost bottlenecks: exact rewrites), for both paths alike so that fused vs reference stays
+like for like; ``fold=False`` (``--no-fold``) times the network as trained instead.
 """
 
 from __future__ import annotations
@@ -87,10 +92,12 @@ def bench_ops(height: int, width: int, repeat: int, warmup: int, name: str = "")
     return rows
 
 
-def bench_model(name: str, height: int, width: int, paper_s: Optional[float], repeat: int, warmup: int) -> dict:
+def bench_model(name: str, height: int, width: int, paper_s: Optional[float], repeat: int, warmup: int,
+                fold: bool = True) -> dict:
     import torch
 
     from ghoststereo.models import GhostStereo, GhostStereoConfig
+    from ghoststereo.models.inference import optimize_for_inference
 
     models = {}
     for fused in (True, False):
@@ -98,6 +105,8 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
             torch.manual_seed(0)
             models[fused] = GhostStereo(GhostStereoConfig(max_disp=MAX_DISP, use_fused_ops=fused)).eval()
     models[False].load_state_dict(models[True].state_dict())
+    if fold:
+        models = {k: optimize_for_inference(m) for k, m in models.items()}
     g = torch.Generator().manual_seed(0)
     left = torch.randn(1, 3, height, width, generator=g)
     right = torch.randn(1, 3, height, width, generator=g)
@@ -105,7 +114,7 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
         fused, ref = time_interleaved(lambda: models[True](left, right), lambda: models[False](left, right),
                                       repeat, warmup)
     return {"name": name, "height": height, "width": width, "max_disp": MAX_DISP, **_row(fused, ref),
-            "paper_rtx3090_s": paper_s}
+            "paper_rtx3090_s": paper_s, "inference_rewrites": fold}
 
 
 def _cpu_name() -> str:
@@ -120,7 +129,8 @@ def _cpu_name() -> str:
 
 
 def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int] = None,
-        warmup: Optional[int] = None, model: bool = True, log: Callable[[str], None] = None) -> dict:
+        warmup: Optional[int] = None, model: bool = True, log: Callable[[str], None] = None,
+        fold: bool = True) -> dict:
     import torch
 
     from ghoststereo import ops
@@ -137,7 +147,7 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         "schema": "ghoststereo.bench/1", "quick": quick, "device": "cpu", "cpu": _cpu_name(),
         "threads": torch.get_num_threads(), "dtype": "float32", "batch": 1, "torch": torch.__version__,
         "fused_ops_available": bool(ops.has_fused()), "warmup": warmup, "repeat": repeat, "statistic": "median",
-        "model": [], "ops": [],
+        "inference_rewrites": bool(fold), "model": [], "ops": [],
     }
     if not out["fused_ops_available"]:
         log("note: the fused C++ ops are not built here, so the 'fused' path runs the reference code too")
@@ -146,13 +156,15 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         out["ops"].extend(bench_ops(h, w, repeat, warmup, name))
         if model:
             log(f"whole model at {name} {h}x{w} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
-            out["model"].append(bench_model(name, h, w, paper, repeat, warmup))
+            out["model"].append(bench_model(name, h, w, paper, repeat, warmup, fold=fold))
     return out
 
 
 def format_table(res: dict) -> str:
     lines = [f"ghoststereo bench: CPU {res['cpu']}, {res['threads']} threads, {res['dtype']}, batch {res['batch']}, "
              f"torch {res['torch']}, median of {res['repeat']} after {res['warmup']} warm-up"
+             + (", model with inference rewrites (BN folded)" if res.get("inference_rewrites", False) and res["model"]
+                else "")
              + ("" if res["fused_ops_available"] else "; fused ops NOT built (both columns run the reference code)")]
     if res["model"]:
         lines += ["", f"{'whole model':<22} {'input':>10} {'fused s':>9} {'reference s':>12} {'speedup':>8} "
@@ -169,8 +181,8 @@ def format_table(res: dict) -> str:
 
 
 def main(as_json: bool = False, quick: bool = False, threads: Optional[int] = None, repeat: Optional[int] = None,
-         warmup: Optional[int] = None, model: bool = True) -> int:
-    res = run(quick=quick, threads=threads, repeat=repeat, warmup=warmup, model=model)
+         warmup: Optional[int] = None, model: bool = True, fold: bool = True) -> int:
+    res = run(quick=quick, threads=threads, repeat=repeat, warmup=warmup, model=model, fold=fold)
     if as_json:
         print(json.dumps(res))
     else:

@@ -89,6 +89,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--repeat", type=_positive_int, metavar="N", help="timed runs per measurement, median reported (default 5; 1 with --quick)")
     be.add_argument("--warmup", type=int, metavar="N", help="untimed runs first (default 2; 1 with --quick)")
     be.add_argument("--no-model", action="store_true", help="per-op latency only")
+    be.add_argument("--no-fold", action="store_true",
+                    help="time the network as trained, without the exact inference rewrites (BN folding, layouts)")
 
     ex = sub.add_parser("export", help="export to ONNX with the plain-tensor reference ops")
     ex.add_argument("--onnx", required=True, metavar="FILE", help="output .onnx file")
@@ -166,7 +168,7 @@ def _cmd_bench(args) -> int:
     from ghoststereo import bench
 
     return bench.main(as_json=args.json, quick=args.quick, threads=args.threads, repeat=args.repeat,
-                      warmup=args.warmup, model=not args.no_model)
+                      warmup=args.warmup, model=not args.no_model, fold=not args.no_fold)
 
 
 def _cmd_export(args) -> int:

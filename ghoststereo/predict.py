@@ -203,12 +203,22 @@ class Method:
     notes: List[str] = field(default_factory=list)
 
 
-def ghoststereo_method(model) -> Method:
+def ghoststereo_method(model, optimize: bool = True) -> Method:
+    """``model.infer`` as a Method. ``optimize``: run an inference copy with BatchNorm folded and
+    channels-last layouts (``models.inference.optimize_for_inference``; exact rewrites, about
+    1e-4 px from the trained network); ``model`` itself is left as it is."""
     import torch
+
+    from ghoststereo.models import GhostStereo
+    from ghoststereo.models.inference import optimize_for_inference
+
+    runner = model
+    if optimize and isinstance(model, GhostStereo) and not model.training:
+        runner = optimize_for_inference(model)
 
     def fn(left, right):
         with torch.inference_mode():
-            return np.asarray(model.infer(left, right), dtype=np.float32)
+            return np.asarray(runner.infer(left, right), dtype=np.float32)
 
     return Method("ghoststereo", fn, model_max_disp(model))
 

@@ -1,0 +1,181 @@
+"""BatchNorm folding and the other inference-only rewrites: same outputs, original model untouched."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+
+from ghoststereo.models import VARIANTS, GhostStereo, GhostStereoConfig
+from ghoststereo.models.blocks3d import Ghost3DBottleneck
+from ghoststereo.models.ghostnet import GhostBottleneck
+from ghoststereo.models.inference import (FOLDED_ATTR, InferenceGhostBottleneck, count_batchnorm,
+                                          fold_batchnorm, optimize_for_inference)
+
+H, W = 64, 128
+
+
+def _randomize_bn(model: nn.Module, seed: int = 1) -> nn.Module:
+    """Non-trivial BN statistics and affine terms, so that a fold that ignores any of them fails."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                n = m.num_features
+                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
+                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                m.bias.copy_((torch.rand(n, generator=g) - 0.5) * 0.4)
+    return model
+
+
+def _model(variant="full", fused=True) -> GhostStereo:
+    torch.manual_seed(0)
+    return _randomize_bn(GhostStereo(GhostStereoConfig(variant=variant, use_fused_ops=fused))).eval()
+
+
+def _pair(h=H, w=W):
+    g = torch.Generator().manual_seed(0)
+    return torch.randn(1, 3, h, w, generator=g), torch.randn(1, 3, h, w, generator=g)
+
+
+def _run_with_cost(model, left, right):
+    """Disparity and the aggregated cost (B, D, h, w) that its top-k regression read."""
+    seen = {}
+    handle = model.cva.register_forward_hook(lambda mod, inp, out: seen.update(cost=out.squeeze(1)))
+    try:
+        with torch.no_grad():
+            disp = model(left, right)
+    finally:
+        handle.remove()
+    return disp, seen["cost"]
+
+
+def _assert_same_prediction(model, fast, left, right):
+    want, cost_want = _run_with_cost(model, left, right)
+    got, cost_got = _run_with_cost(fast, left, right)
+    assert got.shape == want.shape == (1, H, W)
+    torch.testing.assert_close(cost_got, cost_want, rtol=1e-4, atol=1e-4 * float(cost_want.abs().max()))
+    # Top-k regression is discontinuous where the k-th and (k+1)-th costs tie: float rounding of
+    # the rewritten convs may pick the other bin there (random weights make near-ties common).
+    # Compare the disparity, to ~1e-4 px, wherever both runs selected the same bins at every
+    # quarter-resolution pixel that the 3x3 context upsampling reads.
+    k = model.config.k
+    same = (cost_got.topk(k, dim=1).indices.sort(dim=1).values
+            == cost_want.topk(k, dim=1).indices.sort(dim=1).values).all(dim=1, keepdim=True)
+    differ = torch.nn.functional.max_pool2d((~same).float(), 3, 1, 1)
+    mask = torch.nn.functional.interpolate(differ, scale_factor=4, mode="nearest")[:, 0] == 0
+    assert mask.float().mean() > 0.9, "the rewrite changed the top-k choice at many pixels"
+    torch.testing.assert_close(got[mask], want[mask], rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "reference"])
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+@pytest.mark.parametrize("rewrite", [fold_batchnorm, optimize_for_inference], ids=["fold", "optimize"])
+def test_rewrite_keeps_the_output(variant, fused, rewrite):
+    model = _model(variant, fused)
+    fast = rewrite(model)
+    assert count_batchnorm(model) > 0 and count_batchnorm(fast) == 0
+    _assert_same_prediction(model, fast, *_pair())
+
+
+def test_the_bn_statistics_matter():
+    # the parity tests would be vacuous if the randomised statistics changed nothing
+    left, right = _pair()
+    torch.manual_seed(0)
+    plain = GhostStereo(GhostStereoConfig()).eval()
+    with torch.no_grad():
+        assert (plain(left, right) - _model()(left, right)).abs().max() > 1e-2
+
+
+def test_original_model_and_state_dict_untouched():
+    model = _model()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    n_bn = count_batchnorm(model)
+    fast = optimize_for_inference(model)
+    after = model.state_dict()
+    assert list(after) == list(before)
+    for k, v in before.items():
+        assert torch.equal(after[k], v), k
+        assert after[k].stride() == v.stride(), k  # no layout change leaked into the original
+    assert count_batchnorm(model) == n_bn and not model.training
+    assert all(p.requires_grad for p in model.parameters())
+    assert not getattr(model, FOLDED_ATTR, False) and getattr(fast, FOLDED_ATTR) is True
+    assert not fast.training and not any(p.requires_grad for p in fast.parameters())
+    # the trained layout still loads into a fresh network (what a resumed training run does)
+    fresh = GhostStereo(GhostStereoConfig())
+    fresh.load_state_dict(model.state_dict(), strict=True)
+
+
+def test_training_mode_is_refused():
+    model = _model().train()
+    with pytest.raises(ValueError, match="model: expected a model in eval mode"):
+        fold_batchnorm(model)
+    with pytest.raises(ValueError, match="model: expected a model in eval mode"):
+        optimize_for_inference(model)
+    assert model.training  # the refusal did not flip the flag
+
+
+def test_non_module_is_refused():
+    with pytest.raises(ValueError, match="model: expected an nn.Module"):
+        fold_batchnorm({"conv.weight": torch.zeros(1)})
+
+
+def test_folded_copy_infers_any_size():
+    model = _model()
+    fast = optimize_for_inference(model)
+    g = torch.Generator().manual_seed(3)
+    left = (torch.rand(45, 70, 3, generator=g) * 255).to(torch.uint8).numpy()
+    right = (torch.rand(45, 70, 3, generator=g) * 255).to(torch.uint8).numpy()
+    got = fast.infer(left, right)
+    assert got.shape == (45, 70) and got.dtype == np.float32 and np.isfinite(got).all()
+    _assert_same_prediction(model, fast, *_pair())  # infer pads and normalises, then calls forward
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+@pytest.mark.parametrize("groups", [1, 2])
+def test_transposed_conv_folds_along_its_output_axis(dims, groups):
+    # ConvTranspose weights are (in, out / groups, *k): the BN scale goes on axis 1, per group
+    deconv = (nn.ConvTranspose2d if dims == 2 else nn.ConvTranspose3d)(4, 6, 4, 2, 1, groups=groups, bias=True)
+    bn = (nn.BatchNorm2d if dims == 2 else nn.BatchNorm3d)(6)
+    seq = _randomize_bn(nn.Sequential(deconv, bn, nn.ReLU())).eval()
+    folded = fold_batchnorm(seq)
+    assert isinstance(folded[1], nn.Identity) and isinstance(seq[1], type(bn))
+    x = torch.randn(2, 4, *([5] * dims))
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x), seq(x), rtol=1e-5, atol=1e-5)
+
+
+def test_bn_without_running_stats_is_left_alone():
+    seq = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4, track_running_stats=False)).eval()
+    folded = fold_batchnorm(seq)
+    assert isinstance(folded[1], nn.BatchNorm2d)
+    x = torch.randn(2, 3, 8, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(folded(x), seq(x))
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("mid", [12, 13])  # 13: odd, the Ghost module drops its last ghost map
+@pytest.mark.parametrize("dims", [2, 3])
+def test_bottleneck_rewrite_is_exact(dims, mid, stride):
+    torch.manual_seed(0)
+    if dims == 2:
+        block = GhostBottleneck(8, mid, 10, 3, stride, se_ratio=0.25)
+        x = torch.randn(2, 8, 12, 16)
+    else:
+        block = Ghost3DBottleneck(8, mid, 10, stride, se=True)
+        x = torch.randn(1, 8, 6, 8, 10)
+    block = _randomize_bn(block).eval()
+    folded = fold_batchnorm(block)
+    fast = InferenceGhostBottleneck(folded)
+    assert (fast.dw_a is not None) == (stride == 2)
+    with torch.no_grad():
+        want = block(x)
+        torch.testing.assert_close(fast(x), folded(x), rtol=0, atol=0)  # same ops, other copy order
+        torch.testing.assert_close(fast(x), want, rtol=1e-5, atol=1e-5)
+
+
+def test_bottleneck_rewrite_needs_a_folded_block():
+    block = Ghost3DBottleneck(8, 12, 10, 2).eval()
+    with pytest.raises(ValueError, match="block: expected a BN-folded bottleneck"):
+        InferenceGhostBottleneck(block)
