@@ -187,10 +187,11 @@ GwcShape check_gwc_args(const at::Tensor& left, const at::Tensor& right, int64_t
   return {left.size(0), C, left.size(2), left.size(3), num_groups, max_disp, C / num_groups};
 }
 
-// Rows of one output plane that a forward item produces together: each (d) plane then
-// receives kRowBlock * W contiguous values per item, one long streaming write instead of
-// kRowBlock short ones whose partial cache lines would be flushed half-written.
-constexpr int64_t kRowBlock = 8;
+// Rows of one output plane that a forward item produces together. Measured here (2 threads,
+// 136 x 240 and 96 x 312, fresh output): 1 row per item beat 8 (the staging buffer of 8 rows
+// then leaves L1, and the short per-plane streams are merged well enough by the
+// write-combining buffers).
+constexpr int64_t kRowBlock = 1;
 
 template <typename scalar_t>
 void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
