@@ -396,6 +396,9 @@ def test_onednn_and_channels_last_3d_match_plain_dispatch_in_eval(fast_kw):
     ((1, 16, 8, 12, 16), 3, 2, 1, 16),      # depthwise stride 2
     ((1, 8, 8, 12, 16), 1, 1, 0, 1),        # Ghost3D primary 1x1x1
     ((1, 8, 8, 12, 16), (1, 5, 5), 1, (0, 2, 2), 1),
+    ((2, 12, 5, 7, 9), 3, 1, 1, 12),        # Ghost3D cheap op: depthwise 3x3x3, own backward
+    ((2, 7, 5, 7, 9), (1, 5, 5), 1, (0, 2, 2), 7),  # depthwise, anisotropic kernel, odd C
+    ((2, 6, 5, 7, 9), 1, 1, 0, 1),          # 1x1x1 at batch 2, own backward
 ])
 def test_conv3d_onednn_route_forward_and_backward(layout, shape, kernel, stride, padding, groups):
     torch.manual_seed(0)
@@ -411,6 +414,25 @@ def test_conv3d_onednn_route_forward_and_backward(layout, shape, kernel, stride,
         conv.zero_grad()
     for a, b in zip(*outs):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_conv3d_own_backward_selection_and_gradcheck():
+    from ghoststereo.models.blocks3d import _OneDNNConv3d
+
+    own = lambda *a, **k: Conv3d(*a, **k)._own_backward()
+    assert own(8, 8, 3, 1, 1, groups=8) and own(8, 8, (1, 5, 5), 1, (0, 2, 2), groups=8) and own(4, 6, 1)
+    assert not own(8, 8, 3, 2, 1, groups=8)          # strided: the flipped-kernel identity needs stride 1
+    assert not own(8, 8, 3, 1, 0, groups=8)          # not "same" padding
+    assert not own(8, 8, 3, 1, 1)                    # dense 3x3x3: oneDNN's own backward is as fast
+    assert not own(8, 8, 3, 1, 1, groups=8, dilation=2)
+    torch.manual_seed(0)
+    x = torch.randn(2, 4, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    for w, b, pad, groups in [(torch.randn(4, 1, 3, 3, 3), torch.randn(4), (1, 1, 1), 4),
+                              (torch.randn(4, 1, 1, 3, 5), None, (0, 1, 2), 4),
+                              (torch.randn(6, 4, 1, 1, 1), torch.randn(6), (0, 0, 0), 1)]:
+        inputs = (x, w.double().requires_grad_()) + (() if b is None else (b.double().requires_grad_(),))
+        fn = lambda x, w, *bb: _OneDNNConv3d.apply(x, w, bb[0] if bb else None, pad, groups)
+        assert torch.autograd.gradcheck(fn, inputs)
 
 
 @pytest.mark.slow

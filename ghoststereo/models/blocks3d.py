@@ -6,6 +6,13 @@ small dense 3D convolutions (batch 1, N*C*D*H <= 20480, kernel <= 3) to
 With the switch on, float32 CPU inputs go through ``torch.mkldnn_convolution`` (same math,
 differentiable); everything else takes the ordinary path, and so does code being traced by
 ``torch.compile`` (the op has no fake-tensor kernel; inductor chooses its own conv kernels).
+
+On that path two kinds of conv also get their own backward (:class:`_OneDNNConv3d`), because
+oneDNN's backward for them is 10-20x slower than a forward conv (1 thread, (2, 32, 24, 24, 48)
+depthwise 3x3x3: input gradient 20.7 ms vs 1.2 ms): the input gradient of a stride-1 conv with
+"same" padding is the forward conv of the output gradient with the flipped, transposed kernel,
+for the depthwise kxkxk convs of the Ghost3D modules and for 1x1x1 convs; and the weight
+gradient of a 1x1x1 conv is one matrix product over the channels-last maps.
 """
 
 from __future__ import annotations
@@ -34,15 +41,74 @@ __all__ = [
 Size3 = int | Tuple[int, int, int]
 
 
+_ONES3 = (1, 1, 1)
+
+
+def _conv3d_same(x: torch.Tensor, w: torch.Tensor, padding, groups: int) -> torch.Tensor:
+    """Stride-1 conv3d without bias; oneDNN for float32 (the backward's own convs), else F.conv3d."""
+    if x.dtype == torch.float32 and x.device.type == "cpu":
+        return torch.mkldnn_convolution(x, w, None, padding, _ONES3, _ONES3, groups)
+    return F.conv3d(x, w, None, 1, padding, 1, groups)
+
+
+class _OneDNNConv3d(torch.autograd.Function):
+    """Stride-1, "same"-padded conv3d (depthwise kxkxk or dense 1x1x1) with a forward-conv backward.
+
+    y[p] = sum_k w[k] x[p + k - pad] with pad = (K - 1) / 2, so dL/dx = conv(dL/dy, w flipped in
+    space and transposed in channels) with the same padding: the same sums, in a fast kernel.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, padding, groups):
+        ctx.save_for_backward(x, weight)
+        ctx.padding, ctx.groups, ctx.has_bias = padding, groups, bias is not None
+        if x.dtype == torch.float32 and x.device.type == "cpu":
+            return torch.mkldnn_convolution(x, weight, bias, padding, _ONES3, _ONES3, groups)
+        return F.conv3d(x, weight, bias, 1, padding, 1, groups)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, w = ctx.saved_tensors
+        layout = torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) \
+            else torch.contiguous_format
+        grad = grad.contiguous(memory_format=layout)
+        pointwise = ctx.groups == 1
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            wt = w.transpose(0, 1) if pointwise else w.flip((2, 3, 4))
+            gx = _conv3d_same(grad, wt.contiguous(memory_format=layout), ctx.padding, ctx.groups)
+        if ctx.needs_input_grad[1]:
+            if pointwise:  # (C_out, C_in) = sum over positions of grad (x) x
+                g2 = grad.movedim(1, -1).reshape(-1, grad.shape[1])
+                x2 = x.movedim(1, -1).reshape(-1, x.shape[1])
+                gw = (g2.t() @ x2).reshape(w.shape)
+            else:
+                gw = torch.ops.aten.convolution_backward(
+                    grad, x, w, None, _ONES3, ctx.padding, _ONES3, False, (0, 0, 0), ctx.groups,
+                    (False, True, False))[1]
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            gb = grad.sum((0, 2, 3, 4))
+        return gx, gw, gb, None, None
+
+
 class Conv3d(nn.Conv3d):
     """``nn.Conv3d`` that can bypass PyTorch's slow_conv3d choice on CPU (see module doc)."""
 
     force_onednn: bool = False
 
+    def _own_backward(self) -> bool:
+        same = all(k % 2 == 1 and p == k // 2 for k, p in zip(self.kernel_size, self.padding))
+        depthwise = self.groups == self.in_channels == self.out_channels
+        pointwise = self.groups == 1 and self.kernel_size == _ONES3
+        return (same and self.stride == _ONES3 and self.dilation == _ONES3
+                and isinstance(self.padding, tuple) and (depthwise or pointwise))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (self.force_onednn and x.device.type == "cpu" and x.dtype == torch.float32
                 and self.weight.dtype == torch.float32 and self.padding_mode == "zeros"
                 and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling()):
+            if torch.is_grad_enabled() and self._own_backward():
+                return _OneDNNConv3d.apply(x, self.weight, self.bias, self.padding, self.groups)
             return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
                                             self.dilation, self.groups)
         return super().forward(x)
