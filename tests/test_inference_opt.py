@@ -7,9 +7,10 @@ import torch.nn as nn
 
 from ghoststereo.models import VARIANTS, GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import Ghost3DBottleneck
-from ghoststereo.models.ghostnet import GhostBottleneck
-from ghoststereo.models.inference import (FOLDED_ATTR, InferenceGhostBottleneck, count_batchnorm,
-                                          fold_batchnorm, optimize_for_inference)
+from ghoststereo.models.ghostnet import GhostBottleneck, SqueezeExcite
+from ghoststereo.models.inference import (FOLDED_ATTR, InferenceGhostBottleneck, OneDNNConv2d,
+                                          PhaseConvTranspose, count_batchnorm, fold_batchnorm,
+                                          optimize_for_inference)
 
 H, W = 64, 128
 
@@ -38,23 +39,29 @@ def _pair(h=H, w=W):
     return torch.randn(1, 3, h, w, generator=g), torch.randn(1, 3, h, w, generator=g)
 
 
-def _run_with_cost(model, left, right):
-    """Disparity and the aggregated cost (B, D, h, w) that its top-k regression read."""
-    seen = {}
-    handle = model.cva.register_forward_hook(lambda mod, inp, out: seen.update(cost=out.squeeze(1)))
+def _run_with_cost(model, left, right, seen=None):
+    """Disparity and the aggregated cost (B, D, h, w) that its top-k regression read; ``seen`` also
+    gets the upsampling weights of the head."""
+    seen = {} if seen is None else seen
+    handles = [model.cva.register_forward_hook(lambda mod, inp, out: seen.update(cost=out.squeeze(1))),
+               model.head.register_forward_hook(lambda mod, inp, out: seen.update(weights=out))]
     try:
         with torch.no_grad():
             disp = model(left, right)
     finally:
-        handle.remove()
+        for h in handles:
+            h.remove()
     return disp, seen["cost"]
 
 
 def _assert_same_prediction(model, fast, left, right):
-    want, cost_want = _run_with_cost(model, left, right)
-    got, cost_got = _run_with_cost(fast, left, right)
+    seen_want, seen_got = {}, {}
+    want, cost_want = _run_with_cost(model, left, right, seen_want)
+    got, cost_got = _run_with_cost(fast, left, right, seen_got)
     assert got.shape == want.shape == (1, H, W)
     torch.testing.assert_close(cost_got, cost_want, rtol=1e-4, atol=1e-4 * float(cost_want.abs().max()))
+    # softmax weights in [0, 1]: the head's rewritten convs must not move them
+    torch.testing.assert_close(seen_got["weights"], seen_want["weights"], rtol=0, atol=1e-5)
     # Top-k regression is discontinuous where the k-th and (k+1)-th costs tie: float rounding of
     # the rewritten convs may pick the other bin there (random weights make near-ties common).
     # Compare the disparity, to ~1e-4 px, wherever both runs selected the same bins at every
@@ -179,3 +186,74 @@ def test_bottleneck_rewrite_needs_a_folded_block():
     block = Ghost3DBottleneck(8, 12, 10, 2).eval()
     with pytest.raises(ValueError, match="block: expected a BN-folded bottleneck"):
         InferenceGhostBottleneck(block)
+
+
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _deconv(dims, cin, cout, k, s, p, bias=True):
+    torch.manual_seed(0)
+    return (nn.ConvTranspose2d if dims == 2 else nn.ConvTranspose3d)(cin, cout, k, s, p, bias=bias).eval()
+
+
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("geometry", [(4, 2, 1), (2, 2, 0), (6, 2, 2), (5, 3, 1), (3, 3, 0)],
+                         ids=["k4s2p1", "k2s2", "k6s2p2", "k5s3p1", "k3s3"])
+@pytest.mark.parametrize("cout", [1, 3])
+@pytest.mark.parametrize("dims", [2, 3])
+def test_phase_deconv_is_exact(dims, cout, geometry, bias):
+    deconv = _deconv(dims, 5, cout, *geometry, bias=bias)
+    fmt = torch.channels_last if dims == 2 else torch.channels_last_3d
+    deconv.weight.data = deconv.weight.data.contiguous(memory_format=fmt)
+    phase = PhaseConvTranspose(deconv)
+    x = torch.randn(2, 5, *((4, 6) if dims == 2 else (3, 4, 6))).contiguous(memory_format=fmt)
+    with torch.no_grad():
+        want = deconv(x)
+        got = phase(x)
+        # float64 takes the F.conv branch (oneDNN is float32 only): it must agree too
+        plain = PhaseConvTranspose(_deconv(dims, 5, cout, *geometry, bias=bias).double())(x.double())
+    assert got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(plain, want.double(), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kwargs", [dict(k=4, s=2, p=0), dict(k=3, s=2, p=1), dict(k=4, s=2, p=1, groups=2)],
+                         ids=["k-2p!=s", "asymmetric", "groups"])
+def test_phase_deconv_refuses_other_geometries(kwargs):
+    groups = kwargs.pop("groups", 1)
+    deconv = nn.ConvTranspose2d(4, 2, kwargs["k"], kwargs["s"], kwargs["p"], groups=groups)
+    with pytest.raises(ValueError, match="deconv: expected a groups=1 transposed conv"):
+        PhaseConvTranspose(deconv)
+
+
+def test_onednn_conv2d_matches_and_keeps_the_guards(one_thread):
+    torch.manual_seed(0)
+    conv = nn.Conv2d(16, 8, 1).eval()
+    fast = optimize_for_inference(nn.Sequential(conv).eval())[0]
+    assert type(fast) is OneDNNConv2d and fast.weight is not conv.weight
+    x = torch.randn(2, 16, 20, 24)
+    with torch.no_grad():
+        torch.testing.assert_close(fast(x), conv(x), rtol=1e-5, atol=1e-5)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            assert fast(x).dtype == torch.bfloat16  # autocast takes the ordinary path, which casts
+        assert fast.double()(x.double()).dtype == torch.float64
+
+
+def test_optimized_model_routes_2d_convs_to_onednn_and_has_one_phase_deconv(one_thread):
+    fast = optimize_for_inference(_model())
+    in_se = {id(c) for se in fast.modules() if isinstance(se, SqueezeExcite) for c in se.modules()}
+    convs = [m for m in fast.modules() if isinstance(m, nn.Conv2d)]
+    assert len(in_se) > 10 and all((type(m) is OneDNNConv2d) == (id(m) not in in_se) for m in convs)
+    phases = [m for m in fast.modules() if isinstance(m, PhaseConvTranspose)]
+    assert len(phases) == 1 and fast.cva.up1.conv is phases[0]  # the 16 -> 1 deconv; wider ones stay
+    with torch.no_grad(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU],
+                                                 record_shapes=True) as prof:
+        fast(*_pair())
+    slow = [e.input_shapes[0] for e in prof.key_averages(group_by_input_shape=True)
+            if e.key == "aten::_slow_conv2d_forward"]
+    assert slow and all(s[2:] == [1, 1] for s in slow), slow  # only the SE convs, on pooled maps

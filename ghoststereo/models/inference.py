@@ -22,16 +22,19 @@ even in eval mode) is left alone.
 from __future__ import annotations
 
 import copy
+import itertools
 from typing import Dict, List, Tuple, Type
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ghoststereo.models.blocks2d import BasicConv, ConvBnReLU, DeconvBnAct
 from ghoststereo.models.blocks3d import BasicConv3d, DeconvBnAct3d, Ghost3DBottleneck
-from ghoststereo.models.ghostnet import GhostBottleneck, GhostNetEncoder
+from ghoststereo.models.ghostnet import GhostBottleneck, GhostNetEncoder, SqueezeExcite
 
-__all__ = ["fold_batchnorm", "count_batchnorm", "FOLDED_ATTR"]
+__all__ = ["fold_batchnorm", "count_batchnorm", "optimize_for_inference", "InferenceGhostBottleneck",
+           "OneDNNConv2d", "PhaseConvTranspose", "FOLDED_ATTR"]
 
 # Set to True on a copy made by fold_batchnorm, so callers can tell it from a trainable model.
 FOLDED_ATTR = "bn_folded"
@@ -214,8 +217,126 @@ def _replace_bottlenecks(model: nn.Module) -> int:
     return n
 
 
+# ---- convolution routing ---------------------------------------------------------------------
+
+
+def _onednn_ok(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether ``torch.mkldnn_convolution`` may run: the guards of ``blocks3d.Conv3d``."""
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
+            and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling())
+
+
+class OneDNNConv2d(nn.Conv2d):
+    """``nn.Conv2d`` that always takes oneDNN on CPU float32.
+
+    With one thread, PyTorch's dispatch sends 1x1 convs of batch < 16 to ``aten::_slow_conv2d_forward``
+    (gemm in NCHW plus a bias copy), 1.2-4x slower here than oneDNN on the encoder's, the
+    descriptor's and CGF's 1x1 convs in channels_last; with more threads it already picks oneDNN.
+    Small batch-1 inputs (N*C*H*W <= 20480) take the slow path too, whatever the kernel. The other
+    convs of this network already run oneDNN at 544 x 960, so for them this is the same call.
+    Same math; everything outside the guards takes the ordinary path.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _onednn_ok(x, self.weight):
+            return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
+                                            self.dilation, self.groups)
+        return super().forward(x)
+
+
+def _to_onednn_conv2d(conv: nn.Conv2d) -> OneDNNConv2d:
+    new = OneDNNConv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
+                       conv.dilation, conv.groups, bias=conv.bias is not None, device="meta")
+    new.weight, new.bias = conv.weight, conv.bias
+    return new.train(conv.training)
+
+
+def _deconv_taps(stride: int, kernel: int, padding: int) -> Tuple[int, int] | None:
+    """(lo, hi) input offsets that one output phase of a 1D transposed conv reads, or None.
+
+    Output ``o = s*m + a`` receives ``x[m + t] * w[a + p - s*t]`` for every tap ``t`` with
+    ``0 <= a + p - s*t < k``. The rewrite needs exactly ``s`` outputs per input (k - 2p == s) and a
+    symmetric window, so that a padded stride-1 conv of width ``hi - lo + 1`` covers every phase.
+    """
+    if kernel - 2 * padding != stride:
+        return None
+    lo = min(-((kernel - 1 - a - padding) // stride) for a in range(stride))
+    hi = max((a + padding) // stride for a in range(stride))
+    return (lo, hi) if lo == -hi else None
+
+
+class PhaseConvTranspose(nn.Module):
+    """A stride-s transposed conv as a stride-1 conv to ``out * s^d`` phase channels + pixel shuffle.
+
+    Each output position ``s*m + a`` of a transposed conv with ``k - 2p == s`` is a fixed linear map
+    of the inputs ``m - r .. m + r`` (see :func:`_deconv_taps`), so one ordinary conv of width
+    ``2r + 1`` computes all ``s^d`` phases at once (taps a phase does not read get weight 0) and a
+    pixel shuffle interleaves them. Exact up to float summation order. Worth it only where oneDNN's
+    deconvolution is poor: with a single output channel (Ghost-CVA's last ``up1``, 16 -> 1 at 1/4:
+    about 2x faster here); with 9 or more output channels the extra zero taps cost more than they save.
+    """
+
+    def __init__(self, deconv: nn.Module):
+        super().__init__()
+        d = deconv.weight.dim() - 2
+        s, k, p = deconv.stride[0], deconv.kernel_size[0], deconv.padding[0]
+        taps = _deconv_taps(s, k, p)
+        if (deconv.groups != 1 or taps is None or any(v != 1 for v in deconv.dilation)
+                or any(v != 0 for v in deconv.output_padding) or deconv.padding_mode != "zeros"
+                or len({*deconv.stride}) != 1 or len({*deconv.kernel_size}) != 1 or len({*deconv.padding}) != 1):
+            raise ValueError("deconv: expected a groups=1 transposed conv with equal stride, kernel and padding "
+                             "per axis, kernel - 2 * padding == stride, no dilation and no output_padding")
+        r = taps[1]
+        w = deconv.weight.detach()  # (in, out, k, ..., k)
+        cin, cout = w.shape[:2]
+        width = 2 * r + 1
+        phase_w = w.new_zeros((cout,) + (s,) * d + (cin,) + (width,) * d)
+        for a in itertools.product(range(s), repeat=d):
+            for t in itertools.product(range(width), repeat=d):
+                ks = tuple(ai + p - s * (ti - r) for ai, ti in zip(a, t))
+                if all(0 <= kk < k for kk in ks):
+                    phase_w[(slice(None),) + a + (slice(None),) + t] = w[(slice(None), slice(None)) + ks].t()
+        phase_w = phase_w.reshape(cout * s ** d, cin, *(width,) * d)
+        fmt = torch.channels_last if d == 2 else torch.channels_last_3d
+        if deconv.weight.is_contiguous(memory_format=fmt):
+            phase_w = phase_w.contiguous(memory_format=fmt)
+        self.weight = nn.Parameter(phase_w, requires_grad=False)
+        bias = deconv.bias.detach().repeat_interleave(s ** d) if deconv.bias is not None else None
+        self.bias = None if bias is None else nn.Parameter(bias, requires_grad=False)
+        self.dims, self.stride, self.radius, self.out_channels = d, s, r, cout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        d, s, r = self.dims, self.stride, self.radius
+        if _onednn_ok(x, self.weight):
+            y = torch.mkldnn_convolution(x, self.weight, self.bias, (r,) * d, (1,) * d, (1,) * d, 1)
+        else:
+            y = (F.conv2d if d == 2 else F.conv3d)(x, self.weight, self.bias, 1, r)
+        b, sizes = y.shape[0], y.shape[2:]
+        # (b, out, s, .., s, *sizes) -> (b, out, sizes[0], s, sizes[1], s, ...)
+        y = y.reshape(b, self.out_channels, *(s,) * d, *sizes)
+        order = [0, 1] + [i for j in range(d) for i in (2 + d + j, 2 + j)]
+        return y.permute(order).reshape(b, self.out_channels, *(n * s for n in sizes))
+
+
+def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> None:
+    for parent in list(model.modules()):
+        for name, child in list(parent._modules.items()):
+            # Not the SE convs: on their 1x1 pooled maps the slow path's lower call overhead wins
+            # (0.05 vs 0.2 ms each).
+            if (onednn_2d and type(child) is nn.Conv2d and child.padding_mode == "zeros"
+                    and not isinstance(child.padding, str) and not isinstance(parent, SqueezeExcite)):
+                parent._modules[name] = _to_onednn_conv2d(child)
+            elif (phase_deconv and type(child) in (nn.ConvTranspose2d, nn.ConvTranspose3d)
+                  and child.out_channels == 1):
+                try:
+                    parent._modules[name] = PhaseConvTranspose(child)
+                except ValueError:
+                    pass  # a geometry the phase split does not cover: keep the deconvolution
+
+
 def optimize_for_inference(model: nn.Module, channels_last: bool = True, channels_last_3d: bool = True,
-                           rewrite_blocks: bool = True) -> nn.Module:
+                           rewrite_blocks: bool = True, onednn_2d: bool = True,
+                           phase_deconv: bool = True) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
     channels_last: store 2D conv weights channels_last, so oneDNN runs every 2D conv (and the
@@ -225,6 +346,9 @@ def optimize_for_inference(model: nn.Module, channels_last: bool = True, channel
         output in that layout, so the hourglass stays in it after CGF's broadcast ``s + cost``
         (which returns NCDHW and left the whole upper half of the hourglass, 3x slower, in NCDHW).
     rewrite_blocks: replace each Ghost bottleneck by :class:`InferenceGhostBottleneck`.
+    onednn_2d: replace each ``nn.Conv2d`` outside squeeze-excitation by :class:`OneDNNConv2d`
+        (single-threaded dispatch sends the 1x1 convs to ``_slow_conv2d_forward``).
+    phase_deconv: replace each single-output-channel transposed conv by :class:`PhaseConvTranspose`.
     """
     folded = fold_batchnorm(model)
     if rewrite_blocks:
@@ -234,4 +358,6 @@ def optimize_for_inference(model: nn.Module, channels_last: bool = True, channel
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
         if channels_last_3d and isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)):
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
+    # after the layout pass: the phase conv inherits the deconv weight's memory format
+    _replace_convs(folded, onednn_2d, phase_deconv)
     return folded
