@@ -34,6 +34,8 @@ TORCH_LIBRARY(ghoststereo, m) {
   m.def("topk_regression_backward(Tensor grad, Tensor cost, Tensor out, Tensor indices) -> Tensor");
   m.def("context_upsample(Tensor disp, Tensor weights) -> Tensor");
   m.def("context_upsample_backward(Tensor grad, Tensor disp, Tensor weights) -> (Tensor, Tensor)");
+  // A building block of models' backward passes (stride-1 "same" depthwise conv3d), not differentiable.
+  m.def("depthwise_conv3d_weight_grad(Tensor grad, Tensor input, int[3] kernel_size, int[3] padding) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
@@ -43,6 +45,7 @@ TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
   m.impl("topk_regression_backward", &ghoststereo::topk_regression_backward_cpu);
   m.impl("context_upsample", &ghoststereo::context_upsample_cpu);
   m.impl("context_upsample_backward", &ghoststereo::context_upsample_backward_cpu);
+  m.impl("depthwise_conv3d_weight_grad", &ghoststereo::depthwise_conv3d_weight_grad_cpu);
 }
 
 #ifdef GHOSTSTEREO_PYTHON_MODULE

@@ -46,4 +46,7 @@ at::Tensor context_upsample_cpu(const at::Tensor& disp, const at::Tensor& weight
 std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tensor& grad, const at::Tensor& disp,
                                                                  const at::Tensor& weights);
 
+at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad, const at::Tensor& input,
+                                            at::IntArrayRef kernel_size, at::IntArrayRef padding);
+
 }  // namespace ghoststereo

@@ -16,7 +16,7 @@ import torch
 
 from ghoststereo import reference
 
-__all__ = ["gwc_volume", "topk_regression", "context_upsample", "has_fused"]
+__all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "has_fused"]
 
 try:
     from ghoststereo import _C  # noqa: F401  (importing it registers torch.ops.ghoststereo.*)
@@ -68,7 +68,20 @@ def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     return torch.ops.ghoststereo.context_upsample(disp, weights)
 
 
+def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel_size, padding) -> torch.Tensor:
+    """Weight gradient of a stride-1 "same" depthwise conv3d (a backward building block, not
+    differentiable), (N,C,D,H,W) x2 -> (C,1,kd,kh,kw); see reference.depthwise_conv3d_weight_grad."""
+    reference.check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding)
+    if not _on_fused_path(input):
+        return reference.depthwise_conv3d_weight_grad(grad, input, kernel_size, padding)
+    return torch.ops.ghoststereo.depthwise_conv3d_weight_grad(grad, input, list(kernel_size), list(padding))
+
+
 if _FUSED:
+    @torch.library.register_fake("ghoststereo::depthwise_conv3d_weight_grad")
+    def _depthwise_conv3d_weight_grad_fake(grad, input, kernel_size, padding):
+        return input.new_empty((input.shape[1], 1, *kernel_size))
+
     # Fake kernels: shapes and dtypes only. The C++ kernels return contiguous tensors, so the
     # fakes use new_empty(shape) (never empty_like, which would copy an input's strides).
 

@@ -19,6 +19,8 @@ __all__ = [
     "check_gwc_volume_args",
     "check_topk_regression_args",
     "check_context_upsample_args",
+    "depthwise_conv3d_weight_grad",
+    "check_depthwise_conv3d_weight_grad_args",
     "NORM_EPS",
 ]
 
@@ -145,3 +147,32 @@ def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     # repeat_interleave is the exact Y -> Y // s mapping; interpolate's float scale is not.
     taps = taps.repeat_interleave(s, dim=2).repeat_interleave(s, dim=3)
     return (taps * weights).sum(dim=1, keepdim=True)
+
+
+def check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding) -> None:
+    _check_float("grad", grad)
+    _check_float("input", input)
+    _check_rank("input", input, 5, "(N, C, D, H, W)")
+    if tuple(grad.shape) != tuple(input.shape):
+        raise ValueError(f"grad: expected the shape of input {tuple(input.shape)} (stride 1, same padding), "
+                         f"got {tuple(grad.shape)}")
+    if grad.dtype != input.dtype:
+        raise ValueError(f"grad: expected the dtype of input ({input.dtype}), got {grad.dtype}")
+    if input.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"input: expected float32 or float64, got {input.dtype}")
+    ks, pad = tuple(int(k) for k in kernel_size), tuple(int(p) for p in padding)
+    if len(ks) != 3 or len(pad) != 3 or any(k < 1 or k % 2 == 0 or p != k // 2 for k, p in zip(ks, pad)):
+        raise ValueError("kernel_size, padding: expected odd kernel sizes with padding = kernel_size // 2 "
+                         f"(stride 1, same size), got kernel_size {kernel_size}, padding {padding}")
+
+
+def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel_size, padding) -> torch.Tensor:
+    """Weight gradient of a stride-1, "same"-padded depthwise conv3d, (N,C,D,H,W) x2 -> (C, 1, kd, kh, kw).
+
+    out[c, 0, i, j, k] = sum over n, z, y, x of grad[n, c, z, y, x] * input[n, c, z+i-pd, y+j-ph, x+k-pw],
+    zero outside the input.
+    """
+    check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding)
+    c = input.shape[1]
+    return torch.nn.grad.conv3d_weight(input, (c, 1, *kernel_size), grad, stride=1, padding=tuple(padding),
+                                       groups=c)

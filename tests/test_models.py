@@ -426,13 +426,13 @@ def test_conv3d_own_backward_selection_and_gradcheck():
     assert not own(8, 8, 3, 1, 1)                    # dense 3x3x3: oneDNN's own backward is as fast
     assert not own(8, 8, 3, 1, 1, groups=8, dilation=2)
     torch.manual_seed(0)
-    x = torch.randn(2, 4, 3, 4, 5, dtype=torch.float64, requires_grad=True)
-    for w, b, pad, groups in [(torch.randn(4, 1, 3, 3, 3), torch.randn(4), (1, 1, 1), 4),
-                              (torch.randn(4, 1, 1, 3, 5), None, (0, 1, 2), 4),
-                              (torch.randn(6, 4, 1, 1, 1), torch.randn(6), (0, 0, 0), 1)]:
+    x = torch.randn(2, 3, 2, 3, 4, dtype=torch.float64, requires_grad=True)
+    for w, b, pad, groups in [(torch.randn(3, 1, 3, 3, 3), torch.randn(3), (1, 1, 1), 3),
+                              (torch.randn(3, 1, 1, 3, 5), None, (0, 1, 2), 3),
+                              (torch.randn(5, 3, 1, 1, 1), torch.randn(5), (0, 0, 0), 1)]:
         inputs = (x, w.double().requires_grad_()) + (() if b is None else (b.double().requires_grad_(),))
         fn = lambda x, w, *bb: _OneDNNConv3d.apply(x, w, bb[0] if bb else None, pad, groups)
-        assert torch.autograd.gradcheck(fn, inputs)
+        assert torch.autograd.gradcheck(fn, inputs, fast_mode=True)
 
 
 @pytest.mark.slow

@@ -452,3 +452,84 @@ def test_backward_ops_check_their_inputs():
     with pytest.raises(ValueError, match="grad"):
         torch.ops.ghoststereo.context_upsample_backward(torch.randn(1, 1, 3, 3), torch.randn(1, 1, 2, 2),
                                                         torch.randn(1, 9, 4, 4))
+
+
+# ------------------------------------------------------------------- depthwise conv3d weight gradient
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("shape,kernel", [
+    ((2, 8, 5, 7, 9), (3, 3, 3)),     # a compile-time channel count
+    ((1, 7, 4, 3, 5), (3, 3, 3)),     # odd C, W and H smaller than usual
+    ((3, 16, 2, 6, 4), (1, 5, 5)),    # kernel wider than the map (W = 4 < 5)
+    ((2, 5, 3, 4, 6), (1, 1, 1)),
+    ((1, 32, 3, 3, 2), (3, 1, 3)),
+])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last_3d", "strided"])
+def test_depthwise_conv3d_weight_grad_matches_reference(dtype, shape, kernel, layout):
+    gen = torch.Generator().manual_seed(11)
+    grad = torch.randn(shape, generator=gen, dtype=dtype)
+    x = torch.randn(shape, generator=gen, dtype=dtype)
+    if layout == "channels_last_3d":
+        x = x.contiguous(memory_format=torch.channels_last_3d)
+    elif layout == "strided":
+        x = torch.repeat_interleave(x, 2, dim=4)[..., ::2]
+        assert not x.is_contiguous()
+    padding = [k // 2 for k in kernel]
+    got = ops.depthwise_conv3d_weight_grad(grad, x, kernel, padding)
+    want = reference.depthwise_conv3d_weight_grad(grad.double(), x.double(), kernel, padding)
+    assert got.shape == (shape[1], 1, *kernel) and got.dtype == dtype
+    # Each output is a sum over N*D*H*W products: in float32 the absolute error scales with the
+    # size of the sums (oneDNN's own float32 result is further off than ours at these sizes).
+    tol = TOL[dtype] if dtype == torch.float64 else dict(rtol=1e-5, atol=1e-5 * want.abs().max().item())
+    torch.testing.assert_close(got.double(), want, **tol)
+
+
+def test_depthwise_conv3d_weight_grad_reference_by_hand():
+    # One channel, one tap off the centre: the sum of grad times the input shifted by that tap.
+    grad = torch.randn(1, 1, 2, 3, 4, dtype=torch.float64)
+    x = torch.randn(1, 1, 2, 3, 4, dtype=torch.float64)
+    w = reference.depthwise_conv3d_weight_grad(grad, x, (3, 3, 3), (1, 1, 1))
+    # tap (i, j, k) = (1, 1, 2): input at x + 1
+    assert w[0, 0, 1, 1, 2].item() == pytest.approx((grad[..., :-1] * x[..., 1:]).sum().item())
+    assert w[0, 0, 0, 0, 0].item() == pytest.approx((grad[:, :, 1:, 1:, 1:] * x[:, :, :-1, :-1, :-1]).sum().item())
+
+
+def test_depthwise_conv3d_weight_grad_is_thread_count_independent():
+    gen = torch.Generator().manual_seed(12)
+    grad = torch.randn(2, 16, 6, 9, 11, generator=gen)
+    x = torch.randn(2, 16, 6, 9, 11, generator=gen)
+    saved = torch.get_num_threads()
+    try:
+        outs = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            outs.append(ops.depthwise_conv3d_weight_grad(grad, x, (3, 3, 3), (1, 1, 1)))
+    finally:
+        torch.set_num_threads(saved)
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+@pytest.mark.parametrize("fn", [ops.depthwise_conv3d_weight_grad, torch.ops.ghoststereo.depthwise_conv3d_weight_grad])
+def test_depthwise_conv3d_weight_grad_bad_input(fn):
+    x = torch.randn(1, 4, 3, 4, 5)
+    with pytest.raises(ValueError, match="input"):
+        fn(x[0], x[0], [3, 3, 3], [1, 1, 1])
+    with pytest.raises(ValueError, match="grad"):
+        fn(x[:, :2], x, [3, 3, 3], [1, 1, 1])
+    with pytest.raises(ValueError, match="grad"):
+        fn(x.double(), x, [3, 3, 3], [1, 1, 1])
+    with pytest.raises(ValueError, match="input"):
+        fn(x.half(), x.half(), [3, 3, 3], [1, 1, 1])
+    with pytest.raises(ValueError, match="kernel_size"):
+        fn(x, x, [2, 3, 3], [1, 1, 1])
+    with pytest.raises(ValueError, match="padding"):
+        fn(x, x, [3, 3, 3], [0, 1, 1])
+    with pytest.raises(ValueError, match="input"):
+        fn(x, x.int(), [3, 3, 3], [1, 1, 1])
+
+
+def test_depthwise_conv3d_weight_grad_opcheck():
+    gen = torch.Generator().manual_seed(13)
+    grad = torch.randn(2, 6, 3, 4, 5, generator=gen)
+    x = torch.randn(2, 6, 3, 4, 5, generator=gen).contiguous(memory_format=torch.channels_last_3d)
+    torch.library.opcheck(torch.ops.ghoststereo.depthwise_conv3d_weight_grad.default, (grad, x, [3, 1, 5], [1, 0, 2]))

@@ -11,8 +11,9 @@ On that path two kinds of conv also get their own backward (:class:`_OneDNNConv3
 oneDNN's backward for them is 10-20x slower than a forward conv (1 thread, (2, 32, 24, 24, 48)
 depthwise 3x3x3: input gradient 20.7 ms vs 1.2 ms): the input gradient of a stride-1 conv with
 "same" padding is the forward conv of the output gradient with the flipped, transposed kernel,
-for the depthwise kxkxk convs of the Ghost3D modules and for 1x1x1 convs; and the weight
-gradient of a 1x1x1 conv is one matrix product over the channels-last maps.
+for the depthwise kxkxk convs of the Ghost3D modules and for 1x1x1 convs; the weight gradient
+of a 1x1x1 conv is one matrix product over the channels-last maps, and that of a depthwise
+conv is ``ops.depthwise_conv3d_weight_grad`` (C++, 3-5x faster than oneDNN's here).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ghoststereo import ops
 from ghoststereo.models.blocks2d import BasicConv, LEAKY_SLOPE
 from ghoststereo.models.ghostnet import make_divisible
 
@@ -83,9 +85,7 @@ class _OneDNNConv3d(torch.autograd.Function):
                 x2 = x.movedim(1, -1).reshape(-1, x.shape[1])
                 gw = (g2.t() @ x2).reshape(w.shape)
             else:
-                gw = torch.ops.aten.convolution_backward(
-                    grad, x, w, None, _ONES3, ctx.padding, _ONES3, False, (0, 0, 0), ctx.groups,
-                    (False, True, False))[1]
+                gw = ops.depthwise_conv3d_weight_grad(grad, x, w.shape[2:], ctx.padding)
         if ctx.has_bias and ctx.needs_input_grad[2]:
             gb = grad.sum((0, 2, 3, 4))
         return gx, gw, gb, None, None
