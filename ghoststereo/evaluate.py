@@ -299,9 +299,13 @@ def build_parser() -> argparse.ArgumentParser:
 def _load_predictor(args):
     # the same construction as `ghoststereo predict`: shipped weights by default, a ValueError for a bad
     # checkpoint or an unavailable device, seeded untrained weights on a private RNG stream otherwise
+    from ghoststereo.models import GhostStereo
+    from ghoststereo.models.inference import optimize_for_inference
     from ghoststereo.predict import build_model
 
-    return build_model(args.checkpoint, device=args.device)
+    model = build_model(args.checkpoint, device=args.device)
+    # the exact inference rewrite that predict and demo run (about 1e-4 px from the trained layout)
+    return optimize_for_inference(model) if isinstance(model, GhostStereo) and not model.training else model
 
 
 def _build_eval_set(args):
