@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated subset of pfm,png16,npy,color (default: all four)")
     pr.add_argument("--method", choices=("ghoststereo", "sgbm"), default="ghoststereo",
                     help="the network (default) or OpenCV StereoSGBM, the classical baseline")
-    pr.add_argument("--checkpoint", metavar="FILE", help=".safetensors model or training .pt checkpoint")
+    pr.add_argument("--checkpoint", metavar="FILE", help=".safetensors model or training .pt checkpoint (default: the shipped weights)")
     pr.add_argument("--max-disp", type=_positive_int, metavar="N",
                     help="disparity range in px (default 192; a multiple of 32 for the network, whose checkpoint fixes it)")
     pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
@@ -77,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
     de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale by the smallest integer factor that makes the longer side at most N px")
-    de.add_argument("--checkpoint", metavar="FILE", help="network weights (default: the best shipped, none yet)")
+    de.add_argument("--checkpoint", metavar="FILE", help="network weights, .safetensors or a training .pt (default: the shipped weights)")
     de.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     de.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch")
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--onnx", required=True, metavar="FILE", help="output .onnx file")
     ex.add_argument("--height", type=_positive_int, default=384, metavar="H", help="input height, multiple of 32 (default 384)")
     ex.add_argument("--width", type=_positive_int, default=1248, metavar="W", help="input width, multiple of 32 (default 1248)")
-    ex.add_argument("--checkpoint", metavar="FILE", help="weights to export (default: untrained, seeded)")
+    ex.add_argument("--checkpoint", metavar="FILE", help="weights to export (default: the shipped weights; untrained, seeded, when none are shipped)")
     ex.add_argument("--max-disp", type=_positive_int, metavar="N", help="disparity range without a checkpoint (default 192)")
     ex.add_argument("--opset", type=_positive_int, default=17, help="ONNX opset (default 17)")
 

@@ -25,7 +25,7 @@ _CPU_ONLY_SWITCHES = ("use_fused_ops", "conv3d_onednn", "channels_last_3d")
 
 
 def export_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None):
-    """The eval-mode network on the plain-tensor path, from ``checkpoint`` or seeded untrained weights."""
+    """The eval-mode network on the plain-tensor path: ``checkpoint``, else the shipped weights, else seeded untrained ones."""
     from ghoststereo import predict
     from ghoststereo.models import GhostStereo, GhostStereoConfig
 
