@@ -97,10 +97,16 @@ def test_defaults_follow_the_shipped_file(tmp_path, monkeypatch, capsys, no_ship
     out = capsys.readouterr()
     assert "UNTRAINED" not in out.out + out.err
     ref = load_pretrained()
-    for m in (from_predict, from_evaluate):
-        assert m.config.max_disp == 64
-        for (name, a), b in zip(m.state_dict().items(), ref.state_dict().values()):
-            assert torch.equal(a, b), name
+    assert from_predict.config.max_disp == 64
+    for (name, a), b in zip(from_predict.state_dict().items(), ref.state_dict().values()):
+        assert torch.equal(a, b), name
+    # evaluate scores the exact inference rewrite of the same weights (its parity with the trained
+    # layout is tests/test_inference_opt.py's subject)
+    from ghoststereo.models.inference import FOLDED_ATTR, optimize_for_inference
+
+    assert getattr(from_evaluate, FOLDED_ATTR, False) and from_evaluate.config.max_disp == 64
+    for (name, a), b in zip(from_evaluate.state_dict().items(), optimize_for_inference(ref).state_dict().values()):
+        assert torch.equal(a, b), name
 
 
 def test_export_writes_weights_and_provenance(tmp_path):
