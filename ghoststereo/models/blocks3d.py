@@ -46,11 +46,11 @@ Size3 = int | Tuple[int, int, int]
 _ONES3 = (1, 1, 1)
 
 
-def _conv3d_same(x: torch.Tensor, w: torch.Tensor, padding, groups: int) -> torch.Tensor:
-    """Stride-1 conv3d without bias; oneDNN for float32 (the backward's own convs), else F.conv3d."""
+def _conv3d_same(x: torch.Tensor, w: torch.Tensor, bias, padding, groups: int) -> torch.Tensor:
+    """Stride-1 conv3d: oneDNN for float32 on CPU, else F.conv3d (float64 gradchecks)."""
     if x.dtype == torch.float32 and x.device.type == "cpu":
-        return torch.mkldnn_convolution(x, w, None, padding, _ONES3, _ONES3, groups)
-    return F.conv3d(x, w, None, 1, padding, 1, groups)
+        return torch.mkldnn_convolution(x, w, bias, padding, _ONES3, _ONES3, groups)
+    return F.conv3d(x, w, bias, 1, padding, 1, groups)
 
 
 class _OneDNNConv3d(torch.autograd.Function):
@@ -64,9 +64,7 @@ class _OneDNNConv3d(torch.autograd.Function):
     def forward(ctx, x, weight, bias, padding, groups):
         ctx.save_for_backward(x, weight)
         ctx.padding, ctx.groups, ctx.has_bias = padding, groups, bias is not None
-        if x.dtype == torch.float32 and x.device.type == "cpu":
-            return torch.mkldnn_convolution(x, weight, bias, padding, _ONES3, _ONES3, groups)
-        return F.conv3d(x, weight, bias, 1, padding, 1, groups)
+        return _conv3d_same(x, weight, bias, padding, groups)
 
     @staticmethod
     def backward(ctx, grad):
@@ -78,7 +76,7 @@ class _OneDNNConv3d(torch.autograd.Function):
         gx = gw = gb = None
         if ctx.needs_input_grad[0]:
             wt = w.transpose(0, 1) if pointwise else w.flip((2, 3, 4))
-            gx = _conv3d_same(grad, wt.contiguous(memory_format=layout), ctx.padding, ctx.groups)
+            gx = _conv3d_same(grad, wt.contiguous(memory_format=layout), None, ctx.padding, ctx.groups)
         if ctx.needs_input_grad[1]:
             if pointwise:  # (C_out, C_in) = sum over positions of grad (x) x
                 g2 = grad.movedim(1, -1).reshape(-1, grad.shape[1])
