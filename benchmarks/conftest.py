@@ -5,8 +5,10 @@
   quick sizes: each benchmark then runs once as a smoke test, so CI stays fast and the
   benchmarks cannot rot. ``GHOSTSTEREO_BENCH_QUICK=1`` / ``=0`` forces either way.
 - Every benchmark runs with ``GHOSTSTEREO_BENCH_THREADS`` torch threads (default 2).
-- Threads, torch version and THP_MEM_ALLOC_ENABLE go into the JSON's machine_info, which
-  ``python -m benchmarks.report`` prints as the conditions of its table.
+- The process keeps freed memory for reuse (``ghoststereo.allocator``), as the ``ghoststereo``
+  command does, unless ``GHOSTSTEREO_MALLOC=default``.
+- Threads, torch version, THP_MEM_ALLOC_ENABLE and the malloc setting go into the JSON's
+  machine_info, which ``python -m benchmarks.report`` prints as the conditions of its table.
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ def pytest_configure(config):
     # Runs before the bench_*.py modules are imported, which read the variable at import time.
     if "GHOSTSTEREO_BENCH_QUICK" not in os.environ and _timing_disabled(config):
         os.environ["GHOSTSTEREO_BENCH_QUICK"] = "1"
+    if not _timing_disabled(config):
+        from ghoststereo import allocator
+
+        allocator.apply_from_env()
 
 
 @pytest.fixture(autouse=True)
@@ -44,6 +50,9 @@ def pytest_benchmark_update_machine_info(config, machine_info):
     machine_info["torch"] = torch.__version__
     machine_info["torch_threads"] = THREADS
     machine_info["thp_mem_alloc_enable"] = os.environ.get("THP_MEM_ALLOC_ENABLE", "0")
+    from ghoststereo import allocator
+
+    machine_info["malloc"] = allocator.state()["malloc"]
     machine_info["quick"] = os.environ.get("GHOSTSTEREO_BENCH_QUICK", "") not in ("", "0")
     try:
         from ghoststereo import ops

@@ -30,7 +30,7 @@ def _conditions(data: dict) -> str:
     m = data.get("machine_info", {})
     cpu = m.get("cpu", {}).get("brand_raw", m.get("processor", "?"))
     return (f"{cpu}, torch {m.get('torch', '?')}, {m.get('torch_threads', '?')} threads, "
-            f"THP_MEM_ALLOC_ENABLE={m.get('thp_mem_alloc_enable', '?')}, float32"
+            f"THP_MEM_ALLOC_ENABLE={m.get('thp_mem_alloc_enable', '?')}, malloc {m.get('malloc', '?')}, float32"
             + (", QUICK sizes" if m.get("quick") else ""))
 
 

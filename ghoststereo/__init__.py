@@ -1,7 +1,9 @@
 """ghoststereo: Ghost-Stereo stereo matching with fused CPU kernels.
 
 The subpackages load on demand (``ghoststereo.ops``, ``ghoststereo.models``, ...) so that
-``import ghoststereo`` stays cheap; ``ghoststereo.load_pretrained`` is the shipped network.
+``import ghoststereo`` stays cheap; ``ghoststereo.load_pretrained`` is the shipped network, and
+``ghoststereo.reuse_freed_memory`` the process-wide allocator setting that the command line runs
+with (see ``ghoststereo.allocator``).
 """
 
 __version__ = "0.1.0"
@@ -12,4 +14,8 @@ def __getattr__(name):
         from ghoststereo.models.pretrained import load_pretrained
 
         return load_pretrained
+    if name == "reuse_freed_memory":
+        from ghoststereo.allocator import reuse_freed_memory
+
+        return reuse_freed_memory
     raise AttributeError(f"module 'ghoststereo' has no attribute {name!r}")

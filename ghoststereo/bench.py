@@ -133,7 +133,7 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         fold: bool = True) -> dict:
     import torch
 
-    from ghoststereo import ops
+    from ghoststereo import allocator, ops
 
     log = log or (lambda m: print(m, file=sys.stderr))
     if threads:
@@ -147,7 +147,7 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         "schema": "ghoststereo.bench/1", "quick": quick, "device": "cpu", "cpu": _cpu_name(),
         "threads": torch.get_num_threads(), "dtype": "float32", "batch": 1, "torch": torch.__version__,
         "fused_ops_available": bool(ops.has_fused()), "warmup": warmup, "repeat": repeat, "statistic": "median",
-        "inference_rewrites": bool(fold), "model": [], "ops": [],
+        "inference_rewrites": bool(fold), "malloc": allocator.state()["malloc"], "model": [], "ops": [],
     }
     if not out["fused_ops_available"]:
         log("note: the fused C++ ops are not built here, so the 'fused' path runs the reference code too")
@@ -165,6 +165,7 @@ def format_table(res: dict) -> str:
              f"torch {res['torch']}, median of {res['repeat']} after {res['warmup']} warm-up"
              + (", model with inference rewrites (BN folded)" if res.get("inference_rewrites", False) and res["model"]
                 else "")
+             + f", malloc {res.get('malloc', 'default')}"
              + ("" if res["fused_ops_available"] else "; fused ops NOT built (both columns run the reference code)")]
     if res["model"]:
         lines += ["", f"{'whole model':<22} {'input':>10} {'fused s':>9} {'reference s':>12} {'speedup':>8} "

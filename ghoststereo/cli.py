@@ -4,6 +4,10 @@ Exit codes: 0 success; 1 bad input or a failed run (unreadable or mismatched ima
 checkpoint, no CUDA); 2 bad command-line usage (unknown flag, unknown format name); 130 interrupted.
 Every failure prints exactly one line on stderr starting with ``error:`` and no traceback
 (set ``GHOSTSTEREO_DEBUG=1`` to get the traceback as well).
+
+Every command but ``train`` runs with freed memory kept for reuse (``ghoststereo.allocator``: no
+page faults on the activations of the second and later passes); ``GHOSTSTEREO_MALLOC=default``
+turns that off, ``GHOSTSTEREO_MALLOC=reuse`` turns it on for ``train`` too.
 """
 
 from __future__ import annotations
@@ -182,6 +186,13 @@ def _cmd_export(args) -> int:
 
 
 def _dispatch(argv: List[str]) -> int:
+    from ghoststereo import allocator
+
+    try:
+        # Training gained nothing from it (its step is compute-bound) and runs for hours: left as is.
+        allocator.apply_from_env(default="default" if argv[:1] == ["train"] else "reuse")
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     if argv and argv[0] in ("train", "evaluate"):
         if argv[0] == "train":
             from ghoststereo.train import main as sub_main

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from ghoststereo import bench, cli
+from ghoststereo import allocator, bench, cli
 
 
 def test_time_call_takes_the_median():
@@ -42,6 +42,9 @@ def test_bench_cli_json_quick(capsys):
     assert "whole model" in err
     assert {"threads", "dtype", "torch", "fused_ops_available", "warmup", "repeat", "model", "ops", "cpu"} <= set(res)
     assert res["threads"] == 1 and res["quick"] is True
+    # the command ran with (and says) the allocator setting of the process
+    assert res["malloc"] == allocator.state()["malloc"]
+    assert res["malloc"] == ("reuse" if allocator._glibc() is not None else "default")
     assert [m["name"] for m in res["model"]] == [n for n, *_ in bench.QUICK_RESOLUTIONS]
     for m in res["model"]:
         assert {"height", "width", "fused_s", "reference_s", "speedup", "paper_rtx3090_s"} <= set(m)
