@@ -8,7 +8,7 @@ import torch.nn as nn
 from ghoststereo.models import VARIANTS, GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck, SqueezeExcite
-from ghoststereo.models.inference import (FOLDED_ATTR, InferenceGhostBottleneck, OneDNNConv2d,
+from ghoststereo.models.inference import (FOLDED_ATTR, ConvAct, InferenceGhostBottleneck, OneDNNConv2d,
                                           PhaseConvTranspose, count_batchnorm, fold_batchnorm,
                                           optimize_for_inference)
 
@@ -257,3 +257,66 @@ def test_optimized_model_routes_2d_convs_to_onednn_and_has_one_phase_deconv(one_
     slow = [e.input_shapes[0] for e in prof.key_averages(group_by_input_shape=True)
             if e.key == "aten::_slow_conv2d_forward"]
     assert slow and all(s[2:] == [1, 1] for s in slow), slow  # only the SE convs, on pooled maps
+
+
+def _conv_of(kind: str, cin: int = 6, cout: int = 8) -> nn.Module:
+    torch.manual_seed(0)
+    return {
+        "conv2d": lambda: nn.Conv2d(cin, cout, 3, 1, 1),
+        "conv2d_s2": lambda: nn.Conv2d(cin, cout, 3, 2, 1, bias=False),
+        "conv3d": lambda: nn.Conv3d(cin, cout, 3, 1, 1),
+        "depthwise3d": lambda: nn.Conv3d(cin, cin, 3, 1, 1, groups=cin),
+        "conv3d_1x5x5": lambda: nn.Conv3d(cin, cout, (1, 5, 5), 1, (0, 2, 2)),
+        "deconv2d": lambda: nn.ConvTranspose2d(cin, cout, 4, 2, 1, bias=False),
+        "deconv3d": lambda: nn.ConvTranspose3d(cin, cout, 4, 2, 1),
+    }[kind]().eval()
+
+
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+@pytest.mark.parametrize("act", [nn.ReLU(inplace=True), nn.LeakyReLU(0.01, inplace=True), nn.LeakyReLU(0.2)],
+                         ids=["relu", "leaky0.01", "leaky0.2"])
+@pytest.mark.parametrize("kind", ["conv2d", "conv2d_s2", "conv3d", "depthwise3d", "conv3d_1x5x5", "deconv2d",
+                                  "deconv3d"])
+def test_conv_act_is_bitwise_act_of_conv(kind, act, layout):
+    conv = _conv_of(kind)
+    dims = conv.weight.dim() - 2
+    x = torch.randn(2, 6, *((7, 9) if dims == 2 else (5, 7, 9)))
+    if layout == "channels_last":
+        fmt = torch.channels_last if dims == 2 else torch.channels_last_3d
+        x = x.contiguous(memory_format=fmt)
+        conv.weight.data = conv.weight.data.contiguous(memory_format=fmt)
+    fused = ConvAct(conv, act)
+    with torch.no_grad():
+        want = act(conv(x.clone()))
+        got = fused(x)
+        assert torch.equal(got, want)
+        # float64 is outside oneDNN's guards: act(conv(x)) computed by PyTorch
+        torch.testing.assert_close(fused.double()(x.double()), want.double(), rtol=1e-5, atol=1e-5)
+    # with grad enabled (training, gradcheck) it is the ordinary, differentiable pair
+    conv.float()
+    xg = x.clone().requires_grad_(True)
+    y = ConvAct(conv, act)(xg)
+    assert y.requires_grad
+    y.sum().backward()
+    assert xg.grad is not None and torch.isfinite(xg.grad).all()
+
+
+def test_conv_act_refuses_other_activations():
+    with pytest.raises(ValueError, match="conv, act: expected a zero-padded conv and a ReLU or LeakyReLU"):
+        ConvAct(nn.Conv2d(3, 4, 3), nn.Sigmoid())
+    with pytest.raises(ValueError, match="conv, act"):
+        ConvAct(nn.Conv2d(3, 4, 3, padding=1, padding_mode="reflect"), nn.ReLU())
+
+
+def test_optimized_model_fuses_the_activations_bitwise():
+    model = _model()
+    left, right = _pair()
+    plain = optimize_for_inference(model, fuse_activations=False)
+    fast = optimize_for_inference(model)
+    fused = [m for m in fast.modules() if isinstance(m, ConvAct)]
+    # the encoder stem, every Ghost module's two convs, the 2D/3D BasicConvs and deconvs
+    assert len(fused) >= 60 and not any(isinstance(m, ConvAct) for m in plain.modules())
+    assert {m.attr for m in fused} == {"relu", "leaky_relu"}
+    assert any(m.transposed for m in fused) and any(m.conv.weight.dim() == 5 for m in fused)
+    with torch.no_grad():
+        assert torch.equal(fast(left, right), plain(left, right))

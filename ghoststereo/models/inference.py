@@ -34,7 +34,7 @@ from ghoststereo.models.blocks3d import BasicConv3d, DeconvBnAct3d, Ghost3DBottl
 from ghoststereo.models.ghostnet import GhostBottleneck, GhostNetEncoder, SqueezeExcite
 
 __all__ = ["fold_batchnorm", "count_batchnorm", "optimize_for_inference", "InferenceGhostBottleneck",
-           "OneDNNConv2d", "PhaseConvTranspose", "FOLDED_ATTR"]
+           "OneDNNConv2d", "PhaseConvTranspose", "ConvAct", "FOLDED_ATTR"]
 
 # Set to True on a copy made by fold_batchnorm, so callers can tell it from a trainable model.
 FOLDED_ATTR = "bn_folded"
@@ -334,9 +334,106 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> Non
                     pass  # a geometry the phase split does not cover: keep the deconvolution
 
 
+# ---- activations fused into the convolution ---------------------------------------------------
+
+
+def _pointwise_op(transposed: bool):
+    """oneDNN's conv + eltwise post-op of this torch build (what inductor's CPU fusion calls), or None."""
+    if not torch.backends.mkldnn.is_available():
+        return None
+    name = "_convolution_transpose_pointwise" if transposed else "_convolution_pointwise"
+    return getattr(getattr(torch.ops, "mkldnn", None), name, None)
+
+
+def _activation_attr(act: nn.Module) -> Tuple[str, list] | None:
+    if type(act) is nn.ReLU:
+        return "relu", []
+    if type(act) is nn.LeakyReLU:
+        return "leaky_relu", [act.negative_slope]
+    return None
+
+
+class ConvAct(nn.Module):
+    """``act(conv(x))`` as one oneDNN call: the activation runs as the convolution's post-op.
+
+    Saves one pass over every activated map (a ReLU or LeakyReLU reads and writes the whole
+    output again). The post-op is the same elementwise function on the same float32 values, so the
+    result is bitwise the same as ``act(conv(x))`` (tested). Outside oneDNN's guards (float64,
+    autocast, ``torch.compile``, no mkldnn) it computes ``act(conv(x))`` itself.
+    """
+
+    def __init__(self, conv: nn.Module, act: nn.Module):
+        super().__init__()
+        attr = _activation_attr(act)
+        if attr is None or not isinstance(conv, _CONVS + _DECONVS) or conv.padding_mode != "zeros" \
+                or isinstance(conv.padding, str):
+            raise ValueError("conv, act: expected a zero-padded conv and a ReLU or LeakyReLU")
+        self.conv, self.act = conv, act
+        self.attr, self.scalars = attr
+        self.transposed = isinstance(conv, _DECONVS)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        op = _pointwise_op(self.transposed)
+        c = self.conv
+        if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
+            if self.transposed:
+                return op(x, c.weight, c.bias, c.padding, c.output_padding, c.stride, c.dilation, c.groups,
+                          self.attr, self.scalars, "")
+            return op(x, c.weight, c.bias, c.padding, c.stride, c.dilation, c.groups, self.attr, self.scalars, "")
+        return self.act(c(x))
+
+
+# (conv, bn, act) attribute triples whose forward is act(bn(conv(x))); bn is Identity once folded.
+_ACT_TRIPLES: Dict[Type[nn.Module], Tuple[str, str, str]] = {
+    BasicConv: ("conv", "bn", "act"),
+    ConvBnReLU: ("conv", "bn", "act"),
+    DeconvBnAct: ("conv", "bn", "act"),
+    BasicConv3d: ("conv", "bn", "act"),
+    DeconvBnAct3d: ("conv", "bn", "act"),
+    GhostNetEncoder: ("conv_stem", "bn1", "act1"),
+}
+
+
+def _fuse_activations(model: nn.Module) -> int:
+    """Replace each (conv, folded BN, ReLU/LeakyReLU) chain by :class:`ConvAct` + Identity."""
+    n = 0
+    for m in list(model.modules()):
+        if isinstance(m, nn.Sequential):
+            names: List[str] = list(m._modules)
+            i = 0
+            while i + 1 < len(names):
+                conv = m._modules[names[i]]
+                j = i + 1
+                if isinstance(m._modules[names[j]], nn.Identity) and j + 1 < len(names):
+                    j += 1
+                act = m._modules[names[j]]
+                if isinstance(conv, _CONVS + _DECONVS) and _activation_attr(act) is not None:
+                    try:
+                        m._modules[names[i]] = ConvAct(conv, act)
+                    except ValueError:
+                        i += 1
+                        continue
+                    m._modules[names[j]] = nn.Identity()
+                    n += 1
+                    i = j + 1
+                else:
+                    i += 1
+        names3 = _ACT_TRIPLES.get(type(m))
+        if names3 is not None:
+            conv, bn, act = (getattr(m, a, None) for a in names3)
+            if isinstance(bn, nn.Identity) and isinstance(conv, _CONVS + _DECONVS) and _activation_attr(act):
+                try:
+                    setattr(m, names3[0], ConvAct(conv, act))
+                except ValueError:
+                    continue
+                setattr(m, names3[2], nn.Identity())
+                n += 1
+    return n
+
+
 def optimize_for_inference(model: nn.Module, channels_last: bool = True, channels_last_3d: bool = True,
                            rewrite_blocks: bool = True, onednn_2d: bool = True,
-                           phase_deconv: bool = True) -> nn.Module:
+                           phase_deconv: bool = True, fuse_activations: bool = True) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
     channels_last: store 2D conv weights channels_last, so oneDNN runs every 2D conv (and the
@@ -349,6 +446,8 @@ def optimize_for_inference(model: nn.Module, channels_last: bool = True, channel
     onednn_2d: replace each ``nn.Conv2d`` outside squeeze-excitation by :class:`OneDNNConv2d`
         (single-threaded dispatch sends the 1x1 convs to ``_slow_conv2d_forward``).
     phase_deconv: replace each single-output-channel transposed conv by :class:`PhaseConvTranspose`.
+    fuse_activations: run each ReLU / LeakyReLU that follows a conv as that conv's oneDNN post-op
+        (:class:`ConvAct`), in no-grad inference.
     """
     folded = fold_batchnorm(model)
     if rewrite_blocks:
@@ -360,4 +459,6 @@ def optimize_for_inference(model: nn.Module, channels_last: bool = True, channel
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
     # after the layout pass: the phase conv inherits the deconv weight's memory format
     _replace_convs(folded, onednn_2d, phase_deconv)
+    if fuse_activations:
+        _fuse_activations(folded)
     return folded
