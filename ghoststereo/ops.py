@@ -16,7 +16,8 @@ import torch
 
 from ghoststereo import reference
 
-__all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "has_fused"]
+__all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "has_fused",
+           "volume_channels_last"]
 
 try:
     from ghoststereo import _C  # noqa: F401  (importing it registers torch.ops.ghoststereo.*)
@@ -42,9 +43,20 @@ def _on_fused_path(t: torch.Tensor) -> bool:
     return _FUSED and t.device.type == "cpu"
 
 
+def volume_channels_last(left: torch.Tensor) -> bool:
+    """Whether the fused gwc_volume returns its volume channels_last_3d: when ``left`` is
+    channels_last (and not also contiguous), as a convolution's output follows its input."""
+    return (left.dim() == 4 and not left.is_contiguous()
+            and left.is_contiguous(memory_format=torch.channels_last))
+
+
 def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int,
                normalize: bool = False) -> torch.Tensor:
-    """Group-wise correlation volume, (B, C, H, W) x2 -> (B, G, D, H, W); see reference.gwc_volume."""
+    """Group-wise correlation volume, (B, C, H, W) x2 -> (B, G, D, H, W); see reference.gwc_volume.
+
+    The same values whatever the layouts; channels_last features give a channels_last_3d volume
+    (:func:`volume_channels_last`), ready for oneDNN's 3D convs without a copy.
+    """
     reference.check_gwc_volume_args(left, right, max_disp, num_groups)
     if not _on_fused_path(left):
         return reference.gwc_volume(left, right, max_disp, num_groups, normalize)
@@ -88,7 +100,10 @@ if _FUSED:
     @torch.library.register_fake("ghoststereo::gwc_volume")
     def _gwc_volume_fake(left, right, max_disp, num_groups, normalize=False):
         b, _, h, w = left.shape
-        return left.new_empty((b, num_groups, max_disp, h, w))
+        out = left.new_empty((b, num_groups, max_disp, h, w))
+        if volume_channels_last(left):
+            out = out.contiguous(memory_format=torch.channels_last_3d)
+        return out
 
     @torch.library.register_fake("ghoststereo::gwc_volume_backward")
     def _gwc_volume_backward_fake(grad, left, right, max_disp, num_groups, normalize):

@@ -111,6 +111,8 @@ def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_group
     With ``normalize`` each group's C/G-vector is first divided by (its L2 norm + 1e-5).
     """
     check_gwc_volume_args(left, right, max_disp, num_groups)
+    # one NCHW copy up front: the per-disparity products below then reshape without copying
+    left, right = left.contiguous(), right.contiguous()
     if normalize:
         left = _normalize_groups(left, num_groups)
         right = _normalize_groups(right, num_groups)

@@ -61,8 +61,14 @@ def test_gwc_volume_matches_reference(dtype, case, normalize, layout):
     right = torch.randn(b, c, h, w, generator=gen, dtype=dtype)
     expected = reference.gwc_volume(left, right, d, g, normalize)
     got = ops.gwc_volume(_layout(left, layout), _layout(right, layout), d, g, normalize)
-    assert got.shape == (b, g, d, h, w) and got.dtype == dtype and got.is_contiguous()
+    assert got.shape == (b, g, d, h, w) and got.dtype == dtype
+    # channels_last features give a channels_last_3d volume, everything else the plain layout
+    cl = layout == "channels_last"
+    assert ops.volume_channels_last(_layout(left, layout)) == cl
+    assert got.is_contiguous(memory_format=torch.channels_last_3d if cl else torch.contiguous_format)
     torch.testing.assert_close(got, expected, **TOL[dtype])
+    # the layout changes where the values go, not one bit of them
+    assert torch.equal(got, ops.gwc_volume(left, right, d, g, normalize))
     for disp in range(d):  # x < d is exactly zero, also for d >= W
         assert torch.all(got[:, :, disp, :, : min(disp, w)] == 0)
 
@@ -85,6 +91,21 @@ def test_gwc_volume_backward_matches_reference(dtype, normalize, layout):
 
     for got, exp in zip(grads(ops.gwc_volume, left, right), grads(reference.gwc_volume, left, right)):
         torch.testing.assert_close(got, exp, **TOL[dtype])
+
+
+def test_gwc_volume_layout_rule():
+    x = torch.randn(2, 8, 4, 6)
+    assert not ops.volume_channels_last(x)
+    cl = x.contiguous(memory_format=torch.channels_last)
+    assert ops.volume_channels_last(cl) and ops.volume_channels_last(cl[1:])  # a batch slice stays NHWC
+    # 1 x 1 images are both layouts at once: the plain one wins, as for every ambiguous stride
+    one = torch.randn(2, 8, 1, 1).contiguous(memory_format=torch.channels_last)
+    assert not ops.volume_channels_last(one) and ops.gwc_volume(one, one, 3, 2).is_contiguous()
+    # mixed layouts: left decides, the values do not care
+    got = ops.gwc_volume(cl, x, 5, 4, True)
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.equal(got, ops.gwc_volume(x, x, 5, 4, True))
+    assert ops.gwc_volume(x, cl, 5, 4, True).is_contiguous()
 
 
 def test_gwc_volume_only_one_input_requires_grad():
@@ -197,6 +218,9 @@ def test_gwc_volume_gradcheck(normalize):
     right = torch.randn(2, 6, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 7, 2, normalize), (left, right))
     assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 3, 6, normalize), (left, right))
+    # channels_last inputs: the channels_last_3d volume's gradient comes back in that layout
+    cl = [t.detach().contiguous(memory_format=torch.channels_last).requires_grad_() for t in (left, right)]
+    assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 7, 2, normalize), cl)
 
 
 @pytest.mark.parametrize("k", [1, 2, 6])
@@ -229,6 +253,12 @@ def _opcheck_cases():
         ("gwc", g.gwc_volume.default, (left.requires_grad_(), right.requires_grad_(), 7, 2, True)),
         ("gwc_cl", g.gwc_volume.default,
          (left.detach().contiguous(memory_format=torch.channels_last), right.detach(), 4, 3, False)),
+        ("gwc_cl_grad", g.gwc_volume.default,
+         (left.detach().contiguous(memory_format=torch.channels_last).requires_grad_(),
+          right.detach().contiguous(memory_format=torch.channels_last).requires_grad_(), 7, 2, True)),
+        ("gwc_bwd_cl3d", g.gwc_volume_backward.default,
+         (torch.randn(2, 2, 7, 3, 5, generator=gen).contiguous(memory_format=torch.channels_last_3d),
+          left.detach(), right.detach(), 7, 2, True)),
         ("gwc_bwd", g.gwc_volume_backward.default,
          (torch.randn(2, 2, 7, 3, 5, generator=gen), left.detach(), right.detach(), 7, 2, True)),
         ("topk", g.topk_regression.default, (cost.clone().requires_grad_(), 2)),
@@ -298,13 +328,15 @@ def test_bitwise_identical_across_thread_counts():
         l1, r1 = left.clone().requires_grad_(), right.clone().requires_grad_()
         vol = ops.gwc_volume(l1, r1, 24, 4, normalize=True)
         vol.backward(torch.ones_like(vol))
+        vol_cl = ops.gwc_volume(left.contiguous(memory_format=torch.channels_last),
+                                right.contiguous(memory_format=torch.channels_last), 24, 4, normalize=True)
         c1 = cost.clone().requires_grad_()
         t = ops.topk_regression(c1, 2)
         t.backward(torch.ones_like(t))
         d1, w1 = disp.clone().requires_grad_(), weights.clone().requires_grad_()
         u = ops.context_upsample(d1, w1)
         u.backward(torch.ones_like(u))
-        return [vol, l1.grad, r1.grad, t, c1.grad, u, d1.grad, w1.grad]
+        return [vol, l1.grad, r1.grad, vol_cl, t, c1.grad, u, d1.grad, w1.grad]
 
     saved = torch.get_num_threads()
     try:
@@ -332,6 +364,9 @@ def test_low_precision_inputs_accumulate_in_float32(dtype):
         assert got.dtype == dtype
         expected = reference.gwc_volume(left.float(), right.float(), 9, 8, normalize)
         torch.testing.assert_close(got.float(), expected, rtol=rtol, atol=1e-5)
+        got_cl = ops.gwc_volume(left.contiguous(memory_format=torch.channels_last),
+                                right.contiguous(memory_format=torch.channels_last), 9, 8, normalize)
+        assert got_cl.dtype == dtype and torch.equal(got_cl, got)
     odd_l = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)  # C/G = 5: generic channel loop
     odd_r = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)
     torch.testing.assert_close(ops.gwc_volume(odd_l, odd_r, 4, 2).float(),

@@ -249,6 +249,63 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
   });
 }
 
+// Channels-last volume: memory (B, D, H, W, G), what oneDNN's 3D convs read. Work item = one
+// (batch, image row) with all G groups, so that each (d, row) block of W * G outputs is
+// contiguous: the G rows of one plane are computed by the same corr_row as above (the same
+// bits as the (B, G, D, H, W) layout), interleaved to (x, g) in L1 and streamed out.
+template <typename scalar_t>
+void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
+                         bool normalize) {
+  using T = at::opmath_type<scalar_t>;
+  const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg, C = s.C;
+  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
+  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
+  const scalar_t* lp = left.const_data_ptr<scalar_t>();
+  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  scalar_t* op = out.data_ptr<scalar_t>();
+  const T inv = T(1) / static_cast<T>(cpg);
+  at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
+    const int64_t cw = C * W;
+    std::vector<T> buf(2 * cw + 2 * W + 2 * G * W);
+    T* lb = buf.data();
+    T* rb = lb + cw;
+    T* acc = rb + cw;
+    T* nrm = acc + W;
+    T* planes = nrm + W;         // G rows of one plane, (g, x)
+    T* block = planes + G * W;   // the same, interleaved (x, g)
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t y = item % H;
+      const int64_t b = item / H;
+      load_rows(lp, ls, b, 0, C, y, W, lb);
+      load_rows(rp, rs, b, 0, C, y, W, rb);
+      if (normalize) {
+        for (int64_t g = 0; g < G; ++g) {
+          normalize_cols(lb + g * cpg * W, cpg, W, nrm);
+          normalize_cols(rb + g * cpg * W, cpg, W, nrm);
+        }
+      }
+      scalar_t* obase = op + (b * D * H + y) * W * G;
+      for (int64_t d = 0; d < D; ++d) {
+        const int64_t nz = std::min(d, W);
+        for (int64_t g = 0; g < G; ++g) {
+          T* row = planes + g * W;
+          for (int64_t x = 0; x < nz; ++x) row[x] = T(0);
+          if (d < W) corr_row(lb + g * cpg * W, rb + g * cpg * W, cpg, W, d, inv, acc, row + d);
+        }
+        for (int64_t x = 0; x < W; ++x)
+          for (int64_t g = 0; g < G; ++g) block[x * G + g] = planes[g * W + x];
+        scalar_t* o = obase + d * H * W * G;
+        if constexpr (std::is_same_v<scalar_t, T>) {
+          stream_store(o, block, W * G);
+        } else {
+          for (int64_t i = 0; i < W * G; ++i) o[i] = static_cast<scalar_t>(block[i]);
+        }
+      }
+    }
+    stream_fence();
+  });
+}
+
 template <typename scalar_t>
 void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at::Tensor& right, at::Tensor& gl,
                        at::Tensor& gr, const GwcShape& s, bool normalize) {
@@ -324,14 +381,29 @@ void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at:
 
 }  // namespace
 
+// The volume's layout follows left's, as a convolution's output follows its input: channels-last
+// features (the NHWC 2D convs of an inference model) give a channels_last_3d volume, ready for
+// the 3D convs; anything else gives the contiguous (B, G, D, H, W). ops.py's fake kernel applies
+// the same rule.
+bool volume_channels_last(const at::Tensor& left) {
+  return !left.is_contiguous() && left.is_contiguous(at::MemoryFormat::ChannelsLast);
+}
+
 at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups,
                           bool normalize) {
   const GwcShape s = check_gwc_args(left, right, max_disp, num_groups);
-  at::Tensor out = at::empty({s.B, s.G, s.D, s.H, s.W}, left.options().memory_format(at::MemoryFormat::Contiguous));
+  const bool cl = volume_channels_last(left);
+  at::Tensor out = at::empty({s.B, s.G, s.D, s.H, s.W},
+                             left.options().memory_format(cl ? at::MemoryFormat::ChannelsLast3d
+                                                             : at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume", [&] {
-    gwc_forward_impl<scalar_t>(left, right, out, s, normalize);
+    if (cl) {
+      gwc_forward_cl_impl<scalar_t>(left, right, out, s, normalize);
+    } else {
+      gwc_forward_impl<scalar_t>(left, right, out, s, normalize);
+    }
   });
   return out;
 }

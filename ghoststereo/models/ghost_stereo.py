@@ -399,8 +399,8 @@ class GhostStereo(nn.Module):
         fused = torch.cat([feats[0], stem4], 1)
         match = self.descriptor(fused)
         f = self._ops
-        volume = f.gwc_volume(match[:b].contiguous(), match[b:].contiguous(), self.config.num_bins,
-                              self.config.groups, normalize=True)
+        # NHWC features (an optimize_for_inference copy) give a channels_last_3d volume directly
+        volume = f.gwc_volume(match[:b], match[b:], self.config.num_bins, self.config.groups, normalize=True)
         if self.config.channels_last_3d:
             volume = volume.contiguous(memory_format=torch.channels_last_3d)
         fused_left = fused[:b]
