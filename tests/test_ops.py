@@ -199,6 +199,9 @@ def test_context_upsample_matches_reference(dtype, case, layout):
     got = ops.context_upsample(d_ops, w_ops)
     assert got.shape == (b, 1, s * h, s * w) and got.dtype == dtype
     torch.testing.assert_close(got, expected, **TOL[dtype])
+    # weights are read in place with their strides: the same bits as from a contiguous copy
+    with torch.no_grad():
+        assert torch.equal(got, ops.context_upsample(disp, weights))
 
     d_ref = disp.detach().clone().requires_grad_()
     w_ref = weights.detach().clone().requires_grad_()
@@ -367,6 +370,10 @@ def test_low_precision_inputs_accumulate_in_float32(dtype):
         got_cl = ops.gwc_volume(left.contiguous(memory_format=torch.channels_last),
                                 right.contiguous(memory_format=torch.channels_last), 9, 8, normalize)
         assert got_cl.dtype == dtype and torch.equal(got_cl, got)
+    up_d = torch.randn(1, 1, 4, 5, generator=gen).to(dtype)
+    up_w = torch.randn(1, 9, 8, 10, generator=gen).to(dtype)
+    assert torch.equal(ops.context_upsample(up_d, up_w.contiguous(memory_format=torch.channels_last)),
+                       ops.context_upsample(up_d, up_w))
     odd_l = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)  # C/G = 5: generic channel loop
     odd_r = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)
     torch.testing.assert_close(ops.gwc_volume(odd_l, odd_r, 4, 2).float(),

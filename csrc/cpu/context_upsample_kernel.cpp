@@ -84,17 +84,21 @@ UpShape check_upsample_args(const at::Tensor& disp, const at::Tensor& weights) {
   return {disp.size(0), h, w, bh / h};
 }
 
+// Weights are read with their own strides: the network's head hands over the softmax of an
+// NHWC conv (9 weights of a pixel adjacent), and a row of them de-interleaved in L1 is cheaper
+// than a full copy to (B, 9, H, W). Either way weighted9 sees the same values in the same order.
 template <typename scalar_t>
 void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at::Tensor& out, const UpShape& u) {
   using T = at::opmath_type<scalar_t>;
-  constexpr bool kDirect = std::is_same_v<scalar_t, T>;
   const int64_t h = u.h, w = u.w, s = u.s, bh = s * h, bw = s * w;
   const int64_t plane = bh * bw;
+  const int64_t ws[4] = {weights.stride(0), weights.stride(1), weights.stride(2), weights.stride(3)};
+  const bool direct = std::is_same_v<scalar_t, T> && ws[3] == 1 && ws[1] == plane && ws[2] == bw;
   const scalar_t* dp = disp.const_data_ptr<scalar_t>();
   const scalar_t* wp = weights.const_data_ptr<scalar_t>();
   scalar_t* op = out.data_ptr<scalar_t>();
   at::parallel_for(0, u.B * h, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> buf(9 * bw + (kDirect ? 0 : 10 * bw));
+    std::vector<T> buf(9 * bw + (direct ? 0 : 10 * bw));
     T* tap = buf.data();
     T* wconv = tap + 9 * bw;
     T* acc = wconv + 9 * bw;
@@ -103,13 +107,24 @@ void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at
       const int64_t y0 = item % h;
       expand_taps(dp + b * h * w, h, w, s, y0, tap);
       for (int64_t Y = y0 * s; Y < y0 * s + s; ++Y) {
-        const scalar_t* wrow = wp + b * 9 * plane + Y * bw;
+        const scalar_t* wrow = wp + b * ws[0] + Y * ws[2];
         scalar_t* orow = op + b * plane + Y * bw;
-        if constexpr (kDirect) {
-          weighted9(wrow, plane, tap, bw, bw, orow);
+        if (direct) {
+          weighted9(reinterpret_cast<const T*>(wrow), plane, tap, bw, bw, reinterpret_cast<T*>(orow));
+          continue;
+        }
+        if (ws[1] == 1) {  // pixel-major (NHWC): the 9 weights of X are adjacent
+          for (int64_t X = 0; X < bw; ++X) {
+            const scalar_t* px = wrow + X * ws[3];
+            for (int64_t k = 0; k < 9; ++k) wconv[k * bw + X] = static_cast<T>(px[k]);
+          }
         } else {
           for (int64_t k = 0; k < 9; ++k)
-            for (int64_t X = 0; X < bw; ++X) wconv[k * bw + X] = static_cast<T>(wrow[k * plane + X]);
+            for (int64_t X = 0; X < bw; ++X) wconv[k * bw + X] = static_cast<T>(wrow[k * ws[1] + X * ws[3]]);
+        }
+        if constexpr (std::is_same_v<scalar_t, T>) {
+          weighted9(wconv, bw, tap, bw, bw, orow);
+        } else {
           weighted9(wconv, bw, tap, bw, bw, acc);
           for (int64_t X = 0; X < bw; ++X) orow[X] = static_cast<scalar_t>(acc[X]);
         }
@@ -208,11 +223,10 @@ void upsample_backward_impl(const at::Tensor& grad, const at::Tensor& disp, cons
 at::Tensor context_upsample_cpu(const at::Tensor& disp_in, const at::Tensor& weights_in) {
   const UpShape u = check_upsample_args(disp_in, weights_in);
   const at::Tensor disp = disp_in.contiguous();
-  const at::Tensor weights = weights_in.contiguous();
   at::Tensor out = at::empty({u.B, 1, u.s * u.h, u.s * u.w}, disp.options());
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample", [&] {
-    upsample_forward_impl<scalar_t>(disp, weights, out, u);
+    upsample_forward_impl<scalar_t>(disp, weights_in, out, u);
   });
   return out;
 }
