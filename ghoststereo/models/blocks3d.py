@@ -252,4 +252,7 @@ class CGF(nn.Module):
     def forward(self, cost: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
         s = self.semantic(image).unsqueeze(2)
         att = self.att(s + cost)
-        return self.agg(torch.sigmoid(att) * s + cost)
+        if torch.is_grad_enabled():
+            return self.agg(torch.sigmoid(att) * s + cost)
+        # inference: the same three elementwise steps in the conv's own fresh output
+        return self.agg(att.sigmoid_().mul_(s).add_(cost))

@@ -227,7 +227,9 @@ class GhostCVE(nn.Module):
     def forward(self, volume: torch.Tensor, fused_left: torch.Tensor) -> torch.Tensor:
         f2d = self.semantic(fused_left).unsqueeze(2)
         if self.order == "conv_first":
-            v = self.corr_stem(volume) * f2d
+            v = self.corr_stem(volume)
+            # without autograd, into the conv's own fresh output: no second full-size volume
+            v = v * f2d if torch.is_grad_enabled() else v.mul_(f2d)
         else:
             v = self.corr_stem(volume * f2d)
         return self.agg(v)

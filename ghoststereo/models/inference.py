@@ -204,7 +204,12 @@ class InferenceGhostBottleneck(nn.Module):
         y1 = self.primary2(x)
         y2 = self.cheap2(y1)
         y = torch.cat([y1, y2], dim=1)
-        return (y if y.shape[1] == self.out_chs else y[:, : self.out_chs]) + shortcut
+        y = y if y.shape[1] == self.out_chs else y[:, : self.out_chs]
+        # y is this call's own fresh buffer: add in place (no third full-size map) unless autograd
+        # needs it, or the sum must broadcast or promote
+        if torch.is_grad_enabled() or y.shape != shortcut.shape or y.dtype != shortcut.dtype:
+            return y + shortcut
+        return y.add_(shortcut)
 
 
 def _replace_bottlenecks(model: nn.Module) -> int:
