@@ -67,6 +67,25 @@ def test_gwc_volume(benchmark, impl, mode, normalize, size):
 
 
 @pytest.mark.parametrize("size", list(SIZES))
+@pytest.mark.parametrize("impl", list(IMPLS))
+def test_gwc_volume_channels_last(benchmark, impl, size):
+    """What the inference model asks for: NHWC features in, a channels_last_3d volume out (the
+    fused op writes that layout itself; the reference volume is converted, as the model did)."""
+    h, w = SIZES[size]
+    g = torch.Generator().manual_seed(0)
+    left = torch.randn(1, C, h, w, generator=g).contiguous(memory_format=torch.channels_last)
+    right = torch.randn(1, C, h, w, generator=g).contiguous(memory_format=torch.channels_last)
+    fn_op = IMPLS[impl].gwc_volume
+    benchmark.group = f"gwc_volume NHWC -> channels_last_3d fwd {size}"
+
+    def run():
+        return fn_op(left, right, D, G, True).contiguous(memory_format=torch.channels_last_3d)
+
+    with torch.no_grad():
+        _run(benchmark, run, impl, "fwd", op="gwc_volume (normalize, NHWC -> channels_last_3d)", size=size)
+
+
+@pytest.mark.parametrize("size", list(SIZES))
 @pytest.mark.parametrize("mode", ["fwd", "fwdbwd"])
 @pytest.mark.parametrize("impl", list(IMPLS))
 def test_topk_regression(benchmark, impl, mode, size):
