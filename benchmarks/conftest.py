@@ -35,7 +35,10 @@ def pytest_configure(config):
     if not _timing_disabled(config):
         from ghoststereo import allocator
 
-        allocator.apply_from_env()
+        try:
+            allocator.apply_from_env()
+        except ValueError as exc:
+            raise pytest.UsageError(str(exc)) from None
 
 
 @pytest.fixture(autouse=True)

@@ -40,25 +40,40 @@ _CHOICES = ("reuse", "default")
 # glibc's <malloc.h> parameter numbers
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_MAX = -4
+_GLIBC_DEFAULT_MMAP_MAX = 65536
 
 _state: Dict[str, object] = {"malloc": "default", "applied": False, "reason": "not requested"}
 
 
 def _glibc() -> Optional[ctypes.CDLL]:
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc = ctypes.CDLL("libc.so.6")
     except OSError:
-        return None
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "")
+        except OSError:
+            return None
     # gnu_get_libc_version exists only in glibc: mallopt's numbering below is glibc's.
     if not hasattr(libc, "gnu_get_libc_version") or not hasattr(libc, "mallopt"):
         return None
     return libc
 
 
+def _malloc_interposed(libc: ctypes.CDLL) -> bool:
+    """Whether the process's ``malloc`` is not glibc's (jemalloc / tcmalloc via LD_PRELOAD): then
+    glibc's ``mallopt`` would succeed and change nothing that PyTorch allocates from."""
+    try:
+        used = ctypes.cast(ctypes.CDLL(None).malloc, ctypes.c_void_p).value
+    except (OSError, AttributeError):
+        return False
+    return used != ctypes.cast(libc.malloc, ctypes.c_void_p).value
+
+
 def reuse_freed_memory() -> bool:
     """Make glibc keep and reuse freed memory (no per-block mmap, no trimming). True if applied.
 
-    Idempotent. Returns False, changing nothing, where the C library is not glibc.
+    Idempotent. Returns False, changing nothing, where the C library is not glibc or another
+    allocator has replaced ``malloc``.
     """
     if _state["applied"]:
         return True
@@ -66,14 +81,20 @@ def reuse_freed_memory() -> bool:
     if libc is None:
         _state.update(malloc="default", applied=False, reason="not glibc: setting unavailable")
         return False
+    if _malloc_interposed(libc):
+        _state.update(malloc="default", applied=False, reason="malloc is not glibc's (preloaded allocator): not applied")
+        return False
     libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     libc.mallopt.restype = ctypes.c_int
-    # mmap off: every block, whatever its size, comes from the heap and goes back to its free lists.
-    ok_mmap = libc.mallopt(_M_MMAP_MAX, 0) == 1
+    # mmap off: every block, whatever its size, comes from the heap and goes back to its free lists
+    # (in the main thread's arena; other threads' arenas still map blocks over 64 MiB).
+    if libc.mallopt(_M_MMAP_MAX, 0) != 1:
+        _state.update(malloc="default", applied=False, reason="mallopt refused M_MMAP_MAX")
+        return False
     # the largest threshold: the heap's top is never returned to the kernel.
-    ok_trim = libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1) == 1
-    if not (ok_mmap and ok_trim):
-        _state.update(malloc="default", applied=False, reason="mallopt refused the setting")
+    if libc.mallopt(_M_TRIM_THRESHOLD, 2**31 - 1) != 1:
+        libc.mallopt(_M_MMAP_MAX, _GLIBC_DEFAULT_MMAP_MAX)  # back to glibc's default: all or nothing
+        _state.update(malloc="default", applied=False, reason="mallopt refused M_TRIM_THRESHOLD")
         return False
     _state.update(malloc="reuse", applied=True, reason="mallopt(M_MMAP_MAX=0, M_TRIM_THRESHOLD=2^31-1)")
     return True
@@ -86,11 +107,14 @@ def state() -> Dict[str, object]:
 
 def apply_from_env(default: str = "reuse") -> Dict[str, object]:
     """Apply ``GHOSTSTEREO_MALLOC`` (``reuse`` or ``default``); when it is unset, apply ``default``."""
-    choice = os.environ.get(ENV_VAR, "").strip().lower() or default
-    if choice not in _CHOICES:
-        raise ValueError(f"{ENV_VAR}: expected one of {', '.join(_CHOICES)}, got {choice!r}")
+    if default not in _CHOICES:
+        raise ValueError(f"default: expected one of {', '.join(_CHOICES)}, got {default!r}")
+    raw = os.environ.get(ENV_VAR, "").strip().lower()
+    if raw and raw not in _CHOICES:
+        raise ValueError(f"{ENV_VAR}: expected one of {', '.join(_CHOICES)}, got {raw!r}")
+    choice = raw or default
     if choice == "reuse":
         reuse_freed_memory()
     elif not _state["applied"]:
-        _state.update(reason=f"{ENV_VAR}=default")
+        _state.update(reason=f"{ENV_VAR}=default" if raw else "left at glibc's default (not requested)")
     return state()

@@ -59,7 +59,9 @@ def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_group
     """
     reference.check_gwc_volume_args(left, right, max_disp, num_groups)
     if not _on_fused_path(left):
-        return reference.gwc_volume(left, right, max_disp, num_groups, normalize)
+        out = reference.gwc_volume(left, right, max_disp, num_groups, normalize)
+        # the same layout on every path
+        return out.contiguous(memory_format=torch.channels_last_3d) if volume_channels_last(left) else out
     return torch.ops.ghoststereo.gwc_volume(left, right, max_disp, num_groups, bool(normalize))
 
 
@@ -94,8 +96,9 @@ if _FUSED:
     def _depthwise_conv3d_weight_grad_fake(grad, input, kernel_size, padding):
         return input.new_empty((input.shape[1], 1, *kernel_size))
 
-    # Fake kernels: shapes and dtypes only. The C++ kernels return contiguous tensors, so the
-    # fakes use new_empty(shape) (never empty_like, which would copy an input's strides).
+    # Fake kernels: shapes, dtypes and the layouts the C++ kernels choose. Those return contiguous
+    # tensors (the gwc volume: see volume_channels_last), so the fakes use new_empty(shape), never
+    # empty_like, which would copy an input's strides.
 
     @torch.library.register_fake("ghoststereo::gwc_volume")
     def _gwc_volume_fake(left, right, max_disp, num_groups, normalize=False):

@@ -1,6 +1,12 @@
+import os
+
 import pytest
 
 from ghoststereo.models import pretrained
+
+# In-process CLI tests would otherwise switch the whole pytest process to malloc reuse, which
+# cannot be undone; tests/test_allocator.py checks both settings in fresh interpreters.
+os.environ.setdefault("GHOSTSTEREO_MALLOC", "default")
 
 
 @pytest.fixture(autouse=True)

@@ -37,10 +37,20 @@ def _run(code, **env):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _thp_always() -> bool:
+    try:
+        with open("/sys/kernel/mm/transparent_hugepage/enabled") as f:
+            return "[always]" in f.read()
+    except OSError:
+        return False
+
+
 @pytest.mark.skipif(not _GLIBC, reason="the setting exists only in glibc")
+@pytest.mark.skipif(_thp_always(), reason="transparent huge pages for every mapping: few faults either way")
 def test_reuse_removes_the_page_faults_of_repeated_passes():
-    default = _run(_FAULTS, GHOSTSTEREO_MALLOC="default")
-    reuse = _run(_FAULTS, GHOSTSTEREO_MALLOC="reuse")
+    # PyTorch's own huge-page allocation would also remove most faults: off for both runs
+    default = _run(_FAULTS, GHOSTSTEREO_MALLOC="default", THP_MEM_ALLOC_ENABLE="0")
+    reuse = _run(_FAULTS, GHOSTSTEREO_MALLOC="reuse", THP_MEM_ALLOC_ENABLE="0")
     assert default["state"]["malloc"] == "default" and not default["state"]["applied"]
     assert reuse["state"] == {"malloc": "reuse", "applied": True,
                               "reason": "mallopt(M_MMAP_MAX=0, M_TRIM_THRESHOLD=2^31-1)"}
@@ -81,6 +91,20 @@ print(json.dumps(allocator.state()))
         states[cmd] = json.loads(out.stdout.strip().splitlines()[-1])
     assert states["bench"]["malloc"] == "reuse"
     assert states["train"]["malloc"] == "default"
+
+
+def test_bad_default_argument_names_it():
+    with pytest.raises(ValueError, match="default: expected one of reuse, default, got 'on'"):
+        allocator.apply_from_env(default="on")
+
+
+def test_preloaded_allocator_is_not_reported_as_reuse(monkeypatch):
+    monkeypatch.setattr(allocator, "_malloc_interposed", lambda libc: True)
+    monkeypatch.setattr(allocator, "_state", {"malloc": "default", "applied": False, "reason": "not requested"})
+    if not _GLIBC:
+        pytest.skip("the check runs only where glibc is found")
+    assert allocator.reuse_freed_memory() is False
+    assert allocator.state()["malloc"] == "default" and "not glibc's" in allocator.state()["reason"]
 
 
 def test_not_glibc_changes_nothing(monkeypatch):

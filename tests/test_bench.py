@@ -43,8 +43,7 @@ def test_bench_cli_json_quick(capsys):
     assert {"threads", "dtype", "torch", "fused_ops_available", "warmup", "repeat", "model", "ops", "cpu"} <= set(res)
     assert res["threads"] == 1 and res["quick"] is True
     # the command ran with (and says) the allocator setting of the process
-    assert res["malloc"] == allocator.state()["malloc"]
-    assert res["malloc"] == ("reuse" if allocator._glibc() is not None else "default")
+    assert res["malloc"] == allocator.state()["malloc"] in ("reuse", "default")
     assert [m["name"] for m in res["model"]] == [n for n, *_ in bench.QUICK_RESOLUTIONS]
     for m in res["model"]:
         assert {"height", "width", "fused_s", "reference_s", "speedup", "paper_rtx3090_s"} <= set(m)

@@ -320,3 +320,21 @@ def test_optimized_model_fuses_the_activations_bitwise():
     assert any(m.transposed for m in fused) and any(m.conv.weight.dim() == 5 for m in fused)
     with torch.no_grad():
         assert torch.equal(fast(left, right), plain(left, right))
+
+
+@pytest.mark.parametrize("cl3d", [True, False])
+def test_the_volume_layout_follows_the_config_in_the_optimized_copy(cl3d):
+    """NHWC features make the fused gwc volume channels_last_3d; ``channels_last_3d=False`` still
+    hands Ghost-CVE a contiguous volume."""
+    torch.manual_seed(0)
+    model = GhostStereo(GhostStereoConfig(channels_last_3d=cl3d)).eval()
+    fast = optimize_for_inference(model)
+    seen = {}
+    handle = fast.cve.register_forward_pre_hook(lambda mod, args: seen.update(volume=args[0]))
+    try:
+        with torch.no_grad():
+            fast(*_pair())
+    finally:
+        handle.remove()
+    fmt = torch.channels_last_3d if cl3d else torch.contiguous_format
+    assert seen["volume"].is_contiguous(memory_format=fmt)

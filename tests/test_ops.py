@@ -108,6 +108,14 @@ def test_gwc_volume_layout_rule():
     assert ops.gwc_volume(x, cl, 5, 4, True).is_contiguous()
 
 
+def test_gwc_volume_layout_rule_holds_on_the_reference_fallback():
+    # meta tensors take the reference path inside ops: the layout promise is the same there
+    cl = torch.randn(1, 8, 4, 6, device="meta").contiguous(memory_format=torch.channels_last)
+    got = ops.gwc_volume(cl, cl, 5, 4, True)
+    assert got.device.type == "meta" and got.is_contiguous(memory_format=torch.channels_last_3d)
+    assert ops.gwc_volume(cl.contiguous(), cl.contiguous(), 5, 4, True).is_contiguous()
+
+
 def test_gwc_volume_only_one_input_requires_grad():
     gen = torch.Generator().manual_seed(4)
     left = torch.randn(1, 4, 3, 6, generator=gen, dtype=torch.float64, requires_grad=True)

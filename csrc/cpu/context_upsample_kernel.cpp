@@ -109,9 +109,11 @@ void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at
       for (int64_t Y = y0 * s; Y < y0 * s + s; ++Y) {
         const scalar_t* wrow = wp + b * ws[0] + Y * ws[2];
         scalar_t* orow = op + b * plane + Y * bw;
-        if (direct) {
-          weighted9(reinterpret_cast<const T*>(wrow), plane, tap, bw, bw, reinterpret_cast<T*>(orow));
-          continue;
+        if constexpr (std::is_same_v<scalar_t, T>) {
+          if (direct) {
+            weighted9(wrow, plane, tap, bw, bw, orow);
+            continue;
+          }
         }
         if (ws[1] == 1) {  // pixel-major (NHWC): the 9 weights of X are adjacent
           for (int64_t X = 0; X < bw; ++X) {

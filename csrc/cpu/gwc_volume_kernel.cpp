@@ -379,15 +379,15 @@ void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at:
   });
 }
 
-}  // namespace
-
 // The volume's layout follows left's, as a convolution's output follows its input: channels-last
 // features (the NHWC 2D convs of an inference model) give a channels_last_3d volume, ready for
-// the 3D convs; anything else gives the contiguous (B, G, D, H, W). ops.py's fake kernel applies
-// the same rule.
+// the 3D convs; anything else gives the contiguous (B, G, D, H, W). ops.py's fake kernel and its
+// reference fallback apply the same rule.
 bool volume_channels_last(const at::Tensor& left) {
   return !left.is_contiguous() && left.is_contiguous(at::MemoryFormat::ChannelsLast);
 }
+
+}  // namespace
 
 at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups,
                           bool normalize) {

@@ -405,6 +405,8 @@ class GhostStereo(nn.Module):
         volume = f.gwc_volume(match[:b], match[b:], self.config.num_bins, self.config.groups, normalize=True)
         if self.config.channels_last_3d:
             volume = volume.contiguous(memory_format=torch.channels_last_3d)
+        else:  # honoured even when NHWC features gave a channels_last_3d volume
+            volume = volume.contiguous()
         fused_left = fused[:b]
         left_feats = [x[:b] for x in feats]
         volume = self.cve(volume, fused_left)
