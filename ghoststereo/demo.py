@@ -111,9 +111,11 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
                                   checkpoint=None if ckpt is None else str(ckpt), max_disp=predict.model_max_disp(model))
 
     sgbm_max = int(np.ceil(SGBM_FULL_RES_MAX_DISP * factor / 16.0)) * 16
-    sg_disp, sg_time = _timed(lambda: classical.sgbm(left, right, max_disp=sgbm_max, block_size=5))
+    # MODE_SGBM_3WAY: the baseline the shipped weights' provenance (pretrain_report) scores too
+    sg_disp, sg_time = _timed(lambda: classical.sgbm(left, right, max_disp=sgbm_max, block_size=5, mode="3way"))
     filled, fill_time = _timed(lambda: classical.fill_holes(sg_disp))
-    results["sgbm"] = dict(score(sg_disp, gt), seconds=sg_time, num_disparities=sgbm_max, block_size=5)
+    results["sgbm"] = dict(score(sg_disp, gt), seconds=sg_time, num_disparities=sgbm_max, block_size=5,
+                           mode="3way")
     results["sgbm_filled"] = dict(score(filled, gt), seconds=sg_time + fill_time)
 
     vmax = float(sgbm_max)
@@ -137,7 +139,7 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
              errors["ghoststereo"], errors["sgbm"], errors["sgbm_filled"]]
     sgbm_raw = results["sgbm"]
     labels = ["left", "ground truth (black: unknown)", "right", gs_title,
-              f"SGBM raw: {sgbm_raw['coverage_percent']:.0f} % estimated", "SGBM + hole filling",
+              f"SGBM_3WAY raw: {sgbm_raw['coverage_percent']:.0f} % estimated", "SGBM_3WAY + hole filling",
               caption("ghoststereo", "error"), caption("sgbm", "error (holes count)"), caption("sgbm_filled", "error")]
     grid = visualize.side_by_side(tiles, labels, columns=3)
     legend = visualize.label(visualize.colorbar(min(grid.shape[1], 3 * w), 0, vmax),
@@ -149,7 +151,7 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
     protocol = (f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
                 f"{w} x {h}, one image, missing predictions counted as errors")
     rows = [("GhostStereo" + ("" if trained else " (untrained)"), "ghoststereo"),
-            (f"SGBM raw (numDisparities {sgbm_max}, block 5)", "sgbm"), ("SGBM + hole filling", "sgbm_filled")]
+            (f"SGBM_3WAY raw (numDisparities {sgbm_max}, block 5)", "sgbm"), ("SGBM_3WAY + hole filling", "sgbm_filled")]
     say(f"\nscores: {protocol}")
     say(f"{'method':<42} {'bad-2.0 %':>9} {'EPE px':>8} {'estimated %':>11} {'time s':>7}")
     for title, key in rows:
