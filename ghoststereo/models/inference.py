@@ -376,9 +376,10 @@ class ConvAct(nn.Module):
         self.conv, self.act = conv, act
         self.attr, self.scalars = attr
         self.transposed = isinstance(conv, _DECONVS)
+        self._op = _pointwise_op(self.transposed)  # resolved once, not on every forward
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        op = _pointwise_op(self.transposed)
+        op = self._op
         c = self.conv
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
