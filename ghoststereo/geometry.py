@@ -57,6 +57,10 @@ class Calibration:
         point moves by that map, not by ``cx * factor``. ``doffs``, a difference of two principal
         points, and the focal lengths scale by ``factor``.
         """
+        try:
+            factor = float(factor)
+        except (TypeError, ValueError):
+            raise ValueError(f"factor: expected a positive number, got {factor!r}") from None
         if not np.isfinite(factor) or factor <= 0:
             raise ValueError(f"factor: expected a positive scale, got {factor}")
         return replace(self, fx=self.fx * factor, fy=None if self.fy is None else self.fy * factor,
