@@ -9,6 +9,13 @@
   validation curve, and the Motorcycle scores of the exported file beside OpenCV SGBM, all measured
   in this one run.
 
+``python -m ghoststereo.pretrain_report compare RUN_DIR [--checkpoints best.pt last.pt] [--shipped]``
+scores candidate checkpoints on a larger copy of the run's synthetic validation set (the same seed,
+so its first ``val_length`` scenes are the run's own; 64 by default) and writes
+``RUN_DIR/compare.json``: per-candidate mean EPE and D1, and each candidate's paired EPE difference
+to the first one with its standard error over the scenes, so that a difference can be told from the
+noise of 16 scenes. ``export --comparison RUN_DIR/compare.json`` records it in the provenance.
+
 ``python -m ghoststereo.pretrain_report launch RUN_DIR [--resume]`` starts (or resumes from
 ``RUN_DIR/last.pt``) the training detached from the terminal at the lowest CPU priority and records
 the command in ``RUN_DIR/launches.jsonl`` so that the export can state it.
@@ -37,7 +44,7 @@ import torch
 
 from ghoststereo import classical, metrics
 
-__all__ = ["motorcycle_scores", "export", "launch", "main", "SGBM_SETTINGS"]
+__all__ = ["motorcycle_scores", "compare", "export", "launch", "main", "SGBM_SETTINGS"]
 
 SGBM_SETTINGS = {"mode": "3way", "block_size": 5, "max_disp": 64}
 _REPO = Path(__file__).resolve().parent.parent
@@ -176,12 +183,121 @@ def _wall_time(launches: List[Dict[str, Any]], run_dir: Path, checkpoint_mtime: 
     return total if seen else None
 
 
+# --------------------------------------------------------------------------- compare
+
+
+def _run_config(run_dir: Path, candidates: Sequence[Path]):
+    from ghoststereo.train import TrainConfig, load_checkpoint
+
+    path = run_dir / "train_config.json"
+    if path.is_file():
+        return TrainConfig.from_file(str(path))
+    for c in candidates:
+        if c.suffix == ".pt":
+            return TrainConfig.from_dict(load_checkpoint(str(c)).get("train_config") or {})
+    raise FileNotFoundError(f"run_dir: {run_dir} has no train_config.json and no .pt candidate to read one from")
+
+
+def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt", "last.pt"), shipped: bool = False,
+            val_length: int = 64, out: str | os.PathLike | None = None) -> Dict[str, Any]:
+    """Score candidates on the first ``val_length`` scenes of the run's synthetic validation seed.
+
+    ``checkpoints`` are files in RUN_DIR (or absolute paths): training ``.pt`` checkpoints or model
+    files; ``shipped`` adds the package's shipped weights. The first candidate is the reference of
+    the paired differences. Writes ``out`` (default ``RUN_DIR/compare.json``) and returns it.
+    """
+    import dataclasses
+
+    from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
+    from ghoststereo.models import load_model, pretrained
+    from ghoststereo.train import _build_val_set, _val_protocol, load_checkpoint
+
+    run_dir = Path(run_dir)
+    if int(val_length) != val_length or val_length < 2:
+        raise ValueError(f"val_length: expected an integer >= 2 (a standard error needs two scenes), got {val_length}")
+    paths = [Path(c) if os.path.isabs(c) else run_dir / c for c in checkpoints]
+    for p in paths:
+        if not p.is_file():
+            raise FileNotFoundError(f"checkpoints: not found: {p}")
+    if shipped and pretrained.shipped_checkpoint_path() is None:
+        raise FileNotFoundError(f"shipped: {pretrained.SHIPPED_WEIGHTS} is not in this checkout")
+    if not paths and not shipped:
+        raise ValueError("checkpoints: expected at least one candidate (or --shipped)")
+    cfg = _run_config(run_dir, paths)
+    if cfg.dataset != "synthetic" or cfg.val_dataset not in (None, "synthetic"):
+        raise ValueError(f"run_dir: compare needs a run validated on synthetic scenes, this one trains on "
+                         f"{cfg.dataset!r} and validates on {cfg.val_dataset!r}")
+    val_set = _build_val_set(dataclasses.replace(cfg, val_length=int(val_length), val_limit=None))
+    protocol = _val_protocol(cfg)
+    transform = eval_transform()
+    scenes = [transform(val_set[i]) for i in range(len(val_set))]
+
+    candidates = []
+    for p in paths:
+        step = None
+        if p.suffix == ".pt":
+            step = load_checkpoint(str(p)).get("step")
+        candidates.append({"label": p.name, "file": str(p), "sha256": _sha256(p), "step": step,
+                           "model": load_model(str(p))})
+    if shipped:
+        prov = json.loads(pretrained.SHIPPED_PROVENANCE.read_text()) if pretrained.SHIPPED_PROVENANCE.is_file() else {}
+        candidates.append({"label": "shipped", "file": str(pretrained.SHIPPED_WEIGHTS),
+                           "sha256": _sha256(pretrained.SHIPPED_WEIGHTS),
+                           "step": (prov.get("training") or {}).get("steps"), "model": pretrained.load_pretrained()})
+
+    rows = []
+    for c in candidates:
+        model = c.pop("model").eval()
+        acc = metrics.MetricAccumulator(protocol)
+        with torch.inference_mode():
+            for i, item in enumerate(scenes):
+                left, pads = pad_to_multiple(item["left"][None], 32)
+                right, _ = pad_to_multiple(item["right"][None], 32)
+                pred = unpad(model(left, right).float(), pads)[0]
+                acc.update(pred, item["disp"], valid=item.get("valid"), name=str(i))
+        per = acc.rows
+        c["epe_per_scene"] = [float(r["epe"]) for r in per]
+        c["d1_per_scene"] = [float(r["d1"]) for r in per]
+        c["epe"] = float(np.mean(c["epe_per_scene"]))
+        c["d1"] = float(np.mean(c["d1_per_scene"]))
+        rows.append(c)
+    ref = np.array(rows[0]["epe_per_scene"])
+    for c in rows:
+        diff = np.array(c["epe_per_scene"]) - ref
+        c["epe_minus_first"] = float(diff.mean())
+        c["epe_minus_first_stderr"] = float(diff.std(ddof=1) / np.sqrt(len(diff)))
+    result = {"format": "ghoststereo-compare-1", "run_dir": str(run_dir),
+              "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              "validation": {"seed": val_set.seed, "scenes": len(val_set), "size": list(val_set.size),
+                             "run_val_length": cfg.val_length, "protocol": protocol.describe()},
+              "threads": torch.get_num_threads(), "candidates": rows,
+              "best": min(rows, key=lambda r: r["epe"])["label"]}
+    out = Path(out) if out is not None else run_dir / "compare.json"
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
 # --------------------------------------------------------------------------- export
 
 
+def _selected_by(name: str, comparison: Optional[Dict[str, Any]], chosen: Optional[Dict[str, Any]]) -> str:
+    if comparison is not None and chosen is not None:
+        v = comparison.get("validation", {})
+        rank = "the lowest" if comparison.get("best") == chosen.get("label") else "not the lowest"
+        return (f"{name}: {rank} mean EPE ({chosen['epe']:.3f} px) of {len(comparison['candidates'])} candidates on "
+                f"{v.get('scenes')} synthetic validation scenes (seed {v.get('seed')}; pretrain_report compare)")
+    if name == "best.pt":
+        return "lowest synthetic validation EPE (best.pt)"
+    return f"explicitly chosen file {name}"
+
+
+
 def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str | os.PathLike | None = None,
-           evaluate: bool = True) -> Dict[str, Any]:
-    """Write the float16 weights and the provenance JSON from ``RUN_DIR/checkpoint``; returns the provenance."""
+           evaluate: bool = True, comparison: str | os.PathLike | None = None) -> Dict[str, Any]:
+    """Write the float16 weights and the provenance JSON from ``RUN_DIR/checkpoint``; returns the provenance.
+
+    ``comparison``: a ``compare`` result that scored this checkpoint, recorded as the selection.
+    """
     import ghoststereo
     from ghoststereo.models import load_model
     from ghoststereo.models import pretrained
@@ -193,6 +309,16 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         raise FileNotFoundError(f"checkpoint: not found: {ckpt_path} (a ghoststereo train checkpoint directory "
                                 "holds last.pt and best.pt)")
     out_dir = Path(out_dir) if out_dir is not None else pretrained.WEIGHTS_DIR
+    ckpt_sha = _sha256(ckpt_path)
+    chosen = None
+    if comparison is not None:
+        cmp_path = Path(comparison)
+        if not cmp_path.is_file():
+            raise FileNotFoundError(f"comparison: not found: {cmp_path}")
+        comparison = json.loads(cmp_path.read_text())
+        chosen = next((c for c in comparison.get("candidates", []) if c.get("sha256") == ckpt_sha), None)
+        if chosen is None:
+            raise ValueError(f"comparison: {cmp_path} does not score {ckpt_path} (no candidate with its sha256)")
     ckpt = load_checkpoint(str(ckpt_path))
     model = load_model(str(ckpt_path)).eval()
     cfg_dict = ckpt.get("train_config") or {}
@@ -226,9 +352,8 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         "weights": {"file": weights_path.name, "sha256": _sha256(weights_path), "bytes": weights_path.stat().st_size,
                     "parameter_dtype_on_disk": "float16", "buffers_dtype_on_disk": "float32",
                     "dtype_after_load": "float32", "parameters": params, "model_config": shipped.config.to_dict()},
-        "source": {"run_dir": str(run_dir), "checkpoint": ckpt_path.name, "checkpoint_sha256": _sha256(ckpt_path),
-                   "selected_by": "lowest synthetic validation EPE (best.pt)" if ckpt_path.name == "best.pt"
-                   else f"explicitly chosen file {ckpt_path.name}",
+        "source": {"run_dir": str(run_dir), "checkpoint": ckpt_path.name, "checkpoint_sha256": ckpt_sha,
+                   "selected_by": _selected_by(ckpt_path.name, comparison, chosen),
                    "best_val_epe_px": ckpt.get("best_val_epe"), "best_step": ckpt.get("best_step")},
         "training": {
             "commands": [{k: rec.get(k) for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit",
@@ -265,6 +390,8 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         "hardware": dict(hardware(), torch_threads_training=cfg.threads),
         "validation_curve": curve,
     }
+    if comparison is not None:
+        prov["source"]["comparison"] = comparison
     throughput = run_dir / "throughput.json"
     if throughput.is_file():
         prov["throughput_measurements"] = json.loads(throughput.read_text())
@@ -322,6 +449,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     e.add_argument("--out-dir", help="where to write (default: the package's weights folder)")
     e.add_argument("--no-evaluate", action="store_true", help="skip the Motorcycle scores")
     e.add_argument("--threads", type=int, help="torch threads for the evaluation")
+    e.add_argument("--comparison", help="a `compare` result (compare.json) that scored the checkpoint: recorded "
+                                        "in the provenance as the selection")
+    c = sub.add_parser("compare", help="score candidate checkpoints on a larger copy of the run's synthetic "
+                                       "validation set (paired differences with standard errors)")
+    c.add_argument("run_dir")
+    c.add_argument("--checkpoints", nargs="*", default=["best.pt", "last.pt"],
+                   help="files in RUN_DIR or absolute paths (default: best.pt last.pt); the first is the reference")
+    c.add_argument("--shipped", action="store_true", help="add the package's shipped weights as a candidate")
+    c.add_argument("--val-length", type=int, default=64, help="scenes of the run's validation seed (default 64)")
+    c.add_argument("--out", help="where to write the result (default RUN_DIR/compare.json)")
+    c.add_argument("--threads", type=int, help="torch threads")
     l = sub.add_parser("launch", help="start (or --resume) the training run detached, recording the command")
     l.add_argument("run_dir")
     l.add_argument("--config", default="configs/pretrain_synthetic.json")
@@ -336,7 +474,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             p.error(f"unrecognized arguments: {' '.join(extra)}")
         if args.threads:
             torch.set_num_threads(args.threads)
-        prov = export(args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate)
+        if args.cmd == "compare":
+            res = compare(args.run_dir, args.checkpoints, args.shipped, args.val_length, args.out)
+            v = res["validation"]
+            print(f"{v['scenes']} synthetic validation scenes (seed {v['seed']}, {v['size'][0]} x {v['size'][1]}); "
+                  f"paired difference to {res['candidates'][0]['label']}")
+            for r in res["candidates"]:
+                step = "?" if r["step"] is None else r["step"]
+                print(f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
+                      f"diff {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px")
+            print(f"lowest mean EPE: {res['best']}")
+            return 0
+        prov = export(args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate,
+                      comparison=args.comparison)
     except (FileNotFoundError, ValueError) as exc:
         print(f"pretrain_report: error: {exc}", file=sys.stderr)
         return 2

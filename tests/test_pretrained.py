@@ -169,3 +169,65 @@ def test_shipped_weights_far_better_than_untrained():
     untrained = _motorcycle_bad2(untrained_network(192, seed=0))
     # a guard that file, loader and preprocessing agree; not a quality claim
     assert trained <= untrained - 30.0, (trained, untrained)
+
+
+def _tiny_run(tmp_path, models):
+    from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = TrainConfig(max_disp=64, batch_size=2, synthetic_length=20, val_length=3, synthetic_size=[64, 128],
+                      crop=[64, 96], seed=11, checkpoint_dir=str(run))
+    (run / "train_config.json").write_text(json.dumps(cfg.to_dict()))
+    for i, (name, model) in enumerate(models.items()):
+        torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
+                    "step": 10 * (i + 1), "epoch": 0, "train_config": cfg.to_dict(), "best_val_epe": 4.0,
+                    "best_step": 10, "history": [], "world_size": 1}, run / name)
+    return run, cfg
+
+
+def test_compare_scores_candidates_on_the_runs_validation_seed(tmp_path, capsys, no_shipped):
+    from ghoststereo import metrics, pretrain_report
+    from ghoststereo.data.datasets import build_dataset
+    from ghoststereo.data.transforms import eval_transform
+
+    a, b = _small_model(seed=1), _small_model(seed=2)
+    run, cfg = _tiny_run(tmp_path, {"a.pt": a, "b.pt": b})
+    assert pretrain_report.main(["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "5",
+                                 "--threads", "1"]) == 0
+    assert "lowest mean EPE" in capsys.readouterr().out
+    res = json.loads((run / "compare.json").read_text())
+    assert [c["label"] for c in res["candidates"]] == ["a.pt", "b.pt"]
+    assert res["validation"]["scenes"] == 5 and res["validation"]["seed"] == cfg.seed + 1_000_003
+    first, second = res["candidates"]
+    assert first["epe_minus_first"] == 0.0 and first["epe_minus_first_stderr"] == 0.0
+    assert second["epe_minus_first"] == pytest.approx(second["epe"] - first["epe"], abs=1e-9)
+    assert second["epe_minus_first_stderr"] > 0
+    assert res["best"] == min(res["candidates"], key=lambda c: c["epe"])["label"]
+    assert (first["step"], second["step"]) == (10, 20)
+    # an independent score of one scene: the run's validation scenes, the sceneflow rule 0 < gt < 64
+    val = build_dataset("synthetic", length=5, size=(64, 128), max_disp=64, seed=cfg.seed + 1_000_003)
+    item = eval_transform()(val[3])
+    with torch.inference_mode():
+        pred = b(item["left"][None], item["right"][None])[0]
+    gt = item["disp"].numpy()
+    expected = metrics.epe(pred.numpy(), gt, (gt > 0) & (gt < 64))
+    assert second["epe_per_scene"][3] == pytest.approx(expected, rel=1e-5)
+    # the run's own scenes are the first ones of the larger set
+    small = pretrain_report.compare(run, ["b.pt"], val_length=3, out=tmp_path / "small.json")
+    assert small["candidates"][0]["epe_per_scene"] == pytest.approx(second["epe_per_scene"][:3], rel=1e-6)
+
+    out = tmp_path / "weights"
+    assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
+                                 "--no-evaluate", "--comparison", str(run / "compare.json")]) == 0
+    prov = json.loads((out / "ghoststereo_synthetic.json").read_text())
+    assert "5 synthetic validation scenes" in prov["source"]["selected_by"]
+    assert prov["source"]["comparison"]["candidates"][1]["sha256"] == prov["source"]["checkpoint_sha256"]
+    # a comparison that did not score the exported file is refused
+    assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
+                                 "--no-evaluate", "--comparison", str(tmp_path / "small.json")]) == 0
+    assert pretrain_report.main(["export", str(run), "--checkpoint", "a.pt", "--out-dir", str(out),
+                                 "--no-evaluate", "--comparison", str(tmp_path / "small.json")]) == 2
+    assert "does not score" in capsys.readouterr().err
+    for bad in (["--val-length", "1"], ["--checkpoints", "missing.pt"], ["--checkpoints"], ["--shipped"]):
+        assert pretrain_report.main(["compare", str(run), *bad]) == 2
