@@ -8,6 +8,7 @@ pixels. Non-finite values mark unknown disparity everywhere in this module.
 
 from __future__ import annotations
 
+import numbers
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -57,10 +58,9 @@ class Calibration:
         point moves by that map, not by ``cx * factor``. ``doffs``, a difference of two principal
         points, and the focal lengths scale by ``factor``.
         """
-        try:
-            factor = float(factor)
-        except (TypeError, ValueError):
-            raise ValueError(f"factor: expected a positive number, got {factor!r}") from None
+        if isinstance(factor, bool) or not isinstance(factor, numbers.Real):
+            raise ValueError(f"factor: expected a positive number, got {factor!r}")
+        factor = float(factor)
         if not np.isfinite(factor) or factor <= 0:
             raise ValueError(f"factor: expected a positive scale, got {factor}")
         return replace(self, fx=self.fx * factor, fy=None if self.fy is None else self.fy * factor,

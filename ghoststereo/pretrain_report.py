@@ -10,11 +10,10 @@
   in this one run.
 
 ``python -m ghoststereo.pretrain_report compare RUN_DIR [--checkpoints best.pt last.pt] [--shipped]``
-scores candidate checkpoints on a larger copy of the run's synthetic validation set (the same seed,
-so its first ``val_length`` scenes are the run's own; 64 by default) and writes
-``RUN_DIR/compare.json``: per-candidate mean EPE and D1, and each candidate's paired EPE difference
-to the first one with its standard error over the scenes, so that a difference can be told from the
-noise of 16 scenes. ``export --comparison RUN_DIR/compare.json`` records it in the provenance.
+scores candidate checkpoints on fresh scenes of the run's synthetic validation seed (64 by default,
+after the ones the run validated on and chose ``best.pt`` by) and writes ``RUN_DIR/compare.json``:
+per-candidate mean EPE and D1, and paired per-scene EPE differences with their standard errors, so
+that a difference can be told from the noise. ``export --comparison RUN_DIR/compare.json`` records it in the provenance.
 
 ``python -m ghoststereo.pretrain_report launch RUN_DIR [--resume]`` starts (or resumes from
 ``RUN_DIR/last.pt``) the training detached from the terminal at the lowest CPU priority and records
@@ -186,6 +185,19 @@ def _wall_time(launches: List[Dict[str, Any]], run_dir: Path, checkpoint_mtime: 
 # --------------------------------------------------------------------------- compare
 
 
+# the fields that decide the validation scenes and their scoring: candidates must agree on them
+_VAL_FIELDS = ("dataset", "val_dataset", "seed", "synthetic_size", "max_disp", "val_options")
+
+
+def _snapshot(path: Path, into: Path) -> tuple:
+    """A private copy of ``path`` and its sha256, from one read: a running training replaces
+    ``last.pt`` and ``best.pt`` while we score them, and hash, step and weights must be one version."""
+    data = path.read_bytes()
+    copy = into / f"{len(list(into.iterdir()))}_{path.name}"
+    copy.write_bytes(data)
+    return copy, hashlib.sha256(data).hexdigest()
+
+
 def _run_config(run_dir: Path, candidates: Sequence[Path]):
     from ghoststereo.train import TrainConfig, load_checkpoint
 
@@ -194,85 +206,126 @@ def _run_config(run_dir: Path, candidates: Sequence[Path]):
         return TrainConfig.from_file(str(path))
     for c in candidates:
         if c.suffix == ".pt":
-            return TrainConfig.from_dict(load_checkpoint(str(c)).get("train_config") or {})
+            found = load_checkpoint(str(c)).get("train_config")
+            if not found:
+                raise ValueError(f"checkpoints: {c} holds no train_config, and {run_dir} has no train_config.json")
+            return TrainConfig.from_dict(found)
     raise FileNotFoundError(f"run_dir: {run_dir} has no train_config.json and no .pt candidate to read one from")
+
+
+def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
+    ours = cfg.to_dict()
+    for k in _VAL_FIELDS:
+        if k in theirs and theirs[k] != ours.get(k):
+            raise ValueError(f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "
+                             f"{ours.get(k)!r}: its validation scenes are not this run's")
 
 
 def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt", "last.pt"), shipped: bool = False,
             val_length: int = 64, out: str | os.PathLike | None = None) -> Dict[str, Any]:
-    """Score candidates on the first ``val_length`` scenes of the run's synthetic validation seed.
+    """Score candidates on ``val_length`` fresh scenes of the run's synthetic validation seed.
 
-    ``checkpoints`` are files in RUN_DIR (or absolute paths): training ``.pt`` checkpoints or model
-    files; ``shipped`` adds the package's shipped weights. The first candidate is the reference of
-    the paired differences. Writes ``out`` (default ``RUN_DIR/compare.json``) and returns it.
+    The scenes are indices ``[n, n + val_length)`` of the run's validation sequence, where ``n`` is
+    the number the run validated on: ``best.pt`` was chosen on those ``n``, so scoring them again
+    would favour it. ``checkpoints`` are files in RUN_DIR (or absolute paths): training ``.pt``
+    checkpoints or model files; ``shipped`` adds the package's shipped weights. Each candidate gets
+    its mean EPE and D1, and its paired per-scene EPE difference, with the standard error, to the
+    first candidate and to the best one. Writes ``out`` (default ``RUN_DIR/compare.json``).
     """
     import dataclasses
+    import tempfile
 
     from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
     from ghoststereo.models import load_model, pretrained
     from ghoststereo.train import _build_val_set, _val_protocol, load_checkpoint
 
     run_dir = Path(run_dir)
-    if int(val_length) != val_length or val_length < 2:
+    if isinstance(val_length, bool) or int(val_length) != val_length or val_length < 2:
         raise ValueError(f"val_length: expected an integer >= 2 (a standard error needs two scenes), got {val_length}")
+    out = Path(out) if out is not None else run_dir / "compare.json"
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"out: the folder {out.parent} does not exist")
     paths = [Path(c) if os.path.isabs(c) else run_dir / c for c in checkpoints]
     for p in paths:
         if not p.is_file():
             raise FileNotFoundError(f"checkpoints: not found: {p}")
-    if shipped and pretrained.shipped_checkpoint_path() is None:
-        raise FileNotFoundError(f"shipped: {pretrained.SHIPPED_WEIGHTS} is not in this checkout")
+    if shipped:
+        if pretrained.shipped_checkpoint_path() is None:
+            raise FileNotFoundError(f"shipped: {pretrained.SHIPPED_WEIGHTS} is not in this checkout")
+        if not pretrained.SHIPPED_PROVENANCE.is_file():
+            raise FileNotFoundError(f"shipped: {pretrained.SHIPPED_PROVENANCE} is missing; the shipped weights must "
+                                    "come with their provenance")
     if not paths and not shipped:
         raise ValueError("checkpoints: expected at least one candidate (or --shipped)")
+    labels = [os.path.relpath(p, run_dir) if not os.path.isabs(c) else str(p) for c, p in zip(checkpoints, paths)]
+    labels += ["shipped"] if shipped else []
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"checkpoints: each candidate must be named once, got {labels}")
     cfg = _run_config(run_dir, paths)
     if cfg.dataset != "synthetic" or cfg.val_dataset not in (None, "synthetic"):
         raise ValueError(f"run_dir: compare needs a run validated on synthetic scenes, this one trains on "
                          f"{cfg.dataset!r} and validates on {cfg.val_dataset!r}")
-    val_set = _build_val_set(dataclasses.replace(cfg, val_length=int(val_length), val_limit=None))
+    if "length" in cfg.val_options:
+        raise ValueError("val_length: the run's val_options set 'length', which would override it")
+    seen = cfg.val_length if cfg.val_limit is None else min(cfg.val_limit, cfg.val_length)
+    val_set = _build_val_set(dataclasses.replace(cfg, val_length=seen + int(val_length), val_limit=None))
     protocol = _val_protocol(cfg)
-    transform = eval_transform()
-    scenes = [transform(val_set[i]) for i in range(len(val_set))]
 
     candidates = []
-    for p in paths:
-        step = None
-        if p.suffix == ".pt":
-            step = load_checkpoint(str(p)).get("step")
-        candidates.append({"label": p.name, "file": str(p), "sha256": _sha256(p), "step": step,
-                           "model": load_model(str(p))})
-    if shipped:
-        prov = json.loads(pretrained.SHIPPED_PROVENANCE.read_text()) if pretrained.SHIPPED_PROVENANCE.is_file() else {}
-        candidates.append({"label": "shipped", "file": str(pretrained.SHIPPED_WEIGHTS),
-                           "sha256": _sha256(pretrained.SHIPPED_WEIGHTS),
-                           "step": (prov.get("training") or {}).get("steps"), "model": pretrained.load_pretrained()})
-
-    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, p in zip(labels, paths):
+            copy, sha = _snapshot(p, Path(tmp))
+            step = None
+            if p.suffix == ".pt":
+                ck = load_checkpoint(str(copy))
+                step = ck.get("step")
+                _check_same_validation(label, ck.get("train_config") or {}, cfg)
+            candidates.append({"label": label, "file": str(p), "sha256": sha, "step": step,
+                               "model": load_model(str(copy))})
+        if shipped:
+            prov = json.loads(pretrained.SHIPPED_PROVENANCE.read_text())
+            _check_same_validation("shipped", (prov.get("training") or {}).get("resolved_config") or {}, cfg)
+            copy, sha = _snapshot(pretrained.SHIPPED_WEIGHTS, Path(tmp))
+            candidates.append({"label": "shipped", "file": str(pretrained.SHIPPED_WEIGHTS), "sha256": sha,
+                               "step": (prov.get("training") or {}).get("steps"),
+                               "model": pretrained.load_pretrained(copy)})
     for c in candidates:
-        model = c.pop("model").eval()
-        acc = metrics.MetricAccumulator(protocol)
-        with torch.inference_mode():
-            for i, item in enumerate(scenes):
-                left, pads = pad_to_multiple(item["left"][None], 32)
-                right, _ = pad_to_multiple(item["right"][None], 32)
-                pred = unpad(model(left, right).float(), pads)[0]
-                acc.update(pred, item["disp"], valid=item.get("valid"), name=str(i))
-        per = acc.rows
-        c["epe_per_scene"] = [float(r["epe"]) for r in per]
-        c["d1_per_scene"] = [float(r["d1"]) for r in per]
+        if int(c["model"].config.max_disp) != int(cfg.max_disp):
+            raise ValueError(f"checkpoints: {c['label']} has max_disp {c['model'].config.max_disp}, the run "
+                             f"{cfg.max_disp}")
+    accs = [metrics.MetricAccumulator(protocol) for _ in candidates]
+    transform = eval_transform()
+    with torch.inference_mode():
+        for i in range(seen, len(val_set)):  # each scene rendered once, scored by every candidate
+            item = transform(val_set[i])
+            left, pads = pad_to_multiple(item["left"][None], 32)
+            right, _ = pad_to_multiple(item["right"][None], 32)
+            for c, acc in zip(candidates, accs):
+                with torch.autocast(device_type="cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+                    pred = c["model"].eval()(left, right)
+                acc.update(unpad(pred.float(), pads)[0], item["disp"], valid=item.get("valid"), name=str(i))
+    rows = []
+    for c, acc in zip(candidates, accs):
+        del c["model"]
+        c["epe_per_scene"] = [float(r["epe"]) for r in acc.rows]
+        c["d1_per_scene"] = [float(r["d1"]) for r in acc.rows]
         c["epe"] = float(np.mean(c["epe_per_scene"]))
         c["d1"] = float(np.mean(c["d1_per_scene"]))
         rows.append(c)
-    ref = np.array(rows[0]["epe_per_scene"])
+    best = min(rows, key=lambda r: r["epe"])
     for c in rows:
-        diff = np.array(c["epe_per_scene"]) - ref
-        c["epe_minus_first"] = float(diff.mean())
-        c["epe_minus_first_stderr"] = float(diff.std(ddof=1) / np.sqrt(len(diff)))
+        for ref, key in ((rows[0], "first"), (best, "best")):
+            diff = np.array(c["epe_per_scene"]) - np.array(ref["epe_per_scene"])
+            c[f"epe_minus_{key}"] = float(diff.mean())
+            c[f"epe_minus_{key}_stderr"] = float(diff.std(ddof=1) / np.sqrt(len(diff)))
     result = {"format": "ghoststereo-compare-1", "run_dir": str(run_dir),
               "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-              "validation": {"seed": val_set.seed, "scenes": len(val_set), "size": list(val_set.size),
-                             "run_val_length": cfg.val_length, "protocol": protocol.describe()},
+              "validation": {"seed": val_set.seed, "scenes": len(val_set) - seen, "first_scene": seen,
+                             "size": list(val_set.size), "textures": len(val_set.photos) + len(val_set.patterns),
+                             "run_validated_on_first": seen, "dtype": "bfloat16 autocast" if cfg.bf16 else "float32",
+                             "protocol": protocol.describe()},
               "threads": torch.get_num_threads(), "candidates": rows,
-              "best": min(rows, key=lambda r: r["epe"])["label"]}
-    out = Path(out) if out is not None else run_dir / "compare.json"
+              "best": best["label"], "best_sha256": best["sha256"]}
     out.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
@@ -283,9 +336,18 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
 def _selected_by(name: str, comparison: Optional[Dict[str, Any]], chosen: Optional[Dict[str, Any]]) -> str:
     if comparison is not None and chosen is not None:
         v = comparison.get("validation", {})
-        rank = "the lowest" if comparison.get("best") == chosen.get("label") else "not the lowest"
-        return (f"{name}: {rank} mean EPE ({chosen['epe']:.3f} px) of {len(comparison['candidates'])} candidates on "
-                f"{v.get('scenes')} synthetic validation scenes (seed {v.get('seed')}; pretrain_report compare)")
+        n = len(comparison["candidates"])
+        if comparison.get("best_sha256") == chosen.get("sha256"):
+            others = [c for c in comparison["candidates"] if c.get("sha256") != chosen.get("sha256")]
+            runner = min(others, key=lambda c: c["epe"]) if others else None
+            margin = (f", {runner['epe_minus_best']:+.3f} +- {runner['epe_minus_best_stderr']:.3f} px ahead of "
+                      f"{runner['label']}") if runner else ""
+            rank = f"the lowest mean EPE ({chosen['epe']:.3f} px{margin})"
+        else:
+            rank = (f"not the lowest mean EPE ({chosen['epe']:.3f} px, {chosen['epe_minus_best']:+.3f} +- "
+                    f"{chosen['epe_minus_best_stderr']:.3f} px behind {comparison.get('best')})")
+        return (f"{name}: {rank} of {n} candidates on {v.get('scenes')} fresh synthetic validation scenes "
+                f"(seed {v.get('seed')}, from scene {v.get('first_scene')}; pretrain_report compare)")
     if name == "best.pt":
         return "lowest synthetic validation EPE (best.pt)"
     return f"explicitly chosen file {name}"
@@ -309,18 +371,30 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         raise FileNotFoundError(f"checkpoint: not found: {ckpt_path} (a ghoststereo train checkpoint directory "
                                 "holds last.pt and best.pt)")
     out_dir = Path(out_dir) if out_dir is not None else pretrained.WEIGHTS_DIR
-    ckpt_sha = _sha256(ckpt_path)
+    import tempfile
+
+    mtime = os.path.getmtime(ckpt_path)
+    with tempfile.TemporaryDirectory() as tmp:  # one read: the training run may replace the file meanwhile
+        copy, ckpt_sha = _snapshot(ckpt_path, Path(tmp))
+        ckpt = load_checkpoint(str(copy))
+        model = load_model(str(copy)).eval()
     chosen = None
     if comparison is not None:
         cmp_path = Path(comparison)
         if not cmp_path.is_file():
             raise FileNotFoundError(f"comparison: not found: {cmp_path}")
-        comparison = json.loads(cmp_path.read_text())
+        try:
+            comparison = json.loads(cmp_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"comparison: {cmp_path} is not JSON ({exc})") from None
+        if not isinstance(comparison, dict) or comparison.get("format") != "ghoststereo-compare-1":
+            raise ValueError(f"comparison: {cmp_path} is not a `pretrain_report compare` result "
+                             "(format ghoststereo-compare-1)")
         chosen = next((c for c in comparison.get("candidates", []) if c.get("sha256") == ckpt_sha), None)
         if chosen is None:
             raise ValueError(f"comparison: {cmp_path} does not score {ckpt_path} (no candidate with its sha256)")
-    ckpt = load_checkpoint(str(ckpt_path))
-    model = load_model(str(ckpt_path)).eval()
+        if not all(k in chosen for k in ("epe", "epe_minus_best", "epe_minus_best_stderr", "label")):
+            raise ValueError(f"comparison: {cmp_path}'s entry for {ckpt_path.name} lacks its scores")
     cfg_dict = ckpt.get("train_config") or {}
     cfg = TrainConfig.from_dict(cfg_dict)
     world = int(ckpt.get("world_size", 1))
@@ -331,7 +405,6 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     shipped = pretrained.load_pretrained(weights_path)
 
     launches = _read_jsonl(run_dir / "launches.jsonl")
-    mtime = os.path.getmtime(ckpt_path)
     config_files = {}
     for rec in launches:
         argv = shlex.split(rec.get("command", ""))
@@ -457,9 +530,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     c.add_argument("--checkpoints", nargs="*", default=["best.pt", "last.pt"],
                    help="files in RUN_DIR or absolute paths (default: best.pt last.pt); the first is the reference")
     c.add_argument("--shipped", action="store_true", help="add the package's shipped weights as a candidate")
-    c.add_argument("--val-length", type=int, default=64, help="scenes of the run's validation seed (default 64)")
+    c.add_argument("--val-length", type=int, default=64,
+                   help="fresh scenes of the run's validation seed, after the ones the run validated on (default 64)")
     c.add_argument("--out", help="where to write the result (default RUN_DIR/compare.json)")
-    c.add_argument("--threads", type=int, help="torch threads")
+    c.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
     l = sub.add_parser("launch", help="start (or --resume) the training run detached, recording the command")
     l.add_argument("run_dir")
     l.add_argument("--config", default="configs/pretrain_synthetic.json")
@@ -477,12 +551,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.cmd == "compare":
             res = compare(args.run_dir, args.checkpoints, args.shipped, args.val_length, args.out)
             v = res["validation"]
-            print(f"{v['scenes']} synthetic validation scenes (seed {v['seed']}, {v['size'][0]} x {v['size'][1]}); "
-                  f"paired difference to {res['candidates'][0]['label']}")
+            print(f"{v['scenes']} fresh synthetic validation scenes (seed {v['seed']}, scenes {v['first_scene']}.."
+                  f"{v['first_scene'] + v['scenes'] - 1}, {v['size'][0]} x {v['size'][1]}); paired EPE differences")
             for r in res["candidates"]:
                 step = "?" if r["step"] is None else r["step"]
                 print(f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
-                      f"diff {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px")
+                      f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
+                      f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px")
             print(f"lowest mean EPE: {res['best']}")
             return 0
         prov = export(args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate,

@@ -107,7 +107,7 @@ def test_calibration_files(tmp_path):
     centre = geometry.Calibration(fx=100.0, baseline=1.0, cx=(9 - 1) / 2, cy=(6 - 1) / 2)
     third = centre.scaled(1 / 3)  # a 9 x 6 image's centre stays the centre of the 3 x 2 image
     assert (third.cx, third.cy) == (pytest.approx((3 - 1) / 2), pytest.approx((2 - 1) / 2))
-    for bad in (0.0, -1.0, float("nan"), "half", None):
+    for bad in (0.0, -1.0, float("nan"), "half", "0.5", None, True):
         with pytest.raises(ValueError, match="factor"):
             c.scaled(bad)
 

@@ -171,12 +171,12 @@ def test_shipped_weights_far_better_than_untrained():
     assert trained <= untrained - 30.0, (trained, untrained)
 
 
-def _tiny_run(tmp_path, models):
+def _tiny_run(tmp_path, models, size=(72, 136)):
     from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig
 
     run = tmp_path / "run"
     run.mkdir()
-    cfg = TrainConfig(max_disp=64, batch_size=2, synthetic_length=20, val_length=3, synthetic_size=[64, 128],
+    cfg = TrainConfig(max_disp=64, batch_size=2, synthetic_length=20, val_length=3, synthetic_size=list(size),
                       crop=[64, 96], seed=11, checkpoint_dir=str(run))
     (run / "train_config.json").write_text(json.dumps(cfg.to_dict()))
     for i, (name, model) in enumerate(models.items()):
@@ -186,48 +186,81 @@ def _tiny_run(tmp_path, models):
     return run, cfg
 
 
-def test_compare_scores_candidates_on_the_runs_validation_seed(tmp_path, capsys, no_shipped):
-    from ghoststereo import metrics, pretrain_report
+def _independent_epe(model, scenes):
+    """Per-scene EPE by hand: pad to 32, run, crop, the sceneflow rule 0 < gt < 64."""
+    from ghoststereo import metrics
+    from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
+
+    out = []
+    for s in scenes:
+        item = eval_transform()(s)
+        left, pads = pad_to_multiple(item["left"][None], 32)
+        right, _ = pad_to_multiple(item["right"][None], 32)
+        with torch.inference_mode():
+            pred = unpad(model(left, right), pads)[0].numpy()
+        gt = s["disp"]
+        out.append(metrics.epe(pred, gt, (gt > 0) & (gt < 64)))
+    return np.array(out)
+
+
+def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, capsys, monkeypatch, no_shipped):
+    from ghoststereo import pretrain_report
     from ghoststereo.data.datasets import build_dataset
-    from ghoststereo.data.transforms import eval_transform
 
     a, b = _small_model(seed=1), _small_model(seed=2)
     run, cfg = _tiny_run(tmp_path, {"a.pt": a, "b.pt": b})
-    assert pretrain_report.main(["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "5",
+    assert pretrain_report.main(["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "4",
                                  "--threads", "1"]) == 0
     assert "lowest mean EPE" in capsys.readouterr().out
     res = json.loads((run / "compare.json").read_text())
     assert [c["label"] for c in res["candidates"]] == ["a.pt", "b.pt"]
-    assert res["validation"]["scenes"] == 5 and res["validation"]["seed"] == cfg.seed + 1_000_003
+    v = res["validation"]
+    # the run chose best.pt on its 3 validation scenes: compare scores the next 4 of the same seed
+    assert (v["scenes"], v["first_scene"], v["seed"]) == (4, 3, cfg.seed + 1_000_003)
+    scenes = [build_dataset("synthetic", length=7, size=(72, 136), max_disp=64, seed=cfg.seed + 1_000_003)[i]
+              for i in range(3, 7)]
+    ea, eb = _independent_epe(a, scenes), _independent_epe(b, scenes)
     first, second = res["candidates"]
+    assert first["epe_per_scene"] == pytest.approx(ea, rel=1e-5)
+    assert second["epe_per_scene"] == pytest.approx(eb, rel=1e-5)
+    d = eb - ea
+    assert second["epe_minus_first"] == pytest.approx(d.mean(), rel=1e-5, abs=1e-7)
+    assert second["epe_minus_first_stderr"] == pytest.approx(d.std(ddof=1) / 2.0, rel=1e-5)
     assert first["epe_minus_first"] == 0.0 and first["epe_minus_first_stderr"] == 0.0
-    assert second["epe_minus_first"] == pytest.approx(second["epe"] - first["epe"], abs=1e-9)
-    assert second["epe_minus_first_stderr"] > 0
-    assert res["best"] == min(res["candidates"], key=lambda c: c["epe"])["label"]
-    assert (first["step"], second["step"]) == (10, 20)
-    # an independent score of one scene: the run's validation scenes, the sceneflow rule 0 < gt < 64
-    val = build_dataset("synthetic", length=5, size=(64, 128), max_disp=64, seed=cfg.seed + 1_000_003)
-    item = eval_transform()(val[3])
-    with torch.inference_mode():
-        pred = b(item["left"][None], item["right"][None])[0]
-    gt = item["disp"].numpy()
-    expected = metrics.epe(pred.numpy(), gt, (gt > 0) & (gt < 64))
-    assert second["epe_per_scene"][3] == pytest.approx(expected, rel=1e-5)
-    # the run's own scenes are the first ones of the larger set
-    small = pretrain_report.compare(run, ["b.pt"], val_length=3, out=tmp_path / "small.json")
-    assert small["candidates"][0]["epe_per_scene"] == pytest.approx(second["epe_per_scene"][:3], rel=1e-6)
+    winner = "a.pt" if ea.mean() < eb.mean() else "b.pt"
+    assert res["best"] == winner and (first["step"], second["step"]) == (10, 20)
+    assert {c["label"]: c["epe_minus_best"] for c in res["candidates"]}[winner] == 0.0
 
+    # export records the selection, with the rank the comparison gives it
     out = tmp_path / "weights"
     assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
                                  "--no-evaluate", "--comparison", str(run / "compare.json")]) == 0
     prov = json.loads((out / "ghoststereo_synthetic.json").read_text())
-    assert "5 synthetic validation scenes" in prov["source"]["selected_by"]
+    sel = prov["source"]["selected_by"]
+    assert "4 fresh synthetic validation scenes" in sel
+    assert ("not the lowest" in sel) == (winner != "b.pt")
     assert prov["source"]["comparison"]["candidates"][1]["sha256"] == prov["source"]["checkpoint_sha256"]
+
+    # the exported file as the shipped candidate: label, step from its provenance, float16 weights score alike
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", out / "ghoststereo_synthetic.safetensors")
+    monkeypatch.setattr(pretrained, "SHIPPED_PROVENANCE", out / "ghoststereo_synthetic.json")
+    res2 = pretrain_report.compare(run, ["a.pt"], shipped=True, val_length=2, out=tmp_path / "two.json")
+    assert [c["label"] for c in res2["candidates"]] == ["a.pt", "shipped"]
+    assert res2["candidates"][1]["step"] == 20
+    assert res2["candidates"][1]["epe_per_scene"] == pytest.approx(eb[:2], rel=0.05)
     # a comparison that did not score the exported file is refused
-    assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
-                                 "--no-evaluate", "--comparison", str(tmp_path / "small.json")]) == 0
-    assert pretrain_report.main(["export", str(run), "--checkpoint", "a.pt", "--out-dir", str(out),
-                                 "--no-evaluate", "--comparison", str(tmp_path / "small.json")]) == 2
+    assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(tmp_path / "w2"),
+                                 "--no-evaluate", "--comparison", str(tmp_path / "two.json")]) == 2
     assert "does not score" in capsys.readouterr().err
-    for bad in (["--val-length", "1"], ["--checkpoints", "missing.pt"], ["--checkpoints"], ["--shipped"]):
-        assert pretrain_report.main(["compare", str(run), *bad]) == 2
+
+    # a candidate validated on other scenes, duplicate names, bad arguments: errors that name the argument
+    other = dict(cfg.to_dict(), seed=12)
+    torch.save({"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1,
+                "train_config": other}, run / "other.pt")
+    for bad, word in ((["--checkpoints", "other.pt"], "seed=12"), (["--checkpoints", "a.pt", "a.pt"], "once"),
+                      (["--val-length", "1"], "val_length"), (["--checkpoints", "missing.pt"], "checkpoints"),
+                      (["--checkpoints"], "checkpoints"), (["--out", str(tmp_path / "no" / "x.json")], "out"),
+                      (["--checkpoints", "a.pt", "--shipped"], None)):
+        monkeypatch.setattr(pretrained, "SHIPPED_PROVENANCE", tmp_path / "absent.json")
+        assert pretrain_report.main(["compare", str(run), *bad]) == 2, bad
+        assert (word or "shipped:") in capsys.readouterr().err
