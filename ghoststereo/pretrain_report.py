@@ -294,19 +294,24 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
             raise ValueError(f"checkpoints: {c['label']} has max_disp {c['model'].config.max_disp}, the run "
                              f"{cfg.max_disp}")
     accs = [metrics.MetricAccumulator(protocol) for _ in candidates]
+    # visible pixels only, as a second view: about half the all-pixel EPE is occluded or out-of-view pixels
+    noc_protocol = protocol.with_(pixels="noc")
+    noc_accs = [metrics.MetricAccumulator(noc_protocol) for _ in candidates]
     transform = eval_transform()
     with torch.inference_mode():
         for i in range(seen, len(val_set)):  # each scene rendered once, scored by every candidate
             item = transform(val_set[i])
             left, pads = pad_to_multiple(item["left"][None], 32)
             right, _ = pad_to_multiple(item["right"][None], 32)
-            for c, acc in zip(candidates, accs):
+            for c, acc, noc_acc in zip(candidates, accs, noc_accs):
                 with torch.autocast(device_type="cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    pred = c["model"].eval()(left, right)
-                acc.update(unpad(pred.float(), pads)[0], item["disp"], valid=item.get("valid"), name=str(i))
+                    pred = unpad(c["model"].eval()(left, right).float(), pads)[0]
+                acc.update(pred, item["disp"], valid=item.get("valid"), name=str(i))
+                noc_acc.update(pred, item["disp"], valid=item.get("valid"), noc=item["noc"], name=str(i))
     rows = []
-    for c, acc in zip(candidates, accs):
+    for c, acc, noc_acc in zip(candidates, accs, noc_accs):
         del c["model"]
+        c["epe_noc"] = float(np.mean([r["epe"] for r in noc_acc.rows]))
         c["epe_per_scene"] = [float(r["epe"]) for r in acc.rows]
         c["d1_per_scene"] = [float(r["d1"]) for r in acc.rows]
         c["epe"] = float(np.mean(c["epe_per_scene"]))
@@ -556,7 +561,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             for r in res["candidates"]:
                 step = "?" if r["step"] is None else r["step"]
                 print(f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
-                      f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
+                      f"(visible {r['epe_noc']:6.3f} px)  vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
                       f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px")
             print(f"lowest mean EPE: {res['best']}")
             return 0

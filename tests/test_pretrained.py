@@ -186,8 +186,8 @@ def _tiny_run(tmp_path, models, size=(72, 136)):
     return run, cfg
 
 
-def _independent_epe(model, scenes):
-    """Per-scene EPE by hand: pad to 32, run, crop, the sceneflow rule 0 < gt < 64."""
+def _independent_epe(model, scenes, noc=False):
+    """Per-scene EPE by hand: pad to 32, run, crop, the sceneflow rule 0 < gt < 64 (and visible)."""
     from ghoststereo import metrics
     from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
 
@@ -199,7 +199,7 @@ def _independent_epe(model, scenes):
         with torch.inference_mode():
             pred = unpad(model(left, right), pads)[0].numpy()
         gt = s["disp"]
-        out.append(metrics.epe(pred, gt, (gt > 0) & (gt < 64)))
+        out.append(metrics.epe(pred, gt, (gt > 0) & (gt < 64) & (s["noc"] if noc else True)))
     return np.array(out)
 
 
@@ -223,6 +223,8 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
     first, second = res["candidates"]
     assert first["epe_per_scene"] == pytest.approx(ea, rel=1e-5)
     assert second["epe_per_scene"] == pytest.approx(eb, rel=1e-5)
+    assert second["epe_noc"] == pytest.approx(_independent_epe(b, scenes, noc=True).mean(), rel=1e-5)
+    assert second["epe_noc"] != pytest.approx(second["epe"], rel=1e-3)  # the scenes do have occlusions
     d = eb - ea
     assert second["epe_minus_first"] == pytest.approx(d.mean(), rel=1e-5, abs=1e-7)
     assert second["epe_minus_first_stderr"] == pytest.approx(d.std(ddof=1) / 2.0, rel=1e-5)
