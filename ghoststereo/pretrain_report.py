@@ -571,7 +571,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"pretrain_report: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {prov['weights']['file']} ({prov['weights']['bytes'] / 1e6:.1f} MB) from {prov['source']['checkpoint']} "
-          f"at step {prov['training']['steps']} (validation EPE {prov['source']['best_val_epe_px']})")
+          f"at step {prov['training']['steps']}; selected by: {prov['source']['selected_by']}")
     if "motorcycle" in prov:
         m = prov["motorcycle"]
         print(f"Motorcycle: {m['protocol']}")
