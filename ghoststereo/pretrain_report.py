@@ -13,7 +13,8 @@
 scores candidate checkpoints on fresh scenes of the run's synthetic validation seed (64 by default,
 after the ones the run validated on and chose ``best.pt`` by) and writes ``RUN_DIR/compare.json``:
 per-candidate mean EPE and D1, and paired per-scene EPE differences with their standard errors, so
-that a difference can be told from the noise. ``export --comparison RUN_DIR/compare.json`` records it in the provenance.
+that a difference can be told from the noise. ``export --comparison RUN_DIR/compare.json`` records
+it in the provenance.
 
 ``python -m ghoststereo.pretrain_report launch RUN_DIR [--resume]`` starts (or resumes from
 ``RUN_DIR/last.pt``) the training detached from the terminal at the lowest CPU priority and records
@@ -34,6 +35,7 @@ import platform
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
@@ -233,7 +235,6 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
     first candidate and to the best one. Writes ``out`` (default ``RUN_DIR/compare.json``).
     """
     import dataclasses
-    import tempfile
 
     from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
     from ghoststereo.models import load_model, pretrained
@@ -358,6 +359,24 @@ def _selected_by(name: str, comparison: Optional[Dict[str, Any]], chosen: Option
     return f"explicitly chosen file {name}"
 
 
+def _read_comparison(path: str | os.PathLike, ckpt_sha: str, ckpt_name: str) -> tuple:
+    """``(comparison, chosen)``: a ``compare`` result and its entry for the checkpoint with ``ckpt_sha``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"comparison: not found: {path}")
+    try:
+        comparison = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"comparison: {path} is not JSON ({exc})") from None
+    if not isinstance(comparison, dict) or comparison.get("format") != "ghoststereo-compare-1":
+        raise ValueError(f"comparison: {path} is not a `pretrain_report compare` result (format ghoststereo-compare-1)")
+    chosen = next((c for c in comparison.get("candidates", []) if c.get("sha256") == ckpt_sha), None)
+    if chosen is None:
+        raise ValueError(f"comparison: {path} does not score {ckpt_name} (no candidate with its sha256)")
+    if not all(k in chosen for k in ("epe", "epe_minus_best", "epe_minus_best_stderr", "label")):
+        raise ValueError(f"comparison: {path}'s entry for {ckpt_name} lacks its scores")
+    return comparison, chosen
+
 
 def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str | os.PathLike | None = None,
            evaluate: bool = True, comparison: str | os.PathLike | None = None) -> Dict[str, Any]:
@@ -376,8 +395,6 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         raise FileNotFoundError(f"checkpoint: not found: {ckpt_path} (a ghoststereo train checkpoint directory "
                                 "holds last.pt and best.pt)")
     out_dir = Path(out_dir) if out_dir is not None else pretrained.WEIGHTS_DIR
-    import tempfile
-
     mtime = os.path.getmtime(ckpt_path)
     with tempfile.TemporaryDirectory() as tmp:  # one read: the training run may replace the file meanwhile
         copy, ckpt_sha = _snapshot(ckpt_path, Path(tmp))
@@ -385,21 +402,7 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
         model = load_model(str(copy)).eval()
     chosen = None
     if comparison is not None:
-        cmp_path = Path(comparison)
-        if not cmp_path.is_file():
-            raise FileNotFoundError(f"comparison: not found: {cmp_path}")
-        try:
-            comparison = json.loads(cmp_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"comparison: {cmp_path} is not JSON ({exc})") from None
-        if not isinstance(comparison, dict) or comparison.get("format") != "ghoststereo-compare-1":
-            raise ValueError(f"comparison: {cmp_path} is not a `pretrain_report compare` result "
-                             "(format ghoststereo-compare-1)")
-        chosen = next((c for c in comparison.get("candidates", []) if c.get("sha256") == ckpt_sha), None)
-        if chosen is None:
-            raise ValueError(f"comparison: {cmp_path} does not score {ckpt_path} (no candidate with its sha256)")
-        if not all(k in chosen for k in ("epe", "epe_minus_best", "epe_minus_best_stderr", "label")):
-            raise ValueError(f"comparison: {cmp_path}'s entry for {ckpt_path.name} lacks its scores")
+        comparison, chosen = _read_comparison(comparison, ckpt_sha, str(ckpt_path))
     cfg_dict = ckpt.get("train_config") or {}
     cfg = TrainConfig.from_dict(cfg_dict)
     world = int(ckpt.get("world_size", 1))
@@ -561,7 +564,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             for r in res["candidates"]:
                 step = "?" if r["step"] is None else r["step"]
                 print(f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
-                      f"(visible {r['epe_noc']:6.3f} px)  vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
+                      f"(visible {r['epe_noc']:6.3f} px)  "
+                      f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
                       f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px")
             print(f"lowest mean EPE: {res['best']}")
             return 0
