@@ -110,6 +110,33 @@ def test_disparity_distribution_covers_range():
     assert np.median(d) < 0.5 * 192  # more mass at small and medium disparities
 
 
+def test_range_scale_moves_mass_to_small_disparities_per_scene():
+    plain = SyntheticStereo(24, size=(64, 256), max_disp=192, seed=3)
+    same = SyntheticStereo(24, size=(64, 256), max_disp=192, seed=3, range_scale=(1.0, 1.0))
+    for i in (0, 5):  # (1, 1) changes nothing: the scale has its own random stream
+        a, b = plain[i], same[i]
+        assert all(np.array_equal(a[k], b[k]) for k in ("left", "right", "disp", "noc"))
+    ds = SyntheticStereo(24, size=(64, 256), max_disp=192, seed=3, range_scale=(0.25, 1.0), photometric=False)
+    tops = np.array([ds.scene_top(i) for i in range(len(ds))])
+    assert tops.min() >= 48 - 1e-9 and tops.max() <= 192 and tops.min() < 80 and tops.max() > 140
+    assert ds.scene_top(4) == SyntheticStereo(1, size=(64, 256), seed=3, range_scale=(0.25, 1.0)).scene_top(4)
+    for i in range(6):
+        s = ds[i]
+        assert s["disp"].max() < tops[i] and s["disp"].min() >= 0.5
+        err, _ = _warp_error(s)  # the right view is still the left one shifted by the ground truth
+        noc = s["noc"]
+        assert np.median(err[noc]) < 1.0 and err[noc].mean() < 3.0, i
+        assert _warp_error(s, s["disp"] + 2.0)[0][noc].mean() > 3 * err[noc].mean() + 1.0, i
+    small = np.concatenate([ds[i]["disp"].ravel() for i in range(12)])
+    full = np.concatenate([plain[i]["disp"].ravel() for i in range(12)])
+    assert np.median(small) < 0.75 * np.median(full)
+    for bad in ((0.0, 1.0), (0.5, 0.25), (0.5, 1.5), (0.5,), "0.5", (True, 1.0)):
+        with pytest.raises(ValueError, match="range_scale"):
+            SyntheticStereo(2, size=(32, 256), max_disp=192, range_scale=bad)
+    with pytest.raises(ValueError, match="range_scale"):  # a top under min_disp + 1 px
+        SyntheticStereo(2, size=(32, 48), max_disp=16, range_scale=(0.05, 1.0))
+
+
 def test_transform_and_factory():
     ds = build_dataset("synthetic", length=3, size=(32, 48), max_disp=16,
                        transform=lambda s: {**s, "tag": s["disp"].shape})

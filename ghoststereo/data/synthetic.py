@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -298,6 +299,11 @@ class SyntheticStereo(Dataset):
         min_disp: smallest disparity (> 0, so every pixel passes the ``0 < gt`` rule).
         textures: optional list of float32 RGB (H, W, 3) textures in [0, 1] replacing the default
             bank (scikit-image photos + procedural noise / stripes / checkers / grids).
+        range_scale: optional ``(lo, hi)`` with ``0 < lo <= hi <= 1``: each scene then has its own top
+            disparity ``max_disp * s``, ``s`` log-uniform in ``[lo, hi]``, and every other draw scaled to it.
+            Real scenes put most pixels far below a network's 192 levels; this moves the mass there
+            while keeping some scenes over the whole range. ``None`` (default) and ``(1, 1)`` give the
+            same scenes as before the option existed.
 
     Each item: ``left``/``right`` uint8 (H, W, 3), ``disp`` float32 (H, W), ``valid`` (all True: the
     disparity is known everywhere, occluded pixels included), ``noc`` bool (visible in the right
@@ -307,7 +313,8 @@ class SyntheticStereo(Dataset):
     def __init__(self, length: int, size: Tuple[int, int] = (256, 512), max_disp: float = 192, seed: int = 0,
                  transform: Optional[Callable[[dict], dict]] = None, num_layers: Tuple[int, int] = (3, 10),
                  thin: bool = True, curved: bool = True, photometric: bool = True, min_disp: float = 0.5,
-                 textures: Optional[Sequence[np.ndarray]] = None):
+                 textures: Optional[Sequence[np.ndarray]] = None,
+                 range_scale: Optional[Tuple[float, float]] = None):
         if int(length) != length or length < 0:
             raise ValueError(f"length: expected an integer >= 0, got {length}")
         if len(size) != 2 or min(size) < 8:
@@ -318,6 +325,16 @@ class SyntheticStereo(Dataset):
             raise ValueError(f"max_disp: expected less than the width {size[1]}, got {max_disp}")
         if len(num_layers) != 2 or not 0 <= num_layers[0] <= num_layers[1]:
             raise ValueError(f"num_layers: expected (lo, hi) with 0 <= lo <= hi, got {num_layers}")
+        if range_scale is not None:
+            ok = (isinstance(range_scale, (tuple, list)) and len(range_scale) == 2
+                  and all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in range_scale))
+            if not ok or not 0 < range_scale[0] <= range_scale[1] <= 1:
+                raise ValueError(f"range_scale: expected (lo, hi) with 0 < lo <= hi <= 1, got {range_scale!r}")
+            if max_disp * range_scale[0] <= min_disp + 1:
+                raise ValueError(f"range_scale: the smallest top disparity max_disp * lo = {max_disp * range_scale[0]:g} "
+                                 f"must exceed min_disp + 1 = {min_disp + 1:g}")
+            range_scale = (float(range_scale[0]), float(range_scale[1]))
+        self.range_scale = range_scale
         if transform is not None and not callable(transform):
             raise ValueError(f"transform: expected a callable, got {type(transform).__name__}")
         self.length, self.size = int(length), (int(size[0]), int(size[1]))
@@ -360,7 +377,8 @@ class SyntheticStereo(Dataset):
 
     def __repr__(self) -> str:
         return (f"SyntheticStereo(length={self.length}, size={self.size}, max_disp={self.max_disp:g}, "
-                f"seed={self.seed}, photos={len(self.photos)})")
+                f"seed={self.seed}, photos={len(self.photos)}"
+                + (f", range_scale={self.range_scale}" if self.range_scale else "") + ")")
 
     # ------------------------------------------------------------------ scene sampling
 
@@ -395,23 +413,23 @@ class SyntheticStereo(Dataset):
             layer.tex_a = (layer.tex_a * 0.5).astype(np.float32)
             layer.tex_t = (layer.tex_t * 0.5).astype(np.float32)
 
-    def _background(self, rng) -> _Layer:
+    def _background(self, rng, top: float) -> _Layer:
         h, w = self.size
         lay = _Layer()
         lay.cx, lay.cy = w / 2.0, h / 2.0
-        lay.lo, lay.hi = self.min_disp, self.max_disp - 1e-3
-        base = self.min_disp + (self.max_disp - self.min_disp) * rng.beta(1.0, 7.0)
+        lay.lo, lay.hi = self.min_disp, top - 1e-3
+        base = self.min_disp + (top - self.min_disp) * rng.beta(1.0, 7.0)
         # slants scale with the disparity range per image size (the same look at any size / max_disp),
         # capped so |dd/dx| stays small enough for a unique right-view inversion
-        sx = min(1.0, self.max_disp / 192.0 * 512.0 / w)
-        sy = min(1.0, self.max_disp / 192.0 * 256.0 / h)
+        sx = min(1.0, top / 192.0 * 512.0 / w)
+        sy = min(1.0, top / 192.0 * 256.0 / h)
         lay.b = float(rng.uniform(-0.12, 0.12) * sx) if rng.random() < 0.7 else 0.0
         lay.c = float(rng.uniform(-0.05, 0.3) * sy) if rng.random() < 0.6 else 0.0
         lay.qx = lay.qy = 0.0
         if self.curved and rng.random() < 0.4:
-            amp = rng.uniform(-0.12, 0.12) * self.max_disp
+            amp = rng.uniform(-0.12, 0.12) * top
             lay.qx = float(amp / (w / 2.0) ** 2)
-            lay.qy = float(rng.uniform(-0.1, 0.1) * self.max_disp / (h / 2.0) ** 2)
+            lay.qy = float(rng.uniform(-0.1, 0.1) * top / (h / 2.0) ** 2)
             lay.qx = float(np.clip(lay.qx, -0.2 / w, 0.2 / w))  # keeps |dd/dx| <= 0.5 with the slant
         # keep the surface inside the range by shifting, not clipping, where possible
         ys, xs = np.array([0, h - 1, 0, h - 1, h / 2], np.float32), np.array([0, 0, w - 1, w - 1, w / 2], np.float32)
@@ -422,19 +440,19 @@ class SyntheticStereo(Dataset):
         self._appearance(rng, lay)
         return lay
 
-    def _foreground(self, rng, bg: _Layer, thin: bool) -> _Layer:
+    def _foreground(self, rng, bg: _Layer, thin: bool, top: float) -> _Layer:
         h, w = self.size
         lay = _Layer()
         cx = rng.uniform(-0.05 * w, 1.05 * w)
         cy = rng.uniform(-0.05 * h, 1.05 * h)
         lay.cx, lay.cy = cx, cy
-        lay.lo, lay.hi = self.min_disp, self.max_disp - 1e-3
+        lay.lo, lay.hi = self.min_disp, top - 1e-3
         behind = float(bg.disparity(np.float32(cx), np.float32(cy)))
-        room = max(self.max_disp - 1.0 - behind, 0.0)
+        room = max(top - 1.0 - behind, 0.0)
         lay.a = float(min(behind + 0.5 + room * rng.beta(1.0, 3.5), lay.hi))
         slant = rng.random() < 0.6
-        sx = min(1.0, self.max_disp / 192.0 * 512.0 / w)
-        sy = min(1.0, self.max_disp / 192.0 * 256.0 / h)
+        sx = min(1.0, top / 192.0 * 512.0 / w)
+        sy = min(1.0, top / 192.0 * 256.0 / h)
         lay.b = float(rng.uniform(-0.2, 0.2) * sx) if slant else 0.0
         lay.c = float(rng.uniform(-0.2, 0.2) * sy) if slant else 0.0
         lay.qx = lay.qy = 0.0
@@ -481,15 +499,25 @@ class SyntheticStereo(Dataset):
     def scene(self, index: int) -> List[_Layer]:
         """The layers of sample ``index``, background first."""
         rng = np.random.default_rng([self.seed, int(index)])
-        bg = self._background(rng)
+        top = self.scene_top(index)
+        bg = self._background(rng, top)
         layers = [bg]
         n = int(rng.integers(self.num_layers[0], self.num_layers[1] + 1))
         n_thin = int(rng.integers(0, 4)) if self.thin and rng.random() < 0.6 else 0
         kinds = [False] * n + [True] * n_thin
         rng.shuffle(kinds)
         for thin in kinds:
-            layers.append(self._foreground(rng, bg, thin))
+            layers.append(self._foreground(rng, bg, thin, top))
         return layers
+
+    def scene_top(self, index: int) -> float:
+        """The top disparity (exclusive) of sample ``index``: ``max_disp`` unless ``range_scale`` is set."""
+        if self.range_scale is None:
+            return self.max_disp
+        lo, hi = self.range_scale
+        # its own stream, so the layout draws stay those of the unscaled scene
+        u = np.random.default_rng([self.seed, int(index), 1]).random()
+        return self.max_disp * math.exp(math.log(lo) + u * (math.log(hi) - math.log(lo)))
 
     # ------------------------------------------------------------------ rendering
 
