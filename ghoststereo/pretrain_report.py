@@ -216,7 +216,14 @@ def _run_config(run_dir: Path, candidates: Sequence[Path]):
 
 
 def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
+    """Refuse a candidate whose validation scenes may overlap this run's fresh ones without being them.
+
+    Another seed draws from other random streams, so nothing it was chosen on is scored here; the same
+    seed with other settings (size, range, options) renders related scenes and is refused.
+    """
     ours = cfg.to_dict()
+    if "seed" in theirs and theirs["seed"] != ours.get("seed"):
+        return
     for k in _VAL_FIELDS:
         if k in theirs and theirs[k] != ours.get(k):
             raise ValueError(f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "

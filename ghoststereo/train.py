@@ -290,6 +290,16 @@ def _build_val_set(cfg: TrainConfig):
     return _require_gt(build_dataset(name, cfg.val_root, **cfg.val_options), name)
 
 
+# The fields that decide which scenes validation scores: a resumed run whose values differ has a new
+# validation set, on which the checkpoint's best EPE says nothing.
+_VAL_SETTINGS = ("dataset", "val_dataset", "val_root", "val_options", "val_length", "val_limit", "seed",
+                 "synthetic_size", "max_disp")
+
+
+def _val_settings(cfg_dict: Dict[str, Any]) -> Dict[str, Any]:
+    return {k: cfg_dict.get(k) for k in _VAL_SETTINGS if k in cfg_dict}
+
+
 def _require_gt(val_set, name: str):
     """Fail before training, not at the first validation, on a set that cannot be scored (e.g. a test split)."""
     if len(val_set) == 0:
@@ -501,7 +511,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
                                  weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=cfg.gamma)
 
-    step, best_epe, best_step, history = 0, math.inf, None, []
+    step, best_epe, best_step, history, revalidate = 0, math.inf, None, [], False
     if cfg.resume:
         ckpt = load_checkpoint(cfg.resume)
         if ckpt.get("steps_per_epoch") not in (None, steps_per_epoch):
@@ -517,6 +527,13 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         best_epe = float(ckpt.get("best_val_epe", math.inf))
         best_step = ckpt.get("best_step")
         history = list(ckpt.get("history", []))
+        before = _val_settings(ckpt.get("train_config") or {})
+        now = {k: v for k, v in _val_settings(cfg.to_dict()).items() if k in before}
+        if before and now != before:
+            changed = sorted(k for k in now if now[k] != before[k])
+            warnings.warn(f"resume: the validation settings changed ({', '.join(changed)}): best.pt starts again "
+                          f"from this run's scores (the checkpoint's best was {best_epe:.4f} px on other scenes)")
+            best_epe, best_step, revalidate = math.inf, None, True
         _set_rng_state(ckpt["rng"])
 
     model = raw_model
@@ -582,6 +599,8 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
                desc="train", file=sys.stderr)
     if val_set is not None and cfg.val_at_start and step == 0 and not history:
         validate(0, 0)  # the untrained baseline, so the log shows what training bought
+    elif val_set is not None and revalidate:
+        validate(*divmod(step, steps_per_epoch))  # the resumed weights' score on the new validation set
 
     loader_gen = torch.Generator()
     epoch, in_epoch = divmod(step, steps_per_epoch)

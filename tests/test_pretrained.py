@@ -256,10 +256,15 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
     assert "does not score" in capsys.readouterr().err
 
     # a candidate validated on other scenes, duplicate names, bad arguments: errors that name the argument
-    other = dict(cfg.to_dict(), seed=12)
-    torch.save({"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1,
-                "train_config": other}, run / "other.pt")
-    for bad, word in ((["--checkpoints", "other.pt"], "seed=12"), (["--checkpoints", "a.pt", "a.pt"], "once"),
+    # (another seed is fine: its scenes come from other random streams)
+    for name, theirs in (("other.pt", dict(cfg.to_dict(), val_options={"range_scale": [0.5, 1.0]})),
+                         ("seed12.pt", dict(cfg.to_dict(), seed=12))):
+        torch.save({"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1,
+                    "train_config": theirs}, run / name)
+    assert pretrain_report.main(["compare", str(run), "--checkpoints", "seed12.pt", "--val-length", "2",
+                                 "--out", str(tmp_path / "seed12.json")]) == 0
+    capsys.readouterr()
+    for bad, word in ((["--checkpoints", "other.pt"], "val_options="), (["--checkpoints", "a.pt", "a.pt"], "once"),
                       (["--val-length", "1"], "val_length"), (["--checkpoints", "missing.pt"], "checkpoints"),
                       (["--checkpoints"], "checkpoints"), (["--out", str(tmp_path / "no" / "x.json")], "out"),
                       (["--checkpoints", "a.pt", "--shipped"], None)):

@@ -2,6 +2,7 @@
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -143,6 +144,28 @@ def test_resume_with_a_new_schedule(tmp_path):
     assert sorted(ckpt["scheduler"]["milestones"]) == [1, 2, 4] and ckpt["scheduler"]["gamma"] == 0.1
     with pytest.raises(ValueError, match="reschedule"):
         TrainConfig.from_dict({**base, "reschedule": True})
+
+
+def test_resume_onto_a_new_validation_set_starts_best_again(tmp_path):
+    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1, "val_every": 1,
+            "val_at_start": False, "threads": 1, "checkpoint_dir": str(tmp_path / "run")}
+    train(TrainConfig.from_dict({**base, "max_steps": 2}))
+    last = str(tmp_path / "run" / "last.pt")
+    old = torch.load(last, map_location="cpu", weights_only=True)
+    assert old["best_step"] in (1, 2) and math.isfinite(old["best_val_epe"])
+    # The same validation: no warning, the best carries over.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        train(TrainConfig.from_dict({**base, "max_steps": 2, "resume": last}))
+    # Other scenes: the resumed weights are scored on them at once and become the new best to beat.
+    new_val = {"range_scale": [0.5, 1.0]}
+    with pytest.warns(UserWarning, match=r"validation settings changed \(val_options\)"):
+        res = train(TrainConfig.from_dict({**base, "max_steps": 2, "resume": last, "val_options": new_val}))
+    assert [v["step"] for v in res["val"]] == [1, 2, 2]
+    ckpt = torch.load(tmp_path / "run" / "best.pt", map_location="cpu", weights_only=True)
+    assert ckpt["best_step"] == 2 and ckpt["best_val_epe"] == res["val"][-1]["epe"]
+    assert ckpt["train_config"]["val_options"] == new_val
+    assert all(torch.equal(v, old["model"][k]) for k, v in ckpt["model"].items())  # no step taken
 
 
 @pytest.mark.slow
