@@ -394,7 +394,8 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     import ghoststereo
     from ghoststereo.models import load_model
     from ghoststereo.models import pretrained
-    from ghoststereo.train import TrainConfig, _build_train_set, _build_val_set, load_checkpoint
+    from ghoststereo.train import (TrainConfig, _build_train_set, _build_val_set, _val_settings, load_checkpoint,
+                                   val_set_id)
 
     run_dir = Path(run_dir)
     ckpt_path = Path(checkpoint) if os.path.isabs(checkpoint) else run_dir / checkpoint
@@ -465,11 +466,17 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
             "generator_last_commit": _git("log", "-1", "--format=%H", "--", "ghoststereo/data/synthetic.py"),
             "train": None if train_set is None else {"seed": train_set.seed, "length": len(train_set),
                                                      "size": list(train_set.size), "max_disp": train_set.max_disp,
+                                                     "options": cfg.dataset_options,
                                                      "augmentation_seed": f"SeedSequence([{cfg.seed}, epoch, index])"},
             "validation": None if val_set is None else {
                 "seed": getattr(val_set, "seed", None), "length": len(val_set),
-                "size": list(getattr(val_set, "size", [])), "limit": cfg.val_limit,
+                "size": list(getattr(val_set, "size", [])), "limit": cfg.val_limit, "options": cfg.val_options,
+                "val_set": val_set_id(cfg_dict),
                 "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels"},
+            # the phases' validation sets, by the id their log entries carry (entries written before
+            # the id existed have none: they follow the launches' order)
+            "validation_sets_by_config": {name: {"val_set": val_set_id(c), "settings": _val_settings(
+                TrainConfig.from_dict(c).to_dict())} for name, c in config_files.items()},
             "test_set_note": "the Motorcycle pair is never trained on nor used to choose hyper-parameters or checkpoints",
         },
         "software": {"ghoststereo": ghoststereo.__version__, "git_commit_at_export": _git("rev-parse", "HEAD"),

@@ -300,6 +300,13 @@ def _val_settings(cfg_dict: Dict[str, Any]) -> Dict[str, Any]:
     return {k: cfg_dict.get(k) for k in _VAL_SETTINGS if k in cfg_dict}
 
 
+def val_set_id(cfg_dict: Dict[str, Any]) -> str:
+    """A short name for the validation scenes a config scores: log entries carry it, so a curve that
+    crosses a change of validation set can be told apart."""
+    blob = json.dumps(_val_settings(TrainConfig.from_dict(cfg_dict).to_dict()), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
 def _require_gt(val_set, name: str):
     """Fail before training, not at the first validation, on a set that cannot be scored (e.g. a test split)."""
     if len(val_set) == 0:
@@ -547,6 +554,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         with open(os.path.join(out_dir, "train_config.json"), "w") as f:
             json.dump(cfg.to_dict(), f, indent=2)
     paths = {"last": None, "best": None, "best_safetensors": None}
+    val_id = val_set_id(cfg.to_dict())
 
     def checkpoint(name: str, epoch: int, step_in_epoch: int) -> Optional[str]:
         if not (out_dir and dist.main):
@@ -574,7 +582,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
             return
         _sync_buffers(raw_model, dist)
         res = _validate(raw_model, val_set, cfg, dist, device)
-        res = {"step": step, "epoch": epoch, **res}
+        res = {"step": step, "epoch": epoch, **res, "val_set": val_id}
         history.append(res)
         if dist.main:
             bar.write(f"[val] step {step}: EPE {res['epe']:.4f} px, D1 {res['d1']:.2f} % over {res['images']} "

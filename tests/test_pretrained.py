@@ -124,9 +124,13 @@ def test_export_writes_weights_and_provenance(tmp_path):
                 "step": 5, "epoch": 1, "train_config": cfg.to_dict(), "best_val_epe": 4.0, "best_step": 5,
                 "history": history, "world_size": 2}, run / "best.pt")
     (run / "log.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
+    phase = tmp_path / "phase.json"
+    phase.write_text(json.dumps({"seed": 12, "val_options": {"range_scale": [0.5, 1.0]}}))
     (run / "launches.jsonl").write_text(json.dumps({"command": "python -m ghoststereo train --seed 11",
                                                     "started_utc": "2000-01-01T00:00:00+00:00",
-                                                    "log": str(run / "missing.log")}) + "\n")
+                                                    "log": str(run / "missing.log")}) + "\n"
+                                        + json.dumps({"command": f"python -m ghoststereo train --config {phase}",
+                                                      "started_utc": "2000-01-01T01:00:00+00:00"}) + "\n")
     out = tmp_path / "weights"
     rc = pretrain_report.main(["export", str(run), "--out-dir", str(out), "--no-evaluate"])
     assert rc == 0
@@ -138,6 +142,14 @@ def test_export_writes_weights_and_provenance(tmp_path):
     assert prov["training"]["wall_time_s"] > 0
     assert prov["data"]["train"]["seed"] == 11 and prov["data"]["validation"]["seed"] != 11
     assert prov["validation_curve"] == history
+    from ghoststereo.train import val_set_id
+
+    assert prov["data"]["validation"]["val_set"] == val_set_id(cfg.to_dict())
+    assert prov["data"]["validation"]["options"] == {} and prov["data"]["train"]["options"] == {}
+    by_config = prov["data"]["validation_sets_by_config"][str(phase)]
+    assert by_config["val_set"] == val_set_id({"seed": 12, "val_options": {"range_scale": [0.5, 1.0]}})
+    assert by_config["val_set"] != val_set_id(cfg.to_dict())
+    assert by_config["settings"]["seed"] == 12 and by_config["settings"]["val_options"]["range_scale"] == [0.5, 1.0]
     assert prov["source"]["best_step"] == 5 and "motorcycle" not in prov
     assert prov["weights"]["parameters"] == sum(p.numel() for p in model.parameters())
     assert prov["hardware"]["torch"] == torch.__version__ and prov["software"]["ghoststereo"]

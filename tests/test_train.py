@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from ghoststereo.models import load_model
-from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig, config_from_args, load_checkpoint, main, train
+from ghoststereo.train import (CHECKPOINT_FORMAT, TrainConfig, config_from_args, load_checkpoint, main, train,
+                               val_set_id)
 
 # Tiny but real: synthetic scenes, 64 x 128 crops, max_disp 64 (the smallest the hourglass allows).
 TINY = dict(dataset="synthetic", synthetic_length=8, synthetic_size=[96, 160], crop=[64, 128], batch_size=2,
@@ -162,6 +163,8 @@ def test_resume_onto_a_new_validation_set_starts_best_again(tmp_path):
     with pytest.warns(UserWarning, match=r"validation settings changed \(val_options\)"):
         res = train(TrainConfig.from_dict({**base, "max_steps": 2, "resume": last, "val_options": new_val}))
     assert [v["step"] for v in res["val"]] == [1, 2, 2]
+    ids = [v["val_set"] for v in res["val"]]
+    assert ids[0] == ids[1] != ids[2] and ids[2] == val_set_id({**base, "val_options": new_val})
     ckpt = torch.load(tmp_path / "run" / "best.pt", map_location="cpu", weights_only=True)
     assert ckpt["best_step"] == 2 and ckpt["best_val_epe"] == res["val"][-1]["epe"]
     assert ckpt["train_config"]["val_options"] == new_val
