@@ -215,19 +215,63 @@ def _run_config(run_dir: Path, candidates: Sequence[Path]):
     raise FileNotFoundError(f"run_dir: {run_dir} has no train_config.json and no .pt candidate to read one from")
 
 
-def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
-    """Refuse a candidate whose validation scenes may overlap this run's fresh ones without being them.
+def _synthetic_streams(d: Dict[str, Any]) -> tuple:
+    """(training seed, validation seed) of a synthetic run's config dict, options' overrides included."""
+    from ghoststereo.train import VAL_SEED_OFFSET
 
-    Another seed draws from other random streams, so nothing it was chosen on is scored here; the same
-    seed with other settings (size, range, options) renders related scenes and is refused.
+    seed = d.get("seed", 0)
+    return ((d.get("dataset_options") or {}).get("seed", seed),
+            (d.get("val_options") or {}).get("seed", seed + VAL_SEED_OFFSET))
+
+
+def _launch_val_set(rec: Dict[str, Any]) -> Dict[str, Any]:
+    """The validation set a launches.jsonl record trained against, resolved as ``train`` resolved its
+    command line (file, then flags); ``val_set`` None where the line no longer parses here."""
+    from ghoststereo.train import _val_settings, config_from_args, val_set_id
+
+    out = {"started_utc": rec.get("started_utc"), "val_set": None, "settings": None}
+    argv = shlex.split(rec.get("command", ""))
+    if "train" not in argv:
+        return out
+    argv = argv[argv.index("train") + 1:]
+    if "--config" in argv[:-1]:  # a relative path is the launch's
+        i = argv.index("--config") + 1
+        argv[i] = str(Path(rec.get("cwd") or _REPO) / argv[i])
+    try:
+        cfg = config_from_args(argv).to_dict()
+    except (Exception, SystemExit):  # argparse exits on a flag this version lacks
+        return out
+    return dict(out, val_set=val_set_id(cfg), settings=_val_settings(cfg))
+
+
+def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
+    """Refuse a candidate that trained on, or was chosen on, scenes that this comparison scores.
+
+    The comparison scores the run's validation stream from scene ``n`` on. A candidate whose training
+    and validation streams are both other seeds saw none of them. One that trained on this stream is
+    refused; one validated on it must have the same settings (other sizes or options render related
+    scenes) and must have been chosen on no more than the first ``n``. Only the candidate's last
+    configuration is known: a checkpoint resumed across phases is checked against its last phase.
     """
     ours = cfg.to_dict()
-    if "seed" in theirs and theirs["seed"] != ours.get("seed"):
+    our_val = _synthetic_streams(ours)[1]
+    their_train, their_val = _synthetic_streams(theirs) if "seed" in theirs else (None, our_val)
+    if their_train == our_val and theirs.get("dataset", "synthetic") == "synthetic":
+        raise ValueError(f"checkpoints: {label} was trained on seed {their_train}, this run's validation seed: "
+                         "it has seen the scenes it would be scored on")
+    if their_val != our_val:
         return
     for k in _VAL_FIELDS:
         if k in theirs and theirs[k] != ours.get(k):
             raise ValueError(f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "
                              f"{ours.get(k)!r}: its validation scenes are not this run's")
+    if "val_length" in theirs:
+        limit = theirs.get("val_limit")
+        chosen_on = theirs["val_length"] if limit is None else min(limit, theirs["val_length"])
+        seen = ours["val_length"] if ours.get("val_limit") is None else min(ours["val_limit"], ours["val_length"])
+        if chosen_on > seen:
+            raise ValueError(f"checkpoints: {label} was validated on {chosen_on} scenes, more than this run's "
+                             f"{seen}: some of the fresh scenes scored here chose it")
 
 
 def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt", "last.pt"), shipped: bool = False,
@@ -394,8 +438,7 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     import ghoststereo
     from ghoststereo.models import load_model
     from ghoststereo.models import pretrained
-    from ghoststereo.train import (TrainConfig, _build_train_set, _build_val_set, _val_settings, load_checkpoint,
-                                   val_set_id)
+    from ghoststereo.train import TrainConfig, _build_train_set, _build_val_set, load_checkpoint, val_set_id
 
     run_dir = Path(run_dir)
     ckpt_path = Path(checkpoint) if os.path.isabs(checkpoint) else run_dir / checkpoint
@@ -473,10 +516,9 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
                 "size": list(getattr(val_set, "size", [])), "limit": cfg.val_limit, "options": cfg.val_options,
                 "val_set": val_set_id(cfg_dict),
                 "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels"},
-            # the phases' validation sets, by the id their log entries carry (entries written before
+            # each launch's validation set, by the id its log entries carry (entries written before
             # the id existed have none: they follow the launches' order)
-            "validation_sets_by_config": {name: {"val_set": val_set_id(c), "settings": _val_settings(
-                TrainConfig.from_dict(c).to_dict())} for name, c in config_files.items()},
+            "validation_set_by_launch": [_launch_val_set(rec) for rec in launches],
             "test_set_note": "the Motorcycle pair is never trained on nor used to choose hyper-parameters or checkpoints",
         },
         "software": {"ghoststereo": ghoststereo.__version__, "git_commit_at_export": _git("rev-parse", "HEAD"),

@@ -285,10 +285,12 @@ def _build_val_set(cfg: TrainConfig):
     if name == "synthetic":
         # Another seed: scenes never seen in training.
         opts = {"length": cfg.val_length, "size": tuple(cfg.synthetic_size), "max_disp": cfg.max_disp,
-                "seed": cfg.seed + 1_000_003, **cfg.val_options}
+                "seed": cfg.seed + VAL_SEED_OFFSET, **cfg.val_options}
         return _require_gt(build_dataset("synthetic", cfg.val_root, **opts), name)
     return _require_gt(build_dataset(name, cfg.val_root, **cfg.val_options), name)
 
+
+VAL_SEED_OFFSET = 1_000_003  # synthetic validation scenes use seed + this: not the run's own training scenes
 
 # The fields that decide which scenes validation scores: a resumed run whose values differ has a new
 # validation set, on which the checkpoint's best EPE says nothing.
@@ -296,8 +298,24 @@ _VAL_SETTINGS = ("dataset", "val_dataset", "val_root", "val_options", "val_lengt
                  "synthetic_size", "max_disp")
 
 
+def _plain_numbers(v):
+    """Ints as floats (bools kept), recursively: [0.25, 1] and [0.25, 1.0] are the same scenes."""
+    if isinstance(v, dict):
+        return {k: _plain_numbers(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain_numbers(x) for x in v]
+    return float(v) if isinstance(v, int) and not isinstance(v, bool) else v
+
+
 def _val_settings(cfg_dict: Dict[str, Any]) -> Dict[str, Any]:
-    return {k: cfg_dict.get(k) for k in _VAL_SETTINGS if k in cfg_dict}
+    keys = _VAL_SETTINGS
+    if (cfg_dict.get("val_dataset") or ("synthetic" if cfg_dict.get("dataset") == "synthetic" else None)) \
+            != "synthetic":
+        keys = tuple(k for k in keys if k not in ("seed", "synthetic_size"))  # a real set ignores them
+    out = {k: cfg_dict.get(k) for k in keys if k in cfg_dict}
+    if "val_options" in out:
+        out["val_options"] = _plain_numbers(out["val_options"])
+    return out
 
 
 def val_set_id(cfg_dict: Dict[str, Any]) -> str:
@@ -536,7 +554,10 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         history = list(ckpt.get("history", []))
         before = _val_settings(ckpt.get("train_config") or {})
         now = {k: v for k, v in _val_settings(cfg.to_dict()).items() if k in before}
-        if before and now != before:
+        if not before and val_set is not None:
+            warnings.warn("resume: the checkpoint records no training config, so a change of validation set "
+                          "cannot be seen: its best EPE is kept")
+        elif now != before:
             changed = sorted(k for k in now if now[k] != before[k])
             warnings.warn(f"resume: the validation settings changed ({', '.join(changed)}): best.pt starts again "
                           f"from this run's scores (the checkpoint's best was {best_epe:.4f} px on other scenes)")

@@ -146,10 +146,10 @@ def test_export_writes_weights_and_provenance(tmp_path):
 
     assert prov["data"]["validation"]["val_set"] == val_set_id(cfg.to_dict())
     assert prov["data"]["validation"]["options"] == {} and prov["data"]["train"]["options"] == {}
-    by_config = prov["data"]["validation_sets_by_config"][str(phase)]
-    assert by_config["val_set"] == val_set_id({"seed": 12, "val_options": {"range_scale": [0.5, 1.0]}})
-    assert by_config["val_set"] != val_set_id(cfg.to_dict())
-    assert by_config["settings"]["seed"] == 12 and by_config["settings"]["val_options"]["range_scale"] == [0.5, 1.0]
+    first, second = prov["data"]["validation_set_by_launch"]
+    assert first["val_set"] == val_set_id({"seed": 11}) and first["settings"]["seed"] == 11  # from the flags
+    assert second["val_set"] == val_set_id({"seed": 12, "val_options": {"range_scale": [0.5, 1.0]}})
+    assert second["val_set"] != first["val_set"] and second["settings"]["val_options"]["range_scale"] == [0.5, 1.0]
     assert prov["source"]["best_step"] == 5 and "motorcycle" not in prov
     assert prov["weights"]["parameters"] == sum(p.numel() for p in model.parameters())
     assert prov["hardware"]["torch"] == torch.__version__ and prov["software"]["ghoststereo"]
@@ -270,13 +270,19 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
     # a candidate validated on other scenes, duplicate names, bad arguments: errors that name the argument
     # (another seed is fine: its scenes come from other random streams)
     for name, theirs in (("other.pt", dict(cfg.to_dict(), val_options={"range_scale": [0.5, 1.0]})),
-                         ("seed12.pt", dict(cfg.to_dict(), seed=12))):
+                         ("seed12.pt", dict(cfg.to_dict(), seed=12)),
+                         ("trained_on_val.pt", dict(cfg.to_dict(), seed=cfg.seed + 1_000_003)),
+                         ("val_options_seed.pt", dict(cfg.to_dict(), seed=12, val_options={"seed": cfg.seed + 1_000_003})),
+                         ("longer_val.pt", dict(cfg.to_dict(), val_length=cfg.val_length + 1))):
         torch.save({"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1,
                     "train_config": theirs}, run / name)
     assert pretrain_report.main(["compare", str(run), "--checkpoints", "seed12.pt", "--val-length", "2",
                                  "--out", str(tmp_path / "seed12.json")]) == 0
     capsys.readouterr()
-    for bad, word in ((["--checkpoints", "other.pt"], "val_options="), (["--checkpoints", "a.pt", "a.pt"], "once"),
+    for bad, word in ((["--checkpoints", "other.pt"], "val_options="),
+                      (["--checkpoints", "trained_on_val.pt"], "has seen the scenes"),
+                      (["--checkpoints", "val_options_seed.pt"], "seed=12"),
+                      (["--checkpoints", "longer_val.pt"], "more than this run's"), (["--checkpoints", "a.pt", "a.pt"], "once"),
                       (["--val-length", "1"], "val_length"), (["--checkpoints", "missing.pt"], "checkpoints"),
                       (["--checkpoints"], "checkpoints"), (["--out", str(tmp_path / "no" / "x.json")], "out"),
                       (["--checkpoints", "a.pt", "--shipped"], None)):

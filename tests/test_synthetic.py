@@ -110,6 +110,22 @@ def test_disparity_distribution_covers_range():
     assert np.median(d) < 0.5 * 192  # more mass at small and medium disparities
 
 
+def test_default_scenes_are_those_rendered_before_range_scale_existed():
+    # sha256 of left, right, disp, noc as rendered by the generator at commit ec5e631 (the one the
+    # step-14,400 weights were trained on): the option must not change the default scenes
+    import hashlib
+
+    want = ["906f5ef6a97a344cc29a71c718c1cc80249f7eaf32b83b1f8b5bd9d7b00ec2e4",
+            "24ed07046ff46b598ab3496973b90c956d18a06a2fae645acd03e04b069529c1",
+            "ff98a69ac11f3e8eb02e1db09d6f90b254bd1832452ea6ead5ee47f576d16c1c"]
+    ds = SyntheticStereo(3, size=(48, 96), max_disp=40, seed=7)
+    for i, w in enumerate(want):
+        h = hashlib.sha256()
+        for k in ("left", "right", "disp", "noc"):
+            h.update(np.ascontiguousarray(ds[i][k]).tobytes())
+        assert h.hexdigest() == w, i
+
+
 def test_range_scale_moves_mass_to_small_disparities_per_scene():
     plain = SyntheticStereo(24, size=(64, 256), max_disp=192, seed=3)
     same = SyntheticStereo(24, size=(64, 256), max_disp=192, seed=3, range_scale=(1.0, 1.0))
@@ -130,7 +146,8 @@ def test_range_scale_moves_mass_to_small_disparities_per_scene():
     small = np.concatenate([ds[i]["disp"].ravel() for i in range(12)])
     full = np.concatenate([plain[i]["disp"].ravel() for i in range(12)])
     assert np.median(small) < 0.75 * np.median(full)
-    for bad in ((0.0, 1.0), (0.5, 0.25), (0.5, 1.5), (0.5,), "0.5", (True, 1.0)):
+    assert SyntheticStereo(1, size=(32, 256), range_scale=[np.float32(0.5), 1]).range_scale == (0.5, 1.0)
+    for bad in ((0.0, 1.0), (0.5, 0.25), (0.5, 1.5), (0.5,), "0.5", (True, 1.0), (float("nan"), 1.0)):
         with pytest.raises(ValueError, match="range_scale"):
             SyntheticStereo(2, size=(32, 256), max_disp=192, range_scale=bad)
     with pytest.raises(ValueError, match="range_scale"):  # a top under min_disp + 1 px

@@ -165,6 +165,11 @@ def test_resume_onto_a_new_validation_set_starts_best_again(tmp_path):
     assert [v["step"] for v in res["val"]] == [1, 2, 2]
     ids = [v["val_set"] for v in res["val"]]
     assert ids[0] == ids[1] != ids[2] and ids[2] == val_set_id({**base, "val_options": new_val})
+    assert ids[2] == val_set_id({**base, "val_options": {"range_scale": [0.5, 1]}})  # 1 and 1.0: the same scenes
+    # A real validation set ignores the synthetic seed: changing it is not a new validation set.
+    real = {"dataset": "folder", "val_dataset": "folder", "root": "x", "val_root": "y"}
+    assert val_set_id({**real, "seed": 1}) == val_set_id({**real, "seed": 2})
+    assert val_set_id({"seed": 1}) != val_set_id({"seed": 2})
     ckpt = torch.load(tmp_path / "run" / "best.pt", map_location="cpu", weights_only=True)
     assert ckpt["best_step"] == 2 and ckpt["best_val_epe"] == res["val"][-1]["epe"]
     assert ckpt["train_config"]["val_options"] == new_val

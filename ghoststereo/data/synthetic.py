@@ -287,8 +287,8 @@ class SyntheticStereo(Dataset):
     Args:
         length: number of samples.
         size: (H, W) of each pair.
-        max_disp: disparities lie in ``[min_disp, max_disp)``; most mass at small and medium values
-            (background ~ max_disp * Beta(1, 5), foreground layers between that and max_disp).
+        max_disp: disparities lie in ``[min_disp, max_disp)`` (background near ``max_disp * Beta(1, 7)``,
+            foreground layers in front of it, between that and max_disp).
         seed: sample ``i`` is a pure function of ``(seed, i)``.
         transform: optional callable applied to the sample dict.
         num_layers: inclusive range of foreground shapes per scene.
