@@ -187,10 +187,6 @@ def _wall_time(launches: List[Dict[str, Any]], run_dir: Path, checkpoint_mtime: 
 # --------------------------------------------------------------------------- compare
 
 
-# the fields that decide the validation scenes and their scoring: candidates must agree on them
-_VAL_FIELDS = ("dataset", "val_dataset", "seed", "synthetic_size", "max_disp", "val_options")
-
-
 def _snapshot(path: Path, into: Path) -> tuple:
     """A private copy of ``path`` and its sha256, from one read: a running training replaces
     ``last.pt`` and ``best.pt`` while we score them, and hash, step and weights must be one version."""
@@ -261,8 +257,11 @@ def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
                          "it has seen the scenes it would be scored on")
     if their_val != our_val:
         return
-    for k in _VAL_FIELDS:
-        if k in theirs and theirs[k] != ours.get(k):
+    from ghoststereo.train import _val_settings
+
+    mine, other = _val_settings(ours), _val_settings(theirs)
+    for k in sorted(other.keys() - {"val_length", "val_limit", "val_root"}):  # how many scenes: checked below
+        if other[k] != mine.get(k):
             raise ValueError(f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "
                              f"{ours.get(k)!r}: its validation scenes are not this run's")
     if "val_length" in theirs:
