@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from ghoststereo import cpu
 from ghoststereo.models import load_model
 from ghoststereo.train import (CHECKPOINT_FORMAT, TrainConfig, config_from_args, load_checkpoint, main, train,
                                val_set_id)
@@ -200,7 +201,11 @@ def test_worker_count_and_bf16(tmp_path):
     assert workers["losses"] == in_process["losses"]
     assert workers["params_sha256"] == in_process["params_sha256"]
     # bfloat16 autocast: same data, a nearby but not identical loss, finite weights and validation.
-    bf16 = train(TrainConfig.from_dict({**base, "bf16": True}))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        bf16 = train(TrainConfig.from_dict({**base, "bf16": True}))
+    emulated = [w for w in caught if "no native bfloat16" in str(w.message)]
+    assert len(emulated) == (0 if cpu.native_bf16() else 1)  # a CPU without bf16 kernels is told so
     assert bf16["losses"] != in_process["losses"]
     assert bf16["losses"][0] == pytest.approx(in_process["losses"][0], rel=0.05)
     assert math.isfinite(bf16["val"][-1]["epe"])
