@@ -48,10 +48,14 @@ inline void tap_row_impl(const T* __restrict g, const T* __restrict v, int64_t n
     for (int64_t c = 0; c < C; ++c) acc[c] += gx[c] * vx[c];
   }
 }
-GS_CLONES void tap_row(const float* g, const float* v, int64_t nx, int64_t C, float* acc) {
+// Baseline code on every CPU, not GS_CLONES: GCC kept tap_row_impl out of line, so the clones
+// were jumps to one SSE2 copy. Inlined into AVX2 clones (flatten) the C = 8 gradient at
+// 2x8x48x64x128 took 20 ms instead of 16.5 on a 2-core Zen 3: one 8-float register per
+// accumulator leaves 4 FMA chains where SSE2 had 8 independent ones.
+void tap_row(const float* g, const float* v, int64_t nx, int64_t C, float* acc) {
   tap_row_impl(g, v, nx, C, acc);
 }
-GS_CLONES void tap_row(const double* g, const double* v, int64_t nx, int64_t C, double* acc) {
+void tap_row(const double* g, const double* v, int64_t nx, int64_t C, double* acc) {
   tap_row_impl(g, v, nx, C, acc);
 }
 
