@@ -30,6 +30,7 @@ import resource
 import pytest
 import torch
 
+from ghoststereo import cpu
 from ghoststereo.bench import make_train_step
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import optimize_for_inference
@@ -97,6 +98,9 @@ def test_infer_fp32_as_trained(benchmark, size, path):
 @pytest.mark.parametrize("path", sorted(PATHS))
 @pytest.mark.parametrize("size", INFER_SIZES[:1], ids=_size_id)
 def test_infer_bf16_autocast(benchmark, size, path):
+    if benchmark.enabled and cpu.bf16_support() == "fallback":  # untimed smoke runs still run it
+        pytest.skip("bfloat16 here runs PyTorch's slow fallback convolutions (about 40x float32 on an AVX2 "
+                    "CPU; see ghoststereo.cpu): minutes of timing that measure no kernel of ours")
     model = optimize_for_inference(_model(PATHS[path]).eval())
     left, right = _pair(1, *size)
     with torch.inference_mode():

@@ -64,7 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     pr.add_argument("--bf16", action="store_true",
-                    help="run the network under bfloat16 autocast (faster on CPUs with AMX; slightly less accurate)")
+                    help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, much slower "
+                         "on CPUs without hardware bf16, which get a warning; slightly less accurate)")
     pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply)")
     pr.add_argument("--focal", type=float, metavar="PX", help="focal length in px (instead of --calib)")
     pr.add_argument("--baseline", type=float, metavar="B", help="baseline; depth comes out in its unit (instead of --calib)")
@@ -81,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--checkpoint", metavar="FILE", help="network weights, .safetensors or a training .pt (default: the shipped weights)")
     de.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     de.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch")
-    de.add_argument("--bf16", action="store_true", help="run the network under bfloat16 autocast")
+    de.add_argument("--bf16", action="store_true",
+                    help="run the network under bfloat16 autocast (slow without hardware bf16: see predict --help)")
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
 
     be = sub.add_parser("bench", help="latency of the whole model and of the three ops, fused vs reference")
@@ -92,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--warmup", type=_non_negative_int, metavar="N", help="untimed runs first (default 2; 1 with --quick)")
     be.add_argument("--no-model", action="store_true", help="per-op latency only")
     be.add_argument("--bf16", action="store_true",
-                    help="whole model under bfloat16 autocast (both paths; the per-op rows stay float32)")
+                    help="whole model under bfloat16 autocast (both paths; the per-op rows stay float32; minutes on a "
+                         "CPU without hardware bf16)")
     be.add_argument("--no-fold", action="store_true",
                     help="time the network as trained, without the exact inference rewrites (BN folding, layouts)")
     be.add_argument("--train", action="store_true",

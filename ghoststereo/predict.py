@@ -214,7 +214,8 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False) -> Meth
     channels-last layouts (``models.inference.optimize_for_inference``; exact rewrites, about
     1e-4 px from the trained network); ``model`` itself is left as it is. ``bf16``: run the network
     under bfloat16 autocast on the model's device (about 1.5x faster on a CPU with AMX, a small
-    accuracy cost: see the README); the output stays float32."""
+    accuracy cost: see the README; on a CPU without hardware bf16 it is slower, and warns: see
+    ``ghoststereo.cpu``); the output stays float32."""
     import torch
 
     from ghoststereo.models import GhostStereo

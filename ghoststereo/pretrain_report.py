@@ -147,6 +147,9 @@ def hardware() -> Dict[str, Any]:
     info["sockets"] = fields.get("Socket(s)")
     info["threads_per_core"] = fields.get("Thread(s) per core")
     info["amx"] = "amx_bf16" in fields.get("Flags", "")
+    from ghoststereo.cpu import bf16_support
+
+    info["bf16_support"] = bf16_support()
     return info
 
 
@@ -348,6 +351,10 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
     # visible pixels only, as a second view: about half the all-pixel EPE is occluded or out-of-view pixels
     noc_protocol = protocol.with_(pixels="noc")
     noc_accs = [metrics.MetricAccumulator(noc_protocol) for _ in candidates]
+    if cfg.bf16:
+        from ghoststereo.cpu import warn_if_bf16_emulated
+
+        warn_if_bf16_emulated("compare (the run's bf16)")
     transform = eval_transform()
     with torch.inference_mode():
         for i in range(seen, len(val_set)):  # each scene rendered once, scored by every candidate

@@ -90,7 +90,7 @@ def test_bench_bf16_times_the_model_under_autocast(capsys, keep_threads):
     assert res["model_dtype"] == "bfloat16 autocast" and res["dtype"] == "float32"  # the op rows stay float32
     assert res["model"] and all(m["dtype"] == "bfloat16 autocast" and m["fused_s"] > 0 for m in res["model"])
     assert "bfloat16 autocast" in bench.format_table(res)
-    assert res["native_bf16"] is cpu.native_bf16()  # and it warned where the CPU emulates bf16
+    assert res["bf16_support"] == cpu.bf16_support()  # and it warned unless "native"
 
 
 def test_train_steps_start_from_the_same_weights_and_data(keep_threads):

@@ -1,4 +1,4 @@
-"""The native-bfloat16 check behind --bf16's warning."""
+"""The bfloat16 check behind --bf16's warning."""
 
 import types
 import warnings
@@ -10,8 +10,12 @@ import torch
 from ghoststereo import cpu, predict
 
 
-def test_native_bf16_is_what_onednn_reports():
-    assert cpu.native_bf16() is bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+def test_bf16_support_reads_the_cpu_and_onednn():
+    hardware = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    onednn = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    expected = "native" if hardware else ("emulated" if onednn else "fallback")
+    assert cpu.bf16_support() == expected
+    assert cpu.native_bf16() is (expected == "native")
 
 
 class _Net(torch.nn.Module):
@@ -24,23 +28,40 @@ class _Net(torch.nn.Module):
         return np.zeros(left.shape[:2], np.float32)
 
 
-@pytest.mark.parametrize("native", [False, True])
-def test_bf16_warns_only_where_the_cpu_emulates_it(monkeypatch, native):
-    monkeypatch.setattr(cpu, "native_bf16", lambda: native)
+@pytest.mark.parametrize("support", ["native", "emulated", "fallback"])
+def test_bf16_warns_only_where_the_cpu_lacks_hardware_bf16(monkeypatch, support):
+    monkeypatch.setattr(cpu, "bf16_support", lambda: support)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         predict.ghoststereo_method(_Net(), bf16=True)
         predict.ghoststereo_method(_Net(), bf16=False)  # float32 never warns
     slow = [w for w in caught if issubclass(w.category, RuntimeWarning) and "bfloat16" in str(w.message)]
-    assert len(slow) == (0 if native else 1)
-    if not native:
+    assert len(slow) == (0 if support == "native" else 1)
+    if slow:
         msg = str(slow[0].message)
-        assert msg.startswith("bf16:") and "without bf16" in msg and torch.backends.cpu.get_cpu_capability() in msg
+        assert msg.startswith("bf16:") and msg.endswith("run without bf16")
+        assert torch.backends.cpu.get_cpu_capability() in msg
+        assert ("tens of times slower" in msg) is (support == "fallback")
 
 
 def test_warn_if_bf16_emulated_returns_whether_it_warned(monkeypatch):
-    monkeypatch.setattr(cpu, "native_bf16", lambda: True)
+    monkeypatch.setattr(cpu, "bf16_support", lambda: "native")
     assert cpu.warn_if_bf16_emulated() is False
-    monkeypatch.setattr(cpu, "native_bf16", lambda: False)
-    with pytest.warns(RuntimeWarning, match="^train --bf16: this CPU has no native bfloat16"):
+    monkeypatch.setattr(cpu, "bf16_support", lambda: "fallback")
+    with pytest.warns(RuntimeWarning, match="^train --bf16: this CPU .* has no hardware bfloat16"):
         assert cpu.warn_if_bf16_emulated("train --bf16") is True
+
+
+def test_the_provenance_hardware_record_names_the_bf16_case():
+    from ghoststereo.pretrain_report import hardware
+
+    assert hardware()["bf16_support"] == cpu.bf16_support()
+
+
+def test_the_timed_bf16_benchmark_row_is_skipped_on_a_fallback_cpu(monkeypatch):
+    from benchmarks import bench_model
+
+    monkeypatch.setattr(cpu, "bf16_support", lambda: "fallback")
+    timed = types.SimpleNamespace(enabled=True)
+    with pytest.raises(pytest.skip.Exception, match="slow fallback"):
+        bench_model.test_infer_bf16_autocast(timed, bench_model.INFER_SIZES[0], sorted(bench_model.PATHS)[0])

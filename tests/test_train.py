@@ -204,7 +204,7 @@ def test_worker_count_and_bf16(tmp_path):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         bf16 = train(TrainConfig.from_dict({**base, "bf16": True}))
-    emulated = [w for w in caught if "no native bfloat16" in str(w.message)]
+    emulated = [w for w in caught if "no hardware bfloat16" in str(w.message)]
     assert len(emulated) == (0 if cpu.native_bf16() else 1)  # a CPU without bf16 kernels is told so
     assert bf16["losses"] != in_process["losses"]
     assert bf16["losses"][0] == pytest.approx(in_process["losses"][0], rel=0.05)
