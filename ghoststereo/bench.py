@@ -245,9 +245,9 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
     if not out["fused_ops_available"]:
         log("note: the fused C++ ops are not built here, so the 'fused' path runs the reference code too")
     if bf16 and model:
-        from ghoststereo.cpu import bf16_support, warn_if_bf16_emulated
+        from ghoststereo.cpu import bf16_support, warn_if_no_native_bf16
 
-        warn_if_bf16_emulated("bench --bf16")
+        warn_if_no_native_bf16("bench --bf16")
         out["bf16_support"] = bf16_support()
     for name, h, w, paper in resolutions:
         log(f"ops at {name} {h}x{w} ...")

@@ -64,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     pr.add_argument("--bf16", action="store_true",
-                    help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, much slower "
-                         "on CPUs without hardware bf16, which get a warning; slightly less accurate)")
+                    help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower on "
+                         "CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly less "
+                         "accurate)")
     pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply)")
     pr.add_argument("--focal", type=float, metavar="PX", help="focal length in px (instead of --calib)")
     pr.add_argument("--baseline", type=float, metavar="B", help="baseline; depth comes out in its unit (instead of --calib)")

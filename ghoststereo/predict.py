@@ -230,9 +230,9 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False) -> Meth
     if bf16 and device_type == "cuda" and not torch.cuda.is_bf16_supported():
         raise ValueError("bf16: this CUDA device has no bfloat16 support; run without --bf16")
     if bf16 and device_type == "cpu":
-        from ghoststereo.cpu import warn_if_bf16_emulated
+        from ghoststereo.cpu import warn_if_no_native_bf16
 
-        warn_if_bf16_emulated("bf16")
+        warn_if_no_native_bf16("bf16")
 
     def fn(left, right):
         # without bf16, leave any autocast of the caller as it is

@@ -352,9 +352,9 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
     noc_protocol = protocol.with_(pixels="noc")
     noc_accs = [metrics.MetricAccumulator(noc_protocol) for _ in candidates]
     if cfg.bf16:
-        from ghoststereo.cpu import warn_if_bf16_emulated
+        from ghoststereo.cpu import warn_if_no_native_bf16
 
-        warn_if_bf16_emulated("compare (the run's bf16)")
+        warn_if_no_native_bf16("compare", advice="the run's config asks for bf16, so this comparison will be slow")
     transform = eval_transform()
     with torch.inference_mode():
         for i in range(seen, len(val_set)):  # each scene rendered once, scored by every candidate

@@ -484,12 +484,12 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
     cfg.validate()
     if cfg.threads is not None:
         torch.set_num_threads(int(cfg.threads))
-    if cfg.bf16 and torch.device(cfg.device).type == "cpu":
-        from ghoststereo.cpu import warn_if_bf16_emulated
-
-        warn_if_bf16_emulated("bf16")
     dist = _init_distributed(cfg.device)
     try:
+        if cfg.bf16 and torch.device(cfg.device).type == "cpu" and dist.main:  # once, not once per rank
+            from ghoststereo.cpu import warn_if_no_native_bf16
+
+            warn_if_no_native_bf16("bf16")
         return _train(cfg, dist)
     finally:
         if dist.owned:

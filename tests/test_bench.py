@@ -1,6 +1,7 @@
 """``ghoststereo bench``: its JSON parses and holds what the README table needs."""
 
 import json
+import warnings
 
 import pytest
 import torch
@@ -83,14 +84,18 @@ def test_bench_cli_json_quick(capsys, keep_threads):
 
 
 def test_bench_bf16_times_the_model_under_autocast(capsys, keep_threads):
-    rc = cli.main(["bench", "--json", "--quick", "--threads", "1", "--bf16"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = cli.main(["bench", "--json", "--quick", "--threads", "1", "--bf16"])
+    slow = [w for w in caught if "no hardware bfloat16" in str(w.message)]
     out, err = capsys.readouterr()
     assert rc == 0, err
     res = json.loads(out)
     assert res["model_dtype"] == "bfloat16 autocast" and res["dtype"] == "float32"  # the op rows stay float32
     assert res["model"] and all(m["dtype"] == "bfloat16 autocast" and m["fused_s"] > 0 for m in res["model"])
     assert "bfloat16 autocast" in bench.format_table(res)
-    assert res["bf16_support"] == cpu.bf16_support()  # and it warned unless "native"
+    assert res["bf16_support"] == cpu.bf16_support()
+    assert len(slow) == (0 if res["bf16_support"] == "native" else 1)
 
 
 def test_train_steps_start_from_the_same_weights_and_data(keep_threads):

@@ -58,7 +58,7 @@ inline void corr_row_impl(const T* __restrict l, const T* __restrict r, int64_t 
 }
 // Baseline code on every CPU, not GS_CLONES: GCC kept corr_row_impl out of line, so the clones
 // were jumps to one SSE2 copy. Inlined into AVX2 clones (flatten) the forward was no faster on a
-// 2-core Zen 3 (8-13 ms either way at 48 x 136 x 240, D = 48): the volume's writes bound it.
+// 2-core Zen 3 (8-10 ms either way at 48 x 136 x 240, D = 48): the volume's writes bound it.
 void corr_row(const float* l, const float* r, int64_t cpg, int64_t w, int64_t d, float inv, float* acc,
               float* out) {
   corr_row_impl(l, r, cpg, w, d, inv, acc, out);
