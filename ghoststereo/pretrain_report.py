@@ -435,6 +435,48 @@ def _read_comparison(path: str | os.PathLike, ckpt_sha: str, ckpt_name: str) -> 
     return comparison, chosen
 
 
+def _launch_cwd(run_dir: Path) -> Path:
+    """The working directory the run was launched from (relative config paths are its)."""
+    launches = _read_jsonl(run_dir / "launches.jsonl")
+    return Path(launches[0].get("cwd") or _REPO) if launches else _REPO
+
+
+def _initialisation(init_weights: Optional[str], launches_cwd: Path,
+                    loaded_sha256: Optional[str] = None) -> Optional[Dict[str, Any]]:
+    """What a run that started from ``init_weights`` started from: the file's hash and, where the
+    provenance beside it describes that very file, that provenance (a chain, for the steps in all).
+
+    ``loaded_sha256``: the hash the run recorded when it loaded the file (checkpoints written
+    before that record existed have none; then the file as it is at export stands in)."""
+    if not init_weights:
+        return None
+    path = Path(init_weights)
+    path = path if path.is_absolute() else launches_cwd / path
+    out: Dict[str, Any] = {"file": init_weights, "sha256_loaded": loaded_sha256, "sha256_at_export": None,
+                           "provenance": None, "steps_total": 0,
+                           "note": "the run recorded the hash it loaded" if loaded_sha256 else
+                           "the run recorded no hash: the file as it was at export stands in"}
+    if not path.is_file():
+        out["note"] = "the file no longer exists at export"
+        return out
+    out["sha256_at_export"] = _sha256(path)
+    started_from = loaded_sha256 or out["sha256_at_export"]
+    if started_from != out["sha256_at_export"]:
+        out["note"] = "the file changed after the run loaded it; the chain stops here"
+        return out
+    beside = path.with_suffix(".json")
+    if beside.is_file():
+        prior = json.loads(beside.read_text())
+        if (prior.get("weights") or {}).get("sha256") == started_from:
+            training = prior.get("training") or {}
+            out["provenance"] = {k: prior.get(k) for k in ("created_utc", "source", "training", "data", "hardware",
+                                                           "software", "motorcycle")}
+            out["steps_total"] = int(training.get("steps_including_initialisation", training.get("steps") or 0))
+        else:
+            out["note"] = f"{beside.name} describes another file (its sha256 differs); the chain stops here"
+    return out
+
+
 def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str | os.PathLike | None = None,
            evaluate: bool = True, comparison: str | os.PathLike | None = None) -> Dict[str, Any]:
     """Write the float16 weights and the provenance JSON from ``RUN_DIR/checkpoint``; returns the provenance.
@@ -464,6 +506,9 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     cfg = TrainConfig.from_dict(cfg_dict)
     world = int(ckpt.get("world_size", 1))
     step = int(ckpt["step"])
+    # read before the weights are written: the run may have started from the file this export replaces
+    initialised_from = _initialisation(cfg.init_weights, launches_cwd=_launch_cwd(run_dir),
+                                       loaded_sha256=ckpt.get("init_weights_sha256"))
     weights_path = out_dir / pretrained.SHIPPED_WEIGHTS.name
     pretrained.save_pretrained(model, weights_path, extra_metadata={
         "source_checkpoint": ckpt_path.name, "step": str(step), "provenance": pretrained.SHIPPED_PROVENANCE.name})
@@ -499,6 +544,8 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
             "config_files_at_export": config_files,
             "resolved_config": cfg_dict,
             "steps": step,
+            "steps_including_initialisation": step + (initialised_from or {}).get("steps_total", 0),
+            "initialised_from": initialised_from,
             "epoch": ckpt.get("epoch"),
             "world_size": world,
             "images_seen": step * cfg.batch_size * world,

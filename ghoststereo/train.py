@@ -468,13 +468,18 @@ def _select_device(cfg: TrainConfig, dist: _Dist) -> torch.device:
     return torch.device(cfg.device)
 
 
-def _load_init_weights(model, path: str) -> None:
+def _load_init_weights(model, path: str) -> str:
+    """Load ``path``'s weights into ``model``; returns the file's sha256 (checkpoints record it, so an
+    export can tell which file the run started from)."""
     from ghoststereo.models import load_model
 
+    with open(path, "rb") as f:
+        sha = hashlib.sha256(f.read()).hexdigest()
     src = load_model(path)
     missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
     if missing or unexpected:
         raise ValueError(f"init_weights: {path} does not match the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
+    return sha
 
 
 def train(cfg: TrainConfig) -> Dict[str, Any]:
@@ -520,8 +525,9 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     random.seed(cfg.seed)
 
     raw_model, model_cfg = _build_model(cfg)
+    init_sha = None
     if cfg.init_weights and not cfg.resume:
-        _load_init_weights(raw_model, cfg.init_weights)
+        init_sha = _load_init_weights(raw_model, cfg.init_weights)
     raw_model.to(device).train()
 
     train_base = _build_train_set(cfg)
@@ -543,6 +549,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     step, best_epe, best_step, history, revalidate = 0, math.inf, None, [], False
     if cfg.resume:
         ckpt = load_checkpoint(cfg.resume)
+        init_sha = ckpt.get("init_weights_sha256")
         if ckpt.get("steps_per_epoch") not in (None, steps_per_epoch):
             warnings.warn(f"resume: the checkpoint had {ckpt['steps_per_epoch']} steps per epoch, this run has "
                           f"{steps_per_epoch} (different data, batch size or world size): the data order will "
@@ -598,6 +605,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
             "best_val_epe": best_epe, "best_step": best_step,
             "history": history,
             "world_size": dist.world,
+            "init_weights_sha256": init_sha,
         }, path)
         return path
 

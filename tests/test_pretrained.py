@@ -170,6 +170,48 @@ def test_export_writes_weights_and_provenance(tmp_path):
     assert pretrain_report.main(["export", str(tmp_path / "nothing")]) == 2
 
 
+def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tmp_path):
+    from ghoststereo import pretrain_report
+    from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig
+
+    weights = tmp_path / "weights"
+    weights.mkdir()
+    start = pretrained.save_pretrained(_small_model(seed=2), weights / "ghoststereo_synthetic.safetensors")
+    start_sha = pretrain_report._sha256(start)
+    (weights / "ghoststereo_synthetic.json").write_text(json.dumps({
+        "weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}}))
+    model = _small_model(seed=5)
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = TrainConfig(max_disp=64, batch_size=1, synthetic_length=4, val_length=2, synthetic_size=[64, 128],
+                      crop=[64, 96], seed=3, checkpoint_dir=str(run), init_weights=str(start))
+    torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
+                "step": 7, "epoch": 0, "train_config": cfg.to_dict(), "best_val_epe": 4.0, "best_step": 7,
+                "history": []}, run / "last.pt")
+    # the export replaces the very file the run started from: the chain is read before that
+    rc = pretrain_report.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
+                               "--no-evaluate"])
+    assert rc == 0
+    prov = json.loads((weights / "ghoststereo_synthetic.json").read_text())
+    init = prov["training"]["initialised_from"]
+    assert init["sha256_at_export"] == start_sha != prov["weights"]["sha256"]
+    assert init["provenance"]["training"] == {"steps": 100} and init["steps_total"] == 100
+    assert prov["training"]["steps"] == 7 and prov["training"]["steps_including_initialisation"] == 107
+
+    # a provenance file that describes another file breaks the chain instead of lending its steps
+    (weights / "ghoststereo_synthetic.json").write_text(json.dumps({"weights": {"sha256": "0" * 64},
+                                                                    "training": {"steps": 100}}))
+    chain = pretrain_report._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path)
+    assert chain["provenance"] is None and chain["steps_total"] == 0 and "describes another file" in chain["note"]
+    assert pretrain_report._initialisation(None, tmp_path) is None
+    gone = pretrain_report._initialisation("missing.safetensors", tmp_path)
+    assert gone["sha256_at_export"] is None and "no longer exists" in gone["note"]
+    # a run that recorded another hash than the file's now: the file was replaced after it started
+    changed = pretrain_report._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path,
+                                              loaded_sha256="f" * 64)
+    assert changed["provenance"] is None and "changed after the run loaded it" in changed["note"]
+
+
 def _motorcycle_bad2(model) -> float:
     from ghoststereo import metrics
     from ghoststereo.data.datasets import motorcycle_pair

@@ -141,6 +141,30 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     assert set(ckpt["rng"]) >= {"torch", "numpy", "python"}
 
 
+def test_init_weights_starts_from_the_file_and_checkpoints_record_its_hash(tmp_path):
+    import hashlib
+
+    from ghoststereo.models import GhostStereo, GhostStereoConfig, save_model
+
+    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
+            "val_at_start": False, "threads": 1, "max_steps": 1}
+    torch.manual_seed(7)
+    start = tmp_path / "start.safetensors"
+    save_model(GhostStereo(GhostStereoConfig(max_disp=64)), start)
+    sha = hashlib.sha256(open(start, "rb").read()).hexdigest()
+    run = tmp_path / "run"
+    a = train(TrainConfig.from_dict({**base, "init_weights": str(start), "checkpoint_dir": str(run)}))
+    fresh = train(TrainConfig.from_dict({**base, "checkpoint_dir": str(tmp_path / "fresh")}))
+    assert a["losses"][0] != fresh["losses"][0]  # the file's weights, not the seed's initialisation
+    assert load_checkpoint(str(run / "last.pt"))["init_weights_sha256"] == sha
+    assert load_checkpoint(str(tmp_path / "fresh" / "last.pt"))["init_weights_sha256"] is None
+    # a resumed run does not reload the file but keeps the record
+    train(TrainConfig.from_dict({**base, "init_weights": str(start), "checkpoint_dir": str(run), "max_steps": 2,
+                                 "resume": str(run / "last.pt")}))
+    ckpt = load_checkpoint(str(run / "last.pt"))
+    assert ckpt["step"] == 2 and ckpt["init_weights_sha256"] == sha
+
+
 def test_resume_with_a_new_schedule(tmp_path):
     base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
             "val_at_start": False, "milestones": [10], "milestone_unit": "step", "threads": 1,
