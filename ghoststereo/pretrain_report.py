@@ -435,12 +435,6 @@ def _read_comparison(path: str | os.PathLike, ckpt_sha: str, ckpt_name: str) -> 
     return comparison, chosen
 
 
-def _launch_cwd(run_dir: Path) -> Path:
-    """The working directory the run was launched from (relative config paths are its)."""
-    launches = _read_jsonl(run_dir / "launches.jsonl")
-    return Path(launches[0].get("cwd") or _REPO) if launches else _REPO
-
-
 def _initialisation(init_weights: Optional[str], launches_cwd: Path,
                     loaded_sha256: Optional[str] = None) -> Optional[Dict[str, Any]]:
     """What a run that started from ``init_weights`` started from: the file's hash and, where the
@@ -506,15 +500,15 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     cfg = TrainConfig.from_dict(cfg_dict)
     world = int(ckpt.get("world_size", 1))
     step = int(ckpt["step"])
+    launches = _read_jsonl(run_dir / "launches.jsonl")
     # read before the weights are written: the run may have started from the file this export replaces
-    initialised_from = _initialisation(cfg.init_weights, launches_cwd=_launch_cwd(run_dir),
+    initialised_from = _initialisation(cfg.init_weights, Path(launches[0].get("cwd") or _REPO) if launches else _REPO,
                                        loaded_sha256=ckpt.get("init_weights_sha256"))
     weights_path = out_dir / pretrained.SHIPPED_WEIGHTS.name
     pretrained.save_pretrained(model, weights_path, extra_metadata={
         "source_checkpoint": ckpt_path.name, "step": str(step), "provenance": pretrained.SHIPPED_PROVENANCE.name})
     shipped = pretrained.load_pretrained(weights_path)
 
-    launches = _read_jsonl(run_dir / "launches.jsonl")
     config_files = {}
     for rec in launches:
         argv = shlex.split(rec.get("command", ""))
