@@ -122,11 +122,9 @@ def _git(*args: str) -> Optional[str]:
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    from ghoststereo.train import file_sha256  # the one file digest; train sits below this module
+
+    return file_sha256(path)
 
 
 def hardware() -> Dict[str, Any]:

@@ -397,6 +397,15 @@ def _atomic_save(obj, path: str) -> None:
     os.replace(tmp, path)
 
 
+def file_sha256(path) -> str:
+    """sha256 of a file's bytes, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def _state_sha256(module: torch.nn.Module) -> str:
     """Digest of the state dict (parameters and BN buffers) in name order: equal digests = bit-identical."""
     h = hashlib.sha256()
@@ -473,8 +482,7 @@ def _load_init_weights(model, path: str) -> str:
     export can tell which file the run started from)."""
     from ghoststereo.models import load_model
 
-    with open(path, "rb") as f:
-        sha = hashlib.sha256(f.read()).hexdigest()
+    sha = file_sha256(path)
     src = load_model(path)
     missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
     if missing or unexpected:
