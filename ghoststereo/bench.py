@@ -131,7 +131,7 @@ def bench_ops(height: int, width: int, repeat: int, warmup: int, name: str = "")
 
 
 def bench_model(name: str, height: int, width: int, paper_s: Optional[float], repeat: int, warmup: int,
-                fold: bool = True, bf16: bool = False) -> dict:
+                fold: bool = True, bf16: bool = False, max_disp: int = MAX_DISP) -> dict:
     import torch
 
     from ghoststereo.models import GhostStereo, GhostStereoConfig
@@ -141,7 +141,7 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
     for fused in (True, False):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(0)
-            models[fused] = GhostStereo(GhostStereoConfig(max_disp=MAX_DISP, use_fused_ops=fused)).eval()
+            models[fused] = GhostStereo(GhostStereoConfig(max_disp=max_disp, use_fused_ops=fused)).eval()
     models[False].load_state_dict(models[True].state_dict())
     if fold:
         models = {k: optimize_for_inference(m) for k, m in models.items()}
@@ -151,7 +151,7 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         fused, ref = time_interleaved(lambda: models[True](left, right), lambda: models[False](left, right),
                                       repeat, warmup)
-    return {"name": name, "height": height, "width": width, "max_disp": MAX_DISP, **_row(fused, ref),
+    return {"name": name, "height": height, "width": width, "max_disp": max_disp, **_row(fused, ref),
             "paper_rtx3090_s": paper_s, "inference_rewrites": fold,
             "dtype": "bfloat16 autocast" if bf16 else "float32"}
 
@@ -219,7 +219,7 @@ def _cpu_name() -> str:
 
 def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int] = None,
         warmup: Optional[int] = None, model: bool = True, log: Callable[[str], None] = None,
-        fold: bool = True, bf16: bool = False, train: bool = False) -> dict:
+        fold: bool = True, bf16: bool = False, train: bool = False, max_disp: int = MAX_DISP) -> dict:
     import torch
 
     from ghoststereo import allocator, ops
@@ -229,6 +229,8 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
     repeat = (1 if quick else 5) if repeat is None else repeat
     warmup = (1 if quick else 2) if warmup is None else warmup
     _check_counts(repeat, warmup)
+    if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp < 32 or max_disp % 32:
+        raise ValueError(f"max_disp: expected a positive multiple of 32, got {max_disp!r}")
     if threads is not None:
         if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads: expected an integer >= 1, got {threads!r}")
@@ -254,7 +256,8 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         out["ops"].extend(bench_ops(h, w, repeat, warmup, name))
         if model:
             log(f"whole model at {name} {h}x{w} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
-            out["model"].append(bench_model(name, h, w, paper, repeat, warmup, fold=fold, bf16=bf16))
+            out["model"].append(bench_model(name, h, w, paper, repeat, warmup, fold=fold, bf16=bf16,
+                                            max_disp=max_disp))
     if train:
         h, w, b = QUICK_TRAIN_SIZE if quick else TRAIN_SIZE
         log(f"training step at {h}x{w}, batch {b} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
@@ -271,6 +274,8 @@ def format_table(res: dict) -> str:
              + (f", THP {res['thp']}" if res.get("thp") else "")
              + (f"; whole model in {res['model_dtype']}" if res["model"] and res.get("model_dtype", "float32") != "float32"
                 else "")
+             + "".join(sorted({f"; whole model at max_disp {r['max_disp']}" for r in res["model"]
+                               if r.get("max_disp", MAX_DISP) != MAX_DISP}))
              + ("" if res["fused_ops_available"] else "; fused ops NOT built (both columns run the reference code)")]
     if res["model"]:
         lines += ["", f"{'whole model':<22} {'input':>10} {'fused s':>9} {'reference s':>12} {'speedup':>8} "
@@ -295,9 +300,9 @@ def format_table(res: dict) -> str:
 
 def main(as_json: bool = False, quick: bool = False, threads: Optional[int] = None, repeat: Optional[int] = None,
          warmup: Optional[int] = None, model: bool = True, fold: bool = True, bf16: bool = False,
-         train: bool = False) -> int:
+         train: bool = False, max_disp: int = MAX_DISP) -> int:
     res = run(quick=quick, threads=threads, repeat=repeat, warmup=warmup, model=model, fold=fold, bf16=bf16,
-              train=train)
+              train=train, max_disp=max_disp)
     if as_json:
         print(json.dumps(res))
     else:

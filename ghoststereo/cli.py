@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the network (default) or OpenCV StereoSGBM, the classical baseline")
     pr.add_argument("--checkpoint", metavar="FILE", help=".safetensors model or training .pt checkpoint (default: the shipped weights)")
     pr.add_argument("--max-disp", type=_positive_int, metavar="N",
-                    help="disparity range in px (default 192; a multiple of 32 for the network, whose checkpoint fixes it)")
+                    help="disparity range in px (default 192; for the network a multiple of 32, at most the "
+                         "checkpoint's: a smaller range is faster, but cannot find larger disparities)")
     pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     pr.add_argument("--bf16", action="store_true",
@@ -97,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--bf16", action="store_true",
                     help="whole model under bfloat16 autocast (both paths; the per-op rows stay float32; minutes on a "
                          "CPU without hardware bf16)")
+    be.add_argument("--max-disp", type=_positive_int, default=192, metavar="N",
+                    help="disparity range of the whole-model rows, a multiple of 32 (default 192; the op rows "
+                         "stay at 192)")
     be.add_argument("--no-fold", action="store_true",
                     help="time the network as trained, without the exact inference rewrites (BN folding, layouts)")
     be.add_argument("--train", action="store_true",
@@ -108,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--height", type=_positive_int, default=384, metavar="H", help="input height, multiple of 32 (default 384)")
     ex.add_argument("--width", type=_positive_int, default=1248, metavar="W", help="input width, multiple of 32 (default 1248)")
     ex.add_argument("--checkpoint", metavar="FILE", help="weights to export (default: the shipped weights; untrained, seeded, when none are shipped)")
-    ex.add_argument("--max-disp", type=_positive_int, metavar="N", help="disparity range without a checkpoint (default 192)")
+    ex.add_argument("--max-disp", type=_positive_int, metavar="N", help="disparity range, a multiple of 32 (default 192; a checkpoint's can be narrowed, not widened)")
     ex.add_argument("--opset", type=_positive_int, default=17, help="ONNX opset (default 17)")
 
     sub.add_parser("train", help="train (options: ghoststereo train --help)", add_help=False)
@@ -190,7 +194,7 @@ def _cmd_bench(args) -> int:
 
     return bench.main(as_json=args.json, quick=args.quick, threads=args.threads, repeat=args.repeat,
                       warmup=args.warmup, model=not args.no_model, fold=not args.no_fold, bf16=args.bf16,
-                      train=args.train)
+                      train=args.train, max_disp=args.max_disp)
 
 
 def _cmd_export(args) -> int:

@@ -182,8 +182,14 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
             raise ValueError(f"checkpoint: cannot load {path}: {type(exc).__name__}: {first}") from None
         # which op path runs is an inference choice, not part of the weights
         model.config.use_fused_ops = use_fused_ops
-        if max_disp is not None and getattr(getattr(model, "config", None), "max_disp", max_disp) != max_disp:
-            warn(f"warning: --max-disp {max_disp} ignored, the checkpoint was built with max_disp {model.config.max_disp}")
+        trained = model.config.max_disp
+        if max_disp is not None and max_disp > trained:
+            warn(f"warning: --max-disp {max_disp} ignored: the checkpoint searches up to {trained} px, "
+                 "and its range can be narrowed, not widened")
+        elif max_disp is not None and max_disp < trained:
+            model = model.with_max_disp(max_disp)  # a clear ValueError unless a multiple of 32
+            warn(f"note: searching disparities up to {max_disp} px instead of the checkpoint's {trained}: "
+                 "faster, and larger disparities cannot be found")
     else:
         # a private RNG stream so the untrained weights are the same on every run and the caller's RNG is untouched
         with torch.random.fork_rng(devices=[]):

@@ -121,3 +121,16 @@ def test_bench_cli_train_quick_json(capsys, keep_threads):
     assert row["fused_s"] > 0 and row["reference_s"] > 0
     assert row["speedup"] == pytest.approx(row["reference_s"] / row["fused_s"])
     assert "training step" in bench.format_table(res)
+
+
+def test_bench_max_disp_sets_the_model_rows_only(capsys, keep_threads):
+    rc = cli.main(["bench", "--json", "--quick", "--threads", "1", "--max-disp", "64"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    res = json.loads(out)
+    assert res["model"] and all(m["max_disp"] == 64 for m in res["model"])
+    assert "whole model at max_disp 64" in bench.format_table(res)
+    # the op rows keep their fixed 192 / 4 = 48 bins
+    assert all("x48x" in r["shapes"] for r in res["ops"] if r["op"] == "topk_regression")
+    with pytest.raises(ValueError, match="max_disp: expected a positive multiple of 32, got 48"):
+        bench.run(quick=True, model=False, max_disp=48)

@@ -557,3 +557,39 @@ def test_torch_compile_eval_runs_and_matches(full_model):
         out = compiled(left, right)
         want = full_model(left, right)
     torch.testing.assert_close(out, want, rtol=1e-4, atol=1e-3)
+
+
+def test_with_max_disp_is_an_independent_narrower_copy():
+    torch.manual_seed(0)
+    wide = _randomize_bn(GhostStereo(GhostStereoConfig(max_disp=64))).eval()
+    narrow = wide.with_max_disp(32)
+    assert narrow.config.max_disp == 32 and wide.config.max_disp == 64
+    # the same as a network built at 32 with the same weights: nothing else changed
+    built = GhostStereo(GhostStereoConfig(max_disp=32)).eval()
+    built.load_state_dict(wide.state_dict())
+    left, right = _pair()
+    seen = []
+    hook = narrow.cva.register_forward_hook(lambda m, args, out: seen.append(tuple(args[0].shape)))
+    with torch.no_grad():
+        got, want, ref = narrow(left, right), built(left, right), wide(left, right)
+    hook.remove()
+    assert seen == [(1, 8, 8, H // 4, W // 4)]  # D = 32 / 4 bins
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # a convex combination of bin centres: never beyond the top bin, 4 * (D - 1) px
+    assert got.max().item() <= 28 + 1e-4 and got.shape == ref.shape
+    # an independent copy: changing it leaves the original alone
+    with torch.no_grad():
+        next(narrow.parameters()).add_(1.0)
+    torch.testing.assert_close(wide(left, right), ref, rtol=0, atol=0)
+
+
+def test_with_max_disp_rejects_wider_and_odd_ranges():
+    m = GhostStereo(GhostStereoConfig(max_disp=64))
+    with pytest.raises(ValueError, match="max_disp: expected at most this network's range 64 .*not widened"):
+        m.with_max_disp(96)
+    with pytest.raises(ValueError, match="max_disp: expected a multiple of 32"):
+        m.with_max_disp(48)
+    for bad in (True, 32.0, "32"):
+        with pytest.raises(ValueError, match="max_disp: expected an integer"):
+            m.with_max_disp(bad)
+    assert m.with_max_disp(64).config.max_disp == 64

@@ -149,3 +149,31 @@ def test_oversized_image_and_non_utf8_list_are_input_errors(tmp_path, monkeypatc
     lst.write_bytes(b"L/a.png R/a\xe9.png\n")
     with pytest.raises(ValueError, match="not UTF-8 text"):
         predict.discover_pairs(list_file=str(lst))
+
+
+def test_max_disp_narrows_a_checkpoint_and_never_widens_it(tmp_path):
+    import torch
+
+    from ghoststereo.models import GhostStereo, GhostStereoConfig, save_model
+
+    torch.manual_seed(0)
+    path = tmp_path / "m64.safetensors"
+    save_model(GhostStereo(GhostStereoConfig(max_disp=64)), path)
+    said = []
+    same = predict.build_model(str(path), 64, warn=said.append)
+    assert same.config.max_disp == 64 and said == []
+    narrow = predict.build_model(str(path), 32, warn=said.append)
+    assert narrow.config.max_disp == 32 and predict.model_max_disp(narrow) == 32
+    assert len(said) == 1 and "up to 32 px instead of the checkpoint's 64" in said[0]
+    said.clear()
+    wide = predict.build_model(str(path), 96, warn=said.append)
+    assert wide.config.max_disp == 64
+    assert len(said) == 1 and "--max-disp 96 ignored" in said[0] and "narrowed, not widened" in said[0]
+    with pytest.raises(ValueError, match="max_disp: expected a multiple of 32"):
+        predict.build_model(str(path), 40, warn=said.append)
+    # the narrowed network is the checkpoint's weights at the smaller range
+    left, right = (torch.randn(1, 3, 64, 96, generator=torch.Generator().manual_seed(s)) for s in (1, 2))
+    built = GhostStereo(GhostStereoConfig(max_disp=32)).eval()
+    built.load_state_dict(same.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(narrow(left, right), built(left, right), rtol=0, atol=0)

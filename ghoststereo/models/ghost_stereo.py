@@ -14,6 +14,7 @@ Data flow (B = batch, D = max_disp / 4 bins, h x w = H/4 x W/4):
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass, field
@@ -375,6 +376,27 @@ class GhostStereo(nn.Module):
         """Switch the oneDNN route for 3D convs (also recorded in ``config``)."""
         self.config.conv3d_onednn = bool(enabled)
         set_force_onednn(self, enabled)
+
+    def with_max_disp(self, max_disp: int) -> "GhostStereo":
+        """An independent copy of this network that searches disparities 0 .. ``max_disp`` px only.
+
+        No parameter depends on the number of disparity bins, so a network trained at 192 runs
+        at a narrower range with the same weights; the cost volume and everything 3D after it
+        shrink in proportion. The output is not identical (SE3D averages over the range, and
+        the zero padding at its top moves), and disparities beyond the range cannot be found:
+        use it only when the scene's are known to be smaller. The accuracy cost measured on
+        synthetic scenes is in the README. ``max_disp`` must be a multiple of 32 and at most the
+        current range (a range the network never searched is refused, not guessed).
+        """
+        if isinstance(max_disp, bool) or not isinstance(max_disp, int):
+            raise ValueError(f"max_disp: expected an integer, got {max_disp!r}")
+        if max_disp > self.config.max_disp:
+            raise ValueError(f"max_disp: expected at most this network's range {self.config.max_disp} "
+                             f"(it can be narrowed, not widened), got {max_disp}")
+        config = dataclasses.replace(self.config, max_disp=max_disp)  # validates: multiple of 32, k <= D
+        new = copy.deepcopy(self)
+        new.config = config
+        return new
 
     def load_backbone_weights(self, path) -> BackboneLoadReport:
         """Load timm ``ghostnet_100`` ImageNet weights into the encoder from a local file."""
