@@ -416,6 +416,8 @@ def test_onednn_and_channels_last_3d_match_plain_dispatch_in_eval(fast_kw):
     ((2, 12, 5, 7, 9), 3, 1, 1, 12),        # Ghost3D cheap op: depthwise 3x3x3, own backward
     ((2, 7, 5, 7, 9), (1, 5, 5), 1, (0, 2, 2), 7),  # depthwise, anisotropic kernel, odd C
     ((2, 6, 5, 7, 9), 1, 1, 0, 1),          # 1x1x1 at batch 2, own backward
+    ((2, 6, 5, 7, 9), 3, 2, 1, 6),          # depthwise stride 2 on odd sizes, own backward
+    ((1, 4, 5, 8, 9), (1, 5, 5), (1, 2, 2), (0, 2, 2), 4),  # per-axis strides
 ])
 def test_conv3d_onednn_route_forward_and_backward(layout, shape, kernel, stride, padding, groups):
     torch.manual_seed(0)
@@ -438,7 +440,8 @@ def test_conv3d_own_backward_selection_and_gradcheck():
 
     own = lambda *a, **k: Conv3d(*a, **k)._own_backward()
     assert own(8, 8, 3, 1, 1, groups=8) and own(8, 8, (1, 5, 5), 1, (0, 2, 2), groups=8) and own(4, 6, 1)
-    assert not own(8, 8, 3, 2, 1, groups=8)          # strided: the flipped-kernel identity needs stride 1
+    assert own(8, 8, 3, 2, 1, groups=8) and own(8, 8, (1, 5, 5), (1, 2, 2), (0, 2, 2), groups=8)
+    assert not own(4, 6, 1, 2)                       # strided 1x1x1: not in the network, oneDNN's backward
     assert not own(8, 8, 3, 1, 0, groups=8)          # not "same" padding
     assert not own(8, 8, 3, 1, 1)                    # dense 3x3x3: oneDNN's own backward is as fast
     assert not own(8, 8, 3, 1, 1, groups=8, dilation=2)
@@ -450,6 +453,13 @@ def test_conv3d_own_backward_selection_and_gradcheck():
         inputs = (x, w.double().requires_grad_()) + (() if b is None else (b.double().requires_grad_(),))
         fn = lambda x, w, *bb: _OneDNNConv3d.apply(x, w, bb[0] if bb else None, pad, groups)
         assert torch.autograd.gradcheck(fn, inputs, fast_mode=True)
+    # strided depthwise, odd sizes (the last output reads the zero padding), bias included
+    x = torch.randn(2, 3, 5, 4, 7, dtype=torch.float64, requires_grad=True)
+    for stride, k, pad in [((2, 2, 2), 3, (1, 1, 1)), ((1, 2, 3), (3, 1, 5), (1, 0, 2))]:
+        w = torch.randn(3, 1, *((k,) * 3 if isinstance(k, int) else k), dtype=torch.float64, requires_grad=True)
+        b = torch.randn(3, dtype=torch.float64, requires_grad=True)
+        fn = lambda x, w, b: _OneDNNConv3d.apply(x, w, b, pad, 3, stride)
+        assert torch.autograd.gradcheck(fn, (x, w, b))
 
 
 @pytest.mark.slow

@@ -13,7 +13,11 @@ depthwise 3x3x3: input gradient 20.7 ms vs 1.2 ms): the input gradient of a stri
 "same" padding is the forward conv of the output gradient with the flipped, transposed kernel,
 for the depthwise kxkxk convs of the Ghost3D modules and for 1x1x1 convs; the weight gradient
 of a 1x1x1 conv is one matrix product over the channels-last maps, and that of a depthwise
-conv is ``ops.depthwise_conv3d_weight_grad`` (C++, 3-5x faster than oneDNN's here).
+conv is ``ops.depthwise_conv3d_weight_grad`` (C++, 3-5x faster than oneDNN's here). A strided
+depthwise conv (the Ghost3D-Bottlenecks' stride-2 convs) is the stride-1 conv sampled every
+``stride`` voxels, so its gradients are the stride-1 ones of the output gradient spread back to
+those voxels with zeros between: 7x faster than oneDNN's backward on a 2-core Zen 3 (the five
+stride-2 convs of a 256 x 512, batch-2 training step: 760 -> 105 ms).
 """
 
 from __future__ import annotations
@@ -46,34 +50,46 @@ Size3 = int | Tuple[int, int, int]
 _ONES3 = (1, 1, 1)
 
 
-def _conv3d_same(x: torch.Tensor, w: torch.Tensor, bias, padding, groups: int) -> torch.Tensor:
-    """Stride-1 conv3d: oneDNN for float32 on CPU, else F.conv3d (float64 gradchecks)."""
+def _conv3d_same(x: torch.Tensor, w: torch.Tensor, bias, padding, groups: int, stride=_ONES3) -> torch.Tensor:
+    """"Same"-padded conv3d: oneDNN for float32 on CPU, else F.conv3d (float64 gradchecks)."""
     if x.dtype == torch.float32 and x.device.type == "cpu":
-        return torch.mkldnn_convolution(x, w, bias, padding, _ONES3, _ONES3, groups)
-    return F.conv3d(x, w, bias, 1, padding, 1, groups)
+        return torch.mkldnn_convolution(x, w, bias, padding, stride, _ONES3, groups)
+    return F.conv3d(x, w, bias, stride, padding, 1, groups)
 
 
 class _OneDNNConv3d(torch.autograd.Function):
-    """Stride-1, "same"-padded conv3d (depthwise kxkxk or dense 1x1x1) with a forward-conv backward.
+    """"Same"-padded conv3d (depthwise kxkxk of any stride, or dense 1x1x1) with a forward-conv backward.
 
     y[p] = sum_k w[k] x[p + k - pad] with pad = (K - 1) / 2, so dL/dx = conv(dL/dy, w flipped in
     space and transposed in channels) with the same padding: the same sums, in a fast kernel.
+    With stride s, y[o] is that stride-1 output at s * o (s * o <= size - 1 for every output
+    o, since pad = (K - 1) / 2), so the stride-1 formulas apply to dL/dy placed at s * o, zeros
+    elsewhere.
     """
 
     @staticmethod
-    def forward(ctx, x, weight, bias, padding, groups):
+    def forward(ctx, x, weight, bias, padding, groups, stride=_ONES3):
         ctx.save_for_backward(x, weight)
-        ctx.padding, ctx.groups, ctx.has_bias = padding, groups, bias is not None
-        return _conv3d_same(x, weight, bias, padding, groups)
+        ctx.padding, ctx.groups, ctx.has_bias, ctx.stride = padding, groups, bias is not None, tuple(stride)
+        return _conv3d_same(x, weight, bias, padding, groups, stride)
 
     @staticmethod
     def backward(ctx, grad):
         x, w = ctx.saved_tensors
         layout = torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) \
             else torch.contiguous_format
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            gb = grad.sum((0, 2, 3, 4))  # before the spreading below, which adds only zeros
+        else:
+            gb = None
+        if ctx.stride != _ONES3:
+            spread = torch.empty(x.shape, dtype=grad.dtype, device=grad.device, memory_format=layout).zero_()
+            sd, sh, sw = ctx.stride
+            spread[:, :, ::sd, ::sh, ::sw] = grad
+            grad = spread
         grad = grad.contiguous(memory_format=layout)
         pointwise = ctx.groups == 1
-        gx = gw = gb = None
+        gx = gw = None
         if ctx.needs_input_grad[0]:
             wt = w.transpose(0, 1) if pointwise else w.flip((2, 3, 4))
             gx = _conv3d_same(grad, wt.contiguous(memory_format=layout), None, ctx.padding, ctx.groups)
@@ -84,9 +100,7 @@ class _OneDNNConv3d(torch.autograd.Function):
                 gw = (g2.t() @ x2).reshape(w.shape)
             else:
                 gw = ops.depthwise_conv3d_weight_grad(grad, x, w.shape[2:], ctx.padding)
-        if ctx.has_bias and ctx.needs_input_grad[2]:
-            gb = grad.sum((0, 2, 3, 4))
-        return gx, gw, gb, None, None
+        return gx, gw, gb, None, None, None
 
 
 class Conv3d(nn.Conv3d):
@@ -98,15 +112,16 @@ class Conv3d(nn.Conv3d):
         same = all(k % 2 == 1 and p == k // 2 for k, p in zip(self.kernel_size, self.padding))
         depthwise = self.groups == self.in_channels == self.out_channels
         pointwise = self.groups == 1 and self.kernel_size == _ONES3
-        return (same and self.stride == _ONES3 and self.dilation == _ONES3
-                and isinstance(self.padding, tuple) and (depthwise or pointwise))
+        # strided: depthwise only (the spreading in the backward; no strided 1x1x1 conv here)
+        return (same and self.dilation == _ONES3 and isinstance(self.padding, tuple)
+                and (depthwise or (pointwise and self.stride == _ONES3)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (self.force_onednn and x.device.type == "cpu" and x.dtype == torch.float32
                 and self.weight.dtype == torch.float32 and self.padding_mode == "zeros"
                 and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling()):
             if torch.is_grad_enabled() and self._own_backward():
-                return _OneDNNConv3d.apply(x, self.weight, self.bias, self.padding, self.groups)
+                return _OneDNNConv3d.apply(x, self.weight, self.bias, self.padding, self.groups, self.stride)
             return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
                                             self.dilation, self.groups)
         return super().forward(x)
