@@ -158,21 +158,21 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
 
 def make_train_step(use_fused_ops: bool, height: int, width: int, batch: int) -> Callable[[], float]:
     """One optimiser step of ``ghoststereo train`` as a closure: forward in train mode, the two-scale
-    loss of ``losses.stereo_loss`` with TrainConfig's default weights and max_disp, backward, Adam with
-    TrainConfig's default lr, betas and weight decay; float32. Returns the loss. Seeded: the same weights
+    loss of ``losses.stereo_loss`` with TrainConfig's default weights and max_disp, backward, the
+    training's Adam (``train.make_optimizer``) with TrainConfig's default lr, betas and weight decay; float32. Returns the loss. Seeded: the same weights
     and data for either value of ``use_fused_ops``. The training-only LR schedule is left out (it costs
     nothing per step)."""
     import torch
 
     from ghoststereo.losses import stereo_loss
     from ghoststereo.models import GhostStereo, GhostStereoConfig
-    from ghoststereo.train import TrainConfig
+    from ghoststereo.train import TrainConfig, make_optimizer
 
     cfg = TrainConfig()
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         model = GhostStereo(GhostStereoConfig(max_disp=cfg.max_disp, use_fused_ops=use_fused_ops)).train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    optimizer = make_optimizer(model.parameters(), cfg)
     g = torch.Generator().manual_seed(0)
     left = torch.randn(batch, 3, height, width, generator=g)
     right = torch.randn(batch, 3, height, width, generator=g)

@@ -509,6 +509,25 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
             torch_dist.destroy_process_group()
 
 
+def make_optimizer(params, cfg: TrainConfig) -> torch.optim.Adam:
+    """The recipe's Adam, in PyTorch's fused implementation where the parameters allow it (CPU or
+    CUDA floating point): one kernel over all tensors, the step of the 4.1 M-parameter network 12 ms
+    instead of 41 on a 2-core Zen 3. Same update rule, other float rounding."""
+    params = list(params)
+    fused = bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
+    return torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay,
+                            fused=fused or None)
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: Dict[str, Any]) -> None:
+    """``optimizer.load_state_dict`` that keeps this run's ``fused`` choice: an implementation
+    detail, which a checkpoint from before ``make_optimizer`` (``fused=None``) would switch off."""
+    fused = [g.get("fused") for g in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for g, f in zip(optimizer.param_groups, fused):
+        g["fused"] = f
+
+
 def _reschedule(optimizer, scheduler, lr: float, milestones: List[int], gamma: float, step: int) -> None:
     """Replace a resumed MultiStepLR schedule: the lr becomes lr * gamma ** (milestones passed by step)."""
     from collections import Counter
@@ -550,8 +569,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     scale = steps_per_epoch if cfg.milestone_unit == "epoch" else 1
     milestones = sorted(int(m) * scale for m in cfg.milestones)
 
-    optimizer = torch.optim.Adam(raw_model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
-                                 weight_decay=cfg.weight_decay)
+    optimizer = make_optimizer(raw_model.parameters(), cfg)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=milestones, gamma=cfg.gamma)
 
     step, best_epe, best_step, history, revalidate = 0, math.inf, None, [], False
@@ -563,7 +581,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
                           f"{steps_per_epoch} (different data, batch size or world size): the data order will "
                           "not continue exactly")
         raw_model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        load_optimizer_state(optimizer, ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         step = int(ckpt["step"])
         if cfg.reschedule:

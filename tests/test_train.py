@@ -291,3 +291,31 @@ def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypat
     # _all_mean is _all_sum / world: two ranks with 2 and 6 give 4.
     monkeypatch.setattr(train_mod, "_all_sum", lambda values, dist, device: [v + (v + 4.0) for v in values])
     assert train_mod._all_mean([2.0], train_mod._Dist(rank=0, world=2), None) == [4.0]
+
+
+def test_the_optimizer_is_fused_adam_and_stays_fused_after_loading_older_state():
+    from ghoststereo.train import load_optimizer_state, make_optimizer
+
+    torch.manual_seed(0)
+    cfg = TrainConfig.from_dict({"lr": 0.01})
+    a, b = torch.nn.Linear(4, 3), torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    fused = make_optimizer(a.parameters(), cfg)
+    plain = torch.optim.Adam(b.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay)
+    assert fused.param_groups[0]["fused"] is True and plain.param_groups[0]["fused"] is None
+    x = torch.randn(8, 4)
+    for _ in range(3):  # the same update rule as the plain implementation, up to float rounding
+        for m, opt in ((a, fused), (b, plain)):
+            opt.zero_grad()
+            m(x).square().sum().backward()
+            opt.step()
+    for p, q in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+    # a checkpoint written by an unfused Adam: its state loads, the fused choice stays
+    again = make_optimizer(a.parameters(), cfg)
+    load_optimizer_state(again, plain.state_dict())
+    assert again.param_groups[0]["fused"] is True
+    assert int(again.state_dict()["state"][0]["step"]) == 3
+    # no parameters at all: Adam's own error
+    with pytest.raises(ValueError, match="empty parameter list"):
+        make_optimizer([], cfg)
