@@ -3,8 +3,8 @@
 Sizes are the network's at 1/4 resolution: SceneFlow 544x960 -> 136x240, KITTI 384x1248 ->
 96x312; B=1, C=48, G=8, D=48; top-k k=2 on (1, 48, h, w); upsampling (1,1,h,w) -> (1,9,4h,4w).
 The depthwise conv3d weight gradient (a training-only op: the backward of the Ghost3D cheap
-operations and bottleneck shortcuts, 3x3x3) runs at the shapes a 256x512, batch-2 training crop
-gives those convs (see DW_SHAPES).
+operations and bottleneck shortcuts, 3x3x3) and training-mode batch norm run at the shapes a
+256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES).
 ``floor`` is the time to allocate and write the gwc output once (torch.empty(n).fill_(0)).
 
 Both sides of every comparison get the same rounds (ROUNDS, after one warm-up round; the floor
@@ -45,6 +45,14 @@ DW_SHAPES = {"quick-1x8x6x4x8-cl": ((1, 8, 6, 4, 8), "channels_last_3d")} if QUI
     "agg0.shortcut-2x64x12x16x32": ((2, 64, 12, 16, 32), "contiguous"),
 }
 DW_KERNEL, DW_PADDING = (3, 3, 3), (1, 1, 1)  # GhostStereoConfig.ghost3d_dw_size = 3
+# (N, C, ...), layout: training-mode batch norm inputs of that training step (the 2D maps hold
+# the left and right views: batch 4).
+BN_SHAPES = {"quick-2x8x6x4x8-cl": ((2, 8, 6, 4, 8), "channels_last_3d")} if QUICK else {
+    "cve.corr_stem-2x8x48x64x128-cl": ((2, 8, 48, 64, 128), "channels_last_3d"),
+    "cva.cgf8-2x16x24x32x64-cl": ((2, 16, 24, 32, 64), "channels_last_3d"),
+    "decoder-4x48x64x128": ((4, 48, 64, 128), "contiguous"),
+    "stem2-4x32x128x256": ((4, 32, 128, 256), "contiguous"),
+}
 
 
 def _run(benchmark, fn, impl, mode, **info):
@@ -154,6 +162,29 @@ def test_depthwise_conv3d_weight_grad(benchmark, impl, size):
     with torch.no_grad():
         _run(benchmark, lambda: fn_op(grad, x, DW_KERNEL, DW_PADDING), impl, "wgrad",
              op="depthwise_conv3d_weight_grad (3x3x3)", size=size, shape=list(shape), layout=layout)
+
+
+@pytest.mark.parametrize("impl", list(IMPLS))
+@pytest.mark.parametrize("size", list(BN_SHAPES))
+@pytest.mark.parametrize("mode", ["fwd", "fwdbwd"])
+def test_batch_norm_train(benchmark, impl, mode, size):
+    """Training-mode batch norm (batch statistics, affine) with its gradients in input, weight and bias."""
+    shape, layout = BN_SHAPES[size]
+    fmt = torch.channels_last_3d if layout == "channels_last_3d" else torch.contiguous_format
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
+    grad = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
+    w = torch.rand(shape[1], generator=g) + 0.5
+    b = torch.randn(shape[1], generator=g)
+    fn_op = IMPLS[impl].batch_norm_train
+    benchmark.group = f"batch_norm_train {size} {mode}"
+    info = dict(op="batch_norm_train", size=size, shape=list(shape), layout=layout)
+    if mode == "fwd":
+        with torch.no_grad():
+            _run(benchmark, lambda: fn_op(x, w, b, 1e-5), impl, mode, **info)
+    else:
+        leaves = [t.clone().requires_grad_(True) for t in (x, w, b)]
+        _run(benchmark, lambda: _grad_step(fn_op(*leaves, 1e-5)[0], grad, leaves), impl, mode, **info)
 
 
 def _huge_page_empty(n: int) -> torch.Tensor:

@@ -38,6 +38,11 @@ TORCH_LIBRARY(ghoststereo, m) {
   m.def("context_upsample_backward(Tensor grad, Tensor disp, Tensor weights) -> (Tensor, Tensor)");
   // A building block of models' backward passes (stride-1 "same" depthwise conv3d), not differentiable.
   m.def("depthwise_conv3d_weight_grad(Tensor grad, Tensor input, int[3] kernel_size, int[3] padding) -> Tensor");
+  // Training-mode batch norm with batch statistics: (out, mean, invstd); running statistics are the caller's.
+  m.def("batch_norm_train(Tensor input, Tensor? weight, Tensor? bias, float eps) -> (Tensor, Tensor, Tensor)");
+  m.def(
+      "batch_norm_train_backward(Tensor grad, Tensor input, Tensor? weight, Tensor mean, Tensor invstd) "
+      "-> (Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
@@ -48,6 +53,8 @@ TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
   m.impl("context_upsample", &ghoststereo::context_upsample_cpu);
   m.impl("context_upsample_backward", &ghoststereo::context_upsample_backward_cpu);
   m.impl("depthwise_conv3d_weight_grad", &ghoststereo::depthwise_conv3d_weight_grad_cpu);
+  m.impl("batch_norm_train", &ghoststereo::batch_norm_train_cpu);
+  m.impl("batch_norm_train_backward", &ghoststereo::batch_norm_train_backward_cpu);
 }
 
 #ifdef GHOSTSTEREO_PYTHON_MODULE

@@ -7,6 +7,7 @@
 #include <c10/util/Exception.h>
 
 #include <cstdint>
+#include <optional>
 #include <tuple>
 
 // Runtime ISA dispatch for the hot inner loops: GCC compiles each marked function three
@@ -45,6 +46,14 @@ at::Tensor topk_regression_backward_cpu(const at::Tensor& grad, const at::Tensor
 at::Tensor context_upsample_cpu(const at::Tensor& disp, const at::Tensor& weights);
 std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tensor& grad, const at::Tensor& disp,
                                                                  const at::Tensor& weights);
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_cpu(const at::Tensor& input,
+                                                                    const std::optional<at::Tensor>& weight,
+                                                                    const std::optional<at::Tensor>& bias,
+                                                                    double eps);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(
+    const at::Tensor& grad, const at::Tensor& input, const std::optional<at::Tensor>& weight,
+    const at::Tensor& mean, const at::Tensor& invstd);
 
 at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad, const at::Tensor& input,
                                             at::IntArrayRef kernel_size, at::IntArrayRef padding);

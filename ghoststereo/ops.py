@@ -5,7 +5,8 @@ semantics of their definitions in :mod:`ghoststereo.reference`. On CPU tensors t
 C++ kernels of ``ghoststereo._C`` (forward and backward registered as ops of their own, with
 fake kernels for ``torch.compile`` and autograd formulas registered here). On any other
 device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
-reference; :func:`has_fused` tells which path is active.
+reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
+training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ import torch
 
 from ghoststereo import reference
 
-__all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "has_fused",
-           "volume_channels_last"]
+__all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "batch_norm_train",
+           "has_fused", "volume_channels_last"]
 
 try:
     from ghoststereo import _C  # noqa: F401  (importing it registers torch.ops.ghoststereo.*)
@@ -91,6 +92,26 @@ def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel
     return torch.ops.ghoststereo.depthwise_conv3d_weight_grad(grad, input, list(kernel_size), list(padding))
 
 
+def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):
+    """Training-mode batch norm with batch statistics, (N, C, ...) -> (out, mean, invstd); see
+    reference.batch_norm_train. Differentiable in input, weight and bias (mean and invstd are
+    returned for the caller's running statistics and carry no gradient). out keeps input's
+    layout (contiguous or channels-last). The C++ kernel sums in double in a fixed order: the
+    same bits for any thread count; float32 and float64 only (other dtypes take the reference).
+    """
+    reference.check_batch_norm_train_args(input, weight, bias, eps)
+    if not _on_fused_path(input) or input.dtype not in (torch.float32, torch.float64):
+        out, mean, invstd = reference.batch_norm_train(input, weight, bias, eps)
+        return out, mean.detach(), invstd.detach()
+    return torch.ops.ghoststereo.batch_norm_train(input, weight, bias, float(eps))
+
+
+def _bn_channels_last(t: torch.Tensor) -> bool:
+    # the C++ kernel's rule: channels-last when the input is, and is not also contiguous
+    fmt = {4: torch.channels_last, 5: torch.channels_last_3d}.get(t.dim())
+    return fmt is not None and not t.is_contiguous() and t.is_contiguous(memory_format=fmt)
+
+
 def _same_device(first: str, tensor: torch.Tensor, **others: torch.Tensor) -> None:
     # Meta is the dispatcher's first choice: a raw torch.ops call that mixes meta and CPU tensors
     # reaches the fake below, which would hand back an uninitialised tensor instead of an error.
@@ -104,6 +125,24 @@ if _FUSED:
     def _depthwise_conv3d_weight_grad_fake(grad, input, kernel_size, padding):
         _same_device("input", input, grad=grad)
         return input.new_empty((input.shape[1], 1, *kernel_size))
+
+    def _bn_like(t: torch.Tensor) -> torch.Tensor:
+        out = t.new_empty(t.shape)
+        if _bn_channels_last(t):
+            out = out.contiguous(memory_format=torch.channels_last if t.dim() == 4 else torch.channels_last_3d)
+        return out
+
+    @torch.library.register_fake("ghoststereo::batch_norm_train")
+    def _batch_norm_train_fake(input, weight, bias, eps):
+        _same_device("input", input, **{k: v for k, v in (("weight", weight), ("bias", bias)) if v is not None})
+        c = input.shape[1]
+        return _bn_like(input), input.new_empty((c,)), input.new_empty((c,))
+
+    @torch.library.register_fake("ghoststereo::batch_norm_train_backward")
+    def _batch_norm_train_backward_fake(grad, input, weight, mean, invstd):
+        _same_device("input", input, grad=grad, mean=mean, invstd=invstd, **({} if weight is None else {"weight": weight}))
+        c = input.shape[1]
+        return _bn_like(input), input.new_empty((c,)), input.new_empty((c,))
 
     # Fake kernels: shapes, dtypes and the layouts the C++ kernels choose. Those return contiguous
     # tensors (the gwc volume: see volume_channels_last), so the fakes use new_empty(shape), never
@@ -213,4 +252,29 @@ if _FUSED:
 
     torch.library.register_autograd(
         "ghoststereo::context_upsample", _context_upsample_backward, setup_context=_context_upsample_setup
+    )
+
+    def _batch_norm_train_setup(ctx, inputs, output):
+        input, weight, bias, eps = inputs
+        _, mean, invstd = output
+        ctx.mark_non_differentiable(mean, invstd)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(input, weight, mean, invstd)
+        ctx.eps, ctx.has_bias = eps, bias is not None
+
+    def _batch_norm_train_backward(ctx, grad_out, _grad_mean, _grad_invstd):
+        if grad_out is None:
+            return None, None, None, None
+        input, weight, mean, invstd = ctx.saved_tensors
+        needs = ctx.needs_input_grad[:3]
+        if torch.is_grad_enabled():
+            # the bias's value does not enter any gradient: a stand-in leaf to differentiate against
+            bias = input.new_zeros(input.shape[1]).requires_grad_(needs[2]) if ctx.has_bias else None
+            fn = lambda x, w, b: reference.batch_norm_train(x, w, b, ctx.eps)[0]
+            return (*_reference_vjp(fn, (input, weight, bias), needs, grad_out), None)
+        gx, gw, gb = torch.ops.ghoststereo.batch_norm_train_backward(grad_out, input, weight, mean, invstd)
+        return (gx if needs[0] else None, gw if needs[1] else None, gb if needs[2] else None, None)
+
+    torch.library.register_autograd(
+        "ghoststereo::batch_norm_train", _batch_norm_train_backward, setup_context=_batch_norm_train_setup
     )

@@ -1,4 +1,5 @@
-"""Pure-PyTorch definitions of the three fused ops.
+"""Pure-PyTorch definitions of the fused ops (the three of the network's hot paths and two
+building blocks of its training: a depthwise weight gradient and training-mode batch norm).
 
 Each function here is the readable specification of what the matching op in
 ``ghoststereo.ops`` computes, with the same signature. They run on any device
@@ -9,6 +10,7 @@ same message.
 
 from __future__ import annotations
 
+import math
 import operator
 
 import torch
@@ -23,6 +25,8 @@ __all__ = [
     "check_context_upsample_args",
     "depthwise_conv3d_weight_grad",
     "check_depthwise_conv3d_weight_grad_args",
+    "batch_norm_train",
+    "check_batch_norm_train_args",
     "NORM_EPS",
 ]
 
@@ -190,3 +194,45 @@ def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel
     c = input.shape[1]
     return torch.nn.grad.conv3d_weight(input, (c, 1, *kernel_size), grad, stride=1, padding=tuple(padding),
                                        groups=c)
+
+
+def check_batch_norm_train_args(input, weight, bias, eps) -> None:
+    _check_float("input", input)
+    if input.dim() < 2 or input.shape[1] < 1:
+        raise ValueError(f"input: expected a tensor (N, C, ...) of at least 2 dimensions and 1 channel, "
+                         f"got shape {tuple(input.shape)}")
+    if input.numel() // input.shape[1] <= 1:
+        raise ValueError(f"input: expected more than one value per channel in training, got shape {tuple(input.shape)}")
+    for name, t in (("weight", weight), ("bias", bias)):
+        if t is None:
+            continue
+        _check_float(name, t)
+        if tuple(t.shape) != (input.shape[1],):
+            raise ValueError(f"{name}: expected shape ({input.shape[1]},) for {input.shape[1]} channels, "
+                             f"got {tuple(t.shape)}")
+        if t.dtype != input.dtype:
+            raise ValueError(f"{name}: expected the dtype of input ({input.dtype}), got {t.dtype}")
+        if t.device != input.device:
+            raise ValueError(f"{name}: expected the device of input ({input.device}), got {t.device}")
+    if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps < 0:
+        raise ValueError(f"eps: expected a finite number >= 0, got {eps!r}")
+
+
+def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):
+    """Training-mode batch norm with batch statistics over every dim but 1: (out, mean, invstd).
+
+    mean[c] and var[c] (biased) over the N * spatial values of channel c, invstd = 1 / sqrt(var + eps),
+    out = (input - mean) * invstd * weight + bias (weight 1 and bias 0 when None), in input's layout.
+    Running statistics are the caller's business (``models.norm`` updates them as nn.BatchNorm does).
+    """
+    check_batch_norm_train_args(input, weight, bias, eps)
+    dims = [0] + list(range(2, input.dim()))
+    shape = (1, -1) + (1,) * (input.dim() - 2)
+    var, mean = torch.var_mean(input, dims, correction=0)
+    invstd = torch.rsqrt(var + eps)
+    out = (input - mean.reshape(shape)) * invstd.reshape(shape)
+    if weight is not None:
+        out = out * weight.reshape(shape)
+    if bias is not None:
+        out = out + bias.reshape(shape)
+    return out, mean, invstd

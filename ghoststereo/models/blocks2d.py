@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
+from ghoststereo.models.norm import BatchNorm2d
+
 __all__ = ["BasicConv", "DeconvBnAct", "UpBlock", "ConvBnReLU"]
 
 LEAKY_SLOPE = 0.01
@@ -18,7 +20,7 @@ class BasicConv(nn.Module):
         super().__init__()
         padding = kernel_size // 2 if padding is None else padding
         self.conv = nn.Conv2d(in_chs, out_chs, kernel_size, stride, padding, bias=False)
-        self.bn = nn.BatchNorm2d(out_chs)
+        self.bn = BatchNorm2d(out_chs)
         self.act = nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -31,7 +33,7 @@ class DeconvBnAct(nn.Module):
     def __init__(self, in_chs: int, out_chs: int):
         super().__init__()
         self.conv = nn.ConvTranspose2d(in_chs, out_chs, 4, 2, 1, bias=False)
-        self.bn = nn.BatchNorm2d(out_chs)
+        self.bn = BatchNorm2d(out_chs)
         self.act = nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -64,7 +66,7 @@ class ConvBnReLU(nn.Module):
     def __init__(self, chs: int):
         super().__init__()
         self.conv = nn.Conv2d(chs, chs, 3, 1, 1, bias=False)
-        self.bn = nn.BatchNorm2d(chs)
+        self.bn = BatchNorm2d(chs)
         self.act = nn.ReLU(inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

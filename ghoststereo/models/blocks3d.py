@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from ghoststereo import ops
 from ghoststereo.models.blocks2d import BasicConv, LEAKY_SLOPE
 from ghoststereo.models.ghostnet import make_divisible
+from ghoststereo.models.norm import BatchNorm3d
 
 __all__ = [
     "Conv3d",
@@ -144,7 +145,7 @@ class BasicConv3d(nn.Module):
             ks = (kernel_size,) * 3 if isinstance(kernel_size, int) else tuple(kernel_size)
             padding = tuple(k // 2 for k in ks)
         self.conv = Conv3d(in_chs, out_chs, kernel_size, stride, padding, bias=False)
-        self.bn = nn.BatchNorm3d(out_chs)
+        self.bn = BatchNorm3d(out_chs)
         self.act = nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -157,7 +158,7 @@ class DeconvBnAct3d(nn.Module):
     def __init__(self, in_chs: int, out_chs: int, last: bool = False):
         super().__init__()
         self.conv = nn.ConvTranspose3d(in_chs, out_chs, 4, 2, 1, bias=False)
-        self.bn = nn.Identity() if last else nn.BatchNorm3d(out_chs)
+        self.bn = nn.Identity() if last else BatchNorm3d(out_chs)
         self.act = nn.Identity() if last else nn.LeakyReLU(LEAKY_SLOPE, inplace=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -173,12 +174,12 @@ class Ghost3D(nn.Module):
         init_chs = math.ceil(out_chs / 2)
         self.primary_conv = nn.Sequential(
             Conv3d(in_chs, init_chs, 1, bias=False),
-            nn.BatchNorm3d(init_chs),
+            BatchNorm3d(init_chs),
             nn.ReLU(inplace=True) if relu else nn.Identity(),
         )
         self.cheap_operation = nn.Sequential(
             Conv3d(init_chs, init_chs, dw_size, 1, dw_size // 2, groups=init_chs, bias=False),
-            nn.BatchNorm3d(init_chs),
+            BatchNorm3d(init_chs),
             nn.ReLU(inplace=True) if relu else nn.Identity(),
         )
 
@@ -219,7 +220,7 @@ class Ghost3DBottleneck(nn.Module):
         self.ghost1 = Ghost3D(in_chs, mid_chs, relu=True, dw_size=dw_size)
         if stride > 1:
             self.conv_dw = Conv3d(mid_chs, mid_chs, dw_size, stride, pad, groups=mid_chs, bias=False)
-            self.bn_dw = nn.BatchNorm3d(mid_chs)
+            self.bn_dw = BatchNorm3d(mid_chs)
         else:
             self.conv_dw = None
             self.bn_dw = None
@@ -230,9 +231,9 @@ class Ghost3DBottleneck(nn.Module):
         else:
             self.shortcut = nn.Sequential(
                 Conv3d(in_chs, in_chs, dw_size, stride, pad, groups=in_chs, bias=False),
-                nn.BatchNorm3d(in_chs),
+                BatchNorm3d(in_chs),
                 Conv3d(in_chs, out_chs, 1, bias=False),
-                nn.BatchNorm3d(out_chs),
+                BatchNorm3d(out_chs),
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -17,6 +17,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ghoststereo.models.norm import BatchNorm2d
+
 __all__ = [
     "GHOSTNET_100_CFGS",
     "FEATURE_TAPS",
@@ -87,12 +89,12 @@ class GhostModule(nn.Module):
         init_chs = math.ceil(out_chs / 2)
         self.primary_conv = nn.Sequential(
             nn.Conv2d(in_chs, init_chs, 1, bias=False),
-            nn.BatchNorm2d(init_chs),
+            BatchNorm2d(init_chs),
             nn.ReLU(inplace=True) if relu else nn.Identity(),
         )
         self.cheap_operation = nn.Sequential(
             nn.Conv2d(init_chs, init_chs, dw_size, 1, dw_size // 2, groups=init_chs, bias=False),
-            nn.BatchNorm2d(init_chs),
+            BatchNorm2d(init_chs),
             nn.ReLU(inplace=True) if relu else nn.Identity(),
         )
 
@@ -114,7 +116,7 @@ class GhostBottleneck(nn.Module):
         self.ghost1 = GhostModule(in_chs, mid_chs, relu=True)
         if stride > 1:
             self.conv_dw = nn.Conv2d(mid_chs, mid_chs, dw_kernel_size, stride, pad, groups=mid_chs, bias=False)
-            self.bn_dw = nn.BatchNorm2d(mid_chs)
+            self.bn_dw = BatchNorm2d(mid_chs)
         else:
             self.conv_dw = None
             self.bn_dw = None
@@ -125,9 +127,9 @@ class GhostBottleneck(nn.Module):
         else:
             self.shortcut = nn.Sequential(
                 nn.Conv2d(in_chs, in_chs, dw_kernel_size, stride, pad, groups=in_chs, bias=False),
-                nn.BatchNorm2d(in_chs),
+                BatchNorm2d(in_chs),
                 nn.Conv2d(in_chs, out_chs, 1, bias=False),
-                nn.BatchNorm2d(out_chs),
+                BatchNorm2d(out_chs),
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -187,7 +189,7 @@ class GhostNetEncoder(nn.Module):
         self.taps = taps
         stem_chs = make_divisible(16, 4)
         self.conv_stem = nn.Conv2d(3, stem_chs, 3, 2, 1, bias=False)
-        self.bn1 = nn.BatchNorm2d(stem_chs)
+        self.bn1 = BatchNorm2d(stem_chs)
         self.act1 = nn.ReLU(inplace=True)
         prev = stem_chs
         stages: List[nn.Module] = []
