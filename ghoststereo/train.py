@@ -522,10 +522,13 @@ def make_optimizer(params, cfg: TrainConfig) -> torch.optim.Adam:
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: Dict[str, Any]) -> None:
     """``optimizer.load_state_dict`` that keeps this run's ``fused`` choice: an implementation
     detail, which a checkpoint from before ``make_optimizer`` (``fused=None``) would switch off."""
+    # set in the incoming groups, not after loading: load_state_dict places the step counters by
+    # the saved groups' flag (fused CUDA Adam needs them on the parameters' device)
     fused = [g.get("fused") for g in optimizer.param_groups]
+    groups = state.get("param_groups", [])
+    if len(groups) == len(fused):
+        state = {**state, "param_groups": [{**g, "fused": f} for g, f in zip(groups, fused)]}
     optimizer.load_state_dict(state)
-    for g, f in zip(optimizer.param_groups, fused):
-        g["fused"] = f
 
 
 def _reschedule(optimizer, scheduler, lr: float, milestones: List[int], gamma: float, step: int) -> None:

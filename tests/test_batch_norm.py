@@ -216,3 +216,15 @@ def test_layer_uses_the_fused_op_only_where_it_applies(monkeypatch):
     assert len(calls) == 2
     with pytest.raises(ValueError, match="Expected more than 1 value per channel"):
         bn(torch.randn(1, 4, 1, 1))          # nn.BatchNorm's own error
+
+
+def test_running_variance_of_a_constant_channel_is_zero_not_negative(monkeypatch):
+    monkeypatch.setattr(norm, "FUSED_MIN_NUMEL", 0)
+    for eps in (1e-5, 3e-5, 1e-3):
+        ours, theirs = BatchNorm2d(2, eps=eps, momentum=None), nn.BatchNorm2d(2, eps=eps, momentum=None)
+        x = torch.randn(4, 2, 5, 5)
+        x[:, 0] = 0.75  # no variance at all
+        ours(x), theirs(x)
+        assert ours.running_var[0].item() >= 0
+        assert ours.running_var[0].item() == pytest.approx(theirs.running_var[0].item(), abs=1e-9)
+        assert ours.running_var[1].item() == pytest.approx(theirs.running_var[1].item(), rel=1e-5)

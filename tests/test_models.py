@@ -418,6 +418,8 @@ def test_onednn_and_channels_last_3d_match_plain_dispatch_in_eval(fast_kw):
     ((2, 6, 5, 7, 9), 1, 1, 0, 1),          # 1x1x1 at batch 2, own backward
     ((2, 6, 5, 7, 9), 3, 2, 1, 6),          # depthwise stride 2 on odd sizes, own backward
     ((1, 4, 5, 8, 9), (1, 5, 5), (1, 2, 2), (0, 2, 2), 4),  # per-axis strides
+    ((2, 1, 5, 7, 9), 3, 1, 1, 1),          # one channel: groups == 1, but the depthwise formulas
+    ((2, 1, 5, 7, 9), 3, 2, 1, 1),
 ])
 def test_conv3d_onednn_route_forward_and_backward(layout, shape, kernel, stride, padding, groups):
     torch.manual_seed(0)

@@ -89,7 +89,8 @@ class _OneDNNConv3d(torch.autograd.Function):
             spread[:, :, ::sd, ::sh, ::sw] = grad
             grad = spread
         grad = grad.contiguous(memory_format=layout)
-        pointwise = ctx.groups == 1
+        # a 1-channel kxkxk conv is groups == 1 too: it takes the depthwise formulas
+        pointwise = ctx.groups == 1 and tuple(w.shape[2:]) == _ONES3
         gx = gw = None
         if ctx.needs_input_grad[0]:
             wt = w.transpose(0, 1) if pointwise else w.flip((2, 3, 4))

@@ -7,7 +7,8 @@ channels-last 8-channel cost volumes) and summed in double. Evaluation, small ba
 (below ``FUSED_MIN_NUMEL`` values), other dtypes and devices, autocast and ``torch.compile``
 tracing take ``nn.BatchNorm``'s own path. The running statistics are
 updated as ``nn.BatchNorm`` does: momentum (or the cumulative average when momentum is None),
-the unbiased batch variance.
+the unbiased batch variance (recovered from the op's invstd, so exact up to the float rounding
+of var + eps, and never negative).
 """
 
 from __future__ import annotations
@@ -42,7 +43,8 @@ class _FusedTrainingBatchNorm:
                 self.num_batches_tracked.add_(1)
                 factor = 1.0 / float(self.num_batches_tracked) if self.momentum is None else self.momentum
                 n = x.numel() // x.shape[1]
-                var = (invstd.double().pow(-2) - self.eps) * (n / (n - 1))
+                # the biased variance back from invstd: exact up to float rounding of var + eps
+                var = (invstd.double().pow(-2) - self.eps).clamp_(min=0) * (n / (n - 1))
                 self.running_mean.mul_(1 - factor).add_(mean.to(self.running_mean.dtype), alpha=factor)
                 self.running_var.mul_(1 - factor).add_(var.to(self.running_var.dtype), alpha=factor)
         return out
