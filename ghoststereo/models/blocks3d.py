@@ -16,8 +16,8 @@ of a 1x1x1 conv is one matrix product over the channels-last maps, and that of a
 conv is ``ops.depthwise_conv3d_weight_grad`` (C++, 3-5x faster than oneDNN's here). A strided
 depthwise conv (the Ghost3D-Bottlenecks' stride-2 convs) is the stride-1 conv sampled every
 ``stride`` voxels, so its gradients are the stride-1 ones of the output gradient spread back to
-those voxels with zeros between: 7x faster than oneDNN's backward on a 2-core Zen 3 (the five
-stride-2 convs of a 256 x 512, batch-2 training step: 760 -> 105 ms).
+those voxels with zeros between: 8x faster than oneDNN's backward on a 2-core Zen 3 (the six
+stride-2 convs of a 256 x 512, batch-2 training step: 730 -> 90 ms).
 """
 
 from __future__ import annotations

@@ -21,8 +21,8 @@ from ghoststereo import ops
 __all__ = ["BatchNorm2d", "BatchNorm3d", "FUSED_MIN_NUMEL"]
 
 # Below this many values the fused op's Python autograd wrapper (about 0.1 ms a call) costs more
-# than its kernel saves: forward + backward of (4, 160, 8, 16) took 0.29 ms against nn.BatchNorm's
-# 0.26, of (4, 16, 32, 64) 0.29 against 0.38 (2 threads, Zen 3).
+# than its kernel saves: forward + backward of (4, 160, 8, 16) took 0.44 ms against nn.BatchNorm's
+# 0.40, of (4, 16, 32, 64) 0.45 against 0.47, of (4, 72, 32, 64) 0.73 against 1.45 (2 threads, Zen 3).
 FUSED_MIN_NUMEL = 1 << 17
 
 
