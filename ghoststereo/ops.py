@@ -106,10 +106,11 @@ def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):
     return torch.ops.ghoststereo.batch_norm_train(input, weight, bias, float(eps))
 
 
-def _bn_channels_last(t: torch.Tensor) -> bool:
-    # the C++ kernel's rule: channels-last when the input is, and is not also contiguous
+def _bn_channels_last(t: torch.Tensor):
+    """The C++ batch norm's layout rule: the channels-last format when the input is in it (and is
+    not also contiguous), else None."""
     fmt = {4: torch.channels_last, 5: torch.channels_last_3d}.get(t.dim())
-    return fmt is not None and not t.is_contiguous() and t.is_contiguous(memory_format=fmt)
+    return fmt if fmt is not None and not t.is_contiguous() and t.is_contiguous(memory_format=fmt) else None
 
 
 def _same_device(first: str, tensor: torch.Tensor, **others: torch.Tensor) -> None:
@@ -127,10 +128,9 @@ if _FUSED:
         return input.new_empty((input.shape[1], 1, *kernel_size))
 
     def _bn_like(t: torch.Tensor) -> torch.Tensor:
+        fmt = _bn_channels_last(t)
         out = t.new_empty(t.shape)
-        if _bn_channels_last(t):
-            out = out.contiguous(memory_format=torch.channels_last if t.dim() == 4 else torch.channels_last_3d)
-        return out
+        return out if fmt is None else out.contiguous(memory_format=fmt)
 
     @torch.library.register_fake("ghoststereo::batch_norm_train")
     def _batch_norm_train_fake(input, weight, bias, eps):

@@ -1,6 +1,7 @@
 import os
 
 import pytest
+import torch
 
 from ghoststereo.models import pretrained
 
@@ -19,3 +20,22 @@ def _hermetic_weights(request, monkeypatch, tmp_path_factory):
     if request.node.get_closest_marker("shipped_weights") is None:
         absent = tmp_path_factory.mktemp("no-weights") / "ghoststereo_synthetic.safetensors"
         monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", absent)
+
+
+@pytest.fixture
+def same_bits_across_thread_counts():
+    """check(run): run() (a list of tensors) gives bitwise-equal results at 1, 2 and 3 threads."""
+    def check(run, counts=(1, 2, 3)):
+        saved = torch.get_num_threads()
+        runs = []
+        try:
+            for n in counts:
+                torch.set_num_threads(n)
+                runs.append(list(run()))
+        finally:
+            torch.set_num_threads(saved)
+        for other in runs[1:]:
+            assert len(other) == len(runs[0])
+            for a, b in zip(runs[0], other):
+                assert torch.equal(a, b)
+    return check

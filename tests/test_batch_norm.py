@@ -103,25 +103,19 @@ def test_opcheck(layout):
                           (grad, x.detach(), w.detach(), mean, invstd))
 
 
-def test_bitwise_identical_across_thread_counts():
+def test_bitwise_identical_across_thread_counts(same_bits_across_thread_counts):
     x, w, b = _inputs((2, 8, 12, 16, 32), torch.float32, "channels_last")
     y, _, _ = _inputs((3, 24, 40, 50), torch.float32, "contiguous", seed=3)
-    saved = torch.get_num_threads()
-    results = []
-    try:
-        for n in (1, 2, 3):
-            torch.set_num_threads(n)
-            got = []
-            for t, tw, tb in ((x, w, b), (y, None, None)):
-                out, mean, invstd = ops.batch_norm_train(t, tw, tb, 1e-5)
-                g = torch.ops.ghoststereo.batch_norm_train_backward(torch.cos(out), t, tw, mean, invstd)
-                got += [out, mean, invstd, *g]
-            results.append(got)
-    finally:
-        torch.set_num_threads(saved)
-    for other in results[1:]:
-        for a, b_ in zip(results[0], other):
-            assert torch.equal(a, b_)
+
+    def run():
+        got = []
+        for t, tw, tb in ((x, w, b), (y, None, None)):
+            out, mean, invstd = ops.batch_norm_train(t, tw, tb, 1e-5)
+            g = torch.ops.ghoststereo.batch_norm_train_backward(torch.cos(out), t, tw, mean, invstd)
+            got += [out, mean, invstd, *g]
+        return got
+
+    same_bits_across_thread_counts(run)
 
 
 @pytest.mark.parametrize("fn", [ops.batch_norm_train, reference.batch_norm_train])

@@ -390,7 +390,7 @@ def test_torch_compile_fullgraph_inductor():
 
 # ------------------------------------------------------------------------- determinism
 
-def test_bitwise_identical_across_thread_counts():
+def test_bitwise_identical_across_thread_counts(same_bits_across_thread_counts):
     gen = torch.Generator().manual_seed(11)
     left = torch.randn(2, 16, 19, 37, generator=gen)
     right = torch.randn(2, 16, 19, 37, generator=gen)
@@ -422,17 +422,7 @@ def test_bitwise_identical_across_thread_counts():
         u.backward(torch.ones_like(u))
         return outs + [u, d1.grad, w1.grad]
 
-    saved = torch.get_num_threads()
-    try:
-        runs = []
-        for n in (1, 2, 3):
-            torch.set_num_threads(n)
-            runs.append(run())
-    finally:
-        torch.set_num_threads(saved)
-    for other in runs[1:]:
-        for a, b in zip(runs[0], other):
-            assert torch.equal(a, b)
+    same_bits_across_thread_counts(run)
 
 
 # -------------------------------------------------------------------- reduced precision
@@ -645,19 +635,11 @@ def test_depthwise_conv3d_weight_grad_reference_by_hand():
     assert w[0, 0, 0, 0, 0].item() == pytest.approx((grad[:, :, 1:, 1:, 1:] * x[:, :, :-1, :-1, :-1]).sum().item())
 
 
-def test_depthwise_conv3d_weight_grad_is_thread_count_independent():
+def test_depthwise_conv3d_weight_grad_is_thread_count_independent(same_bits_across_thread_counts):
     gen = torch.Generator().manual_seed(12)
     grad = torch.randn(2, 16, 6, 9, 11, generator=gen)
     x = torch.randn(2, 16, 6, 9, 11, generator=gen)
-    saved = torch.get_num_threads()
-    try:
-        outs = []
-        for n in (1, 2, 3):
-            torch.set_num_threads(n)
-            outs.append(ops.depthwise_conv3d_weight_grad(grad, x, (3, 3, 3), (1, 1, 1)))
-    finally:
-        torch.set_num_threads(saved)
-    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+    same_bits_across_thread_counts(lambda: [ops.depthwise_conv3d_weight_grad(grad, x, (3, 3, 3), (1, 1, 1))])
 
 
 @pytest.mark.parametrize("fn", [ops.depthwise_conv3d_weight_grad, torch.ops.ghoststereo.depthwise_conv3d_weight_grad])

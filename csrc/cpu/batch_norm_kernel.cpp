@@ -24,9 +24,8 @@ namespace {
 constexpr int64_t kRows = 256;  // channels-last rows per work item
 constexpr int kLanes = 8;       // independent partial sums per contiguous row (vectorisable)
 
-// The two layouts as (outer, C, inner) with element (o, c, i) at (o * C + c) * inner + i
-// (contiguous: outer = N, inner = the spatial size) or at (o * C + c) with inner = 1 and outer =
-// N * spatial (channels-last).
+// Contiguous: element (n, c, s) at (n * C + c) * S + s, one work item per (n, c) row.
+// Channels-last: element (r, c) at r * C + c with r = n * S + s, kRows rows per work item.
 struct Layout {
   bool channels_last;
   int64_t N, C, S;  // batch, channels, spatial size
@@ -38,12 +37,12 @@ at::MemoryFormat channels_last_format(int64_t dim) {
   return dim == 5 ? at::MemoryFormat::ChannelsLast3d : at::MemoryFormat::ChannelsLast;
 }
 
-// The layout to compute in: channels-last when the input is (and is not also contiguous), else
-// contiguous. Returns the tensor in that layout (a copy only for other strides).
+// The tensor in the layout chosen by prefers_channels_last (a copy only for other strides).
 at::Tensor in_layout(const at::Tensor& t, bool channels_last) {
   return channels_last ? t.contiguous(channels_last_format(t.dim())) : t.contiguous();
 }
 
+// Compute channels-last when the input is (and is not also contiguous), else contiguous.
 bool prefers_channels_last(const at::Tensor& t) {
   if (t.dim() != 4 && t.dim() != 5) return false;
   return t.is_contiguous(channels_last_format(t.dim())) && !t.is_contiguous();
