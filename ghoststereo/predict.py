@@ -1,7 +1,7 @@
 """Run a stereo method on image pairs and write the disparity in the formats other tools read.
 
-Pairs come from two files, two folders (matched by file name), two glob patterns (matched in
-sorted order) or a list file (``LEFT RIGHT`` per line, relative to the list's folder). For a
+Pairs come from two files, two folders (matched by file name), two glob patterns (matched by
+what their wildcards matched) or a list file (``LEFT RIGHT`` per line, relative to the list's folder). For a
 left image ``NAME.ext`` the outputs are ``OUT/NAME.pfm`` (``Pf``, little-endian, +inf = no
 estimate), ``OUT/NAME.png`` (KITTI uint16, round(d * 256), 0 = no estimate), ``OUT/NAME.npy``
 (float32 HxW), ``OUT/NAME_color.png`` (fixed colour map, see ``visualize``) and, with
@@ -15,8 +15,10 @@ import contextlib
 import glob
 import itertools
 import os
+import re
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
@@ -75,6 +77,74 @@ def _images_in(folder: Path) -> Dict[str, Path]:
     return {p.name: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS}
 
 
+def _wildcard_regex(pattern: str) -> "re.Pattern[str]":
+    """``pattern`` as a regex with one group per wildcard (``*``, ``?``, ``[...]``), as glob reads it."""
+    out, i = [], 0
+    while i < len(pattern):
+        c = pattern[i]
+        if c == "*":
+            while i + 1 < len(pattern) and pattern[i + 1] == "*":
+                i += 1  # without recursive=True glob reads ** as *
+            out.append("([^/]*)")
+        elif c == "?":
+            out.append("([^/])")
+        elif c == "[":
+            j = pattern.find("]", i + 2 if pattern[i + 1:i + 2] in ("!", "]") else i + 1)
+            if j < 0:
+                out.append(re.escape(c))
+            else:
+                body = pattern[i + 1:j]
+                body = "^" + body[1:] if body.startswith("!") else body
+                out.append("([" + body.replace("\\", "\\\\") + "])")
+                i = j
+        else:
+            out.append(re.escape(c))
+        i += 1
+    return re.compile("".join(out))
+
+
+def _wildcard_keys(pattern: str, paths: Sequence[str]) -> Dict[tuple, str]:
+    rx = _wildcard_regex(pattern)
+    keys = {}
+    for p in paths:
+        m = rx.fullmatch(p)
+        keys[m.groups() if m else (p,)] = p
+    return keys
+
+
+def _pair_globs(left: str, right: str) -> List[Tuple[Path, Path]]:
+    """Pair two glob patterns' files by what their wildcards matched (``scenes/*/im0.png`` with
+    ``scenes/*/im1.png``, ``L/L_*.png`` with ``R/R_*.png``): a file missing on one side is an
+    error, not a shifted pairing. Where the wildcards match different text on the two sides
+    (``L/*.png`` over ``L_001.png``, ``R/*.png`` over ``R_001.png``) the files pair in sorted
+    order, with a warning."""
+    ls, rs = sorted(glob.glob(left)), sorted(glob.glob(right))
+    if not ls:
+        raise ValueError(f"left: pattern {left!r} matches no file")
+    if not rs:
+        raise ValueError(f"right: pattern {right!r} matches 0 files, expected {len(ls)} like the left pattern")
+    lk, rk = _wildcard_keys(left, ls), _wildcard_keys(right, rs)
+    common = lk.keys() & rk.keys()
+    if common:
+        lonely_l = [k for k in lk if k not in rk]
+        lonely_r = [k for k in rk if k not in lk]
+        if lonely_l:
+            raise ValueError(f"right: pattern {right!r} has no file to pair with {lk[lonely_l[0]]} (its wildcards "
+                             f"matched {'/'.join(lonely_l[0])!r})"
+                             + (f" (and {len(lonely_l) - 1} more)" if len(lonely_l) > 1 else ""))
+        if lonely_r:
+            raise ValueError(f"left: pattern {left!r} has no file to pair with {rk[lonely_r[0]]} (its wildcards "
+                             f"matched {'/'.join(lonely_r[0])!r})"
+                             + (f" (and {len(lonely_r) - 1} more)" if len(lonely_r) > 1 else ""))
+        return [(Path(lk[k]), Path(rk[k])) for k in lk]
+    if len(ls) != len(rs):
+        raise ValueError(f"right: pattern {right!r} matches {len(rs)} files, expected {len(ls)} like the left pattern")
+    warnings.warn(f"left, right: the patterns' wildcards matched different text on the two sides (e.g. "
+                  f"{ls[0]!r} and {rs[0]!r}), so the {len(ls)} files pair in sorted order; give --list FILE "
+                  "to pair them explicitly", stacklevel=3)
+    return [(Path(a), Path(b)) for a, b in zip(ls, rs)]
+
+
 def discover_pairs(left: Optional[str] = None, right: Optional[str] = None,
                    list_file: Optional[str] = None) -> List[Tuple[Path, Path]]:
     """Resolve the user's arguments into (left, right) file pairs; raises ValueError with the reason."""
@@ -103,12 +173,7 @@ def discover_pairs(left: Optional[str] = None, right: Optional[str] = None,
     if left is None or right is None:
         raise ValueError("pairs: expected LEFT and RIGHT (files, folders or glob patterns) or --list FILE")
     if _is_pattern(left) or _is_pattern(right):
-        ls, rs = sorted(glob.glob(left)), sorted(glob.glob(right))
-        if not ls:
-            raise ValueError(f"left: pattern {left!r} matches no file")
-        if len(ls) != len(rs):
-            raise ValueError(f"right: pattern {right!r} matches {len(rs)} files, expected {len(ls)} like the left pattern")
-        return [(Path(a), Path(b)) for a, b in zip(ls, rs)]
+        return _pair_globs(left, right)
     lp, rp = Path(left), Path(right)
     if lp.is_dir() or rp.is_dir():
         if not (lp.is_dir() and rp.is_dir()):

@@ -49,7 +49,7 @@ def test_two_folders_match_by_name(tmp_path):
         predict.discover_pairs(str(tmp_path / "image_2"), str(tmp_path / "image_3" / "000000_10.png"))
 
 
-def test_glob_patterns_pair_in_sorted_order_and_names_stay_unique(tmp_path):
+def test_glob_patterns_pair_scene_by_scene_and_names_stay_unique(tmp_path):
     for scene in ("Bicycle", "Adiron"):
         _img(tmp_path / scene / "im0.png")
         _img(tmp_path / scene / "im1.png")
@@ -61,6 +61,50 @@ def test_glob_patterns_pair_in_sorted_order_and_names_stay_unique(tmp_path):
         predict.discover_pairs(str(tmp_path / "*" / "im0.png"), str(tmp_path / "*" / "im9.png"))
     with pytest.raises(ValueError, match="matches no file"):
         predict.discover_pairs(str(tmp_path / "*.jpg"), str(tmp_path / "*.png"))
+
+
+def test_glob_patterns_pair_by_what_the_wildcards_matched(tmp_path):
+    # sorted order would pair x1_left with x and x_left with x1 ('1' < '_' but '.' < '1')
+    for key in ("x", "x1"):
+        _img(tmp_path / "L" / f"{key}_left.png")
+        _img(tmp_path / "R" / f"{key}.png")
+    pairs = predict.discover_pairs(str(tmp_path / "L" / "*_left.png"), str(tmp_path / "R" / "*.png"))
+    assert [(a.name, b.name) for a, b in pairs] == [("x1_left.png", "x1.png"), ("x_left.png", "x.png")]
+    # a file missing on one side is named, not absorbed by a shifted pairing (the counts are equal)
+    for scene, views in (("A", "01"), ("B", "0"), ("C", "01"), ("D", "1")):
+        for v in views:
+            _img(tmp_path / "s" / scene / f"im{v}.png")
+    left, right = str(tmp_path / "s" / "*" / "im0.png"), str(tmp_path / "s" / "*" / "im1.png")
+    with pytest.raises(ValueError, match=r"right: .* no file to pair with .*B.im0\.png .*'B'"):
+        predict.discover_pairs(left, right)
+    _img(tmp_path / "s" / "B" / "im1.png")
+    with pytest.raises(ValueError, match=r"left: .* no file to pair with .*D.im1\.png"):
+        predict.discover_pairs(left, right)
+
+
+def test_glob_patterns_whose_wildcards_differ_pair_in_sorted_order_with_a_warning(tmp_path):
+    for n in ("001", "002"):
+        _img(tmp_path / "L" / f"L_{n}.png")
+        _img(tmp_path / "R" / f"R_{n}.png")
+    with pytest.warns(UserWarning, match="pair in sorted order"):
+        pairs = predict.discover_pairs(str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"))
+    assert [(a.name, b.name) for a, b in pairs] == [("L_001.png", "R_001.png"), ("L_002.png", "R_002.png")]
+    _img(tmp_path / "R" / "R_003.png")
+    with pytest.raises(ValueError, match="matches 3 files, expected 2"):
+        predict.discover_pairs(str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"))
+
+
+@pytest.mark.parametrize("pattern,path,groups", [
+    ("a/*/im0.png", "a/Bike/im0.png", ("Bike",)),
+    ("a/**.png", "a/x.png", ("x",)),
+    ("a/?_[0-9][!a].p[n]g", "a/q_7b.png", ("q", "7", "b", "n")),
+    ("a/[]x]/*.png", "a/]/k.png", ("]", "k")),
+    ("a/im(1)+.png", "a/im(1)+.png", ()),
+])
+def test_wildcard_regex_captures_each_wildcard(pattern, path, groups):
+    m = predict._wildcard_regex(pattern).fullmatch(path)
+    assert m is not None and m.groups() == groups
+    assert predict._wildcard_regex("a/*.png").fullmatch("a/b/c.png") is None  # * stops at a folder
 
 
 def test_list_file_relative_to_its_folder(tmp_path):
