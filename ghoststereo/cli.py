@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-disp", type=_positive_int, metavar="N",
                     help="disparity range in px (default 192; for the network a multiple of 32, at most the "
                          "checkpoint's: a smaller range is faster, but cannot find larger disparities)")
+    pr.add_argument("--scale", type=float, default=1.0, metavar="S",
+                    help="run on the pair resized by S in (0, 1] and bring the disparity back to full size (for pairs "
+                         "whose disparities exceed the search range, e.g. 0.5 covers 2x max-disp; default 1)")
     pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
     pr.add_argument("--bf16", action="store_true",
@@ -162,6 +165,8 @@ def _cmd_predict(args) -> int:
     if args.ply and calib is None:
         raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
     predict.precheck_pairs(pairs)
+    if not 0 < args.scale <= 1:
+        raise ValueError(f"scale: expected a number in (0, 1], got {args.scale:g}")
     _set_threads(args.threads)
     if args.method == "sgbm":
         if args.checkpoint:
@@ -174,6 +179,9 @@ def _cmd_predict(args) -> int:
     else:
         method = predict.ghoststereo_method(predict.build_model(args.checkpoint, args.max_disp, args.device),
                                             bf16=args.bf16)
+    if args.scale != 1:
+        method = predict.scaled_method(method, args.scale)
+        print(method.notes[-1], file=sys.stderr)
     predict.run(pairs, Path(args.output), method, args.format, calib=calib, ply=args.ply,
                 ply_binary=not args.ply_ascii, progress=not args.no_progress)
     return 0

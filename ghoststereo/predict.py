@@ -333,6 +333,29 @@ def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = Non
                    "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"])
 
 
+def scaled_method(method: Method, scale: float) -> Method:
+    """``method`` run on the pair resized by ``scale`` (0 < scale <= 1; area means), its disparity
+    brought back to the input's size and pixels (``data.transforms.upsample_disparity``). For pairs
+    whose disparities exceed the search range, or too large for memory or time: 0.5 searches
+    ``2 * max_disp`` input pixels at about a quarter of the work."""
+    from ghoststereo.data.transforms import resize_image, upsample_disparity
+
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 1:
+        raise ValueError(f"scale: expected a number in (0, 1], got {scale!r}")
+    if scale == 1:
+        return method
+
+    def fn(left, right):
+        h, w = left.shape[:2]
+        size = (max(1, round(h * scale)), max(1, round(w * scale)))
+        disp = method.fn(resize_image(left, size), resize_image(right, size))
+        return upsample_disparity(disp, (h, w))
+
+    return Method(f"{method.name} at scale {scale:g}", fn, method.max_disp / scale,
+                  method.notes + [f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back "
+                                  f"to the input's size and pixels (search range about {method.max_disp / scale:.0f} px)"])
+
+
 def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.ndarray, np.ndarray]:
     """Read a pair and run the method -> (disparity float32 HxW, left image uint8 HxWx3)."""
     from ghoststereo.data import io

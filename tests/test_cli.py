@@ -94,6 +94,26 @@ def test_predict_sgbm_finds_the_shift(tmp_path, capsys):
     np.testing.assert_array_equal(valid, est & (d > 0))
 
 
+def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(tmp_path, capsys):
+    # a 14 px shift is 7 px at half size: SGBM (range 32) finds 7, and the output says 14 at full size
+    lp, rp = _pair(tmp_path, h=80, w=240, shift=14)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32, "--scale", 0.5,
+                       "--format", "npy,color"], capsys)
+    assert rc == 0, err
+    assert "scale 0.5" in err and "search range about 64 px" in err
+    d = np.load(tmp_path / "o" / "scene_left.npy")
+    assert d.shape == (80, 240)
+    est = np.isfinite(d)
+    assert est[:, 100:].mean() > 0.8
+    assert np.median(d[est]) == pytest.approx(14.0, abs=0.5)
+    with Image.open(tmp_path / "o" / "scene_left_color.png") as im:
+        assert im.size == (240, 80) and im.text["disparity_vmax"] == "64"
+    for bad in ("0", "1.5", "-0.5", "nan"):
+        rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--method", "sgbm", "--scale", bad], capsys)
+        assert rc != 0 and "scale: expected a number in (0, 1]" in _error_line(err)
+    _assert_nothing_written(tmp_path / "x")
+
+
 def test_rgba_and_16_bit_inputs(tmp_path, capsys):
     rng = np.random.default_rng(1)
     base = rng.integers(0, 256, (48, 100), dtype=np.uint16) * 257

@@ -221,3 +221,37 @@ def test_max_disp_narrows_a_checkpoint_and_never_widens_it(tmp_path):
     built.load_state_dict(same.state_dict())
     with torch.no_grad():
         torch.testing.assert_close(narrow(left, right), built(left, right), rtol=0, atol=0)
+
+
+def test_scaled_method_resizes_the_pair_and_brings_disparity_back():
+    seen = []
+
+    def fake(left, right):
+        seen.append((left.shape, right.shape))
+        return np.full(left.shape[:2], 5.0, np.float32)
+
+    m = predict.scaled_method(predict.Method("fake", fake, 64), 0.5)
+    assert m.max_disp == 128 and "at scale 0.5" in m.name
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (33, 65, 3), dtype=np.uint8)
+    disp = m.fn(left, left.copy())
+    assert seen == [((16, 32, 3), (16, 32, 3))]   # round(16.5), round(32.5)
+    assert disp.shape == (33, 65)
+    np.testing.assert_allclose(disp, 5.0 * 65 / 32, rtol=1e-6)  # scaled by the exact width ratio
+    assert predict.scaled_method(m, 1) is m
+    for bad in (0, 1.01, -1, True, "0.5"):
+        with pytest.raises(ValueError, match="scale: expected a number in"):
+            predict.scaled_method(m, bad)
+
+
+def test_scaled_network_keeps_shape_on_odd_sizes():
+    import torch
+
+    from ghoststereo.models import GhostStereo, GhostStereoConfig
+
+    torch.manual_seed(0)
+    method = predict.scaled_method(predict.ghoststereo_method(GhostStereo(GhostStereoConfig(max_disp=32)).eval()), 0.5)
+    rng = np.random.default_rng(1)
+    left = rng.integers(0, 256, (45, 77, 3), dtype=np.uint8)
+    disp = method.fn(left, np.roll(left, -4, axis=1))
+    assert disp.shape == (45, 77) and np.isfinite(disp).all()

@@ -14,8 +14,10 @@ from ghoststereo.data.transforms import (
     image_to_tensor,
     normalize,
     pad_to_multiple,
+    resize_image,
     train_transform,
     unpad,
+    upsample_disparity,
 )
 
 
@@ -237,3 +239,42 @@ def test_downscale_disparity_by_hand():
             downscale_disparity(disp, bad)
     with pytest.raises(ValueError, match="disp"):
         downscale_disparity(np.zeros((1, 5)), 2)
+
+
+def test_resize_image_takes_area_means_when_shrinking():
+    img = np.zeros((4, 6, 3), np.uint8)
+    img[:2, :2] = (10, 20, 30)
+    img[2:, 4:] = 200
+    small = resize_image(img, (2, 3))
+    assert small.dtype == np.uint8 and small.shape == (2, 3, 3)
+    np.testing.assert_array_equal(small[0, 0], (10, 20, 30))
+    np.testing.assert_array_equal(small[1, 2], (200, 200, 200))
+    assert (small[0, 1:] == 0).all() and (small[1, :2] == 0).all()
+    grey = np.arange(24, dtype=np.uint8).reshape(4, 6)
+    np.testing.assert_array_equal(resize_image(grey, (2, 3)), np.round(grey.reshape(2, 2, 3, 2).mean((1, 3))))
+    assert resize_image(grey, (8, 12)).shape == (8, 12)  # growing: bilinear
+    with pytest.raises(ValueError, match="image: expected a uint8"):
+        resize_image(grey.astype(np.float32), (2, 3))
+    with pytest.raises(ValueError, match="size: expected a positive"):
+        resize_image(grey, (0, 3))
+
+
+def test_upsample_disparity_scales_values_and_never_blends_unknown_pixels():
+    d = np.full((5, 8), 3.0, np.float32)
+    up = upsample_disparity(d, (10, 16))
+    assert up.shape == (10, 16) and up.dtype == np.float32
+    np.testing.assert_allclose(up, 6.0, rtol=1e-6)  # disparity is a horizontal length: x 16/8
+    np.testing.assert_allclose(upsample_disparity(d, (10, 24)), 9.0, rtol=1e-6)
+    d[:, :4] = np.inf
+    d[0, 7] = np.nan
+    up = upsample_disparity(d, (10, 16))
+    assert np.isinf(up[:, :8]).all() and np.isinf(up[:2, 14:]).all()
+    rest = np.isfinite(up)
+    assert rest[2:, 8:].all() and not np.isnan(up).any()
+    np.testing.assert_allclose(up[rest], 6.0, rtol=1e-6)  # known pixels keep their value next to unknown ones
+    ramp = np.tile(np.arange(4, dtype=np.float32), (2, 1))
+    # pixel centres aligned: output column x samples input column (x + 0.5) / 2 - 0.5, then x 2
+    np.testing.assert_allclose(upsample_disparity(ramp, (2, 8))[0, 2:6], 2 * np.array([0.75, 1.25, 1.75, 2.25]),
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="disp: expected an"):
+        upsample_disparity(np.zeros(3), (2, 2))

@@ -107,6 +107,51 @@ def downscale_disparity(disp: np.ndarray, factor: int) -> np.ndarray:
     return out
 
 
+def resize_image(image: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+    """uint8 (H, W) or (H, W, C) image at ``size`` = (h, w): area means when shrinking (each output pixel
+    averages the input area it covers, no aliasing), bilinear when growing; rounded back to uint8."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim not in (2, 3):
+        raise ValueError(f"image: expected a uint8 (H, W) or (H, W, C) array, got {image.dtype} {image.shape}")
+    h, w = (int(v) for v in size)
+    if h < 1 or w < 1:
+        raise ValueError(f"size: expected a positive (h, w), got {tuple(size)}")
+    if (h, w) == image.shape[:2]:
+        return image.copy()
+    t = torch.from_numpy(np.ascontiguousarray(image)).float()
+    t = t[None, None] if image.ndim == 2 else t.permute(2, 0, 1)[None]
+    shrink = h <= image.shape[0] and w <= image.shape[1]
+    t = F.interpolate(t, size=(h, w), mode="area") if shrink else \
+        F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False)
+    out = t[0, 0] if image.ndim == 2 else t[0].permute(1, 2, 0)
+    return out.round_().clamp_(0, 255).to(torch.uint8).numpy()
+
+
+def upsample_disparity(disp: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+    """Disparity (h, w) of a pair resized to that size, back at ``size`` = (H, W) in that size's pixels.
+
+    Values are interpolated bilinearly (pixel centres aligned, as ``resize_image`` places them) and
+    multiplied by W / w, since disparity is a horizontal length. Unknown values (+inf, NaN) never blend
+    into known ones: each output pixel interpolates only its known neighbours, and is +inf where the
+    nearest input pixel is unknown.
+    """
+    disp = np.asarray(disp, dtype=np.float32)
+    if disp.ndim != 2:
+        raise ValueError(f"disp: expected an (h, w) array, got shape {disp.shape}")
+    H, W = (int(v) for v in size)
+    if H < 1 or W < 1:
+        raise ValueError(f"size: expected a positive (H, W), got {tuple(size)}")
+    known = np.isfinite(disp)
+    d = torch.from_numpy(np.where(known, disp, 0.0).astype(np.float32))[None, None]
+    k = torch.from_numpy(known.astype(np.float32))[None, None]
+    num = F.interpolate(d, size=(H, W), mode="bilinear", align_corners=False)[0, 0]
+    den = F.interpolate(k, size=(H, W), mode="bilinear", align_corners=False)[0, 0]
+    near = F.interpolate(k, size=(H, W), mode="nearest-exact")[0, 0] > 0.5
+    out = (num / den.clamp_min(1e-12)) * (W / disp.shape[1])
+    out = torch.where(near & (den > 0), out, torch.full_like(out, float("inf")))
+    return out.numpy().astype(np.float32, copy=False)
+
+
 # --------------------------------------------------------------------------- sample-dict transforms
 #
 # These act on the dicts the datasets return ({"left", "right": uint8 (H, W, 3), "disp": float32
