@@ -29,6 +29,7 @@ EXIT_USAGE = 2
 from ghoststereo._cli_util import OneLineParser as _Parser, UsageError  # noqa: E402  (shared with train/evaluate)
 from ghoststereo._cli_util import non_negative_int as _non_negative_int  # noqa: E402
 from ghoststereo._cli_util import positive_int as _positive_int  # noqa: E402
+from ghoststereo._cli_util import unit_fraction as _unit_fraction  # noqa: E402
 
 
 
@@ -63,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-disp", type=_positive_int, metavar="N",
                     help="disparity range in px (default 192; for the network a multiple of 32, at most the "
                          "checkpoint's: a smaller range is faster, but cannot find larger disparities)")
-    pr.add_argument("--scale", type=float, default=1.0, metavar="S",
+    pr.add_argument("--scale", type=_unit_fraction, default=1.0, metavar="S",
                     help="run on the pair resized by S in (0, 1] and bring the disparity back to full size (for pairs "
                          "whose disparities exceed the search range, e.g. 0.5 covers 2x max-disp; default 1)")
     pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
@@ -165,8 +166,6 @@ def _cmd_predict(args) -> int:
     if args.ply and calib is None:
         raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
     predict.precheck_pairs(pairs)
-    if not 0 < args.scale <= 1:
-        raise ValueError(f"scale: expected a number in (0, 1], got {args.scale:g}")
     _set_threads(args.threads)
     if args.method == "sgbm":
         if args.checkpoint:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import itertools
+import numbers
 import os
 import re
 import sys
@@ -77,71 +78,104 @@ def _images_in(folder: Path) -> Dict[str, Path]:
     return {p.name: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS}
 
 
-def _wildcard_regex(pattern: str) -> "re.Pattern[str]":
-    """``pattern`` as a regex with one group per wildcard (``*``, ``?``, ``[...]``), as glob reads it."""
-    out, i = [], 0
-    while i < len(pattern):
+def _wildcard_regex(pattern: str) -> Optional["re.Pattern[str]"]:
+    """``pattern`` as a regex with one group per wildcard (``*``, ``?``, ``[...]``), read as glob reads
+    it; None for a pattern the translation cannot express (the caller then pairs in sorted order)."""
+    # glob's results never hold a doubled separator, whatever the pattern had (a leading // stays)
+    pattern = re.sub("(?<=.)/{2,}", "/", pattern)
+    out, i, n = [], 0, len(pattern)
+    while i < n:
         c = pattern[i]
+        i += 1
         if c == "*":
-            while i + 1 < len(pattern) and pattern[i + 1] == "*":
+            while i < n and pattern[i] == "*":
                 i += 1  # without recursive=True glob reads ** as *
             out.append("([^/]*)")
         elif c == "?":
             out.append("([^/])")
         elif c == "[":
-            j = pattern.find("]", i + 2 if pattern[i + 1:i + 2] in ("!", "]") else i + 1)
-            if j < 0:
+            j = i  # fnmatch's scan: a leading ! negates, then a leading ] is a member
+            if j < n and pattern[j] == "!":
+                j += 1
+            if j < n and pattern[j] == "]":
+                j += 1
+            while j < n and pattern[j] != "]":
+                j += 1
+            if j >= n:
                 out.append(re.escape(c))
-            else:
-                body = pattern[i + 1:j]
-                body = "^" + body[1:] if body.startswith("!") else body
-                out.append("([" + body.replace("\\", "\\\\") + "])")
-                i = j
+                continue
+            body, i = pattern[i:j], j + 1
+            negate = body.startswith("!")
+            body = re.sub(r"([\\&~|\[^])", r"\\\1", body[1:] if negate else body)
+            out.append("([" + ("^" if negate else "") + body + "])")
         else:
             out.append(re.escape(c))
-        i += 1
-    return re.compile("".join(out))
+    try:
+        return re.compile("".join(out))
+    except re.error:
+        return None
 
 
 def _wildcard_keys(pattern: str, paths: Sequence[str]) -> Dict[tuple, str]:
     rx = _wildcard_regex(pattern)
     keys = {}
     for p in paths:
-        m = rx.fullmatch(p)
-        keys[m.groups() if m else (p,)] = p
+        m = rx.fullmatch(p) if rx is not None else None
+        keys[m.groups() if m else ("\0", p)] = p
     return keys
+
+
+def _reduced_keys(keys: Dict[tuple, str]) -> Dict[tuple, str]:
+    """The keys without what all of one side's files share: wildcards that matched the same text
+    everywhere, and each wildcard's common prefix and suffix (``L_007`` -> ``7`` beside ``L_012``).
+    Empty when that would make two files' keys equal."""
+    cols = list(zip(*keys))
+    if not cols or any(len(k) != len(cols) for k in keys):
+        return {}
+    kept = []
+    for col in cols:
+        if len(set(col)) == 1:
+            continue
+        pre = len(os.path.commonprefix(list(col)))
+        suf = len(os.path.commonprefix([v[pre:][::-1] for v in col]))
+        kept.append([v[pre:len(v) - suf] for v in col])
+    reduced = {tuple(vals): path for vals, path in zip(zip(*kept), keys.values())} if kept else {}
+    return reduced if len(reduced) == len(keys) else {}
+
+
+def _match_keys(lk: Dict[tuple, str], rk: Dict[tuple, str], left: str, right: str) -> List[Tuple[Path, Path]]:
+    for lonely, mine, theirs in ((lk, "right", right), (rk, "left", left)):
+        other = rk if lonely is lk else lk
+        missing = [k for k in lonely if k not in other]
+        if missing:
+            raise ValueError(f"{mine}: pattern {theirs!r} has no file to pair with {lonely[missing[0]]} (its "
+                             f"wildcards matched {'/'.join(missing[0])!r})"
+                             + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+    return [(Path(lk[k]), Path(rk[k])) for k in lk]
 
 
 def _pair_globs(left: str, right: str) -> List[Tuple[Path, Path]]:
     """Pair two glob patterns' files by what their wildcards matched (``scenes/*/im0.png`` with
-    ``scenes/*/im1.png``, ``L/L_*.png`` with ``R/R_*.png``): a file missing on one side is an
-    error, not a shifted pairing. Where the wildcards match different text on the two sides
-    (``L/*.png`` over ``L_001.png``, ``R/*.png`` over ``R_001.png``) the files pair in sorted
-    order, with a warning."""
+    ``scenes/*/im1.png``, ``L/L_*.png`` with ``R/R_*.png``; ``L/*.png`` over ``L_007.png`` with
+    ``R/*.png`` over ``R_007.png``, once what all of one side's names share is set aside): a file
+    missing on one side is an error, not a shifted pairing. Where no file's key finds a partner
+    the files pair in sorted order, with a warning."""
     ls, rs = sorted(glob.glob(left)), sorted(glob.glob(right))
     if not ls:
         raise ValueError(f"left: pattern {left!r} matches no file")
     if not rs:
         raise ValueError(f"right: pattern {right!r} matches 0 files, expected {len(ls)} like the left pattern")
     lk, rk = _wildcard_keys(left, ls), _wildcard_keys(right, rs)
-    common = lk.keys() & rk.keys()
-    if common:
-        lonely_l = [k for k in lk if k not in rk]
-        lonely_r = [k for k in rk if k not in lk]
-        if lonely_l:
-            raise ValueError(f"right: pattern {right!r} has no file to pair with {lk[lonely_l[0]]} (its wildcards "
-                             f"matched {'/'.join(lonely_l[0])!r})"
-                             + (f" (and {len(lonely_l) - 1} more)" if len(lonely_l) > 1 else ""))
-        if lonely_r:
-            raise ValueError(f"left: pattern {left!r} has no file to pair with {rk[lonely_r[0]]} (its wildcards "
-                             f"matched {'/'.join(lonely_r[0])!r})"
-                             + (f" (and {len(lonely_r) - 1} more)" if len(lonely_r) > 1 else ""))
-        return [(Path(lk[k]), Path(rk[k])) for k in lk]
+    if lk.keys() & rk.keys():
+        return _match_keys(lk, rk, left, right)
+    lr, rr = _reduced_keys(lk), _reduced_keys(rk)
+    if lr.keys() & rr.keys():
+        return _match_keys(lr, rr, left, right)
     if len(ls) != len(rs):
         raise ValueError(f"right: pattern {right!r} matches {len(rs)} files, expected {len(ls)} like the left pattern")
-    warnings.warn(f"left, right: the patterns' wildcards matched different text on the two sides (e.g. "
-                  f"{ls[0]!r} and {rs[0]!r}), so the {len(ls)} files pair in sorted order; give --list FILE "
-                  "to pair them explicitly", stacklevel=3)
+    warnings.warn(f"left, right: no file's name pairs with one on the other side by what the patterns' wildcards "
+                  f"matched (e.g. {ls[0]!r} and {rs[0]!r}), so the {len(ls)} files pair in sorted order; give "
+                  "--list FILE to pair them explicitly", stacklevel=3)
     return [(Path(a), Path(b)) for a, b in zip(ls, rs)]
 
 
@@ -276,7 +310,7 @@ class Method:
 
     name: str
     fn: Callable[[np.ndarray, np.ndarray], np.ndarray]
-    max_disp: int
+    max_disp: float  # the search range in the input's pixels (the colour PNG's range)
     notes: List[str] = field(default_factory=list)
 
 
@@ -340,20 +374,25 @@ def scaled_method(method: Method, scale: float) -> Method:
     ``2 * max_disp`` input pixels at about a quarter of the work."""
     from ghoststereo.data.transforms import resize_image, upsample_disparity
 
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale <= 1:
+    if isinstance(scale, bool) or not isinstance(scale, numbers.Real) or not 0 < scale <= 1:
         raise ValueError(f"scale: expected a number in (0, 1], got {scale!r}")
     if scale == 1:
         return method
+    scale = float(scale)
 
     def fn(left, right):
         h, w = left.shape[:2]
         size = (max(1, round(h * scale)), max(1, round(w * scale)))
-        disp = method.fn(resize_image(left, size), resize_image(right, size))
+        try:
+            disp = method.fn(resize_image(left, size), resize_image(right, size))
+        except ValueError as e:
+            raise ValueError(f"scale: {e} (at scale {scale:g} the {w}x{h} pair is {size[1]}x{size[0]})") from None
         return upsample_disparity(disp, (h, w))
 
     return Method(f"{method.name} at scale {scale:g}", fn, method.max_disp / scale,
                   method.notes + [f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back "
-                                  f"to the input's size and pixels (search range about {method.max_disp / scale:.0f} px)"])
+                                  f"to the input's size and pixels (search range about {method.max_disp / scale:.0f} "
+                                  f"px; pixel counts in the notes above are the resized pair's: divide by {scale:g})"])
 
 
 def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.ndarray, np.ndarray]:

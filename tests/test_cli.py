@@ -110,7 +110,7 @@ def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(
         assert im.size == (240, 80) and im.text["disparity_vmax"] == "64"
     for bad in ("0", "1.5", "-0.5", "nan"):
         rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--method", "sgbm", "--scale", bad], capsys)
-        assert rc != 0 and "scale: expected a number in (0, 1]" in _error_line(err)
+        assert rc == cli.EXIT_USAGE and "--scale: expected a number in (0, 1]" in _error_line(err)
     _assert_nothing_written(tmp_path / "x")
 
 

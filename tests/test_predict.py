@@ -82,16 +82,65 @@ def test_glob_patterns_pair_by_what_the_wildcards_matched(tmp_path):
         predict.discover_pairs(left, right)
 
 
-def test_glob_patterns_whose_wildcards_differ_pair_in_sorted_order_with_a_warning(tmp_path):
-    for n in ("001", "002"):
+def test_glob_keys_pair_once_what_each_side_shares_is_set_aside(tmp_path):
+    # L/*.png over L_001.png and R/*.png over R_001.png: the wildcards match L_001 and R_001, which
+    # pair once each side's common prefix is set aside; a missing file is still named
+    for n in ("001", "002", "010"):
         _img(tmp_path / "L" / f"L_{n}.png")
+    for n in ("001", "003", "010"):
         _img(tmp_path / "R" / f"R_{n}.png")
+    left, right = str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png")
+    with pytest.raises(ValueError, match=r"no file to pair with .*L_002\.png"):
+        predict.discover_pairs(left, right)
+    (tmp_path / "R" / "R_003.png").unlink()
+    _img(tmp_path / "R" / "R_002.png")
+    pairs = predict.discover_pairs(left, right)
+    assert [(a.name, b.name) for a, b in pairs] == [("L_001.png", "R_001.png"), ("L_002.png", "R_002.png"),
+                                                    ("L_010.png", "R_010.png")]
+    # a wildcard that differs between the sides by design (im[0] vs im[1]) is set aside too
+    for scene in ("A", "B"):
+        for v in "01":
+            _img(tmp_path / "s" / scene / f"im{v}.png")
+    pairs = predict.discover_pairs(str(tmp_path / "s" / "*" / "im[0].png"), str(tmp_path / "s" / "*" / "im[1].png"))
+    assert [(a.parent.name, a.name, b.parent.name, b.name) for a, b in pairs] == [
+        ("A", "im0.png", "A", "im1.png"), ("B", "im0.png", "B", "im1.png")]
+
+
+def test_glob_patterns_with_no_common_key_pair_in_sorted_order_with_a_warning(tmp_path):
+    for a, b in (("left_x", "right_p"), ("left_y", "right_q")):
+        _img(tmp_path / "L" / f"{a}.png")
+        _img(tmp_path / "R" / f"{b}.png")
     with pytest.warns(UserWarning, match="pair in sorted order"):
         pairs = predict.discover_pairs(str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"))
-    assert [(a.name, b.name) for a, b in pairs] == [("L_001.png", "R_001.png"), ("L_002.png", "R_002.png")]
-    _img(tmp_path / "R" / "R_003.png")
+    assert [(a.name, b.name) for a, b in pairs] == [("left_x.png", "right_p.png"), ("left_y.png", "right_q.png")]
+    _img(tmp_path / "R" / "right_r.png")
     with pytest.raises(ValueError, match="matches 3 files, expected 2"):
         predict.discover_pairs(str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"))
+
+
+def test_glob_pairing_survives_doubled_slashes_and_odd_brackets(tmp_path):
+    for scene, views in (("A", "01"), ("B", "0"), ("C", "01"), ("D", "1")):
+        for v in views:
+            _img(tmp_path / "s" / scene / f"im{v}.png")
+    # glob's results have single slashes whatever the pattern had: the keys must still match
+    with pytest.raises(ValueError, match=r"no file to pair with .*B.im0\.png"):
+        predict.discover_pairs(f"{tmp_path}/s//*/im0.png", f"{tmp_path}/s/*//im1.png")
+    (tmp_path / "s" / "B" / "im1.png").write_bytes((tmp_path / "s" / "A" / "im1.png").read_bytes())
+    (tmp_path / "s" / "D" / "im1.png").unlink()
+    (tmp_path / "s" / "D").rmdir()
+    pairs = predict.discover_pairs(f"{tmp_path}/s//*/im0.png", f"{tmp_path}/s/*/im1.png")
+    assert [a.parent.name for a, _ in pairs] == ["A", "B", "C"] and all(a.parent == b.parent for a, b in pairs)
+    # a folder named with brackets, escaped as glob.escape writes it: no error, no warning
+    import glob as _glob
+    import warnings as _warnings
+
+    for v in "01":
+        _img(tmp_path / "run[1]" / "x" / f"im{v}.png")
+    base = _glob.escape(str(tmp_path / "run[1]"))
+    with _warnings.catch_warnings():
+        _warnings.simplefilter("error")
+        pairs = predict.discover_pairs(base + "/*/im0.png", base + "/*/im1.png")
+    assert [(a.name, b.name) for a, b in pairs] == [("im0.png", "im1.png")]
 
 
 @pytest.mark.parametrize("pattern,path,groups", [
@@ -99,12 +148,21 @@ def test_glob_patterns_whose_wildcards_differ_pair_in_sorted_order_with_a_warnin
     ("a/**.png", "a/x.png", ("x",)),
     ("a/?_[0-9][!a].p[n]g", "a/q_7b.png", ("q", "7", "b", "n")),
     ("a/[]x]/*.png", "a/]/k.png", ("]", "k")),
+    ("a/[!]x]b", "a/qb", ("q",)),
+    ("a/[^&]b", "a/^b", ("^",)),
+    ("a/[[]b", "a/[b", ("[",)),
+    ("a//*.png", "a/k.png", ("k",)),
     ("a/im(1)+.png", "a/im(1)+.png", ()),
 ])
 def test_wildcard_regex_captures_each_wildcard(pattern, path, groups):
     m = predict._wildcard_regex(pattern).fullmatch(path)
     assert m is not None and m.groups() == groups
+
+
+def test_wildcard_regex_stops_at_folders_and_gives_up_on_what_it_cannot_express():
     assert predict._wildcard_regex("a/*.png").fullmatch("a/b/c.png") is None  # * stops at a folder
+    assert predict._wildcard_regex("a/[!]x]b").fullmatch("a/xb") is None
+    assert predict._wildcard_regex("a/[z-a].png") is None  # a reversed range: sorted-order pairing instead
 
 
 def test_list_file_relative_to_its_folder(tmp_path):

@@ -108,8 +108,12 @@ def downscale_disparity(disp: np.ndarray, factor: int) -> np.ndarray:
 
 
 def resize_image(image: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
-    """uint8 (H, W) or (H, W, C) image at ``size`` = (h, w): area means when shrinking (each output pixel
-    averages the input area it covers, no aliasing), bilinear when growing; rounded back to uint8."""
+    """uint8 (H, W) or (H, W, C) image at ``size`` = (h, w), rounded back to uint8.
+
+    Shrinking: each output pixel is the mean of the whole input pixels its window touches (adaptive
+    average pooling: exact k x k block means for an integer factor k; for other ratios the windows
+    can overlap by a pixel, a slight blur and up to half an input pixel of offset, the same in both
+    views of a pair). Growing: bilinear with pixel centres aligned."""
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim not in (2, 3):
         raise ValueError(f"image: expected a uint8 (H, W) or (H, W, C) array, got {image.dtype} {image.shape}")
