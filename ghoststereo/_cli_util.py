@@ -32,6 +32,17 @@ def _int_at_least(text: str, low: int, what: str) -> int:
     return v
 
 
+def non_negative_float(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not 0 <= v < float("inf"):  # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
 def unit_fraction(text: str) -> float:
     """argparse type: a number in (0, 1]."""
     try:

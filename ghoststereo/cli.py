@@ -29,6 +29,7 @@ EXIT_USAGE = 2
 from ghoststereo._cli_util import OneLineParser as _Parser, UsageError  # noqa: E402  (shared with train/evaluate)
 from ghoststereo._cli_util import non_negative_int as _non_negative_int  # noqa: E402
 from ghoststereo._cli_util import positive_int as _positive_int  # noqa: E402
+from ghoststereo._cli_util import non_negative_float as _non_negative_float  # noqa: E402
 from ghoststereo._cli_util import unit_fraction as _unit_fraction  # noqa: E402
 
 
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-disp", type=_positive_int, metavar="N",
                     help="disparity range in px (default 192; for the network a multiple of 32, at most the "
                          "checkpoint's: a smaller range is faster, but cannot find larger disparities)")
+    pr.add_argument("--lr-check", type=_non_negative_float, metavar="TAU",
+                    help="left-right consistency check: run again on the mirrored, swapped pair and mark pixels whose "
+                         "two views disagree by more than TAU px as unknown (occlusions, mismatches; twice the time)")
     pr.add_argument("--scale", type=_unit_fraction, default=1.0, metavar="S",
                     help="run on the pair resized by S in (0, 1] and bring the disparity back to full size (for pairs "
                          "whose disparities exceed the search range, e.g. 0.5 covers 2x max-disp; default 1)")
@@ -178,6 +182,9 @@ def _cmd_predict(args) -> int:
     else:
         method = predict.ghoststereo_method(predict.build_model(args.checkpoint, args.max_disp, args.device),
                                             bf16=args.bf16)
+    if args.lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
+        method = predict.lr_checked_method(method, args.lr_check * args.scale)
+        print(method.notes[-1], file=sys.stderr)
     if args.scale != 1:
         method = predict.scaled_method(method, args.scale)
         print(method.notes[-1], file=sys.stderr)

@@ -18,7 +18,7 @@ import numpy as np
 
 __all__ = [
     "Calibration", "disparity_to_depth", "disparity_to_points", "write_ply", "read_ply",
-    "calibration_from_middlebury", "calibration_from_kitti", "load_calibration",
+    "calibration_from_middlebury", "calibration_from_kitti", "load_calibration", "left_right_consistent",
 ]
 
 PathLike = Union[str, Path]
@@ -88,6 +88,32 @@ def disparity_to_depth(disp, focal_px: float, baseline: float, doffs: float = 0.
     depth = np.full(d.shape, np.inf, dtype=np.float64)
     depth[ok] = focal_px * baseline / d[ok]
     return depth.astype(np.float32)
+
+
+def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray:
+    """Where the left view's disparity agrees with the right view's at its match (bool, H x W).
+
+    Left pixel x matches right pixel x - d_left(x) (rounded to the nearest column); it passes when
+    both disparities there are finite and differ by at most ``tau`` px. Pixels whose match falls
+    outside the right image, or on an unknown right disparity, fail: occluded and out-of-view pixels
+    are the usual failures. ``disp_right`` is right-referenced (its pixel x matches left x + d).
+    """
+    dl = np.asarray(disp_left, dtype=np.float64)
+    dr = np.asarray(disp_right, dtype=np.float64)
+    if dl.ndim != 2:
+        raise ValueError(f"disp_left: expected an (H, W) map, got shape {dl.shape}")
+    if dr.shape != dl.shape:
+        raise ValueError(f"disp_right: expected the shape of disp_left {dl.shape}, got {dr.shape}")
+    if not (isinstance(tau, numbers.Real) and not isinstance(tau, bool) and tau >= 0):
+        raise ValueError(f"tau: expected a number >= 0, got {tau!r}")
+    h, w = dl.shape
+    known = np.isfinite(dl)
+    xr = np.round(np.arange(w)[None, :] - np.where(known, dl, 0.0))
+    inside = known & (xr >= 0) & (xr <= w - 1)
+    cols = np.clip(xr, 0, w - 1).astype(np.int64)
+    at_match = np.take_along_axis(dr, cols, axis=1)
+    with np.errstate(invalid="ignore"):  # inf - inf where both are unknown: masked out anyway
+        return inside & np.isfinite(at_match) & (np.abs(dl - at_match) <= tau)
 
 
 def disparity_to_points(disp, calib: Calibration, image=None, valid=None,

@@ -367,6 +367,26 @@ def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = Non
                    "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"])
 
 
+def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
+    """``method`` with a left-right consistency check: it runs a second time on the mirrored,
+    swapped pair, which gives the right view's disparity, and left pixels whose match disagrees by
+    more than ``tau`` px (``geometry.left_right_consistent``) become unknown (+inf): mostly
+    occlusions, the image's left border and mismatches. Twice the time."""
+    if isinstance(tau, bool) or not isinstance(tau, numbers.Real) or not tau >= 0:
+        raise ValueError(f"lr_check: expected a number of pixels >= 0, got {tau!r}")
+    tau = float(tau)
+
+    def fn(left, right):
+        disp = method.fn(left, right)
+        mirrored = method.fn(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
+        ok = geometry.left_right_consistent(disp, mirrored[:, ::-1], tau)
+        return np.where(ok, disp, np.float32(np.inf)).astype(np.float32, copy=False)
+
+    return Method(f"{method.name} with a left-right check", fn, method.max_disp,
+                  method.notes + [f"left-right check: pixels whose two views disagree by more than {tau:g} px are "
+                                  "unknown: +inf (PFM/npy), 0 (KITTI PNG), black (colour); twice the time"])
+
+
 def scaled_method(method: Method, scale: float) -> Method:
     """``method`` run on the pair resized by ``scale`` (0 < scale <= 1; area means), its disparity
     brought back to the input's size and pixels (``data.transforms.upsample_disparity``). For pairs

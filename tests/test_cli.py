@@ -108,10 +108,34 @@ def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(
     assert np.median(d[est]) == pytest.approx(14.0, abs=0.5)
     with Image.open(tmp_path / "o" / "scene_left_color.png") as im:
         assert im.size == (240, 80) and im.text["disparity_vmax"] == "64"
+    # with a left-right check as well: the check runs on the resized pair, unknown pixels stay unknown
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "lr", "--method", "sgbm", "--max-disp", 32, "--scale", 0.5,
+                       "--lr-check", 2, "--format", "npy"], capsys)
+    assert rc == 0, err
+    d2 = np.load(tmp_path / "lr" / "scene_left.npy")
+    assert d2.shape == (80, 240) and not np.isfinite(d2[:, :14]).any()
+    assert np.isfinite(d2[:, 100:160]).mean() > 0.8 and np.median(d2[np.isfinite(d2)]) == pytest.approx(14.0, abs=0.5)
     for bad in ("0", "1.5", "-0.5", "nan"):
         rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--method", "sgbm", "--scale", bad], capsys)
         assert rc == cli.EXIT_USAGE and "--scale: expected a number in (0, 1]" in _error_line(err)
     _assert_nothing_written(tmp_path / "x")
+
+
+def test_predict_lr_check_marks_the_unmatched_border_unknown(tmp_path, capsys):
+    lp, rp = _pair(tmp_path, h=60, w=120, shift=7)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32,
+                       "--lr-check", 1, "--format", "npy"], capsys)
+    assert rc == 0, err
+    assert "left-right check" in err
+    d = np.load(tmp_path / "o" / "scene_left.npy")
+    est = np.isfinite(d)
+    assert not est[:, :7].any()  # their matches leave the right image
+    # SGBM leaves its left border unsearched: in the mirrored run that is the right view's last 32
+    # columns, so left pixels matching there are unknown too
+    assert est[:, 40:90].mean() > 0.8 and not est[:, 100:].any()
+    assert np.median(d[est]) == pytest.approx(7.0, abs=0.25)
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--method", "sgbm", "--lr-check", "-1"], capsys)
+    assert rc == cli.EXIT_USAGE and "--lr-check: expected a number >= 0" in _error_line(err)
 
 
 def test_rgba_and_16_bit_inputs(tmp_path, capsys):

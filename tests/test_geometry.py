@@ -187,3 +187,25 @@ def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
     np.testing.assert_allclose(np.sort(p2[:, 2]), np.sort(500 * 0.1 / disp[np.isfinite(disp) & (disp > 0) & (xs - disp >= 0)]), rtol=1e-5)
     rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--focal", "500", "--ply"])
     assert rc == cli.EXIT_INPUT and "go together" in capsys.readouterr().err
+
+
+def test_left_right_consistent_by_hand():
+    from ghoststereo.geometry import left_right_consistent
+
+    dl = np.full((2, 10), 3.0)
+    dr = np.full((2, 10), 3.0)
+    ok = left_right_consistent(dl, dr, 1.0)
+    assert not ok[:, :3].any() and ok[:, 3:].all()  # left x < 3 matches outside the right image
+    dr[0, 5] = 4.5  # left pixel 8 matches right column 5
+    dl[1, 6] = np.inf
+    dr[1, 2] = np.nan  # left pixel 5 of row 1 matches right column 2
+    ok = left_right_consistent(dl, dr, 1.0)
+    assert not ok[0, 8] and ok[0, 7] and ok[0, 9]
+    assert not ok[1, 6] and not ok[1, 5] and ok[1, 4]
+    assert left_right_consistent(dl, dr, 1.5)[0, 8]  # |3 - 4.5| <= tau passes
+    dl2 = np.full((1, 6), 2.4)  # 2.4 rounds to 2: left x = 2 matches right 0
+    assert left_right_consistent(dl2, np.full((1, 6), 2.0), 0.5)[0].tolist() == [False, False, True, True, True, True]
+    with pytest.raises(ValueError, match="disp_right: expected the shape"):
+        left_right_consistent(dl, dr[:, :5])
+    with pytest.raises(ValueError, match="tau: expected"):
+        left_right_consistent(dl, dr, -1)

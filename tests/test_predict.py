@@ -313,3 +313,30 @@ def test_scaled_network_keeps_shape_on_odd_sizes():
     left = rng.integers(0, 256, (45, 77, 3), dtype=np.uint8)
     disp = method.fn(left, np.roll(left, -4, axis=1))
     assert disp.shape == (45, 77) and np.isfinite(disp).all()
+
+
+def test_lr_checked_method_runs_the_mirrored_swapped_pair_and_drops_disagreeing_pixels():
+    calls = []
+
+    def fake(left, right):
+        calls.append((left, right))
+        d = np.full(left.shape[:2], 4.0, np.float32)
+        if len(calls) == 1:
+            d[2, 10] = 9.0  # left pixel (2, 10) disagrees with the right view at its match
+        return d
+
+    m = predict.lr_checked_method(predict.Method("fake", fake, 64), 1.0)
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (5, 16, 3), dtype=np.uint8)
+    right = rng.integers(0, 256, (5, 16, 3), dtype=np.uint8)
+    disp = m.fn(left, right)
+    np.testing.assert_array_equal(calls[1][0], right[:, ::-1])  # the second run: mirrored right as its left
+    np.testing.assert_array_equal(calls[1][1], left[:, ::-1])
+    assert np.isinf(disp[:, :4]).all() and np.isinf(disp[2, 10])  # out of view; inconsistent
+    rest = np.ones(disp.shape, bool)
+    rest[:, :4] = False
+    rest[2, 10] = False
+    np.testing.assert_array_equal(disp[rest], 4.0)
+    for bad in (-1, float("nan"), True):
+        with pytest.raises(ValueError, match="lr_check: expected"):
+            predict.lr_checked_method(m, bad)
