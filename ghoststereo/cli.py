@@ -184,7 +184,10 @@ def _cmd_predict(args) -> int:
                                             bf16=args.bf16)
     if args.lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
         method = predict.lr_checked_method(method, args.lr_check * args.scale)
-        print(method.notes[-1], file=sys.stderr)
+        print(method.notes[-1] if args.scale == 1 else
+              f"left-right check: pixels whose two views disagree by more than {args.lr_check:g} px of the input "
+              f"({args.lr_check * args.scale:g} px of the pair at scale {args.scale:g}) are unknown; twice the time",
+              file=sys.stderr)
     if args.scale != 1:
         method = predict.scaled_method(method, args.scale)
         print(method.notes[-1], file=sys.stderr)

@@ -93,10 +93,13 @@ def disparity_to_depth(disp, focal_px: float, baseline: float, doffs: float = 0.
 def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray:
     """Where the left view's disparity agrees with the right view's at its match (bool, H x W).
 
-    Left pixel x matches right pixel x - d_left(x) (rounded to the nearest column); it passes when
-    both disparities there are finite and differ by at most ``tau`` px. Pixels whose match falls
-    outside the right image, or on an unknown right disparity, fail: occluded and out-of-view pixels
-    are the usual failures. ``disp_right`` is right-referenced (its pixel x matches left x + d).
+    Left pixel x matches right position x - d_left(x); the right disparity there is interpolated
+    linearly between its two columns (the nearer one alone when the other is unknown), and the
+    pixel passes when it is known and differs from d_left by at most ``tau`` px. Interpolating
+    rather than rounding keeps a consistent slanted surface consistent at small ``tau`` (a run on a
+    downscaled pair checks at ``tau`` times the scale). Matches outside the right image, or next to
+    unknown right disparities only, fail: occluded and out-of-view pixels are the usual failures.
+    ``disp_right`` is right-referenced (its pixel x matches left x + d).
     """
     dl = np.asarray(disp_left, dtype=np.float64)
     dr = np.asarray(disp_right, dtype=np.float64)
@@ -108,11 +111,19 @@ def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray
         raise ValueError(f"tau: expected a number >= 0, got {tau!r}")
     h, w = dl.shape
     known = np.isfinite(dl)
-    xr = np.round(np.arange(w)[None, :] - np.where(known, dl, 0.0))
-    inside = known & (xr >= 0) & (xr <= w - 1)
-    cols = np.clip(xr, 0, w - 1).astype(np.int64)
-    at_match = np.take_along_axis(dr, cols, axis=1)
-    with np.errstate(invalid="ignore"):  # inf - inf where both are unknown: masked out anyway
+    xs = np.arange(w)[None, :] - np.where(known, dl, 0.0)
+    inside = known & (xs >= 0) & (xs <= w - 1)
+    xs = np.clip(xs, 0, w - 1)
+    c0 = np.floor(xs).astype(np.int64)
+    c1 = np.minimum(c0 + 1, w - 1)
+    t = xs - c0
+    r0 = np.take_along_axis(dr, c0, axis=1)
+    r1 = np.take_along_axis(dr, c1, axis=1)
+    k0, k1 = np.isfinite(r0), np.isfinite(r1)
+    with np.errstate(invalid="ignore"):  # inf * 0 and inf - inf where values are unknown: masked below
+        both = (1 - t) * np.where(k0, r0, 0.0) + t * np.where(k1, r1, 0.0)
+        nearer = np.where(t < 0.5, r0, r1)
+        at_match = np.where(k0 & k1, both, nearer)
         return inside & np.isfinite(at_match) & (np.abs(dl - at_match) <= tau)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import glob
 import itertools
+import math
 import numbers
 import os
 import re
@@ -312,6 +313,7 @@ class Method:
     fn: Callable[[np.ndarray, np.ndarray], np.ndarray]
     max_disp: float  # the search range in the input's pixels (the colour PNG's range)
     notes: List[str] = field(default_factory=list)
+    left_border: int = 0  # columns on the left that get no (or a partial) search: SGBM's numDisparities
 
 
 def ghoststereo_method(model, optimize: bool = True, bf16: bool = False) -> Method:
@@ -364,7 +366,7 @@ def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = Non
 
     return Method("sgbm", fn, md,
                   [f"SGBM: numDisparities {border}, block 5; the leftmost {border} columns get no or partial search, "
-                   "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"])
+                   "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"], left_border=border)
 
 
 def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
@@ -376,15 +378,24 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
         raise ValueError(f"lr_check: expected a number of pixels >= 0, got {tau!r}")
     tau = float(tau)
 
+    pad = int(method.left_border)
+    width = ((0, 0), (pad, 0)) + ((0, 0),)  # left-edge replicate columns, for (H, W, C) images
+
     def fn(left, right):
         disp = method.fn(left, right)
-        mirrored = method.fn(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
-        ok = geometry.left_right_consistent(disp, mirrored[:, ::-1], tau)
+        # the mirrored run's unsearched left border would be the right view's last columns: give it
+        # replicated columns to spend there instead, and crop them off
+        ml, mr = (np.pad(im[:, ::-1], width[:im.ndim], mode="edge") for im in (right, left))
+        mirrored = method.fn(np.ascontiguousarray(ml), np.ascontiguousarray(mr))
+        if mirrored.shape != ml.shape[:2]:
+            raise RuntimeError(f"{method.name} returned shape {mirrored.shape} for a {ml.shape[:2]} image")
+        ok = geometry.left_right_consistent(disp, mirrored[:, pad:][:, ::-1], tau)
         return np.where(ok, disp, np.float32(np.inf)).astype(np.float32, copy=False)
 
     return Method(f"{method.name} with a left-right check", fn, method.max_disp,
                   method.notes + [f"left-right check: pixels whose two views disagree by more than {tau:g} px are "
-                                  "unknown: +inf (PFM/npy), 0 (KITTI PNG), black (colour); twice the time"])
+                                  "unknown: +inf (PFM/npy), 0 (KITTI PNG), black (colour); twice the time"],
+                  left_border=method.left_border)
 
 
 def scaled_method(method: Method, scale: float) -> Method:
@@ -409,10 +420,11 @@ def scaled_method(method: Method, scale: float) -> Method:
             raise ValueError(f"scale: {e} (at scale {scale:g} the {w}x{h} pair is {size[1]}x{size[0]})") from None
         return upsample_disparity(disp, (h, w))
 
-    return Method(f"{method.name} at scale {scale:g}", fn, method.max_disp / scale,
-                  method.notes + [f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back "
-                                  f"to the input's size and pixels (search range about {method.max_disp / scale:.0f} "
-                                  f"px; pixel counts in the notes above are the resized pair's: divide by {scale:g})"])
+    note = (f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back to the input's size "
+            f"and pixels (search range about {method.max_disp / scale:.0f} px; pixel counts in the notes above are "
+            f"the resized pair's: divide by {scale:g})")
+    return Method(f"{method.name} at scale {scale:g}", fn, method.max_disp / scale, method.notes + [note],
+                  left_border=math.ceil(method.left_border / scale))
 
 
 def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.ndarray, np.ndarray]:

@@ -130,12 +130,36 @@ def test_predict_lr_check_marks_the_unmatched_border_unknown(tmp_path, capsys):
     d = np.load(tmp_path / "o" / "scene_left.npy")
     est = np.isfinite(d)
     assert not est[:, :7].any()  # their matches leave the right image
-    # SGBM leaves its left border unsearched: in the mirrored run that is the right view's last 32
-    # columns, so left pixels matching there are unknown too
-    assert est[:, 40:90].mean() > 0.8 and not est[:, 100:].any()
+    # SGBM leaves its left border unsearched; the mirrored run gets replicated columns for it, so the
+    # right view's last columns, where the image's right edge matches, are estimated too
+    assert est[:, 40:].mean() > 0.8 and est[:, 100:].mean() > 0.8
     assert np.median(d[est]) == pytest.approx(7.0, abs=0.25)
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--method", "sgbm", "--lr-check", "-1"], capsys)
-    assert rc == cli.EXIT_USAGE and "--lr-check: expected a number >= 0" in _error_line(err)
+    assert rc == cli.EXIT_USAGE and "--lr-check: expected a finite number >= 0" in _error_line(err)
+
+
+def test_predict_lr_check_tau_is_in_input_pixels_at_any_scale(tmp_path, capsys, monkeypatch):
+    # a fake method whose two views differ by 0.75 px of the pair it sees: at scale 0.5 that is
+    # 1.5 px of the input, so --lr-check 1 drops every pixel and --lr-check 2 keeps them
+    def fake_sgbm(max_disp=None, log=None):
+        n = []
+
+        def fn(left, right):
+            n.append(1)
+            return np.full(left.shape[:2], 4.0 if len(n) % 2 else 4.75, np.float32)
+
+        return predict.Method("fake", fn, 32)
+
+    monkeypatch.setattr(predict, "sgbm_method", fake_sgbm)
+    lp, rp = _pair(tmp_path, h=40, w=80)
+    for tau, known in ((1, False), (2, True)):
+        rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / str(tau), "--method", "sgbm", "--scale", 0.5,
+                           "--lr-check", tau, "--format", "npy"], capsys)
+        assert rc == 0, err
+        d = np.load(tmp_path / str(tau) / "scene_left.npy")
+        fin = np.isfinite(d[:, 20:])
+        assert fin.all() if known else not fin.any()
+        assert "px of the input" in err
 
 
 def test_rgba_and_16_bit_inputs(tmp_path, capsys):

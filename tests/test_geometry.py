@@ -203,9 +203,31 @@ def test_left_right_consistent_by_hand():
     assert not ok[0, 8] and ok[0, 7] and ok[0, 9]
     assert not ok[1, 6] and not ok[1, 5] and ok[1, 4]
     assert left_right_consistent(dl, dr, 1.5)[0, 8]  # |3 - 4.5| <= tau passes
-    dl2 = np.full((1, 6), 2.4)  # 2.4 rounds to 2: left x = 2 matches right 0
-    assert left_right_consistent(dl2, np.full((1, 6), 2.0), 0.5)[0].tolist() == [False, False, True, True, True, True]
+    dl2 = np.full((1, 6), 2.4)  # left x = 2 matches right -0.4: outside, although it rounds to column 0
+    assert left_right_consistent(dl2, np.full((1, 6), 2.0), 0.5)[0].tolist() == [False, False, False, True, True, True]
     with pytest.raises(ValueError, match="disp_right: expected the shape"):
         left_right_consistent(dl, dr[:, :5])
     with pytest.raises(ValueError, match="tau: expected"):
         left_right_consistent(dl, dr, -1)
+
+
+def test_left_right_consistent_interpolates_the_right_view():
+    from ghoststereo.geometry import left_right_consistent
+
+    # a slanted plane seen consistently: right disparity 2 + 0.5 u, so left d = 2 + 0.5 (x - d)
+    w = 40
+    u = np.arange(w, dtype=np.float64)
+    dr = np.tile(2 + 0.5 * u, (2, 1))
+    dl = np.tile((2 + 0.5 * u) / 1.5, (2, 1))
+    ok = left_right_consistent(dl, dr, 1e-6)
+    inside = (u - dl[0]) >= 0
+    np.testing.assert_array_equal(ok[0], inside)  # rounding the match column would fail most of them
+    # next to an unknown right value the nearer column decides
+    dl = np.full((1, 8), 2.25)  # left x = 5 matches 2.75: columns 2 and 3 (the nearer)
+    dr = np.full((1, 8), 2.25)
+    dr[0, 2] = np.nan
+    assert left_right_consistent(dl, dr, 0.1)[0, 5]
+    dr[0, 2], dr[0, 3] = 2.25, np.inf
+    assert not left_right_consistent(dl, dr, 0.1)[0, 5]
+    dr[0, 3] = 3.25  # both known: 0.25 * 2.25 + 0.75 * 3.25 = 3.0, off by 0.75
+    assert not left_right_consistent(dl, dr, 0.7)[0, 5] and left_right_consistent(dl, dr, 0.8)[0, 5]

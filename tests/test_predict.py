@@ -340,3 +340,24 @@ def test_lr_checked_method_runs_the_mirrored_swapped_pair_and_drops_disagreeing_
     for bad in (-1, float("nan"), True):
         with pytest.raises(ValueError, match="lr_check: expected"):
             predict.lr_checked_method(m, bad)
+
+
+def test_lr_check_maps_the_mirrored_run_back_column_for_column_and_pads_a_left_border():
+    calls = []
+
+    def fake(left, right):
+        calls.append(left.shape)
+        d = np.full(left.shape[:2], 4.0, np.float32)
+        if len(calls) == 2:
+            d[:, pad + 8] = 9.0  # mirrored column 8 is right column 16 - 1 - 8 = 7
+        return d
+
+    for pad in (0, 3):
+        calls.clear()
+        m = predict.lr_checked_method(predict.Method("fake", fake, 64, left_border=pad), 1.0)
+        img = np.zeros((4, 16, 3), np.uint8)
+        disp = m.fn(img, img)
+        assert calls == [(4, 16, 3), (4, 16 + pad, 3)]  # the mirrored pair gets the border's columns
+        assert np.isinf(disp[:, 11]).all()   # left 11 matches right 7
+        assert np.isfinite(disp[:, [4, 10, 12, 15]]).all()
+        assert m.left_border == pad
