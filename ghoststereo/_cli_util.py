@@ -34,23 +34,21 @@ def _int_at_least(text: str, low: int, what: str) -> int:
 
 def non_negative_float(text: str) -> float:
     """argparse type: a finite number >= 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}") from None
-    if not 0 <= v < float("inf"):  # NaN fails too
-        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
-    return v
+    return _float_where(text, lambda v: 0 <= v < float("inf"), "a finite number >= 0")
 
 
 def unit_fraction(text: str) -> float:
     """argparse type: a number in (0, 1]."""
+    return _float_where(text, lambda v: 0 < v <= 1, "a number in (0, 1]")
+
+
+def _float_where(text: str, ok, what: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0 < v <= 1:  # NaN fails too
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if not ok(v):  # NaN fails every comparison
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return v
 
 
