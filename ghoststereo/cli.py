@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("predict", help="disparity for one pair, two folders, two glob patterns or a list file",
                         description="Disparity (left-referenced, px) for rectified pairs. LEFT/RIGHT: two image files, two "
                                     "folders (pairs matched by file name), or two quoted glob patterns (paired by what their wildcards "
-                                    "matched; in sorted order, with a warning, where that differs between the sides).")
+                                    "matched; in sorted order, with a warning, only where no name pairs that way).")
     pr.add_argument("left", nargs="?", metavar="LEFT")
     pr.add_argument("right", nargs="?", metavar="RIGHT")
     pr.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")

@@ -128,7 +128,7 @@ def _wildcard_keys(pattern: str, paths: Sequence[str]) -> Dict[tuple, str]:
 
 def _reduced_keys(keys: Dict[tuple, str]) -> Dict[tuple, str]:
     """The keys without what all of one side's files share: wildcards that matched the same text
-    everywhere, and each wildcard's common prefix and suffix (``L_007`` -> ``7`` beside ``L_012``).
+    everywhere, and each wildcard's common prefix and suffix (``L_007`` -> ``07`` beside ``L_012``).
     Empty when that would make two files' keys equal."""
     cols = list(zip(*keys))
     if not cols or any(len(k) != len(cols) for k in keys):
@@ -145,8 +145,7 @@ def _reduced_keys(keys: Dict[tuple, str]) -> Dict[tuple, str]:
 
 
 def _match_keys(lk: Dict[tuple, str], rk: Dict[tuple, str], left: str, right: str) -> List[Tuple[Path, Path]]:
-    for lonely, mine, theirs in ((lk, "right", right), (rk, "left", left)):
-        other = rk if lonely is lk else lk
+    for lonely, other, mine, theirs in ((lk, rk, "right", right), (rk, lk, "left", left)):
         missing = [k for k in lonely if k not in other]
         if missing:
             raise ValueError(f"{mine}: pattern {theirs!r} has no file to pair with {lonely[missing[0]]} (its "
@@ -379,7 +378,7 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
     tau = float(tau)
 
     pad = int(method.left_border)
-    width = ((0, 0), (pad, 0)) + ((0, 0),)  # left-edge replicate columns, for (H, W, C) images
+    width = ((0, 0), (pad, 0), (0, 0))  # left-edge replicate columns; [:2] for (H, W) images
 
     def fn(left, right):
         disp = method.fn(left, right)
