@@ -3,6 +3,10 @@
 
 #include <torch/library.h>
 
+#include <cstdio>
+#include <memory>
+#include <string>
+
 #ifdef GHOSTSTEREO_PYTHON_MODULE
 #include <Python.h>
 #endif
@@ -26,7 +30,9 @@ void check_rank4(const at::Tensor& t, const char* name, const char* layout) {
 
 }  // namespace ghoststereo
 
-TORCH_LIBRARY(ghoststereo, m) {
+namespace {
+
+void define_ops(torch::Library& m) {
   m.def("gwc_volume(Tensor left, Tensor right, int max_disp, int num_groups, bool normalize=False) -> Tensor");
   m.def(
       "gwc_volume_backward(Tensor grad, Tensor left, Tensor right, int max_disp, int num_groups, "
@@ -45,7 +51,7 @@ TORCH_LIBRARY(ghoststereo, m) {
       "-> (Tensor, Tensor, Tensor)");
 }
 
-TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
+void impl_cpu_ops(torch::Library& m) {
   m.impl("gwc_volume", &ghoststereo::gwc_volume_cpu);
   m.impl("gwc_volume_backward", &ghoststereo::gwc_volume_backward_cpu);
   m.impl("topk_regression", &ghoststereo::topk_regression_cpu);
@@ -58,8 +64,54 @@ TORCH_LIBRARY_IMPL(ghoststereo, CPU, m) {
 }
 
 #ifdef GHOSTSTEREO_PYTHON_MODULE
+constexpr const char* kBuild = "ghoststereo._C";
+#else
+constexpr const char* kBuild = "libghoststereo_ops";
+#endif
+
+// Why this build registered nothing (empty when it registered the ops).
+std::string refused;
+
+// The Python extension and the CMake library define the same namespace, and a second
+// TORCH_LIBRARY for it throws from a static initializer, which aborts the process: the build
+// loaded second catches that and stays inert, and says so.
+struct Registration {
+  std::unique_ptr<torch::Library> def, impl;
+  Registration() {
+    try {
+      def = std::make_unique<torch::Library>(torch::Library::DEF, "ghoststereo", std::nullopt, kBuild, __LINE__);
+    } catch (const c10::Error& e) {
+      const std::string what = e.what_without_backtrace();
+      const auto at = what.find("registered at ");
+      const std::string previous = at == std::string::npos ? what : what.substr(at, what.find(';', at) - at);
+      refused = std::string("ghoststereo: ") + kBuild +
+                " registered no ops: torch.ops.ghoststereo is already in this process (" + previous +
+                "); load one build per process: ghoststereo.ops (which loads ghoststereo._C, with autograd and "
+                "torch.compile support) or torch.ops.load_library of the CMake-built libghoststereo_ops (the "
+                "forward and backward ops only), not both";
+#ifndef GHOSTSTEREO_PYTHON_MODULE
+      std::fprintf(stderr, "%s\n", refused.c_str());
+#endif
+      return;
+    }
+    define_ops(*def);
+    impl = std::make_unique<torch::Library>(torch::Library::IMPL, "ghoststereo", c10::DispatchKey::CPU, kBuild,
+                                            __LINE__);
+    impl_cpu_ops(*impl);
+  }
+};
+
+const Registration registration;
+
+}  // namespace
+
+#ifdef GHOSTSTEREO_PYTHON_MODULE
 // An empty Python module: importing ghoststereo._C runs the static registration above.
 extern "C" PyMODINIT_FUNC PyInit__C(void) {
+  if (!refused.empty()) {
+    PyErr_SetString(PyExc_RuntimeError, refused.c_str());
+    return nullptr;
+  }
   static struct PyModuleDef module_def = {PyModuleDef_HEAD_INIT, "_C", "ghoststereo fused CPU ops", -1, nullptr};
   return PyModule_Create(&module_def);
 }

@@ -41,7 +41,9 @@ def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm
     (OpenCV's faster MODE_SGBM_3WAY) or 'hh' (full 8 directions). OpenCV's fixed-point int16 output
     is divided by 16.
     """
-    import cv2  # optional dependency (extra "demo")
+    from ghoststereo._optional import require
+
+    cv2 = require("cv2", "the SGBM baseline")
 
     l = _gray_or_color(left, "left")
     r = _gray_or_color(right, "right")

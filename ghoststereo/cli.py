@@ -32,6 +32,7 @@ from ghoststereo._cli_util import positive_int as _positive_int  # noqa: E402
 from ghoststereo._cli_util import non_negative_float as _non_negative_float  # noqa: E402
 from ghoststereo._cli_util import unit_fraction as _unit_fraction  # noqa: E402
 from ghoststereo._cli_util import unit_interval as _unit_interval  # noqa: E402
+from ghoststereo._optional import MissingDependency  # noqa: E402
 
 
 
@@ -280,7 +281,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, OSError) as exc:
+    except (ValueError, FileNotFoundError, OSError, MissingDependency) as exc:
         if debug:
             traceback.print_exc()
         print(f"error: {_one_line(exc)}", file=sys.stderr)

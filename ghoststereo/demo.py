@@ -88,7 +88,10 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
     import torch
 
     from ghoststereo import predict
+    from ghoststereo._optional import require
 
+    for module in ("skimage", "cv2"):  # before any work: the demo's stereo pair and its SGBM baseline
+        require(module, "demo")
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     out = Path(out_dir)
     if out.exists() and not out.is_dir():

@@ -58,10 +58,9 @@ def export_onnx(path, height: int = 384, width: int = 1248, checkpoint: Optional
         raise ValueError(f"onnx: expected a file name ending in .onnx, got {str(path)!r}")
     if not path.parent.is_dir():
         raise ValueError(f"onnx: folder {str(path.parent)!r} does not exist")
-    try:
-        import onnx  # noqa: F401  (the exporter needs it)
-    except ImportError:
-        raise ValueError("onnx: exporting needs the 'onnx' package (pip install onnx)") from None
+    from ghoststereo._optional import require
+
+    require("onnx", "export")  # torch.onnx.export needs it
     model = export_model(checkpoint, max_disp)
     g = torch.Generator().manual_seed(0)
     args = (torch.randn(1, 3, height, width, generator=g), torch.randn(1, 3, height, width, generator=g))

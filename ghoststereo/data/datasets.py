@@ -485,10 +485,9 @@ def motorcycle_pair() -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, d
     valid = finite; calib as ``MOTORCYCLE_CALIB`` (f, doffs in px, baseline in mm).
     Needs scikit-image (the ``demo``/``test`` extra); reads its bundled file, downloads nothing.
     """
-    try:
-        from skimage import data as skdata
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("motorcycle_pair: needs scikit-image (pip install 'ghoststereo[demo]')") from exc
+    from ghoststereo._optional import require
+
+    skdata = require("skimage", "the Motorcycle pair").data
     left, right, disp = skdata.stereo_motorcycle()
     disp = np.asarray(disp, dtype=np.float32)
     if disp.ndim == 3:
