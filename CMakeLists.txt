@@ -1,7 +1,13 @@
-# Builds the same csrc/ into a plain shared library for torch.ops.load_library:
+# Builds the same csrc/ into a plain shared library, libghoststereo_ops, for programs that use the
+# ops without the Python package (a C++/libtorch program, or torch.ops.load_library):
 #   cmake -S . -B build-cmake -DCMAKE_PREFIX_PATH="$(python -c 'import torch.utils; print(torch.utils.cmake_prefix_path)')"
 #   cmake --build build-cmake
 #   python -c "import torch; torch.ops.load_library('build-cmake/libghoststereo_ops.so')"
+# It registers the ops' schemas and CPU kernels (forward and backward ops) only: no autograd (a
+# backward through torch.ops.ghoststereo.* gives no gradient) and no fake kernels (torch.compile
+# cannot trace them); ghoststereo.ops adds both in Python, so Python users import that instead.
+# One build per process: the one loaded second registers nothing (the extension's import raises
+# RuntimeError; this library prints one line on stderr), see docs/INSTALL.md.
 cmake_minimum_required(VERSION 3.18)
 project(ghoststereo_ops LANGUAGES CXX)
 

@@ -14,12 +14,14 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake is not installed")
-def test_cmake_build_loads_and_matches_reference(tmp_path):
+@pytest.fixture(scope="module")
+def cmake_lib(tmp_path_factory):
+    """The CMake-built library, compiled once for this module's tests."""
     import torch.utils
 
-    build = tmp_path / "build"
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake is not installed")
+    build = tmp_path_factory.mktemp("cmake") / "build"
     env = dict(os.environ)
     subprocess.run(
         ["cmake", "-S", str(ROOT), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release",
@@ -30,12 +32,16 @@ def test_cmake_build_loads_and_matches_reference(tmp_path):
                    env=env, timeout=900)
     libs = sorted(build.glob("libghoststereo_ops*.so"))
     assert libs, list(build.iterdir())
-    # A fresh process: loading this library next to ghoststereo._C would register the
-    # namespace twice and abort.
+    return libs[0]
+
+
+@pytest.mark.slow
+def test_cmake_build_loads_and_matches_reference(cmake_lib):
+    # A fresh process: next to ghoststereo._C this library would register nothing (see below).
     script = textwrap.dedent(
         f"""
         import torch
-        torch.ops.load_library({str(libs[0])!r})
+        torch.ops.load_library({str(cmake_lib)!r})
         from ghoststereo import reference
         g = torch.Generator().manual_seed(0)
         left = torch.randn(2, 8, 5, 9, generator=g, dtype=torch.float64)
@@ -51,3 +57,43 @@ def test_cmake_build_loads_and_matches_reference(tmp_path):
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "CMAKE_LIB_OK" in res.stdout
+
+
+def _run(script: str):
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(script)], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120)
+
+
+@pytest.mark.slow
+def test_cmake_library_after_the_extension_registers_nothing_and_says_so(cmake_lib):
+    # this order aborted the process (a second TORCH_LIBRARY for the namespace)
+    res = _run(f"""
+        import torch
+        import ghoststereo.ops as ops
+        torch.ops.load_library({str(cmake_lib)!r})
+        x = torch.randn(1, 4, 3, 8, dtype=torch.float64, requires_grad=True)
+        y = torch.randn(1, 4, 3, 8, dtype=torch.float64)
+        ops.gwc_volume(x, y, 4, 2).sum().backward()  # ghoststereo._C's ops, autograd included
+        assert ops.has_fused() and x.grad is not None
+        print("STILL_OK")
+        """)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "STILL_OK" in res.stdout
+    lines = [line for line in res.stderr.splitlines() if "libghoststereo_ops registered no ops" in line]
+    assert len(lines) == 1, res.stderr
+    assert "registered at ghoststereo._C" in lines[0] and "load one build per process" in lines[0], lines[0]
+
+
+@pytest.mark.slow
+def test_extension_after_the_cmake_library_raises_instead_of_aborting(cmake_lib):
+    res = _run(f"""
+        import torch
+        torch.ops.load_library({str(cmake_lib)!r})
+        try:
+            import ghoststereo.ops
+        except RuntimeError as exc:
+            print("REFUSED", exc)
+        """)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "REFUSED ghoststereo: ghoststereo._C registered no ops" in res.stdout, res.stdout + res.stderr
+    assert "registered at libghoststereo_ops" in res.stdout
