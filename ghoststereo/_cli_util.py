@@ -6,10 +6,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
-from typing import Callable, NoReturn
+import warnings
+from typing import Callable, Iterator, NoReturn
 
-__all__ = ["UsageError", "OneLineParser", "exit_with"]
+__all__ = ["UsageError", "OneLineParser", "exit_with", "one_line_warnings"]
 
 
 def positive_int(text: str) -> int:
@@ -66,10 +68,27 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    text = " ".join(str(message).split())  # one line, as errors are; no source path or code line
+    try:
+        print(f"warning: {text}", file=sys.stderr if file is None else file)
+    except (OSError, ValueError):  # a closed stderr must not turn a warning into a failure
+        pass
+
+
+@contextlib.contextmanager
+def one_line_warnings() -> Iterator[None]:
+    """Within it, Python warnings print as one ``warning: MESSAGE`` line on stderr (restored after)."""
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        yield
+
+
 def exit_with(main: Callable[[], int]) -> NoReturn:
     """Run a ``main`` as ``python -m`` does: usage errors exit 2, bad input exits 1, one ``error:`` line each."""
     try:
-        code = main()
+        with one_line_warnings():
+            code = main()
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         code = 2

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SGBM_MODES", "sgbm", "sgbm_left_border", "fill_holes"]
+__all__ = ["SGBM_MODES", "sgbm", "sgbm_left_border", "sgbm_default_max_disp", "sgbm_penalties", "fill_holes"]
 
 SGBM_MODES = ("sgbm", "3way", "hh")
+SGBM_AUTO_MAX = 256  # the widest default search: wider pairs get --max-disp or --scale
 
 
 def _gray_or_color(img: np.ndarray, name: str) -> np.ndarray:
@@ -31,15 +32,34 @@ def sgbm_left_border(max_disp: int, min_disp: int = 0) -> int:
     return int(np.ceil(max_disp / 16.0)) * 16 + min_disp
 
 
+def sgbm_default_max_disp(width: int) -> int:
+    """The search range SGBM gets when none is given: an eighth of the image width rounded up to a
+    multiple of 16, at least 16 and at most 256 (``SGBM_AUTO_MAX``), and lowered to leave at least
+    one column with a full search. An eighth covers typical rectified pairs (Middlebury and KITTI
+    disparities mostly stay below W / 8 at their quarter and full sizes) while leaving most of the
+    image outside the unsearched left border."""
+    w = int(width)
+    if w < 1:
+        raise ValueError(f"width: expected a positive number of pixels, got {width!r}")
+    n = min(SGBM_AUTO_MAX, max(16, -(-w // 128) * 16))  # ceil(w / 8) rounded up to 16 = 16 * ceil(w / 128)
+    return max(16, min(n, (w - 1) // 16 * 16))
+
+
+def sgbm_penalties(block_size: int, channels: int = 3) -> tuple:
+    """OpenCV's suggested smoothness penalties (P1, P2) = (8, 32) * channels * block_size^2."""
+    return 8 * channels * block_size ** 2, 32 * channels * block_size ** 2
+
+
 def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm",
          min_disp: int = 0, uniqueness: int = 10, speckle_window: int = 100, speckle_range: int = 2,
-         disp12_max_diff: int = 1) -> np.ndarray:
+         disp12_max_diff: int = 1, p1: "int | None" = None, p2: "int | None" = None) -> np.ndarray:
     """OpenCV StereoSGBM with the usual defaults; returns float32 HxW disparity, ``inf`` = no estimate.
 
-    ``num_disparities`` is ``max_disp`` rounded up to a multiple of 16; P1 = 8 * cn * block^2 and
-    P2 = 32 * cn * block^2 (cn = 3 colour channels); ``mode`` 'sgbm' (5 directions), '3way'
-    (OpenCV's faster MODE_SGBM_3WAY) or 'hh' (full 8 directions). OpenCV's fixed-point int16 output
-    is divided by 16.
+    ``num_disparities`` is ``max_disp`` rounded up to a multiple of 16; ``p1``/``p2`` (the penalties
+    for a disparity change of 1 and of more than 1 between neighbours, ``p1 < p2``) default to
+    ``sgbm_penalties(block_size, cn)``, cn = 1 for grey and 3 for colour input; ``mode`` 'sgbm' (5
+    directions), '3way' (OpenCV's faster MODE_SGBM_3WAY) or 'hh' (full 8 directions). OpenCV's
+    fixed-point int16 output is divided by 16.
     """
     import cv2  # optional dependency (extra "demo")
 
@@ -60,9 +80,17 @@ def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm
         raise ValueError(f"max_disp: {max_disp} (numDisparities {num}) leaves no column with a full search on a "
                          f"{l.shape[1]} px wide image; expected at most {(l.shape[1] - 1 - min_disp) // 16 * 16}")
     cn = 1 if l.ndim == 2 else 3
+    d1, d2 = sgbm_penalties(int(block_size), cn)
+    p1 = d1 if p1 is None else p1
+    p2 = d2 if p2 is None else p2
+    for name, v in (("p1", p1), ("p2", p2)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"{name}: expected an integer >= 0, got {v!r}")
+    if not p2 > p1:
+        raise ValueError(f"p2: expected more than p1 ({p1}), got {p2}")
     matcher = cv2.StereoSGBM_create(
         minDisparity=int(min_disp), numDisparities=num, blockSize=int(block_size),
-        P1=8 * cn * block_size ** 2, P2=32 * cn * block_size ** 2, disp12MaxDiff=disp12_max_diff,
+        P1=int(p1), P2=int(p2), disp12MaxDiff=disp12_max_diff,
         uniquenessRatio=uniqueness, speckleWindowSize=speckle_window, speckleRange=speckle_range,
         mode=cv_mode)
     raw = matcher.compute(l, r)  # int16, disparity * 16; invalid = (min_disp - 1) * 16

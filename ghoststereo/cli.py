@@ -3,7 +3,9 @@
 Exit codes: 0 success; 1 bad input or a failed run (unreadable or mismatched images, missing
 checkpoint, no CUDA); 2 bad command-line usage (unknown flag, unknown format name); 130 interrupted.
 Every failure prints exactly one line on stderr starting with ``error:`` and no traceback
-(set ``GHOSTSTEREO_DEBUG=1`` to get the traceback as well).
+(set ``GHOSTSTEREO_DEBUG=1`` to get the traceback as well); every Python warning prints as one
+``warning: ...`` line. Usage errors (exit 2) that need no image or model are found before torch
+is imported or a model loads.
 
 Every command but ``train`` runs with freed memory kept for reuse (``ghoststereo.allocator``: no
 page faults on the activations of the second and later passes); ``GHOSTSTEREO_MALLOC=default``
@@ -27,6 +29,7 @@ EXIT_USAGE = 2
 
 
 from ghoststereo._cli_util import OneLineParser as _Parser, UsageError  # noqa: E402  (shared with train/evaluate)
+from ghoststereo._cli_util import one_line_warnings  # noqa: E402
 from ghoststereo._cli_util import non_negative_int as _non_negative_int  # noqa: E402
 from ghoststereo._cli_util import positive_int as _positive_int  # noqa: E402
 from ghoststereo._cli_util import non_negative_float as _non_negative_float  # noqa: E402
@@ -46,6 +49,8 @@ def _formats(text: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ghoststereo import predict as predict_mod  # numpy and PIL, no torch: the method flags are shared
+
     p = _Parser(prog="ghoststereo", description="Ghost-Stereo stereo matching: disparity, depth and point clouds from rectified pairs.")
     p.add_argument("--version", action="version", version=f"ghoststereo {__import__('ghoststereo').__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -59,29 +64,27 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
     pr.add_argument("-o", "--output", metavar="OUT", default="out", help="output folder (default: ./out)")
     pr.add_argument("--format", type=_formats, default=("pfm", "png16", "npy", "color"), metavar="LIST",
-                    help="comma-separated subset of pfm,png16,npy,color (default: all four)")
-    pr.add_argument("--method", choices=("ghoststereo", "sgbm"), default="ghoststereo",
-                    help="the network (default) or OpenCV StereoSGBM, the classical baseline")
-    pr.add_argument("--checkpoint", metavar="FILE", help=".safetensors model or training .pt checkpoint (default: the shipped weights)")
-    pr.add_argument("--max-disp", type=_positive_int, metavar="N",
-                    help="disparity range in px (default 192; for the network a multiple of 32, at most the "
-                         "checkpoint's: a smaller range is faster, but cannot find larger disparities)")
+                    help="comma-separated list from pfm,png16,npy,color (the disparity; default: these four), "
+                         "depth (NAME_depth.pfm and .npy in the calibration's unit; needs --calib or "
+                         "--focal/--baseline; depth.pfm or depth.npy for one of them) and conf (the network's "
+                         "confidence in [0, 1]: NAME_conf.pfm, .npy and 16-bit .png, round(c * 65535); conf.pfm, "
+                         "conf.npy or conf.png16 for one of them)")
+    predict_mod.add_method_arguments(pr)
     pr.add_argument("--lr-check", type=_non_negative_float, metavar="TAU",
                     help="left-right consistency check: run again on the mirrored, swapped pair and mark pixels whose "
                          "two views disagree by more than TAU px as unknown (occlusions, mismatches; twice the time)")
-    pr.add_argument("--min-confidence", type=_unit_interval, metavar="C",
-                    help="the network only: mark pixels whose confidence (the softmax mass of the disparity bins it "
-                         "regressed, 0..1) is below C as unknown; the README's table gives error and coverage per C")
     pr.add_argument("--scale", type=_unit_fraction, default=1.0, metavar="S",
                     help="run on the pair resized by S in (0, 1] and bring the disparity back to full size (for pairs "
                          "whose disparities exceed the search range, e.g. 0.5 covers 2x max-disp; default 1)")
-    pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    pr.add_argument("--color-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                    help="disparity range in px of the colour PNG (default: the map's own 1st to 99th percentile; "
+                         "the range is written into the PNG's text metadata)")
+    pr.add_argument("--color-bar", action="store_true",
+                    help="add a labelled colour bar below the colour PNG's map")
     pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
-    pr.add_argument("--bf16", action="store_true",
-                    help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower on "
-                         "CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly less "
-                         "accurate)")
-    pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply)")
+    pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply and "
+                                                    "--format depth; depth comes out in its unit: mm for Middlebury "
+                                                    "and ETH3D, m for KITTI)")
     pr.add_argument("--focal", type=float, metavar="PX", help="focal length in px (instead of --calib)")
     pr.add_argument("--baseline", type=float, metavar="B", help="baseline; depth comes out in its unit (instead of --calib)")
     pr.add_argument("--doffs", type=float, default=0.0, metavar="PX", help="principal-point x offset cx_right - cx_left (default 0)")
@@ -94,11 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
     de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale by the smallest integer factor that makes the longer side at most N px")
-    de.add_argument("--checkpoint", metavar="FILE", help="network weights, .safetensors or a training .pt (default: the shipped weights)")
-    de.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    predict_mod.add_method_arguments(de, choose=False, search_flag=None, confidence=False, fill=False)
     de.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch")
-    de.add_argument("--bf16", action="store_true",
-                    help="run the network under bfloat16 autocast (slow without hardware bf16: see predict --help)")
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
 
     be = sub.add_parser("bench", help="latency of the whole model and of the three ops, fused vs reference")
@@ -140,23 +140,54 @@ def _set_threads(n: Optional[int]) -> None:
         torch.set_num_threads(n)
 
 
+def _check_predict_usage(args):
+    """Every predict flag combination that cannot run, as a UsageError, before torch or a model loads;
+    returns the MethodSpec."""
+    from ghoststereo import predict
+
+    if args.list is not None and (args.left is not None or args.right is not None):
+        raise UsageError("list: give either LEFT RIGHT or --list FILE, not both")
+    if args.list is None and (args.left is None or args.right is None):
+        raise UsageError("right: expected LEFT and RIGHT (files, folders or glob patterns) or --list FILE"
+                         if args.left is not None else
+                         "left: expected LEFT and RIGHT (files, folders or glob patterns) or --list FILE")
+    spec = predict.method_spec_from_args(args)
+    if spec.method == "sgbm" and any(f.startswith("conf") for f in args.format):
+        raise UsageError("format: conf is the network's confidence; --method sgbm has none")
+    if args.calib and (args.focal is not None or args.baseline is not None):
+        raise UsageError("calib: give either --calib FILE or --focal/--baseline, not both")
+    if (args.focal is None) != (args.baseline is None):
+        raise UsageError("calib: --focal and --baseline go together")
+    if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0
+                                       and math.isfinite(args.baseline) and args.baseline > 0):
+        raise UsageError(f"calib: --focal and --baseline must be positive numbers, got {args.focal} and {args.baseline}")
+    for flag in ("doffs", "cx", "cy"):
+        value = getattr(args, flag)
+        if value is not None and not math.isfinite(value):
+            raise UsageError(f"calib: --{flag} must be a finite number of pixels, got {value}")
+    has_calib = args.calib is not None or args.focal is not None
+    if args.ply and not has_calib:
+        raise UsageError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
+    if any(f.startswith("depth") for f in args.format) and not has_calib:
+        raise UsageError("format: depth needs a calibration (--calib FILE, or --focal PX --baseline B)")
+    if args.color_range is not None:
+        lo, hi = args.color_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+            raise UsageError(f"color_range: expected finite MIN < MAX, got {lo:g} {hi:g}")
+    if (args.color_range is not None or args.color_bar) and "color" not in args.format:
+        raise UsageError("color_range: --color-range and --color-bar apply to the colour PNG; add color to --format"
+                         if args.color_range is not None else
+                         "color_bar: --color-bar applies to the colour PNG; add color to --format")
+    return spec
+
+
 def _calibration(args):
     from ghoststereo import geometry
 
     if args.calib:
-        if args.focal is not None or args.baseline is not None:
-            raise ValueError("calib: give either --calib FILE or --focal/--baseline, not both")
         return geometry.load_calibration(args.calib)
-    if args.focal is None and args.baseline is None:
+    if args.focal is None:
         return None
-    if args.focal is None or args.baseline is None:
-        raise ValueError("calib: --focal and --baseline go together")
-    if not (math.isfinite(args.focal) and args.focal > 0 and math.isfinite(args.baseline) and args.baseline > 0):
-        raise ValueError(f"calib: --focal and --baseline must be positive numbers, got {args.focal} and {args.baseline}")
-    for flag in ("doffs", "cx", "cy"):
-        value = getattr(args, flag)
-        if value is not None and not math.isfinite(value):
-            raise ValueError(f"calib: --{flag} must be a finite number of pixels, got {value}")
 
     def for_size(shape):
         h, w = shape
@@ -169,47 +200,30 @@ def _calibration(args):
 def _cmd_predict(args) -> int:
     from ghoststereo import predict
 
+    spec = _check_predict_usage(args)
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     calib = _calibration(args)
-    if args.ply and calib is None:
-        raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
     predict.precheck_pairs(pairs)
     _set_threads(args.threads)
-    if args.method == "sgbm":
-        if args.checkpoint:
-            raise ValueError("checkpoint: --method sgbm takes no checkpoint")
-        if args.bf16:
-            raise ValueError("bf16: --method sgbm has no bfloat16 mode (it is the network's option)")
-        if args.min_confidence is not None:
-            raise ValueError("min_confidence: --method sgbm has no confidence (it is the network's option)")
-        method = predict.sgbm_method(args.max_disp)
-        for note in method.notes:
-            print(note, file=sys.stderr)
-    else:
-        method = predict.ghoststereo_method(predict.build_model(args.checkpoint, args.max_disp, args.device),
-                                            bf16=args.bf16, min_confidence=args.min_confidence)
-        for note in method.notes:
-            print(note, file=sys.stderr)
-    if args.lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
-        method = predict.lr_checked_method(method, args.lr_check * args.scale)
-        print(method.notes[-1] if args.scale == 1 else
-              f"left-right check: pixels whose two views disagree by more than {args.lr_check:g} px of the input "
-              f"({args.lr_check * args.scale:g} px of the pair at scale {args.scale:g}) are unknown; twice the time",
-              file=sys.stderr)
-    if args.scale != 1:
-        method = predict.scaled_method(method, args.scale)
-        print(method.notes[-1], file=sys.stderr)
+    method = predict.build_method(spec, lr_check=args.lr_check, scale=args.scale)
     predict.run(pairs, Path(args.output), method, args.format, calib=calib, ply=args.ply,
-                ply_binary=not args.ply_ascii, progress=not args.no_progress)
+                ply_binary=not args.ply_ascii, progress=not args.no_progress,
+                color_range=None if args.color_range is None else tuple(args.color_range), color_bar=args.color_bar)
     return 0
 
 
 def _cmd_demo(args) -> int:
     from ghoststereo import demo
 
+    from ghoststereo import predict
+
+    # the demo runs both methods: its SGBM flags are checked as an SGBM spec's, before anything loads
+    sgbm = predict.method_spec_from_args(argparse.Namespace(
+        **{k: getattr(args, k) for k in ("sgbm_block", "sgbm_mode", "sgbm_p1", "sgbm_p2")}), method="sgbm")
     _set_threads(args.threads)
     return demo.main(out_dir=args.output, max_size=args.max_size, checkpoint=args.checkpoint,
-                     device=args.device, as_json=args.json, bf16=args.bf16)
+                     device=args.device, as_json=args.json, bf16=args.bf16, sgbm_block=sgbm.block_size,
+                     sgbm_mode=sgbm.mode, sgbm_p1=sgbm.p1, sgbm_p2=sgbm.p2)
 
 
 def _cmd_bench(args) -> int:
@@ -264,6 +278,11 @@ def _one_line(exc) -> str:
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
+    with one_line_warnings():
+        return _main(argv, debug)
+
+
+def _main(argv: List[str], debug: bool) -> int:
     try:
         return _dispatch(argv)
     except SystemExit as exc:  # --help / --version, or a sub-main that exits itself

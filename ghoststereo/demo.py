@@ -5,6 +5,11 @@ unknown), so the demo needs no download. Scores: EPE and bad-2.0 over every pixe
 ground truth (occluded pixels included: the shipped pair has no occlusion mask), full demo
 resolution, missing predictions counted as errors (for EPE of SGBM's raw output, which has holes,
 the EPE is over the pixels it estimated and its coverage is given beside it).
+
+Both methods are built the way ``ghoststereo predict`` builds them (``predict.MethodSpec``), and the
+demo writes the pair it ran on (``left.png``, ``right.png``) and each disparity (``NAME.pfm``), so
+``ghoststereo predict OUT/left.png OUT/right.png`` with the flags it prints (``predict_flags`` in
+the JSON) gives the same SGBM maps, bit for bit.
 """
 
 from __future__ import annotations
@@ -83,11 +88,30 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
+def sgbm_spec(width: int, factor: float = 1.0, block_size: Optional[int] = None, mode: Optional[str] = None,
+              p1: Optional[int] = None, p2: Optional[int] = None):
+    """The demo's SGBM baseline as a ``predict.MethodSpec``: numDisparities covering the shipped
+    pair's 60 px at this scale (``SGBM_FULL_RES_MAX_DISP * factor``, rounded up to 16), MODE_SGBM_3WAY
+    (the baseline the shipped weights' provenance scores too) and block 5 unless given."""
+    from ghoststereo import predict
+
+    sgbm_max = int(np.ceil(SGBM_FULL_RES_MAX_DISP * factor / 16.0)) * 16
+    if (width - 1) // 16 * 16 < sgbm_max:  # before the network runs: SGBM would refuse this width
+        raise ValueError(f"max_size: the SGBM baseline needs an image at least {sgbm_max + 1} px wide, got {width} px; "
+                         "raise --max-size")
+    return predict.MethodSpec("sgbm", max_disp=sgbm_max, block_size=5 if block_size is None else block_size,
+                              mode=mode or "3way", p1=p1, p2=p2)
+
+
 def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
-         device: str = "cpu", as_json: bool = False, bf16: bool = False) -> int:
+         device: str = "cpu", as_json: bool = False, bf16: bool = False, sgbm_block: Optional[int] = None,
+         sgbm_mode: Optional[str] = None, sgbm_p1: Optional[int] = None, sgbm_p2: Optional[int] = None) -> int:
+    import dataclasses
+
     import torch
 
     from ghoststereo import predict
+    from ghoststereo.data import io
 
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     out = Path(out_dir)
@@ -95,10 +119,8 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
         raise ValueError(f"output: {out} exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     left, right, gt, calib, factor = load_motorcycle(max_size)
-    sgbm_max = int(np.ceil(SGBM_FULL_RES_MAX_DISP * factor / 16.0)) * 16
-    if (left.shape[1] - 1) // 16 * 16 < sgbm_max:  # before the network runs: SGBM would refuse this width
-        raise ValueError(f"max_size: the SGBM baseline needs an image at least {sgbm_max + 1} px wide, "
-                         f"--max-size {max_size} gives {left.shape[1]} px; raise it")
+    sgbm = sgbm_spec(left.shape[1], factor, sgbm_block, sgbm_mode, sgbm_p1, sgbm_p2)
+    sgbm_max = sgbm.max_disp
     h, w = gt.shape
     valid = np.isfinite(gt)
     say(f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
@@ -110,24 +132,32 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
     if not trained:
         say("No trained GhostStereo checkpoint ships with this package yet: the network below has UNTRAINED "
             "weights, so its scores show the pipeline, not the method. Pass --checkpoint FILE for real weights.")
-    model = predict.build_model(ckpt, None, device, warn=lambda m: print(m, file=sys.stderr))
+    quiet = lambda m: None  # noqa: E731  (the rows below describe both methods)
+    network = predict.build_method(predict.MethodSpec("ghoststereo", checkpoint=ckpt, device=device, bf16=bf16),
+                                   log=quiet, warn=lambda m: print(m, file=sys.stderr))
     results = {}
-    gs_disp, gs_time = _timed(lambda: predict.ghoststereo_method(model, bf16=bf16).fn(left, right))
+    gs_disp, gs_time = _timed(lambda: network.fn(left, right))
     results["ghoststereo"] = dict(score(gs_disp, gt), seconds=gs_time, trained=trained, bf16_autocast=bf16,
-                                  checkpoint=None if ckpt is None else str(ckpt), max_disp=predict.model_max_disp(model))
+                                  checkpoint=None if ckpt is None else str(ckpt), max_disp=int(network.max_disp))
 
-    # MODE_SGBM_3WAY: the baseline the shipped weights' provenance (pretrain_report) scores too
-    sg_disp, sg_time = _timed(lambda: classical.sgbm(left, right, max_disp=sgbm_max, block_size=5, mode="3way"))
+    baseline = predict.build_method(sgbm, log=quiet)
+    sg_disp, sg_time = _timed(lambda: baseline.fn(left, right))
     filled, fill_time = _timed(lambda: classical.fill_holes(sg_disp))
-    results["sgbm"] = dict(score(sg_disp, gt), seconds=sg_time, num_disparities=sgbm_max, block_size=5,
-                           mode="3way")
-    results["sgbm_filled"] = dict(score(filled, gt), seconds=sg_time + fill_time)
+    filled_spec = dataclasses.replace(sgbm, fill_holes=True)
+    results["sgbm"] = dict(score(sg_disp, gt), seconds=sg_time, num_disparities=sgbm_max, block_size=sgbm.block_size,
+                           mode=sgbm.mode, p1=sgbm.p1, p2=sgbm.p2, predict_flags=sgbm.predict_flags())
+    results["sgbm_filled"] = dict(score(filled, gt), seconds=sg_time + fill_time,
+                                  predict_flags=filled_spec.predict_flags())
 
     vmax = float(sgbm_max)
     images = {"ghoststereo": gs_disp, "sgbm": sg_disp, "sgbm_filled": filled, "gt": gt}
-    meta = visualize.disparity_png_metadata(0.0, vmax)
+    meta = visualize.disparity_png_metadata(0.0, vmax, "px", "fixed: 0 to the SGBM search range, for every map")
     for name, disp in images.items():
-        visualize.save_png(out / f"{name}_color.png", visualize.colorize_disparity(disp, 0.0, vmax), meta)
+        visualize.save_disparity_png(out / f"{name}_color.png", disp, 0.0, vmax, meta)
+        if name != "gt":
+            io.write_pfm(out / f"{name}.pfm", disp)
+    for name, img in (("left", left), ("right", right)):
+        visualize.save_png(out / f"{name}.png", img)
     errors = {k: visualize.error_map(images[k], gt) for k in ("ghoststereo", "sgbm", "sgbm_filled")}
     for name, err in errors.items():
         visualize.save_png(out / f"{name}_error.png", err)
@@ -143,12 +173,14 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
              visualize.colorize_disparity(filled, 0, vmax),
              errors["ghoststereo"], errors["sgbm"], errors["sgbm_filled"]]
     sgbm_raw = results["sgbm"]
-    labels = ["left", "ground truth (black: unknown)", "right", gs_title,
-              f"SGBM_3WAY raw: {sgbm_raw['coverage_percent']:.0f} % estimated", "SGBM_3WAY + hole filling",
+    sg_title = f"SGBM_{sgbm.mode.upper()}"
+    labels = ["left", "ground truth (magenta: unknown)", "right", gs_title,
+              f"{sg_title} raw: {sgbm_raw['coverage_percent']:.0f} % estimated", f"{sg_title} + hole filling",
               caption("ghoststereo", "error"), caption("sgbm", "error (holes count)"), caption("sgbm_filled", "error")]
     grid = visualize.side_by_side(tiles, labels, columns=3)
     legend = visualize.label(visualize.colorbar(min(grid.shape[1], 3 * w), 0, vmax),
-                             "disparity colour map (px); error: <0.5 <1 <2 <4 <8 >=8 px, magenta = missing")
+                             "disparity colour map (px), magenta = unknown; error: <0.5 <1 <2 <4 <8 >=8 px, "
+                             "magenta = missing")
     panel = visualize.side_by_side([grid, legend], columns=1)
     visualize.save_png(out / "panel.png", panel, meta)
 
@@ -156,7 +188,8 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
     protocol = (f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
                 f"{w} x {h}, one image, missing predictions counted as errors")
     rows = [("GhostStereo" + ("" if trained else " (untrained)") + (", bf16 autocast" if bf16 else ""), "ghoststereo"),
-            (f"SGBM_3WAY raw (numDisparities {sgbm_max}, block 5)", "sgbm"), ("SGBM_3WAY + hole filling", "sgbm_filled")]
+            (f"{sg_title} raw (numDisparities {sgbm_max}, block {sgbm.block_size})", "sgbm"),
+            (f"{sg_title} + hole filling", "sgbm_filled")]
     say(f"\nscores: {protocol}")
     say(f"{'method':<42} {'bad-2.0 %':>9} {'EPE px':>8} {'estimated %':>11} {'time s':>7}")
     for title, key in rows:
@@ -166,7 +199,9 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
         f"EPE {sgbm_raw['epe_estimated_px']:.2f} px (EPE is infinite when holes count)")
     precision = "bfloat16 autocast for the network" if bf16 else "float32"
     say(f"timing: one run each, {device}, {precision}, {threads} torch threads; the network's time includes its first-call setup")
-    say(f"wrote {out / 'panel.png'} and the colour / error maps in {out}/")
+    say(f"the SGBM rows again: ghoststereo predict {out / 'left.png'} {out / 'right.png'} "
+        + " ".join(sgbm.predict_flags()) + " [--fill-holes]")
+    say(f"wrote {out / 'panel.png'}, the colour / error maps, the disparities (.pfm) and the pair in {out}/")
     summary = {"image": "middlebury2014/Motorcycle (scikit-image copy)", "width": w, "height": h,
                "scale": factor, "protocol": protocol, "device": device, "threads": threads, "bf16_autocast": bf16,
                "results": results, "panel": str(out / "panel.png")}

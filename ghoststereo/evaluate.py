@@ -3,7 +3,9 @@
 ``evaluate(predictor, dataset, protocol)`` scores any predictor ``(left_uint8, right_uint8) -> (H, W)``
 disparity (a GhostStereo model is wrapped through its ``infer``) on raw dataset items
 ``{"left", "right", "disp", "valid", "name", optional "noc"}``. ``main(argv)`` is
-``ghoststereo evaluate``. Every number printed comes with the protocol's one-line description.
+``ghoststereo evaluate``: it builds the method (the network, or SGBM with its settings) from the
+same flags and with the same code as ``ghoststereo predict`` (``predict.MethodSpec``). Every number
+printed comes with the protocol's one-line description.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
-import torch
 
 from ghoststereo import metrics
 
@@ -35,7 +36,10 @@ DATASETS = tuple(DATASET_FORMATS)
 
 
 def as_predictor(model_or_fn, device: Optional[str] = None) -> Predictor:
-    """A GhostStereo-like object (has ``infer``) or a plain callable -> ``(left, right) -> (H, W) float32``."""
+    """A GhostStereo-like object (has ``infer``), a ``predict.Method`` or a plain callable ->
+    ``(left, right) -> (H, W) float32``."""
+    if hasattr(model_or_fn, "conf_fn") and callable(getattr(model_or_fn, "fn", None)):
+        return model_or_fn.fn
     if hasattr(model_or_fn, "infer"):
         model = model_or_fn
 
@@ -202,9 +206,15 @@ def halve_resolution(item: Dict[str, Any]) -> Dict[str, Any]:
 
 
 def _array(x) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
+    if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor, without importing torch for arrays
         x = x.detach().cpu().numpy()
     return np.asarray(x)
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
 
 
 def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[int] = None,
@@ -219,8 +229,8 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
     warmup: untimed predictor calls on the first pair before timing (first-call allocations).
     confidence: thresholds C in [0, 1]; for each, the protocol's metrics again over only the pixels
     whose confidence (``infer(..., return_confidence=True)``, so the predictor must be a GhostStereo
-    model) is at least C, and their coverage (``EvalResult.confidence``). The rows and the summary
-    stay those of every pixel.
+    model or a ``predict.Method`` with a ``conf_fn``) is at least C, and their coverage
+    (``EvalResult.confidence``). The rows and the summary stay those of every pixel.
     """
     if not isinstance(protocol, metrics.Protocol):
         raise ValueError(f"protocol: expected a metrics.Protocol, got {type(protocol).__name__}")
@@ -235,10 +245,12 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
         ok = False
     if not ok:
         raise ValueError(f"confidence: expected a sequence of thresholds in [0, 1], got {confidence!r}")
-    if thresholds:
+    if thresholds and getattr(predictor, "conf_fn", None) is not None:
+        predict = predictor.conf_fn
+    elif thresholds:
         if not hasattr(predictor, "infer"):
             raise ValueError(f"confidence: needs a GhostStereo model (its infer gives a confidence), got "
-                             f"{type(predictor).__name__}")
+                             f"{getattr(predictor, 'name', None) or type(predictor).__name__}")
         model = predictor
 
         def predict(left, right):
@@ -300,7 +312,7 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
         rows.append(row)
         if save_predictions:
             saved.append(save_prediction(save_predictions, name, pred, save_format, seconds, method))
-    result = EvalResult(protocol, rows, acc.summary(), torch.get_num_threads(), str(device), warmup, saved)
+    result = EvalResult(protocol, rows, acc.summary(), _torch_threads(), str(device), warmup, saved)
     scored = result.summary.get("pixels", 0)
     for c, c_acc in by_confidence.items():
         summary = c_acc.summary()
@@ -316,19 +328,19 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
 
 def build_parser() -> argparse.ArgumentParser:
     from ghoststereo._cli_util import OneLineParser, non_negative_int, positive_int, unit_interval
+    from ghoststereo.predict import add_method_arguments
 
     p = OneLineParser(prog="ghoststereo evaluate",
                                 description="Evaluate under a benchmark's protocol (printed with every number).")
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", help="dataset root (not needed for synthetic)")
-    p.add_argument("--checkpoint", help="weights: safetensors from save_model or a training checkpoint (.pt)")
     p.add_argument("--csv", help="write per-image rows to this CSV file")
     p.add_argument("--save-predictions", metavar="DIR",
                    help="write predictions in the dataset's format (KITTI disp_0/*.png 16-bit, PFM otherwise)")
     p.add_argument("--max-disp", type=float,
                    help="override the protocol's upper bound of the mask 0 < gt < max_disp (0: no bound); "
                         "scoring only, it does not change the synthetic scenes (see --synthetic-max-disp)")
-    p.add_argument("--synthetic-max-disp", type=int, default=192, metavar="N",
+    p.add_argument("--synthetic-max-disp", type=positive_int, default=192, metavar="N",
                    help="synthetic dataset only: largest disparity the generated scenes contain (default 192)")
     p.add_argument("--inclusive", action="store_true", help="use gt <= max_disp")
     p.add_argument("--pixels", choices=["all", "noc"], help="override the protocol's pixel set")
@@ -340,7 +352,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--halve", action="store_true",
                    help="downsample loaded data by 2 (images 2x2 box-averaged, disparity at the blocks' centres and / 2); "
                         "use with --resolution F for a half-resolution Middlebury evaluation from F data")
-    p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=positive_int, help="torch intra-op threads")
     p.add_argument("--limit", type=positive_int, help="evaluate the first N images only (synthetic: number of scenes, "
                                              "default 16)")
@@ -348,7 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"),
                    help="synthetic scene size")
     p.add_argument("--warmup", type=non_negative_int, default=1, help="untimed warm-up calls before timing")
-    p.add_argument("--method", default="GhostStereo", help="method name in Middlebury file names")
+    add_method_arguments(p, search_flag="--search-max-disp", search_dest="search_max_disp")
+    p.add_argument("--method-name", metavar="NAME",
+                   help="method name in Middlebury file names (default GhostStereo, or SGBM with --method sgbm)")
     p.add_argument("--confidence", type=unit_interval, nargs="+", metavar="C",
                    help="also score, for each C in [0, 1], only the pixels whose confidence is at least C, with "
                         "their coverage (the network's confidence: see predict --min-confidence)")
@@ -356,16 +369,12 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _load_predictor(args):
-    # the same construction as `ghoststereo predict`: shipped weights by default, a ValueError for a bad
-    # checkpoint or an unavailable device, seeded untrained weights on a private RNG stream otherwise
-    from ghoststereo.models import GhostStereo
-    from ghoststereo.models.inference import optimize_for_inference
-    from ghoststereo.predict import build_model
+def _load_predictor(spec):
+    # the construction `ghoststereo predict` runs: shipped weights by default, a ValueError for a bad
+    # checkpoint or an unavailable device, the exact inference rewrite; or SGBM with its settings
+    from ghoststereo.predict import build_method
 
-    model = build_model(args.checkpoint, device=args.device)
-    # the exact inference rewrite that predict and demo run (about 1e-4 px from the trained layout)
-    return optimize_for_inference(model) if isinstance(model, GhostStereo) and not model.training else model
+    return build_method(spec, log=lambda m: print(m, file=sys.stderr))
 
 
 def _build_eval_set(args):
@@ -386,10 +395,16 @@ def _build_eval_set(args):
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """``ghoststereo evaluate``. Bad input raises ValueError and bad usage ``_cli_util.UsageError``;
     ``cli.main`` turns them into one ``error:`` line with exit 1 and 2."""
+    from ghoststereo._cli_util import UsageError
+    from ghoststereo.predict import method_spec_from_args
+
     args = build_parser().parse_args(argv)
-    if args.synthetic_max_disp < 1:
-        raise ValueError(f"synthetic-max-disp: expected a positive integer, got {args.synthetic_max_disp}")
+    spec = method_spec_from_args(args, search_dest="search_max_disp")  # a UsageError before torch loads
+    if args.confidence and spec.method == "sgbm":
+        raise UsageError("confidence: --method sgbm has no confidence (it is the network's)")
     if args.threads is not None:
+        import torch
+
         torch.set_num_threads(args.threads)
     overrides: Dict[str, Any] = {}
     if args.max_disp is not None:
@@ -421,14 +436,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     else:
         protocol = metrics.get_protocol(args.dataset, **overrides)
     dataset = _build_eval_set(args)
-    model = _load_predictor(args)
+    model = _load_predictor(spec)
     if args.dataset == "middlebury" and args.resolution != "H" and not (args.resolution == "F" and args.halve):
         print(f"note: the Middlebury protocol is half resolution; this run scores {protocol.resolution}",
               file=sys.stderr)
     print(f"protocol: {protocol.describe()}")
     result = evaluate(model, dataset, protocol, limit=None if args.dataset == "synthetic" else args.limit,
                       save_predictions=args.save_predictions, save_format=DATASET_FORMATS[args.dataset],
-                      method=args.method, halve=args.halve, warmup=args.warmup, progress=not args.no_progress,
+                      method=args.method_name or {"ghoststereo": "GhostStereo", "sgbm": "SGBM"}[spec.method],
+                      halve=args.halve, warmup=args.warmup, progress=not args.no_progress,
                       device=args.device, csv_path=args.csv, confidence=args.confidence or ())
     print(result.format_rows())
     print()

@@ -169,11 +169,15 @@ def disparity_to_points(disp, calib: Calibration, image=None, valid=None,
     return points, colors
 
 
-def write_ply(path: PathLike, points, colors=None, binary: bool = True) -> None:
+def write_ply(path: PathLike, points, colors=None, binary: bool = True, comments: Tuple[str, ...] = ()) -> None:
     """Write a PLY point cloud with vertex properties ``x y z`` (float32) and ``red green blue`` (uint8).
 
-    ``binary=True`` writes ``binary_little_endian``, otherwise ``ascii``.
+    ``binary=True`` writes ``binary_little_endian``, otherwise ``ascii``; each of ``comments`` (one
+    line of ASCII, e.g. the unit) becomes a ``comment`` line of the header.
     """
+    for c in comments:
+        if any(ch in c for ch in "\r\n") or not c.isascii():
+            raise ValueError(f"comments: expected lines of ASCII, got {c!r}")
     pts = np.asarray(points, dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points: expected an (N, 3) array, got shape {pts.shape}")
@@ -186,7 +190,8 @@ def write_ply(path: PathLike, points, colors=None, binary: bool = True) -> None:
         cols = cols.astype(np.uint8)
     fmt = "binary_little_endian" if binary else "ascii"
     header = (
-        f"ply\nformat {fmt} 1.0\ncomment written by ghoststereo\nelement vertex {len(pts)}\n"
+        f"ply\nformat {fmt} 1.0\ncomment written by ghoststereo\n" + "".join(f"comment {c}\n" for c in comments)
+        + f"element vertex {len(pts)}\n"
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )

@@ -4,9 +4,16 @@ Pairs come from two files, two folders (matched by file name), two glob patterns
 what their wildcards matched) or a list file (``LEFT RIGHT`` per line, relative to the list's folder). For a
 left image ``NAME.ext`` the outputs are ``OUT/NAME.pfm`` (``Pf``, little-endian, +inf = no
 estimate), ``OUT/NAME.png`` (KITTI uint16, round(d * 256), 0 = no estimate), ``OUT/NAME.npy``
-(float32 HxW), ``OUT/NAME_color.png`` (fixed colour map, see ``visualize``) and, with
-``--ply`` (which needs a calibration), ``OUT/NAME.ply``. Every file is written to a temporary name and renamed only when all
-of that pair's outputs are complete.
+(float32 HxW), ``OUT/NAME_color.png`` (colour map over the map's own 1st-99th percentile range or
+``--color-range``, see ``visualize``), with a calibration ``OUT/NAME_depth.pfm`` / ``.npy`` (depth
+in the calibration's unit, +inf = no estimate) and ``OUT/NAME.ply``, and for the network
+``OUT/NAME_conf.pfm`` / ``.npy`` / ``.png`` (confidence in [0, 1]; the PNG is 16-bit,
+round(c * 65535)). Every file is written to a temporary name and renamed only when all of that
+pair's outputs are complete.
+
+``MethodSpec`` is the one description of a method (the network, or SGBM and its settings) that
+``predict``, ``evaluate`` and ``demo`` fill from their flags (``add_method_arguments``,
+``method_spec_from_args``) and build (``build_method``).
 """
 
 from __future__ import annotations
@@ -33,9 +40,17 @@ from ghoststereo import geometry, visualize
 __all__ = [
     "FORMATS", "IMAGE_EXTENSIONS", "UNTRAINED_SEED", "default_checkpoint_path", "parse_formats",
     "discover_pairs", "build_model", "predict_pair", "write_outputs", "output_paths", "run",
+    "METHODS", "MethodSpec", "add_method_arguments", "method_spec_from_args", "build_method",
 ]
 
-FORMATS = ("pfm", "png16", "npy", "color")
+FORMATS = ("pfm", "png16", "npy", "color", "depth", "depth.pfm", "depth.npy",
+           "conf", "conf.pfm", "conf.npy", "conf.png16")
+DEFAULT_FORMATS = ("pfm", "png16", "npy", "color")
+# a bare name stands for all its file types
+_FORMAT_GROUPS = {"depth": ("depth.pfm", "depth.npy"), "conf": ("conf.pfm", "conf.npy", "conf.png16")}
+_SUFFIX = {"pfm": ".pfm", "png16": ".png", "npy": ".npy", "color": "_color.png", "depth.pfm": "_depth.pfm",
+           "depth.npy": "_depth.npy", "conf.pfm": "_conf.pfm", "conf.npy": "_conf.npy", "conf.png16": "_conf.png"}
+METHODS = ("ghoststereo", "sgbm")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 UNTRAINED_SEED = 0
 DEFAULT_MAX_DISP = 192
@@ -53,7 +68,7 @@ def default_checkpoint_path() -> Optional[Path]:
 
 
 UNTRAINED_WARNING = (
-    "WARNING: no checkpoint given and none ships with ghoststereo yet: the network runs with "
+    "warning: no checkpoint given and none ships with ghoststereo yet: the network runs with "
     f"UNTRAINED weights (random init, seed {UNTRAINED_SEED}); its disparity is reproducible but meaningless. "
     "Pass --checkpoint FILE (.safetensors or training .pt), or use --method sgbm."
 )
@@ -66,7 +81,7 @@ def parse_formats(text: str) -> Tuple[str, ...]:
     bad = [n for n in names if n not in FORMATS]
     if bad:
         raise ValueError(f"format: unknown format {bad[0]!r}, expected a comma-separated list from {','.join(FORMATS)}")
-    return tuple(dict.fromkeys(names))
+    return tuple(dict.fromkeys(f for n in names for f in _FORMAT_GROUPS.get(n, (n,))))
 
 
 # ---- pair discovery ----------------------------------------------------------------------------
@@ -240,8 +255,7 @@ def output_names(pairs: Sequence[Tuple[Path, Path]]) -> List[str]:
 
 
 def output_paths(out_dir: Path, name: str, formats: Iterable[str], ply: bool = False) -> Dict[str, Path]:
-    suffix = {"pfm": ".pfm", "png16": ".png", "npy": ".npy", "color": "_color.png"}
-    paths = {f: out_dir / f"{name}{suffix[f]}" for f in formats}
+    paths = {f: out_dir / f"{name}{_SUFFIX[f]}" for f in formats}
     if ply:
         paths["ply"] = out_dir / f"{name}.ply"
     return paths
@@ -310,9 +324,17 @@ class Method:
 
     name: str
     fn: Callable[[np.ndarray, np.ndarray], np.ndarray]
-    max_disp: float  # the search range in the input's pixels (the colour PNG's range)
+    max_disp: Optional[float]  # the search range in the input's pixels; None: set per pair from its width
     notes: List[str] = field(default_factory=list)
     left_border: int = 0  # columns on the left that get no (or a partial) search: SGBM's numDisparities
+    # (left, right) -> (disparity, confidence in [0, 1]), for a method that has a confidence
+    conf_fn: Optional[Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]] = None
+    # width -> the Method with the settings a pair of that width gets, for a method whose settings
+    # depend on it (a wrapper that changes the width must fix them first)
+    for_width: Optional[Callable[[int], "Method"]] = None
+
+    def at_width(self, width: int) -> "Method":
+        return self if self.for_width is None else self.for_width(int(width))
 
 
 def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
@@ -324,7 +346,7 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
     accuracy cost: see the README; on a CPU without hardware bf16 it is slower, and warns: see
     ``ghoststereo.cpu``); the output stays float32. ``min_confidence`` (in [0, 1]): pixels whose
     confidence (``GhostStereo.forward``'s, the softmax mass of the regressed bins) is below it
-    become unknown (+inf)."""
+    become unknown (+inf). The Method's ``conf_fn`` gives the confidence as well (GhostStereo models)."""
     import torch
 
     from ghoststereo.models import GhostStereo
@@ -352,41 +374,94 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
 
         warn_if_no_native_bf16("bf16")
 
-    def fn(left, right):
+    def precision():
         # without bf16, leave any autocast of the caller as it is
-        precision = torch.autocast(device_type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
-        with torch.inference_mode(), precision:
-            if min_confidence is None:
-                return np.asarray(runner.infer(left, right), dtype=np.float32)
+        return torch.autocast(device_type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+
+    def conf_fn(left, right):
+        with torch.inference_mode(), precision():
             disp, confidence = runner.infer(left, right, return_confidence=True)
-        return np.where(confidence >= min_confidence, disp, np.float32(np.inf)).astype(np.float32, copy=False)
+        disp = np.asarray(disp, dtype=np.float32)
+        confidence = np.asarray(confidence, dtype=np.float32)
+        if min_confidence is not None:
+            disp = np.where(confidence >= min_confidence, disp, np.float32(np.inf)).astype(np.float32, copy=False)
+        return disp, confidence
+
+    def fn(left, right):
+        if min_confidence is not None:
+            return conf_fn(left, right)[0]
+        with torch.inference_mode(), precision():
+            return np.asarray(runner.infer(left, right), dtype=np.float32)
 
     name = "ghoststereo (bf16 autocast)" if bf16 else "ghoststereo"
     notes = []
     if min_confidence is not None:
         name += f" at confidence >= {min_confidence:g}"
         notes.append(f"confidence: pixels under {min_confidence:g} are unknown: +inf (PFM/npy), 0 (KITTI PNG), "
-                     "black (colour)")
-    return Method(name, fn, model_max_disp(model), notes)
+                     "magenta (colour)")
+    return Method(name, fn, model_max_disp(model), notes,
+                  conf_fn=conf_fn if isinstance(model, GhostStereo) else None)
 
 
-def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = None) -> Method:
+def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = None, block_size: int = 5,
+                mode: str = "3way", p1: Optional[int] = None, p2: Optional[int] = None) -> Method:
+    """OpenCV StereoSGBM (``classical.sgbm``) as a Method. ``max_disp`` None: each pair gets
+    ``classical.sgbm_default_max_disp(width)`` (an eighth of the width, 16..256 px)."""
     from ghoststereo import classical
 
     log = log or (lambda msg: print(msg, file=sys.stderr))
-    md = max_disp or DEFAULT_MAX_DISP
+    if max_disp is None:
+        said = set()
+
+        def for_width(width):
+            md = classical.sgbm_default_max_disp(width)
+            if md not in said:
+                said.add(md)
+                log(f"note: SGBM searches {md} px (numDisparities) on the {width} px wide pair: "
+                    "an eighth of the width, rounded up to a multiple of 16, 16..256; --max-disp N sets it")
+            return sgbm_method(md, log, block_size, mode, p1, p2)
+
+        def fn(left, right):
+            return for_width(left.shape[1]).fn(left, right)
+
+        return Method("sgbm", fn, None,
+                      [f"SGBM ({mode}, block {block_size}): numDisparities an eighth of each pair's width; the "
+                       "leftmost numDisparities columns get no or partial search, pixels without an estimate are "
+                       "+inf (PFM/npy), 0 (KITTI PNG), magenta (colour)"], left_border=0, for_width=for_width)
+    md = int(max_disp)
     border = classical.sgbm_left_border(md)
 
     def fn(left, right):
         width_cap = (left.shape[1] - 1) // 16 * 16
-        if classical.sgbm_left_border(md) > width_cap and width_cap >= 16:
+        if border > width_cap and width_cap >= 16:
             log(f"note: SGBM search range lowered from {border} to {width_cap} px for a {left.shape[1]} px wide image")
-            return classical.sgbm(left, right, max_disp=width_cap)
-        return classical.sgbm(left, right, max_disp=md)
+            return classical.sgbm(left, right, max_disp=width_cap, block_size=block_size, mode=mode, p1=p1, p2=p2)
+        return classical.sgbm(left, right, max_disp=md, block_size=block_size, mode=mode, p1=p1, p2=p2)
 
     return Method("sgbm", fn, md,
-                  [f"SGBM: numDisparities {border}, block 5; the leftmost {border} columns get no or partial search, "
-                   "pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), black (colour)"], left_border=border)
+                  [f"SGBM ({mode}, block {block_size}): numDisparities {border}; the leftmost {border} columns get "
+                   "no or partial search, pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), magenta "
+                   "(colour)"], left_border=border)
+
+
+def filled_method(method: Method) -> Method:
+    """``method`` with every unknown pixel filled (``classical.fill_holes``: each run of unknown
+    pixels on a row takes the smaller of its two neighbours, KITTI-devkit style)."""
+    from ghoststereo import classical
+
+    def fn(left, right):
+        return classical.fill_holes(method.fn(left, right))
+
+    conf_fn = None
+    if method.conf_fn is not None:
+        def conf_fn(left, right):
+            disp, conf = method.conf_fn(left, right)
+            return classical.fill_holes(disp), conf
+
+    return Method(f"{method.name} with holes filled", fn, method.max_disp,
+                  method.notes + ["fill holes: every unknown pixel takes the smaller disparity of its row's nearest "
+                                  "known neighbours (KITTI-devkit style); nothing stays unknown"],
+                  left_border=0, conf_fn=conf_fn)
 
 
 def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
@@ -398,24 +473,41 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
         raise ValueError(f"lr_check: expected a number of pixels >= 0, got {tau!r}")
     tau = float(tau)
 
-    pad = int(method.left_border)
-    width = ((0, 0), (pad, 0), (0, 0))  # left-edge replicate columns; [:2] for (H, W) images
-
-    def fn(left, right):
-        disp = method.fn(left, right)
+    def check(m: Method, left, right, disp):
+        pad = int(m.left_border)
+        width = ((0, 0), (pad, 0), (0, 0))  # left-edge replicate columns; [:2] for (H, W) images
         # the mirrored run's unsearched left border would be the right view's last columns: give it
         # replicated columns to spend there instead, and crop them off
         ml, mr = (np.pad(im[:, ::-1], width[:im.ndim], mode="edge") for im in (right, left))
-        mirrored = method.fn(np.ascontiguousarray(ml), np.ascontiguousarray(mr))
+        mirrored = m.fn(np.ascontiguousarray(ml), np.ascontiguousarray(mr))
         if mirrored.shape != ml.shape[:2]:
-            raise RuntimeError(f"{method.name} returned shape {mirrored.shape} for a {ml.shape[:2]} image")
+            raise RuntimeError(f"{m.name} returned shape {mirrored.shape} for a {ml.shape[:2]} image")
         ok = geometry.left_right_consistent(disp, mirrored[:, pad:][:, ::-1], tau)
         return np.where(ok, disp, np.float32(np.inf)).astype(np.float32, copy=False)
 
+    def fn(left, right):
+        m = method.at_width(left.shape[1])  # both runs search the same range
+        return check(m, left, right, m.fn(left, right))
+
+    conf_fn = None
+    if method.conf_fn is not None:
+        def conf_fn(left, right):
+            m = method.at_width(left.shape[1])
+            disp, conf = m.conf_fn(left, right)
+            return check(m, left, right, disp), conf
+
     return Method(f"{method.name} with a left-right check", fn, method.max_disp,
                   method.notes + [f"left-right check: pixels whose two views disagree by more than {tau:g} px are "
-                                  "unknown: +inf (PFM/npy), 0 (KITTI PNG), black (colour); twice the time"],
-                  left_border=method.left_border)
+                                  "unknown: +inf (PFM/npy), 0 (KITTI PNG), magenta (colour); twice the time"],
+                  left_border=method.left_border, conf_fn=conf_fn)
+
+
+def _resize_map(a: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
+    import torch
+    import torch.nn.functional as F
+
+    t = torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))[None, None]
+    return F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0, 0].numpy()
 
 
 def scaled_method(method: Method, scale: float) -> Method:
@@ -431,24 +523,209 @@ def scaled_method(method: Method, scale: float) -> Method:
         return method
     scale = float(scale)
 
-    def fn(left, right):
+    def run_small(left, right, with_conf):
         h, w = left.shape[:2]
         size = (max(1, round(h * scale)), max(1, round(w * scale)))
         try:
-            disp = method.fn(resize_image(left, size), resize_image(right, size))
+            small = (method.conf_fn if with_conf else method.fn)(resize_image(left, size), resize_image(right, size))
         except ValueError as e:
             raise ValueError(f"scale: {e} (at scale {scale:g} the {w}x{h} pair is {size[1]}x{size[0]})") from None
-        return upsample_disparity(disp, (h, w))
+        if with_conf:
+            return upsample_disparity(small[0], (h, w)), _resize_map(small[1], (h, w))
+        return upsample_disparity(small, (h, w))
 
+    search = ("the method's range / " + f"{scale:g}" if method.max_disp is None
+              else f"about {method.max_disp / scale:.0f} px")
     note = (f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back to the input's size "
-            f"and pixels (search range about {method.max_disp / scale:.0f} px; pixel counts in the notes above are "
+            f"and pixels (search range {search}; pixel counts in the notes above are "
             f"the resized pair's: divide by {scale:g})")
-    return Method(f"{method.name} at scale {scale:g}", fn, method.max_disp / scale, method.notes + [note],
-                  left_border=math.ceil(method.left_border / scale))
+    return Method(f"{method.name} at scale {scale:g}", lambda l, r: run_small(l, r, False),
+                  None if method.max_disp is None else method.max_disp / scale, method.notes + [note],
+                  left_border=math.ceil(method.left_border / scale),
+                  conf_fn=None if method.conf_fn is None else (lambda l, r: run_small(l, r, True)))
 
 
-def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.ndarray, np.ndarray]:
-    """Read a pair and run the method -> (disparity float32 HxW, left image uint8 HxWx3)."""
+# ---- choosing and building a method: shared by predict, evaluate and demo -----------------------
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """Which method runs, with which settings. ``method``: 'ghoststereo' (the network: ``checkpoint``,
+    default the shipped weights; ``device``; ``bf16``; ``min_confidence``) or 'sgbm' (OpenCV
+    StereoSGBM: ``block_size`` default 5, ``mode`` default '3way', penalties ``p1``/``p2`` default
+    ``classical.sgbm_penalties``). ``max_disp``: the search range in px (the network: a multiple of
+    32, default the checkpoint's; SGBM: rounded up to a multiple of 16, default an eighth of each
+    pair's width). ``fill_holes``: fill every unknown pixel at the end. None = the default."""
+
+    method: str = "ghoststereo"
+    max_disp: Optional[int] = None
+    checkpoint: Optional[str] = None
+    device: str = "cpu"
+    bf16: bool = False
+    min_confidence: Optional[float] = None
+    block_size: Optional[int] = None
+    mode: Optional[str] = None
+    p1: Optional[int] = None
+    p2: Optional[int] = None
+    fill_holes: bool = False
+
+    def problem(self) -> Optional[str]:
+        """Why this spec cannot run, as a message naming the flag, or None; needs neither torch nor OpenCV."""
+        from ghoststereo import classical
+
+        if self.method not in METHODS:
+            return f"method: expected one of {', '.join(METHODS)}, got {self.method!r}"
+        md = self.max_disp
+        if md is not None and (isinstance(md, bool) or not isinstance(md, numbers.Integral) or md < 1):
+            return f"max_disp: expected a positive integer, got {md!r}"
+        sgbm_only = [f for f, v in (("--sgbm-block", self.block_size), ("--sgbm-mode", self.mode),
+                                    ("--sgbm-p1", self.p1), ("--sgbm-p2", self.p2)) if v is not None]
+        if self.method == "ghoststereo":
+            if md is not None and md % 32:
+                return (f"max_disp: the network searches a multiple of 32 px, got {md} "
+                        f"(e.g. {max(32, md // 32 * 32)} or {-(-md // 32) * 32})")
+            if sgbm_only:
+                return f"{sgbm_only[0].lstrip('-').replace('-', '_')}: {sgbm_only[0]} is an SGBM setting (--method sgbm)"
+            return None
+        for flag, given in (("checkpoint", self.checkpoint is not None), ("bf16", self.bf16),
+                            ("min_confidence", self.min_confidence is not None)):
+            if given:
+                what = {"checkpoint": "takes no checkpoint", "bf16": "has no bfloat16 mode",
+                        "min_confidence": "has no confidence"}[flag]
+                return f"{flag}: --method sgbm {what} (it is the network's option)"
+        if self.device != "cpu":
+            return f"device: --method sgbm runs on the CPU, got --device {self.device}"
+        b = 5 if self.block_size is None else self.block_size
+        if isinstance(b, bool) or not isinstance(b, numbers.Integral) or b < 1 or b % 2 == 0:
+            return f"sgbm_block: expected an odd block size >= 1, got {b!r}"
+        if self.mode is not None and self.mode not in classical.SGBM_MODES:
+            return f"sgbm_mode: expected one of {', '.join(classical.SGBM_MODES)}, got {self.mode!r}"
+        for name, v in (("sgbm_p1", self.p1), ("sgbm_p2", self.p2)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 0):
+                return f"{name}: expected an integer >= 0, got {v!r}"
+        if self.p1 is not None or self.p2 is not None:
+            # colour input's defaults; grey input's (a third) are checked by OpenCV's wrapper at run time
+            d1, d2 = classical.sgbm_penalties(int(b), 3)
+            p1 = d1 if self.p1 is None else self.p1
+            p2 = d2 if self.p2 is None else self.p2
+            if not p2 > p1:
+                return f"sgbm_p2: expected more than P1 ({p1}), got {p2}"
+        return None
+
+    def predict_flags(self) -> List[str]:
+        """The ``ghoststereo predict`` flags that give this spec."""
+        flags = ["--method", self.method]
+        if self.max_disp is not None:
+            flags += ["--max-disp", str(self.max_disp)]
+        for flag, v in (("--checkpoint", self.checkpoint), ("--min-confidence", self.min_confidence),
+                        ("--sgbm-block", self.block_size), ("--sgbm-mode", self.mode), ("--sgbm-p1", self.p1),
+                        ("--sgbm-p2", self.p2)):
+            if v is not None:
+                flags += [flag, f"{v:g}" if isinstance(v, float) else str(v)]
+        if self.device != "cpu":
+            flags += ["--device", self.device]
+        flags += ["--bf16"] * self.bf16 + ["--fill-holes"] * self.fill_holes
+        return flags
+
+
+def add_method_arguments(parser, *, choose: bool = True, search_flag: Optional[str] = "--max-disp",
+                         search_dest: str = "max_disp", network: bool = True, confidence: bool = True,
+                         sgbm: bool = True, fill: bool = True) -> None:
+    """Add the flags a ``MethodSpec`` is read from (``method_spec_from_args``) to an argparse parser:
+    ``--method``, ``--checkpoint --device --bf16 [--min-confidence]``, the search range,
+    ``--sgbm-block --sgbm-mode --sgbm-p1 --sgbm-p2`` and ``--fill-holes``."""
+    from ghoststereo import classical
+    from ghoststereo._cli_util import non_negative_int, positive_int, unit_interval
+
+    if choose:
+        parser.add_argument("--method", choices=METHODS, default="ghoststereo",
+                            help="the network (default) or OpenCV StereoSGBM, the classical baseline")
+    if network:
+        parser.add_argument("--checkpoint", metavar="FILE",
+                            help=".safetensors model or training .pt checkpoint (default: the shipped weights)")
+        parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+        parser.add_argument("--bf16", action="store_true",
+                            help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
+                                 "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
+                                 "less accurate)")
+    if search_flag:
+        parser.add_argument(search_flag, dest=search_dest, type=positive_int, metavar="N",
+                            help="disparity search range in px. The network: a multiple of 32, at most the "
+                                 "checkpoint's (default 192; a smaller range is faster, but cannot find larger "
+                                 "disparities). SGBM: rounded up to a multiple of 16 (default: an eighth of each "
+                                 "pair's width, rounded up to a multiple of 16, 16..256)")
+    if network and confidence:
+        parser.add_argument("--min-confidence", type=unit_interval, metavar="C",
+                            help="the network only: mark pixels whose confidence (the softmax mass of the disparity "
+                                 "bins it regressed, 0..1) is below C as unknown; the README's table gives error and "
+                                 "coverage per C")
+    if sgbm:
+        parser.add_argument("--sgbm-block", type=positive_int, metavar="N",
+                            help="SGBM block size, odd (default 5)")
+        parser.add_argument("--sgbm-mode", choices=classical.SGBM_MODES,
+                            help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
+                                 "(8 directions, full-image memory)")
+        parser.add_argument("--sgbm-p1", type=non_negative_int, metavar="P1",
+                            help="SGBM penalty for a disparity change of 1 px between neighbours "
+                                 "(default 8 * channels * block^2)")
+        parser.add_argument("--sgbm-p2", type=non_negative_int, metavar="P2",
+                            help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)")
+    if fill:
+        parser.add_argument("--fill-holes", action="store_true",
+                            help="fill every unknown pixel at the end: each run of unknown pixels on a row takes the "
+                                 "smaller disparity of its two known neighbours (KITTI-devkit style; SGBM's holes, "
+                                 "--lr-check, --min-confidence)")
+
+
+def method_spec_from_args(args, method: Optional[str] = None, search_dest: str = "max_disp") -> MethodSpec:
+    """The ``MethodSpec`` of flags added by ``add_method_arguments``; a ``_cli_util.UsageError`` for a
+    combination that cannot run (checked before torch or a model loads)."""
+    from ghoststereo._cli_util import UsageError
+
+    get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
+    spec = MethodSpec(method=method or get("method", "ghoststereo"), max_disp=get(search_dest),
+                      checkpoint=get("checkpoint"), device=get("device", "cpu"), bf16=bool(get("bf16", False)),
+                      min_confidence=get("min_confidence"), block_size=get("sgbm_block"), mode=get("sgbm_mode"),
+                      p1=get("sgbm_p1"), p2=get("sgbm_p2"), fill_holes=bool(get("fill_holes", False)))
+    problem = spec.problem()
+    if problem:
+        raise UsageError(problem)
+    return spec
+
+
+def build_method(spec: MethodSpec, lr_check: Optional[float] = None, scale: float = 1.0,
+                 log: Callable[[str], None] = None, warn: Callable[[str], None] = None) -> Method:
+    """The Method a spec describes, then a left-right check (``lr_check`` px of the input, see
+    ``lr_checked_method``), ``scale`` (``scaled_method``) and hole filling, in that order. ``log``
+    gets the notes that describe it (default: stderr), ``warn`` the model loader's warnings."""
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    problem = spec.problem()
+    if problem:
+        raise ValueError(problem)
+    if spec.method == "sgbm":
+        method = sgbm_method(spec.max_disp, log, 5 if spec.block_size is None else spec.block_size,
+                             spec.mode or "3way", spec.p1, spec.p2)
+    else:
+        method = ghoststereo_method(build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
+                                    bf16=spec.bf16, min_confidence=spec.min_confidence)
+    for note in method.notes:
+        log(note)
+    if lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
+        method = lr_checked_method(method, lr_check * scale)
+        log(method.notes[-1] if scale == 1 else
+            f"left-right check: pixels whose two views disagree by more than {lr_check:g} px of the input "
+            f"({lr_check * scale:g} px of the pair at scale {scale:g}) are unknown; twice the time")
+    if scale != 1:
+        method = scaled_method(method, scale)
+        log(method.notes[-1])
+    if spec.fill_holes:
+        method = filled_method(method)
+        log(method.notes[-1])
+    return method
+
+
+def predict_pair(method: Method, left_path: Path, right_path: Path, with_confidence: bool = False):
+    """Read a pair and run the method -> (disparity float32 HxW, left image uint8 HxWx3), and with
+    ``with_confidence`` the method's confidence (float32 HxW) third."""
     from ghoststereo.data import io
 
     left = _read(io, left_path, "left")
@@ -456,10 +733,16 @@ def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.
     if left.shape != right.shape:
         raise ValueError(f"right: {right_path} is {right.shape[1]}x{right.shape[0]} but left {left_path} is "
                          f"{left.shape[1]}x{left.shape[0]}; a rectified pair needs equal sizes")
-    disp = method.fn(left, right)
-    if disp.shape != left.shape[:2]:
+    if with_confidence:
+        if method.conf_fn is None:
+            raise ValueError(f"format: conf needs a method with a confidence (the network), not {method.name}")
+        disp, conf = method.conf_fn(left, right)
+    else:
+        disp, conf = method.fn(left, right), None
+    if disp.shape != left.shape[:2] or (conf is not None and conf.shape != disp.shape):
         raise RuntimeError(f"{method.name} returned shape {disp.shape} for a {left.shape[:2]} image")
-    return disp.astype(np.float32, copy=False), left
+    disp = disp.astype(np.float32, copy=False)
+    return (disp, left, conf.astype(np.float32, copy=False)) if with_confidence else (disp, left)
 
 
 def _read(io, path: Path, what: str) -> np.ndarray:
@@ -476,23 +759,58 @@ def _write_npy(path, arr):
         np.save(f, arr)
 
 
+def _write_png16(path, values: np.ndarray) -> None:
+    from PIL import Image
+
+    Image.fromarray(values.astype(np.uint16)).save(path, format="PNG")
+
+
+def _save_color(path, disp, color_range, color_bar) -> None:
+    if color_range is None:
+        vmin, vmax = visualize.robust_range(disp)
+        source = "1st-99th percentile of the map's finite values"
+    else:
+        vmin, vmax = (float(v) for v in color_range)
+        source = "fixed (--color-range)"
+    visualize.save_disparity_png(path, disp, vmin, vmax, visualize.disparity_png_metadata(vmin, vmax, "px", source),
+                                 color_bar=color_bar)
+
+
 def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.ndarray] = None,
-                  vmax: float = DEFAULT_MAX_DISP, calib: Optional[geometry.Calibration] = None,
-                  ply_binary: bool = True) -> None:
+                  calib: Optional[geometry.Calibration] = None, ply_binary: bool = True,
+                  conf: Optional[np.ndarray] = None, color_range: Optional[Tuple[float, float]] = None,
+                  color_bar: bool = False) -> None:
     """Write every requested file next to its final name first, then rename them all; on any failure
-    the temporary files are removed and no final file of this set is created or replaced."""
+    the temporary files are removed and no final file of this set is created or replaced.
+
+    ``color_range``: (vmin, vmax) px of the colour PNG, default ``visualize.robust_range(disp)``;
+    depth files need ``calib``, ``conf.*`` files ``conf``."""
     from ghoststereo.data import io
 
+    depth = None
+    if any(k.startswith("depth") or k == "ply" for k in paths) and calib is None:
+        key = next(k for k in paths if k.startswith("depth") or k == "ply")
+        raise ValueError(f"{key.split('.')[0]}: needs a calibration (--calib FILE, or --focal and --baseline)")
+    if any(k.startswith("depth") for k in paths):
+        depth = geometry.disparity_to_depth(disp, calib.fx, calib.baseline, calib.doffs)
+    if any(k.startswith("conf") for k in paths) and conf is None:
+        raise ValueError("conf: needs the method's confidence (the network's)")
+    unit = calib.unit if calib is not None else ""
+    depth_note = (f"depth in {unit}, Z = f * B / (d + doffs) with f {calib.fx:g} px, B {calib.baseline:g} {unit}, "
+                  f"doffs {calib.doffs:g} px; +inf = no estimate") if calib is not None else ""
     writers = {
         "pfm": lambda p: io.write_pfm(p, disp),
         "png16": lambda p: io.write_kitti_disparity(p, disp),
         "npy": lambda p: _write_npy(p, disp.astype(np.float32)),
-        "color": lambda p: visualize.save_png(p, visualize.colorize_disparity(disp, 0.0, vmax),
-                                              visualize.disparity_png_metadata(0.0, vmax)),
-        "ply": lambda p: geometry.write_ply(p, *geometry.disparity_to_points(disp, calib, left), binary=ply_binary),
+        "color": lambda p: _save_color(p, disp, color_range, color_bar),
+        "depth.pfm": lambda p: io.write_pfm(p, depth, comment=depth_note),
+        "depth.npy": lambda p: _write_npy(p, depth),
+        "conf.pfm": lambda p: io.write_pfm(p, conf),
+        "conf.npy": lambda p: _write_npy(p, conf.astype(np.float32)),
+        "conf.png16": lambda p: _write_png16(p, np.rint(np.clip(conf, 0, 1) * 65535)),
+        "ply": lambda p: geometry.write_ply(p, *geometry.disparity_to_points(disp, calib, left), binary=ply_binary,
+                                            comments=(f"x y z in {unit} (left camera: x right, y down, z forward)",)),
     }
-    if "ply" in paths and calib is None:
-        raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal and --baseline)")
     temps: Dict[str, str] = {}
     try:
         for key, final in paths.items():
@@ -548,14 +866,20 @@ def check_outputs(pairs: Sequence[Tuple[Path, Path]], names: Sequence[str], out_
 
 def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, formats: Sequence[str],
         calib=None, ply: bool = False, ply_binary: bool = True, progress: bool = True,
-        log: Callable[[str], None] = None) -> List[Dict[str, Path]]:
+        log: Callable[[str], None] = None, color_range: Optional[Tuple[float, float]] = None,
+        color_bar: bool = False) -> List[Dict[str, Path]]:
     """Predict every pair and write its files; returns the written paths per pair.
 
     ``calib`` is a ``geometry.Calibration`` or a function ``(H, W) -> Calibration`` (for flags that
-    leave the principal point at the image centre)."""
+    leave the principal point at the image centre); ``color_range``/``color_bar``: see ``write_outputs``."""
     log = log or (lambda msg: print(msg, file=sys.stderr))
     if ply and calib is None:
         raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal and --baseline)")
+    if any(f.startswith("depth") for f in formats) and calib is None:
+        raise ValueError("depth: needs a calibration (--calib FILE, or --focal and --baseline)")
+    want_conf = any(f.startswith("conf") for f in formats)
+    if want_conf and method.conf_fn is None:
+        raise ValueError(f"format: conf is the network's confidence; {method.name} has none")
     precheck_pairs(pairs)
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -572,11 +896,12 @@ def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, forma
     try:
         for (lp, rp), name in it:
             t0 = time.perf_counter()
-            disp, left = predict_pair(method, lp, rp)
+            disp, left, *conf = predict_pair(method, lp, rp, with_confidence=want_conf)
             dt = time.perf_counter() - t0
             paths = output_paths(out_dir, name, formats, ply)
             pair_calib = calib(disp.shape) if callable(calib) else calib
-            write_outputs(paths, disp, left, vmax=method.max_disp, calib=pair_calib, ply_binary=ply_binary)
+            write_outputs(paths, disp, left, calib=pair_calib, ply_binary=ply_binary, conf=conf[0] if conf else None,
+                          color_range=color_range, color_bar=color_bar)
             written.append(paths)
             if bar is not None:
                 bar.update(1)

@@ -104,8 +104,13 @@ def read_pfm(path: PathLike) -> np.ndarray:
     return arr[:, :, 0] if channels == 1 else arr
 
 
-def write_pfm(path: PathLike, array) -> None:
-    """Write (H, W) / (H, W, 1) as ``Pf`` or (H, W, 3) as ``PF``: little-endian (scale -1), rows bottom to top."""
+def write_pfm(path: PathLike, array, comment: str = "") -> None:
+    """Write (H, W) / (H, W, 1) as ``Pf`` or (H, W, 3) as ``PF``: little-endian (scale -1), rows bottom to top.
+
+    ``comment`` (one line of ASCII) goes on a ``#`` line after the type line, where ``read_pfm``
+    and other comment-aware readers skip it; the PFM format itself defines no comments."""
+    if any(c in comment for c in "\r\n") or not comment.isascii():
+        raise ValueError(f"comment: expected one line of ASCII, got {comment!r}")
     arr = np.asarray(array.detach().cpu().numpy() if hasattr(array, "detach") else array)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[:, :, 0]
@@ -122,7 +127,8 @@ def write_pfm(path: PathLike, array) -> None:
     h, w = arr.shape[:2]
     body = np.ascontiguousarray(np.flipud(arr).astype("<f4"))
     with open(os.fspath(path), "wb") as fh:
-        fh.write(magic + b"\n" + f"{w} {h}\n".encode("ascii") + b"-1.0\n")
+        fh.write(magic + b"\n" + (f"# {comment}\n".encode("ascii") if comment else b"")
+                 + f"{w} {h}\n".encode("ascii") + b"-1.0\n")
         fh.write(body.tobytes())
 
 
