@@ -688,7 +688,7 @@ def method_spec_from_args(args, method: Optional[str] = None, search_dest: str =
                       p1=get("sgbm_p1"), p2=get("sgbm_p2"), fill_holes=bool(get("fill_holes", False)))
     problem = spec.problem()
     if problem:
-        raise UsageError(problem)
+        raise UsageError(f"{search_dest}:{problem[len('max_disp:'):]}" if problem.startswith("max_disp:") else problem)
     return spec
 
 

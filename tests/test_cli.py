@@ -10,6 +10,7 @@ import pytest
 from PIL import Image
 
 from ghoststereo import cli, predict
+from ghoststereo import visualize as vis
 from ghoststereo.data import io
 
 MAX_DISP = 32  # smallest the network accepts (multiple of 32): these tests are about I/O
@@ -66,7 +67,12 @@ def test_predict_writes_all_formats_that_agree_with_model_infer(tmp_path, capsys
     np.testing.assert_allclose(kitti[valid], npy[valid], atol=0.5 / 256 + 1e-6)
     with Image.open(out / "scene_left_color.png") as im:
         assert im.size == (70, 40) and im.mode == "RGB"
-        assert im.text["disparity_vmin"] == "0" and im.text["disparity_vmax"] == str(MAX_DISP)
+        # the range is the map's own 1st-99th percentile, written into the PNG with its unit
+        lo, hi = np.percentile(npy[np.isfinite(npy)], [1, 99])
+        assert float(im.text["disparity_vmin"]) == pytest.approx(lo, rel=1e-5)
+        assert float(im.text["disparity_vmax"]) == pytest.approx(hi, rel=1e-5)
+        assert im.text["disparity_unit"] == "px" and "percentile" in im.text["disparity_range"]
+        np.testing.assert_array_equal(np.asarray(im), vis.colorize_disparity(npy, *vis.robust_range(npy)))
 
     model = predict.build_model(None, MAX_DISP, "cpu", warn=lambda m: None)
     expected = model.infer(io.read_image(lp), io.read_image(rp))
@@ -98,7 +104,7 @@ def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(
     # a 14 px shift is 7 px at half size: SGBM (range 32) finds 7, and the output says 14 at full size
     lp, rp = _pair(tmp_path, h=80, w=240, shift=14)
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32, "--scale", 0.5,
-                       "--format", "npy,color"], capsys)
+                       "--format", "npy,color", "--color-range", 0, 64], capsys)
     assert rc == 0, err
     assert "scale 0.5" in err and "search range about 64 px" in err
     d = np.load(tmp_path / "o" / "scene_left.npy")
@@ -107,7 +113,7 @@ def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(
     assert est[:, 100:].mean() > 0.8
     assert np.median(d[est]) == pytest.approx(14.0, abs=0.5)
     with Image.open(tmp_path / "o" / "scene_left_color.png") as im:
-        assert im.size == (240, 80) and im.text["disparity_vmax"] == "64"
+        assert im.size == (240, 80) and im.text["disparity_vmax"] == "64" and "fixed" in im.text["disparity_range"]
     # with a left-right check as well: the check runs on the resized pair, unknown pixels stay unknown
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "lr", "--method", "sgbm", "--max-disp", 32, "--scale", 0.5,
                        "--lr-check", 2, "--format", "npy"], capsys)
@@ -154,7 +160,7 @@ def test_predict_min_confidence_is_the_networks_option(tmp_path, capsys, monkeyp
     # the CLI runs the inference copy: the same mask up to float rounding at the cut
     assert (np.isinf(d) != (conf < cut)).mean() < 0.01 and 0.2 < np.isinf(d).mean() < 0.4
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--method", "sgbm", "--min-confidence", 0.5], capsys)
-    assert rc == cli.EXIT_INPUT and "min_confidence: --method sgbm has no confidence" in _error_line(err)
+    assert rc == cli.EXIT_USAGE and "min_confidence: --method sgbm has no confidence" in _error_line(err)
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "x", "--min-confidence", 1.5], capsys)
     assert rc == cli.EXIT_USAGE and "--min-confidence: expected a number in [0, 1]" in _error_line(err)
     _assert_nothing_written(tmp_path / "x")
@@ -163,7 +169,7 @@ def test_predict_min_confidence_is_the_networks_option(tmp_path, capsys, monkeyp
 def test_predict_lr_check_tau_is_in_input_pixels_at_any_scale(tmp_path, capsys, monkeypatch):
     # a fake method whose two views differ by 0.75 px of the pair it sees: at scale 0.5 that is
     # 1.5 px of the input, so --lr-check 1 drops every pixel and --lr-check 2 keeps them
-    def fake_sgbm(max_disp=None, log=None):
+    def fake_sgbm(max_disp=None, log=None, *settings):
         n = []
 
         def fn(left, right):
@@ -272,19 +278,60 @@ def test_bad_format_name_and_usage_errors(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "afile", "--method", "sgbm"], capsys)
     assert rc == cli.EXIT_INPUT and "exists and is not a folder" in _error_line(err)
-    rc, _, err = _run(["predict", lp, rp, "--max-disp", 100], capsys)
-    assert rc == cli.EXIT_INPUT and "multiple of 32" in _error_line(err)
     _assert_nothing_written(tmp_path / "o")
+
+
+def test_usage_errors_exit_2_before_the_model_loads(tmp_path, capsys, monkeypatch):
+    lp, rp = _pair(tmp_path)
+    monkeypatch.chdir(tmp_path / "work" if (tmp_path / "work").mkdir() is None else tmp_path)
+    monkeypatch.setattr(predict, "build_model", lambda *a, **k: pytest.fail("no model may load for a usage error"))
+    cases = [
+        (["predict", lp], "right: expected LEFT and RIGHT"),
+        (["predict"], "left: expected LEFT and RIGHT"),
+        (["predict", lp, rp, "--list", tmp_path / "l.txt"], "list: give either LEFT RIGHT or --list FILE"),
+        (["predict", lp, rp, "--max-disp", 100], "max_disp: the network searches a multiple of 32 px, got 100"),
+        (["predict", lp, rp, "--method", "sgbm", "--checkpoint", tmp_path / "w.pt"], "checkpoint: --method sgbm"),
+        (["predict", lp, rp, "--method", "sgbm", "--format", "npy,conf"], "format: conf is the network's"),
+        (["predict", lp, rp, "--sgbm-block", 7], "sgbm_block: --sgbm-block is an SGBM setting"),
+        (["predict", lp, rp, "--method", "sgbm", "--sgbm-block", 4], "sgbm_block: expected an odd block size"),
+        (["predict", lp, rp, "--method", "sgbm", "--sgbm-p1", 900, "--sgbm-p2", 800], "sgbm_p2: expected more than P1"),
+        (["predict", lp, rp, "--format", "depth"], "format: depth needs a calibration"),
+        (["predict", lp, rp, "--ply"], "ply: a point cloud needs a calibration"),
+        (["predict", lp, rp, "--focal", 500], "calib: --focal and --baseline go together"),
+        (["predict", lp, rp, "--color-range", 5, 5], "color_range: expected finite MIN < MAX"),
+        (["predict", lp, rp, "--format", "npy", "--color-bar"], "color_bar: --color-bar applies to the colour PNG"),
+        (["evaluate", "--dataset", "synthetic", "--method", "sgbm", "--confidence", 0.5], "confidence: --method sgbm"),
+        (["evaluate", "--dataset", "synthetic", "--search-max-disp", 48], "search_max_disp: the network searches a"),
+        (["demo", "--sgbm-mode", "3way", "--sgbm-p1", 10, "--sgbm-p2", 5], "sgbm_p2: expected more than P1"),
+    ]
+    for argv, message in cases:
+        rc, _, err = _run(argv, capsys)
+        assert rc == cli.EXIT_USAGE, (argv, err)
+        line = _error_line(err)
+        assert message in line, (argv, line)
+        assert len([l for l in err.splitlines() if l.strip()]) == 1, err
+    assert not any(Path().iterdir())  # nothing written to the default ./out
+
+
+def test_usage_errors_are_found_before_torch_is_imported(tmp_path):
+    code = ("import sys; from ghoststereo import cli; "
+            "codes = [cli.main(a) for a in (['predict', 'x.png'], ['predict', 'x.png', 'y.png', '--max-disp', '100'], "
+            "['evaluate', '--dataset', 'synthetic', '--method', 'sgbm', '--bf16'])]; "
+            "print(codes, 'torch' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.split() == ["[2,", "2,", "2]", "False"], (res.stdout, res.stderr)
+    assert res.stderr.count("error: ") == 3
 
 
 def test_ply_needs_calibration_and_cuda_must_exist(tmp_path, capsys, monkeypatch):
     lp, rp = _pair(tmp_path)
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--ply"], capsys)
-    assert rc == cli.EXIT_INPUT and "needs a calibration" in _error_line(err)
+    assert rc == cli.EXIT_USAGE and "needs a calibration" in _error_line(err)
     for flags, message in ((["--focal", "nan", "--baseline", "0.2"], "--focal and --baseline must be positive"),
                            (["--focal", "500", "--baseline", "0.2", "--cx", "inf"], "--cx must be a finite")):
         rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--ply", *flags], capsys)
-        assert rc == cli.EXIT_INPUT and message in _error_line(err)
+        assert rc == cli.EXIT_USAGE and message in _error_line(err)
     import torch
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
