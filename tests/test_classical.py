@@ -65,3 +65,28 @@ def test_fill_holes_by_hand():
     np.testing.assert_array_equal(f[3], [7, 8, 6, 6, 9])
     np.testing.assert_array_equal(f[2], np.minimum(f[1], f[3]))
     np.testing.assert_array_equal(classical.fill_holes(np.full((2, 3), np.nan)), np.zeros((2, 3)))
+
+
+def test_default_search_range_follows_the_width():
+    from ghoststereo.classical import sgbm_default_max_disp
+
+    # an eighth of the width rounded up to 16, 16..256, and a full-search column left
+    assert [sgbm_default_max_disp(w) for w in (20, 128, 129, 741, 1242, 2964, 10000)] == [16, 16, 32, 96, 160, 256, 256]
+    assert sgbm_default_max_disp(40) == 16 and sgbm_default_max_disp(17) == 16
+    with pytest.raises(ValueError, match="width"):
+        sgbm_default_max_disp(0)
+
+
+def test_penalties_reach_opencv(motorcycle):
+    left, right = motorcycle[0][::2, ::2].copy(), motorcycle[1][::2, ::2].copy()
+    sgbm, sgbm_penalties = classical.sgbm, classical.sgbm_penalties
+    default = sgbm(left, right, max_disp=32, block_size=5, mode="3way")
+    p1, p2 = sgbm_penalties(5, 3)
+    assert (p1, p2) == (600, 2400)
+    np.testing.assert_array_equal(sgbm(left, right, max_disp=32, block_size=5, mode="3way", p1=p1, p2=p2), default)
+    smooth = sgbm(left, right, max_disp=32, block_size=5, mode="3way", p1=p1, p2=20 * p2)
+    assert not np.array_equal(smooth, default)
+    with pytest.raises(ValueError, match="p2: expected more than p1"):
+        sgbm(left, right, max_disp=32, p1=100, p2=100)
+    with pytest.raises(ValueError, match="p1: expected an integer"):
+        sgbm(left, right, max_disp=32, p1=-1)

@@ -186,7 +186,7 @@ def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
     p2, _ = geometry.read_ply(tmp_path / "f" / "l.ply")
     np.testing.assert_allclose(np.sort(p2[:, 2]), np.sort(500 * 0.1 / disp[np.isfinite(disp) & (disp > 0) & (xs - disp >= 0)]), rtol=1e-5)
     rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--focal", "500", "--ply"])
-    assert rc == cli.EXIT_INPUT and "go together" in capsys.readouterr().err
+    assert rc == cli.EXIT_USAGE and "go together" in capsys.readouterr().err
 
 
 def test_left_right_consistent_by_hand():

@@ -391,3 +391,151 @@ def test_lr_check_maps_the_mirrored_run_back_column_for_column_and_pads_a_left_b
         assert np.isinf(disp[:, 11]).all()   # left 11 matches right 7
         assert np.isfinite(disp[:, [4, 10, 12, 15]]).all()
         assert m.left_border == pad
+
+
+MIDDLEBURY_CALIB = """cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]
+cam1=[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]
+doffs=131.111
+baseline=193.001
+width=2964
+height=1988
+"""
+
+
+def _shifted_pair(tmp_path, h=40, w=110, shift=6):
+    base = np.random.default_rng(0).integers(0, 256, (h, w + shift, 3), dtype=np.uint8)
+    Image.fromarray(base[:, :w]).save(tmp_path / "l.png")  # left x matches right x - shift
+    Image.fromarray(base[:, shift:]).save(tmp_path / "r.png")
+    return tmp_path / "l.png", tmp_path / "r.png"
+
+
+def test_depth_files_are_in_the_calibrations_unit_and_say_so(tmp_path, capsys):
+    from ghoststereo.data import io
+
+    lp, rp = _shifted_pair(tmp_path)
+    (tmp_path / "calib.txt").write_text(MIDDLEBURY_CALIB)
+    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "o"), "--method", "sgbm", "--max-disp", "32",
+                   "--format", "npy,depth", "--calib", str(tmp_path / "calib.txt"), "--ply"])
+    assert rc == 0, capsys.readouterr().err
+    out = tmp_path / "o"
+    assert sorted(p.name for p in out.iterdir()) == ["l.npy", "l.ply", "l_depth.npy", "l_depth.pfm"]
+    disp = np.load(out / "l.npy")
+    depth = np.load(out / "l_depth.npy")
+    assert depth.dtype == np.float32 and depth.shape == disp.shape
+    known = np.isfinite(disp)
+    assert known.mean() > 0.5 and (np.isinf(depth) == ~known).all()
+    np.testing.assert_allclose(depth[known], 3997.684 * 193.001 / (disp[known] + 131.111), rtol=1e-6)
+    np.testing.assert_array_equal(io.read_pfm(out / "l_depth.pfm"), depth)
+    header = (out / "l_depth.pfm").read_bytes()[:200]
+    assert header.startswith(b"Pf\n# depth in mm, Z = f * B / (d + doffs)") and b"+inf = no estimate" in header
+    assert b"comment x y z in mm" in (out / "l.ply").read_bytes()[:300]
+    # one file type of a group, and the flags' calibration (its unit: the baseline's)
+    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "f"), "--method", "sgbm", "--max-disp", "32",
+                   "--format", "depth.pfm", "--focal", "500", "--baseline", "0.1"])
+    assert rc == 0, capsys.readouterr().err
+    assert [p.name for p in (tmp_path / "f").iterdir()] == ["l_depth.pfm"]
+    d2 = io.read_pfm(tmp_path / "f" / "l_depth.pfm")
+    np.testing.assert_allclose(d2[known], 50.0 / disp[known], rtol=1e-6)
+    assert b"# depth in baseline unit" in (tmp_path / "f" / "l_depth.pfm").read_bytes()[:100]
+
+
+def test_parse_formats_expands_depth_and_conf():
+    assert predict.parse_formats("npy,depth") == ("npy", "depth.pfm", "depth.npy")
+    assert predict.parse_formats("conf.png16,conf") == ("conf.png16", "conf.pfm", "conf.npy")
+    assert predict.output_paths(Path("o"), "a", ("conf.png16", "depth.npy")) == {
+        "conf.png16": Path("o/a_conf.png"), "depth.npy": Path("o/a_depth.npy")}
+
+
+def test_conf_files_are_the_networks_confidence(tmp_path, capsys, monkeypatch):
+    from ghoststereo.data import io
+    from ghoststereo.models import pretrained
+
+    monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", tmp_path / "no_shipped.safetensors")
+    lp, rp = _shifted_pair(tmp_path, h=32, w=64)
+    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "o"), "--max-disp", "32", "--format",
+                   "npy,conf"])
+    assert rc == 0, capsys.readouterr().err
+    out = tmp_path / "o"
+    conf = np.load(out / "l_conf.npy")
+    model = predict.build_model(None, 32, "cpu", warn=lambda m: None)
+    _, expected = model.infer(io.read_image(lp), io.read_image(rp), return_confidence=True)
+    assert conf.dtype == np.float32 and conf.shape == (32, 64) and 0 <= conf.min() and conf.max() <= 1
+    np.testing.assert_allclose(conf, expected, atol=1e-4)  # the CLI runs the folded inference copy
+    np.testing.assert_array_equal(io.read_pfm(out / "l_conf.pfm"), conf)
+    png = np.asarray(Image.open(out / "l_conf.png"))
+    assert png.dtype == np.uint16 or png.dtype == np.int32
+    np.testing.assert_array_equal(png.astype(np.int64), np.rint(conf * 65535).astype(np.int64))
+
+
+def test_methods_without_confidence_refuse_conf(tmp_path):
+    m = predict.sgbm_method(16, log=lambda s: None)
+    assert m.conf_fn is None
+    with pytest.raises(ValueError, match="conf is the network's confidence"):
+        predict.run([(tmp_path / "a.png", tmp_path / "b.png")], tmp_path / "o", m, ("conf.npy",))
+
+
+def test_sgbm_default_range_follows_each_pairs_width_and_the_lr_check_keeps_it():
+    pytest.importorskip("cv2")
+    from ghoststereo import classical
+
+    rng = np.random.default_rng(3)
+    base = rng.integers(0, 256, (48, 400 + 9, 3), dtype=np.uint8)
+    left, right = base[:, :400].copy(), base[:, 9:].copy()
+    notes = []
+    m = predict.build_method(predict.MethodSpec("sgbm"), log=notes.append)
+    assert m.max_disp is None and m.at_width(400).max_disp == 64 and m.at_width(741).max_disp == 96
+    np.testing.assert_array_equal(m.fn(left, right), classical.sgbm(left, right, max_disp=64, block_size=5,
+                                                                      mode="3way"))
+    assert any("searches 64 px" in n for n in notes)
+    # the mirrored run sees a wider (padded) pair but searches the same 64 px
+    seen = []
+    real = classical.sgbm
+    try:
+        classical.sgbm = lambda l, r, max_disp, **k: seen.append(max_disp) or real(l, r, max_disp=max_disp, **k)
+        checked = predict.lr_checked_method(m, 1.0)
+        d = checked.fn(left, right)
+    finally:
+        classical.sgbm = real
+    assert seen == [64, 64] and d.shape == (48, 400)
+
+
+def test_method_spec_round_trips_through_the_predict_flags():
+    spec = predict.MethodSpec("sgbm", max_disp=48, block_size=7, mode="hh", p1=100, p2=900, fill_holes=True)
+    parser = cli.build_parser()
+    args = parser.parse_args(["predict", "l.png", "r.png", *spec.predict_flags()])
+    assert predict.method_spec_from_args(args) == spec
+    net = predict.MethodSpec("ghoststereo", max_disp=64, checkpoint="w.safetensors", bf16=True, min_confidence=0.5)
+    assert predict.method_spec_from_args(parser.parse_args(["predict", "l", "r", *net.predict_flags()])) == net
+    assert predict.MethodSpec("ghoststereo", max_disp=100).problem().startswith("max_disp: the network searches")
+    with pytest.raises(ValueError, match="sgbm_mode"):
+        predict.build_method(predict.MethodSpec("sgbm", mode="fast"))
+
+
+def test_fill_holes_fills_after_the_check_and_keeps_known_pixels():
+    def fn(left, right):
+        d = np.full(left.shape[:2], 5.0, np.float32)
+        d[:, :4] = np.inf
+        d[2, 10:13] = np.inf
+        return d
+
+    m = predict.filled_method(predict.Method("fake", fn, 32))
+    img = np.zeros((6, 20, 3), np.uint8)
+    out = m.fn(img, img)
+    assert np.isfinite(out).all() and (out == 5.0).all()
+    assert "holes filled" in m.name
+
+
+def test_confidence_passes_through_the_check_the_scale_and_the_filling():
+    def conf_fn(left, right):
+        h, w = left.shape[:2]
+        return np.full((h, w), 4.0, np.float32), np.tile(np.linspace(0, 1, w, dtype=np.float32), (h, 1))
+
+    base = predict.Method("fake", lambda l, r: conf_fn(l, r)[0], 32, conf_fn=conf_fn)
+    img = np.zeros((8, 40, 3), np.uint8)
+    m = predict.filled_method(predict.scaled_method(predict.lr_checked_method(base, 1.0), 0.5))
+    disp, conf = m.conf_fn(img, img)
+    assert disp.shape == conf.shape == (8, 40) and np.isfinite(disp).all()
+    np.testing.assert_array_equal(disp, m.fn(img, img))
+    # the confidence is resized, not scaled like a disparity: still 0..1, increasing along x
+    assert 0 <= conf.min() < 0.05 and 0.95 < conf.max() <= 1 and (np.diff(conf[0]) >= 0).all()
+    assert predict.scaled_method(predict.sgbm_method(16, log=lambda s: None), 0.5).conf_fn is None
