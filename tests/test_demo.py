@@ -72,7 +72,7 @@ def test_demo_bf16_flag_reaches_the_network(tmp_path, capsys, monkeypatch):
     rc = cli.main(["demo", "-o", str(tmp_path / "demo"), "--max-size", "96", "--json", "--bf16"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
-    assert seen == [{"bf16": True}]
+    assert [kw["bf16"] for kw in seen] == [True]
     summary = json.loads(captured.out)
     assert summary["bf16_autocast"] is True and summary["results"]["ghoststereo"]["bf16_autocast"] is True
     assert "bfloat16 autocast" in captured.err
@@ -101,3 +101,28 @@ def test_demo_too_small_for_sgbm_fails_before_the_network(tmp_path, capsys, monk
     monkeypatch.setattr(predict, "build_model", lambda *a, **k: pytest.fail("the network must not be built"))
     assert cli.main(["demo", "-o", str(tmp_path / "o"), "--max-size", "12"]) == cli.EXIT_INPUT
     assert "max_size: the SGBM baseline needs an image at least 17 px wide" in capsys.readouterr().err
+
+
+def test_predict_with_the_demos_flags_reproduces_its_sgbm_rows_bit_for_bit(tmp_path, capsys):
+    from ghoststereo.data import io
+
+    out = tmp_path / "demo"
+    rc = cli.main(["demo", "-o", str(out), "--max-size", "256", "--json", "--sgbm-p2", "3000"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    res = json.loads(captured.out)["results"]
+    assert res["sgbm"]["predict_flags"] == ["--method", "sgbm", "--max-disp", "32", "--sgbm-block", "5",
+                                            "--sgbm-mode", "3way", "--sgbm-p2", "3000"]
+    assert res["sgbm_filled"]["predict_flags"] == res["sgbm"]["predict_flags"] + ["--fill-holes"]
+    assert "the SGBM rows again: ghoststereo predict" in captured.err
+    left, right = demo.load_motorcycle(256)[:2]
+    np.testing.assert_array_equal(io.read_image(out / "left.png"), left)
+    np.testing.assert_array_equal(io.read_image(out / "right.png"), right)
+    for row in ("sgbm", "sgbm_filled"):
+        rc = cli.main(["predict", str(out / "left.png"), str(out / "right.png"), "-o", str(tmp_path / row),
+                       "--format", "pfm", *res[row]["predict_flags"]])
+        assert rc == 0, capsys.readouterr().err
+        mine, demos = io.read_pfm(tmp_path / row / "left.pfm"), io.read_pfm(out / f"{row}.pfm")
+        assert mine.tobytes() == demos.tobytes()
+        gt = demo.load_motorcycle(256)[2]
+        assert demo.score(mine, gt)["bad2.0_percent"] == pytest.approx(res[row]["bad2.0_percent"], abs=0)

@@ -371,3 +371,33 @@ def test_kitti_test_split_writes_a_submission_without_scoring(tmp_path):
     assert all(math.isnan(r["d1"]) for r in res.rows)
     disp, valid = read_kitti_disparity(tmp_path / "sub" / "disp_0" / "000001_10.png")
     np.testing.assert_allclose(disp, preds[2], atol=1 / 512)
+
+
+def test_method_sgbm_scores_sgbm_with_the_same_protocol_and_fills_holes(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("cv2")
+    from ghoststereo import classical, predict
+
+    monkeypatch.setattr(predict, "build_model", lambda *a, **k: pytest.fail("--method sgbm must not load the network"))
+    root = tmp_path / "tree"
+    base = np.random.default_rng(5).integers(0, 256, (48, 166, 3), dtype=np.uint8)
+    left, right = base[:, :160].copy(), base[:, 6:].copy()  # left x matches right x - 6
+    _png(str(root / "left" / "p.png"), left)
+    _png(str(root / "right" / "p.png"), right)
+    os.makedirs(root / "disp")
+    write_pfm(str(root / "disp" / "p.pfm"), np.full((48, 160), 6.0, np.float32))
+    raw = classical.sgbm(left, right, max_disp=32, block_size=5, mode="3way")
+    assert 0 < np.isinf(raw).mean() < 0.5  # holes to fill
+    for extra, expected in (([], raw), (["--fill-holes"], classical.fill_holes(raw))):
+        out = tmp_path / ("filled" if extra else "raw")
+        rc = main(["--dataset", "folder", "--root", str(root), "--method", "sgbm", "--search-max-disp", "32",
+                   "--save-predictions", str(out), "--csv", str(out / "r.csv"), "--warmup", "0", "--no-progress",
+                   *extra])
+        captured = capsys.readouterr()
+        assert rc == 0, captured.err
+        assert "UNTRAINED" not in captured.err and "SGBM (3way, block 5): numDisparities 32" in captured.err
+        np.testing.assert_array_equal(read_pfm(out / "p.pfm"), expected)  # what was scored is SGBM's map
+        with open(out / "r.csv") as f:
+            row = next(csv.DictReader(f))
+        valid = np.ones((48, 160), bool)
+        assert float(row["epe"]) == metrics.epe(expected, np.full((48, 160), 6.0, np.float32), valid)
+        assert math.isfinite(float(row["epe"])) is bool(extra)  # holes count as errors, as for the network

@@ -539,3 +539,20 @@ def test_confidence_passes_through_the_check_the_scale_and_the_filling():
     # the confidence is resized, not scaled like a disparity: still 0..1, increasing along x
     assert 0 <= conf.min() < 0.05 and 0.95 < conf.max() <= 1 and (np.diff(conf[0]) >= 0).all()
     assert predict.scaled_method(predict.sgbm_method(16, log=lambda s: None), 0.5).conf_fn is None
+
+
+def test_cli_warnings_print_as_one_line_without_a_source_path(tmp_path, capsys):
+    import warnings
+
+    for a, b in (("left_x", "right_p"), ("left_y", "right_q")):
+        _img(tmp_path / "L" / f"{a}.png", h=24, w=64)
+        _img(tmp_path / "R" / f"{b}.png", h=24, w=64)
+    before = warnings.showwarning
+    rc = cli.main(["predict", str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"), "-o", str(tmp_path / "o"),
+                   "--method", "sgbm", "--max-disp", "16", "--format", "npy", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    lines = [l for l in err.splitlines() if "pair in sorted order" in l]
+    assert len(lines) == 1 and lines[0].startswith("warning: left, right: no file's name pairs"), err
+    assert "predict.py" not in err and "UserWarning" not in err and "warnings.warn" not in err
+    assert warnings.showwarning is before  # restored for the caller
