@@ -231,6 +231,8 @@ def _cmd_bench(args) -> int:
 
     if args.bf16 and args.no_model:
         raise ValueError("bf16: applies to the whole-model rows, which --no-model leaves out")
+    if args.max_disp % 32:
+        raise UsageError(f"max_disp: the network searches a multiple of 32 px, got {args.max_disp}")
 
     return bench.main(as_json=args.json, quick=args.quick, threads=args.threads, repeat=args.repeat,
                       warmup=args.warmup, model=not args.no_model, fold=not args.no_fold, bf16=args.bf16,
@@ -239,6 +241,9 @@ def _cmd_bench(args) -> int:
 
 def _cmd_export(args) -> int:
     from ghoststereo import export
+
+    if args.max_disp is not None and args.max_disp % 32:
+        raise UsageError(f"max_disp: the network searches a multiple of 32 px, got {args.max_disp}")
 
     info = export.export_onnx(args.onnx, height=args.height, width=args.width, checkpoint=args.checkpoint,
                               max_disp=args.max_disp, opset=args.opset)

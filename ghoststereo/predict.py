@@ -672,8 +672,8 @@ def add_method_arguments(parser, *, choose: bool = True, search_flag: Optional[s
     if fill:
         parser.add_argument("--fill-holes", action="store_true",
                             help="fill every unknown pixel at the end: each run of unknown pixels on a row takes the "
-                                 "smaller disparity of its two known neighbours (KITTI-devkit style; SGBM's holes, "
-                                 "--lr-check, --min-confidence)")
+                                 "smaller disparity of its two known neighbours (KITTI-devkit style: SGBM's holes, "
+                                 "pixels a confidence or left-right check marked unknown)")
 
 
 def method_spec_from_args(args, method: Optional[str] = None, search_dest: str = "max_disp") -> MethodSpec:

@@ -303,6 +303,8 @@ def test_usage_errors_exit_2_before_the_model_loads(tmp_path, capsys, monkeypatc
         (["evaluate", "--dataset", "synthetic", "--method", "sgbm", "--confidence", 0.5], "confidence: --method sgbm"),
         (["evaluate", "--dataset", "synthetic", "--search-max-disp", 48], "search_max_disp: the network searches a"),
         (["demo", "--sgbm-mode", "3way", "--sgbm-p1", 10, "--sgbm-p2", 5], "sgbm_p2: expected more than P1"),
+        (["bench", "--max-disp", 100], "max_disp: the network searches a multiple of 32 px, got 100"),
+        (["export", "--onnx", tmp_path / "m.onnx", "--max-disp", 100], "max_disp: the network searches a multiple"),
     ]
     for argv, message in cases:
         rc, _, err = _run(argv, capsys)
