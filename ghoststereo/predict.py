@@ -777,15 +777,18 @@ def _save_color(path, disp, color_range, color_bar) -> None:
 
 
 def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.ndarray] = None,
-                  calib: Optional[geometry.Calibration] = None, ply_binary: bool = True,
-                  conf: Optional[np.ndarray] = None, color_range: Optional[Tuple[float, float]] = None,
-                  color_bar: bool = False) -> None:
+                  vmax: Optional[float] = None, calib: Optional[geometry.Calibration] = None,
+                  ply_binary: bool = True, *, conf: Optional[np.ndarray] = None,
+                  color_range: Optional[Tuple[float, float]] = None, color_bar: bool = False) -> None:
     """Write every requested file next to its final name first, then rename them all; on any failure
     the temporary files are removed and no final file of this set is created or replaced.
 
-    ``color_range``: (vmin, vmax) px of the colour PNG, default ``visualize.robust_range(disp)``;
-    depth files need ``calib``, ``conf.*`` files ``conf``."""
+    ``color_range``: (vmin, vmax) px of the colour PNG, default ``visualize.robust_range(disp)``
+    (``vmax`` alone: 0..vmax); depth files need ``calib``, ``conf.*`` files ``conf``."""
     from ghoststereo.data import io
+
+    if color_range is None and vmax is not None:
+        color_range = (0.0, float(vmax))
 
     depth = None
     if any(k.startswith("depth") or k == "ply" for k in paths) and calib is None:

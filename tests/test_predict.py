@@ -556,3 +556,17 @@ def test_cli_warnings_print_as_one_line_without_a_source_path(tmp_path, capsys):
     assert len(lines) == 1 and lines[0].startswith("warning: left, right: no file's name pairs"), err
     assert "predict.py" not in err and "UserWarning" not in err and "warnings.warn" not in err
     assert warnings.showwarning is before  # restored for the caller
+
+
+def test_write_outputs_colour_range_default_fixed_and_legacy_vmax(tmp_path):
+    disp = np.linspace(0, 50, 8 * 100, dtype=np.float32).reshape(8, 100)
+    disp[0, 0] = np.inf
+    for name, kwargs, expected in (("auto", {}, np.percentile(disp[np.isfinite(disp)], [1, 99])),
+                                   ("fixed", {"color_range": (5.0, 45.0)}, (5.0, 45.0)),
+                                   ("vmax", {"vmax": 64}, (0.0, 64.0))):
+        paths = predict.output_paths(tmp_path / name, "x", ("color",))
+        predict.write_outputs(paths, disp, **kwargs)
+        with Image.open(paths["color"]) as im:
+            got = (float(im.text["disparity_vmin"]), float(im.text["disparity_vmax"]))
+            np.testing.assert_allclose(got, expected, rtol=1e-5)
+            assert tuple(np.asarray(im)[0, 0]) == (255, 0, 255)  # unknown
