@@ -799,14 +799,13 @@ def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.nd
     if any(k.startswith("conf") for k in paths) and conf is None:
         raise ValueError("conf: needs the method's confidence (the network's)")
     unit = calib.unit if calib is not None else ""
-    depth_note = (f"depth in {unit}, Z = f * B / (d + doffs) with f {calib.fx:g} px, B {calib.baseline:g} {unit}, "
-                  f"doffs {calib.doffs:g} px; +inf = no estimate") if calib is not None else ""
     writers = {
         "pfm": lambda p: io.write_pfm(p, disp),
         "png16": lambda p: io.write_kitti_disparity(p, disp),
         "npy": lambda p: _write_npy(p, disp.astype(np.float32)),
         "color": lambda p: _save_color(p, disp, color_range, color_bar),
-        "depth.pfm": lambda p: io.write_pfm(p, depth, comment=depth_note),
+        # No unit comment in the PFM: OpenCV and other strict readers refuse any line PFM does not define.
+        "depth.pfm": lambda p: io.write_pfm(p, depth),
         "depth.npy": lambda p: _write_npy(p, depth),
         "conf.pfm": lambda p: io.write_pfm(p, conf),
         "conf.npy": lambda p: _write_npy(p, conf.astype(np.float32)),
@@ -914,7 +913,9 @@ def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, forma
                     f"{np.nanmin(np.where(finite, disp, np.nan)) if finite.any() else float('nan'):.2f}.."
                     f"{np.nanmax(np.where(finite, disp, np.nan)) if finite.any() else float('nan'):.2f} px, "
                     f"{100 * (1 - finite.mean()):.1f} % without estimate -> "
-                    + ", ".join(str(p) for p in paths.values()))
+                    + ", ".join(str(p) for p in paths.values())
+                    + (f" (depth in {pair_calib.unit or 'the baseline unit'})"
+                       if pair_calib is not None and any(k.startswith("depth") for k in paths) else ""))
     finally:
         if bar is not None:
             bar.close()

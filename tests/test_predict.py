@@ -426,9 +426,11 @@ def test_depth_files_are_in_the_calibrations_unit_and_say_so(tmp_path, capsys):
     assert known.mean() > 0.5 and (np.isinf(depth) == ~known).all()
     np.testing.assert_allclose(depth[known], 3997.684 * 193.001 / (disp[known] + 131.111), rtol=1e-6)
     np.testing.assert_array_equal(io.read_pfm(out / "l_depth.pfm"), depth)
-    header = (out / "l_depth.pfm").read_bytes()[:200]
-    assert header.startswith(b"Pf\n# depth in mm, Z = f * B / (d + doffs)") and b"+inf = no estimate" in header
+    # strict PFM readers (OpenCV) must read it: no comment line in the header
+    cv2 = pytest.importorskip("cv2")
+    np.testing.assert_array_equal(cv2.imread(str(out / "l_depth.pfm"), cv2.IMREAD_UNCHANGED), depth)
     assert b"comment x y z in mm" in (out / "l.ply").read_bytes()[:300]
+    assert "(depth in mm)" in capsys.readouterr().err
     # one file type of a group, and the flags' calibration (its unit: the baseline's)
     rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "f"), "--method", "sgbm", "--max-disp", "32",
                    "--format", "depth.pfm", "--focal", "500", "--baseline", "0.1"])
@@ -436,7 +438,6 @@ def test_depth_files_are_in_the_calibrations_unit_and_say_so(tmp_path, capsys):
     assert [p.name for p in (tmp_path / "f").iterdir()] == ["l_depth.pfm"]
     d2 = io.read_pfm(tmp_path / "f" / "l_depth.pfm")
     np.testing.assert_allclose(d2[known], 50.0 / disp[known], rtol=1e-6)
-    assert b"# depth in baseline unit" in (tmp_path / "f" / "l_depth.pfm").read_bytes()[:100]
 
 
 def test_parse_formats_expands_depth_and_conf():
