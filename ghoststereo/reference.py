@@ -140,9 +140,15 @@ def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
 
     At each pixel: softmax over the k largest costs, weighted sum of their bin
     indices 0..D-1. k = D is the full soft-argmax.
+
+    Which k bins are selected is fixed exactly (the fused op follows the same rule, forward and
+    backward): a larger cost ranks first, NaN ranks above every number, and among equal costs
+    (-0.0 equals 0.0) the lower bin index ranks first. The gradient flows into the selected bins only.
     """
     check_topk_regression_args(cost, k)
-    values, index = torch.topk(cost, k, dim=1)
+    # a stable descending sort, not torch.topk, whose order among equal values is unspecified
+    values, index = torch.sort(cost, dim=1, descending=True, stable=True)
+    values, index = values[:, :k], index[:, :k]
     prob = torch.softmax(values, dim=1)
     return (prob * index.to(cost.dtype)).sum(dim=1, keepdim=True)
 
