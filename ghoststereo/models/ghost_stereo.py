@@ -324,6 +324,12 @@ def _same_device(requested: torch.device, actual: torch.device) -> bool:
     return requested.index is None or requested.index == (0 if actual.index is None else actual.index)
 
 
+def _at_least_float32(t: torch.Tensor) -> torch.Tensor:
+    """A 16-bit float tensor (bf16 autocast's output) widened to float32, others as they are: the
+    regression and the upsampling in bfloat16 would quantise the disparity (0.25 px steps near 50 px)."""
+    return t.float() if t.dtype in (torch.bfloat16, torch.float16) else t
+
+
 class GhostStereo(nn.Module):
     """Ghost-Stereo. ``forward(left, right)`` on ImageNet-normalised (B,3,H,W), H and W multiples of 32.
 
@@ -455,8 +461,8 @@ class GhostStereo(nn.Module):
         left_feats = [x[:b] for x in feats]
         volume = self.cve(volume, fused_left)
         cost = self.cva(volume, left_feats).squeeze(1).contiguous()
-        disp4 = f.topk_regression(cost, self.config.k)
-        weights = self.head(fused_left, stem2[:b])
+        disp4 = f.topk_regression(_at_least_float32(cost), self.config.k)
+        weights = _at_least_float32(self.head(fused_left, stem2[:b]))
         full = f.context_upsample(disp4, weights).squeeze(1) * 4
         if self.training:
             if return_cost:
@@ -464,9 +470,8 @@ class GhostStereo(nn.Module):
             return full, disp4.squeeze(1) * 4
         if return_confidence:
             # the regression's own bins: its top k of the cost, which softmax over all bins weighs
-            top = torch.softmax(cost.float(), 1).topk(self.config.k, dim=1).values.sum(1, keepdim=True)
-            # float32 weights: under bf16 autocast a bf16 upsampling would leave ~200 distinct levels
-            confidence = f.context_upsample(top, weights.float()).squeeze(1).clamp(0, 1)
+            top = torch.softmax(_at_least_float32(cost), 1).topk(self.config.k, dim=1).values.sum(1, keepdim=True)
+            confidence = f.context_upsample(top, weights).squeeze(1).clamp(0, 1)
             return full, confidence
         return full
 
