@@ -128,6 +128,14 @@ def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_group
         right = _normalize_groups(right, num_groups)
     b, c, h, w = left.shape
     cpg = c // num_groups
+    if torch.onnx.is_in_onnx_export():
+        # One graph for every image size: products with a zero-padded right map give the band's 0
+        # (for finite features), where slicing at the traced width would bake that width in, and
+        # stacking needs no volume-sized constant of zeros.
+        padded = F.pad(right, (max_disp, 0))
+        planes = [(left * padded[:, :, :, max_disp - d: max_disp - d + w]).reshape(b, num_groups, cpg, h, w)
+                  .mean(dim=2) for d in range(max_disp)]
+        return torch.stack(planes, dim=2)
     out = left.new_zeros((b, num_groups, max_disp, h, w))
     for d in range(min(max_disp, w)):
         prod = left[:, :, :, d:] * right[:, :, :, : w - d]
@@ -146,9 +154,13 @@ def topk_regression(cost: torch.Tensor, k: int = 2) -> torch.Tensor:
     (-0.0 equals 0.0) the lower bin index ranks first. The gradient flows into the selected bins only.
     """
     check_topk_regression_args(cost, k)
-    # a stable descending sort, not torch.topk, whose order among equal values is unspecified
-    values, index = torch.sort(cost, dim=1, descending=True, stable=True)
-    values, index = values[:, :k], index[:, :k]
+    if torch.onnx.is_in_onnx_export():
+        # ONNX's TopK breaks ties by the lower index by its spec, and the exporter has no stable Sort
+        values, index = torch.topk(cost, k, dim=1)
+    else:
+        # a stable descending sort, not torch.topk, whose order among equal values is unspecified
+        values, index = torch.sort(cost, dim=1, descending=True, stable=True)
+        values, index = values[:, :k], index[:, :k]
     prob = torch.softmax(values, dim=1)
     return (prob * index.to(cost.dtype)).sum(dim=1, keepdim=True)
 
