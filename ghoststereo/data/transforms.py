@@ -18,7 +18,8 @@ Pads = Tuple[int, int, int, int]  # (top, bottom, left, right)
 def image_to_tensor(image) -> torch.Tensor:
     """uint8 HxWx3 / HxW array or tensor (or float CHW tensor in [0, 1]) -> float32 (3, H, W) in [0, 1]."""
     if isinstance(image, np.ndarray):
-        image = torch.from_numpy(np.ascontiguousarray(image))
+        # a read-only array (np.asarray of a PIL image) is copied: torch.from_numpy warns on one
+        image = torch.from_numpy(np.ascontiguousarray(image) if image.flags.writeable else np.array(image))
     if not isinstance(image, torch.Tensor):
         raise ValueError(f"image: expected a numpy array or torch.Tensor, got {type(image).__name__}")
     if image.dtype == torch.uint8:

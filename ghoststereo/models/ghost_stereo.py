@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Sequence, Tuple
 
@@ -492,6 +493,11 @@ class GhostStereo(nn.Module):
             raise ValueError(
                 f"right_img: expected the same size as left_img {tuple(left.shape[1:])}, got {tuple(right.shape[1:])}"
             )
+        width = left.shape[-1]
+        if self.config.max_disp > width:
+            warnings.warn(f"the search range (0-{self.config.max_disp} px) exceeds the image width ({width} px): "
+                          f"disparities of {width} px or more cannot be matched in this pair, so treat them as unknown",
+                          UserWarning, stacklevel=3)  # past torch.no_grad's wrapper, to the caller
         param_device = next(self.parameters()).device
         device = param_device if device is None else torch.device(device)
         if not _same_device(device, param_device):
