@@ -228,8 +228,9 @@ def _cmd_export(args) -> int:
 
     info = export.export_onnx(args.onnx, height=args.height, width=args.width, checkpoint=args.checkpoint,
                               max_disp=args.max_disp, opset=args.opset)
-    print(f"wrote {info['path']} (inputs left, right: 1x3x{args.height}x{args.width} ImageNet-normalised float32; "
-          f"output disparity 1x{args.height}x{args.width} px; opset {info['opset']})")
+    print(f"wrote {info['path']} (inputs left, right: 1x3xHxW ImageNet-normalised float32, H and W any multiples "
+          f"of 32, traced at {args.height}x{args.width}; output disparity 1xHxW px; opset {info['opset']}; "
+          "normalisation, padding, max_disp and weights hash in its metadata: docs/EXPORT.md)")
     return 0
 
 
