@@ -20,10 +20,6 @@ void check_float_tensor(const at::Tensor& t, const char* name) {
                     t.device());
 }
 
-void check_rank4(const at::Tensor& t, const char* name, const char* layout) {
-  TORCH_CHECK_VALUE(t.dim() == 4, name, ": expected a 4-D tensor ", layout, ", got shape ", t.sizes());
-}
-
 }  // namespace ghoststereo
 
 TORCH_LIBRARY(ghoststereo, m) {

@@ -25,7 +25,6 @@ namespace ghoststereo {
 constexpr double kNormEps = 1e-5;
 
 void check_float_tensor(const at::Tensor& t, const char* name);
-void check_rank4(const at::Tensor& t, const char* name, const char* layout);
 
 // memory.cpp: huge-page hint for a fresh large output; streaming row stores and their fence.
 void advise_huge_pages(const at::Tensor& t);

@@ -12,6 +12,7 @@
 // kRows rows of C values in the channels-last layout), each summed in a fixed order in double,
 // and the items' partials are added in item order: the same bits for any thread count.
 #include "../ghoststereo.h"
+#include "checks.h"
 
 #include <algorithm>
 #include <cmath>
@@ -281,10 +282,8 @@ void check_per_channel(const std::optional<at::Tensor>& t, const at::Tensor& inp
   if (!t.has_value() || !t->defined()) return;
   TORCH_CHECK_VALUE(t->dim() == 1 && t->size(0) == input.size(1), name, ": expected shape (", input.size(1),
                     ",) for ", input.size(1), " channels, got ", t->sizes());
-  TORCH_CHECK_VALUE(t->scalar_type() == input.scalar_type(), name, ": expected the dtype of input (",
-                    input.scalar_type(), "), got ", t->scalar_type());
-  TORCH_CHECK_VALUE(t->device() == input.device(), name, ": expected the device of input (", input.device(),
-                    "), got ", t->device());
+  check_same_dtype(*t, name, input, "input");
+  check_same_device(*t, name, input, "input");
 }
 
 std::vector<double> per_channel_values(const std::optional<at::Tensor>& t, int64_t C, double fill) {
@@ -342,10 +341,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(
     const at::Tensor& mean, const at::Tensor& invstd) {
   check_input(input_in);
   check_float_tensor(grad_in, "grad");
-  TORCH_CHECK_VALUE(grad_in.sizes() == input_in.sizes(), "grad: expected the shape of input ", input_in.sizes(),
-                    ", got ", grad_in.sizes());
-  TORCH_CHECK_VALUE(grad_in.scalar_type() == input_in.scalar_type(), "grad: expected the dtype of input (",
-                    input_in.scalar_type(), "), got ", grad_in.scalar_type());
+  check_same_shape(grad_in, "grad", input_in, "input");
+  check_same_dtype(grad_in, "grad", input_in, "input");
   check_per_channel(weight, input_in, "weight");
   check_per_channel(mean, input_in, "mean");
   check_per_channel(invstd, input_in, "invstd");

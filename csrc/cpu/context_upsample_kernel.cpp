@@ -7,6 +7,7 @@
 // second pass gathers the nine neighbours' block sums into grad_disp: no atomics, a fixed
 // summation order, and nothing larger than the weights' own gradient.
 #include "../ghoststereo.h"
+#include "checks.h"
 
 #include <vector>
 
@@ -68,15 +69,14 @@ struct UpShape {
 UpShape check_upsample_args(const at::Tensor& disp, const at::Tensor& weights) {
   check_float_tensor(disp, "disp");
   check_float_tensor(weights, "weights");
-  check_rank4(disp, "disp", "(B, 1, h, w)");
-  check_rank4(weights, "weights", "(B, 9, s*h, s*w)");
+  check_dims(disp, "disp", 4, "(B, 1, h, w)");
+  check_dims(weights, "weights", 4, "(B, 9, s*h, s*w)");
   TORCH_CHECK_VALUE(disp.size(1) == 1, "disp: expected 1 channel (B, 1, h, w), got shape ", disp.sizes());
   TORCH_CHECK_VALUE(weights.size(1) == 9, "weights: expected 9 channels (B, 9, s*h, s*w), got shape ",
                     weights.sizes());
   TORCH_CHECK_VALUE(weights.size(0) == disp.size(0), "weights: expected batch size ", disp.size(0),
                     " like disp, got ", weights.size(0));
-  TORCH_CHECK_VALUE(weights.scalar_type() == disp.scalar_type(), "weights: expected the same dtype as disp (",
-                    disp.scalar_type(), "), got ", weights.scalar_type());
+  check_same_dtype(weights, "weights", disp, "disp");
   const int64_t h = disp.size(2), w = disp.size(3), bh = weights.size(2), bw = weights.size(3);
   TORCH_CHECK_VALUE(h >= 1 && w >= 1 && bh % h == 0 && bw % w == 0 && bh / h == bw / w && bh / h >= 1,
                     "weights: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size (h, w) = (",
@@ -237,10 +237,8 @@ std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tenso
                                                                  const at::Tensor& weights_in) {
   const UpShape u = check_upsample_args(disp_in, weights_in);
   check_float_tensor(grad_in, "grad");
-  TORCH_CHECK_VALUE(grad_in.sizes() == at::IntArrayRef({u.B, 1, u.s * u.h, u.s * u.w}), "grad: expected shape (",
-                    u.B, ", 1, ", u.s * u.h, ", ", u.s * u.w, "), got ", grad_in.sizes());
-  TORCH_CHECK_VALUE(grad_in.scalar_type() == disp_in.scalar_type(), "grad: expected dtype ", disp_in.scalar_type(),
-                    ", got ", grad_in.scalar_type());
+  check_shape(grad_in, "grad", {u.B, 1, u.s * u.h, u.s * u.w}, "(B, 1, s*h, s*w)");
+  check_same_dtype(grad_in, "grad", disp_in, "disp");
   const at::Tensor disp = disp_in.contiguous();
   const at::Tensor weights = weights_in.contiguous();
   const at::Tensor grad = grad_in.contiguous();

@@ -8,6 +8,7 @@
 // (n, z) slice of the output gradient; each item writes its own partial sums, and the partials
 // are added in slice order afterwards: the same bits for any thread count.
 #include "../ghoststereo.h"
+#include "checks.h"
 
 #include <algorithm>
 #include <vector>
@@ -108,12 +109,9 @@ at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad_in, const at:
                                             at::IntArrayRef kernel_size, at::IntArrayRef padding) {
   check_float_tensor(grad_in, "grad");
   check_float_tensor(input_in, "input");
-  TORCH_CHECK_VALUE(input_in.dim() == 5, "input: expected a 5-D tensor (N, C, D, H, W), got shape ",
-                    input_in.sizes());
-  TORCH_CHECK_VALUE(grad_in.sizes() == input_in.sizes(), "grad: expected the shape of input ", input_in.sizes(),
-                    " (stride 1, same padding), got ", grad_in.sizes());
-  TORCH_CHECK_VALUE(grad_in.scalar_type() == input_in.scalar_type(), "grad: expected the dtype of input (",
-                    input_in.scalar_type(), "), got ", grad_in.scalar_type());
+  check_dims(input_in, "input", 5, "(N, C, D, H, W)");
+  check_same_shape(grad_in, "grad", input_in, "input");  // stride 1, same padding
+  check_same_dtype(grad_in, "grad", input_in, "input");
   TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
                     "input: expected float32 or float64, got ", input_in.scalar_type());
   TORCH_CHECK_VALUE(kernel_size.size() == 3 && padding.size() == 3,

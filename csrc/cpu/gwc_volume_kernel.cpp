@@ -8,6 +8,7 @@
 // Each output element is produced by one item in a fixed order: bitwise the same result for
 // any thread count.
 #include "../ghoststereo.h"
+#include "checks.h"
 
 #include <algorithm>
 #include <cmath>
@@ -176,12 +177,10 @@ struct GwcShape {
 GwcShape check_gwc_args(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups) {
   check_float_tensor(left, "left");
   check_float_tensor(right, "right");
-  check_rank4(left, "left", "(B, C, H, W)");
-  check_rank4(right, "right", "(B, C, H, W)");
-  TORCH_CHECK_VALUE(left.sizes() == right.sizes(), "right: expected the same shape as left ", left.sizes(),
-                    ", got ", right.sizes());
-  TORCH_CHECK_VALUE(left.scalar_type() == right.scalar_type(), "right: expected the same dtype as left (",
-                    left.scalar_type(), "), got ", right.scalar_type());
+  check_dims(left, "left", 4, "(B, C, H, W)");
+  check_dims(right, "right", 4, "(B, C, H, W)");
+  check_same_shape(right, "right", left, "left");
+  check_same_dtype(right, "right", left, "left");
   TORCH_CHECK_VALUE(max_disp >= 1, "max_disp: expected an integer >= 1, got ", max_disp);
   TORCH_CHECK_VALUE(num_groups >= 1, "num_groups: expected an integer >= 1, got ", num_groups);
   const int64_t C = left.size(1);
@@ -417,12 +416,8 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_cpu(const at::Tensor& gra
                                                            int64_t num_groups, bool normalize) {
   const GwcShape s = check_gwc_args(left, right, max_disp, num_groups);
   check_float_tensor(grad, "grad");
-  TORCH_CHECK_VALUE(grad.dim() == 5 && grad.size(0) == s.B && grad.size(1) == s.G && grad.size(2) == s.D &&
-                        grad.size(3) == s.H && grad.size(4) == s.W,
-                    "grad: expected shape (B, G, D, H, W) = (", s.B, ", ", s.G, ", ", s.D, ", ", s.H, ", ", s.W,
-                    "), got ", grad.sizes());
-  TORCH_CHECK_VALUE(grad.scalar_type() == left.scalar_type(), "grad: expected dtype ", left.scalar_type(),
-                    ", got ", grad.scalar_type());
+  check_shape(grad, "grad", {s.B, s.G, s.D, s.H, s.W}, "(B, G, D, H, W)");
+  check_same_dtype(grad, "grad", left, "left");
   const auto opts = left.options().memory_format(at::MemoryFormat::Contiguous);
   at::Tensor gl = at::empty({s.B, s.C, s.H, s.W}, opts);
   at::Tensor gr = at::empty({s.B, s.C, s.H, s.W}, opts);

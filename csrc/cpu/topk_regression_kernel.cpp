@@ -6,6 +6,7 @@
 // is torch.topk's order with a fixed tie rule: larger value first, NaN above everything, and
 // on equal values the lower index first.
 #include "../ghoststereo.h"
+#include "checks.h"
 
 #include <algorithm>
 #include <cmath>
@@ -176,7 +177,7 @@ inline void softmax_lanes(const T* tv, const int32_t* ti, int64_t k, int64_t x, 
 
 void check_cost(const at::Tensor& cost) {
   check_float_tensor(cost, "cost");
-  check_rank4(cost, "cost", "(B, D, H, W)");
+  check_dims(cost, "cost", 4, "(B, D, H, W)");
   TORCH_CHECK_VALUE(cost.size(1) < std::numeric_limits<int32_t>::max(), "cost: D must be below 2^31 - 1, got ",
                     cost.size(1));
 }
@@ -317,16 +318,15 @@ at::Tensor topk_regression_backward_cpu(const at::Tensor& grad_in, const at::Ten
   check_float_tensor(grad_in, "grad");
   check_float_tensor(out_in, "out");
   const int64_t B = cost_in.size(0), D = cost_in.size(1), H = cost_in.size(2), W = cost_in.size(3);
-  TORCH_CHECK_VALUE(grad_in.sizes() == at::IntArrayRef({B, 1, H, W}), "grad: expected shape (", B, ", 1, ", H,
-                    ", ", W, "), got ", grad_in.sizes());
-  TORCH_CHECK_VALUE(out_in.sizes() == at::IntArrayRef({B, 1, H, W}), "out: expected shape (", B, ", 1, ", H,
-                    ", ", W, "), got ", out_in.sizes());
+  check_shape(grad_in, "grad", {B, 1, H, W}, "(B, 1, H, W)");
+  check_shape(out_in, "out", {B, 1, H, W}, "(B, 1, H, W)");
   TORCH_CHECK_VALUE(idx_in.dim() == 4 && idx_in.size(0) == B && idx_in.size(1) >= 1 && idx_in.size(1) <= D &&
                         idx_in.size(2) == H && idx_in.size(3) == W,
                     "indices: expected shape (B, k, H, W) with 1 <= k <= D=", D, ", got ", idx_in.sizes());
   TORCH_CHECK_VALUE(idx_in.scalar_type() == at::kLong, "indices: expected int64, got ", idx_in.scalar_type());
-  TORCH_CHECK_VALUE(grad_in.scalar_type() == cost_in.scalar_type() && out_in.scalar_type() == cost_in.scalar_type(),
-                    "grad: expected the dtype of cost (", cost_in.scalar_type(), "), got ", grad_in.scalar_type());
+  check_same_device(idx_in, "indices", cost_in, "cost");
+  check_same_dtype(grad_in, "grad", cost_in, "cost");
+  check_same_dtype(out_in, "out", cost_in, "cost");
   const at::Tensor cost = cost_in.contiguous();
   const at::Tensor grad = grad_in.contiguous();
   const at::Tensor out = out_in.contiguous();

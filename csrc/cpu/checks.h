@@ -1,0 +1,34 @@
+// Argument checks shared by the kernels. Every message has one form: "<argument>: expected <what>,
+// got <what it was>", with the argument that is wrong named first and the reference it is compared
+// with named in the expectation.
+#pragma once
+
+#include "../ghoststereo.h"
+
+namespace ghoststereo {
+
+inline void check_dims(const at::Tensor& t, const char* name, int64_t dims, const char* layout) {
+  TORCH_CHECK_VALUE(t.dim() == dims, name, ": expected a ", dims, "-D tensor ", layout, ", got shape ", t.sizes());
+}
+
+inline void check_same_dtype(const at::Tensor& t, const char* name, const at::Tensor& ref, const char* ref_name) {
+  TORCH_CHECK_VALUE(t.scalar_type() == ref.scalar_type(), name, ": expected the dtype of ", ref_name, " (",
+                    ref.scalar_type(), "), got ", t.scalar_type());
+}
+
+inline void check_same_device(const at::Tensor& t, const char* name, const at::Tensor& ref, const char* ref_name) {
+  TORCH_CHECK_VALUE(t.device() == ref.device(), name, ": expected the device of ", ref_name, " (", ref.device(),
+                    "), got ", t.device());
+}
+
+inline void check_same_shape(const at::Tensor& t, const char* name, const at::Tensor& ref, const char* ref_name) {
+  TORCH_CHECK_VALUE(t.sizes() == ref.sizes(), name, ": expected the shape of ", ref_name, " ", ref.sizes(), ", got ",
+                    t.sizes());
+}
+
+// layout names the dimensions, e.g. "(B, 1, H, W)", for the values in expected.
+inline void check_shape(const at::Tensor& t, const char* name, at::IntArrayRef expected, const char* layout) {
+  TORCH_CHECK_VALUE(t.sizes() == expected, name, ": expected shape ", layout, " = ", expected, ", got ", t.sizes());
+}
+
+}  // namespace ghoststereo
