@@ -1,4 +1,4 @@
-"""``ghoststereo export --onnx``: a plain-tensor graph that onnxruntime runs like PyTorch does."""
+"""``ghoststereo export --onnx``: a lean plain-tensor graph of any size that onnxruntime runs like PyTorch does."""
 
 import numpy as np
 import pytest
@@ -54,6 +54,9 @@ def test_onnx_export_is_lean_dynamic_and_self_describing(tmp_path, capsys):
         sizes = [onnx.numpy_helper.to_array(t).nbytes for t in graph.initializer]
         sizes += [a.t.ByteSize() for n in graph.node if n.op_type == "Constant" for a in n.attribute]
         assert max(sizes) <= 1.5 * largest
+        ops = export.onnx_op_types(path)
+        assert "GridSample" not in ops and not any(o.startswith("ghoststereo") for o in ops)
+        assert [i.name for i in graph.input] == ["left", "right"]
         # dynamic height and width
         dims = [[d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim] for i in graph.input]
         assert dims == [[1, 3, "height", "width"]] * 2
@@ -75,32 +78,8 @@ def test_onnx_export_is_lean_dynamic_and_self_describing(tmp_path, capsys):
             diff = float(np.abs(got - want).max())
             print(f"{h} x {w}: onnxruntime vs PyTorch max abs difference {diff:.2e} px")
             assert diff < 1e-3
+        fused = predict.build_model(str(weights), 2 * MAX_DISP, "cpu", warn=lambda s: None)
+        with torch.inference_mode():  # the default (fused) path gives the same disparity
+            assert float((fused(torch.from_numpy(left), torch.from_numpy(right)) - torch.from_numpy(want)).abs().max()) < 1e-3
     finally:
         torch.set_num_threads(before)
-
-
-@pytest.mark.slow
-def test_onnx_export_matches_pytorch(tmp_path, capsys):
-    onnx = pytest.importorskip("onnx", reason="the ONNX exporter needs the 'onnx' package (not a ghoststereo dependency)")
-    ort = pytest.importorskip("onnxruntime", reason="the parity check needs 'onnxruntime' (not a ghoststereo dependency)")
-    path = tmp_path / "m.onnx"
-    rc = cli.main(["export", "--onnx", str(path), "--height", str(H), "--width", str(W), "--max-disp", str(MAX_DISP)])
-    assert rc == 0, capsys.readouterr().err
-    onnx.checker.check_model(str(path))
-    ops = export.onnx_op_types(path)
-    assert "GridSample" not in ops and not any(o.startswith("ghoststereo") for o in ops)
-    assert [i.name for i in onnx.load(str(path)).graph.input] == ["left", "right"]
-    rng = np.random.default_rng(0)
-    left = rng.standard_normal((1, 3, H, W)).astype(np.float32)
-    right = np.roll(left, -4, axis=3)
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    got = sess.run(["disparity"], {"left": left, "right": right})[0]
-    model = export.export_model(None, MAX_DISP)
-    with torch.inference_mode():
-        want = model(torch.from_numpy(left), torch.from_numpy(right)).numpy()
-        fused = predict.build_model(None, MAX_DISP, "cpu", warn=lambda s: None)(torch.from_numpy(left), torch.from_numpy(right)).numpy()
-    assert got.shape == (1, H, W)
-    diff = float(np.abs(got - want).max())
-    print(f"onnxruntime vs PyTorch max abs difference: {diff:.2e} px")
-    assert diff < 1e-3
-    assert float(np.abs(fused - want).max()) < 1e-3  # the default (fused) path gives the same disparity
