@@ -35,7 +35,9 @@ from ghoststereo import metrics
 from ghoststereo.data.transforms import pad_to_multiple, unpad
 from ghoststereo.losses import cost_distribution_loss, disparity_mask, stereo_loss
 
-__all__ = ["TrainConfig", "train", "main", "load_checkpoint", "CHECKPOINT_FORMAT"]
+__all__ = ["TrainConfig", "train", "main", "load_checkpoint", "CHECKPOINT_FORMAT", "config_from_args", "config_path",
+           "packaged_configs", "build_train_set", "build_val_set", "val_protocol", "val_settings", "val_set_id",
+           "VAL_SEED_OFFSET", "file_sha256"]
 
 CHECKPOINT_FORMAT = "ghoststereo-train-1"
 
@@ -445,6 +447,13 @@ def _val_protocol(cfg: TrainConfig) -> "metrics.Protocol":
                                 resolution="as loaded").with_(name=f"validation on {_val_name(cfg)}")
 
 
+# The validation API for tools (tools/release_weights.py) that score a run's scenes as training does.
+build_train_set = _build_train_set
+build_val_set = _build_val_set
+val_protocol = _val_protocol
+val_settings = _val_settings
+
+
 @torch.no_grad()
 def _validate(model, val_set, cfg: TrainConfig, dist: _Dist, device) -> Dict[str, float]:
     """``_val_protocol`` EPE / D1 over the validation set, sharded over ranks (totals all-reduced)."""
@@ -764,9 +773,34 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
 # --------------------------------------------------------------------------- command line
 
 
-def _read_json(path: str) -> Dict[str, Any]:
-    if not os.path.isfile(path):
-        raise ValueError(f"config: file not found: {path}")
+PACKAGED_CONFIGS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
+
+
+def packaged_configs() -> List[str]:
+    """Names ``--config`` accepts besides a path (ghoststereo/configs/NAME.json)."""
+    if not os.path.isdir(PACKAGED_CONFIGS):
+        return []
+    return sorted(n[:-5] for n in os.listdir(PACKAGED_CONFIGS) if n.endswith(".json"))
+
+
+def config_path(name_or_path: str, base_dir: Optional[str] = None) -> str:
+    """The file a config reference names: a path (relative to ``base_dir`` when given), else a packaged name."""
+    text = os.fspath(name_or_path)
+    candidate = text if base_dir is None or os.path.isabs(text) else os.path.join(base_dir, text)
+    if os.path.isfile(candidate):
+        return candidate
+    stem = text[:-5] if text.endswith(".json") else text
+    packaged = os.path.join(PACKAGED_CONFIGS, stem + ".json")
+    if os.sep not in stem and "/" not in stem and os.path.isfile(packaged):
+        return packaged
+    raise ValueError(f"config: file not found: {candidate} (nor a packaged config; packaged: "
+                     f"{', '.join(packaged_configs()) or 'none'})")
+
+
+def _read_json(path: str, _chain: Sequence[str] = ()) -> Dict[str, Any]:
+    """A config file's fields; ``"extends": REF`` first reads REF (a path relative to this file or a
+    packaged name) and this file's keys replace its values."""
+    path = config_path(path) if not _chain else path
     with open(path) as f:
         try:
             d = json.load(f)
@@ -774,7 +808,16 @@ def _read_json(path: str) -> Dict[str, Any]:
             raise ValueError(f"config: {path} is not valid JSON: {e}") from None
     if not isinstance(d, dict):
         raise ValueError(f"config: {path} must hold a JSON object of TrainConfig fields")
-    return d
+    parent = d.pop("extends", None)
+    if parent is None:
+        return d
+    if not isinstance(parent, str):
+        raise ValueError(f"config: {path}: extends: expected a path or packaged config name, got {parent!r}")
+    chain = (*_chain, os.path.realpath(path))
+    parent_path = config_path(parent, base_dir=os.path.dirname(path))
+    if os.path.realpath(parent_path) in chain:
+        raise ValueError(f"config: {path}: extends {parent!r} forms a cycle")
+    return {**_read_json(parent_path, chain), **d}
 
 
 def _key_value(text: str):
@@ -803,7 +846,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ghoststereo train",
         description="Train Ghost-Stereo. Settings come from --config (a JSON object of the fields below) "
                     "and flags; flags override the file. Run under torchrun for data-parallel training.")
-    p.add_argument("--config", help="JSON file with TrainConfig fields")
+    p.add_argument("--config", help="JSON file with TrainConfig fields, or a packaged config name: "
+                                    + ", ".join(packaged_configs()))
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")

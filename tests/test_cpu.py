@@ -79,7 +79,9 @@ def test_warn_if_no_native_bf16_returns_whether_it_warned(monkeypatch):
 
 
 def test_the_provenance_hardware_record_names_the_bf16_case():
-    from ghoststereo.pretrain_report import hardware
+    from helpers import load_tool
+
+    hardware = load_tool("release_weights").hardware
 
     assert hardware()["bf16_support"] == cpu.bf16_support()
 

@@ -9,6 +9,7 @@ import torch
 
 from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, load_pretrained
 from ghoststereo.models import pretrained
+from helpers import load_tool
 
 
 def _small_model(seed=0):
@@ -124,7 +125,7 @@ def test_defaults_follow_the_shipped_file(tmp_path, monkeypatch, capsys, no_ship
 
 
 def test_export_writes_weights_and_provenance(tmp_path):
-    from ghoststereo import pretrain_report
+    release_weights = load_tool("release_weights")
     from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig
 
     model = _small_model(seed=5)
@@ -146,7 +147,7 @@ def test_export_writes_weights_and_provenance(tmp_path):
                                         + json.dumps({"command": f"python -m ghoststereo train --config {phase}",
                                                       "started_utc": "2000-01-01T01:00:00+00:00"}) + "\n")
     out = tmp_path / "weights"
-    rc = pretrain_report.main(["export", str(run), "--out-dir", str(out), "--no-evaluate"])
+    rc = release_weights.main(["export", str(run), "--out-dir", str(out), "--no-evaluate"])
     assert rc == 0
     prov = json.loads((out / "ghoststereo_synthetic.json").read_text())
     loaded = load_pretrained(out / "ghoststereo_synthetic.safetensors")
@@ -167,17 +168,17 @@ def test_export_writes_weights_and_provenance(tmp_path):
     assert prov["source"]["best_step"] == 5 and "motorcycle" not in prov
     assert prov["weights"]["parameters"] == sum(p.numel() for p in model.parameters())
     assert prov["hardware"]["torch"] == torch.__version__ and prov["software"]["ghoststereo"]
-    assert pretrain_report.main(["export", str(tmp_path / "nothing")]) == 2
+    assert release_weights.main(["export", str(tmp_path / "nothing")]) == 2
 
 
 def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tmp_path):
-    from ghoststereo import pretrain_report
+    release_weights = load_tool("release_weights")
     from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig
 
     weights = tmp_path / "weights"
     weights.mkdir()
     start = pretrained.save_pretrained(_small_model(seed=2), weights / "ghoststereo_synthetic.safetensors")
-    start_sha = pretrain_report._sha256(start)
+    start_sha = release_weights._sha256(start)
     (weights / "ghoststereo_synthetic.json").write_text(json.dumps({
         "weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}}))
     model = _small_model(seed=5)
@@ -189,7 +190,7 @@ def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tm
                 "step": 7, "epoch": 0, "train_config": cfg.to_dict(), "best_val_epe": 4.0, "best_step": 7,
                 "history": []}, run / "last.pt")
     # the export replaces the very file the run started from: the chain is read before that
-    rc = pretrain_report.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
+    rc = release_weights.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
                                "--no-evaluate"])
     assert rc == 0
     prov = json.loads((weights / "ghoststereo_synthetic.json").read_text())
@@ -200,7 +201,7 @@ def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tm
 
     # a later phase resumed with a config that names no init_weights: the launch that started the run does
     start = pretrained.save_pretrained(_small_model(seed=2), weights / "ghoststereo_synthetic.safetensors")
-    start_sha = pretrain_report._sha256(start)
+    start_sha = release_weights._sha256(start)
     (weights / "ghoststereo_synthetic.json").write_text(json.dumps({
         "weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}}))
     (tmp_path / "phase1.json").write_text(json.dumps({"init_weights": str(start)}))
@@ -214,26 +215,26 @@ def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tm
     torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
                 "step": 9, "epoch": 0, "train_config": resumed, "best_val_epe": 4.0, "best_step": 9,
                 "history": [], "init_weights_sha256": start_sha}, run / "last.pt")
-    assert pretrain_report.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
+    assert release_weights.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
                                  "--no-evaluate"]) == 0
     prov = json.loads((weights / "ghoststereo_synthetic.json").read_text())
     assert prov["training"]["initialised_from"]["file"] == str(start)
     assert prov["training"]["steps_including_initialisation"] == 109
     launches = [{"command": "train --init-weights a.safetensors", "resume": None},
                 {"command": "train --resume last.pt", "resume": "last.pt"}]
-    assert pretrain_report._started_from(launches) == "a.safetensors"
-    assert pretrain_report._started_from([{"command": "train", "resume": None}]) is None
+    assert release_weights._started_from(launches) == "a.safetensors"
+    assert release_weights._started_from([{"command": "train", "resume": None}]) is None
 
     # a provenance file that describes another file breaks the chain instead of lending its steps
     (weights / "ghoststereo_synthetic.json").write_text(json.dumps({"weights": {"sha256": "0" * 64},
                                                                     "training": {"steps": 100}}))
-    chain = pretrain_report._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path)
+    chain = release_weights._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path)
     assert chain["provenance"] is None and chain["steps_total"] == 0 and "describes another file" in chain["note"]
-    assert pretrain_report._initialisation(None, tmp_path) is None
-    gone = pretrain_report._initialisation("missing.safetensors", tmp_path)
+    assert release_weights._initialisation(None, tmp_path) is None
+    gone = release_weights._initialisation("missing.safetensors", tmp_path)
     assert gone["sha256_at_export"] is None and "no longer exists" in gone["note"]
     # a run that recorded another hash than the file's now: the file was replaced after it started
-    changed = pretrain_report._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path,
+    changed = release_weights._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path,
                                               loaded_sha256="f" * 64)
     assert changed["provenance"] is None and "changed after the run loaded it" in changed["note"]
 
@@ -252,9 +253,9 @@ def _motorcycle_bad2(model) -> float:
 @pytest.mark.shipped_weights
 @pytest.mark.skipif(pretrained.shipped_checkpoint_path() is None,
                     reason="ghoststereo/weights/ghoststereo_synthetic.safetensors is not shipped in this checkout "
-                           "(export it with `python -m ghoststereo.pretrain_report export RUN_DIR`)")
+                           "(export it with `python tools/release_weights.py export RUN_DIR`)")
 def test_shipped_weights_far_better_than_untrained():
-    from ghoststereo.pretrain_report import untrained_network
+    untrained_network = load_tool("release_weights").untrained_network
 
     model = load_pretrained()
     assert not model.training and model.config.max_disp == 192
@@ -298,12 +299,12 @@ def _independent_epe(model, scenes, noc=False):
 
 
 def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, capsys, monkeypatch, no_shipped):
-    from ghoststereo import pretrain_report
+    release_weights = load_tool("release_weights")
     from ghoststereo.data.datasets import build_dataset
 
     a, b = _small_model(seed=1), _small_model(seed=2)
     run, cfg = _tiny_run(tmp_path, {"a.pt": a, "b.pt": b})
-    assert pretrain_report.main(["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "4",
+    assert release_weights.main(["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "4",
                                  "--threads", "1"]) == 0
     assert "lowest mean EPE" in capsys.readouterr().out
     res = json.loads((run / "compare.json").read_text())
@@ -329,7 +330,7 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
 
     # export records the selection, with the rank the comparison gives it
     out = tmp_path / "weights"
-    assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
+    assert release_weights.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
                                  "--no-evaluate", "--comparison", str(run / "compare.json")]) == 0
     prov = json.loads((out / "ghoststereo_synthetic.json").read_text())
     sel = prov["source"]["selected_by"]
@@ -340,12 +341,12 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
     # the exported file as the shipped candidate: label, step from its provenance, float16 weights score alike
     monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", out / "ghoststereo_synthetic.safetensors")
     monkeypatch.setattr(pretrained, "SHIPPED_PROVENANCE", out / "ghoststereo_synthetic.json")
-    res2 = pretrain_report.compare(run, ["a.pt"], shipped=True, val_length=2, out=tmp_path / "two.json")
+    res2 = release_weights.compare(run, ["a.pt"], shipped=True, val_length=2, out=tmp_path / "two.json")
     assert [c["label"] for c in res2["candidates"]] == ["a.pt", "shipped"]
     assert res2["candidates"][1]["step"] == 20
     assert res2["candidates"][1]["epe_per_scene"] == pytest.approx(eb[:2], rel=0.05)
     # a comparison that did not score the exported file is refused
-    assert pretrain_report.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(tmp_path / "w2"),
+    assert release_weights.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(tmp_path / "w2"),
                                  "--no-evaluate", "--comparison", str(tmp_path / "two.json")]) == 2
     assert "does not score" in capsys.readouterr().err
 
@@ -358,7 +359,7 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
                          ("longer_val.pt", dict(cfg.to_dict(), val_length=cfg.val_length + 1))):
         torch.save({"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1,
                     "train_config": theirs}, run / name)
-    assert pretrain_report.main(["compare", str(run), "--checkpoints", "seed12.pt", "--val-length", "2",
+    assert release_weights.main(["compare", str(run), "--checkpoints", "seed12.pt", "--val-length", "2",
                                  "--out", str(tmp_path / "seed12.json")]) == 0
     capsys.readouterr()
     for bad, word in ((["--checkpoints", "other.pt"], "val_options="),
@@ -369,7 +370,7 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
                       (["--checkpoints"], "checkpoints"), (["--out", str(tmp_path / "no" / "x.json")], "out"),
                       (["--checkpoints", "a.pt", "--shipped"], None)):
         monkeypatch.setattr(pretrained, "SHIPPED_PROVENANCE", tmp_path / "absent.json")
-        assert pretrain_report.main(["compare", str(run), *bad]) == 2, bad
+        assert release_weights.main(["compare", str(run), *bad]) == 2, bad
         assert (word or "shipped:") in capsys.readouterr().err
 
 

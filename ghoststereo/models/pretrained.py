@@ -5,7 +5,7 @@ The file ``ghoststereo/weights/ghoststereo_synthetic.safetensors`` holds the par
 the network's config as JSON in the safetensors metadata under the same key that
 ``models.save_model`` uses, so ``models.load_model`` reads it too. Its provenance (training command,
 data seeds, steps, hardware, validation curve, Motorcycle scores) is the JSON file beside it,
-written by ``python -m ghoststereo.pretrain_report export RUN_DIR``.
+written by ``python tools/release_weights.py export RUN_DIR`` (a source checkout's release tool).
 
 Loading never executes code (safetensors only).
 """
@@ -87,9 +87,9 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location: str | t
         if shipped_checkpoint_path() is None:
             raise FileNotFoundError(
                 f"load_pretrained: no pretrained weights ship with this installation (expected {SHIPPED_WEIGHTS}). "
-                "Train them with `python -m ghoststereo.pretrain_report launch runs/pretrain` (or `ghoststereo train "
-                "--config configs/pretrain_synthetic.json --checkpoint-dir runs/pretrain`) and export with "
-                "`python -m ghoststereo.pretrain_report export runs/pretrain`, or pass path=FILE.")
+                "Train them with `ghoststereo train --config pretrain_synthetic --checkpoint-dir runs/pretrain` "
+                "and export with `python tools/release_weights.py export runs/pretrain` (a source checkout), "
+                "or pass path=FILE.")
         path = SHIPPED_WEIGHTS
     path = Path(path)
     if not path.is_file():

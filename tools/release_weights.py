@@ -1,6 +1,6 @@
 """Turn a synthetic pre-training run into the shipped weights and their provenance file.
 
-``python -m ghoststereo.pretrain_report export RUN_DIR [--checkpoint best.pt]`` reads a
+``python tools/release_weights.py export RUN_DIR [--checkpoint best.pt]`` reads a
 ``ghoststereo train`` checkpoint directory and writes, into ``ghoststereo/weights/``:
 
 - ``ghoststereo_synthetic.safetensors``: float16 parameters (``models.pretrained.save_pretrained``);
@@ -9,14 +9,14 @@
   validation curve, and the Motorcycle scores of the exported file beside OpenCV SGBM, all measured
   in this one run.
 
-``python -m ghoststereo.pretrain_report compare RUN_DIR [--checkpoints best.pt last.pt] [--shipped]``
+``python tools/release_weights.py compare RUN_DIR [--checkpoints best.pt last.pt] [--shipped]``
 scores candidate checkpoints on fresh scenes of the run's synthetic validation seed (64 by default,
 after the ones the run validated on and chose ``best.pt`` by) and writes ``RUN_DIR/compare.json``:
 per-candidate mean EPE and D1, and paired per-scene EPE differences with their standard errors, so
 that a difference can be told from the noise. ``export --comparison RUN_DIR/compare.json`` records
 it in the provenance.
 
-``python -m ghoststereo.pretrain_report launch RUN_DIR [--resume]`` starts (or resumes from
+``python tools/release_weights.py launch RUN_DIR [--resume]`` starts (or resumes from
 ``RUN_DIR/last.pt``) the training detached from the terminal at the lowest CPU priority and records
 the command in ``RUN_DIR/launches.jsonl`` so that the export can state it.
 
@@ -122,7 +122,7 @@ def _git(*args: str) -> Optional[str]:
 
 
 def _sha256(path: Path) -> str:
-    from ghoststereo.train import file_sha256  # the one file digest; train sits below this module
+    from ghoststereo.train import file_sha256  # the one file digest
 
     return file_sha256(path)
 
@@ -222,12 +222,19 @@ def _synthetic_streams(d: Dict[str, Any]) -> tuple:
 
 
 def _launch_config_path(rec: Dict[str, Any]) -> Optional[Path]:
-    """The ``--config`` file a launches.jsonl record names (a relative path is the launch's), or None."""
+    """The ``--config`` file a launches.jsonl record names (a path relative to the launch's folder, or a
+    packaged config name), or None."""
+    from ghoststereo.train import config_path
+
     argv = shlex.split(rec.get("command", ""))
     if "--config" not in argv[:-1]:
         return None
-    p = Path(argv[argv.index("--config") + 1])
-    return p if p.is_absolute() else Path(rec.get("cwd") or _REPO) / p
+    ref = argv[argv.index("--config") + 1]
+    cwd = str(rec.get("cwd") or _REPO)
+    try:
+        return Path(config_path(ref, base_dir=cwd))
+    except ValueError:  # gone since the launch: the path it named
+        return Path(ref) if os.path.isabs(ref) else Path(cwd) / ref
 
 
 def _launch_config(rec: Dict[str, Any]) -> Optional[Dict[str, Any]]:
@@ -250,13 +257,13 @@ def _launch_config(rec: Dict[str, Any]) -> Optional[Dict[str, Any]]:
 def _launch_val_set(rec: Dict[str, Any]) -> Dict[str, Any]:
     """The validation set a launches.jsonl record trained against; ``val_set`` None where the line no
     longer parses here."""
-    from ghoststereo.train import _val_settings, val_set_id
+    from ghoststereo.train import val_set_id, val_settings
 
     out = {"started_utc": rec.get("started_utc"), "val_set": None, "settings": None}
     cfg = _launch_config(rec)
     if cfg is None:
         return out
-    return dict(out, val_set=val_set_id(cfg), settings=_val_settings(cfg))
+    return dict(out, val_set=val_set_id(cfg), settings=val_settings(cfg))
 
 
 def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
@@ -276,9 +283,9 @@ def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
                          "it has seen the scenes it would be scored on")
     if their_val != our_val:
         return
-    from ghoststereo.train import _val_settings
+    from ghoststereo.train import val_settings
 
-    mine, other = _val_settings(ours), _val_settings(theirs)
+    mine, other = val_settings(ours), val_settings(theirs)
     for k in sorted(other.keys() - {"val_length", "val_limit", "val_root"}):  # how many scenes: checked below
         if other[k] != mine.get(k):
             raise ValueError(f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "
@@ -307,7 +314,7 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
 
     from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
     from ghoststereo.models import load_model, pretrained
-    from ghoststereo.train import _build_val_set, _val_protocol, load_checkpoint
+    from ghoststereo.train import build_val_set, load_checkpoint, val_protocol
 
     run_dir = Path(run_dir)
     if isinstance(val_length, bool) or int(val_length) != val_length or val_length < 2:
@@ -338,8 +345,8 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
     if "length" in cfg.val_options:
         raise ValueError("val_length: the run's val_options set 'length', which would override it")
     seen = cfg.val_length if cfg.val_limit is None else min(cfg.val_limit, cfg.val_length)
-    val_set = _build_val_set(dataclasses.replace(cfg, val_length=seen + int(val_length), val_limit=None))
-    protocol = _val_protocol(cfg)
+    val_set = build_val_set(dataclasses.replace(cfg, val_length=seen + int(val_length), val_limit=None))
+    protocol = val_protocol(cfg)
 
     candidates = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -426,7 +433,7 @@ def _selected_by(name: str, comparison: Optional[Dict[str, Any]], chosen: Option
             rank = (f"not the lowest mean EPE ({chosen['epe']:.3f} px, {chosen['epe_minus_best']:+.3f} +- "
                     f"{chosen['epe_minus_best_stderr']:.3f} px behind {comparison.get('best')})")
         return (f"{name}: {rank} of {n} candidates on {v.get('scenes')} fresh synthetic validation scenes "
-                f"(seed {v.get('seed')}, from scene {v.get('first_scene')}; pretrain_report compare)")
+                f"(seed {v.get('seed')}, from scene {v.get('first_scene')}; release_weights compare)")
     if name == "best.pt":
         return "lowest synthetic validation EPE (best.pt)"
     return f"explicitly chosen file {name}"
@@ -442,7 +449,7 @@ def _read_comparison(path: str | os.PathLike, ckpt_sha: str, ckpt_name: str) -> 
     except json.JSONDecodeError as exc:
         raise ValueError(f"comparison: {path} is not JSON ({exc})") from None
     if not isinstance(comparison, dict) or comparison.get("format") != "ghoststereo-compare-1":
-        raise ValueError(f"comparison: {path} is not a `pretrain_report compare` result (format ghoststereo-compare-1)")
+        raise ValueError(f"comparison: {path} is not a `release_weights compare` result (format ghoststereo-compare-1)")
     chosen = next((c for c in comparison.get("candidates", []) if c.get("sha256") == ckpt_sha), None)
     if chosen is None:
         raise ValueError(f"comparison: {path} does not score {ckpt_name} (no candidate with its sha256)")
@@ -506,7 +513,7 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     import ghoststereo
     from ghoststereo.models import load_model
     from ghoststereo.models import pretrained
-    from ghoststereo.train import TrainConfig, _build_train_set, _build_val_set, load_checkpoint, val_set_id
+    from ghoststereo.train import TrainConfig, build_train_set, build_val_set, load_checkpoint, val_set_id
 
     run_dir = Path(run_dir)
     ckpt_path = Path(checkpoint) if os.path.isabs(checkpoint) else run_dir / checkpoint
@@ -544,9 +551,9 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
             argv = shlex.split(rec.get("command", ""))
             config_files[argv[argv.index("--config") + 1]] = json.loads(p.read_text())
     curve = _read_jsonl(run_dir / "log.jsonl") or list(ckpt.get("history", []))
-    train_set = _build_train_set(cfg) if cfg.dataset == "synthetic" else None
-    val_set = _build_val_set(cfg)
-    synthetic_py = Path(__file__).resolve().parent / "data" / "synthetic.py"
+    train_set = build_train_set(cfg) if cfg.dataset == "synthetic" else None
+    val_set = build_val_set(cfg)
+    synthetic_py = Path(ghoststereo.__file__).resolve().parent / "data" / "synthetic.py"
     params = sum(p.numel() for p in shipped.parameters())
 
     prov: Dict[str, Any] = {
@@ -618,7 +625,7 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
 # --------------------------------------------------------------------------- launch
 
 
-def launch(run_dir: str | os.PathLike, config: str = "configs/pretrain_synthetic.json", resume: bool = False,
+def launch(run_dir: str | os.PathLike, config: str = "pretrain_synthetic", resume: bool = False,
            extra: Sequence[str] = ()) -> int:
     """Start ``ghoststereo train`` detached (own session, nice 19), logging to RUN_DIR; returns its pid."""
     run_dir = Path(run_dir)
@@ -649,7 +656,7 @@ def launch(run_dir: str | os.PathLike, config: str = "configs/pretrain_synthetic
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m ghoststereo.pretrain_report",
+    p = argparse.ArgumentParser(prog="python tools/release_weights.py",
                                 description="Ship the weights of a synthetic pre-training run, with provenance.")
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("export", help="write ghoststereo/weights/ghoststereo_synthetic.{safetensors,json}")
@@ -673,7 +680,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     c.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
     l = sub.add_parser("launch", help="start (or --resume) the training run detached, recording the command")
     l.add_argument("run_dir")
-    l.add_argument("--config", default="configs/pretrain_synthetic.json")
+    l.add_argument("--config", default="pretrain_synthetic",
+                   help="a config file or packaged name (default: pretrain_synthetic)")
     l.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     args, extra = p.parse_known_args(argv)
     try:
@@ -701,7 +709,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         prov = export(args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate,
                       comparison=args.comparison)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"pretrain_report: error: {exc}", file=sys.stderr)
+        print(f"release_weights: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {prov['weights']['file']} ({prov['weights']['bytes'] / 1e6:.1f} MB) from {prov['source']['checkpoint']} "
           f"at step {prov['training']['steps']}; selected by: {prov['source']['selected_by']}")

@@ -1,0 +1,46 @@
+"""Helpers shared by the tests: the repository's tools loaded by path, and op inputs of awkward layouts."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+import sys
+
+import torch
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def load_tool(name: str):
+    """``tools/NAME.py`` as a module (tools/ is release tooling, not an installed package)."""
+    key = f"_ghoststereo_tools_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, REPO / "tools" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module
+        spec.loader.exec_module(module)
+    return sys.modules[key]
+
+
+def layout(x: torch.Tensor, name: str) -> torch.Tensor:
+    """``x`` as contiguous, channels-last (3-D for a 5-D tensor) or a strided view whose skipped
+    elements are NaN (any read of them would poison the result)."""
+    if name == "contiguous":
+        return x
+    if name == "channels_last":
+        fmt = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
+        return x.contiguous(memory_format=fmt) if fmt is not None else x
+    if name == "strided":  # every other element of the last dim of a twice-as-wide tensor
+        wide = torch.repeat_interleave(x, 2, dim=x.dim() - 1).clone()
+        if wide.is_floating_point():
+            wide[..., 1::2] = float("nan")
+        view = wide[..., ::2]
+        assert not view.is_contiguous() or x.shape[-1] <= 1
+        return view
+    raise AssertionError(name)
+
+
+def tied_free_cost(b, d, h, w, dtype, gen):
+    """A random permutation of distinct values per pixel: no ties for top-k."""
+    ranks = torch.argsort(torch.rand(b, d, h, w, generator=gen), dim=1).to(dtype)
+    return ranks * 0.37 + 0.01 * torch.rand(b, d, h, w, generator=gen).to(dtype)
