@@ -30,15 +30,17 @@ import resource
 import pytest
 import torch
 
-from ghoststereo import cpu
+from ghoststereo import bench, cpu
 from ghoststereo.bench import make_train_step
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import optimize_for_inference
 
 QUICK = os.environ.get("GHOSTSTEREO_BENCH_QUICK", "") not in ("", "0")
 THREADS = int(os.environ.get("GHOSTSTEREO_BENCH_THREADS", "2"))
-INFER_SIZES = [(64, 128)] if QUICK else [(544, 960), (384, 1248)]
-TRAIN_SIZE, TRAIN_BATCH = ((64, 128), 1) if QUICK else ((256, 512), 2)
+# the shapes are ghoststereo.bench's (one definition for `ghoststereo bench` and these suites)
+INFER_SIZES = [(h, w) for _, h, w, _ in (bench.QUICK_RESOLUTIONS[:1] if QUICK else bench.RESOLUTIONS)]
+_h, _w, TRAIN_BATCH = bench.QUICK_TRAIN_SIZE if QUICK else bench.TRAIN_SIZE
+TRAIN_SIZE = (_h, _w)
 ROUNDS = 1 if QUICK else 3
 PATHS = {"fused": True, "reference": False}
 

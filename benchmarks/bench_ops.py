@@ -1,7 +1,8 @@
 """Fused ops vs their reference, forward and forward+backward, float32, same run.
 
-Sizes are the network's at 1/4 resolution: SceneFlow 544x960 -> 136x240, KITTI 384x1248 ->
-96x312; B=1, C=48, G=8, D=48; top-k k=2 on (1, 48, h, w); upsampling (1,1,h,w) -> (1,9,4h,4w).
+Sizes are the network's at 1/4 resolution of ``ghoststereo.bench``'s resolutions (the one definition
+``ghoststereo bench`` uses too): SceneFlow 544x960 -> 136x240, KITTI 384x1248 -> 96x312; B=1, C=48,
+G=8, D=48; top-k k=2 on (1, 48, h, w); upsampling (1,1,h,w) -> (1,9,4h,4w).
 The depthwise conv3d weight gradient (a training-only op: the backward of the Ghost3D cheap
 operations and bottleneck shortcuts, 3x3x3) and training-mode batch norm run at the shapes a
 256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES).
@@ -24,13 +25,12 @@ import sys
 import pytest
 import torch
 
-from ghoststereo import ops, reference
+from ghoststereo import bench, ops, reference
 
 QUICK = os.environ.get("GHOSTSTEREO_BENCH_QUICK", "") not in ("", "0")  # see conftest.py
-C, G, D, K, S = 48, 8, 48, 2, 4
-SIZES = {"quick": (6, 10)} if QUICK else {"sceneflow": (136, 240), "kitti": (96, 312)}
-if QUICK:
-    D = 8
+C, G, K, S = bench.FEATURE_CHANNELS, bench.GROUPS, bench.TOPK_K, bench.UPSAMPLE
+D = bench.MAX_DISP // S
+SIZES = bench.op_sizes(quick=QUICK)
 IMPLS = {"fused": ops, "reference": reference}
 # One count for both sides: report.py compares a statistic of each, and the minimum of more rounds
 # is lower by chance alone.

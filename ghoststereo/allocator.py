@@ -4,20 +4,14 @@ PyTorch's CPU tensors come from ``malloc``. glibc serves blocks above its mmap t
 to 32 MiB, adapting) with a fresh ``mmap`` and unmaps them on free, and it trims the top of its
 heap back to the kernel. An inference pass allocates and frees the same few dozen multi-MB
 activations every time, so every one of them is a fresh mapping whose first write takes a page
-fault per 4 KiB. On this 2-core machine (1 thread) multiplying a 50 MB cost volume into a fresh
-tensor takes 26 ms, in place 7 ms; over Ghost-Stereo's 544 x 960 float32 pass (2 threads) the
-faults cost about a quarter of the latency (0.86-0.90 s default vs 0.65-0.69 s reusing memory).
+fault per 4 KiB, a large share of a pass's latency (docs/BENCHMARKS.md has the measurements).
 
 :func:`reuse_freed_memory` asks glibc (``mallopt``) to take every block from its heap and to
 never give freed memory back, so the second and later passes reuse pages that are already
 mapped. The arithmetic, and so every result, is unchanged; the process keeps its high-water mark
 of memory (a caching allocator's trade), which the inference pass already reaches on its first
-run. Training steps gained nothing measurable from it here (1.8-1.9 s per 192 x 384 step, 1
-thread, either way).
-
-Memory: the process's resident size plateaus after a few passes. Measured here with 1 thread,
-15 passes at 320 x 640: 452 MB vs a 347-416 MB sawtooth by default; alternating three sizes: 634
-vs 528 MB. glibc's aligned blocks cannot always refill the holes that others left.
+run; its resident size plateaus a little above the default's peak, since glibc's aligned blocks
+cannot always refill the holes that others left. Training steps gain nothing from it.
 
 It is a process-wide switch, so the library never flips it on import. Every ``ghoststereo`` command
 except ``train`` calls it at start, and so do the timed benchmark suites, unless

@@ -29,10 +29,12 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional
 
-__all__ = ["RESOLUTIONS", "QUICK_RESOLUTIONS", "TRAIN_SIZE", "QUICK_TRAIN_SIZE", "SPEEDUP", "time_call",
+__all__ = ["RESOLUTIONS", "QUICK_RESOLUTIONS", "TRAIN_SIZE", "QUICK_TRAIN_SIZE", "MAX_DISP", "FEATURE_CHANNELS",
+           "GROUPS", "TOPK_K", "UPSAMPLE", "op_sizes", "SPEEDUP", "time_call",
            "time_interleaved", "bench_ops", "bench_model", "make_train_step", "bench_train_step", "thp_mode", "run",
            "main"]
 
+# The benchmarked shapes: one definition for `ghoststereo bench` and the pytest-benchmark suites in benchmarks/.
 # name, height, width (padded to a multiple of 32), the paper's RTX 3090 seconds per pair
 RESOLUTIONS = (("SceneFlow", 544, 960, 0.04), ("KITTI", 384, 1248, 0.037))
 # --quick: about an eighth of the side (multiples of 32), for smoke tests; not the paper's sizes
@@ -40,9 +42,22 @@ QUICK_RESOLUTIONS = (("SceneFlow/8 (quick)", 64, 128, None), ("KITTI/8 (quick)",
 MAX_DISP = 192
 FEATURE_CHANNELS = 48
 GROUPS = 8
+TOPK_K = 2
+UPSAMPLE = 4  # the ops run at 1/4 resolution, with MAX_DISP // 4 disparity bins
 # height, width, batch of the training-step row: the training recipe's crop (quick: an eighth of the area)
 TRAIN_SIZE = (256, 512, 2)
 QUICK_TRAIN_SIZE = (64, 128, 1)
+
+
+def op_sizes(quick: bool = False) -> Dict[str, tuple]:
+    """The ops' 1/4-resolution (h, w) per benchmark size: {"sceneflow": (136, 240), "kitti": (96, 312)},
+    or one quick size."""
+    if quick:
+        _, height, width, _ = QUICK_RESOLUTIONS[0]
+        return {"quick": (height // UPSAMPLE, width // UPSAMPLE)}
+    return {name.lower(): (height // UPSAMPLE, width // UPSAMPLE) for name, height, width, _ in RESOLUTIONS}
+
+
 SPEEDUP = "reference median / fused median"
 _THP_PATH = "/sys/kernel/mm/transparent_hugepage/enabled"
 
@@ -108,7 +123,7 @@ def bench_ops(height: int, width: int, repeat: int, warmup: int, name: str = "")
     from ghoststereo import ops, reference
 
     g = torch.Generator().manual_seed(0)
-    h, w, d = height // 4, width // 4, MAX_DISP // 4
+    h, w, d = height // UPSAMPLE, width // UPSAMPLE, MAX_DISP // UPSAMPLE
     fl = torch.randn(1, FEATURE_CHANNELS, h, w, generator=g)
     fr = torch.randn(1, FEATURE_CHANNELS, h, w, generator=g)
     cost = torch.randn(1, d, h, w, generator=g)
@@ -117,14 +132,14 @@ def bench_ops(height: int, width: int, repeat: int, warmup: int, name: str = "")
     cases = [
         ("gwc_volume", f"features 1x{FEATURE_CHANNELS}x{h}x{w}, D={d}, G={GROUPS}, normalize",
          lambda m: m.gwc_volume(fl, fr, d, GROUPS, normalize=True)),
-        ("topk_regression", f"cost 1x{d}x{h}x{w}, k=2", lambda m: m.topk_regression(cost, 2)),
+        ("topk_regression", f"cost 1x{d}x{h}x{w}, k={TOPK_K}", lambda m: m.topk_regression(cost, TOPK_K)),
         ("context_upsample", f"disp 1x1x{h}x{w}, weights 1x9x{height}x{width}",
          lambda m: m.context_upsample(disp4, weights)),
     ]
     rows = []
     with torch.inference_mode():
         for op, shapes, call in cases:
-            fused, ref = time_interleaved(lambda: call(ops), lambda: call(reference), repeat, warmup)
+            fused, ref = time_interleaved(lambda c=call: c(ops), lambda c=call: c(reference), repeat, warmup)
             rows.append({"op": op, "resolution": name, "height": height, "width": width, "shapes": shapes,
                          **_row(fused, ref)})
     return rows

@@ -1,15 +1,13 @@
 """What this CPU runs natively: the facts behind the ``--bf16`` option.
 
 bfloat16 autocast speeds up inference only where the CPU computes in bfloat16 (AVX512-BF16 or
-AMX on x86): on a 2-core AMX Xeon the network ran 1.5x faster than in float32 (training was
-slower even there). Without them there are two cases on x86:
+AMX on x86); training is slower under it even there. Without them there are two cases on x86:
 
 - ``"emulated"``: oneDNN still has bfloat16 kernels (any AVX-512 CPU), which convert to float32
-  and back; not measured here, expect no gain.
+  and back: expect no gain.
 - ``"fallback"``: oneDNN has no bfloat16 support (an AVX2 CPU such as AMD Zen 3), so PyTorch sends
   bfloat16 convolutions to its own slow path (``slow_conv2d`` / ``slow_conv3d``: im2col and an
-  unvectorised bfloat16 matrix product). On a 2-core AMD EPYC (Zen 3) a 544 x 960 pass took about
-  40 s that way, against 0.9 s in float32.
+  unvectorised bfloat16 matrix product), tens of times slower than float32.
 
 Elsewhere (e.g. aarch64) oneDNN's own check is what tells hardware bf16 apart, so it decides
 between ``"native"`` and ``"fallback"``. The commands that take ``--bf16`` warn when they start

@@ -188,7 +188,7 @@ class Protocol:
             m &= n
         return m
 
-    def with_(self, **changes) -> "Protocol":
+    def with_(self, **changes) -> Protocol:
         """A copy with some fields changed (e.g. ``pixels="noc"``)."""
         return replace(self, **changes)
 

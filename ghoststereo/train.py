@@ -529,8 +529,8 @@ def train(cfg: TrainConfig) -> Dict[str, Any]:
 
 def make_optimizer(params, cfg: TrainConfig) -> torch.optim.Adam:
     """The recipe's Adam, in PyTorch's fused implementation where the parameters allow it (CPU or
-    CUDA floating point): one kernel over all tensors, the step of the 4.1 M-parameter network 7-12 ms
-    instead of 41-59 on a 2-core Zen 3. Same update rule, other float rounding."""
+    CUDA floating point): one kernel over all tensors instead of a loop over them. Same update rule,
+    other float rounding."""
     params = list(params)
     fused = bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
     return torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay,

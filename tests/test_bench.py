@@ -1,5 +1,6 @@
 """``ghoststereo bench``: its JSON parses and holds what the README table needs."""
 
+import importlib.util
 import json
 import warnings
 
@@ -134,3 +135,21 @@ def test_bench_max_disp_sets_the_model_rows_only(capsys, keep_threads):
     assert all("x48x" in r["shapes"] for r in res["ops"] if r["op"] == "topk_regression")
     with pytest.raises(ValueError, match="max_disp: expected a positive multiple of 32, got 48"):
         bench.run(quick=True, model=False, max_disp=48)
+
+
+def test_the_suites_and_the_command_share_one_definition_of_shapes():
+    from helpers import REPO
+
+    suites = {}
+    for name in ("bench_ops", "bench_model"):
+        spec = importlib.util.spec_from_file_location(f"_{name}_shapes", REPO / "benchmarks" / f"{name}.py")
+        suites[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(suites[name])
+    ops_suite, model_suite = suites["bench_ops"], suites["bench_model"]
+    assert bench.op_sizes() == {"sceneflow": (136, 240), "kitti": (96, 312)}
+    assert ops_suite.SIZES == bench.op_sizes(quick=ops_suite.QUICK)
+    assert (ops_suite.C, ops_suite.G, ops_suite.D, ops_suite.K, ops_suite.S) == (48, 8, 48, 2, 4)
+    sizes = [(h, w) for _, h, w, _ in (bench.QUICK_RESOLUTIONS[:1] if model_suite.QUICK else bench.RESOLUTIONS)]
+    assert model_suite.INFER_SIZES == sizes
+    train = bench.QUICK_TRAIN_SIZE if model_suite.QUICK else bench.TRAIN_SIZE
+    assert (*model_suite.TRAIN_SIZE, model_suite.TRAIN_BATCH) == train

@@ -158,7 +158,7 @@ class SceneFlow(StereoDataset):
 
     def _from_list(self, list_file: str) -> None:
         _need_file(list_file, "list_file")
-        with open(list_file, "r", encoding="utf-8") as fh:
+        with open(list_file, encoding="utf-8") as fh:
             for lineno, line in enumerate(fh, 1):
                 line = line.split("#", 1)[0].strip()
                 if not line:
@@ -217,7 +217,7 @@ _KITTI_LAYOUT = {
 def _parse_ids(val_ids) -> List[int]:
     if isinstance(val_ids, (str, os.PathLike)):
         path = _need_file(os.fspath(val_ids), "val_ids")
-        with open(path, "r", encoding="utf-8") as fh:
+        with open(path, encoding="utf-8") as fh:
             tokens = fh.read().split()
         val_ids = [os.path.basename(t).split("_")[0].split(".")[0] for t in tokens]
     out = []

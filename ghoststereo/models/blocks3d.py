@@ -2,22 +2,20 @@
 
 ``Conv3d`` is ``nn.Conv3d`` with one switch, ``force_onednn``: PyTorch's CPU dispatch sends
 small dense 3D convolutions (batch 1, N*C*D*H <= 20480, kernel <= 3) to
-``aten::slow_conv3d_forward``, roughly 10x slower than oneDNN on the coarse hourglass levels.
+``aten::slow_conv3d_forward``, far slower than oneDNN on the coarse hourglass levels.
 With the switch on, float32 CPU inputs go through ``torch.mkldnn_convolution`` (same math,
 differentiable); everything else takes the ordinary path, and so does code being traced by
 ``torch.compile`` (the op has no fake-tensor kernel; inductor chooses its own conv kernels).
 
 On that path two kinds of conv also get their own backward (:class:`_OneDNNConv3d`), because
-oneDNN's backward for them is 10-20x slower than a forward conv (1 thread, (2, 32, 24, 24, 48)
-depthwise 3x3x3: input gradient 20.7 ms vs 1.2 ms): the input gradient of a stride-1 conv with
+oneDNN's backward for them is much slower than a forward conv: the input gradient of a stride-1 conv with
 "same" padding is the forward conv of the output gradient with the flipped, transposed kernel,
 for the depthwise kxkxk convs of the Ghost3D modules and for 1x1x1 convs; the weight gradient
 of a 1x1x1 conv is one matrix product over the channels-last maps, and that of a depthwise
-conv is ``ops.depthwise_conv3d_weight_grad`` (C++, 3-5x faster than oneDNN's here). A strided
+conv is ``ops.depthwise_conv3d_weight_grad`` (C++). A strided
 depthwise conv (the Ghost3D-Bottlenecks' stride-2 convs) is the stride-1 conv sampled every
 ``stride`` voxels, so its gradients are the stride-1 ones of the output gradient spread back to
-those voxels with zeros between: 8x faster than oneDNN's backward on a 2-core Zen 3 (the six
-stride-2 convs of a 256 x 512, batch-2 training step: 730 -> 90 ms).
+those voxels with zeros between (the timings of these choices: docs/BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -30,7 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ghoststereo import ops
-from ghoststereo.models.blocks2d import BasicConv, LEAKY_SLOPE
+from ghoststereo.models.blocks2d import LEAKY_SLOPE, BasicConv
 from ghoststereo.models.ghostnet import make_divisible
 from ghoststereo.models.norm import BatchNorm3d
 

@@ -2,7 +2,7 @@
 
 ``nn.BatchNorm2d`` / ``nn.BatchNorm3d`` with the same parameters, buffers, state-dict keys and
 semantics; only the training-mode computation of a float32/float64 CPU batch goes through the
-fused op, 2-6x faster than PyTorch's kernel on the network's larger maps (most on the
+fused op, faster than PyTorch's kernel on the network's larger maps (most on the
 channels-last 8-channel cost volumes) and summed in double. Evaluation, small batches of maps
 (below ``FUSED_MIN_NUMEL`` values), other dtypes and devices, autocast and ``torch.compile``
 tracing take ``nn.BatchNorm``'s own path. The running statistics are
@@ -20,9 +20,7 @@ from ghoststereo import ops
 
 __all__ = ["BatchNorm2d", "BatchNorm3d", "FUSED_MIN_NUMEL"]
 
-# Below this many values the fused op's Python autograd wrapper (about 0.1 ms a call) costs more
-# than its kernel saves: forward + backward of (4, 160, 8, 16) took 0.44 ms against nn.BatchNorm's
-# 0.40, of (4, 16, 32, 64) 0.45 against 0.47, of (4, 72, 32, 64) 0.73 against 1.45 (2 threads, Zen 3).
+# Below this many values the fused op's Python autograd wrapper costs more than its kernel saves.
 FUSED_MIN_NUMEL = 1 << 17
 
 
