@@ -8,6 +8,8 @@ from ghoststereo import ops, reference
 from ghoststereo.models import norm
 from ghoststereo.models.norm import BatchNorm2d, BatchNorm3d
 
+from helpers import layout as _layout
+
 pytestmark = pytest.mark.skipif(not ops.has_fused(), reason="the compiled extension is not loaded")
 
 CL = {4: torch.channels_last, 5: torch.channels_last_3d}
@@ -20,14 +22,6 @@ SHAPES = [
     (2, 3, 17),             # 3-D input (BatchNorm1d's layout)
     (6, 4),                 # 2-D input: no spatial dims
 ]
-
-
-def _layout(t, layout):
-    if layout == "channels_last":
-        return t.contiguous(memory_format=CL[t.dim()]) if t.dim() in CL else t
-    if layout == "strided":  # neither contiguous nor channels-last
-        return torch.cat([t, t], dim=-1)[..., ::2]
-    return t
 
 
 def _inputs(shape, dtype, layout, seed=0, affine=True):
@@ -80,59 +74,6 @@ def test_mean_and_invstd_carry_no_gradient():
     x.requires_grad_(True)
     out, mean, invstd = ops.batch_norm_train(x, w, b, 1e-5)
     assert out.requires_grad and not mean.requires_grad and not invstd.requires_grad
-
-
-@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
-def test_gradcheck_float64(layout):
-    x, w, b = _inputs((2, 3, 3, 4, 5), torch.float64, layout)
-    args = (x.requires_grad_(True), w.requires_grad_(True), b.requires_grad_(True))
-    assert torch.autograd.gradcheck(lambda x, w, b: ops.batch_norm_train(x, w, b, 1e-3)[0], args)
-    # double backward goes through the reference
-    assert torch.autograd.gradgradcheck(lambda x, w, b: ops.batch_norm_train(x, w, b, 1e-3)[0], args)
-
-
-@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
-def test_opcheck(layout):
-    x, w, b = _inputs((2, 8, 3, 5, 7), torch.float32, layout)
-    torch.library.opcheck(torch.ops.ghoststereo.batch_norm_train.default,
-                          (x.requires_grad_(True), w.requires_grad_(True), b.requires_grad_(True), 1e-5))
-    torch.library.opcheck(torch.ops.ghoststereo.batch_norm_train.default, (x.detach(), None, None, 0.0))
-    out, mean, invstd = torch.ops.ghoststereo.batch_norm_train(x.detach(), w.detach(), b.detach(), 1e-5)
-    grad = torch.randn_like(out)
-    torch.library.opcheck(torch.ops.ghoststereo.batch_norm_train_backward.default,
-                          (grad, x.detach(), w.detach(), mean, invstd))
-
-
-def test_bitwise_identical_across_thread_counts(same_bits_across_thread_counts):
-    x, w, b = _inputs((2, 8, 12, 16, 32), torch.float32, "channels_last")
-    y, _, _ = _inputs((3, 24, 40, 50), torch.float32, "contiguous", seed=3)
-
-    def run():
-        got = []
-        for t, tw, tb in ((x, w, b), (y, None, None)):
-            out, mean, invstd = ops.batch_norm_train(t, tw, tb, 1e-5)
-            g = torch.ops.ghoststereo.batch_norm_train_backward(torch.cos(out), t, tw, mean, invstd)
-            got += [out, mean, invstd, *g]
-        return got
-
-    same_bits_across_thread_counts(run)
-
-
-@pytest.mark.parametrize("fn", [ops.batch_norm_train, reference.batch_norm_train])
-def test_bad_input_names_the_argument(fn):
-    x, w, b = _inputs((2, 4, 3, 3), torch.float32, "contiguous")
-    with pytest.raises(ValueError, match="input: expected more than one value per channel"):
-        fn(x[:1, :, :1, :1], None, None, 1e-5)
-    with pytest.raises(ValueError, match="input: expected a tensor \\(N, C, ...\\) of at least 2 dimensions"):
-        fn(x.reshape(-1), None, None, 1e-5)
-    with pytest.raises(ValueError, match=r"weight: expected shape \(4,\)"):
-        fn(x, w[:3], b, 1e-5)
-    with pytest.raises(ValueError, match="bias: expected the dtype of input"):
-        fn(x, w, b.double(), 1e-5)
-    with pytest.raises(ValueError, match="eps: expected a finite number >= 0"):
-        fn(x, w, b, -1.0)
-    with pytest.raises(ValueError, match="input: expected a floating-point tensor"):
-        fn(x.long(), None, None, 1e-5)
 
 
 def test_raw_op_checks_its_inputs():

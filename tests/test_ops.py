@@ -10,34 +10,15 @@ import zlib
 
 import pytest
 import torch
-from torch.autograd import gradcheck
 
 from ghoststereo import ops, reference
+
+from helpers import layout as _layout
+from helpers import tied_free_cost as _tied_free_cost
 
 pytestmark = pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
 
 TOL = {torch.float64: dict(rtol=1e-12, atol=1e-12), torch.float32: dict(rtol=1e-5, atol=1e-6)}
-
-
-def _layout(x: torch.Tensor, layout: str) -> torch.Tensor:
-    if layout == "contiguous":
-        return x
-    if layout == "channels_last":
-        return x.contiguous(memory_format=torch.channels_last)
-    if layout == "strided":  # every other column of a twice-as-wide tensor
-        wide = torch.repeat_interleave(x, 2, dim=3).clone()
-        wide[..., 1::2] = float("nan")  # would poison any read of the skipped columns
-        view = wide[..., ::2]
-        assert not view.is_contiguous()
-        return view
-    raise AssertionError(layout)
-
-
-def _tied_free_cost(b, d, h, w, dtype, gen):
-    # A random permutation of distinct values per pixel: no ties for top-k.
-    ranks = torch.argsort(torch.rand(b, d, h, w, generator=gen), dim=1).to(dtype)
-    return ranks * 0.37 + 0.01 * torch.rand(b, d, h, w, generator=gen).to(dtype)
-
 
 
 def _seed(*params) -> int:
@@ -258,34 +239,7 @@ def test_context_upsample_matches_reference(dtype, case, layout):
     torch.testing.assert_close(w_ops.grad, w_ref.grad, **TOL[dtype])
 
 
-# --------------------------------------------------------------------------- gradcheck
-
-@pytest.mark.parametrize("normalize", [False, True])
-def test_gwc_volume_gradcheck(normalize):
-    gen = torch.Generator().manual_seed(6)
-    left = torch.randn(2, 6, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
-    right = torch.randn(2, 6, 3, 5, generator=gen, dtype=torch.float64, requires_grad=True)
-    assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 7, 2, normalize), (left, right))
-    assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 3, 6, normalize), (left, right))
-    # channels_last inputs: the channels_last_3d volume's gradient comes back in that layout
-    cl = [t.detach().contiguous(memory_format=torch.channels_last).requires_grad_() for t in (left, right)]
-    assert gradcheck(lambda a, b: ops.gwc_volume(a, b, 7, 2, normalize), cl)
-
-
-@pytest.mark.parametrize("k", [1, 2, 6])
-def test_topk_regression_gradcheck(k):
-    gen = torch.Generator().manual_seed(7)
-    cost = _tied_free_cost(2, 6, 3, 4, torch.float64, gen).requires_grad_()
-    assert gradcheck(lambda c: ops.topk_regression(c, k), (cost,))
-
-
-@pytest.mark.parametrize("s", [1, 2, 4])
-def test_context_upsample_gradcheck(s):
-    gen = torch.Generator().manual_seed(8)
-    disp = torch.randn(2, 1, 3, 2, generator=gen, dtype=torch.float64, requires_grad=True)
-    weights = torch.randn(2, 9, 3 * s, 2 * s, generator=gen, dtype=torch.float64, requires_grad=True)
-    assert gradcheck(ops.context_upsample, (disp, weights))
-
+# ------------------------------------------------------------------- double backward
 
 def test_double_backward_through_the_reference():
     # create_graph=True: the VJP goes through the reference, so second derivatives exist and agree
@@ -296,7 +250,7 @@ def test_double_backward_through_the_reference():
     left = torch.randn(1, 4, 2, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     right = torch.randn(1, 4, 2, 5, generator=gen, dtype=torch.float64, requires_grad=True)
     for normalize in (False, True):
-        assert gradgradcheck(lambda a, b: ops.gwc_volume(a, b, 3, 2, normalize), (left, right))
+        assert gradgradcheck(lambda a, b, n=normalize: ops.gwc_volume(a, b, 3, 2, n), (left, right))
     assert gradgradcheck(lambda b: ops.gwc_volume(left.detach(), b, 3, 2, True), (right,))
     cost = _tied_free_cost(1, 6, 2, 3, torch.float64, gen).requires_grad_()
     assert gradgradcheck(lambda c: ops.topk_regression(c, 2), (cost,))
@@ -312,42 +266,7 @@ def test_double_backward_through_the_reference():
         torch.testing.assert_close(a, b)
 
 
-# ------------------------------------------------------------------- opcheck and compile
-
-def _opcheck_cases():
-    gen = torch.Generator().manual_seed(9)
-    left = torch.randn(2, 6, 3, 5, generator=gen)
-    right = torch.randn(2, 6, 3, 5, generator=gen)
-    cost = _tied_free_cost(2, 6, 3, 4, torch.float32, gen)
-    disp = torch.randn(1, 1, 3, 4, generator=gen)
-    weights = torch.randn(1, 9, 6, 8, generator=gen)
-    cost_out, cost_idx = torch.ops.ghoststereo.topk_regression(cost, 2)
-    g = torch.ops.ghoststereo
-    return [
-        ("gwc", g.gwc_volume.default, (left.requires_grad_(), right.requires_grad_(), 7, 2, True)),
-        ("gwc_cl", g.gwc_volume.default,
-         (left.detach().contiguous(memory_format=torch.channels_last), right.detach(), 4, 3, False)),
-        ("gwc_cl_grad", g.gwc_volume.default,
-         (left.detach().contiguous(memory_format=torch.channels_last).requires_grad_(),
-          right.detach().contiguous(memory_format=torch.channels_last).requires_grad_(), 7, 2, True)),
-        ("gwc_bwd_cl3d", g.gwc_volume_backward.default,
-         (torch.randn(2, 2, 7, 3, 5, generator=gen).contiguous(memory_format=torch.channels_last_3d),
-          left.detach(), right.detach(), 7, 2, True)),
-        ("gwc_bwd", g.gwc_volume_backward.default,
-         (torch.randn(2, 2, 7, 3, 5, generator=gen), left.detach(), right.detach(), 7, 2, True)),
-        ("topk", g.topk_regression.default, (cost.clone().requires_grad_(), 2)),
-        ("topk_bwd", g.topk_regression_backward.default,
-         (torch.randn(2, 1, 3, 4, generator=gen), cost, cost_out, cost_idx)),
-        ("up", g.context_upsample.default, (disp.requires_grad_(), weights.requires_grad_())),
-        ("up_bwd", g.context_upsample_backward.default,
-         (torch.randn(1, 1, 6, 8, generator=gen), disp.detach(), weights.detach())),
-    ]
-
-
-@pytest.mark.parametrize("name,op,args", _opcheck_cases(), ids=lambda v: v if isinstance(v, str) else "")
-def test_opcheck(name, op, args):
-    torch.library.opcheck(op, args)
-
+# ------------------------------------------------------------------------ torch.compile
 
 def test_torch_compile_fullgraph():
     def pipeline(left, right, weights):
@@ -386,43 +305,6 @@ def test_torch_compile_fullgraph_inductor():
     torch._dynamo.reset()
     compiled = torch.compile(pipeline, fullgraph=True)
     torch.testing.assert_close(compiled(left, right, weights), pipeline(left, right, weights))
-
-
-# ------------------------------------------------------------------------- determinism
-
-def test_bitwise_identical_across_thread_counts(same_bits_across_thread_counts):
-    gen = torch.Generator().manual_seed(11)
-    left = torch.randn(2, 16, 19, 37, generator=gen)
-    right = torch.randn(2, 16, 19, 37, generator=gen)
-    cost = torch.randn(2, 24, 19, 37, generator=gen)
-    disp = torch.randn(2, 1, 19, 37, generator=gen)
-    weights = torch.randn(2, 9, 76, 148, generator=gen)
-
-    grad_vol = torch.randn(2, 4, 24, 19, 37, generator=gen)
-
-    def run():
-        outs = []
-        for normalize in (False, True):
-            l1, r1 = left.clone().requires_grad_(), right.clone().requires_grad_()
-            vol = ops.gwc_volume(l1, r1, 24, 4, normalize=normalize)
-            vol.backward(grad_vol)
-            # channels_last features and a channels_last_3d gradient: the model's layout
-            l2 = left.contiguous(memory_format=torch.channels_last).requires_grad_()
-            r2 = right.contiguous(memory_format=torch.channels_last).requires_grad_()
-            vol_cl = ops.gwc_volume(l2, r2, 24, 4, normalize=normalize)
-            vol_cl.backward(grad_vol.contiguous(memory_format=torch.channels_last_3d))
-            outs += [vol, l1.grad, r1.grad, vol_cl, l2.grad, r2.grad]
-        for k in (2, 3):
-            c1 = cost.clone().requires_grad_()
-            t = ops.topk_regression(c1, k)
-            t.backward(torch.ones_like(t))
-            outs += [t, c1.grad]
-        d1, w1 = disp.clone().requires_grad_(), weights.clone().requires_grad_()
-        u = ops.context_upsample(d1, w1)
-        u.backward(torch.ones_like(u))
-        return outs + [u, d1.grad, w1.grad]
-
-    same_bits_across_thread_counts(run)
 
 
 # -------------------------------------------------------------------- reduced precision
@@ -503,78 +385,7 @@ def test_fallback_when_extension_fails_to_import():
     assert "FALLBACK_OK" in res.stdout
 
 
-# ------------------------------------------------------------------------- bad input
-
-def _bad_inputs():
-    x = torch.randn(1, 8, 4, 6)
-    c = torch.randn(1, 6, 4, 5)
-    d = torch.randn(1, 1, 3, 4)
-    w = torch.randn(1, 9, 6, 8)
-    G = "gwc_volume"
-    T = "topk_regression"
-    U = "context_upsample"
-    return [
-        (G, (x[0], x[0], 4, 2), "left"),  # wrong rank
-        (G, (x, x[0], 4, 2), "right"),
-        (G, (x, torch.randn(1, 8, 4, 5), 4, 2), "right"),  # shape mismatch
-        (G, (x, x.double(), 4, 2), "right"),  # dtype mismatch
-        (G, (x, x, 4, 3), "num_groups"),  # C not divisible
-        (G, (x, x, 4, 0), "num_groups"),
-        (G, (x, x, 0, 2), "max_disp"),
-        (G, (x, x, -3, 2), "max_disp"),
-        (G, (x.long(), x.long(), 4, 2), "left"),  # integer dtype
-        (T, (c, 0), "k"),
-        (T, (c, 7), "k"),
-        (T, (c[0], 2), "cost"),
-        (T, (c.int(), 2), "cost"),
-        (U, (d, torch.randn(1, 8, 6, 8)), "weights"),  # not 9 channels
-        (U, (d, torch.randn(1, 9, 7, 8)), "weights"),  # not an integer multiple
-        (U, (d, torch.randn(1, 9, 6, 12)), "weights"),  # different factor in H and W
-        (U, (torch.randn(1, 2, 3, 4), w), "disp"),
-        (U, (d[0], w), "disp"),
-        (U, (d, w.double()), "weights"),
-        (U, (d.long(), w.long()), "disp"),
-        (U, (torch.randn(2, 1, 3, 4), w), "weights"),  # batch mismatch
-    ]
-
-
-@pytest.mark.parametrize("name,args,argname", _bad_inputs())
-def test_bad_input_raises_value_error_naming_the_argument(name, args, argname):
-    with pytest.raises(ValueError, match=argname):
-        getattr(ops, name)(*args)
-    # The registered op checks on its own too (TORCH_CHECK_VALUE), for callers of torch.ops.
-    with pytest.raises(ValueError, match=argname):
-        getattr(torch.ops.ghoststereo, name)(*args)
-
-
-def test_bad_input_device_mismatch():
-    x = torch.randn(1, 4, 3, 5)
-    with pytest.raises(ValueError, match="right"):
-        ops.gwc_volume(x, x.to("meta"), 2, 2)
-    with pytest.raises(ValueError, match="weights"):
-        ops.context_upsample(torch.randn(1, 1, 2, 2), torch.randn(1, 9, 4, 4, device="meta"))
-
-    # raw torch.ops calls that mix meta and CPU reach the fakes (Meta dispatches first): an error,
-    # not an uninitialised result
-    with pytest.raises(ValueError, match="right: expected the device of left"):
-        torch.ops.ghoststereo.gwc_volume(x, x.to("meta"), 2, 2)
-    with pytest.raises(ValueError, match="weights: expected the device of disp"):
-        torch.ops.ghoststereo.context_upsample(torch.randn(1, 1, 2, 2), torch.randn(1, 9, 4, 4, device="meta"))
-    v = torch.randn(1, 2, 3, 4, 5)
-    for fn in (ops.depthwise_conv3d_weight_grad, torch.ops.ghoststereo.depthwise_conv3d_weight_grad):
-        with pytest.raises(ValueError, match="grad: expected the device of input"):
-            fn(v.to("meta"), v, [3, 3, 3], [1, 1, 1])
-
-
-@pytest.mark.parametrize("fn", [ops.gwc_volume, reference.gwc_volume, torch.ops.ghoststereo.gwc_volume])
-def test_gwc_volume_refuses_zero_channels_and_float8(fn):
-    empty = torch.randn(1, 0, 3, 5)
-    with pytest.raises(ValueError, match="left: expected at least one channel"):
-        fn(empty, empty, 2, 1)
-    f8 = torch.zeros(1, 4, 3, 5).to(torch.float8_e4m3fn)
-    with pytest.raises(ValueError, match=r"left: expected a floating-point tensor \(float32"):
-        fn(f8, f8, 2, 2)
-
+# ------------------------------------------------- bad input (the rest: tests/op_specs.py)
 
 def test_backward_ops_check_their_inputs():
     x = torch.randn(1, 4, 3, 5)
@@ -633,44 +444,3 @@ def test_depthwise_conv3d_weight_grad_reference_by_hand():
     # tap (i, j, k) = (1, 1, 2): input at x + 1
     assert w[0, 0, 1, 1, 2].item() == pytest.approx((grad[..., :-1] * x[..., 1:]).sum().item())
     assert w[0, 0, 0, 0, 0].item() == pytest.approx((grad[:, :, 1:, 1:, 1:] * x[:, :, :-1, :-1, :-1]).sum().item())
-
-
-def test_depthwise_conv3d_weight_grad_is_thread_count_independent(same_bits_across_thread_counts):
-    gen = torch.Generator().manual_seed(12)
-    grad = torch.randn(2, 16, 6, 9, 11, generator=gen)
-    x = torch.randn(2, 16, 6, 9, 11, generator=gen)
-    same_bits_across_thread_counts(lambda: [ops.depthwise_conv3d_weight_grad(grad, x, (3, 3, 3), (1, 1, 1))])
-
-
-@pytest.mark.parametrize("fn", [ops.depthwise_conv3d_weight_grad, torch.ops.ghoststereo.depthwise_conv3d_weight_grad])
-def test_depthwise_conv3d_weight_grad_bad_input(fn):
-    x = torch.randn(1, 4, 3, 4, 5)
-    with pytest.raises(ValueError, match="input"):
-        fn(x[0], x[0], [3, 3, 3], [1, 1, 1])
-    with pytest.raises(ValueError, match="grad"):
-        fn(x[:, :2], x, [3, 3, 3], [1, 1, 1])
-    with pytest.raises(ValueError, match="grad"):
-        fn(x.double(), x, [3, 3, 3], [1, 1, 1])
-    with pytest.raises(ValueError, match="input"):
-        fn(x.half(), x.half(), [3, 3, 3], [1, 1, 1])
-    with pytest.raises(ValueError, match="kernel_size"):
-        fn(x, x, [2, 3, 3], [1, 1, 1])
-    with pytest.raises(ValueError, match="padding"):
-        fn(x, x, [3, 3, 3], [0, 1, 1])
-    with pytest.raises(ValueError, match="input"):
-        fn(x, x.int(), [3, 3, 3], [1, 1, 1])
-
-
-@pytest.mark.parametrize("fn", [ops.depthwise_conv3d_weight_grad, reference.depthwise_conv3d_weight_grad])
-def test_depthwise_conv3d_weight_grad_kernel_size_types(fn):
-    x = torch.randn(1, 4, 3, 4, 5)
-    for ks, pad in ((3, [1, 1, 1]), ([3.7, 3, 3], [1, 1, 1]), ([3, 3, 3], None)):
-        with pytest.raises(ValueError, match="kernel_size, padding: expected 3 integers each"):
-            fn(x, x, ks, pad)
-
-
-def test_depthwise_conv3d_weight_grad_opcheck():
-    gen = torch.Generator().manual_seed(13)
-    grad = torch.randn(2, 6, 3, 4, 5, generator=gen)
-    x = torch.randn(2, 6, 3, 4, 5, generator=gen).contiguous(memory_format=torch.channels_last_3d)
-    torch.library.opcheck(torch.ops.ghoststereo.depthwise_conv3d_weight_grad.default, (grad, x, [3, 1, 5], [1, 0, 2]))

@@ -9,6 +9,7 @@ import torch
 
 from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, load_pretrained
 from ghoststereo.models import pretrained
+
 from helpers import load_tool
 
 

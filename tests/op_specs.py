@@ -1,0 +1,307 @@
+"""The contract of every fused op as data: what tests/test_op_contract.py checks for each.
+
+An ``OpSpec`` names an op registered as ``torch.ops.ghoststereo.NAME``, with its Python faces
+``ghoststereo.ops.NAME`` (fused on CPU) and ``ghoststereo.reference.NAME`` (the definition); sample
+inputs of awkward shapes and layouts; the positions of its differentiable arguments; how to build
+its backward op's inputs; and bad inputs with the argument their error must name.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Optional, Tuple
+
+import torch
+
+from helpers import layout, tied_free_cost
+
+# Why C++ and Python messages differ today; the cases carrying one are xfail in the message test.
+SHAPE_FORMAT = "the C++ check prints shapes as [1, 2] where Python prints (1, 2)"
+DTYPE_FORMAT = "the C++ check prints dtypes as Float where Python prints torch.float32"
+DEVICE_WORDING = "the C++ check says 'the device of' where Python says 'the same device as'"
+NUMBER_FORMAT = "the C++ check prints eps -1.0 as -1"
+RANK_WORDING = "the C++ check leaves out 'and 1 channel'"
+
+
+@dataclass(frozen=True)
+class Sample:
+    id: str
+    make: Callable[[torch.dtype, torch.Generator], tuple]  # positional arguments of ops.NAME / reference.NAME
+
+
+@dataclass(frozen=True)
+class BadInput:
+    id: str
+    make: Callable[[], tuple]
+    match: str  # a regex the ValueError's message matches; it starts with the argument's name
+    raw: bool = True  # torch.ops.ghoststereo.NAME refuses it too (False: only the Python faces check it)
+    messages_differ: Optional[str] = None  # why the three messages are not the same today
+
+
+@dataclass(frozen=True)
+class OpSpec:
+    name: str
+    samples: Tuple[Sample, ...]
+    bad: Tuple[BadInput, ...]
+    differentiable: Tuple[int, ...] = ()  # argument positions that take a gradient
+    outputs: Callable = lambda r: (r,)  # ops.NAME / reference.NAME result -> its tensors
+    raw_outputs: Callable = lambda r: (r,)  # torch.ops result -> the same tensors
+    backward_args: Optional[Callable] = None  # (args, raw result, generator) -> NAME_backward's arguments
+    large: Tuple[Sample, ...] = ()  # big enough to split over threads (determinism)
+    gradcheck: bool = True
+
+
+def _randn(gen, dtype, *shape):
+    return torch.randn(*shape, generator=gen, dtype=torch.float64).to(dtype)
+
+
+def _cotangent(t: torch.Tensor, gen) -> torch.Tensor:
+    """A random gradient in the layout of ``t`` (a channels-last output gets a channels-last gradient)."""
+    return torch.empty_like(t).copy_(torch.randn(t.shape, generator=gen, dtype=torch.float64))
+
+
+# ------------------------------------------------------------------------------ gwc_volume
+
+def _gwc(shape, max_disp, groups, normalize, lay="contiguous"):
+    def make(dtype, gen):
+        left, right = _randn(gen, dtype, *shape), _randn(gen, dtype, *shape)
+        return layout(left, lay), layout(right, lay), max_disp, groups, normalize
+    return make
+
+
+def _gwc_backward(args, raw, gen):
+    left, right, max_disp, groups, normalize = args
+    return _cotangent(raw, gen), left.detach(), right.detach(), max_disp, groups, normalize
+
+
+_x = lambda *s: torch.randn(*s)  # noqa: E731  (bad inputs need no seed: they never get that far)
+
+GWC = OpSpec(
+    name="gwc_volume",
+    samples=(
+        Sample("max_disp_over_width", _gwc((2, 4, 2, 5), 7, 2, False)),
+        Sample("max_disp_over_width_normalized", _gwc((2, 6, 3, 5), 7, 2, True)),
+        Sample("one_channel_per_group", _gwc((2, 6, 3, 5), 3, 6, True)),
+        Sample("one_group_one_row", _gwc((1, 5, 1, 9), 4, 1, False)),
+        Sample("channels_last", _gwc((1, 6, 2, 5), 7, 2, True, "channels_last")),
+        Sample("strided", _gwc((1, 4, 2, 6), 3, 2, True, "strided")),
+    ),
+    large=(Sample("large", _gwc((2, 16, 19, 37), 24, 4, False)),
+           Sample("large_channels_last_normalized", _gwc((2, 16, 19, 37), 24, 4, True, "channels_last"))),
+    differentiable=(0, 1),
+    backward_args=_gwc_backward,
+    bad=(
+        BadInput("left_rank", lambda: (_x(8, 4, 6), _x(8, 4, 6), 4, 2), "left: expected a 4-D tensor",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("right_rank", lambda: (_x(1, 8, 4, 6), _x(8, 4, 6), 4, 2), "right: expected a 4-D tensor",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("shape_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 5), 4, 2), "right: expected the same shape",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("dtype_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6).double(), 4, 2),
+                 "right: expected the same dtype", messages_differ=DTYPE_FORMAT),
+        BadInput("device_mismatch", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5).to("meta"), 2, 2), "right: expected the (same )?device (of|as) left",
+                 messages_differ=DEVICE_WORDING),
+        BadInput("groups_not_a_divisor", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 3), "num_groups: expected a divisor"),
+        BadInput("zero_groups", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 0), "num_groups: expected an integer >= 1"),
+        BadInput("zero_max_disp", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 0, 2), "max_disp: expected an integer >= 1"),
+        BadInput("negative_max_disp", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), -3, 2), "max_disp: expected an integer"),
+        BadInput("integer_dtype", lambda: (_x(1, 8, 4, 6).long(), _x(1, 8, 4, 6).long(), 4, 2),
+                 "left: expected a floating-point tensor", messages_differ=DTYPE_FORMAT),
+        BadInput("float8", lambda: (torch.zeros(1, 4, 3, 5).to(torch.float8_e4m3fn),) * 2 + (2, 2),
+                 r"left: expected a floating-point tensor \(float32", messages_differ=DTYPE_FORMAT),
+        BadInput("zero_channels", lambda: (_x(1, 0, 3, 5), _x(1, 0, 3, 5), 2, 1), "left: expected at least one channel",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("bool_max_disp", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5), True, 2), "max_disp: expected an integer",
+                 raw=False),
+    ),
+)
+
+
+# ------------------------------------------------------------------------- topk_regression
+
+def _topk(shape, k, lay="contiguous"):
+    def make(dtype, gen):
+        return layout(tied_free_cost(*shape, dtype, gen), lay), k
+    return make
+
+
+def _topk_backward(args, raw, gen):
+    cost, _ = args
+    out, indices = raw
+    return _cotangent(out, gen), cost.detach(), out, indices
+
+
+TOPK = OpSpec(
+    name="topk_regression",
+    samples=(
+        Sample("k1", _topk((2, 6, 3, 4), 1)),
+        Sample("k2", _topk((2, 6, 3, 4), 2)),
+        Sample("k_equals_depth", _topk((2, 6, 3, 4), 6)),
+        Sample("one_pixel", _topk((1, 5, 1, 1), 3)),
+        Sample("channels_last", _topk((1, 7, 3, 5), 2, "channels_last")),
+        Sample("strided", _topk((1, 6, 2, 5), 2, "strided")),
+    ),
+    large=(Sample("large_k2", _topk((2, 24, 19, 37), 2)), Sample("large_k3", _topk((2, 24, 19, 37), 3))),
+    differentiable=(0,),
+    raw_outputs=lambda r: (r[0],),
+    backward_args=_topk_backward,
+    bad=(
+        BadInput("zero_k", lambda: (_x(1, 6, 4, 5), 0), r"k: expected an integer in \[1, D=6\]"),
+        BadInput("k_over_depth", lambda: (_x(1, 6, 4, 5), 7), r"k: expected an integer in \[1, D=6\]"),
+        BadInput("rank", lambda: (_x(6, 4, 5), 2), "cost: expected a 4-D tensor", messages_differ=SHAPE_FORMAT),
+        BadInput("integer_dtype", lambda: (_x(1, 6, 4, 5).int(), 2), "cost: expected a floating-point tensor",
+                 messages_differ=DTYPE_FORMAT),
+        BadInput("bool_k", lambda: (_x(1, 6, 4, 5), True), "k: expected an integer", raw=False),
+    ),
+)
+
+
+# ------------------------------------------------------------------------ context_upsample
+
+def _upsample(b, h, w, s, lay="contiguous"):
+    def make(dtype, gen):
+        return _randn(gen, dtype, b, 1, h, w), layout(_randn(gen, dtype, b, 9, s * h, s * w), lay)
+    return make
+
+
+def _upsample_backward(args, raw, gen):
+    disp, weights = args
+    return _cotangent(raw, gen), disp.detach(), weights.detach()
+
+
+UPSAMPLE = OpSpec(
+    name="context_upsample",
+    samples=(
+        Sample("factor_1", _upsample(2, 3, 2, 1)),
+        Sample("factor_2", _upsample(2, 3, 2, 2)),
+        Sample("factor_4", _upsample(1, 3, 2, 4)),
+        Sample("one_pixel", _upsample(1, 1, 1, 3)),
+        Sample("channels_last_weights", _upsample(1, 2, 3, 2, "channels_last")),
+        Sample("strided_weights", _upsample(1, 2, 3, 2, "strided")),
+    ),
+    large=(Sample("large", _upsample(2, 19, 37, 4)),),
+    differentiable=(0, 1),
+    backward_args=_upsample_backward,
+    bad=(
+        BadInput("weights_not_9_channels", lambda: (_x(1, 1, 3, 4), _x(1, 8, 6, 8)), "weights: expected 9 channels",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("not_an_integer_factor", lambda: (_x(1, 1, 3, 4), _x(1, 9, 7, 8)), "weights: expected spatial size"),
+        BadInput("two_factors", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 12)), "weights: expected spatial size"),
+        BadInput("disp_channels", lambda: (_x(1, 2, 3, 4), _x(1, 9, 6, 8)), "disp: expected 1 channel",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("disp_rank", lambda: (_x(1, 3, 4), _x(1, 9, 6, 8)), "disp: expected a 4-D tensor",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("dtype_mismatch", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).double()), "weights: expected the same dtype",
+                 messages_differ=DTYPE_FORMAT),
+        BadInput("integer_dtype", lambda: (_x(1, 1, 3, 4).long(), _x(1, 9, 6, 8).long()),
+                 "disp: expected a floating-point tensor", messages_differ=DTYPE_FORMAT),
+        BadInput("batch_mismatch", lambda: (_x(2, 1, 3, 4), _x(1, 9, 6, 8)), "weights: expected batch size 2"),
+        BadInput("device_mismatch", lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")), "weights: expected the (same )?device (of|as) disp",
+                 messages_differ=DEVICE_WORDING),
+    ),
+)
+
+
+# ----------------------------------------------------------- depthwise_conv3d_weight_grad
+
+def _dw(shape, kernel, lay="contiguous"):
+    def make(dtype, gen):
+        grad, x = _randn(gen, dtype, *shape), _randn(gen, dtype, *shape)
+        return layout(grad, lay), layout(x, lay), list(kernel), [k // 2 for k in kernel]
+    return make
+
+
+_v = lambda: torch.randn(1, 4, 3, 4, 5)  # noqa: E731
+
+DEPTHWISE = OpSpec(
+    name="depthwise_conv3d_weight_grad",
+    samples=(
+        Sample("odd_channels", _dw((1, 7, 4, 3, 5), (3, 3, 3))),
+        Sample("kernel_wider_than_map", _dw((3, 5, 2, 6, 4), (1, 5, 5))),
+        Sample("pointwise", _dw((2, 5, 3, 4, 6), (1, 1, 1))),
+        Sample("channels_last_3d", _dw((2, 8, 3, 4, 5), (3, 1, 5), "channels_last")),
+        Sample("strided", _dw((1, 6, 2, 3, 4), (3, 3, 3), "strided")),
+    ),
+    large=(Sample("large", _dw((2, 16, 6, 9, 11), (3, 3, 3))),),
+    gradcheck=False,  # a backward building block: not differentiable itself
+    bad=(
+        BadInput("rank", lambda: (_v()[0], _v()[0], [3, 3, 3], [1, 1, 1]), "input: expected a 5-D tensor",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("grad_shape", lambda: (_v()[:, :2], _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the shape of input",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("grad_dtype", lambda: (_v().double(), _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the dtype of input",
+                 messages_differ=DTYPE_FORMAT),
+        BadInput("half", lambda: (_v().half(), _v().half(), [3, 3, 3], [1, 1, 1]), "input: expected float32 or float64",
+                 messages_differ=DTYPE_FORMAT),
+        BadInput("even_kernel", lambda: (_v(), _v(), [2, 3, 3], [1, 1, 1]), "kernel_size, padding: expected odd"),
+        BadInput("not_same_padding", lambda: (_v(), _v(), [3, 3, 3], [0, 1, 1]), "kernel_size, padding: expected odd"),
+        BadInput("integer_dtype", lambda: (_v(), _v().int(), [3, 3, 3], [1, 1, 1]),
+                 "input: expected a floating-point tensor", messages_differ=DTYPE_FORMAT),
+        BadInput("device_mismatch", lambda: (_v().to("meta"), _v(), [3, 3, 3], [1, 1, 1]),
+                 "grad: expected the device of input"),
+        BadInput("bare_int_kernel", lambda: (_v(), _v(), 3, [1, 1, 1]), "kernel_size, padding: expected 3 integers",
+                 raw=False),
+        BadInput("no_padding", lambda: (_v(), _v(), [3, 3, 3], None), "kernel_size, padding: expected 3 integers",
+                 raw=False),
+        BadInput("float_kernel", lambda: (_v(), _v(), [3.7, 3, 3], [1, 1, 1]), "kernel_size, padding: expected 3 integers",
+                 raw=False),
+    ),
+)
+
+
+# ------------------------------------------------------------------------ batch_norm_train
+
+def _bn(shape, affine=True, lay="contiguous", eps=1e-3):
+    def make(dtype, gen):
+        c = shape[1]
+        x = layout((_randn(gen, torch.float64, *shape) * 3 + 5).to(dtype), lay)  # a mean far from 0
+        w = (torch.rand(c, generator=gen, dtype=torch.float64) + 0.5).to(dtype) if affine else None
+        b = _randn(gen, dtype, c) if affine else None
+        return x, w, b, eps
+    return make
+
+
+def _bn_backward(args, raw, gen):
+    x, w, _, _ = args
+    out, mean, invstd = raw
+    return _cotangent(out, gen), x.detach(), None if w is None else w.detach(), mean, invstd
+
+
+_b = lambda: torch.randn(2, 4, 3, 3)  # noqa: E731
+
+BATCH_NORM = OpSpec(
+    name="batch_norm_train",
+    samples=(
+        Sample("odd_everything", _bn((3, 5, 2, 3))),
+        Sample("no_affine_zero_eps", _bn((2, 3, 4, 5), affine=False, eps=0.0)),
+        Sample("volume_channels_last", _bn((1, 4, 3, 3, 5), lay="channels_last")),
+        Sample("two_dims", _bn((6, 4))),
+        Sample("three_dims", _bn((2, 3, 7))),
+        Sample("strided", _bn((2, 3, 3, 4), lay="strided")),
+    ),
+    large=(Sample("large_channels_last", _bn((2, 8, 12, 16, 32), lay="channels_last")),
+           Sample("large_no_affine", _bn((3, 24, 40, 50), affine=False))),
+    differentiable=(0, 1, 2),
+    outputs=lambda r: tuple(r),
+    raw_outputs=lambda r: tuple(r),
+    backward_args=_bn_backward,
+    bad=(
+        BadInput("one_value_per_channel", lambda: (_b()[:1, :, :1, :1], None, None, 1e-5),
+                 "input: expected more than one value per channel", messages_differ=SHAPE_FORMAT),
+        BadInput("one_dim", lambda: (_b().reshape(-1), None, None, 1e-5),
+                 r"input: expected a tensor \(N, C, ...\) of at least 2 dimensions", messages_differ=RANK_WORDING),
+        BadInput("weight_shape", lambda: (_b(), torch.ones(3), None, 1e-5), r"weight: expected shape \(4,\)",
+                 messages_differ=SHAPE_FORMAT),
+        BadInput("bias_dtype", lambda: (_b(), torch.ones(4), torch.ones(4).double(), 1e-5),
+                 "bias: expected the dtype of input", messages_differ=DTYPE_FORMAT),
+        BadInput("negative_eps", lambda: (_b(), None, None, -1.0), "eps: expected a finite number >= 0",
+                 messages_differ=NUMBER_FORMAT),
+        BadInput("integer_dtype", lambda: (_b().long(), None, None, 1e-5), "input: expected a floating-point tensor",
+                 messages_differ=DTYPE_FORMAT),
+        BadInput("weight_device", lambda: (_b(), torch.ones(4, device="meta"), None, 1e-5),
+                 "weight: expected the device of input"),
+        BadInput("nan_eps", lambda: (_b(), None, None, float("nan")), "eps: expected a finite number", raw=False),
+    ),
+)
+
+SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM)
