@@ -511,8 +511,7 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     ``comparison``: a ``compare`` result that scored this checkpoint, recorded as the selection.
     """
     import ghoststereo
-    from ghoststereo.models import load_model
-    from ghoststereo.models import pretrained
+    from ghoststereo.models import load_model, pretrained
     from ghoststereo.train import TrainConfig, build_train_set, build_val_set, load_checkpoint, val_set_id
 
     run_dir = Path(run_dir)
