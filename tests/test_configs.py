@@ -92,3 +92,20 @@ def test_the_cli_accepts_a_packaged_name():
                         "--print-config"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["max_steps"] == 12000
+
+
+def test_the_release_tool_finds_a_launch_config_by_name_or_path(tmp_path):
+    from helpers import load_tool
+
+    release = load_tool("release_weights")
+    by_name = {"command": "python -m ghoststereo train --config pretrain_synthetic", "cwd": str(tmp_path)}
+    assert release._launch_config_path(by_name) == pathlib.Path(config_path("pretrain_synthetic"))
+    assert release._launch_config(by_name)["max_steps"] == 12000
+    by_path = {"command": "python -m ghoststereo train --config experiments/pretrain/phase11.json --seed 3",
+               "cwd": str(REPO)}
+    assert release._launch_config_path(by_path) == REPO / "experiments" / "pretrain" / "phase11.json"
+    resolved = release._launch_config(by_path)
+    assert (resolved["cost_loss_weight"], resolved["seed"], resolved["crop"]) == (0.3, 3, [256, 512])
+    gone = {"command": "python -m ghoststereo train --config old/phase.json", "cwd": str(tmp_path)}
+    assert release._launch_config_path(gone) == tmp_path / "old" / "phase.json"
+    assert release._launch_config(gone) is None
