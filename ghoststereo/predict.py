@@ -343,7 +343,7 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
     channels-last layouts (``models.inference.optimize_for_inference``; exact rewrites, about
     1e-4 px from the trained network); ``model`` itself is left as it is. ``bf16``: run the network
     under bfloat16 autocast on the model's device (about 1.5x faster on a CPU with AMX, a small
-    accuracy cost: see the README; on a CPU without hardware bf16 it is slower, and warns: see
+    accuracy cost: see docs/BENCHMARKS.md; on a CPU without hardware bf16 it is slower, and warns: see
     ``ghoststereo.cpu``); the output stays float32. ``min_confidence`` (in [0, 1]): pixels whose
     confidence (``GhostStereo.forward``'s, the softmax mass of the regressed bins) is below it
     become unknown (+inf). The Method's ``conf_fn`` gives the confidence as well (GhostStereo models)."""
@@ -656,8 +656,8 @@ def add_method_arguments(parser, *, choose: bool = True, search_flag: Optional[s
     if network and confidence:
         parser.add_argument("--min-confidence", type=unit_interval, metavar="C",
                             help="the network only: mark pixels whose confidence (the softmax mass of the disparity "
-                                 "bins it regressed, 0..1) is below C as unknown; the README's table gives error and "
-                                 "coverage per C")
+                                 "bins it regressed, 0..1) is below C as unknown; docs/USAGE.md's table gives error "
+                                 "and coverage per C")
     if sgbm:
         parser.add_argument("--sgbm-block", type=positive_int, metavar="N",
                             help="SGBM block size, odd (default 5)")

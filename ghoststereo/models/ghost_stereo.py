@@ -393,7 +393,7 @@ class GhostStereo(nn.Module):
         shrink in proportion. The output is not identical (SE3D averages over the range, and
         the zero padding at its top moves), and disparities beyond the range cannot be found:
         use it only when the scene's are known to be smaller. The accuracy cost measured on
-        synthetic scenes is in the README. ``max_disp`` must be a multiple of 32 and at most the
+        synthetic scenes is in docs/BENCHMARKS.md. ``max_disp`` must be a multiple of 32 and at most the
         current range (a range the network never searched is refused, not guessed).
         """
         if isinstance(max_disp, bool) or not isinstance(max_disp, int):
