@@ -6,9 +6,14 @@ torch-level imports. Disparity is always left-referenced, in pixels, float32.
 
 from __future__ import annotations
 
+import codecs
+import contextlib
+import functools
+import math
 import os
 import re
-from typing import Dict, Tuple, Union
+import warnings
+from typing import Dict, Iterator, Optional, Tuple, Union
 
 import numpy as np
 from PIL import Image
@@ -16,6 +21,12 @@ from PIL import Image
 PathLike = Union[str, os.PathLike]
 
 __all__ = [
+    "FormatError",
+    "ReadError",
+    "MissingFileError",
+    "MAX_IMAGE_PIXELS",
+    "image_size",
+    "read_npy",
     "read_pfm",
     "write_pfm",
     "read_kitti_disparity",
@@ -23,17 +34,69 @@ __all__ = [
     "read_image",
     "read_calib",
     "read_kitti_calib",
+    "read_text",
     "middlebury_calib_keys",
     "kitti_calib_keys",
     "read_disparity",
 ]
 
 
+class FormatError(ValueError):
+    """A file that cannot be read as what it should be: ``path`` names it, ``problem`` says what was wrong."""
+
+    def __init__(self, path: PathLike, problem: str, what: str = "path"):
+        self.path = os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{what}: {self.path!r} {problem}")
+
+
+class ReadError(FormatError, OSError):
+    """The file could not be read at all (permissions, a folder, an I/O error): both a ValueError and an OSError."""
+
+
+class MissingFileError(ReadError, FileNotFoundError):
+    """No file at ``path``: a FileNotFoundError, and a FormatError like every other reader failure."""
+
+
+# Pillow's own DecompressionBombWarning threshold: one limit, whichever check meets the file first.
+MAX_IMAGE_PIXELS = 89_478_485
+# Decoded bytes per file byte that no real photo reaches (deflate tops out at 1032:1); a header
+# claiming more describes pixels the file does not hold.
+MAX_EXPANSION = 4096
+_EXPANSION_SLACK = 64 << 20  # small files may decode to this much whatever their ratio
+MAX_TEXT_BYTES = 1 << 20  # calibration files are a few hundred bytes
+
+
 def _require_file(path: PathLike, what: str) -> str:
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"{what}: expected a file at {path!r}, found none")
+        raise MissingFileError(path, "is not a file" if os.path.exists(path) else "does not exist (expected a file)", what)
     return path
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
+    return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+def _reader(fn):
+    """Every failure of a reader becomes a FormatError naming the file (never a bare third-party exception)."""
+
+    @functools.wraps(fn)
+    def wrapper(path, *args, **kwargs):
+        try:
+            return fn(path, *args, **kwargs)
+        except FormatError:
+            raise
+        except MemoryError:
+            raise FormatError(path, "needs more memory than is available to decode") from None
+        except OSError as exc:
+            cls = ReadError if exc.errno is not None else FormatError  # errno: the OS failed, not the format
+            raise cls(path, f"cannot be read ({_first_line(exc)})") from None
+        except Exception as exc:
+            raise FormatError(path, f"cannot be read ({_first_line(exc)})") from None
+
+    return wrapper
 
 
 # --------------------------------------------------------------------------- PFM
@@ -51,7 +114,7 @@ def _pfm_header(data: bytes, path: str) -> Tuple[list, int]:
         while i < n and data[i : i + 1].isspace():
             i += 1
         if i >= n:
-            raise ValueError(f"path: {path!r} is not a PFM file (header ends after {len(tokens)} of 4 fields)")
+            raise FormatError(path, f"is not a PFM file (header ends after {len(tokens)} of 4 fields)")
         if data[i : i + 1] == b"#":
             while i < n and data[i : i + 1] not in (b"\n", b"\r"):
                 i += 1
@@ -62,12 +125,13 @@ def _pfm_header(data: bytes, path: str) -> Tuple[list, int]:
         tokens.append(data[i:j])
         i = j
         if len(tokens) == 1 and tokens[0] not in (b"Pf", b"PF"):
-            raise ValueError(f"path: {path!r} is not a PFM file (magic {tokens[0][:8]!r}, expected b'Pf' or b'PF')")
+            raise FormatError(path, f"is not a PFM file (magic {tokens[0][:8]!r}, expected b'Pf' or b'PF')")
     if i < n and data[i : i + 1].isspace():
         i += 1
     return tokens, i
 
 
+@_reader
 def read_pfm(path: PathLike) -> np.ndarray:
     """Read a PFM file as float32, top row first: (H, W) for ``Pf``, (H, W, 3) for ``PF``.
 
@@ -76,17 +140,17 @@ def read_pfm(path: PathLike) -> np.ndarray:
     """
     path = _require_file(path, "path")
     with open(path, "rb") as fh:
-        data = fh.read()
+        data = fh.read()  # the file's own size bounds this; the header's claim is checked against it below
     tokens, offset = _pfm_header(data, path)
     channels = 3 if tokens[0] == b"PF" else 1
     try:
         width, height, scale = int(tokens[1]), int(tokens[2]), float(tokens[3])
     except ValueError as exc:
-        raise ValueError(f"path: {path!r} has a malformed PFM header {tokens!r}") from exc
+        raise FormatError(path, f"has a malformed PFM header {tokens!r}") from exc
     if width <= 0 or height <= 0:
-        raise ValueError(f"path: {path!r} has PFM size {width}x{height}, expected positive width and height")
+        raise FormatError(path, f"has PFM size {width}x{height}, expected positive width and height")
     if scale == 0 or not np.isfinite(scale):
-        raise ValueError(f"path: {path!r} has PFM scale {scale}, expected a non-zero number (its sign is the byte order)")
+        raise FormatError(path, f"has PFM scale {scale}, expected a non-zero number (its sign is the byte order)")
     expected = width * height * channels * 4
     payload = data[offset:]
     # A '\r\n' line end leaves its '\n' before the samples. Strip only that byte: a first sample
@@ -94,10 +158,10 @@ def read_pfm(path: PathLike) -> np.ndarray:
     if len(payload) > expected and data[offset - 1 : offset] == b"\r" and payload[:1] == b"\n":
         payload = payload[1:]
     if len(payload) < expected:
-        raise ValueError(f"path: {path!r} is truncated: {len(payload)} data bytes, expected {expected} for {width}x{height}x{channels}")
+        raise FormatError(path, f"is truncated: {len(payload)} data bytes, expected {expected} for {width}x{height}x{channels}")
     if payload[expected:].strip():  # trailing whitespace is harmless; more data means the header lies
-        raise ValueError(f"path: {path!r} has {len(payload) - expected} bytes after the {width}x{height}x{channels} "
-                         "samples: the header's size or type does not match the data")
+        raise FormatError(path, f"has {len(payload) - expected} bytes after the {width}x{height}x{channels} "
+                          "samples: the header's size or type does not match the data")
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
     arr = np.frombuffer(payload[:expected], dtype=dtype).reshape(height, width, channels)
     arr = np.flipud(arr).astype(np.float32)  # rows are stored bottom to top; astype copies to native order
@@ -129,20 +193,24 @@ def write_pfm(path: PathLike, array) -> None:
 # --------------------------------------------------------------------------- KITTI disparity PNG
 
 
-def read_kitti_disparity(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
+@_reader
+def read_kitti_disparity(path: PathLike, max_pixels: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Read a KITTI 16-bit disparity PNG: ``disp = value / 256`` (float32 px), ``valid = value > 0``.
 
-    An 8-bit file is refused: reading one as disparity is a classic silent protocol error.
+    An 8-bit file is refused: reading one as disparity is a classic silent protocol error. The
+    header is checked (``max_pixels``, default ``MAX_IMAGE_PIXELS``) before anything is decoded.
     """
     path = _require_file(path, "path")
-    with Image.open(path) as im:
+    with _open_image(path, max_pixels) as im:
         mode = im.mode
-        raw = np.array(im)
-    if mode not in ("I;16", "I;16B", "I;16L", "I") or raw.ndim != 2:
-        raise ValueError(f"path: {path!r} is a {mode} image, expected a single-channel 16-bit PNG (KITTI disparity)")
+        if mode not in ("I;16", "I;16B", "I;16L", "I"):
+            raise FormatError(path, f"is a {mode} image, expected a single-channel 16-bit PNG (KITTI disparity)")
+        raw = _decode(im, path)
+    if raw.ndim != 2:
+        raise FormatError(path, f"is a {mode} image, expected a single-channel 16-bit PNG (KITTI disparity)")
     raw = raw.astype(np.int64)
-    if raw.min() < 0 or raw.max() > 65535:
-        raise ValueError(f"path: {path!r} has values outside the uint16 range")
+    if raw.size and (raw.min() < 0 or raw.max() > 65535):
+        raise FormatError(path, "has values outside the uint16 range")
     valid = raw > 0
     disp = (raw.astype(np.float32) / 256.0).astype(np.float32)
     return disp, valid
@@ -164,6 +232,48 @@ def write_kitti_disparity(path: PathLike, disp) -> None:
     Image.fromarray(value).save(os.fspath(path), format="PNG")
 
 
+def _npy_header(fh, path: str):
+    magic = fh.read(6)
+    fh.seek(0)
+    if magic[:4] == b"PK\x03\x04":
+        raise FormatError(path, "holds a .npz archive, expected a single .npy array")
+    try:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            return np.lib.format.read_array_header_1_0(fh)
+        if version == (2, 0):
+            return np.lib.format.read_array_header_2_0(fh)
+    except (ValueError, EOFError, SyntaxError, TypeError) as exc:  # empty, truncated or a mangled header
+        raise FormatError(path, f"is not a readable .npy array ({_first_line(exc)})") from None
+    raise FormatError(path, f"is not a readable .npy array (format version {version[0]}.{version[1]}, expected 1.0 "
+                            "or 2.0)")
+
+
+@_reader
+def read_npy(path: PathLike, max_bytes: Optional[int] = None) -> np.ndarray:
+    """A numeric ``.npy`` array, never pickled objects; the header's size is checked against the file's
+    (and ``max_bytes``) before anything is allocated."""
+    path = _require_file(path, "path")
+    with open(path, "rb") as fh:
+        shape, fortran, dtype = _npy_header(fh, path)
+        if dtype.hasobject or dtype.fields is not None or dtype.kind not in "biuf":
+            raise FormatError(path, f"is not a readable .npy array: dtype {dtype} (expected numbers; pickled "
+                                    "objects are never loaded)")
+        if any(not isinstance(n, int) or n < 0 for n in shape):
+            raise FormatError(path, f"is not a readable .npy array: shape {shape!r}")
+        count = math.prod(shape)
+        need = count * dtype.itemsize
+        have = os.fstat(fh.fileno()).st_size - fh.tell()
+        if need != have:
+            raise FormatError(path, f"is not a readable .npy array: its header declares shape {shape} {dtype} "
+                                    f"({need} bytes) but {have} data bytes follow")
+        if max_bytes is not None and need > max_bytes:
+            raise FormatError(path, f"holds {need} bytes ({shape} {dtype}), more than the limit of {max_bytes}")
+        arr = np.fromfile(fh, dtype=dtype, count=count)
+    return arr.reshape(shape[::-1]).transpose() if fortran else arr.reshape(shape)
+
+
+@_reader
 def read_disparity(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
     """Read ground truth by extension: ``.pfm`` (inf / non-finite = unknown), 16-bit ``.png`` (KITTI rule), ``.npy``.
 
@@ -177,16 +287,11 @@ def read_disparity(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
     elif ext == ".png":
         return read_kitti_disparity(path)
     elif ext == ".npy":
-        try:
-            disp = np.load(_require_file(path, "path"), allow_pickle=False)
-        except (EOFError, ValueError) as exc:  # empty, truncated, or a pickled object
-            raise ValueError(f"path: {path!r} is not a readable .npy array: {exc}") from None
-        if not isinstance(disp, np.ndarray):  # an .npz archive under a .npy name
-            raise ValueError(f"path: {path!r} holds a {type(disp).__name__}, expected a single .npy array")
+        disp = read_npy(path)
     else:
-        raise ValueError(f"path: {path!r} has extension {ext!r}, expected .pfm, .png (16-bit) or .npy")
+        raise FormatError(path, f"has extension {ext!r}, expected .pfm, .png (16-bit) or .npy")
     if disp.ndim != 2:
-        raise ValueError(f"path: {path!r} holds shape {disp.shape}, expected a single-channel (H, W) disparity")
+        raise FormatError(path, f"holds shape {disp.shape}, expected a single-channel (H, W) disparity")
     disp = disp.astype(np.float32)
     valid = np.isfinite(disp) & (disp > 0)
     return disp, valid
@@ -195,45 +300,142 @@ def read_disparity(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------- images
 
 
+_MODE_BYTES = {"1": 0.125, "L": 1, "P": 1, "I;16": 2, "I;16B": 2, "I;16L": 2, "I;16N": 2, "I": 4, "F": 4}
+
+
+def _check_header(im: Image.Image, path: str, max_pixels: Optional[int]) -> None:
+    """Refuse, from the header alone, an image too large to decode or one whose data cannot fill it."""
+    limit = MAX_IMAGE_PIXELS if max_pixels is None else int(max_pixels)
+    w, h = im.size
+    if w <= 0 or h <= 0:
+        raise FormatError(path, f"declares a {w}x{h} image, expected positive width and height")
+    if w * h > limit:
+        raise FormatError(path, f"declares {w}x{h} = {w * h / 1e6:.1f} Mpx, more than the limit of "
+                                f"{limit / 1e6:.1f} Mpx (read_image's max_pixels)")
+    # A tile list that covers part of the canvas leaves the rest as zeros without an error; GIF
+    # frames may legitimately be smaller than their canvas.
+    extents = [t[1] for t in getattr(im, "tile", None) or []]
+    if extents and im.format != "GIF" and all(e is not None and len(e) == 4 for e in extents):
+        covered = sum(max(0, min(e[2], w) - max(e[0], 0)) * max(0, min(e[3], h) - max(e[1], 0)) for e in extents)
+        if covered < w * h:
+            raise FormatError(path, f"declares {w}x{h} pixels but its data covers only {covered} of them")
+    decoded = w * h * _MODE_BYTES.get(im.mode, len(im.getbands()))
+    size = os.path.getsize(path)
+    if decoded > _EXPANSION_SLACK and decoded > MAX_EXPANSION * size:
+        raise FormatError(path, f"declares {w}x{h} {im.mode} ({decoded / 2**20:.0f} MiB decoded) in a {size}-byte "
+                                f"file: more than {MAX_EXPANSION}:1, which no real image compresses to")
+
+
+@contextlib.contextmanager
+def _open_image(path: str, max_pixels: Optional[int]) -> Iterator[Image.Image]:
+    """``Image.open`` with the header checked and Pillow's decompression-bomb warning made our error."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        try:
+            im = Image.open(path)
+        except (Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
+            raise FormatError(path, f"declares too many pixels to decode ({_first_line(exc)})") from None
+        except Image.UnidentifiedImageError:
+            raise FormatError(path, "is not an image file Pillow can identify") from None
+        with im:
+            _check_header(im, path, max_pixels)
+            yield im
+
+
+def _decode(im: Image.Image, path: str) -> np.ndarray:
+    w, h = im.size
+    try:
+        im.load()
+    except OSError as exc:
+        raise FormatError(path, f"is truncated or corrupt ({_first_line(exc)})") from None
+    arr = np.asarray(im)
+    if arr.shape[:2] != (h, w):
+        raise FormatError(path, f"decoded to {arr.shape[1]}x{arr.shape[0]}, but its header declares {w}x{h}")
+    return arr
+
+
+def image_size(path: PathLike, max_pixels: Optional[int] = None) -> Tuple[int, int]:
+    """``(width, height)`` from the header, with ``read_image``'s checks and without decoding."""
+    return _image_size(path, max_pixels)
+
+
+@_reader
+def _image_size(path, max_pixels):
+    path = _require_file(path, "path")
+    with _open_image(path, max_pixels) as im:
+        return im.size
+
+
 def _to_uint8_rgb(im: Image.Image, path: str) -> np.ndarray:
     mode = im.mode
     if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
         # 16-bit grey (PNG/TIFF/PGM); mode "I" is treated as 16-bit, its usual source.
-        v = np.array(im).astype(np.float64)
+        v = _decode(im, path).astype(np.float64)
         grey = np.clip(np.round(v / 257.0), 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)
     if mode == "F":
-        v = np.nan_to_num(np.array(im).astype(np.float64), nan=0.0)
+        v = np.nan_to_num(_decode(im, path).astype(np.float64), nan=0.0)
         scale = 255.0 if v.max(initial=0.0) <= 1.0 else 1.0  # float images are [0, 1] by convention
         grey = np.clip(np.round(v * scale), 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)
+    _decode(im, path)
     if mode in ("P", "PA"):
         im = im.convert("RGBA")
     elif mode not in ("RGB",):
         # "1", "L", "LA", "RGBA", "RGBX", "CMYK", "YCbCr", "LAB", "HSV", ...: Pillow's own conversion;
         # alpha is dropped, not composited (stereo views carry no meaningful transparency).
         im = im.convert("RGBA") if "A" in mode else im.convert("RGB")
-    arr = np.array(im)
+    arr = np.asarray(im)
     if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.dtype != np.uint8:
-        raise ValueError(f"path: {path!r} decoded to shape {arr.shape} {arr.dtype}, expected an RGB image")
+        raise FormatError(path, f"decoded to shape {arr.shape} {arr.dtype}, expected an RGB image")
     return np.ascontiguousarray(arr[:, :, :3])
 
 
-def read_image(path: PathLike) -> np.ndarray:
+@_reader
+def read_image(path: PathLike, max_pixels: Optional[int] = None) -> np.ndarray:
     """Read any common image as RGB uint8 (H, W, 3).
 
     Grey and 1-bit are replicated to three channels, palette images expanded, alpha dropped,
     16-bit grey scaled by 1/257 (16-bit RGB is reduced to its high byte by Pillow), float
     images in [0, 1] scaled by 255. EXIF orientation is deliberately ignored: rotating one view of
-    a rectified pair would break it.
+    a rectified pair would break it. Before decoding, the header must declare at most
+    ``max_pixels`` (default ``MAX_IMAGE_PIXELS``, which cannot exceed Pillow's own
+    ``PIL.Image.MAX_IMAGE_PIXELS``) and data that can fill it; every failure is a ``FormatError``.
     """
     path = _require_file(path, "path")
-    with Image.open(path) as im:
-        im.load()
+    with _open_image(path, max_pixels) as im:
         return _to_uint8_rgb(im, path)
 
 
 # --------------------------------------------------------------------------- calibration
+
+
+def read_text(path: PathLike, what: str = "path") -> str:
+    """A small text file (calibration, lists) as str: UTF-8 with or without a byte-order mark, or
+    UTF-16/UTF-32 with one; anything else is refused by name, as is a file over ``MAX_TEXT_BYTES``."""
+    path = _require_file(path, what)
+    size = os.path.getsize(path)
+    if size > MAX_TEXT_BYTES:
+        raise FormatError(path, f"is {size} bytes, more than the {MAX_TEXT_BYTES} a calibration text file can be", what)
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read(MAX_TEXT_BYTES + 1)
+    except OSError as exc:
+        raise ReadError(path, f"cannot be read ({_first_line(exc)})", what) from None
+    boms = ((codecs.BOM_UTF32_LE, "utf-32"), (codecs.BOM_UTF32_BE, "utf-32"), (codecs.BOM_UTF8, "utf-8-sig"),
+            (codecs.BOM_UTF16_LE, "utf-16"), (codecs.BOM_UTF16_BE, "utf-16"))
+    encoding = next((enc for bom, enc in boms if data.startswith(bom)), None)
+    if encoding is None and b"\x00" in data:
+        raise FormatError(path, "holds NUL bytes: UTF-16/UTF-32 text without a byte-order mark or a binary file, "
+                                "expected UTF-8 text", what)
+    try:
+        text = data.decode(encoding or "utf-8")
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, f"is not {(encoding or 'utf-8').upper()} text (byte {data[exc.start:exc.start + 1]!r} "
+                                f"at offset {exc.start}); save it as UTF-8", what) from None
+    if "\x00" in text:
+        raise FormatError(path, "holds NUL characters, expected a text file", what)
+    return text
 
 
 def _parse_number(text: str):
@@ -251,13 +453,14 @@ def _parse_matrix(text: str, key: str, path: str) -> np.ndarray:
     rows = [r.split() for r in body.split(";")]
     try:
         mat = np.array([[float(x) for x in r] for r in rows], dtype=np.float64)
-    except ValueError as exc:
-        raise ValueError(f"path: {path!r} has a malformed matrix for {key!r}: {text!r}") from exc
+    except ValueError:
+        raise FormatError(path, f"has a malformed matrix for {key!r}: {text[:80]!r}") from None
     if mat.shape != (3, 3):
-        raise ValueError(f"path: {path!r} has {key!r} of shape {mat.shape}, expected a 3x3 matrix")
+        raise FormatError(path, f"has {key!r} of shape {mat.shape}, expected a 3x3 matrix")
     return mat
 
 
+@_reader
 def read_calib(path: PathLike) -> Dict[str, object]:
     """Parse a Middlebury 2014 / ETH3D two-view ``calib.txt``.
 
@@ -270,25 +473,28 @@ def read_calib(path: PathLike) -> Dict[str, object]:
       as in the file (int where written as an integer), when present.
     - any other ``key=value`` line, as a number when it parses as one, else as the string.
 
-    Depth in the baseline's unit: ``Z = baseline * f / (d + doffs)``.
+    Depth in the baseline's unit: ``Z = baseline * f / (d + doffs)``. The text may be UTF-8 (with or
+    without a byte-order mark) or UTF-16/32 with one (``read_text``).
     """
-    path = _require_file(path, "path")
+    path = os.fspath(path)
     out: Dict[str, object] = {}
-    with open(path, "r", encoding="utf-8", errors="replace") as fh:
-        for lineno, line in enumerate(fh, 1):
-            line = line.split("#", 1)[0].strip()
-            if not line:
-                continue
-            if "=" not in line:
-                raise ValueError(f"path: {path!r} line {lineno}: expected 'key=value', got {line!r}")
-            key, value = (s.strip() for s in line.split("=", 1))
-            if value.startswith("["):
-                out[key] = _parse_matrix(value, key, path)
-            else:
-                out[key] = _parse_number(value)
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        if "=" not in line:
+            raise FormatError(path, f"line {lineno}: expected 'key=value', got {line[:80]!r}")
+        key, value = (s.strip() for s in line.split("=", 1))
+        if value.startswith("["):
+            out[key] = _parse_matrix(value, key, path)
+        else:
+            out[key] = _parse_number(value)
     if "cam0" not in out:
-        raise ValueError(f"path: {path!r} has no 'cam0=[...]' line, expected a Middlebury/ETH3D calib.txt")
-    out.update(middlebury_calib_keys(out))
+        raise FormatError(path, "has no 'cam0=[...]' line, expected a Middlebury/ETH3D calib.txt")
+    try:
+        out.update(middlebury_calib_keys(out))
+    except ValueError as exc:
+        raise FormatError(path, f"has a bad entry: {exc}") from None
     for key in ("baseline", "dyavg", "dymax"):
         if key in out and isinstance(out[key], (int, float)):
             out[key] = float(out[key])
@@ -321,6 +527,7 @@ def middlebury_calib_keys(values: Dict[str, object]) -> Dict[str, float]:
     return out
 
 
+@_reader
 def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3)) -> Dict[str, object]:
     """Parse a KITTI calibration file: ``calib_cam_to_cam.txt`` (``P_rect_02:``) or a per-frame file (``P2:``).
 
@@ -330,18 +537,17 @@ def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3)) -> Dict[str
     ``baseline`` (metres, from the projection matrices' x translations), ``doffs`` (px, cx_right - cx_left, 0
     for KITTI). Depth in metres: ``Z = f * baseline / d``.
     """
-    path = _require_file(path, "path")
+    path = os.fspath(path)
     raw: Dict[str, np.ndarray] = {}
-    with open(path, "r", encoding="utf-8", errors="replace") as fh:
-        for line in fh:
-            if ":" not in line:
-                continue
-            key, value = line.split(":", 1)
-            try:
-                nums = np.array([float(x) for x in value.split()], dtype=np.float64)
-            except ValueError:
-                continue  # e.g. "calib_time: 09-Jan-2012 13:57:47"
-            raw[key.strip()] = nums.reshape(3, 4) if nums.size == 12 and key.strip().startswith("P") else nums
+    for line in read_text(path).splitlines():
+        if ":" not in line:
+            continue
+        key, value = line.split(":", 1)
+        try:
+            nums = np.array([float(x) for x in value.split()], dtype=np.float64)
+        except ValueError:
+            continue  # e.g. "calib_time: 09-Jan-2012 13:57:47"
+        raw[key.strip()] = nums.reshape(3, 4) if nums.size == 12 and key.strip().startswith("P") else nums
     mats = []
     for cam in cams:
         for key in (f"P_rect_{cam:02d}", f"P{cam}"):
@@ -349,13 +555,16 @@ def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3)) -> Dict[str
                 mats.append(raw[key])
                 break
         else:
-            raise ValueError(f"path: {path!r} has no 'P_rect_{cam:02d}:' or 'P{cam}:' line with 12 values")
+            raise FormatError(path, f"has no 'P_rect_{cam:02d}:' or 'P{cam}:' line with 12 values")
     pl, pr = mats
     out: Dict[str, object] = dict(raw)
     out["P_left"], out["P_right"] = pl, pr
     if not float(pl[0, 0]) > 0:
-        raise ValueError(f"path: {path!r} has focal length {float(pl[0, 0])}, expected > 0")
-    out.update(kitti_calib_keys(pl, pr))
+        raise FormatError(path, f"has focal length {float(pl[0, 0])}, expected > 0")
+    try:
+        out.update(kitti_calib_keys(pl, pr))
+    except ValueError as exc:
+        raise FormatError(path, f"has a bad entry: {exc}") from None
     return out
 
 
