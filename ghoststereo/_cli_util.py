@@ -66,14 +66,37 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+def one_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message (some libraries raise multi-line essays)."""
+    lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
 def exit_with(main: Callable[[], int]) -> NoReturn:
-    """Run a ``main`` as ``python -m`` does: usage errors exit 2, bad input exits 1, one ``error:`` line each."""
+    """Run a ``main`` as ``python -m`` does, with the ``ghoststereo`` command's exit codes: usage errors
+    exit 2, bad input 1, an interrupt 130, one ``error:`` line each and no traceback (unless
+    ``GHOSTSTEREO_DEBUG`` is set)."""
+    import os
+    import traceback
+
+    debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
     try:
         code = main()
     except UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {one_line(exc)}", file=sys.stderr)
         code = 2
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        code = 130
+    except (ValueError, OSError) as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"error: {one_line(exc)}", file=sys.stderr)
+        code = 1
+    except Exception as exc:  # a bug: still one line, the traceback on request
+        if debug:
+            traceback.print_exc()
+        print(f"error: internal error ({type(exc).__name__}: {one_line(exc)}); rerun with GHOSTSTEREO_DEBUG=1 "
+              "for the traceback", file=sys.stderr)
         code = 1
     sys.exit(code)

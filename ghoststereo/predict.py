@@ -263,38 +263,14 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
                 use_fused_ops: bool = True, warn: Callable[[str], None] = None):
     """The network in eval mode: from ``checkpoint``, else ``default_checkpoint_path()``, else untrained
     (seeded random init, announced through ``warn``, default: stderr)."""
-    import torch
-    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model
+    from ghoststereo.models import loading
 
     warn = warn or (lambda msg: print(msg, file=sys.stderr))
     dev = resolve_device(device)
-    path = checkpoint if checkpoint is not None else default_checkpoint_path()
-    if path is not None:
-        if not Path(path).is_file():
-            raise ValueError(f"checkpoint: file not found: {path}")
-        try:
-            model = load_model(str(path), map_location="cpu")
-        except ValueError:  # load_model's own one-line message already names the checkpoint
-            raise
-        except Exception as exc:  # unpickling / safetensors / state-dict errors all mean "not a usable checkpoint"
-            first = next((l.strip() for l in str(exc).splitlines() if l.strip()), "")
-            raise ValueError(f"checkpoint: cannot load {path}: {type(exc).__name__}: {first}") from None
-        # which op path runs is an inference choice, not part of the weights
-        model.config.use_fused_ops = use_fused_ops
-        trained = model.config.max_disp
-        if max_disp is not None and max_disp > trained:
-            warn(f"warning: --max-disp {max_disp} ignored: the checkpoint searches up to {trained} px, "
-                 "and its range can be narrowed, not widened")
-        elif max_disp is not None and max_disp < trained:
-            model = model.with_max_disp(max_disp)  # a clear ValueError unless a multiple of 32
-            warn(f"note: searching disparities up to {max_disp} px instead of the checkpoint's {trained}: "
-                 "faster, and larger disparities cannot be found")
-    else:
-        # a private RNG stream so the untrained weights are the same on every run and the caller's RNG is untouched
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(UNTRAINED_SEED)
-            model = GhostStereo(GhostStereoConfig(max_disp=max_disp or DEFAULT_MAX_DISP, use_fused_ops=use_fused_ops))
-        warn(UNTRAINED_WARNING)
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise ValueError(f"checkpoint: file not found: {checkpoint}")
+    model = loading.resolve_and_load(checkpoint, default_checkpoint_path, max_disp, use_fused_ops, warn,
+                                     UNTRAINED_WARNING, DEFAULT_MAX_DISP)
     return model.to(dev).eval()
 
 

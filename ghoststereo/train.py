@@ -390,14 +390,12 @@ def _set_rng_state(state: Dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def load_checkpoint(path: str) -> Dict[str, Any]:
-    """Read a training checkpoint safely (``weights_only=True``: tensors and plain containers only)."""
-    if not os.path.isfile(path):
-        raise ValueError(f"path: checkpoint file not found: {path}")
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise ValueError(f"path: {path} is not a ghoststereo training checkpoint (no 'model' key)")
-    return ckpt
+def load_checkpoint(path: str, model=None, optimizer=None) -> Dict[str, Any]:
+    """Read a training checkpoint safely (``weights_only=True``: tensors and plain containers only); with
+    ``model`` / ``optimizer``, also checked for resuming them (``models.loading.read_training_checkpoint``)."""
+    from ghoststereo.models.loading import read_training_checkpoint
+
+    return read_training_checkpoint(path, model, optimizer)
 
 
 def _atomic_save(obj, path: str) -> None:
@@ -586,7 +584,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
 
     step, best_epe, best_step, history, revalidate = 0, math.inf, None, [], False
     if cfg.resume:
-        ckpt = load_checkpoint(cfg.resume)
+        ckpt = load_checkpoint(cfg.resume, raw_model, optimizer)
         init_sha = ckpt.get("init_weights_sha256")
         if ckpt.get("steps_per_epoch") not in (None, steps_per_epoch):
             warnings.warn(f"resume: the checkpoint had {ckpt['steps_per_epoch']} steps per epoch, this run has "

@@ -80,7 +80,7 @@ def test_missing_and_foreign_files(tmp_path, no_shipped):
     key = pretrained.CONFIG_METADATA_KEY
     bad_json = tmp_path / "bad_json.safetensors"
     save_file({"x": torch.zeros(2)}, str(bad_json), metadata={key: "{not json"})
-    with pytest.raises(ValueError, match=f"bad_json.safetensors has an unusable '{key}'"):
+    with pytest.raises(ValueError, match=f"bad_json.safetensors' as a ghoststereo model \\(it has an unusable '{key}'"):
         load_pretrained(bad_json)
     cfg = GhostStereoConfig(max_disp=64)
     state = {k: v.clone() for k, v in GhostStereo(cfg).state_dict().items()}

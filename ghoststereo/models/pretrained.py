@@ -15,15 +15,16 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Callable, Dict, List, Optional
 
 import torch
 
-from ghoststereo.models.ghost_stereo import GhostStereo, GhostStereoConfig
+from ghoststereo.models import loading
+from ghoststereo.models.ghost_stereo import GhostStereo
 from ghoststereo.models.serialization import CONFIG_METADATA_KEY, FORMAT_METADATA_KEY
 
-__all__ = ["WEIGHTS_DIR", "SHIPPED_WEIGHTS", "SHIPPED_PROVENANCE", "shipped_checkpoint_path", "load_pretrained",
-           "save_pretrained"]
+__all__ = ["WEIGHTS_DIR", "SHIPPED_WEIGHTS", "SHIPPED_PROVENANCE", "WEIGHTS", "shipped_checkpoint_path",
+           "load_pretrained", "save_pretrained", "list_weights", "weights_path"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 SHIPPED_WEIGHTS = WEIGHTS_DIR / "ghoststereo_synthetic.safetensors"
@@ -76,13 +77,12 @@ def save_pretrained(model: GhostStereo, path: str | os.PathLike, extra_metadata:
 def load_pretrained(path: str | os.PathLike | None = None, map_location: str | torch.device = "cpu") -> GhostStereo:
     """The pretrained network in eval mode with float32 weights.
 
-    ``path`` defaults to the shipped file (:func:`shipped_checkpoint_path`); any safetensors file
-    written by :func:`save_pretrained` or ``models.save_model`` also loads. Raises
-    ``FileNotFoundError`` when the file does not exist and ``ValueError`` when it is not a Ghost-Stereo
-    safetensors file.
+    ``path`` defaults to the shipped file (:func:`shipped_checkpoint_path`); a name from ``WEIGHTS``
+    or any safetensors file written by :func:`save_pretrained` or ``models.save_model`` also loads,
+    through ``models.loading`` (config ranges, tensor dtypes and finite values checked). Raises
+    ``FileNotFoundError`` when the file does not exist (``loading.MissingCheckpointError``, also a
+    ValueError) and ``ValueError`` when it is not a usable Ghost-Stereo safetensors file.
     """
-    from safetensors import safe_open
-
     if path is None:
         if shipped_checkpoint_path() is None:
             raise FileNotFoundError(
@@ -91,36 +91,28 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location: str | t
                 "--config configs/pretrain_synthetic.json --checkpoint-dir runs/pretrain`) and export with "
                 "`python -m ghoststereo.pretrain_report export runs/pretrain`, or pass path=FILE.")
         path = SHIPPED_WEIGHTS
-    path = Path(path)
+    elif isinstance(path, str) and path in WEIGHTS:
+        path = weights_path(path)
+    return loading.load(path, map_location, formats=("safetensors",))
+
+
+def list_weights() -> List[str]:
+    """Names of the registered weights this installation has (``load_pretrained(NAME)`` loads one)."""
+    return [name for name in WEIGHTS if Path(WEIGHTS[name]()).is_file()]
+
+
+def weights_path(name: str) -> Path:
+    """The file of a registered weights name; FileNotFoundError when this installation lacks it."""
+    if name not in WEIGHTS:
+        raise ValueError(f"name: unknown weights {name!r}, expected one of {sorted(WEIGHTS)}")
+    path = Path(WEIGHTS[name]())
     if not path.is_file():
-        raise FileNotFoundError(f"load_pretrained: path: weights file not found: {path}")
-    if path.suffix != ".safetensors":
-        raise ValueError(f"path: expected a .safetensors file (training .pt files load with models.load_model), got {path}")
-    try:
-        with safe_open(os.fspath(path), framework="pt", device="cpu") as f:
-            meta = f.metadata() or {}
-            state = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as exc:  # a truncated or foreign file: say so instead of a bare safetensors error
-        raise ValueError(f"path: {path} is not a readable safetensors file: {exc}") from None
-    if CONFIG_METADATA_KEY not in meta:
-        raise ValueError(f"path: {path} has no {CONFIG_METADATA_KEY!r} metadata; it was not written by ghoststereo")
-    try:
-        config = GhostStereoConfig.from_dict(json.loads(meta[CONFIG_METADATA_KEY]))
-    except (json.JSONDecodeError, TypeError, ValueError) as exc:
-        raise ValueError(f"path: {path} has an unusable {CONFIG_METADATA_KEY!r} metadata entry: {exc}") from None
-    model = GhostStereo(config)
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    if missing or unexpected:
-        raise ValueError(f"path: {path} does not match its config's network: {len(missing)} missing keys "
-                         f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}")
-    # float16 on disk, float32 in memory: the network is trained and run in float32
-    state = {k: v.to(own[k].dtype) if v.is_floating_point() else v for k, v in state.items()}
-    wrong = [k for k, v in state.items() if tuple(v.shape) != tuple(own[k].shape)]
-    if wrong:
-        k = wrong[0]
-        raise ValueError(f"path: {path} does not match its config's network: {len(wrong)} tensors of another shape, "
-                         f"e.g. {k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}")
-    model.load_state_dict(state, strict=True)
-    return model.to(map_location).eval()
+        raise FileNotFoundError(f"load_pretrained: weights {name!r} are not installed (expected {path})")
+    return path
+
+
+# Named weights, in the spirit of timm's registry: name -> where its file is (looked up at call time,
+# so a test or a release tool can point the shipped name elsewhere).
+WEIGHTS: Dict[str, Callable[[], Path]] = {
+    "ghoststereo_synthetic": lambda: SHIPPED_WEIGHTS,
+}
