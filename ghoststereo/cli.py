@@ -45,6 +45,15 @@ def _formats(text: str):
         raise argparse.ArgumentTypeError(str(exc).removeprefix("format: ")) from None
 
 
+def _memory_size(text: str) -> int:
+    from ghoststereo.memory import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="ghoststereo", description="Ghost-Stereo stereo matching: disparity, depth and point clouds from rectified pairs.")
     p.add_argument("--version", action="version", version=f"ghoststereo {__import__('ghoststereo').__version__}")
@@ -90,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--ply", action="store_true", help="also write NAME.ply (x y z red green blue), needs a calibration")
     pr.add_argument("--ply-ascii", action="store_true", help="write the PLY as ASCII instead of binary little-endian")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
+    pr.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                    help="refuse, before any work, a pair whose estimated peak memory exceeds SIZE (e.g. 8G; default: "
+                         "90%% of the available memory)")
 
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
@@ -174,6 +186,7 @@ def _cmd_predict(args) -> int:
     if args.ply and calib is None:
         raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
     predict.precheck_pairs(pairs)
+    predict.check_scale(pairs, args.scale)
     _set_threads(args.threads)
     if args.method == "sgbm":
         if args.checkpoint:
@@ -190,6 +203,10 @@ def _cmd_predict(args) -> int:
                                             bf16=args.bf16, min_confidence=args.min_confidence)
         for note in method.notes:
             print(note, file=sys.stderr)
+    from ghoststereo import memory
+
+    memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), args.scale, args.lr_check is not None,
+                       args.ply, args.max_memory)
     if args.lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
         method = predict.lr_checked_method(method, args.lr_check * args.scale)
         print(method.notes[-1] if args.scale == 1 else

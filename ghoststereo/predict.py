@@ -26,7 +26,6 @@ from pathlib import Path
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
-from PIL.Image import DecompressionBombError as _DecompressionBomb  # an Exception, not an OSError
 
 from ghoststereo import geometry, visualize
 
@@ -39,6 +38,8 @@ FORMATS = ("pfm", "png16", "npy", "color")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 UNTRAINED_SEED = 0
 DEFAULT_MAX_DISP = 192
+MIN_INPUT_SIDE = 32  # the encoder reaches 1/32: a smaller side is all padding
+_ORPHAN_TEMP = re.compile(r"^\.(.+)\.(\d+)\.[0-9a-f]{8}\.tmp$")  # visualize.temp_file_beside's names
 
 
 def default_checkpoint_path() -> Optional[Path]:
@@ -394,6 +395,25 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
                   left_border=method.left_border)
 
 
+def _scaled_size_error(h: int, w: int, scale: float) -> Optional[str]:
+    size = (max(1, round(h * scale)), max(1, round(w * scale)))
+    if min(size) >= MIN_INPUT_SIDE:
+        return None
+    return (f"scale: {scale:g} shrinks the {w}x{h} pair to {size[1]}x{size[0]}, smaller than the network's minimum "
+            f"input of {MIN_INPUT_SIDE} px a side; use --scale {min(1.0, MIN_INPUT_SIDE / min(h, w)):.3g} or more")
+
+
+def check_scale(pairs: Sequence[Tuple[Path, Path]], scale: float) -> None:
+    """Refuse, from the headers, a ``--scale`` that would shrink a pair below the network's minimum input."""
+    from ghoststereo.data import io
+
+    for left, _ in pairs if scale != 1 else ():
+        w, h = io.image_size(left)
+        msg = _scaled_size_error(h, w, scale)
+        if msg:
+            raise ValueError(msg)
+
+
 def scaled_method(method: Method, scale: float) -> Method:
     """``method`` run on the pair resized by ``scale`` (0 < scale <= 1; area means), its disparity
     brought back to the input's size and pixels (``data.transforms.upsample_disparity``). For pairs
@@ -410,6 +430,8 @@ def scaled_method(method: Method, scale: float) -> Method:
     def fn(left, right):
         h, w = left.shape[:2]
         size = (max(1, round(h * scale)), max(1, round(w * scale)))
+        if _scaled_size_error(h, w, scale):
+            raise ValueError(_scaled_size_error(h, w, scale))
         try:
             disp = method.fn(resize_image(left, size), resize_image(right, size))
         except ValueError as e:
@@ -435,7 +457,11 @@ def predict_pair(method: Method, left_path: Path, right_path: Path) -> Tuple[np.
     disp = method.fn(left, right)
     if disp.shape != left.shape[:2]:
         raise RuntimeError(f"{method.name} returned shape {disp.shape} for a {left.shape[:2]} image")
-    return disp.astype(np.float32, copy=False), left
+    disp = disp.astype(np.float32, copy=False)
+    unknown = ~np.isfinite(disp)
+    if unknown.any():  # NaN or -inf is no estimate too: written as +inf (PFM/npy) and 0 (KITTI PNG), never NaN
+        disp = np.where(unknown, np.float32(np.inf), disp)
+    return disp, left
 
 
 def _read(io, path: Path, what: str) -> np.ndarray:
@@ -443,8 +469,8 @@ def _read(io, path: Path, what: str) -> np.ndarray:
         return io.read_image(path)
     except FileNotFoundError:
         raise ValueError(f"{what}: file not found: {path}") from None
-    except (OSError, ValueError, SyntaxError, _DecompressionBomb) as exc:  # PIL raises these for corrupt/unknown files
-        raise ValueError(f"{what}: cannot read image {path}: {exc}") from None
+    except io.FormatError as exc:  # every reader failure, naming what was wrong
+        raise ValueError(f"{what}: cannot read image {path}: {exc.problem}") from None
 
 
 def _write_npy(path, arr):
@@ -485,9 +511,41 @@ def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.nd
                 os.unlink(tmp)
 
 
+def remove_orphan_temps(folder: Path, log: Callable[[str], None]) -> List[Path]:
+    """Remove the ``.NAME.EXT.PID.HEX.tmp`` files that a killed run left in ``folder`` (their process is
+    gone); those of a process still running (another run into the same folder) are reported and kept."""
+    removed, kept = [], []
+    if not Path(folder).is_dir():
+        return removed
+    for p in Path(folder).iterdir():
+        m = _ORPHAN_TEMP.match(p.name)
+        if not m or not p.is_file():
+            continue
+        pid = int(m.group(2))
+        try:
+            alive = pid != os.getpid() and (os.kill(pid, 0) or True)
+        except ProcessLookupError:
+            alive = False
+        except (PermissionError, OverflowError):
+            alive = True  # a process of another user holds that id: not ours to judge
+        if alive:
+            kept.append(p)
+            continue
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    if removed:
+        log(f"note: removed {len(removed)} temporary file(s) left by interrupted runs in {folder} "
+            f"(e.g. {removed[0].name})")
+    if kept:
+        log(f"note: {len(kept)} temporary file(s) in {folder} belong to a running process (e.g. {kept[0].name}); "
+            "left alone")
+    return removed
+
+
 def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
     """Catch unreadable files and size mismatches from the headers before any output is written."""
-    from PIL import Image
+    from ghoststereo.data import io
 
     for lp, rp in pairs:
         sizes = []
@@ -495,10 +553,9 @@ def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
             if not p.is_file():
                 raise ValueError(f"{what}: file not found: {p}")
             try:
-                with Image.open(p) as im:
-                    sizes.append(im.size)
-            except (OSError, ValueError, SyntaxError, _DecompressionBomb) as exc:
-                raise ValueError(f"{what}: cannot read image {p}: {exc}") from None
+                sizes.append(io.image_size(p))  # read_image's header checks, before any output is written
+            except io.FormatError as exc:
+                raise ValueError(f"{what}: cannot read image {p}: {exc.problem}") from None
         if sizes[0] != sizes[1]:
             raise ValueError(f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
                              f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes")
@@ -538,6 +595,7 @@ def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, forma
         raise ValueError(f"output: {out_dir} exists and is not a folder")
     names = output_names(pairs)
     check_outputs(pairs, names, out_dir, formats, ply)
+    remove_orphan_temps(out_dir, log)
     written = []
     it = zip(pairs, names)
     bar = None
