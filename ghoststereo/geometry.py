@@ -290,21 +290,25 @@ def calibration_from_kitti(calib: Dict, left: str = "2", right: str = "3") -> Ca
 
 
 def load_calibration(path: PathLike) -> Calibration:
-    """Read a Middlebury/ETH3D ``calib.txt`` or a KITTI calibration file (told apart by a ``cam0=`` line)."""
+    """Read a Middlebury/ETH3D ``calib.txt`` or a KITTI calibration file (told apart by a ``cam0=`` line).
+
+    UTF-8 with or without a byte-order mark and UTF-16/32 with one are read; every error names the file."""
     from ghoststereo.data import io
 
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"calib: file not found: {path}")
     try:
-        text = p.read_text(errors="replace")
-    except OSError as exc:
-        raise ValueError(f"calib: cannot read {path}: {exc}") from exc
-    if re.search(r"^\s*cam0\s*=", text, flags=re.M):
-        calib = io.read_calib(p)
-        if "baseline" not in calib:
-            raise ValueError("calib: expected a 'baseline' entry (Middlebury/ETH3D calib.txt)")
-        return _from_keys(calib, "mm")
-    if re.search(r"^\s*(P2|P_rect_02)\s*:", text, flags=re.M):
-        return _from_keys(io.read_kitti_calib(p), "m")
+        text = io.read_text(p, "calib")
+        if re.search(r"^\s*cam0\s*=", text, flags=re.M):
+            calib = io.read_calib(p)
+            if "baseline" not in calib:
+                raise ValueError("expected a 'baseline' entry (Middlebury/ETH3D calib.txt)")
+            return _from_keys(calib, "mm")
+        if re.search(r"^\s*(P2|P_rect_02)\s*:", text, flags=re.M):
+            return _from_keys(io.read_kitti_calib(p), "m")
+    except io.FormatError as exc:
+        raise ValueError(f"calib: {str(path)!r} {exc.problem}") from None
+    except ValueError as exc:  # the values parsed but do not make a rig (a zero focal length, ...)
+        raise ValueError(f"calib: {str(path)!r}: {str(exc).removeprefix('calib: ')}") from None
     raise ValueError(f"calib: {path} is neither a Middlebury/ETH3D calib.txt (cam0=...) nor a KITTI calib (P2:/P_rect_02:)")

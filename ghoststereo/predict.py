@@ -38,7 +38,7 @@ FORMATS = ("pfm", "png16", "npy", "color")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 UNTRAINED_SEED = 0
 DEFAULT_MAX_DISP = 192
-MIN_INPUT_SIDE = 32  # the encoder reaches 1/32: a smaller side is all padding
+MIN_INPUT_SIDE = 16  # below this the 1/4-resolution cost volume has under 4 pixels a side: padding, not image
 _ORPHAN_TEMP = re.compile(r"^\.(.+)\.(\d+)\.[0-9a-f]{8}\.tmp$")  # visualize.temp_file_beside's names
 
 

@@ -67,13 +67,15 @@ class MissingCheckpointError(MissingFileError):
 
 def _one_line(exc: BaseException) -> str:
     """One line of an exception's message, without torch's advice to turn the safety off."""
+    import pickle
+
     lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
-    for line in lines:  # torch's unpickler names the refused global on the line it prefixes so
-        if "WeightsUnpickler error:" in line:
-            detail = line.split("WeightsUnpickler error:", 1)[1].split(". ")[0].strip()
-            return f"its pickle needs code to run, refused ({detail})"
-    lines = [l for l in lines if "weights_only" not in l and "arbitrary code" not in l]
-    return f"{type(exc).__name__}: {lines[0][:200]}" if lines else type(exc).__name__
+    lines = [l.split("WeightsUnpickler error:", 1)[-1].strip() for l in lines
+             if "weights_only" not in l and "arbitrary code" not in l and "Weights only load failed" not in l]
+    detail = lines[0].split(". ")[0].rstrip(".")[:200] if lines else ""
+    if isinstance(exc, pickle.UnpicklingError) and "Weights only load failed" in str(exc):
+        return f"its pickle needs code to run, refused ({detail or 'a global outside the allowed types'})"
+    return f"{type(exc).__name__}: {detail}" if detail else type(exc).__name__
 
 
 # ---- config -------------------------------------------------------------------------------------
