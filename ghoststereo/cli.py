@@ -187,6 +187,12 @@ def _cmd_predict(args) -> int:
         raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
     predict.precheck_pairs(pairs)
     predict.check_scale(pairs, args.scale)
+    from ghoststereo import memory
+
+    # before any weights load, at the range asked for; again below if the checkpoint's is wider
+    assumed = args.max_disp or predict.DEFAULT_MAX_DISP
+    budget = (args.format, args.method, assumed, args.scale, args.lr_check is not None, args.ply, args.max_memory)
+    memory.check_pairs(pairs, *budget)
     _set_threads(args.threads)
     if args.method == "sgbm":
         if args.checkpoint:
@@ -203,10 +209,8 @@ def _cmd_predict(args) -> int:
                                             bf16=args.bf16, min_confidence=args.min_confidence)
         for note in method.notes:
             print(note, file=sys.stderr)
-    from ghoststereo import memory
-
-    memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), args.scale, args.lr_check is not None,
-                       args.ply, args.max_memory)
+    if int(method.max_disp) > assumed:
+        memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:])
     if args.lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
         method = predict.lr_checked_method(method, args.lr_check * args.scale)
         print(method.notes[-1] if args.scale == 1 else

@@ -210,7 +210,8 @@ def _array(x) -> np.ndarray:
 def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[int] = None,
              save_predictions: Optional[str] = None, save_format: str = "pfm", method: str = "GhostStereo",
              halve: bool = False, warmup: int = 0, progress: bool = False, device: str = "cpu",
-             csv_path: Optional[str] = None, confidence: Sequence[float] = ()) -> EvalResult:
+             csv_path: Optional[str] = None, confidence: Sequence[float] = (),
+             max_memory: Optional[Any] = None) -> EvalResult:
     """Score ``predictor`` on ``dataset`` under ``protocol``.
 
     predictor: a model with ``infer`` or a callable ``(left_uint8 HxWx3, right_uint8) -> (H, W)``.
@@ -221,6 +222,8 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
     whose confidence (``infer(..., return_confidence=True)``, so the predictor must be a GhostStereo
     model) is at least C, and their coverage (``EvalResult.confidence``). The rows and the summary
     stay those of every pixel.
+    max_memory: bytes, or "auto" (``memory.default_limit()``): refuse, before the predictor runs on
+    it, an image whose estimated peak (``ghoststereo.memory``) exceeds it; None checks nothing.
     """
     if not isinstance(protocol, metrics.Protocol):
         raise ValueError(f"protocol: expected a metrics.Protocol, got {type(protocol).__name__}")
@@ -264,6 +267,13 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
         gt = _array(item["disp"]).astype(np.float32) if item.get("disp") is not None else None
         if left.dtype != np.uint8 or right.dtype != np.uint8:
             raise ValueError(f"dataset: expected raw uint8 images (no transform), got {left.dtype}/{right.dtype}")
+        if max_memory is not None:
+            from ghoststereo import memory
+
+            md = int(getattr(getattr(predictor, "config", None), "max_disp", 192))
+            est = memory.estimate_pair(left.shape[0], left.shape[1], [save_format] if save_predictions else [],
+                                       max_disp=md)
+            memory.check_budget(est, None if max_memory == "auto" else max_memory, f"image {item.get('name', i)!r}")
         if i == 0:
             for _ in range(warmup):
                 predict(left, right)
@@ -314,6 +324,15 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
 # --------------------------------------------------------------------------- command line
 
 
+def _memory_size(text: str) -> int:
+    from ghoststereo.memory import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ghoststereo._cli_util import OneLineParser, non_negative_int, positive_int, unit_interval
 
@@ -341,6 +360,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="downsample loaded data by 2 (images 2x2 box-averaged, disparity at the blocks' centres and / 2); "
                         "use with --resolution F for a half-resolution Middlebury evaluation from F data")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                   help="refuse an image whose estimated peak memory exceeds SIZE (e.g. 8G; default: 90%% of the "
+                        "available memory)")
     p.add_argument("--threads", type=positive_int, help="torch intra-op threads")
     p.add_argument("--limit", type=positive_int, help="evaluate the first N images only (synthetic: number of scenes, "
                                              "default 16)")
@@ -429,7 +451,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     result = evaluate(model, dataset, protocol, limit=None if args.dataset == "synthetic" else args.limit,
                       save_predictions=args.save_predictions, save_format=DATASET_FORMATS[args.dataset],
                       method=args.method, halve=args.halve, warmup=args.warmup, progress=not args.no_progress,
-                      device=args.device, csv_path=args.csv, confidence=args.confidence or ())
+                      device=args.device, csv_path=args.csv, confidence=args.confidence or (),
+                      max_memory=args.max_memory or "auto")
     print(result.format_rows())
     print()
     print(f"protocol: {protocol.describe()}")

@@ -490,3 +490,11 @@ def test_memory_estimate_of_a_100_mpx_pair_exceeds_this_machine():
         memory.check_budget(big, limit=16 << 30)
     assert memory.parse_size("8G") == 8 << 30 and memory.parse_size("1.5GiB") == 3 << 29
     assert memory.default_limit() > memory.current_rss()
+
+
+def test_evaluate_refuses_an_image_over_the_memory_budget(capsys):
+    rc, _, err = _run(["evaluate", "--dataset", "synthetic", "--limit", "1", "--size", "64", "96",
+                       "--synthetic-max-disp", "32", "--max-memory", "64M", "--no-progress"], capsys)
+    assert rc == cli.EXIT_INPUT
+    (line,) = _error_lines(err)
+    assert "memory: the 96x64 image '" in line and "more than the limit of 64.0 MiB (--max-memory)" in line
