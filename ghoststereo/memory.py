@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import sys
 from dataclasses import dataclass, field
 from typing import Dict, Iterable, Optional
 
@@ -33,6 +34,7 @@ DISP_BYTES_PER_PIXEL = 17.0  # the disparity, its unknown mask and the summary's
 SGBM_BYTES_PER_PIXEL = 48.0
 UPSAMPLE_BYTES_PER_PIXEL = 16.0  # --scale: the disparity brought back to full size
 LR_CHECK_BYTES_PER_PIXEL = 24.0  # the mirrored pair and the right view's disparity
+RUNTIME_BYTES = 300 << 20  # torch and the loaded network, when the estimate is made before either is in memory
 AVAILABLE_FRACTION = 0.9
 _SIZE_MULTIPLE = 32
 
@@ -143,6 +145,8 @@ def estimate_pair(height: int, width: int, formats: Iterable[str] = ("pfm", "png
     sh, sw = max(1, round(height * scale)), max(1, round(width * scale))
     est = Estimate(height, width)
     est.parts["resident"] = current_rss() if resident is None else resident
+    if resident is None and "torch" not in sys.modules and method != "sgbm":
+        est.parts["runtime"] = RUNTIME_BYTES
     est.parts["images"] = IMAGE_BYTES_PER_PIXEL * px
     if method == "sgbm":
         est.parts["sgbm"] = SGBM_BYTES_PER_PIXEL * sh * sw

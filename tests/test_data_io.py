@@ -314,3 +314,14 @@ def test_derived_calib_keys_by_hand():
         middlebury_calib_keys({"cam0": cam0, "doffs": "x"})
     with pytest.raises(ValueError, match="cam1: expected a 3x3"):
         middlebury_calib_keys({"cam0": cam0, "cam1": cam0[:2]})
+
+
+def test_read_image_returns_a_writable_copy_with_the_header_size(tmp_path):
+    from ghoststereo.data.io import image_size
+
+    for mode in ("RGB", "RGBA", "L", "I;16"):
+        p = tmp_path / f"{mode.replace(';', '')}.png"
+        Image.new(mode, (7, 5)).save(p)
+        out = read_image(p)
+        assert out.flags.writeable and out.flags.c_contiguous and out.shape == (5, 7, 3)
+        assert image_size(p) == (7, 5)

@@ -342,16 +342,24 @@ def _open_image(path: str, max_pixels: Optional[int]) -> Iterator[Image.Image]:
             yield im
 
 
-def _decode(im: Image.Image, path: str) -> np.ndarray:
+def _load(im: Image.Image, path: str) -> Tuple[int, int]:
+    """Decode ``im``; returns the header's (height, width) for checking the decoded array against."""
     w, h = im.size
     try:
         im.load()
     except OSError as exc:
         raise FormatError(path, f"is truncated or corrupt ({_first_line(exc)})") from None
-    arr = np.asarray(im)
-    if arr.shape[:2] != (h, w):
-        raise FormatError(path, f"decoded to {arr.shape[1]}x{arr.shape[0]}, but its header declares {w}x{h}")
+    return h, w
+
+
+def _checked(arr: np.ndarray, hw: Tuple[int, int], path: str) -> np.ndarray:
+    if arr.shape[:2] != hw:
+        raise FormatError(path, f"decoded to {arr.shape[1]}x{arr.shape[0]}, but its header declares {hw[1]}x{hw[0]}")
     return arr
+
+
+def _decode(im: Image.Image, path: str) -> np.ndarray:
+    return _checked(np.array(im), _load(im, path), path)
 
 
 def image_size(path: PathLike, max_pixels: Optional[int] = None) -> Tuple[int, int]:
@@ -378,17 +386,17 @@ def _to_uint8_rgb(im: Image.Image, path: str) -> np.ndarray:
         scale = 255.0 if v.max(initial=0.0) <= 1.0 else 1.0  # float images are [0, 1] by convention
         grey = np.clip(np.round(v * scale), 0, 255).astype(np.uint8)
         return np.repeat(grey[:, :, None], 3, axis=2)
-    _decode(im, path)
+    hw = _load(im, path)
     if mode in ("P", "PA"):
         im = im.convert("RGBA")
     elif mode not in ("RGB",):
         # "1", "L", "LA", "RGBA", "RGBX", "CMYK", "YCbCr", "LAB", "HSV", ...: Pillow's own conversion;
         # alpha is dropped, not composited (stereo views carry no meaningful transparency).
         im = im.convert("RGBA") if "A" in mode else im.convert("RGB")
-    arr = np.asarray(im)
+    arr = _checked(np.array(im), hw, path)  # a writable copy: callers augment in place
     if arr.ndim != 3 or arr.shape[2] not in (3, 4) or arr.dtype != np.uint8:
         raise FormatError(path, f"decoded to shape {arr.shape} {arr.dtype}, expected an RGB image")
-    return np.ascontiguousarray(arr[:, :, :3])
+    return arr if arr.shape[2] == 3 else np.ascontiguousarray(arr[:, :, :3])
 
 
 @_reader
