@@ -169,7 +169,8 @@ def check_budget(est: Estimate, limit: Optional[int] = None, what: str = "pair")
     limit = default_limit() if limit is None else int(limit)
     if est.total <= limit:
         return
-    source = "--max-memory" if explicit else f"{AVAILABLE_FRACTION:.0%} of the available memory; --max-memory changes it"
+    source = ("--max-memory" if explicit
+              else f"{AVAILABLE_FRACTION:.0%} of the available memory; --max-memory changes it")
     hint = ""
     network = est.parts.get("network", 0.0)
     room = limit - (est.total - network)

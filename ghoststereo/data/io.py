@@ -70,7 +70,8 @@ MAX_TEXT_BYTES = 1 << 20  # calibration files are a few hundred bytes
 def _require_file(path: PathLike, what: str) -> str:
     path = os.fspath(path)
     if not os.path.isfile(path):
-        raise MissingFileError(path, "is not a file" if os.path.exists(path) else "does not exist (expected a file)", what)
+        problem = "is not a file" if os.path.exists(path) else "does not exist (expected a file)"
+        raise MissingFileError(path, problem, what)
     return path
 
 
@@ -158,7 +159,8 @@ def read_pfm(path: PathLike) -> np.ndarray:
     if len(payload) > expected and data[offset - 1 : offset] == b"\r" and payload[:1] == b"\n":
         payload = payload[1:]
     if len(payload) < expected:
-        raise FormatError(path, f"is truncated: {len(payload)} data bytes, expected {expected} for {width}x{height}x{channels}")
+        raise FormatError(path, f"is truncated: {len(payload)} data bytes, expected {expected} for "
+                                f"{width}x{height}x{channels}")
     if payload[expected:].strip():  # trailing whitespace is harmless; more data means the header lies
         raise FormatError(path, f"has {len(payload) - expected} bytes after the {width}x{height}x{channels} "
                           "samples: the header's size or type does not match the data")

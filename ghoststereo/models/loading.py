@@ -117,7 +117,8 @@ def _torch_load(path: str) -> Any:
         raise CheckpointError(path, _one_line(exc)) from None
 
 
-def read_model_file(path, formats: Tuple[str, ...] = ("safetensors", "pt")) -> Tuple[Dict[str, Any], Any, Dict[str, str]]:
+def read_model_file(path, formats: Tuple[str, ...] = ("safetensors", "pt")
+                    ) -> Tuple[Dict[str, Any], Any, Dict[str, str]]:
     """``(state, config, metadata)`` of a ``.safetensors`` model file or a torch training checkpoint."""
     path = os.fspath(path)
     if not os.path.isfile(path):
