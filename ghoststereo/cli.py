@@ -112,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--bf16", action="store_true",
                     help="run the network under bfloat16 autocast (slow without hardware bf16: see predict --help)")
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
+    de.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                    help="refuse, before the network runs, if the estimated peak memory exceeds SIZE (default: 90%% of "
+                         "the available memory)")
 
     be = sub.add_parser("bench", help="latency of the whole model and of the three ops, fused vs reference")
     be.add_argument("--json", action="store_true", help="one JSON object on stdout, progress on stderr")
@@ -230,7 +233,7 @@ def _cmd_demo(args) -> int:
 
     _set_threads(args.threads)
     return demo.main(out_dir=args.output, max_size=args.max_size, checkpoint=args.checkpoint,
-                     device=args.device, as_json=args.json, bf16=args.bf16)
+                     device=args.device, as_json=args.json, bf16=args.bf16, max_memory=args.max_memory)
 
 
 def _cmd_bench(args) -> int:

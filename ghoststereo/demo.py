@@ -84,7 +84,7 @@ def _timed(fn):
 
 
 def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
-         device: str = "cpu", as_json: bool = False, bf16: bool = False) -> int:
+         device: str = "cpu", as_json: bool = False, bf16: bool = False, max_memory: Optional[int] = None) -> int:
     import torch
 
     from ghoststereo import predict
@@ -100,6 +100,10 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
         raise ValueError(f"max_size: the SGBM baseline needs an image at least {sgbm_max + 1} px wide, "
                          f"--max-size {max_size} gives {left.shape[1]} px; raise it")
     h, w = gt.shape
+    from ghoststereo import memory
+
+    # the network, SGBM and the colour PNGs run one after the other: the network's peak is the largest
+    memory.check_budget(memory.estimate_pair(h, w, ("color",)), max_memory, "Motorcycle pair")
     valid = np.isfinite(gt)
     say(f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
         + (f" (downscaled x{factor:.3f})" if factor != 1 else "")

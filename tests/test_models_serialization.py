@@ -114,3 +114,18 @@ def test_unreadable_or_foreign_file_is_one_value_error(tmp_path, name, payload):
     msg = str(info.value)
     assert msg.startswith(f"checkpoint: cannot load '{path}' as a ghoststereo model (")
     assert "\n" not in msg and "weights_only=False" not in msg
+
+
+def test_config_limits_accept_every_shipped_setting_and_their_bounds():
+    from ghoststereo.models import VARIANTS
+    from ghoststereo.models.loading import CONFIG_LIMITS, CheckpointError, validate_config
+
+    for variant in VARIANTS:
+        assert validate_config(GhostStereoConfig(variant=variant).to_dict()).variant == variant
+    top = validate_config({"max_disp": 1024, "cva_channels": [256, 256, 256], "ghost3d_dw_size": 9,
+                           "cva_down_expansion": 8.0, "groups": 48, "k": 64})
+    assert top.max_disp == CONFIG_LIMITS["max_disp"][1]
+    for key, value in (("max_disp", 1056), ("cva_channels", [16, 32, 257]), ("cva_up_expansion", 8.5),
+                       ("groups", 0), ("k", True), ("max_disp", 192.5), ("cva_channels", ["16", 32, 48])):
+        with pytest.raises(CheckpointError, match=f"in.safetensors.*config {key}="):
+            validate_config({**GhostStereoConfig().to_dict(), key: value}, "in.safetensors")

@@ -498,3 +498,11 @@ def test_evaluate_refuses_an_image_over_the_memory_budget(capsys):
     assert rc == cli.EXIT_INPUT
     (line,) = _error_lines(err)
     assert "memory: the 96x64 image '" in line and "more than the limit of 64.0 MiB (--max-memory)" in line
+
+
+def test_demo_refuses_over_the_memory_budget(tmp_path, capsys):
+    pytest.importorskip("skimage")
+    rc, _, err = _run(["demo", "-o", tmp_path / "d", "--max-memory", "16M"], capsys)
+    assert rc == cli.EXIT_INPUT
+    (line,) = _error_lines(err)
+    assert "Motorcycle pair" in line and "more than the limit of 16.0 MiB (--max-memory)" in line
