@@ -49,6 +49,15 @@ def _formats(text: str):
         raise argparse.ArgumentTypeError(str(exc).removeprefix("format: ")) from None
 
 
+def _memory_size(text: str) -> int:
+    from ghoststereo.memory import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     from ghoststereo import predict as predict_mod  # numpy and PIL, no torch: the method flags are shared
 
@@ -94,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--ply", action="store_true", help="also write NAME.ply (x y z red green blue), needs a calibration")
     pr.add_argument("--ply-ascii", action="store_true", help="write the PLY as ASCII instead of binary little-endian")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
+    pr.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                    help="refuse, before any work, a pair whose estimated peak memory exceeds SIZE (e.g. 8G; default: "
+                         "90%% of the available memory)")
 
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
@@ -101,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     predict_mod.add_method_arguments(de, choose=False, search_flag=None, confidence=False, fill=False)
     de.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch")
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
+    de.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                    help="refuse, before the network runs, if the estimated peak memory exceeds SIZE (default: 90%% of "
+                         "the available memory)")
 
     be = sub.add_parser("bench", help="latency of the whole model and of the three ops, fused vs reference")
     be.add_argument("--json", action="store_true", help="one JSON object on stdout, progress on stderr")
@@ -205,8 +220,17 @@ def _cmd_predict(args) -> int:
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     calib = _calibration(args)
     predict.precheck_pairs(pairs)
+    predict.check_scale(pairs, args.scale)
+    from ghoststereo import memory
+
+    # before any weights load, at the range asked for; again below if the checkpoint's is wider
+    assumed = args.max_disp or predict.DEFAULT_MAX_DISP
+    budget = (args.format, args.method, assumed, args.scale, args.lr_check is not None, args.ply, args.max_memory)
+    memory.check_pairs(pairs, *budget)
     _set_threads(args.threads)
     method = predict.build_method(spec, lr_check=args.lr_check, scale=args.scale)
+    if method.max_disp is not None and int(method.max_disp) > assumed:  # a checkpoint with a wider range
+        memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:])
     predict.run(pairs, Path(args.output), method, args.format, calib=calib, ply=args.ply,
                 ply_binary=not args.ply_ascii, progress=not args.no_progress,
                 color_range=None if args.color_range is None else tuple(args.color_range), color_bar=args.color_bar)
@@ -224,7 +248,7 @@ def _cmd_demo(args) -> int:
     _set_threads(args.threads)
     return demo.main(out_dir=args.output, max_size=args.max_size, checkpoint=args.checkpoint,
                      device=args.device, as_json=args.json, bf16=args.bf16, sgbm_block=sgbm.block_size,
-                     sgbm_mode=sgbm.mode, sgbm_p1=sgbm.p1, sgbm_p2=sgbm.p2)
+                     sgbm_mode=sgbm.mode, sgbm_p1=sgbm.p1, sgbm_p2=sgbm.p2, max_memory=args.max_memory)
 
 
 def _cmd_bench(args) -> int:

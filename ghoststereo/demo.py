@@ -105,7 +105,8 @@ def sgbm_spec(width: int, factor: float = 1.0, block_size: Optional[int] = None,
 
 def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
          device: str = "cpu", as_json: bool = False, bf16: bool = False, sgbm_block: Optional[int] = None,
-         sgbm_mode: Optional[str] = None, sgbm_p1: Optional[int] = None, sgbm_p2: Optional[int] = None) -> int:
+         sgbm_mode: Optional[str] = None, sgbm_p1: Optional[int] = None, sgbm_p2: Optional[int] = None,
+         max_memory: Optional[int] = None) -> int:
     import dataclasses
 
     import torch
@@ -125,6 +126,10 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
     sgbm = sgbm_spec(left.shape[1], factor, sgbm_block, sgbm_mode, sgbm_p1, sgbm_p2)
     sgbm_max = sgbm.max_disp
     h, w = gt.shape
+    from ghoststereo import memory
+
+    # the network, SGBM and the colour PNGs run one after the other: the network's peak is the largest
+    memory.check_budget(memory.estimate_pair(h, w, ("color",)), max_memory, "Motorcycle pair")
     valid = np.isfinite(gt)
     say(f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
         + (f" (downscaled x{factor:.3f})" if factor != 1 else "")

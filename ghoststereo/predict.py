@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Callable, Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
-from PIL.Image import DecompressionBombError as _DecompressionBomb  # an Exception, not an OSError
 
 from ghoststereo import geometry, visualize
 
@@ -54,6 +53,8 @@ METHODS = ("ghoststereo", "sgbm")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 UNTRAINED_SEED = 0
 DEFAULT_MAX_DISP = 192
+MIN_INPUT_SIDE = 16  # below this the 1/4-resolution cost volume has under 4 pixels a side: padding, not image
+_ORPHAN_TEMP = re.compile(r"^\.(.+)\.(\d+)\.[0-9a-f]{8}\.tmp$")  # visualize.temp_file_beside's names
 
 
 def default_checkpoint_path() -> Optional[Path]:
@@ -277,38 +278,14 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
                 use_fused_ops: bool = True, warn: Callable[[str], None] = None):
     """The network in eval mode: from ``checkpoint``, else ``default_checkpoint_path()``, else untrained
     (seeded random init, announced through ``warn``, default: stderr)."""
-    import torch
-    from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model
+    from ghoststereo.models import loading
 
     warn = warn or (lambda msg: print(msg, file=sys.stderr))
     dev = resolve_device(device)
-    path = checkpoint if checkpoint is not None else default_checkpoint_path()
-    if path is not None:
-        if not Path(path).is_file():
-            raise ValueError(f"checkpoint: file not found: {path}")
-        try:
-            model = load_model(str(path), map_location="cpu")
-        except ValueError:  # load_model's own one-line message already names the checkpoint
-            raise
-        except Exception as exc:  # unpickling / safetensors / state-dict errors all mean "not a usable checkpoint"
-            first = next((l.strip() for l in str(exc).splitlines() if l.strip()), "")
-            raise ValueError(f"checkpoint: cannot load {path}: {type(exc).__name__}: {first}") from None
-        # which op path runs is an inference choice, not part of the weights
-        model.config.use_fused_ops = use_fused_ops
-        trained = model.config.max_disp
-        if max_disp is not None and max_disp > trained:
-            warn(f"warning: --max-disp {max_disp} ignored: the checkpoint searches up to {trained} px, "
-                 "and its range can be narrowed, not widened")
-        elif max_disp is not None and max_disp < trained:
-            model = model.with_max_disp(max_disp)  # a clear ValueError unless a multiple of 32
-            warn(f"note: searching disparities up to {max_disp} px instead of the checkpoint's {trained}: "
-                 "faster, and larger disparities cannot be found")
-    else:
-        # a private RNG stream so the untrained weights are the same on every run and the caller's RNG is untouched
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(UNTRAINED_SEED)
-            model = GhostStereo(GhostStereoConfig(max_disp=max_disp or DEFAULT_MAX_DISP, use_fused_ops=use_fused_ops))
-        warn(UNTRAINED_WARNING)
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise ValueError(f"checkpoint: file not found: {checkpoint}")
+    model = loading.resolve_and_load(checkpoint, default_checkpoint_path, max_disp, use_fused_ops, warn,
+                                     UNTRAINED_WARNING, DEFAULT_MAX_DISP)
     return model.to(dev).eval()
 
 
@@ -510,6 +487,25 @@ def _resize_map(a: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
     return F.interpolate(t, size=size, mode="bilinear", align_corners=False)[0, 0].numpy()
 
 
+def _scaled_size_error(h: int, w: int, scale: float) -> Optional[str]:
+    size = (max(1, round(h * scale)), max(1, round(w * scale)))
+    if min(size) >= MIN_INPUT_SIDE:
+        return None
+    return (f"scale: {scale:g} shrinks the {w}x{h} pair to {size[1]}x{size[0]}, smaller than the network's minimum "
+            f"input of {MIN_INPUT_SIDE} px a side; use --scale {min(1.0, MIN_INPUT_SIDE / min(h, w)):.3g} or more")
+
+
+def check_scale(pairs: Sequence[Tuple[Path, Path]], scale: float) -> None:
+    """Refuse, from the headers, a ``--scale`` that would shrink a pair below the network's minimum input."""
+    from ghoststereo.data import io
+
+    for left, _ in pairs if scale != 1 else ():
+        w, h = io.image_size(left)
+        msg = _scaled_size_error(h, w, scale)
+        if msg:
+            raise ValueError(msg)
+
+
 def scaled_method(method: Method, scale: float) -> Method:
     """``method`` run on the pair resized by ``scale`` (0 < scale <= 1; area means), its disparity
     brought back to the input's size and pixels (``data.transforms.upsample_disparity``). For pairs
@@ -526,6 +522,8 @@ def scaled_method(method: Method, scale: float) -> Method:
     def run_small(left, right, with_conf):
         h, w = left.shape[:2]
         size = (max(1, round(h * scale)), max(1, round(w * scale)))
+        if _scaled_size_error(h, w, scale):
+            raise ValueError(_scaled_size_error(h, w, scale))
         try:
             small = (method.conf_fn if with_conf else method.fn)(resize_image(left, size), resize_image(right, size))
         except ValueError as e:
@@ -742,6 +740,9 @@ def predict_pair(method: Method, left_path: Path, right_path: Path, with_confide
     if disp.shape != left.shape[:2] or (conf is not None and conf.shape != disp.shape):
         raise RuntimeError(f"{method.name} returned shape {disp.shape} for a {left.shape[:2]} image")
     disp = disp.astype(np.float32, copy=False)
+    unknown = ~np.isfinite(disp)
+    if unknown.any():  # NaN or -inf is no estimate too: written as +inf (PFM/npy) and 0 (KITTI PNG), never NaN
+        disp = np.where(unknown, np.float32(np.inf), disp)
     return (disp, left, conf.astype(np.float32, copy=False)) if with_confidence else (disp, left)
 
 
@@ -750,8 +751,8 @@ def _read(io, path: Path, what: str) -> np.ndarray:
         return io.read_image(path)
     except FileNotFoundError:
         raise ValueError(f"{what}: file not found: {path}") from None
-    except (OSError, ValueError, SyntaxError, _DecompressionBomb) as exc:  # PIL raises these for corrupt/unknown files
-        raise ValueError(f"{what}: cannot read image {path}: {exc}") from None
+    except io.FormatError as exc:  # every reader failure, naming what was wrong
+        raise ValueError(f"{what}: cannot read image {path}: {exc.problem}") from None
 
 
 def _write_npy(path, arr):
@@ -829,9 +830,41 @@ def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.nd
                 os.unlink(tmp)
 
 
+def remove_orphan_temps(folder: Path, log: Callable[[str], None]) -> List[Path]:
+    """Remove the ``.NAME.EXT.PID.HEX.tmp`` files that a killed run left in ``folder`` (their process is
+    gone); those of a process still running (another run into the same folder) are reported and kept."""
+    removed, kept = [], []
+    if not Path(folder).is_dir():
+        return removed
+    for p in Path(folder).iterdir():
+        m = _ORPHAN_TEMP.match(p.name)
+        if not m or not p.is_file():
+            continue
+        pid = int(m.group(2))
+        try:
+            alive = pid != os.getpid() and (os.kill(pid, 0) or True)
+        except ProcessLookupError:
+            alive = False
+        except (PermissionError, OverflowError):
+            alive = True  # a process of another user holds that id: not ours to judge
+        if alive:
+            kept.append(p)
+            continue
+        with contextlib.suppress(OSError):
+            p.unlink()
+            removed.append(p)
+    if removed:
+        log(f"note: removed {len(removed)} temporary file(s) left by interrupted runs in {folder} "
+            f"(e.g. {removed[0].name})")
+    if kept:
+        log(f"note: {len(kept)} temporary file(s) in {folder} belong to a running process (e.g. {kept[0].name}); "
+            "left alone")
+    return removed
+
+
 def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
     """Catch unreadable files and size mismatches from the headers before any output is written."""
-    from PIL import Image
+    from ghoststereo.data import io
 
     for lp, rp in pairs:
         sizes = []
@@ -839,10 +872,9 @@ def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
             if not p.is_file():
                 raise ValueError(f"{what}: file not found: {p}")
             try:
-                with Image.open(p) as im:
-                    sizes.append(im.size)
-            except (OSError, ValueError, SyntaxError, _DecompressionBomb) as exc:
-                raise ValueError(f"{what}: cannot read image {p}: {exc}") from None
+                sizes.append(io.image_size(p))  # read_image's header checks, before any output is written
+            except io.FormatError as exc:
+                raise ValueError(f"{what}: cannot read image {p}: {exc.problem}") from None
         if sizes[0] != sizes[1]:
             raise ValueError(f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
                              f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes")
@@ -888,6 +920,7 @@ def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, forma
         raise ValueError(f"output: {out_dir} exists and is not a folder")
     names = output_names(pairs)
     check_outputs(pairs, names, out_dir, formats, ply)
+    remove_orphan_temps(out_dir, log)
     written = []
     it = zip(pairs, names)
     bar = None
