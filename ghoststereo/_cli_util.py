@@ -107,7 +107,7 @@ def exit_with(main: Callable[[], int]) -> NoReturn:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         code = 130
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, ImportError) as exc:  # ImportError: a missing optional dependency, named
         if debug:
             traceback.print_exc()
         print(f"error: {one_line(exc)}", file=sys.stderr)
