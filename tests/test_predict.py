@@ -532,10 +532,10 @@ def test_confidence_passes_through_the_check_the_scale_and_the_filling():
         return np.full((h, w), 4.0, np.float32), np.tile(np.linspace(0, 1, w, dtype=np.float32), (h, 1))
 
     base = predict.Method("fake", lambda l, r: conf_fn(l, r)[0], 32, conf_fn=conf_fn)
-    img = np.zeros((8, 40, 3), np.uint8)
+    img = np.zeros((32, 40, 3), np.uint8)  # at scale 0.5 still the network's minimum of 16 px a side
     m = predict.filled_method(predict.scaled_method(predict.lr_checked_method(base, 1.0), 0.5))
     disp, conf = m.conf_fn(img, img)
-    assert disp.shape == conf.shape == (8, 40) and np.isfinite(disp).all()
+    assert disp.shape == conf.shape == (32, 40) and np.isfinite(disp).all()
     np.testing.assert_array_equal(disp, m.fn(img, img))
     # the confidence is resized, not scaled like a disparity: still 0..1, increasing along x
     assert 0 <= conf.min() < 0.05 and 0.95 < conf.max() <= 1 and (np.diff(conf[0]) >= 0).all()

@@ -97,10 +97,10 @@ def test_missing_and_foreign_files(tmp_path, no_shipped):
 def test_defaults_follow_the_shipped_file(tmp_path, monkeypatch, capsys, no_shipped):
     from ghoststereo import evaluate, predict
 
-    args = argparse.Namespace(checkpoint=None, device="cpu")
+    spec = predict.MethodSpec(checkpoint=None, device="cpu")
     assert predict.default_checkpoint_path() is None
     predict.build_model(None, warn=lambda m: print(m))
-    evaluate._load_predictor(args)
+    evaluate._load_predictor(spec)
     out = capsys.readouterr()
     assert "UNTRAINED" in out.out and "UNTRAINED" in out.err
 
@@ -109,20 +109,18 @@ def test_defaults_follow_the_shipped_file(tmp_path, monkeypatch, capsys, no_ship
     monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", path)
     assert predict.default_checkpoint_path() == path
     from_predict = predict.build_model(None, warn=lambda m: print(m))
-    from_evaluate = evaluate._load_predictor(args)
+    from_evaluate = evaluate._load_predictor(spec)
     out = capsys.readouterr()
     assert "UNTRAINED" not in out.out + out.err
     ref = load_pretrained()
     assert from_predict.config.max_disp == 64
     for (name, a), b in zip(from_predict.state_dict().items(), ref.state_dict().values()):
         assert torch.equal(a, b), name
-    # evaluate scores the exact inference rewrite of the same weights (its parity with the trained
-    # layout is tests/test_inference_opt.py's subject)
-    from ghoststereo.models.inference import FOLDED_ATTR, optimize_for_inference
-
-    assert getattr(from_evaluate, FOLDED_ATTR, False) and from_evaluate.config.max_disp == 64
-    for (name, a), b in zip(from_evaluate.state_dict().items(), optimize_for_inference(ref).state_dict().values()):
-        assert torch.equal(a, b), name
+    # evaluate runs what predict runs on the same weights (the inference rewrite's parity with the
+    # trained layout is tests/test_inference_opt.py's subject)
+    img = np.random.default_rng(0).integers(0, 256, (64, 96, 3), dtype=np.uint8)
+    pair = (img, np.roll(img, -3, axis=1))
+    np.testing.assert_array_equal(from_evaluate.fn(*pair), predict.ghoststereo_method(ref).fn(*pair))
 
 
 def test_export_writes_weights_and_provenance(tmp_path):
