@@ -16,6 +16,7 @@ import warnings
 import torch
 
 from ghoststereo import reference
+from ghoststereo._checks import check_same_device
 
 __all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "batch_norm_train",
            "has_fused", "volume_channels_last"]
@@ -117,8 +118,7 @@ def _same_device(first: str, tensor: torch.Tensor, **others: torch.Tensor) -> No
     # Meta is the dispatcher's first choice: a raw torch.ops call that mixes meta and CPU tensors
     # reaches the fake below, which would hand back an uninitialised tensor instead of an error.
     for name, t in others.items():
-        if t.device != tensor.device:
-            raise ValueError(f"{name}: expected the device of {first} ({tensor.device}), got {t.device}")
+        check_same_device(name, t, first, tensor)
 
 
 if _FUSED:

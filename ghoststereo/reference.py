@@ -16,6 +16,9 @@ import operator
 import torch
 import torch.nn.functional as F
 
+from ghoststereo._checks import (check_dims, check_float, check_float32_or_64, check_same_device,
+                                 check_same_dtype, check_same_shape, fail, number_str, shape_str)
+
 __all__ = [
     "gwc_volume",
     "topk_regression",
@@ -34,46 +37,28 @@ __all__ = [
 # an all-zero vector maps to zero instead of NaN.
 NORM_EPS = 1e-5
 
-_FLOAT_DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
-
-
-def _check_float(name: str, t: torch.Tensor) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise ValueError(f"{name}: expected a torch.Tensor, got {type(t).__name__}")
-    if t.dtype not in _FLOAT_DTYPES:  # is_floating_point() also admits the float8 types, which no op handles
-        raise ValueError(f"{name}: expected a floating-point tensor (float32, float64, bfloat16 or float16), got {t.dtype}")
-
-
-def _check_rank(name: str, t: torch.Tensor, rank: int, layout: str) -> None:
-    if t.dim() != rank:
-        raise ValueError(f"{name}: expected a {rank}-D tensor {layout}, got shape {tuple(t.shape)}")
-
-
 def check_gwc_volume_args(left, right, max_disp, num_groups) -> None:
-    _check_float("left", left)
-    _check_float("right", right)
-    _check_rank("left", left, 4, "(B, C, H, W)")
-    _check_rank("right", right, 4, "(B, C, H, W)")
-    if left.shape != right.shape:
-        raise ValueError(f"right: expected the same shape as left {tuple(left.shape)}, got {tuple(right.shape)}")
-    if left.dtype != right.dtype:
-        raise ValueError(f"right: expected the same dtype as left ({left.dtype}), got {right.dtype}")
-    if left.device != right.device:
-        raise ValueError(f"right: expected the same device as left ({left.device}), got {right.device}")
+    check_float("left", left)
+    check_float("right", right)
+    check_dims("left", left, 4, "(B, C, H, W)")
+    check_dims("right", right, 4, "(B, C, H, W)")
+    check_same_shape("right", right, "left", left)
+    check_same_dtype("right", right, "left", left)
+    check_same_device("right", right, "left", left)
     if isinstance(max_disp, bool) or not isinstance(max_disp, int) or max_disp < 1:
         raise ValueError(f"max_disp: expected an integer >= 1, got {max_disp!r}")
     if isinstance(num_groups, bool) or not isinstance(num_groups, int) or num_groups < 1:
         raise ValueError(f"num_groups: expected an integer >= 1, got {num_groups!r}")
     channels = left.shape[1]
     if channels < 1:  # an empty group has no mean: the volume would be NaN
-        raise ValueError(f"left: expected at least one channel, got shape {tuple(left.shape)}")
+        fail(f"left: expected at least one channel, got shape {shape_str(left.shape)}")
     if channels % num_groups != 0:
         raise ValueError(f"num_groups: expected a divisor of the channel count C={channels}, got {num_groups}")
 
 
 def check_topk_regression_args(cost, k) -> None:
-    _check_float("cost", cost)
-    _check_rank("cost", cost, 4, "(B, D, H, W)")
+    check_float("cost", cost)
+    check_dims("cost", cost, 4, "(B, D, H, W)")
     depth = cost.shape[1]
     if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= depth:
         raise ValueError(f"k: expected an integer in [1, D={depth}], got {k!r}")
@@ -81,20 +66,18 @@ def check_topk_regression_args(cost, k) -> None:
 
 def check_context_upsample_args(disp, weights) -> int:
     """Validate and return the integer upsampling factor s."""
-    _check_float("disp", disp)
-    _check_float("weights", weights)
-    _check_rank("disp", disp, 4, "(B, 1, h, w)")
-    _check_rank("weights", weights, 4, "(B, 9, s*h, s*w)")
+    check_float("disp", disp)
+    check_float("weights", weights)
+    check_dims("disp", disp, 4, "(B, 1, h, w)")
+    check_dims("weights", weights, 4, "(B, 9, s*h, s*w)")
     if disp.shape[1] != 1:
-        raise ValueError(f"disp: expected 1 channel (B, 1, h, w), got shape {tuple(disp.shape)}")
+        fail(f"disp: expected 1 channel (B, 1, h, w), got shape {shape_str(disp.shape)}")
     if weights.shape[1] != 9:
-        raise ValueError(f"weights: expected 9 channels (B, 9, s*h, s*w), got shape {tuple(weights.shape)}")
+        fail(f"weights: expected 9 channels (B, 9, s*h, s*w), got shape {shape_str(weights.shape)}")
     if weights.shape[0] != disp.shape[0]:
         raise ValueError(f"weights: expected batch size {disp.shape[0]} like disp, got {weights.shape[0]}")
-    if weights.dtype != disp.dtype:
-        raise ValueError(f"weights: expected the same dtype as disp ({disp.dtype}), got {weights.dtype}")
-    if weights.device != disp.device:
-        raise ValueError(f"weights: expected the same device as disp ({disp.device}), got {weights.device}")
+    check_same_dtype("weights", weights, "disp", disp)
+    check_same_device("weights", weights, "disp", disp)
     h, w = disp.shape[2], disp.shape[3]
     big_h, big_w = weights.shape[2], weights.shape[3]
     if h < 1 or w < 1 or big_h % h != 0 or big_w % w != 0 or big_h // h != big_w // w or big_h // h < 1:
@@ -180,18 +163,13 @@ def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
 
 
 def check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding) -> None:
-    _check_float("grad", grad)
-    _check_float("input", input)
-    _check_rank("input", input, 5, "(N, C, D, H, W)")
-    if tuple(grad.shape) != tuple(input.shape):
-        raise ValueError(f"grad: expected the shape of input {tuple(input.shape)} (stride 1, same padding), "
-                         f"got {tuple(grad.shape)}")
-    if grad.dtype != input.dtype:
-        raise ValueError(f"grad: expected the dtype of input ({input.dtype}), got {grad.dtype}")
-    if grad.device != input.device:
-        raise ValueError(f"grad: expected the device of input ({input.device}), got {grad.device}")
-    if input.dtype not in (torch.float32, torch.float64):
-        raise ValueError(f"input: expected float32 or float64, got {input.dtype}")
+    check_float("grad", grad)
+    check_float("input", input)
+    check_dims("input", input, 5, "(N, C, D, H, W)")
+    check_same_shape("grad", grad, "input", input)  # stride 1, same padding
+    check_same_dtype("grad", grad, "input", input)
+    check_same_device("grad", grad, "input", input)
+    check_float32_or_64("input", input)
     try:  # operator.index: 3.7 is not a kernel size, and a bare int is not three of them
         ks, pad = tuple(operator.index(k) for k in kernel_size), tuple(operator.index(p) for p in padding)
     except TypeError:
@@ -215,25 +193,23 @@ def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel
 
 
 def check_batch_norm_train_args(input, weight, bias, eps) -> None:
-    _check_float("input", input)
-    if input.dim() < 2 or input.shape[1] < 1:
-        raise ValueError(f"input: expected a tensor (N, C, ...) of at least 2 dimensions and 1 channel, "
-                         f"got shape {tuple(input.shape)}")
+    check_float("input", input)
+    if input.dim() < 2:
+        fail(f"input: expected a tensor (N, C, ...) of at least 2 dimensions, got shape {shape_str(input.shape)}")
+    if input.shape[1] < 1:
+        fail(f"input: expected at least one channel, got shape {shape_str(input.shape)}")
     if input.numel() // input.shape[1] <= 1:
-        raise ValueError(f"input: expected more than one value per channel in training, got shape {tuple(input.shape)}")
+        fail(f"input: expected more than one value per channel in training, got shape {shape_str(input.shape)}")
     for name, t in (("weight", weight), ("bias", bias)):
         if t is None:
             continue
-        _check_float(name, t)
+        check_float(name, t)
         if tuple(t.shape) != (input.shape[1],):
-            raise ValueError(f"{name}: expected shape ({input.shape[1]},) for {input.shape[1]} channels, "
-                             f"got {tuple(t.shape)}")
-        if t.dtype != input.dtype:
-            raise ValueError(f"{name}: expected the dtype of input ({input.dtype}), got {t.dtype}")
-        if t.device != input.device:
-            raise ValueError(f"{name}: expected the device of input ({input.device}), got {t.device}")
+            fail(f"{name}: expected shape ({input.shape[1]},) for {input.shape[1]} channels, got {shape_str(t.shape)}")
+        check_same_dtype(name, t, "input", input)
+        check_same_device(name, t, "input", input)
     if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps < 0:
-        raise ValueError(f"eps: expected a finite number >= 0, got {eps!r}")
+        fail(f"eps: expected a finite number >= 0, got {number_str(eps)}")
 
 
 def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):

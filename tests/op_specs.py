@@ -15,14 +15,6 @@ import torch
 
 from helpers import layout, tied_free_cost
 
-# Why C++ and Python messages differ today; the cases carrying one are xfail in the message test.
-SHAPE_FORMAT = "the C++ check prints shapes as [1, 2] where Python prints (1, 2)"
-DTYPE_FORMAT = "the C++ check prints dtypes as Float where Python prints torch.float32"
-DEVICE_WORDING = "the C++ check says 'the device of' where Python says 'the same device as'"
-NUMBER_FORMAT = "the C++ check prints eps -1.0 as -1"
-RANK_WORDING = "the C++ check leaves out 'and 1 channel'"
-
-
 @dataclass(frozen=True)
 class Sample:
     id: str
@@ -35,7 +27,6 @@ class BadInput:
     make: Callable[[], tuple]
     match: str  # a regex the ValueError's message matches; it starts with the argument's name
     raw: bool = True  # torch.ops.ghoststereo.NAME refuses it too (False: only the Python faces check it)
-    messages_differ: Optional[str] = None  # why the three messages are not the same today
 
 
 @dataclass(frozen=True)
@@ -91,26 +82,24 @@ GWC = OpSpec(
     differentiable=(0, 1),
     backward_args=_gwc_backward,
     bad=(
-        BadInput("left_rank", lambda: (_x(8, 4, 6), _x(8, 4, 6), 4, 2), "left: expected a 4-D tensor",
-                 messages_differ=SHAPE_FORMAT),
-        BadInput("right_rank", lambda: (_x(1, 8, 4, 6), _x(8, 4, 6), 4, 2), "right: expected a 4-D tensor",
-                 messages_differ=SHAPE_FORMAT),
-        BadInput("shape_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 5), 4, 2), "right: expected the same shape",
-                 messages_differ=SHAPE_FORMAT),
+        BadInput("left_rank", lambda: (_x(8, 4, 6), _x(8, 4, 6), 4, 2), "left: expected a 4-D tensor"),
+        BadInput("right_rank", lambda: (_x(1, 8, 4, 6), _x(8, 4, 6), 4, 2), "right: expected a 4-D tensor"),
+        BadInput("shape_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 5), 4, 2),
+                 r"right: expected the shape of left \[1, 8, 4, 6\], got \[1, 8, 4, 5\]"),
         BadInput("dtype_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6).double(), 4, 2),
-                 "right: expected the same dtype", messages_differ=DTYPE_FORMAT),
-        BadInput("device_mismatch", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5).to("meta"), 2, 2), "right: expected the (same )?device (of|as) left",
-                 messages_differ=DEVICE_WORDING),
+                 r"right: expected the dtype of left \(Float\), got Double"),
+        BadInput("device_mismatch", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5).to("meta"), 2, 2),
+                 r"right: expected the device of left \(cpu\), got meta"),
         BadInput("groups_not_a_divisor", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 3), "num_groups: expected a divisor"),
         BadInput("zero_groups", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 0), "num_groups: expected an integer >= 1"),
         BadInput("zero_max_disp", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 0, 2), "max_disp: expected an integer >= 1"),
         BadInput("negative_max_disp", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), -3, 2), "max_disp: expected an integer"),
         BadInput("integer_dtype", lambda: (_x(1, 8, 4, 6).long(), _x(1, 8, 4, 6).long(), 4, 2),
-                 "left: expected a floating-point tensor", messages_differ=DTYPE_FORMAT),
+                 "left: expected a floating-point tensor"),
         BadInput("float8", lambda: (torch.zeros(1, 4, 3, 5).to(torch.float8_e4m3fn),) * 2 + (2, 2),
-                 r"left: expected a floating-point tensor \(float32", messages_differ=DTYPE_FORMAT),
-        BadInput("zero_channels", lambda: (_x(1, 0, 3, 5), _x(1, 0, 3, 5), 2, 1), "left: expected at least one channel",
-                 messages_differ=SHAPE_FORMAT),
+                 r"left: expected a floating-point tensor \(float32"),
+        BadInput("zero_channels", lambda: (_x(1, 0, 3, 5), _x(1, 0, 3, 5), 2, 1),
+                 "left: expected at least one channel"),
         BadInput("bool_max_disp", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5), True, 2), "max_disp: expected an integer",
                  raw=False),
     ),
@@ -148,9 +137,8 @@ TOPK = OpSpec(
     bad=(
         BadInput("zero_k", lambda: (_x(1, 6, 4, 5), 0), r"k: expected an integer in \[1, D=6\]"),
         BadInput("k_over_depth", lambda: (_x(1, 6, 4, 5), 7), r"k: expected an integer in \[1, D=6\]"),
-        BadInput("rank", lambda: (_x(6, 4, 5), 2), "cost: expected a 4-D tensor", messages_differ=SHAPE_FORMAT),
-        BadInput("integer_dtype", lambda: (_x(1, 6, 4, 5).int(), 2), "cost: expected a floating-point tensor",
-                 messages_differ=DTYPE_FORMAT),
+        BadInput("rank", lambda: (_x(6, 4, 5), 2), "cost: expected a 4-D tensor"),
+        BadInput("integer_dtype", lambda: (_x(1, 6, 4, 5).int(), 2), "cost: expected a floating-point tensor"),
         BadInput("bool_k", lambda: (_x(1, 6, 4, 5), True), "k: expected an integer", raw=False),
     ),
 )
@@ -183,21 +171,18 @@ UPSAMPLE = OpSpec(
     differentiable=(0, 1),
     backward_args=_upsample_backward,
     bad=(
-        BadInput("weights_not_9_channels", lambda: (_x(1, 1, 3, 4), _x(1, 8, 6, 8)), "weights: expected 9 channels",
-                 messages_differ=SHAPE_FORMAT),
+        BadInput("weights_not_9_channels", lambda: (_x(1, 1, 3, 4), _x(1, 8, 6, 8)), "weights: expected 9 channels"),
         BadInput("not_an_integer_factor", lambda: (_x(1, 1, 3, 4), _x(1, 9, 7, 8)), "weights: expected spatial size"),
         BadInput("two_factors", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 12)), "weights: expected spatial size"),
-        BadInput("disp_channels", lambda: (_x(1, 2, 3, 4), _x(1, 9, 6, 8)), "disp: expected 1 channel",
-                 messages_differ=SHAPE_FORMAT),
-        BadInput("disp_rank", lambda: (_x(1, 3, 4), _x(1, 9, 6, 8)), "disp: expected a 4-D tensor",
-                 messages_differ=SHAPE_FORMAT),
-        BadInput("dtype_mismatch", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).double()), "weights: expected the same dtype",
-                 messages_differ=DTYPE_FORMAT),
+        BadInput("disp_channels", lambda: (_x(1, 2, 3, 4), _x(1, 9, 6, 8)), "disp: expected 1 channel"),
+        BadInput("disp_rank", lambda: (_x(1, 3, 4), _x(1, 9, 6, 8)), "disp: expected a 4-D tensor"),
+        BadInput("dtype_mismatch", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).double()),
+                 r"weights: expected the dtype of disp \(Float\), got Double"),
         BadInput("integer_dtype", lambda: (_x(1, 1, 3, 4).long(), _x(1, 9, 6, 8).long()),
-                 "disp: expected a floating-point tensor", messages_differ=DTYPE_FORMAT),
+                 "disp: expected a floating-point tensor"),
         BadInput("batch_mismatch", lambda: (_x(2, 1, 3, 4), _x(1, 9, 6, 8)), "weights: expected batch size 2"),
-        BadInput("device_mismatch", lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")), "weights: expected the (same )?device (of|as) disp",
-                 messages_differ=DEVICE_WORDING),
+        BadInput("device_mismatch", lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")),
+                 r"weights: expected the device of disp \(cpu\), got meta"),
     ),
 )
 
@@ -225,18 +210,16 @@ DEPTHWISE = OpSpec(
     large=(Sample("large", _dw((2, 16, 6, 9, 11), (3, 3, 3))),),
     gradcheck=False,  # a backward building block: not differentiable itself
     bad=(
-        BadInput("rank", lambda: (_v()[0], _v()[0], [3, 3, 3], [1, 1, 1]), "input: expected a 5-D tensor",
-                 messages_differ=SHAPE_FORMAT),
-        BadInput("grad_shape", lambda: (_v()[:, :2], _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the shape of input",
-                 messages_differ=SHAPE_FORMAT),
-        BadInput("grad_dtype", lambda: (_v().double(), _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the dtype of input",
-                 messages_differ=DTYPE_FORMAT),
-        BadInput("half", lambda: (_v().half(), _v().half(), [3, 3, 3], [1, 1, 1]), "input: expected float32 or float64",
-                 messages_differ=DTYPE_FORMAT),
+        BadInput("rank", lambda: (_v()[0], _v()[0], [3, 3, 3], [1, 1, 1]), "input: expected a 5-D tensor"),
+        BadInput("grad_shape", lambda: (_v()[:, :2], _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the shape of input"),
+        BadInput("grad_dtype", lambda: (_v().double(), _v(), [3, 3, 3], [1, 1, 1]),
+                 "grad: expected the dtype of input"),
+        BadInput("half", lambda: (_v().half(), _v().half(), [3, 3, 3], [1, 1, 1]),
+                 "input: expected float32 or float64"),
         BadInput("even_kernel", lambda: (_v(), _v(), [2, 3, 3], [1, 1, 1]), "kernel_size, padding: expected odd"),
         BadInput("not_same_padding", lambda: (_v(), _v(), [3, 3, 3], [0, 1, 1]), "kernel_size, padding: expected odd"),
         BadInput("integer_dtype", lambda: (_v(), _v().int(), [3, 3, 3], [1, 1, 1]),
-                 "input: expected a floating-point tensor", messages_differ=DTYPE_FORMAT),
+                 "input: expected a floating-point tensor"),
         BadInput("device_mismatch", lambda: (_v().to("meta"), _v(), [3, 3, 3], [1, 1, 1]),
                  "grad: expected the device of input"),
         BadInput("bare_int_kernel", lambda: (_v(), _v(), 3, [1, 1, 1]), "kernel_size, padding: expected 3 integers",
@@ -287,17 +270,14 @@ BATCH_NORM = OpSpec(
     backward_args=_bn_backward,
     bad=(
         BadInput("one_value_per_channel", lambda: (_b()[:1, :, :1, :1], None, None, 1e-5),
-                 "input: expected more than one value per channel", messages_differ=SHAPE_FORMAT),
+                 "input: expected more than one value per channel"),
         BadInput("one_dim", lambda: (_b().reshape(-1), None, None, 1e-5),
-                 r"input: expected a tensor \(N, C, ...\) of at least 2 dimensions", messages_differ=RANK_WORDING),
-        BadInput("weight_shape", lambda: (_b(), torch.ones(3), None, 1e-5), r"weight: expected shape \(4,\)",
-                 messages_differ=SHAPE_FORMAT),
+                 r"input: expected a tensor \(N, C, ...\) of at least 2 dimensions"),
+        BadInput("weight_shape", lambda: (_b(), torch.ones(3), None, 1e-5), r"weight: expected shape \(4,\)"),
         BadInput("bias_dtype", lambda: (_b(), torch.ones(4), torch.ones(4).double(), 1e-5),
-                 "bias: expected the dtype of input", messages_differ=DTYPE_FORMAT),
-        BadInput("negative_eps", lambda: (_b(), None, None, -1.0), "eps: expected a finite number >= 0",
-                 messages_differ=NUMBER_FORMAT),
-        BadInput("integer_dtype", lambda: (_b().long(), None, None, 1e-5), "input: expected a floating-point tensor",
-                 messages_differ=DTYPE_FORMAT),
+                 "bias: expected the dtype of input"),
+        BadInput("negative_eps", lambda: (_b(), None, None, -1.0), "eps: expected a finite number >= 0, got -1$"),
+        BadInput("integer_dtype", lambda: (_b().long(), None, None, 1e-5), "input: expected a floating-point tensor"),
         BadInput("weight_device", lambda: (_b(), torch.ones(4, device="meta"), None, 1e-5),
                  "weight: expected the device of input"),
         BadInput("nan_eps", lambda: (_b(), None, None, float("nan")), "eps: expected a finite number", raw=False),

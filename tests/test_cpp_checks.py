@@ -2,11 +2,12 @@
 message names the wrong argument, what it was compared with and what it got."""
 
 import re
+import warnings
 
 import pytest
 import torch
 
-from ghoststereo import ops
+from ghoststereo import _checks, ops, reference
 
 pytestmark = pytest.mark.skipif(not ops.has_fused(), reason="needs the compiled extension")
 G = torch.ops.ghoststereo
@@ -54,3 +55,49 @@ def test_the_other_kernels_use_the_same_wording():
     t = torch.randn(2, 3, 4, 4)
     raises("weight: expected the dtype of input (Float), got Double", G.batch_norm_train, t,
            torch.ones(3, dtype=torch.float64), None, 1e-5)
+
+
+def _every_plain_dtype():
+    for d in sorted({v for v in vars(torch).values() if isinstance(v, torch.dtype)}, key=str):
+        try:
+            with warnings.catch_warnings():  # complex32 and the quantized dtypes warn on creation
+                warnings.simplefilter("ignore")
+                t = torch.empty(1, 1, 1, 1, dtype=d)
+        except (RuntimeError, TypeError):  # dtypes that have no CPU storage
+            continue
+        if not t.is_quantized and d != torch.float32:
+            yield d, t
+
+
+def test_python_checks_name_every_dtype_as_the_cpp_checks_do():
+    """ghoststereo._checks prints c10's names, so the Python faces repeat the kernels' messages word for word."""
+    x = torch.zeros(1, 1, 1, 1)
+    names = 0
+    for d, t in _every_plain_dtype():
+        with pytest.raises(ValueError) as info:
+            G.gwc_volume(x, t, 1, 1)
+        got = str(info.value).splitlines()[0].rsplit("got ", 1)[1]
+        assert got == _checks.dtype_str(d), d
+        names += 1
+    assert names > 20
+
+
+@pytest.mark.parametrize("eps", [-1.0, -1e-5, -0.5, -123456789.0, -2.0 ** -40, float("-inf"), -3])
+def test_python_checks_print_numbers_as_the_cpp_checks_do(eps):
+    t = torch.randn(2, 3, 4)
+    with pytest.raises(ValueError) as cpp:
+        G.batch_norm_train(t, None, None, float(eps))
+    with pytest.raises(ValueError) as py:
+        reference.batch_norm_train(t, None, None, eps)
+    assert str(py.value) == str(cpp.value).splitlines()[0]
+
+
+@pytest.mark.parametrize("shape", [(72,), (), (1, 0, 3), (2, 3, 4, 5, 6)])
+def test_python_checks_print_shapes_as_the_cpp_checks_do(shape):
+    t = torch.zeros(shape)
+    with pytest.raises(ValueError) as cpp:
+        G.topk_regression(t, 1)
+    with pytest.raises(ValueError) as py:
+        reference.topk_regression(t, 1)
+    assert str(py.value) == str(cpp.value).splitlines()[0]
+    assert _checks.shape_str(shape) in str(py.value)

@@ -136,13 +136,7 @@ def test_bad_input_is_a_value_error_naming_the_argument(spec, bad):
             fn(*bad.make())
 
 
-def _messages_case(spec, bad):
-    marks = [pytest.mark.xfail(reason=f"{spec.name}: {bad.messages_differ} (to be unified in csrc/)", strict=True,
-                               raises=AssertionError)] if bad.messages_differ else []
-    return pytest.param(spec, bad, id=f"{spec.name}-{bad.id}", marks=marks)
-
-
-@pytest.mark.parametrize("spec,bad", [_messages_case(s, b) for s in SPECS for b in s.bad if b.raw])
+@pytest.mark.parametrize("spec,bad", _params(lambda s: [b for b in s.bad if b.raw]))
 def test_the_three_faces_give_the_same_message(spec, bad):
     messages = []
     for fn in (getattr(ops, spec.name), getattr(reference, spec.name), getattr(torch.ops.ghoststereo, spec.name)):
