@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["shape_str", "dtype_str", "number_str", "fail", "check_tensor", "check_float", "check_float32_or_64",
-           "check_dims", "check_same_dtype", "check_same_device", "check_same_shape", "FLOAT_DTYPES"]
+           "check_dims", "check_shape", "check_same_dtype", "check_same_device", "check_same_shape", "FLOAT_DTYPES"]
 
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
 
@@ -85,3 +85,9 @@ def check_same_device(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tens
 def check_same_shape(name: str, t: torch.Tensor, ref_name: str, ref: torch.Tensor) -> None:
     if t.shape != ref.shape:
         fail(f"{name}: expected the shape of {ref_name} {shape_str(ref.shape)}, got {shape_str(t.shape)}")
+
+
+def check_shape(name: str, t: torch.Tensor, expected, layout: str) -> None:
+    """layout names the dimensions, e.g. "(B, 1, H, W)", of the sizes in expected."""
+    if tuple(t.shape) != tuple(expected):
+        fail(f"{name}: expected shape {layout} = {shape_str(expected)}, got {shape_str(t.shape)}")

@@ -17,7 +17,8 @@ import torch
 import torch.nn.functional as F
 
 from ghoststereo._checks import (check_dims, check_float, check_float32_or_64, check_same_device,
-                                 check_same_dtype, check_same_shape, fail, number_str, shape_str)
+                                 check_same_dtype, check_same_shape, check_shape, fail, number_str,
+                                 shape_str)
 
 __all__ = [
     "gwc_volume",
@@ -204,8 +205,7 @@ def check_batch_norm_train_args(input, weight, bias, eps) -> None:
         if t is None:
             continue
         check_float(name, t)
-        if tuple(t.shape) != (input.shape[1],):
-            fail(f"{name}: expected shape ({input.shape[1]},) for {input.shape[1]} channels, got {shape_str(t.shape)}")
+        check_shape(name, t, (input.shape[1],), "(C,)")
         check_same_dtype(name, t, "input", input)
         check_same_device(name, t, "input", input)
     if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps < 0:

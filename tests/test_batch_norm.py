@@ -79,14 +79,14 @@ def test_mean_and_invstd_carry_no_gradient():
 def test_raw_op_checks_its_inputs():
     x, w, b = _inputs((2, 4, 3, 3), torch.float32, "contiguous")
     op, bop = torch.ops.ghoststereo.batch_norm_train, torch.ops.ghoststereo.batch_norm_train_backward
-    with pytest.raises(ValueError, match=r"weight: expected shape \(4,\)"):
+    with pytest.raises(ValueError, match=r"weight: expected shape \(C,\) = \[4\], got \[2\]"):
         op(x, w[:2], None, 1e-5)
     with pytest.raises(ValueError, match="input: expected float32 or float64"):
         op(x.half(), None, None, 1e-5)
     out, mean, invstd = op(x, w, b, 1e-5)
     with pytest.raises(ValueError, match="grad: expected the shape of input"):
         bop(out[:1], x, w, mean, invstd)
-    with pytest.raises(ValueError, match=r"invstd: expected shape \(4,\)"):
+    with pytest.raises(ValueError, match=r"invstd: expected shape \(C,\) = \[4\], got \[3\]"):
         bop(out, x, w, mean, invstd[:3])
 
 

@@ -280,8 +280,7 @@ void check_input(const at::Tensor& input) {
 
 void check_per_channel(const std::optional<at::Tensor>& t, const at::Tensor& input, const char* name) {
   if (!t.has_value() || !t->defined()) return;
-  TORCH_CHECK_VALUE(t->dim() == 1 && t->size(0) == input.size(1), name, ": expected shape (", input.size(1),
-                    ",) for ", input.size(1), " channels, got ", t->sizes());
+  check_shape(*t, name, {input.size(1)}, "(C,)");
   check_same_dtype(*t, name, input, "input");
   check_same_device(*t, name, input, "input");
 }
