@@ -1,6 +1,6 @@
 // Argument checks shared by the kernels. Every message has one form: "<argument>: expected <what>,
 // got <what it was>", with the argument that is wrong named first and the reference it is compared
-// with named in the expectation.
+// with named in the expectation. ghoststereo/_checks.py prints the same words for the Python faces.
 #pragma once
 
 #include "../ghoststereo.h"
