@@ -1,0 +1,76 @@
+"""Shared pieces of the adaptation measurements: the shifted synthetic scenes and the scores.
+
+Lab notebook, not the product: run from the repository root with PYTHONPATH set.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from PIL import Image, ImageFilter
+
+from ghoststereo import metrics
+from ghoststereo.data.synthetic import SyntheticStereo
+
+
+def shifted_textures(seed: int, n: int = 12, size: int = 192):
+    """Textures unlike the training bank: sums of oriented colour sinusoids over smooth colour noise,
+    with sparse dark speckle; float32 RGB in [0, 1]."""
+    rng = np.random.default_rng([seed, 77])
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    out = []
+    for _ in range(n):
+        img = np.zeros((size, size, 3), np.float32)
+        for _ in range(int(rng.integers(2, 5))):
+            th = rng.uniform(0, np.pi)
+            f = rng.uniform(0.02, 0.25)
+            phase = rng.uniform(0, 2 * np.pi)
+            wave = np.sin(2 * np.pi * f * (np.cos(th) * xx + np.sin(th) * yy) + phase)
+            img += wave[:, :, None] * rng.uniform(0.05, 0.25, size=3)[None, None]
+        coarse = rng.random((6, 6, 3)).astype(np.float32)
+        low = np.asarray(Image.fromarray((coarse * 255).astype(np.uint8)).resize((size, size), Image.BICUBIC),
+                         np.float32) / 255
+        img += low * rng.uniform(0.3, 0.8)
+        speck = rng.random((size, size)) < rng.uniform(0.0, 0.02)
+        img[speck] *= 0.3
+        img -= img.min()
+        img /= max(img.max(), 1e-6)
+        out.append(img.astype(np.float32))
+    return out
+
+
+def _camera(img: np.ndarray, rng, blur: float, gain: float, gamma: float, noise: float) -> np.ndarray:
+    im = Image.fromarray(img)
+    if blur > 0:
+        im = im.filter(ImageFilter.GaussianBlur(blur))
+    a = np.asarray(im, np.float32) / 255
+    a = np.clip(a * gain, 0, 1) ** gamma
+    a = a * 255 + rng.normal(0, noise, size=a.shape[:2] + (1,))
+    return np.clip(np.rint(a), 0, 255).astype(np.uint8)
+
+
+def shifted_scenes(n: int, size=(128, 256), max_disp: float = 64, seed: int = 1000):
+    """n scenes (left, right, gt): the generator with other textures, a lens blur on both views,
+    sensor noise and an exposure (gain, gamma) difference between the views."""
+    ds = SyntheticStereo(n, size=size, max_disp=max_disp, seed=seed, textures=shifted_textures(seed),
+                         photometric=False, num_layers=(2, 6))
+    rng = np.random.default_rng([seed, 5])
+    scenes = []
+    for i in range(n):
+        s = ds[i]
+        blur = rng.uniform(0.6, 1.4)
+        gl, gr = rng.uniform(0.85, 1.15), rng.uniform(0.65, 1.35)
+        ml, mr = np.exp(rng.normal(0, 0.15)), np.exp(rng.normal(0, 0.15))
+        nl, nr = rng.uniform(2, 6), rng.uniform(2, 6)
+        scenes.append((_camera(s["left"], rng, blur, gl, ml, nl), _camera(s["right"], rng, blur, gr, mr, nr),
+                       s["disp"].astype(np.float32)))
+    return scenes
+
+
+def scores(pred: np.ndarray, gt: np.ndarray) -> dict:
+    valid = np.isfinite(gt) & (gt > 0)
+    pred = np.asarray(pred, np.float32)
+    out = {"bad1": float(metrics.bad(pred, gt, valid, 1.0)), "bad2": float(metrics.bad(pred, gt, valid, 2.0)),
+           "epe": float(metrics.epe(pred, gt, valid))}
+    est = valid & np.isfinite(pred)
+    out["coverage"] = float(100 * est.sum() / max(valid.sum(), 1))
+    return out

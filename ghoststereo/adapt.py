@@ -1,0 +1,580 @@
+"""Self-supervised adaptation of the network to the user's own pairs, without ground truth.
+
+``adapt(model, pairs, AdaptConfig(...))`` fine-tunes a copy of ``model`` on random crops of the
+pairs with three terms (docs/ADAPT.md gives the method and the measurements behind each default):
+
+- photometric: the right image warped by the predicted disparity against the left (SSIM + L1),
+  on the pixels that have a match (inside the right image, not occluded by a nearer surface);
+- edge-aware smoothness of the disparity;
+- proxy labels: OpenCV SGBM's disparity where its uniqueness check and a left-right check
+  (``geometry.left_right_consistent``) keep it, under smooth-L1.
+
+Against the known collapse of long adaptation runs, a random set of pixel blocks is held out of the
+training loss; every ``eval_every`` steps the whole objective is measured on those pixels of the full
+pairs, and the weights with the lowest held-out loss (the start weights included) are returned, with
+an early stop after ``patience`` evaluations without improvement. Ground truth is never read.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+import numbers
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from ghoststereo import adapt_losses as L
+from ghoststereo.data.transforms import normalize
+from ghoststereo.losses import masked_smooth_l1
+from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE, GhostStereo
+
+__all__ = ["AdaptConfig", "adapt", "adapt_with_report", "filter_proxy", "proxy_labels", "PARTS",
+           "DEFAULT_STEPS", "adapting_method", "add_adapt_parser", "add_predict_arguments", "cmd_adapt"]
+
+# the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
+PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")
+DEFAULT_STEPS = 20
+
+
+@dataclass
+class AdaptConfig:
+    """Every choice of the adaptation; docs/ADAPT.md gives the measurement behind each default.
+
+    steps: optimiser steps (one crop per pair batch each).
+    lr: Adam learning rate.
+    photometric_weight, smoothness_weight, proxy_weight: loss weights.
+    ssim_alpha: share of (1 - SSIM) / 2 in the photometric error (the rest is L1).
+    smoothness_edge: edge sharpness gamma of exp(-gamma |dI|) (images in [0, 1]).
+    trainable: "all" or a tuple of parts from ``PARTS`` whose parameters adapt; the rest stays frozen.
+    freeze_bn_stats: keep the batch-norm running statistics (batch-norm layers run in eval mode).
+    crop: (h, w) of the random crops, rounded down to multiples of 32 and to the image.
+    batch: crops per step.
+    proxy: "sgbm" (OpenCV, needs the demo extra) or "none".
+    proxy_mode: SGBM mode ("sgbm", "3way", "hh").
+    proxy_max_disp: SGBM search range in px; None = from the unadapted network's disparity (its 99.5th
+        percentile x 1.25, rounded up to 16).
+    proxy_block: SGBM block size.
+    proxy_uniqueness: SGBM uniquenessRatio (%).
+    proxy_lr_tau: left-right check threshold in px for keeping a proxy pixel.
+    holdout_fraction: share of 32 x 32 pixel blocks held out of training for the model selection.
+    eval_every: steps between held-out evaluations (0: none; the last weights are returned).
+    patience: stop after this many evaluations without a lower held-out loss (0: never stop early).
+    max_grad_norm: gradient clipping (0: none).
+    seed: crops and held-out blocks are a pure function of it.
+    """
+
+    steps: int = DEFAULT_STEPS
+    lr: float = 1e-4
+    photometric_weight: float = 1.0
+    smoothness_weight: float = 0.02
+    proxy_weight: float = 0.1
+    ssim_alpha: float = 0.85
+    smoothness_edge: float = 10.0
+    trainable: Any = ("decoder", "descriptor", "cve", "cva", "head")
+    freeze_bn_stats: bool = True
+    crop: Tuple[int, int] = (256, 512)
+    batch: int = 1
+    proxy: str = "sgbm"
+    proxy_mode: str = "3way"
+    proxy_max_disp: Optional[int] = None
+    proxy_block: int = 5
+    proxy_uniqueness: int = 10
+    proxy_lr_tau: float = 1.0
+    holdout_fraction: float = 0.1
+    eval_every: int = 10
+    patience: int = 2
+    max_grad_norm: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        def integer(name, low):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+            setattr(self, name, int(v))
+
+        def real(name, low, high=math.inf, low_open=False):
+            v = getattr(self, name)
+            ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) \
+                and (v > low if low_open else v >= low) and v <= high
+            if not ok:
+                raise ValueError(f"{name}: expected a number {'>' if low_open else '>='} {low}"
+                                 + (f" and <= {high}" if high != math.inf else "") + f", got {v!r}")
+            setattr(self, name, float(v))
+
+        integer("steps", 1)
+        integer("batch", 1)
+        integer("proxy_block", 1)
+        integer("proxy_uniqueness", 0)
+        integer("eval_every", 0)
+        integer("patience", 0)
+        integer("seed", 0)
+        real("lr", 0, low_open=True)
+        for name in ("photometric_weight", "smoothness_weight", "proxy_weight", "smoothness_edge",
+                     "proxy_lr_tau", "max_grad_norm"):
+            real(name, 0)
+        real("ssim_alpha", 0, 1)
+        real("holdout_fraction", 0, 0.5)
+        if self.photometric_weight == 0 and self.proxy_weight == 0:
+            raise ValueError("photometric_weight, proxy_weight: expected at least one above 0 (smoothness alone "
+                             "is lowest for a flat map)")
+        if self.proxy_block % 2 == 0:
+            raise ValueError(f"proxy_block: expected an odd integer, got {self.proxy_block}")
+        if self.trainable != "all":
+            if isinstance(self.trainable, str) or not isinstance(self.trainable, (list, tuple)) or not self.trainable:
+                raise ValueError(f"trainable: expected 'all' or a non-empty list of parts from {PARTS}, "
+                                 f"got {self.trainable!r}")
+            bad = [p for p in self.trainable if p not in PARTS]
+            if bad:
+                raise ValueError(f"trainable: unknown part {bad[0]!r}, expected parts from {PARTS}")
+            self.trainable = tuple(self.trainable)
+        if not isinstance(self.freeze_bn_stats, bool):
+            raise ValueError(f"freeze_bn_stats: expected a bool, got {self.freeze_bn_stats!r}")
+        if not isinstance(self.crop, (list, tuple)) or len(self.crop) != 2 or not all(
+                isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= SIZE_MULTIPLE for c in self.crop):
+            raise ValueError(f"crop: expected (h, w), both integers >= {SIZE_MULTIPLE}, got {self.crop!r}")
+        self.crop = (int(self.crop[0]), int(self.crop[1]))
+        if self.proxy not in ("sgbm", "none"):
+            raise ValueError(f"proxy: expected 'sgbm' or 'none', got {self.proxy!r}")
+        if self.proxy == "none" and self.photometric_weight == 0:
+            raise ValueError("proxy: 'none' with photometric_weight 0 leaves nothing to learn from")
+        from ghoststereo.classical import SGBM_MODES
+
+        if self.proxy_mode not in SGBM_MODES:
+            raise ValueError(f"proxy_mode: expected one of {SGBM_MODES}, got {self.proxy_mode!r}")
+        if self.proxy_max_disp is not None:
+            integer("proxy_max_disp", 1)
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["crop"] = list(self.crop)
+        d["trainable"] = self.trainable if self.trainable == "all" else list(self.trainable)
+        return d
+
+
+# ---- proxy labels ------------------------------------------------------------------------------
+
+def filter_proxy(disp_left: np.ndarray, disp_right: np.ndarray, lr_tau: float = 1.0,
+                 max_disp: Optional[float] = None) -> np.ndarray:
+    """The proxy labels kept from a classical matcher's two views: ``disp_left`` where it is finite,
+    above 0 (and below ``max_disp`` when given) and agrees with ``disp_right`` (right-referenced) within
+    ``lr_tau`` px at its match; +inf elsewhere. float32 H x W."""
+    from ghoststereo import geometry
+
+    dl = np.asarray(disp_left, dtype=np.float32)
+    keep = geometry.left_right_consistent(dl, disp_right, lr_tau) & np.isfinite(dl) & (dl > 0)
+    if max_disp is not None:
+        keep &= dl < max_disp
+    return np.where(keep, dl, np.float32(np.inf)).astype(np.float32)
+
+
+def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp: int) -> np.ndarray:
+    """SGBM on the pair and on its mirrored, swapped copy (the right view's disparity), then
+    :func:`filter_proxy`; all +inf when the image is too narrow for any search."""
+    from ghoststereo import classical
+
+    w = left.shape[1]
+    num = min(int(math.ceil(max_disp / 16.0)) * 16, (w - 1) // 16 * 16)
+    if num < 16:
+        return np.full(left.shape[:2], np.inf, np.float32)
+    kw = dict(max_disp=num, block_size=cfg.proxy_block, mode=cfg.proxy_mode, uniqueness=cfg.proxy_uniqueness)
+    dl = classical.sgbm(left, right, **kw)
+    # the mirrored run's unsearched left border would be the right view's last columns: replicate
+    # columns there instead and crop them off
+    pad = ((0, 0), (num, 0), (0, 0))[:left.ndim]
+    ml = np.ascontiguousarray(np.pad(right[:, ::-1], pad, mode="edge"))
+    mr = np.ascontiguousarray(np.pad(left[:, ::-1], pad, mode="edge"))
+    dr = classical.sgbm(ml, mr, **kw)[:, num:][:, ::-1]
+    return filter_proxy(dl, dr, cfg.proxy_lr_tau, max_disp=num)
+
+
+def _auto_proxy_range(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> int:
+    # the search range of the classical matcher from the network's own guess: no ground truth involved
+    d = model.infer(left, right)
+    top = float(np.percentile(d[np.isfinite(d)], 99.5)) if np.isfinite(d).any() else 64.0
+    return int(math.ceil(max(16.0, 1.25 * top) / 16.0)) * 16
+
+
+# ---- pairs -------------------------------------------------------------------------------------
+
+def _rgb(img, name: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        raise ValueError(f"{name}: expected a uint8 image, got {a.dtype}")
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    elif a.ndim == 3 and a.shape[2] in (1, 3, 4):
+        a = np.repeat(a, 3, axis=2) if a.shape[2] == 1 else a[:, :, :3]
+    else:
+        raise ValueError(f"{name}: expected an HxW or HxWx3 uint8 array, got shape {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+@dataclass
+class _Pair:
+    left01: torch.Tensor  # (1, 3, Hp, Wp) in [0, 1], replicate-padded bottom and right
+    right01: torch.Tensor
+    left_n: torch.Tensor  # ImageNet-normalised
+    right_n: torch.Tensor
+    real: torch.Tensor  # (1, Hp, Wp) bool, the image's own pixels
+    holdout: torch.Tensor  # (1, Hp, Wp) bool
+    proxy: torch.Tensor  # (1, Hp, Wp) float, +inf = no label
+    size: Tuple[int, int]
+    proxy_range: int = 0
+    proxy_coverage: float = 0.0
+
+
+def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
+    l, r = _rgb(left, f"pairs[{index}] left"), _rgb(right, f"pairs[{index}] right")
+    if l.shape != r.shape:
+        raise ValueError(f"pairs[{index}]: right {r.shape[1]}x{r.shape[0]} differs from left {l.shape[1]}x{l.shape[0]}; "
+                         "a rectified pair needs equal sizes")
+    h, w = l.shape[:2]
+    hp, wp = -(-h // SIZE_MULTIPLE) * SIZE_MULTIPLE, -(-w // SIZE_MULTIPLE) * SIZE_MULTIPLE
+
+    def tensor(a):
+        t = torch.from_numpy(a).permute(2, 0, 1).float().div_(255)[None]
+        return torch.nn.functional.pad(t, (0, wp - w, 0, hp - h), mode="replicate").to(device)
+
+    l01, r01 = tensor(l), tensor(r)
+    real = torch.zeros(1, hp, wp, dtype=torch.bool, device=device)
+    real[:, :h, :w] = True
+    bh, bw = -(-hp // 32), -(-wp // 32)
+    blocks = rng.random((bh, bw)) < cfg.holdout_fraction
+    hold = torch.from_numpy(np.kron(blocks, np.ones((32, 32), bool))[:hp, :wp].copy())[None].to(device)
+    proxy = np.full((hp, wp), np.inf, np.float32)
+    rng_used, coverage = 0, 0.0
+    if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
+        rng_used = cfg.proxy_max_disp or _auto_proxy_range(model, l, r)
+        rng_used = min(rng_used, model.config.max_disp)
+        p = proxy_labels(l, r, cfg, rng_used)
+        proxy[:h, :w] = p
+        coverage = float(np.isfinite(p).mean())
+    return _Pair(l01, r01, normalize(l01), normalize(r01), real, hold,
+                 torch.from_numpy(proxy)[None].to(device), (h, w), rng_used, coverage)
+
+
+# ---- the loop ----------------------------------------------------------------------------------
+
+def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int, left_n, right_n, keep, proxy):
+    """Loss terms on one batch; ``right01_rows`` is the right image's full-width rows of the crop."""
+    out = net(left_n, right_n)
+    disp = out[0] if isinstance(out, tuple) else out
+    warped, inside = L.warp_right(right01_rows, disp, x_offset=x0)
+    occluded = L.occlusion_mask(disp.detach())
+    photo_mask = keep & inside & ~occluded
+    terms = {}
+    terms["photo"] = L.masked_mean(L.photometric_error(left01, warped, cfg.ssim_alpha), photo_mask)
+    terms["smooth"] = L.smoothness(disp, left01, cfg.smoothness_edge, mask=keep)
+    pm = keep & torch.isfinite(proxy)
+    terms["proxy"] = masked_smooth_l1(disp, torch.where(pm, proxy, torch.zeros_like(proxy)), pm)
+    total = (cfg.photometric_weight * terms["photo"] + cfg.smoothness_weight * terms["smooth"]
+             + cfg.proxy_weight * terms["proxy"])
+    return total, terms
+
+
+def _set_mode(net: GhostStereo, cfg: AdaptConfig) -> None:
+    net.train()
+    if cfg.freeze_bn_stats:
+        for m in net.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
+
+
+@torch.no_grad()
+def _held_out(net: GhostStereo, cfg: AdaptConfig, pairs: Sequence[_Pair]) -> float:
+    net.eval()
+    total = 0.0
+    for p in pairs:
+        loss, _ = _objective(net, cfg, p.left01, p.right01, 0, p.left_n, p.right_n, p.real & p.holdout, p.proxy)
+        total += float(loss)
+    _set_mode(net, cfg)
+    return total / max(len(pairs), 1)
+
+
+def _hardware() -> Dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), cpu)
+    except OSError:
+        pass
+    from ghoststereo import ops
+
+    return {"cpu": cpu, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
+            "fused_ops": ops.has_fused(), "python": platform.python_version()}
+
+
+def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[AdaptConfig] = None,
+                      progress: bool = False, max_val_pairs: int = 4,
+                      callback=None) -> Tuple[GhostStereo, Dict[str, Any]]:
+    """:func:`adapt`, also returning a report: losses per step, held-out losses, selected step, times.
+
+    ``callback(step, net, held_out, measure)``, when given, runs after every step on the network being
+    adapted (``held_out``: that step's held-out loss or None; ``measure()`` computes it); it must not
+    change ``net``.
+    """
+    cfg = AdaptConfig() if config is None else config
+    if not isinstance(cfg, AdaptConfig):
+        raise ValueError(f"config: expected an AdaptConfig, got {type(cfg).__name__}")
+    if not isinstance(model, GhostStereo):
+        raise ValueError(f"model: expected a GhostStereo, got {type(model).__name__}")
+    t_start = time.perf_counter()
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("pairs: expected at least one (left, right) pair")
+    for i, p in enumerate(pairs):
+        if not isinstance(p, (tuple, list)) or len(p) != 2:
+            raise ValueError(f"pairs[{i}]: expected a (left, right) pair of images, got {type(p).__name__}")
+    device = next(model.parameters()).device
+    net = copy.deepcopy(model)
+    net.eval()
+    rng = np.random.default_rng(cfg.seed)
+    prepared = [_prepare(net, l, r, cfg, rng, device, i) for i, (l, r) in enumerate(pairs)]
+    t_prep = time.perf_counter() - t_start
+
+    for p in net.parameters():
+        p.requires_grad_(False)
+    parts = PARTS if cfg.trainable == "all" else cfg.trainable
+    params = [p for name in parts for p in getattr(net, name).parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
+    opt = torch.optim.Adam(params, lr=cfg.lr, fused=fused or None)
+    _set_mode(net, cfg)
+
+    val_pairs = prepared[:max_val_pairs]
+    evaluate = cfg.eval_every > 0 and cfg.holdout_fraction > 0
+    history: List[Dict[str, float]] = []
+    validation: List[Dict[str, float]] = []
+    best_state, best_val, best_step, since_best = None, math.inf, 0, 0
+    if evaluate:
+        best_val = _held_out(net, cfg, val_pairs)
+        validation.append({"step": 0, "held_out": best_val})
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, desc="adapt", unit="step", file=sys.stderr, leave=False)
+    step_times = []
+    stopped_early = False
+    order = rng.permutation(len(prepared))
+    try:
+        for step in range(1, cfg.steps + 1):
+            t0 = time.perf_counter()
+            picks = [prepared[order[(step * cfg.batch + k) % len(prepared)]] for k in range(cfg.batch)]
+            # one crop size per batch: the largest that fits every pair picked
+            ch = min([cfg.crop[0]] + [p.left01.shape[2] for p in picks]) // SIZE_MULTIPLE * SIZE_MULTIPLE
+            cw = min([cfg.crop[1]] + [p.left01.shape[3] for p in picks]) // SIZE_MULTIPLE * SIZE_MULTIPLE
+            crops = []
+            for p in picks:
+                y0 = int(rng.integers(0, p.left01.shape[2] - ch + 1))
+                x0 = int(rng.integers(0, p.left01.shape[3] - cw + 1))
+                crops.append((p, y0, x0))
+            opt.zero_grad(set_to_none=True)
+            total = 0.0
+            terms_sum = {"photo": 0.0, "smooth": 0.0, "proxy": 0.0}
+            for p, y0, x0 in crops:  # one crop at a time: different x0 need their own right rows
+                ys, xs = slice(y0, y0 + ch), slice(x0, x0 + cw)
+                keep = (p.real & ~p.holdout)[:, ys, xs]
+                loss, terms = _objective(net, cfg, p.left01[:, :, ys, xs], p.right01[:, :, ys, :], x0,
+                                         p.left_n[:, :, ys, xs], p.right_n[:, :, ys, xs], keep, p.proxy[:, ys, xs])
+                (loss / cfg.batch).backward()
+                total += float(loss.detach()) / cfg.batch
+                for k in terms_sum:
+                    terms_sum[k] += float(terms[k]) / cfg.batch
+            if cfg.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            opt.step()
+            step_times.append(time.perf_counter() - t0)
+            history.append({"step": step, "loss": total, **terms_sum})
+            post = {"loss": f"{total:.4f}", "photo": f"{terms_sum['photo']:.4f}", "proxy": f"{terms_sum['proxy']:.3f}"}
+            val = None
+            if evaluate and (step % cfg.eval_every == 0 or step == cfg.steps):
+                val = _held_out(net, cfg, val_pairs)
+                validation.append({"step": step, "held_out": val})
+                if val < best_val:
+                    best_val, best_step, since_best = val, step, 0
+                    best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                else:
+                    since_best += 1
+                post["held_out"] = f"{val:.4f}"
+            if callback is not None:
+                callback(step, net, val, lambda: _held_out(net, cfg, val_pairs))
+            if bar is not None:
+                bar.set_postfix(post, refresh=False)
+                bar.update(1)
+            if evaluate and cfg.patience and since_best >= cfg.patience:
+                stopped_early = True
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    if evaluate:
+        if best_state is None:  # no evaluation beat the start: return the start weights
+            net.load_state_dict(model.state_dict())
+        else:
+            net.load_state_dict(best_state)
+    else:
+        best_step = len(history)
+    for p in net.parameters():
+        p.requires_grad_(True)
+    net.eval()
+    report = {
+        "steps_run": len(history), "selected_step": best_step, "stopped_early": stopped_early,
+        "held_out_best": None if not evaluate else best_val,
+        "seconds_total": time.perf_counter() - t_start, "seconds_prepare": t_prep,
+        "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0,
+        "losses": history, "validation": validation,
+        "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
+        "sizes": [list(p.size) for p in prepared], "hardware": _hardware(), "config": cfg.to_dict(),
+    }
+    return net, report
+
+
+def adapt(model: GhostStereo, pairs: Iterable, config: Optional[AdaptConfig] = None,
+          progress: bool = False) -> GhostStereo:
+    """A new GhostStereo (eval mode) adapted to ``pairs``: an iterable of (left, right) uint8 HxWx3 or
+    HxW arrays. ``model`` is left untouched; no ground truth is read. See the module doc."""
+    return adapt_with_report(model, pairs, config, progress=progress)[0]
+
+
+# ---- predict --adapt ---------------------------------------------------------------------------
+
+def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True, **method_kw):
+    """A ``predict.Method`` that adapts a fresh copy of ``model`` to each pair before predicting it
+    (nothing carries from one pair to the next)."""
+    from ghoststereo import predict
+
+    base = predict.ghoststereo_method(model, **method_kw)
+
+    def fn(left, right):
+        adapted = adapt(model, [(left, right)], cfg, progress=progress)
+        return predict.ghoststereo_method(adapted, **method_kw).fn(left, right)
+
+    note = (f"adapt: {cfg.steps} self-supervised steps on each pair before predicting it (photometric + "
+            f"smoothness + {'SGBM proxy' if cfg.proxy == 'sgbm' and cfg.proxy_weight > 0 else 'no proxy'}), "
+            "from the given weights every time")
+    return predict.Method(base.name + f" adapted {cfg.steps} steps", fn, base.max_disp, base.notes + [note])
+
+
+def add_predict_arguments(parser) -> None:
+    from ghoststereo._cli_util import positive_int
+
+    parser.add_argument("--adapt", type=positive_int, nargs="?", const=DEFAULT_STEPS, metavar="N",
+                        help=f"adapt the network to each pair for N self-supervised steps before predicting it "
+                             f"(default N {DEFAULT_STEPS}; no ground truth; see docs/ADAPT.md)")
+
+
+# ---- ghoststereo adapt -------------------------------------------------------------------------
+
+def _crop_arg(text: str):
+    import argparse
+
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 256x512, got {text!r}") from None
+    if h < SIZE_MULTIPLE or w < SIZE_MULTIPLE:
+        raise argparse.ArgumentTypeError(f"expected both sides >= {SIZE_MULTIPLE}, got {text!r}")
+    return (h, w)
+
+
+def add_adapt_parser(sub) -> None:
+    from ghoststereo._cli_util import non_negative_float, non_negative_int, positive_int
+
+    d = AdaptConfig()
+    ad = sub.add_parser("adapt", help="adapt the network to your own pairs without ground truth, write the weights",
+                        description="Self-supervised adaptation (photometric + smoothness + SGBM proxy labels) on "
+                                    "pairs given as for predict: two files, two folders, two glob patterns or --list. "
+                                    "Writes weights for predict --checkpoint and a provenance JSON beside them.")
+    ad.add_argument("left", nargs="?", metavar="LEFT")
+    ad.add_argument("right", nargs="?", metavar="RIGHT")
+    ad.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
+    ad.add_argument("-o", "--output", required=True, metavar="FILE", help="output .safetensors file")
+    ad.add_argument("--checkpoint", metavar="FILE", help="start weights (default: the shipped weights)")
+    ad.add_argument("--steps", type=positive_int, default=d.steps, metavar="N", help=f"optimiser steps (default {d.steps})")
+    ad.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
+    ad.add_argument("--proxy-weight", type=non_negative_float, default=d.proxy_weight,
+                    help=f"weight of the SGBM proxy labels (default {d.proxy_weight:g}; 0 = photometric only)")
+    ad.add_argument("--photometric-weight", type=non_negative_float, default=d.photometric_weight)
+    ad.add_argument("--smoothness-weight", type=non_negative_float, default=d.smoothness_weight)
+    ad.add_argument("--trainable", default=",".join(d.trainable), metavar="PARTS",
+                    help=f"'all' or comma-separated parts of {','.join(PARTS)} (default {','.join(d.trainable)})")
+    ad.add_argument("--crop", type=_crop_arg, default=d.crop, metavar="HxW",
+                    help=f"random crop size (default {d.crop[0]}x{d.crop[1]})")
+    ad.add_argument("--eval-every", type=non_negative_int, default=d.eval_every, metavar="N",
+                    help=f"steps between held-out evaluations for the model selection (default {d.eval_every}; 0 off)")
+    ad.add_argument("--seed", type=non_negative_int, default=d.seed)
+    ad.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    ad.add_argument("--threads", type=positive_int, metavar="N", help="CPU threads for torch")
+    ad.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def cmd_adapt(args) -> int:
+    from ghoststereo import predict
+    from ghoststereo.data import io
+    from ghoststereo.models import save_model
+
+    out = Path(args.output)
+    if out.suffix != ".safetensors":
+        raise ValueError(f"output: expected a .safetensors file name, got {args.output}")
+    if out.exists() and out.is_dir():
+        raise ValueError(f"output: {out} is a folder; expected a .safetensors file name")
+    trainable = "all" if args.trainable.strip() == "all" else tuple(s.strip() for s in args.trainable.split(",") if s.strip())
+    cfg = AdaptConfig(steps=args.steps, lr=args.lr, proxy_weight=args.proxy_weight,
+                      photometric_weight=args.photometric_weight, smoothness_weight=args.smoothness_weight,
+                      trainable=trainable, crop=args.crop, eval_every=args.eval_every, seed=args.seed)
+    pairs = predict.discover_pairs(args.left, args.right, args.list)
+    predict.precheck_pairs(pairs)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    start = args.checkpoint if args.checkpoint is not None else predict.default_checkpoint_path()
+    if start is None:
+        raise ValueError("checkpoint: no shipped weights in this installation; pass --checkpoint FILE")
+    model = predict.build_model(str(start), None, args.device)
+    images = []
+    for lp, rp in pairs:
+        images.append((predict._read(io, lp, "left"), predict._read(io, rp, "right")))
+    t0 = time.perf_counter()
+    adapted, report = adapt_with_report(model, images, cfg, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_model(adapted, out)
+    provenance = {
+        "format": "ghoststereo-adapt-v1",
+        "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "start_weights": {"path": str(start), "sha256": _sha256(start)},
+        "weights": {"path": str(out), "sha256": _sha256(out)},
+        "pairs": [{"left": str(lp), "right": str(rp), "left_sha256": _sha256(lp), "right_sha256": _sha256(rp),
+                   "width": s[1], "height": s[0]} for (lp, rp), s in zip(pairs, report["sizes"])],
+        "settings": cfg.to_dict(), "steps": cfg.steps, "steps_run": report["steps_run"],
+        "selected_step": report["selected_step"], "stopped_early": report["stopped_early"],
+        "wall_seconds": wall, "seconds_per_step": report["seconds_per_step"], "hardware": report["hardware"],
+        "proxy": report["proxy"], "losses": report["losses"], "held_out": report["validation"],
+    }
+    prov_path = out.with_suffix(".json")
+    prov_path.write_text(json.dumps(provenance, indent=1))
+    print(f"adapted on {len(pairs)} pair(s): {report['steps_run']} steps in {wall:.1f} s, kept the weights of step "
+          f"{report['selected_step']} (lowest held-out loss); wrote {out} and {prov_path}", file=sys.stderr)
+    return 0
