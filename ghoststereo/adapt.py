@@ -40,12 +40,10 @@ from ghoststereo.data.transforms import normalize
 from ghoststereo.losses import masked_smooth_l1
 from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE, GhostStereo
 
-__all__ = ["AdaptConfig", "adapt", "adapt_with_report", "filter_proxy", "proxy_labels", "PARTS",
-           "DEFAULT_STEPS", "adapting_method", "add_adapt_parser", "add_predict_arguments", "cmd_adapt"]
+from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
 
-# the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
-PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")
-DEFAULT_STEPS = 20
+__all__ = ["AdaptConfig", "adapt", "adapt_with_report", "filter_proxy", "proxy_labels", "PARTS",
+           "DEFAULT_STEPS", "adapting_method", "cmd_adapt"]
 
 
 @dataclass
@@ -322,9 +320,9 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
                       callback=None) -> Tuple[GhostStereo, Dict[str, Any]]:
     """:func:`adapt`, also returning a report: losses per step, held-out losses, selected step, times.
 
-    ``callback(step, net, held_out, measure)``, when given, runs after every step on the network being
-    adapted (``held_out``: that step's held-out loss or None; ``measure()`` computes it); it must not
-    change ``net``.
+    ``callback(step, net, held_out, measure)``, when given, runs before the first step (step 0) and after
+    every step on the network being adapted (``held_out``: that step's held-out loss or None;
+    ``measure()`` computes it); it must not change ``net``.
     """
     cfg = AdaptConfig() if config is None else config
     if not isinstance(cfg, AdaptConfig):
@@ -363,6 +361,8 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
     if evaluate:
         best_val = _held_out(net, cfg, val_pairs)
         validation.append({"step": 0, "held_out": best_val})
+    if callback is not None:
+        callback(0, net, best_val if evaluate else None, lambda: _held_out(net, cfg, val_pairs))
     bar = None
     if progress:
         from tqdm import tqdm
@@ -394,7 +394,7 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
                 (loss / cfg.batch).backward()
                 total += float(loss.detach()) / cfg.batch
                 for k in terms_sum:
-                    terms_sum[k] += float(terms[k]) / cfg.batch
+                    terms_sum[k] += float(terms[k].detach()) / cfg.batch
             if cfg.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             opt.step()
@@ -470,58 +470,7 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
     return predict.Method(base.name + f" adapted {cfg.steps} steps", fn, base.max_disp, base.notes + [note])
 
 
-def add_predict_arguments(parser) -> None:
-    from ghoststereo._cli_util import positive_int
-
-    parser.add_argument("--adapt", type=positive_int, nargs="?", const=DEFAULT_STEPS, metavar="N",
-                        help=f"adapt the network to each pair for N self-supervised steps before predicting it "
-                             f"(default N {DEFAULT_STEPS}; no ground truth; see docs/ADAPT.md)")
-
-
 # ---- ghoststereo adapt -------------------------------------------------------------------------
-
-def _crop_arg(text: str):
-    import argparse
-
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 256x512, got {text!r}") from None
-    if h < SIZE_MULTIPLE or w < SIZE_MULTIPLE:
-        raise argparse.ArgumentTypeError(f"expected both sides >= {SIZE_MULTIPLE}, got {text!r}")
-    return (h, w)
-
-
-def add_adapt_parser(sub) -> None:
-    from ghoststereo._cli_util import non_negative_float, non_negative_int, positive_int
-
-    d = AdaptConfig()
-    ad = sub.add_parser("adapt", help="adapt the network to your own pairs without ground truth, write the weights",
-                        description="Self-supervised adaptation (photometric + smoothness + SGBM proxy labels) on "
-                                    "pairs given as for predict: two files, two folders, two glob patterns or --list. "
-                                    "Writes weights for predict --checkpoint and a provenance JSON beside them.")
-    ad.add_argument("left", nargs="?", metavar="LEFT")
-    ad.add_argument("right", nargs="?", metavar="RIGHT")
-    ad.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
-    ad.add_argument("-o", "--output", required=True, metavar="FILE", help="output .safetensors file")
-    ad.add_argument("--checkpoint", metavar="FILE", help="start weights (default: the shipped weights)")
-    ad.add_argument("--steps", type=positive_int, default=d.steps, metavar="N", help=f"optimiser steps (default {d.steps})")
-    ad.add_argument("--lr", type=float, default=d.lr, help=f"learning rate (default {d.lr:g})")
-    ad.add_argument("--proxy-weight", type=non_negative_float, default=d.proxy_weight,
-                    help=f"weight of the SGBM proxy labels (default {d.proxy_weight:g}; 0 = photometric only)")
-    ad.add_argument("--photometric-weight", type=non_negative_float, default=d.photometric_weight)
-    ad.add_argument("--smoothness-weight", type=non_negative_float, default=d.smoothness_weight)
-    ad.add_argument("--trainable", default=",".join(d.trainable), metavar="PARTS",
-                    help=f"'all' or comma-separated parts of {','.join(PARTS)} (default {','.join(d.trainable)})")
-    ad.add_argument("--crop", type=_crop_arg, default=d.crop, metavar="HxW",
-                    help=f"random crop size (default {d.crop[0]}x{d.crop[1]})")
-    ad.add_argument("--eval-every", type=non_negative_int, default=d.eval_every, metavar="N",
-                    help=f"steps between held-out evaluations for the model selection (default {d.eval_every}; 0 off)")
-    ad.add_argument("--seed", type=non_negative_int, default=d.seed)
-    ad.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-    ad.add_argument("--threads", type=positive_int, metavar="N", help="CPU threads for torch")
-    ad.add_argument("--no-progress", action="store_true", help="no progress bar")
-
 
 def _sha256(path) -> str:
     h = hashlib.sha256()
@@ -541,10 +490,12 @@ def cmd_adapt(args) -> int:
         raise ValueError(f"output: expected a .safetensors file name, got {args.output}")
     if out.exists() and out.is_dir():
         raise ValueError(f"output: {out} is a folder; expected a .safetensors file name")
-    trainable = "all" if args.trainable.strip() == "all" else tuple(s.strip() for s in args.trainable.split(",") if s.strip())
-    cfg = AdaptConfig(steps=args.steps, lr=args.lr, proxy_weight=args.proxy_weight,
-                      photometric_weight=args.photometric_weight, smoothness_weight=args.smoothness_weight,
-                      trainable=trainable, crop=args.crop, eval_every=args.eval_every, seed=args.seed)
+    given = {k: getattr(args, k) for k in ("steps", "lr", "proxy_weight", "photometric_weight", "smoothness_weight",
+                                           "crop", "eval_every", "seed") if getattr(args, k) is not None}
+    if args.trainable is not None:
+        given["trainable"] = "all" if args.trainable.strip() == "all" else tuple(
+            s.strip() for s in args.trainable.split(",") if s.strip())
+    cfg = AdaptConfig(**given)
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     predict.precheck_pairs(pairs)
     if args.threads:

@@ -90,6 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--ply", action="store_true", help="also write NAME.ply (x y z red green blue), needs a calibration")
     pr.add_argument("--ply-ascii", action="store_true", help="write the PLY as ASCII instead of binary little-endian")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
+    from ghoststereo import adapt_cli as _adapt  # the adaptation's flags, kept beside it
+
+    _adapt.add_predict_arguments(pr)
 
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
@@ -127,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--checkpoint", metavar="FILE", help="weights to export (default: the shipped weights; untrained, seeded, when none are shipped)")
     ex.add_argument("--max-disp", type=_positive_int, metavar="N", help="disparity range, a multiple of 32 (default 192; a checkpoint's can be narrowed, not widened)")
     ex.add_argument("--opset", type=_positive_int, default=17, help="ONNX opset (default 17)")
+
+    _adapt.add_adapt_parser(sub)
 
     sub.add_parser("train", help="train (options: ghoststereo train --help)", add_help=False)
     sub.add_parser("evaluate", help="evaluate on a benchmark (options: ghoststereo evaluate --help)", add_help=False)
@@ -182,7 +187,17 @@ def _cmd_predict(args) -> int:
             raise ValueError("bf16: --method sgbm has no bfloat16 mode (it is the network's option)")
         if args.min_confidence is not None:
             raise ValueError("min_confidence: --method sgbm has no confidence (it is the network's option)")
+        if args.adapt is not None:
+            raise ValueError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
         method = predict.sgbm_method(args.max_disp)
+        for note in method.notes:
+            print(note, file=sys.stderr)
+    elif args.adapt is not None:
+        from ghoststereo import adapt
+
+        method = adapt.adapting_method(predict.build_model(args.checkpoint, args.max_disp, args.device),
+                                       adapt.AdaptConfig(steps=args.adapt), progress=not args.no_progress,
+                                       bf16=args.bf16, min_confidence=args.min_confidence)
         for note in method.notes:
             print(note, file=sys.stderr)
     else:
@@ -251,7 +266,12 @@ def _dispatch(argv: List[str]) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help(sys.stdout)
-        raise UsageError("ghoststereo: expected a command (predict, demo, bench, export, train, evaluate)")
+        raise UsageError("ghoststereo: expected a command (predict, adapt, demo, bench, export, train, evaluate)")
+    if args.command == "adapt":
+        from ghoststereo import adapt
+
+        _set_threads(args.threads)
+        return adapt.cmd_adapt(args)
     return {"predict": _cmd_predict, "demo": _cmd_demo, "bench": _cmd_bench, "export": _cmd_export}[args.command](args)
 
 

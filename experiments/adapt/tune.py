@@ -22,8 +22,11 @@ CANDIDATES = {
     "proxy0.1": dict(proxy_weight=0.1),
     "proxy1.0": dict(proxy_weight=1.0),
     "photo_only": dict(proxy_weight=0.0),
-    "proxy1.0_lr3e-4": dict(proxy_weight=1.0, lr=3e-4),
 }
+torch.set_num_threads(1)  # 2 OpenMP threads on 2 cores shared with others spin 10x slower
+only = sys.argv[4] if len(sys.argv) > 4 else None
+if only:
+    CANDIDATES = {only: CANDIDATES[only]}
 model = load_pretrained()
 scenes = shifted_scenes(n, seed=2000)  # tuning seed; the 32-scene table uses seed 1000
 rows = []

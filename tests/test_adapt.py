@@ -1,0 +1,254 @@
+"""Self-supervised adaptation: its loss terms against hand values, the proxy filter, ``adapt`` and the CLI."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from ghoststereo import adapt_losses as L
+from ghoststereo import cli
+from ghoststereo.adapt import AdaptConfig, adapt, adapt_with_report, filter_proxy
+
+
+# ---- loss terms ----------------------------------------------------------------------------------
+
+def test_warp_integer_shift_lands_exactly():
+    torch.manual_seed(0)
+    left = torch.rand(1, 3, 6, 20)
+    k = 3
+    right = torch.zeros_like(left)
+    right[..., : 20 - k] = left[..., k:]  # right(x) = left(x + k): a surface at disparity k
+    warped, inside = L.warp_right(right, torch.full((1, 6, 20), float(k)))
+    assert inside[0, 0].tolist() == [x >= k for x in range(20)]
+    assert torch.allclose(warped[..., k:], left[..., k:], atol=1e-6)
+
+
+def test_warp_sub_pixel_shift_on_a_ramp_and_with_an_offset():
+    x = torch.arange(16, dtype=torch.float32)
+    left = (0.02 * x + 0.1).expand(1, 3, 4, 16).contiguous()
+    right = (0.02 * (x + 2.5) + 0.1).expand(1, 3, 4, 16).contiguous()
+    warped, inside = L.warp_right(right, torch.full((1, 4, 16), 2.5))
+    assert inside[0, 0].tolist() == [c >= 2.5 for c in range(16)]
+    assert torch.allclose(warped[..., 3:], left[..., 3:], atol=1e-6)
+    # a crop of the left image starting at column 4 finds its matches in the full-width right rows
+    warped, inside = L.warp_right(right, torch.full((1, 4, 8), 2.5), x_offset=4)
+    assert bool(inside.all())
+    assert torch.allclose(warped, left[..., 4:12], atol=1e-6)
+    with pytest.raises(ValueError, match="disp"):
+        L.warp_right(right, torch.zeros(1, 4, 16), x_offset=1)
+
+
+def test_warp_gradient_reaches_the_disparity():
+    right = torch.linspace(0, 1, 16).expand(1, 1, 2, 16).contiguous()
+    d = torch.full((1, 2, 16), 1.5, requires_grad=True)
+    warped, _ = L.warp_right(right, d)
+    warped.sum().backward()
+    # d(right(x - d))/dd = -slope of the ramp
+    assert torch.allclose(d.grad[..., 4:], torch.full((1, 2, 12), -1 / 15), atol=1e-5)
+
+
+def test_ssim_identical_is_one_and_constants_by_hand():
+    torch.manual_seed(1)
+    a = torch.rand(2, 3, 9, 11)
+    assert torch.allclose(L.ssim(a, a), torch.ones_like(a), atol=1e-6)
+    x, y = torch.full((1, 1, 5, 5), 0.2), torch.full((1, 1, 5, 5), 0.6)
+    c1 = L.SSIM_C1
+    expect = (2 * 0.2 * 0.6 + c1) / (0.2 ** 2 + 0.6 ** 2 + c1)  # no variance: the structure factor is 1
+    assert torch.allclose(L.ssim(x, y), torch.full_like(x, expect), atol=1e-4)
+    assert float(L.ssim(a, 1 - a).mean()) < 0.5
+
+
+def test_photometric_error_by_hand():
+    x, y = torch.full((1, 3, 5, 5), 0.2), torch.full((1, 3, 5, 5), 0.6)
+    s = (2 * 0.2 * 0.6 + L.SSIM_C1) / (0.2 ** 2 + 0.6 ** 2 + L.SSIM_C1)
+    err = L.photometric_error(x, y, alpha=0.85)
+    assert err.shape == (1, 5, 5)
+    assert torch.allclose(err, torch.full((1, 5, 5), 0.85 * (1 - s) / 2 + 0.15 * 0.4), atol=1e-4)
+    assert torch.allclose(L.photometric_error(x, y, alpha=0.0), torch.full((1, 5, 5), 0.4), atol=1e-6)
+    assert float(L.photometric_error(x, x).abs().max()) < 1e-6
+    with pytest.raises(ValueError, match="alpha"):
+        L.photometric_error(x, y, alpha=1.5)
+
+
+def test_smoothness_constant_is_zero_and_hand_values():
+    img = torch.rand(1, 3, 4, 6)
+    assert float(L.smoothness(torch.full((1, 4, 6), 7.0), img)) == 0.0
+    d = torch.tensor([[[1.0, 2.0, 4.0], [1.0, 2.0, 4.0]]])
+    flat = torch.zeros(1, 3, 2, 3)
+    assert math.isclose(float(L.smoothness(d, flat)), (1 + 2) / 2 / (7 / 3), rel_tol=1e-6)
+    edge = flat.clone()
+    edge[..., 2] = 0.5  # an image edge between columns 1 and 2 damps that step by exp(-10 * 0.5)
+    assert math.isclose(float(L.smoothness(d, edge)), (1 + 2 * math.exp(-5)) / 2 / (7 / 3), rel_tol=1e-6)
+    # a uniformly scaled map scores the same: shrinking every disparity does not lower the term
+    assert math.isclose(float(L.smoothness(3 * d, edge)), float(L.smoothness(d, edge)), rel_tol=1e-6)
+    mask = torch.tensor([[[True, True, False], [True, True, False]]])
+    assert math.isclose(float(L.smoothness(d, flat, mask=mask)), 1 / (7 / 3), rel_tol=1e-6)
+
+
+def test_occlusion_mask_by_hand():
+    d = torch.ones(1, 1, 8)
+    d[..., 5:7] = 4.0  # a nearer surface at x = 5, 6 lands on right columns 1, 2
+    occ = L.occlusion_mask(d)
+    assert occ[0, 0].tolist() == [False, False, False, True, True, False, False, False]
+
+
+def test_masked_mean_empty_is_attached_zero():
+    v = torch.ones(2, 3, requires_grad=True)
+    out = L.masked_mean(v, torch.zeros(2, 3, dtype=torch.bool))
+    assert float(out) == 0.0 and out.requires_grad
+    assert float(L.masked_mean(torch.tensor([1.0, 3.0, 5.0]), torch.tensor([True, False, True]))) == 3.0
+
+
+# ---- proxy filter ------------------------------------------------------------------------------
+
+def test_filter_proxy_on_a_hand_made_sgbm_output():
+    inf = np.inf
+    dl = np.array([[inf, 1, 2, 2, 2, 5, 2, 0]], np.float32)
+    dr = np.full((1, 8), 2.0, np.float32)
+    out = filter_proxy(dl, dr, lr_tau=0.5)
+    kept = np.isfinite(out[0])
+    # x=0 unknown, x=1 disagrees by 1 px, x=5 disagrees by 3, x=7 has d = 0
+    assert kept.tolist() == [False, False, True, True, True, False, True, False]
+    assert np.all(out[0][kept] == 2)
+    assert np.isfinite(filter_proxy(dl, dr, lr_tau=1.0)[0]).tolist()[1]  # within 1 px it passes
+    assert not np.isfinite(filter_proxy(dl, dr, lr_tau=0.5, max_disp=2)).any()
+
+
+def test_config_rejects_bad_fields():
+    for kw, name in ((dict(steps=0), "steps"), (dict(lr=0), "lr"), (dict(trainable=("head", "x")), "trainable"),
+                     (dict(photometric_weight=0, proxy_weight=0), "photometric_weight"),
+                     (dict(crop=(16, 64)), "crop"), (dict(proxy="x"), "proxy"), (dict(holdout_fraction=0.9),
+                                                                                  "holdout_fraction")):
+        with pytest.raises(ValueError, match=name):
+            AdaptConfig(**kw)
+
+
+# ---- adapt ---------------------------------------------------------------------------------------
+
+def _shifted_pair():
+    from ghoststereo.data.synthetic import SyntheticStereo
+
+    s = SyntheticStereo(1, size=(64, 128), max_disp=24, seed=3, photometric=False)[0]
+    rng = np.random.default_rng(0)
+    # a domain shift the generator does not make: a dark right exposure and strong sensor noise
+    right = np.clip(s["right"].astype(np.float32) * 0.6 + rng.normal(0, 6, s["right"].shape), 0, 255)
+    left = np.clip(s["left"].astype(np.float32) + rng.normal(0, 6, s["left"].shape), 0, 255)
+    return left.astype(np.uint8), right.astype(np.uint8), s["disp"]
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from ghoststereo.models import load_pretrained
+
+    return load_pretrained()
+
+
+def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
+    left, right, gt = _shifted_pair()
+    before = {k: v.clone() for k, v in shipped.state_dict().items()}
+    epe0 = float(np.abs(shipped.infer(left, right) - gt).mean())
+    cfg = AdaptConfig(steps=12, crop=(64, 128), eval_every=4, patience=0, seed=0)
+    net, report = adapt_with_report(shipped, [(left, right)], cfg)
+    epe1 = float(np.abs(net.infer(left, right) - gt).mean())
+    assert epe1 < epe0 - 0.1, (epe0, epe1, report["validation"])
+    assert not net.training and net is not shipped
+    after = shipped.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert report["steps_run"] == 12 and len(report["losses"]) == 12
+
+
+def test_adapt_grey_pair_and_model_selection_keeps_the_start_when_nothing_helps(shipped):
+    left, right, _ = _shifted_pair()
+    grey_l, grey_r = left.mean(2).astype(np.uint8), right.mean(2).astype(np.uint8)
+    # a learning rate far too high: the held-out loss rises, so the start weights come back
+    net, report = adapt_with_report(shipped, [(grey_l, grey_r)],
+                                    AdaptConfig(steps=2, lr=1.0, crop=(64, 128), eval_every=1, max_grad_norm=0))
+    if report["selected_step"] == 0:
+        assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), shipped.state_dict().values()))
+    else:  # the selection never returns a step whose held-out loss is above the start's
+        assert report["held_out_best"] < report["validation"][0]["held_out"]
+    assert net.infer(grey_l, grey_r).shape == grey_l.shape
+    with pytest.raises(ValueError, match="pairs"):
+        adapt(shipped, [])
+    with pytest.raises(ValueError, match="right"):
+        adapt(shipped, [(left, right[:, :-1])], AdaptConfig(steps=1))
+
+
+# ---- CLI -----------------------------------------------------------------------------------------
+
+def _write_pair(folder, name, left, right, mode=None):
+    folder.mkdir(parents=True, exist_ok=True)
+    lp, rp = folder / f"{name}_l.png", folder / f"{name}_r.png"
+    Image.fromarray(left, mode).save(lp)
+    Image.fromarray(right, mode).save(rp)
+    return lp, rp
+
+
+def _run(argv, capsys):
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, capsys):
+    left, right, _ = _shifted_pair()
+    lst = tmp_path / "pairs.txt"
+    rows = []
+    for name, (h, w), grey in (("a", (64, 128), False), ("b", (50, 90), False), ("g", (45, 70), True)):
+        l, r = left[:h, :w], right[:h, :w]
+        if grey:
+            l, r = l.mean(2).astype(np.uint8), r.mean(2).astype(np.uint8)
+        lp, rp = _write_pair(tmp_path / "in", name, l, r)
+        rows.append(f"{lp.name} {rp.name}")
+    lst.write_text("\n".join(rows))
+    (tmp_path / "in" / "pairs.txt").write_text("\n".join(rows))
+    rc, _, err = _run(["predict", "--list", tmp_path / "in" / "pairs.txt", "-o", tmp_path / "out", "--format", "npy",
+                       "--no-progress", "--adapt", 2], capsys)
+    assert rc == 0, err
+    for name, shape in (("a_l", (64, 128)), ("b_l", (50, 90)), ("g_l", (45, 70))):
+        d = np.load(tmp_path / "out" / f"{name}.npy")
+        assert d.shape == shape and np.isfinite(d).all()
+    assert "adapt: 2 self-supervised steps" in err
+
+
+@pytest.mark.parametrize("extra, code", [(["--adapt", "0"], 2), (["--adapt", "-3"], 2),
+                                         (["--method", "sgbm", "--adapt", "2"], 1)])
+def test_predict_adapt_error_paths(tmp_path, capsys, extra, code):
+    left, right, _ = _shifted_pair()
+    lp, rp = _write_pair(tmp_path, "p", left, right)
+    rc, out, err = _run(["predict", lp, rp, "-o", tmp_path / "out", *extra], capsys)
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert rc == code and len(lines) == 1 and lines[0].startswith("error:") and "adapt" in lines[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, shipped):
+    from ghoststereo.models import load_model
+    from ghoststereo.models.pretrained import SHIPPED_WEIGHTS
+
+    left, right, _ = _shifted_pair()
+    lp, rp = _write_pair(tmp_path / "in", "scene", left, right)
+    out = tmp_path / "w" / "adapted.safetensors"
+    rc, _, err = _run(["adapt", lp, rp, "-o", out, "--steps", 2, "--crop", "64x128", "--no-progress"], capsys)
+    assert rc == 0, err
+    net = load_model(out)
+    assert net.infer(left, right).shape == left.shape[:2]
+    prov = json.loads(out.with_suffix(".json").read_text())
+    assert prov["pairs"][0]["left"] == str(lp) and prov["pairs"][0]["right"] == str(rp)
+    import hashlib
+
+    assert prov["pairs"][0]["left_sha256"] == hashlib.sha256(lp.read_bytes()).hexdigest()
+    assert prov["start_weights"]["sha256"] == hashlib.sha256(SHIPPED_WEIGHTS.read_bytes()).hexdigest()
+    assert prov["steps"] == 2 and len(prov["losses"]) == prov["steps_run"] and prov["settings"]["crop"] == [64, 128]
+    assert prov["wall_seconds"] > 0 and prov["hardware"]["torch_threads"] >= 1
+    # and predict takes it
+    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", out, "--format", "npy"], capsys)
+    assert rc == 0, err
+    for argv in (["adapt", lp, rp, "-o", tmp_path / "x.pt", "--steps", 1], ["adapt", lp, rp, "-o", out, "--steps", 0],
+                 ["adapt", lp, rp, "-o", out, "--trainable", "head,nope", "--steps", 1]):
+        rc, _, err = _run(argv, capsys)
+        lines = [l for l in err.splitlines() if l.strip()]
+        assert rc in (1, 2) and len(lines) == 1 and lines[0].startswith("error:"), err
