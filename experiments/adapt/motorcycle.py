@@ -14,6 +14,8 @@ sys.path.insert(0, "experiments/adapt")
 import numpy as np
 import torch
 
+torch.set_num_threads(1)  # 2 OpenMP threads on 2 cores shared with others spin 10x slower
+
 import trajectory
 from ghoststereo import classical, ops, predict
 from ghoststereo.adapt import AdaptConfig, adapt_with_report, _hardware
