@@ -283,6 +283,10 @@ def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int
     return total, terms
 
 
+class _Diverged(Exception):
+    pass
+
+
 def _set_mode(net: GhostStereo, cfg: AdaptConfig) -> None:
     net.train()
     if cfg.freeze_bn_stats:
@@ -369,7 +373,7 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
 
         bar = tqdm(total=cfg.steps, desc="adapt", unit="step", file=sys.stderr, leave=False)
     step_times = []
-    stopped_early = False
+    stopped_early = diverged = False
     order = rng.permutation(len(prepared))
     try:
         for step in range(1, cfg.steps + 1):
@@ -391,6 +395,8 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
                 keep = (p.real & ~p.holdout)[:, ys, xs]
                 loss, terms = _objective(net, cfg, p.left01[:, :, ys, xs], p.right01[:, :, ys, :], x0,
                                          p.left_n[:, :, ys, xs], p.right_n[:, :, ys, xs], keep, p.proxy[:, ys, xs])
+                if not bool(torch.isfinite(loss)):
+                    raise _Diverged()
                 (loss / cfg.batch).backward()
                 total += float(loss.detach()) / cfg.batch
                 for k in terms_sum:
@@ -419,21 +425,29 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
             if evaluate and cfg.patience and since_best >= cfg.patience:
                 stopped_early = True
                 break
+    except _Diverged:
+        # weights that give a non-finite loss are never returned (nor differentiated: the fused
+        # backward ops do not expect NaN); the selection below falls back to the best evaluated step
+        diverged = True
+        best_state = best_state if evaluate else None
     finally:
         if bar is not None:
             bar.close()
-    if evaluate:
+    if diverged and not evaluate:
+        net.load_state_dict(model.state_dict())
+        best_step = 0
+    elif evaluate:
         if best_state is None:  # no evaluation beat the start: return the start weights
             net.load_state_dict(model.state_dict())
         else:
             net.load_state_dict(best_state)
-    else:
+    elif not diverged:
         best_step = len(history)
     for p in net.parameters():
         p.requires_grad_(True)
     net.eval()
     report = {
-        "steps_run": len(history), "selected_step": best_step, "stopped_early": stopped_early,
+        "steps_run": len(history), "selected_step": best_step, "stopped_early": stopped_early, "diverged": diverged,
         "held_out_best": None if not evaluate else best_val,
         "seconds_total": time.perf_counter() - t_start, "seconds_prepare": t_prep,
         "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0,
@@ -458,7 +472,7 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
     (nothing carries from one pair to the next)."""
     from ghoststereo import predict
 
-    base = predict.ghoststereo_method(model, **method_kw)
+    base = predict.ghoststereo_method(model, optimize=False, **method_kw)  # for its name and notes only
 
     def fn(left, right):
         adapted = adapt(model, [(left, right)], cfg, progress=progress)

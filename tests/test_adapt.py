@@ -98,7 +98,7 @@ def test_occlusion_mask_by_hand():
 def test_masked_mean_empty_is_attached_zero():
     v = torch.ones(2, 3, requires_grad=True)
     out = L.masked_mean(v, torch.zeros(2, 3, dtype=torch.bool))
-    assert float(out) == 0.0 and out.requires_grad
+    assert float(out.detach()) == 0.0 and out.requires_grad
     assert float(L.masked_mean(torch.tensor([1.0, 3.0, 5.0]), torch.tensor([True, False, True]))) == 3.0
 
 
@@ -128,24 +128,31 @@ def test_config_rejects_bad_fields():
 
 # ---- adapt ---------------------------------------------------------------------------------------
 
-def _shifted_pair():
+def _shifted_pair(seed=1):
+    from PIL import ImageFilter
+
     from ghoststereo.data.synthetic import SyntheticStereo
 
-    s = SyntheticStereo(1, size=(64, 128), max_disp=24, seed=3, photometric=False)[0]
-    rng = np.random.default_rng(0)
-    # a domain shift the generator does not make: a dark right exposure and strong sensor noise
-    right = np.clip(s["right"].astype(np.float32) * 0.6 + rng.normal(0, 6, s["right"].shape), 0, 255)
-    left = np.clip(s["left"].astype(np.float32) + rng.normal(0, 6, s["left"].shape), 0, 255)
-    return left.astype(np.uint8), right.astype(np.uint8), s["disp"]
+    s = SyntheticStereo(1, size=(64, 128), max_disp=24, seed=seed, photometric=False, num_layers=(2, 4))[0]
+    rng = np.random.default_rng(seed)
+
+    def camera(img, gain):
+        # a domain shift the generator does not make: lens blur, a darker right exposure, sensor noise
+        a = np.asarray(Image.fromarray(img).filter(ImageFilter.GaussianBlur(1.0)), np.float32)
+        return np.clip(a * gain + rng.normal(0, 4, a.shape[:2] + (1,)), 0, 255).astype(np.uint8)
+
+    return camera(s["left"], 1.0), camera(s["right"], 0.7), s["disp"]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def shipped():
     from ghoststereo.models import load_pretrained
 
     return load_pretrained()
 
 
+@pytest.mark.slow
+@pytest.mark.shipped_weights
 def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
     left, right, gt = _shifted_pair()
     before = {k: v.clone() for k, v in shipped.state_dict().items()}
@@ -153,13 +160,14 @@ def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
     cfg = AdaptConfig(steps=12, crop=(64, 128), eval_every=4, patience=0, seed=0)
     net, report = adapt_with_report(shipped, [(left, right)], cfg)
     epe1 = float(np.abs(net.infer(left, right) - gt).mean())
-    assert epe1 < epe0 - 0.1, (epe0, epe1, report["validation"])
+    assert epe1 < epe0 - 0.15, (epe0, epe1, report["validation"])
     assert not net.training and net is not shipped
     after = shipped.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert report["steps_run"] == 12 and len(report["losses"]) == 12
 
 
+@pytest.mark.shipped_weights
 def test_adapt_grey_pair_and_model_selection_keeps_the_start_when_nothing_helps(shipped):
     left, right, _ = _shifted_pair()
     grey_l, grey_r = left.mean(2).astype(np.uint8), right.mean(2).astype(np.uint8)
@@ -193,6 +201,7 @@ def _run(argv, capsys):
     return rc, out, err
 
 
+@pytest.mark.shipped_weights
 def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, capsys):
     left, right, _ = _shifted_pair()
     lst = tmp_path / "pairs.txt"
@@ -225,6 +234,7 @@ def test_predict_adapt_error_paths(tmp_path, capsys, extra, code):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.shipped_weights
 def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, shipped):
     from ghoststereo.models import load_model
     from ghoststereo.models.pretrained import SHIPPED_WEIGHTS
