@@ -450,7 +450,7 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
         "steps_run": len(history), "selected_step": best_step, "stopped_early": stopped_early, "diverged": diverged,
         "held_out_best": None if not evaluate else best_val,
         "seconds_total": time.perf_counter() - t_start, "seconds_prepare": t_prep,
-        "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0,
+        "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0, "step_seconds": step_times,
         "losses": history, "validation": validation,
         "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
         "sizes": [list(p.size) for p in prepared], "hardware": _hardware(), "config": cfg.to_dict(),
