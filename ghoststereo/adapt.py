@@ -270,6 +270,9 @@ def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int
     """Loss terms on one batch; ``right01_rows`` is the right image's full-width rows of the crop."""
     out = net(left_n, right_n)
     disp = out[0] if isinstance(out, tuple) else out
+    if not bool(torch.isfinite(disp).all()):
+        # also where the masks would drop it: grid_sample's backward must not see a NaN coordinate
+        raise _Diverged()
     warped, inside = L.warp_right(right01_rows, disp, x_offset=x0)
     occluded = L.occlusion_mask(disp.detach())
     photo_mask = keep & inside & ~occluded
