@@ -3,7 +3,9 @@
 Exit codes: 0 success; 1 bad input or a failed run (unreadable or mismatched images, missing
 checkpoint, no CUDA); 2 bad command-line usage (unknown flag, unknown format name); 130 interrupted.
 Every failure prints exactly one line on stderr starting with ``error:`` and no traceback
-(set ``GHOSTSTEREO_DEBUG=1`` to get the traceback as well).
+(set ``GHOSTSTEREO_DEBUG=1`` to get the traceback as well); every Python warning prints as one
+``warning: ...`` line. Usage errors (exit 2) that need no image or model are found before torch
+is imported or a model loads.
 
 Every command but ``train`` runs with freed memory kept for reuse (``ghoststereo.allocator``: no
 page faults on the activations of the second and later passes); ``GHOSTSTEREO_MALLOC=default``
@@ -27,11 +29,13 @@ EXIT_USAGE = 2
 
 
 from ghoststereo._cli_util import OneLineParser as _Parser, UsageError  # noqa: E402  (shared with train/evaluate)
+from ghoststereo._cli_util import one_line_warnings  # noqa: E402
 from ghoststereo._cli_util import non_negative_int as _non_negative_int  # noqa: E402
 from ghoststereo._cli_util import positive_int as _positive_int  # noqa: E402
 from ghoststereo._cli_util import non_negative_float as _non_negative_float  # noqa: E402
 from ghoststereo._cli_util import unit_fraction as _unit_fraction  # noqa: E402
 from ghoststereo._cli_util import unit_interval as _unit_interval  # noqa: E402
+from ghoststereo._optional import MissingDependency  # noqa: E402
 
 
 
@@ -45,7 +49,18 @@ def _formats(text: str):
         raise argparse.ArgumentTypeError(str(exc).removeprefix("format: ")) from None
 
 
+def _memory_size(text: str) -> int:
+    from ghoststereo.memory import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from ghoststereo import predict as predict_mod  # numpy and PIL, no torch: the method flags are shared
+
     p = _Parser(prog="ghoststereo", description="Ghost-Stereo stereo matching: disparity, depth and point clouds from rectified pairs.")
     p.add_argument("--version", action="version", version=f"ghoststereo {__import__('ghoststereo').__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -59,29 +74,27 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
     pr.add_argument("-o", "--output", metavar="OUT", default="out", help="output folder (default: ./out)")
     pr.add_argument("--format", type=_formats, default=("pfm", "png16", "npy", "color"), metavar="LIST",
-                    help="comma-separated subset of pfm,png16,npy,color (default: all four)")
-    pr.add_argument("--method", choices=("ghoststereo", "sgbm"), default="ghoststereo",
-                    help="the network (default) or OpenCV StereoSGBM, the classical baseline")
-    pr.add_argument("--checkpoint", metavar="FILE", help=".safetensors model or training .pt checkpoint (default: the shipped weights)")
-    pr.add_argument("--max-disp", type=_positive_int, metavar="N",
-                    help="disparity range in px (default 192; for the network a multiple of 32, at most the "
-                         "checkpoint's: a smaller range is faster, but cannot find larger disparities)")
+                    help="comma-separated list from pfm,png16,npy,color (the disparity; default: these four), "
+                         "depth (NAME_depth.pfm and .npy in the calibration's unit; needs --calib or "
+                         "--focal/--baseline; depth.pfm or depth.npy for one of them) and conf (the network's "
+                         "confidence in [0, 1]: NAME_conf.pfm, .npy and 16-bit .png, round(c * 65535); conf.pfm, "
+                         "conf.npy or conf.png16 for one of them)")
+    predict_mod.add_method_arguments(pr)
     pr.add_argument("--lr-check", type=_non_negative_float, metavar="TAU",
                     help="left-right consistency check: run again on the mirrored, swapped pair and mark pixels whose "
                          "two views disagree by more than TAU px as unknown (occlusions, mismatches; twice the time)")
-    pr.add_argument("--min-confidence", type=_unit_interval, metavar="C",
-                    help="the network only: mark pixels whose confidence (the softmax mass of the disparity bins it "
-                         "regressed, 0..1) is below C as unknown; the README's table gives error and coverage per C")
     pr.add_argument("--scale", type=_unit_fraction, default=1.0, metavar="S",
                     help="run on the pair resized by S in (0, 1] and bring the disparity back to full size (for pairs "
                          "whose disparities exceed the search range, e.g. 0.5 covers 2x max-disp; default 1)")
-    pr.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    pr.add_argument("--color-range", type=float, nargs=2, metavar=("MIN", "MAX"),
+                    help="disparity range in px of the colour PNG (default: the map's own 1st to 99th percentile; "
+                         "the range is written into the PNG's text metadata)")
+    pr.add_argument("--color-bar", action="store_true",
+                    help="add a labelled colour bar below the colour PNG's map")
     pr.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch (default: torch's choice)")
-    pr.add_argument("--bf16", action="store_true",
-                    help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower on "
-                         "CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly less "
-                         "accurate)")
-    pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply)")
+    pr.add_argument("--calib", metavar="FILE", help="Middlebury/ETH3D calib.txt or KITTI calib file (for --ply and "
+                                                    "--format depth; depth comes out in its unit: mm for Middlebury "
+                                                    "and ETH3D, m for KITTI)")
     pr.add_argument("--focal", type=float, metavar="PX", help="focal length in px (instead of --calib)")
     pr.add_argument("--baseline", type=float, metavar="B", help="baseline; depth comes out in its unit (instead of --calib)")
     pr.add_argument("--doffs", type=float, default=0.0, metavar="PX", help="principal-point x offset cx_right - cx_left (default 0)")
@@ -90,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--ply", action="store_true", help="also write NAME.ply (x y z red green blue), needs a calibration")
     pr.add_argument("--ply-ascii", action="store_true", help="write the PLY as ASCII instead of binary little-endian")
     pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
+    pr.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                    help="refuse, before any work, a pair whose estimated peak memory exceeds SIZE (e.g. 8G; default: "
+                         "90%% of the available memory)")
     from ghoststereo import adapt_cli as _adapt  # the adaptation's flags, kept beside it
 
     _adapt.add_predict_arguments(pr)
@@ -97,12 +113,12 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
     de.add_argument("--max-size", type=_positive_int, metavar="N", help="downscale by the smallest integer factor that makes the longer side at most N px")
-    de.add_argument("--checkpoint", metavar="FILE", help="network weights, .safetensors or a training .pt (default: the shipped weights)")
-    de.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    predict_mod.add_method_arguments(de, choose=False, search_flag=None, confidence=False, fill=False)
     de.add_argument("--threads", type=_positive_int, metavar="N", help="CPU threads for torch")
-    de.add_argument("--bf16", action="store_true",
-                    help="run the network under bfloat16 autocast (slow without hardware bf16: see predict --help)")
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
+    de.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
+                    help="refuse, before the network runs, if the estimated peak memory exceeds SIZE (default: 90%% of "
+                         "the available memory)")
 
     be = sub.add_parser("bench", help="latency of the whole model and of the three ops, fused vs reference")
     be.add_argument("--json", action="store_true", help="one JSON object on stdout, progress on stderr")
@@ -145,23 +161,54 @@ def _set_threads(n: Optional[int]) -> None:
         torch.set_num_threads(n)
 
 
+def _check_predict_usage(args):
+    """Every predict flag combination that cannot run, as a UsageError, before torch or a model loads;
+    returns the MethodSpec."""
+    from ghoststereo import predict
+
+    if args.list is not None and (args.left is not None or args.right is not None):
+        raise UsageError("list: give either LEFT RIGHT or --list FILE, not both")
+    if args.list is None and (args.left is None or args.right is None):
+        raise UsageError("right: expected LEFT and RIGHT (files, folders or glob patterns) or --list FILE"
+                         if args.left is not None else
+                         "left: expected LEFT and RIGHT (files, folders or glob patterns) or --list FILE")
+    spec = predict.method_spec_from_args(args)
+    if spec.method == "sgbm" and any(f.startswith("conf") for f in args.format):
+        raise UsageError("format: conf is the network's confidence; --method sgbm has none")
+    if args.calib and (args.focal is not None or args.baseline is not None):
+        raise UsageError("calib: give either --calib FILE or --focal/--baseline, not both")
+    if (args.focal is None) != (args.baseline is None):
+        raise UsageError("calib: --focal and --baseline go together")
+    if args.focal is not None and not (math.isfinite(args.focal) and args.focal > 0
+                                       and math.isfinite(args.baseline) and args.baseline > 0):
+        raise UsageError(f"calib: --focal and --baseline must be positive numbers, got {args.focal} and {args.baseline}")
+    for flag in ("doffs", "cx", "cy"):
+        value = getattr(args, flag)
+        if value is not None and not math.isfinite(value):
+            raise UsageError(f"calib: --{flag} must be a finite number of pixels, got {value}")
+    has_calib = args.calib is not None or args.focal is not None
+    if args.ply and not has_calib:
+        raise UsageError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
+    if any(f.startswith("depth") for f in args.format) and not has_calib:
+        raise UsageError("format: depth needs a calibration (--calib FILE, or --focal PX --baseline B)")
+    if args.color_range is not None:
+        lo, hi = args.color_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+            raise UsageError(f"color_range: expected finite MIN < MAX, got {lo:g} {hi:g}")
+    if (args.color_range is not None or args.color_bar) and "color" not in args.format:
+        raise UsageError("color_range: --color-range and --color-bar apply to the colour PNG; add color to --format"
+                         if args.color_range is not None else
+                         "color_bar: --color-bar applies to the colour PNG; add color to --format")
+    return spec
+
+
 def _calibration(args):
     from ghoststereo import geometry
 
     if args.calib:
-        if args.focal is not None or args.baseline is not None:
-            raise ValueError("calib: give either --calib FILE or --focal/--baseline, not both")
         return geometry.load_calibration(args.calib)
-    if args.focal is None and args.baseline is None:
+    if args.focal is None:
         return None
-    if args.focal is None or args.baseline is None:
-        raise ValueError("calib: --focal and --baseline go together")
-    if not (math.isfinite(args.focal) and args.focal > 0 and math.isfinite(args.baseline) and args.baseline > 0):
-        raise ValueError(f"calib: --focal and --baseline must be positive numbers, got {args.focal} and {args.baseline}")
-    for flag in ("doffs", "cx", "cy"):
-        value = getattr(args, flag)
-        if value is not None and not math.isfinite(value):
-            raise ValueError(f"calib: --{flag} must be a finite number of pixels, got {value}")
 
     def for_size(shape):
         h, w = shape
@@ -174,57 +221,42 @@ def _calibration(args):
 def _cmd_predict(args) -> int:
     from ghoststereo import predict
 
+    spec = _check_predict_usage(args)
+    if args.adapt is not None and spec.method == "sgbm":
+        raise UsageError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     calib = _calibration(args)
-    if args.ply and calib is None:
-        raise ValueError("ply: a point cloud needs a calibration (--calib FILE, or --focal PX --baseline B)")
     predict.precheck_pairs(pairs)
-    _set_threads(args.threads)
-    if args.method == "sgbm":
-        if args.checkpoint:
-            raise ValueError("checkpoint: --method sgbm takes no checkpoint")
-        if args.bf16:
-            raise ValueError("bf16: --method sgbm has no bfloat16 mode (it is the network's option)")
-        if args.min_confidence is not None:
-            raise ValueError("min_confidence: --method sgbm has no confidence (it is the network's option)")
-        if args.adapt is not None:
-            raise ValueError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
-        method = predict.sgbm_method(args.max_disp)
-        for note in method.notes:
-            print(note, file=sys.stderr)
-    elif args.adapt is not None:
-        from ghoststereo import adapt
+    predict.check_scale(pairs, args.scale)
+    from ghoststereo import memory
 
-        method = adapt.adapting_method(predict.build_model(args.checkpoint, args.max_disp, args.device),
-                                       adapt.AdaptConfig(steps=args.adapt), progress=not args.no_progress,
-                                       bf16=args.bf16, min_confidence=args.min_confidence)
-        for note in method.notes:
-            print(note, file=sys.stderr)
-    else:
-        method = predict.ghoststereo_method(predict.build_model(args.checkpoint, args.max_disp, args.device),
-                                            bf16=args.bf16, min_confidence=args.min_confidence)
-        for note in method.notes:
-            print(note, file=sys.stderr)
-    if args.lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
-        method = predict.lr_checked_method(method, args.lr_check * args.scale)
-        print(method.notes[-1] if args.scale == 1 else
-              f"left-right check: pixels whose two views disagree by more than {args.lr_check:g} px of the input "
-              f"({args.lr_check * args.scale:g} px of the pair at scale {args.scale:g}) are unknown; twice the time",
-              file=sys.stderr)
-    if args.scale != 1:
-        method = predict.scaled_method(method, args.scale)
-        print(method.notes[-1], file=sys.stderr)
+    # before any weights load, at the range asked for; again below if the checkpoint's is wider
+    assumed = args.max_disp or predict.DEFAULT_MAX_DISP
+    budget = (args.format, args.method, assumed, args.scale, args.lr_check is not None, args.ply, args.max_memory)
+    memory.check_pairs(pairs, *budget)
+    _set_threads(args.threads)
+    method = predict.build_method(spec, lr_check=args.lr_check, scale=args.scale, adapt=args.adapt,
+                                  progress=not args.no_progress)
+    if method.max_disp is not None and int(method.max_disp) > assumed:  # a checkpoint with a wider range
+        memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:])
     predict.run(pairs, Path(args.output), method, args.format, calib=calib, ply=args.ply,
-                ply_binary=not args.ply_ascii, progress=not args.no_progress)
+                ply_binary=not args.ply_ascii, progress=not args.no_progress,
+                color_range=None if args.color_range is None else tuple(args.color_range), color_bar=args.color_bar)
     return 0
 
 
 def _cmd_demo(args) -> int:
     from ghoststereo import demo
 
+    from ghoststereo import predict
+
+    # the demo runs both methods: its SGBM flags are checked as an SGBM spec's, before anything loads
+    sgbm = predict.method_spec_from_args(argparse.Namespace(
+        **{k: getattr(args, k) for k in ("sgbm_block", "sgbm_mode", "sgbm_p1", "sgbm_p2")}), method="sgbm")
     _set_threads(args.threads)
     return demo.main(out_dir=args.output, max_size=args.max_size, checkpoint=args.checkpoint,
-                     device=args.device, as_json=args.json, bf16=args.bf16)
+                     device=args.device, as_json=args.json, bf16=args.bf16, sgbm_block=sgbm.block_size,
+                     sgbm_mode=sgbm.mode, sgbm_p1=sgbm.p1, sgbm_p2=sgbm.p2, max_memory=args.max_memory)
 
 
 def _cmd_bench(args) -> int:
@@ -232,6 +264,8 @@ def _cmd_bench(args) -> int:
 
     if args.bf16 and args.no_model:
         raise ValueError("bf16: applies to the whole-model rows, which --no-model leaves out")
+    if args.max_disp % 32:
+        raise UsageError(f"max_disp: the network searches a multiple of 32 px, got {args.max_disp}")
 
     return bench.main(as_json=args.json, quick=args.quick, threads=args.threads, repeat=args.repeat,
                       warmup=args.warmup, model=not args.no_model, fold=not args.no_fold, bf16=args.bf16,
@@ -241,10 +275,14 @@ def _cmd_bench(args) -> int:
 def _cmd_export(args) -> int:
     from ghoststereo import export
 
+    if args.max_disp is not None and args.max_disp % 32:
+        raise UsageError(f"max_disp: the network searches a multiple of 32 px, got {args.max_disp}")
+
     info = export.export_onnx(args.onnx, height=args.height, width=args.width, checkpoint=args.checkpoint,
                               max_disp=args.max_disp, opset=args.opset)
-    print(f"wrote {info['path']} (inputs left, right: 1x3x{args.height}x{args.width} ImageNet-normalised float32; "
-          f"output disparity 1x{args.height}x{args.width} px; opset {info['opset']})")
+    print(f"wrote {info['path']} (inputs left, right: 1x3xHxW ImageNet-normalised float32, H and W any multiples "
+          f"of 32, traced at {args.height}x{args.width}; output disparity 1xHxW px; opset {info['opset']}; "
+          "normalisation, padding, max_disp and weights hash in its metadata: docs/EXPORT.md)")
     return 0
 
 
@@ -284,6 +322,11 @@ def _one_line(exc) -> str:
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
+    with one_line_warnings():
+        return _main(argv, debug)
+
+
+def _main(argv: List[str], debug: bool) -> int:
     try:
         return _dispatch(argv)
     except SystemExit as exc:  # --help / --version, or a sub-main that exits itself
@@ -300,7 +343,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, OSError) as exc:
+    except (ValueError, FileNotFoundError, OSError, MissingDependency) as exc:
         if debug:
             traceback.print_exc()
         print(f"error: {_one_line(exc)}", file=sys.stderr)

@@ -224,7 +224,7 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
 
 
 @pytest.mark.parametrize("extra, code", [(["--adapt", "0"], 2), (["--adapt", "-3"], 2),
-                                         (["--method", "sgbm", "--adapt", "2"], 1)])
+                                         (["--method", "sgbm", "--adapt", "2"], 2)])
 def test_predict_adapt_error_paths(tmp_path, capsys, extra, code):
     left, right, _ = _shifted_pair()
     lp, rp = _write_pair(tmp_path, "p", left, right)

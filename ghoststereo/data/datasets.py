@@ -158,7 +158,7 @@ class SceneFlow(StereoDataset):
 
     def _from_list(self, list_file: str) -> None:
         _need_file(list_file, "list_file")
-        with open(list_file, "r", encoding="utf-8") as fh:
+        with open(list_file, encoding="utf-8") as fh:
             for lineno, line in enumerate(fh, 1):
                 line = line.split("#", 1)[0].strip()
                 if not line:
@@ -217,7 +217,7 @@ _KITTI_LAYOUT = {
 def _parse_ids(val_ids) -> List[int]:
     if isinstance(val_ids, (str, os.PathLike)):
         path = _need_file(os.fspath(val_ids), "val_ids")
-        with open(path, "r", encoding="utf-8") as fh:
+        with open(path, encoding="utf-8") as fh:
             tokens = fh.read().split()
         val_ids = [os.path.basename(t).split("_")[0].split(".")[0] for t in tokens]
     out = []
@@ -485,10 +485,9 @@ def motorcycle_pair() -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, d
     valid = finite; calib as ``MOTORCYCLE_CALIB`` (f, doffs in px, baseline in mm).
     Needs scikit-image (the ``demo``/``test`` extra); reads its bundled file, downloads nothing.
     """
-    try:
-        from skimage import data as skdata
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("motorcycle_pair: needs scikit-image (pip install 'ghoststereo[demo]')") from exc
+    from ghoststereo._optional import require
+
+    skdata = require("skimage", "the Motorcycle pair").data
     left, right, disp = skdata.stereo_motorcycle()
     disp = np.asarray(disp, dtype=np.float32)
     if disp.ndim == 3:
