@@ -23,11 +23,10 @@ import hashlib
 import json
 import math
 import numbers
-import os
 import platform
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
 
@@ -237,8 +236,8 @@ class _Pair:
 def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
     l, r = _rgb(left, f"pairs[{index}] left"), _rgb(right, f"pairs[{index}] right")
     if l.shape != r.shape:
-        raise ValueError(f"pairs[{index}]: right {r.shape[1]}x{r.shape[0]} differs from left {l.shape[1]}x{l.shape[0]}; "
-                         "a rectified pair needs equal sizes")
+        raise ValueError(f"pairs[{index}]: right {r.shape[1]}x{r.shape[0]} differs from left "
+                         f"{l.shape[1]}x{l.shape[0]}; a rectified pair needs equal sizes")
     h, w = l.shape[:2]
     hp, wp = -(-h // SIZE_MULTIPLE) * SIZE_MULTIPLE, -(-w // SIZE_MULTIPLE) * SIZE_MULTIPLE
 

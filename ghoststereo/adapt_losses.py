@@ -27,7 +27,8 @@ def _check_pair(img: torch.Tensor, disp: torch.Tensor, name: str = "image") -> N
     if img.dim() != 4:
         raise ValueError(f"{name}: expected a (B, C, H, W) tensor, got shape {tuple(img.shape)}")
     if disp.dim() != 3 or disp.shape[0] != img.shape[0] or disp.shape[1:] != img.shape[2:]:
-        raise ValueError(f"disp: expected a (B, H, W) tensor matching {name} {tuple(img.shape)}, got {tuple(disp.shape)}")
+        raise ValueError(f"disp: expected a (B, H, W) tensor matching {name} {tuple(img.shape)}, "
+                         f"got {tuple(disp.shape)}")
 
 
 def warp_right(right: torch.Tensor, disp: torch.Tensor, x_offset: int = 0) -> Tuple[torch.Tensor, torch.Tensor]:

@@ -14,7 +14,6 @@ import copy
 import math
 import time
 
-import numpy as np
 
 from ghoststereo.adapt import AdaptConfig, adapt_with_report
 
