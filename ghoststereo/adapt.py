@@ -199,7 +199,11 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp
 
 def _auto_proxy_range(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> int:
     # the search range of the classical matcher from the network's own guess: no ground truth involved
-    d = model.infer(left, right)
+    import warnings
+
+    with warnings.catch_warnings():  # a narrow pair's range warning is the user's to see from predict, not here
+        warnings.simplefilter("ignore", UserWarning)
+        d = model.infer(left, right)
     top = float(np.percentile(d[np.isfinite(d)], 99.5)) if np.isfinite(d).any() else 64.0
     return int(math.ceil(max(16.0, 1.25 * top) / 16.0)) * 16
 

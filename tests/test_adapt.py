@@ -153,6 +153,7 @@ def shipped():
 
 @pytest.mark.slow
 @pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
 def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
     left, right, gt = _shifted_pair()
     before = {k: v.clone() for k, v in shipped.state_dict().items()}
@@ -168,6 +169,7 @@ def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
 
 
 @pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
 def test_adapt_grey_pair_and_model_selection_keeps_the_start_when_nothing_helps(shipped):
     left, right, _ = _shifted_pair()
     grey_l, grey_r = left.mean(2).astype(np.uint8), right.mean(2).astype(np.uint8)
@@ -235,6 +237,7 @@ def test_predict_adapt_error_paths(tmp_path, capsys, extra, code):
 
 
 @pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
 def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, shipped):
     from ghoststereo.models import load_model
     from ghoststereo.models.pretrained import SHIPPED_WEIGHTS
