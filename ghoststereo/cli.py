@@ -106,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
                     help="refuse, before any work, a pair whose estimated peak memory exceeds SIZE (e.g. 8G; default: "
                          "90%% of the available memory)")
+    from ghoststereo import adapt_cli as _adapt  # the adaptation's flags, kept beside it
+
+    _adapt.add_predict_arguments(pr)
 
     de = sub.add_parser("demo", help="run on the built-in Middlebury Motorcycle pair and score against ground truth")
     de.add_argument("-o", "--output", metavar="OUT", default="out/demo", help="output folder (default: ./out/demo)")
@@ -143,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--checkpoint", metavar="FILE", help="weights to export (default: the shipped weights; untrained, seeded, when none are shipped)")
     ex.add_argument("--max-disp", type=_positive_int, metavar="N", help="disparity range, a multiple of 32 (default 192; a checkpoint's can be narrowed, not widened)")
     ex.add_argument("--opset", type=_positive_int, default=17, help="ONNX opset (default 17)")
+
+    _adapt.add_adapt_parser(sub)
 
     sub.add_parser("train", help="train (options: ghoststereo train --help)", add_help=False)
     sub.add_parser("evaluate", help="evaluate on a benchmark (options: ghoststereo evaluate --help)", add_help=False)
@@ -217,6 +222,8 @@ def _cmd_predict(args) -> int:
     from ghoststereo import predict
 
     spec = _check_predict_usage(args)
+    if args.adapt is not None and spec.method == "sgbm":
+        raise UsageError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     calib = _calibration(args)
     predict.precheck_pairs(pairs)
@@ -228,7 +235,8 @@ def _cmd_predict(args) -> int:
     budget = (args.format, args.method, assumed, args.scale, args.lr_check is not None, args.ply, args.max_memory)
     memory.check_pairs(pairs, *budget)
     _set_threads(args.threads)
-    method = predict.build_method(spec, lr_check=args.lr_check, scale=args.scale)
+    method = predict.build_method(spec, lr_check=args.lr_check, scale=args.scale, adapt=args.adapt,
+                                  progress=not args.no_progress)
     if method.max_disp is not None and int(method.max_disp) > assumed:  # a checkpoint with a wider range
         memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:])
     predict.run(pairs, Path(args.output), method, args.format, calib=calib, ply=args.ply,
@@ -296,7 +304,12 @@ def _dispatch(argv: List[str]) -> int:
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help(sys.stdout)
-        raise UsageError("ghoststereo: expected a command (predict, demo, bench, export, train, evaluate)")
+        raise UsageError("ghoststereo: expected a command (predict, adapt, demo, bench, export, train, evaluate)")
+    if args.command == "adapt":
+        from ghoststereo import adapt
+
+        _set_threads(args.threads)
+        return adapt.cmd_adapt(args)
     return {"predict": _cmd_predict, "demo": _cmd_demo, "bench": _cmd_bench, "export": _cmd_export}[args.command](args)
 
 

@@ -691,10 +691,12 @@ def method_spec_from_args(args, method: Optional[str] = None, search_dest: str =
 
 
 def build_method(spec: MethodSpec, lr_check: Optional[float] = None, scale: float = 1.0,
-                 log: Callable[[str], None] = None, warn: Callable[[str], None] = None) -> Method:
+                 log: Callable[[str], None] = None, warn: Callable[[str], None] = None,
+                 adapt: Optional[int] = None, progress: bool = True) -> Method:
     """The Method a spec describes, then a left-right check (``lr_check`` px of the input, see
     ``lr_checked_method``), ``scale`` (``scaled_method``) and hole filling, in that order. ``log``
-    gets the notes that describe it (default: stderr), ``warn`` the model loader's warnings."""
+    gets the notes that describe it (default: stderr), ``warn`` the model loader's warnings.
+    ``adapt``: the network adapts to each pair for that many steps first (``adapt.adapting_method``)."""
     log = log or (lambda msg: print(msg, file=sys.stderr))
     problem = spec.problem()
     if problem:
@@ -702,6 +704,12 @@ def build_method(spec: MethodSpec, lr_check: Optional[float] = None, scale: floa
     if spec.method == "sgbm":
         method = sgbm_method(spec.max_disp, log, 5 if spec.block_size is None else spec.block_size,
                              spec.mode or "3way", spec.p1, spec.p2)
+    elif adapt is not None:
+        from ghoststereo.adapt import AdaptConfig, adapting_method
+
+        method = adapting_method(build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
+                                 AdaptConfig(steps=adapt), progress=progress, bf16=spec.bf16,
+                                 min_confidence=spec.min_confidence)
     else:
         method = ghoststereo_method(build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
                                     bf16=spec.bf16, min_confidence=spec.min_confidence)
