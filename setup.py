@@ -40,7 +40,6 @@ if os.environ.get("GHOSTSTEREO_NATIVE") == "1":
 _TORCH_PIN = "torch==" + torch.__version__.split("+")[0]
 
 
-
 class _BuildExt(BuildExtension):
     """With ``GHOSTSTEREO_REUSE_EXT=1`` an editable install reuses an in-place extension that is newer
     than every C++ file and this script instead of compiling it again (CI: the wheel built minutes

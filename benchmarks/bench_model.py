@@ -65,8 +65,9 @@ def _size_id(size) -> str:
 
 def _info(benchmark, path, op, mode, size, dtype, **kw):
     # impl/op/mode/size/dtype: the keys report.py pairs fused and reference rows by
-    benchmark.extra_info.update(impl=path, op=op, mode=mode, size=_size_id(size), dtype=dtype, rounds=ROUNDS,
-                                threads=THREADS, quick=QUICK, **kw)
+    benchmark.extra_info.update(
+        impl=path, op=op, mode=mode, size=_size_id(size), dtype=dtype, rounds=ROUNDS, threads=THREADS, quick=QUICK, **kw
+    )
 
 
 def _time_infer(benchmark, model, size, path, op, bf16=False, **info):
@@ -78,40 +79,65 @@ def _time_infer(benchmark, model, size, path, op, bf16=False, **info):
 
     out = run()  # warm-up: oneDNN primitive creation
     benchmark.pedantic(run, rounds=ROUNDS, iterations=1)
-    _info(benchmark, path, op, "infer", size, "bfloat16 autocast" if bf16 else "float32", batch=1,
-          peak_rss_mb=_peak_rss_mb(), **info)
+    _info(
+        benchmark,
+        path,
+        op,
+        "infer",
+        size,
+        "bfloat16 autocast" if bf16 else "float32",
+        batch=1,
+        peak_rss_mb=_peak_rss_mb(),
+        **info,
+    )
     return out
 
 
 @pytest.mark.parametrize("path", sorted(PATHS))
 @pytest.mark.parametrize("size", INFER_SIZES, ids=_size_id)
 def test_infer_fp32(benchmark, size, path):
-    _time_infer(benchmark, optimize_for_inference(_model(PATHS[path]).eval()), size, path,
-                "GhostStereo inference (rewrites)", inference_rewrites=True)
+    _time_infer(
+        benchmark,
+        optimize_for_inference(_model(PATHS[path]).eval()),
+        size,
+        path,
+        "GhostStereo inference (rewrites)",
+        inference_rewrites=True,
+    )
 
 
 @pytest.mark.parametrize("path", sorted(PATHS))
 @pytest.mark.parametrize("size", INFER_SIZES[:1], ids=_size_id)
 def test_infer_fp32_as_trained(benchmark, size, path):
-    _time_infer(benchmark, _model(PATHS[path]).eval(), size, path, "GhostStereo inference (as trained)",
-                inference_rewrites=False)
+    _time_infer(
+        benchmark,
+        _model(PATHS[path]).eval(),
+        size,
+        path,
+        "GhostStereo inference (as trained)",
+        inference_rewrites=False,
+    )
 
 
 @pytest.mark.parametrize("path", sorted(PATHS))
 @pytest.mark.parametrize("size", INFER_SIZES[:1], ids=_size_id)
 def test_infer_bf16_autocast(benchmark, size, path):
     if benchmark.enabled and cpu.bf16_support() == "fallback":  # untimed smoke runs still run it
-        pytest.skip("bfloat16 here runs PyTorch's slow fallback convolutions (about 40x float32 on an AVX2 "
-                    "CPU; see ghoststereo.cpu): minutes of timing that measure no kernel of ours")
+        pytest.skip(
+            "bfloat16 here runs PyTorch's slow fallback convolutions (about 40x float32 on an AVX2 "
+            "CPU; see ghoststereo.cpu): minutes of timing that measure no kernel of ours"
+        )
     model = optimize_for_inference(_model(PATHS[path]).eval())
     left, right = _pair(1, *size)
     with torch.inference_mode():
         want = model(left, right)
-    got = _time_infer(benchmark, model, size, path, "GhostStereo inference (rewrites)", bf16=True,
-                      inference_rewrites=True)
+    got = _time_infer(
+        benchmark, model, size, path, "GhostStereo inference (rewrites)", bf16=True, inference_rewrites=True
+    )
     diff = (got.float() - want).abs()
-    benchmark.extra_info.update(max_abs_disp_diff_vs_fp32=float(diff.max()),
-                                mean_abs_disp_diff_vs_fp32=float(diff.mean()))
+    benchmark.extra_info.update(
+        max_abs_disp_diff_vs_fp32=float(diff.max()), mean_abs_disp_diff_vs_fp32=float(diff.mean())
+    )
 
 
 @pytest.mark.parametrize("path", sorted(PATHS))
@@ -119,5 +145,14 @@ def test_train_step(benchmark, path):
     step = make_train_step(PATHS[path], *TRAIN_SIZE, TRAIN_BATCH)
     step()
     benchmark.pedantic(step, rounds=ROUNDS, iterations=1)
-    _info(benchmark, path, "GhostStereo training step (Adam)", "train", TRAIN_SIZE, "float32", batch=TRAIN_BATCH,
-          optimizer="Adam", peak_rss_mb=_peak_rss_mb())
+    _info(
+        benchmark,
+        path,
+        "GhostStereo training step (Adam)",
+        "train",
+        TRAIN_SIZE,
+        "float32",
+        batch=TRAIN_BATCH,
+        optimizer="Adam",
+        peak_rss_mb=_peak_rss_mb(),
+    )

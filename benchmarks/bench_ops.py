@@ -38,21 +38,29 @@ ROUNDS = 1 if QUICK else 5
 # (N, C, D, H, W), layout: inputs of the depthwise 3x3x3 weight gradient in one training step at
 # 256x512, batch 2 (1/4 is 64x128 with D=48). The hourglass's way down runs channels_last_3d, its way
 # up (after torch.cat) contiguous.
-DW_SHAPES = {"quick-1x8x6x4x8-cl": ((1, 8, 6, 4, 8), "channels_last_3d")} if QUICK else {
-    "down1.ghost1-2x8x48x64x128-cl": ((2, 8, 48, 64, 128), "channels_last_3d"),
-    "down2.ghost1-2x16x24x32x64-cl": ((2, 16, 24, 32, 64), "channels_last_3d"),
-    "agg1.shortcut-2x32x24x32x64": ((2, 32, 24, 32, 64), "contiguous"),
-    "agg0.shortcut-2x64x12x16x32": ((2, 64, 12, 16, 32), "contiguous"),
-}
+DW_SHAPES = (
+    {"quick-1x8x6x4x8-cl": ((1, 8, 6, 4, 8), "channels_last_3d")}
+    if QUICK
+    else {
+        "down1.ghost1-2x8x48x64x128-cl": ((2, 8, 48, 64, 128), "channels_last_3d"),
+        "down2.ghost1-2x16x24x32x64-cl": ((2, 16, 24, 32, 64), "channels_last_3d"),
+        "agg1.shortcut-2x32x24x32x64": ((2, 32, 24, 32, 64), "contiguous"),
+        "agg0.shortcut-2x64x12x16x32": ((2, 64, 12, 16, 32), "contiguous"),
+    }
+)
 DW_KERNEL, DW_PADDING = (3, 3, 3), (1, 1, 1)  # GhostStereoConfig.ghost3d_dw_size = 3
 # (N, C, ...), layout: training-mode batch norm inputs of that training step (the 2D maps hold
 # the left and right views: batch 4).
-BN_SHAPES = {"quick-2x8x6x4x8-cl": ((2, 8, 6, 4, 8), "channels_last_3d")} if QUICK else {
-    "cve.corr_stem-2x8x48x64x128-cl": ((2, 8, 48, 64, 128), "channels_last_3d"),
-    "cva.cgf8-2x16x24x32x64-cl": ((2, 16, 24, 32, 64), "channels_last_3d"),
-    "decoder-4x48x64x128": ((4, 48, 64, 128), "contiguous"),
-    "stem2-4x32x128x256": ((4, 32, 128, 256), "contiguous"),
-}
+BN_SHAPES = (
+    {"quick-2x8x6x4x8-cl": ((2, 8, 6, 4, 8), "channels_last_3d")}
+    if QUICK
+    else {
+        "cve.corr_stem-2x8x48x64x128-cl": ((2, 8, 48, 64, 128), "channels_last_3d"),
+        "cva.cgf8-2x16x24x32x64-cl": ((2, 16, 24, 32, 64), "channels_last_3d"),
+        "decoder-4x48x64x128": ((4, 48, 64, 128), "contiguous"),
+        "stem2-4x32x128x256": ((4, 32, 128, 256), "contiguous"),
+    }
+)
 
 
 def _run(benchmark, fn, impl, mode, **info):
@@ -79,14 +87,26 @@ def test_gwc_volume(benchmark, impl, mode, normalize, size):
     benchmark.group = f"gwc_volume {'norm' if normalize else 'plain'} {mode} {size}"
     if mode == "fwd":
         with torch.no_grad():
-            _run(benchmark, lambda: fn_op(left, right, D, G, normalize), impl, mode,
-                 op=f"gwc_volume ({'normalize' if normalize else 'plain'})", size=size)
+            _run(
+                benchmark,
+                lambda: fn_op(left, right, D, G, normalize),
+                impl,
+                mode,
+                op=f"gwc_volume ({'normalize' if normalize else 'plain'})",
+                size=size,
+            )
         return
     left.requires_grad_()
     right.requires_grad_()
     grad = torch.randn(1, G, D, h, w, generator=g)
-    _run(benchmark, lambda: _grad_step(fn_op(left, right, D, G, normalize), grad, (left, right)), impl, mode,
-         op=f"gwc_volume ({'normalize' if normalize else 'plain'})", size=size)
+    _run(
+        benchmark,
+        lambda: _grad_step(fn_op(left, right, D, G, normalize), grad, (left, right)),
+        impl,
+        mode,
+        op=f"gwc_volume ({'normalize' if normalize else 'plain'})",
+        size=size,
+    )
 
 
 @pytest.mark.parametrize("impl", list(IMPLS))
@@ -123,8 +143,9 @@ def test_topk_regression(benchmark, impl, mode, size):
         return
     cost.requires_grad_()
     grad = torch.randn(1, 1, h, w, generator=g)
-    _run(benchmark, lambda: _grad_step(fn_op(cost, K), grad, (cost,)), impl, mode, op="topk_regression (k=2)",
-         size=size)
+    _run(
+        benchmark, lambda: _grad_step(fn_op(cost, K), grad, (cost,)), impl, mode, op="topk_regression (k=2)", size=size
+    )
 
 
 @pytest.mark.parametrize("impl", list(IMPLS))
@@ -144,8 +165,14 @@ def test_context_upsample(benchmark, impl, mode, size):
     disp.requires_grad_()
     weights.requires_grad_()
     grad = torch.randn(1, 1, S * h, S * w, generator=g)
-    _run(benchmark, lambda: _grad_step(fn_op(disp, weights), grad, (disp, weights)), impl, mode,
-         op="context_upsample (x4)", size=size)
+    _run(
+        benchmark,
+        lambda: _grad_step(fn_op(disp, weights), grad, (disp, weights)),
+        impl,
+        mode,
+        op="context_upsample (x4)",
+        size=size,
+    )
 
 
 @pytest.mark.parametrize("impl", list(IMPLS))
@@ -160,8 +187,16 @@ def test_depthwise_conv3d_weight_grad(benchmark, impl, size):
     fn_op = IMPLS[impl].depthwise_conv3d_weight_grad
     benchmark.group = f"depthwise_conv3d_weight_grad {size}"
     with torch.no_grad():
-        _run(benchmark, lambda: fn_op(grad, x, DW_KERNEL, DW_PADDING), impl, "wgrad",
-             op="depthwise_conv3d_weight_grad (3x3x3)", size=size, shape=list(shape), layout=layout)
+        _run(
+            benchmark,
+            lambda: fn_op(grad, x, DW_KERNEL, DW_PADDING),
+            impl,
+            "wgrad",
+            op="depthwise_conv3d_weight_grad (3x3x3)",
+            size=size,
+            shape=list(shape),
+            layout=layout,
+        )
 
 
 @pytest.mark.parametrize("impl", list(IMPLS))
@@ -212,8 +247,7 @@ def test_gwc_output_floor(benchmark, size, pages):
     n = G * D * h * w
     alloc = torch.empty if pages == "default" else _huge_page_empty
     benchmark.group = f"gwc_volume floor {size}"
-    benchmark.extra_info.update(impl="floor", pages=pages, mode="fwd", op="gwc output write", size=size,
-                                bytes=4 * n)
+    benchmark.extra_info.update(impl="floor", pages=pages, mode="fwd", op="gwc output write", size=size, bytes=4 * n)
     benchmark.extra_info["rounds"] = ROUNDS
     # the rounds of the fused forward it is compared with
     benchmark.pedantic(lambda: alloc(n).fill_(0), rounds=ROUNDS, iterations=1, warmup_rounds=1)

@@ -27,8 +27,13 @@ TARGETS = {
     ("context_upsample (x4)", "fwdbwd"): 3.0,
 }
 FLOOR_TARGET = 1.5
-_PASSES = {"fwd": "forward", "fwdbwd": "forward+backward", "wgrad": "weight gradient", "infer": "inference",
-           "train": "training step"}
+_PASSES = {
+    "fwd": "forward",
+    "fwdbwd": "forward+backward",
+    "wgrad": "weight gradient",
+    "infer": "inference",
+    "train": "training step",
+}
 
 
 def _unset(value, none: str = "unset"):
@@ -41,10 +46,12 @@ def _conditions(data: dict) -> str:
     fused = m.get("ghoststereo_fused", "?")
     if fused is False:
         fused = "False (the fused side ran the reference code)"
-    return (f"{cpu}, torch {m.get('torch', '?')}, {m.get('torch_threads', '?')} threads, "
-            f"fused ops built: {fused}, THP {_unset(m.get('thp', '?'), 'unknown')}, "
-            f"THP_MEM_ALLOC_ENABLE={_unset(m.get('thp_mem_alloc_enable', '?'))}, malloc {m.get('malloc', '?')}"
-            + (", QUICK sizes (no verdicts)" if m.get("quick") else ""))
+    return (
+        f"{cpu}, torch {m.get('torch', '?')}, {m.get('torch_threads', '?')} threads, "
+        f"fused ops built: {fused}, THP {_unset(m.get('thp', '?'), 'unknown')}, "
+        f"THP_MEM_ALLOC_ENABLE={_unset(m.get('thp_mem_alloc_enable', '?'))}, malloc {m.get('malloc', '?')}"
+        + (", QUICK sizes (no verdicts)" if m.get("quick") else "")
+    )
 
 
 def table(data: dict, stat: str = "median") -> str:
@@ -63,10 +70,13 @@ def table(data: dict, stat: str = "median") -> str:
         key = (info["op"], info["mode"], info["size"], info.get("dtype", "float32"))
         rows[key][info["impl"]] = ms
         rounds[key][info["impl"]] = b["stats"].get("rounds", "?")
-    lines = [f"Conditions: {_conditions(data)}; statistic: {stat} of the rounds", "",
-             "| op | size | dtype | pass | reference ms | fused ms | rounds (reference / fused) | reference / fused "
-             "| target |",
-             "|---|---|---|---|---:|---:|---:|---:|---|"]
+    lines = [
+        f"Conditions: {_conditions(data)}; statistic: {stat} of the rounds",
+        "",
+        "| op | size | dtype | pass | reference ms | fused ms | rounds (reference / fused) | reference / fused "
+        "| target |",
+        "|---|---|---|---|---:|---:|---:|---:|---|",
+    ]
     for key, r in sorted(rows.items()):
         if "fused" not in r or "reference" not in r:
             continue
@@ -80,11 +90,17 @@ def table(data: dict, stat: str = "median") -> str:
         else:
             verdict = f">= {target:g}x: {'met' if ratio >= target else 'MISSED'}"
         n = rounds[key]
-        lines.append(f"| {op} | {size} | {dtype} | {_PASSES.get(mode, mode)} | {r['reference']:.2f} | "
-                     f"{r['fused']:.2f} | {n['reference']} / {n['fused']} | {ratio:.1f}x | {verdict} |")
+        lines.append(
+            f"| {op} | {size} | {dtype} | {_PASSES.get(mode, mode)} | {r['reference']:.2f} | "
+            f"{r['fused']:.2f} | {n['reference']} / {n['fused']} | {ratio:.1f}x | {verdict} |"
+        )
     if floors:
-        lines += ["", "| gwc forward vs write floor | size | floor ms | fused (normalize) ms | rounds (floor / fused) "
-                      f"| fused / floor | target <= {FLOOR_TARGET:g}x |", "|---|---|---:|---:|---:|---:|---|"]
+        lines += [
+            "",
+            "| gwc forward vs write floor | size | floor ms | fused (normalize) ms | rounds (floor / fused) "
+            f"| fused / floor | target <= {FLOOR_TARGET:g}x |",
+            "|---|---|---:|---:|---:|---:|---|",
+        ]
         for (size, pages), (floor, floor_rounds) in sorted(floors.items()):
             key = ("gwc_volume (normalize)", "fwd", size, "float32")
             fused = rows.get(key, {}).get("fused")
@@ -93,16 +109,22 @@ def table(data: dict, stat: str = "median") -> str:
             ratio = fused / floor
             what = "empty(n).fill_(0)" if pages == "default" else "empty(n), MADV_HUGEPAGE, fill_(0)"
             verdict = "(full sizes only)" if quick else ("met" if ratio <= FLOOR_TARGET else "MISSED")
-            lines.append(f"| {what} | {size} | {floor:.2f} | {fused:.2f} | {floor_rounds} / {rounds[key]['fused']} "
-                         f"| {ratio:.2f}x | {verdict} |")
+            lines.append(
+                f"| {what} | {size} | {floor:.2f} | {fused:.2f} | {floor_rounds} / {rounds[key]['fused']} "
+                f"| {ratio:.2f}x | {verdict} |"
+            )
     return "\n".join(lines)
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("json", nargs="+", help="pytest-benchmark JSON files (--benchmark-json)")
-    parser.add_argument("--stat", default="median", choices=["median", "min", "mean"],
-                        help="pytest-benchmark statistic to compare (default: median)")
+    parser.add_argument(
+        "--stat",
+        default="median",
+        choices=["median", "min", "mean"],
+        help="pytest-benchmark statistic to compare (default: median)",
+    )
     args = parser.parse_args(argv)
     for path in args.json:
         with open(path) as f:

@@ -20,8 +20,7 @@ void check_float_tensor(const at::Tensor& t, const char* name) {
   TORCH_CHECK_VALUE(dtype == at::kFloat || dtype == at::kDouble || dtype == at::kBFloat16 || dtype == at::kHalf, name,
                     ": expected a floating-point tensor (float32, float64, bfloat16 or float16), got ",
                     t.scalar_type());
-  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": the fused kernel runs on CPU tensors only, got device ",
-                    t.device());
+  TORCH_CHECK_VALUE(t.device().is_cpu(), name, ": the fused kernel runs on CPU tensors only, got device ", t.device());
 }
 
 }  // namespace ghoststereo
@@ -91,8 +90,8 @@ struct Registration {
       return;
     }
     define_ops(*def);
-    impl = std::make_unique<torch::Library>(torch::Library::IMPL, "ghoststereo", c10::DispatchKey::CPU, kBuild,
-                                            __LINE__);
+    impl =
+        std::make_unique<torch::Library>(torch::Library::IMPL, "ghoststereo", c10::DispatchKey::CPU, kBuild, __LINE__);
     impl_cpu_ops(*impl);
   }
 };

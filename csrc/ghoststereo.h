@@ -32,8 +32,8 @@ void stream_store(float* dst, const float* src, int64_t n);
 void stream_store(double* dst, const double* src, int64_t n);
 void stream_fence();
 
-at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp,
-                          int64_t num_groups, bool normalize);
+at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64_t max_disp, int64_t num_groups,
+                          bool normalize);
 std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_cpu(const at::Tensor& grad, const at::Tensor& left,
                                                            const at::Tensor& right, int64_t max_disp,
                                                            int64_t num_groups, bool normalize);
@@ -48,11 +48,12 @@ std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tenso
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_cpu(const at::Tensor& input,
                                                                     const std::optional<at::Tensor>& weight,
-                                                                    const std::optional<at::Tensor>& bias,
-                                                                    double eps);
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(
-    const at::Tensor& grad, const at::Tensor& input, const std::optional<at::Tensor>& weight,
-    const at::Tensor& mean, const at::Tensor& invstd);
+                                                                    const std::optional<at::Tensor>& bias, double eps);
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(const at::Tensor& grad,
+                                                                             const at::Tensor& input,
+                                                                             const std::optional<at::Tensor>& weight,
+                                                                             const at::Tensor& mean,
+                                                                             const at::Tensor& invstd);
 
 at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad, const at::Tensor& input,
                                             at::IntArrayRef kernel_size, at::IntArrayRef padding);

@@ -10,18 +10,44 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["shape_str", "dtype_str", "number_str", "fail", "check_tensor", "check_float", "check_float32_or_64",
-           "check_dims", "check_shape", "check_same_dtype", "check_same_device", "check_same_shape", "FLOAT_DTYPES"]
+__all__ = [
+    "shape_str",
+    "dtype_str",
+    "number_str",
+    "fail",
+    "check_tensor",
+    "check_float",
+    "check_float32_or_64",
+    "check_dims",
+    "check_shape",
+    "check_same_dtype",
+    "check_same_device",
+    "check_same_shape",
+    "FLOAT_DTYPES",
+]
 
 FLOAT_DTYPES = (torch.float32, torch.float64, torch.bfloat16, torch.float16)
 
 # c10 names that do not follow from the Python name by capitalising it
 _C10_NAMES = {
-    torch.float16: "Half", torch.float32: "Float", torch.float64: "Double", torch.bfloat16: "BFloat16",
-    torch.int8: "Char", torch.int16: "Short", torch.int32: "Int", torch.int64: "Long", torch.uint8: "Byte",
-    torch.bool: "Bool", torch.complex32: "ComplexHalf", torch.complex64: "ComplexFloat",
-    torch.complex128: "ComplexDouble", torch.qint8: "QInt8", torch.quint8: "QUInt8", torch.qint32: "QInt32",
-    torch.quint4x2: "QUInt4x2", torch.quint2x4: "QUInt2x4",
+    torch.float16: "Half",
+    torch.float32: "Float",
+    torch.float64: "Double",
+    torch.bfloat16: "BFloat16",
+    torch.int8: "Char",
+    torch.int16: "Short",
+    torch.int32: "Int",
+    torch.int64: "Long",
+    torch.uint8: "Byte",
+    torch.bool: "Bool",
+    torch.complex32: "ComplexHalf",
+    torch.complex64: "ComplexFloat",
+    torch.complex128: "ComplexDouble",
+    torch.qint8: "QInt8",
+    torch.quint8: "QUInt8",
+    torch.qint32: "QInt32",
+    torch.quint4x2: "QUInt4x2",
+    torch.quint2x4: "QUInt2x4",
 }
 
 
@@ -58,8 +84,10 @@ def check_tensor(name: str, t) -> None:
 def check_float(name: str, t) -> None:
     check_tensor(name, t)
     if t.dtype not in FLOAT_DTYPES:  # is_floating_point() also admits the float8 types, which no op handles
-        fail(f"{name}: expected a floating-point tensor (float32, float64, bfloat16 or float16), got "
-             f"{dtype_str(t.dtype)}")
+        fail(
+            f"{name}: expected a floating-point tensor (float32, float64, bfloat16 or float16), got "
+            f"{dtype_str(t.dtype)}"
+        )
 
 
 def check_float32_or_64(name: str, t: torch.Tensor) -> None:

@@ -115,7 +115,10 @@ def exit_with(main: Callable[[], int]) -> NoReturn:
     except Exception as exc:  # a bug: still one line, the traceback on request
         if debug:
             traceback.print_exc()
-        print(f"error: internal error ({type(exc).__name__}: {one_line(exc)}); rerun with GHOSTSTEREO_DEBUG=1 "
-              "for the traceback", file=sys.stderr)
+        print(
+            f"error: internal error ({type(exc).__name__}: {one_line(exc)}); rerun with GHOSTSTEREO_DEBUG=1 "
+            "for the traceback",
+            file=sys.stderr,
+        )
         code = 1
     sys.exit(code)

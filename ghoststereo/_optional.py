@@ -29,8 +29,11 @@ class MissingDependency(ImportError):
     def __init__(self, module: str, what: str, cause: ImportError):
         dist, extra = EXTRAS[module]
         # an installed package that fails to import (a missing system library) is not "not installed"
-        state = ("which is not installed" if isinstance(cause, ModuleNotFoundError) and cause.name == module
-                 else f"which failed to import ({cause})")
+        state = (
+            "which is not installed"
+            if isinstance(cause, ModuleNotFoundError) and cause.name == module
+            else f"which failed to import ({cause})"
+        )
         command = f"pip install 'ghoststereo[{extra}]'" if extra else f"pip install {dist}"
         super().__init__(f"{what}: needs {dist}, {state} ({command})", name=module)
         self.module = module

@@ -35,14 +35,22 @@ import torch
 import torch.nn as nn
 
 from ghoststereo import adapt_losses as L
+from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
 from ghoststereo.data.transforms import normalize
 from ghoststereo.losses import masked_smooth_l1
 from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE, GhostStereo
 
-from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
-
-__all__ = ["AdaptConfig", "adapt", "adapt_with_report", "filter_proxy", "proxy_labels", "PARTS",
-           "DEFAULT_STEPS", "adapting_method", "cmd_adapt"]
+__all__ = [
+    "AdaptConfig",
+    "adapt",
+    "adapt_with_report",
+    "filter_proxy",
+    "proxy_labels",
+    "PARTS",
+    "DEFAULT_STEPS",
+    "adapting_method",
+    "cmd_adapt",
+]
 
 
 @dataclass
@@ -104,11 +112,19 @@ class AdaptConfig:
 
         def real(name, low, high=math.inf, low_open=False):
             v = getattr(self, name)
-            ok = isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) \
-                and (v > low if low_open else v >= low) and v <= high
+            ok = (
+                isinstance(v, numbers.Real)
+                and not isinstance(v, bool)
+                and math.isfinite(v)
+                and (v > low if low_open else v >= low)
+                and v <= high
+            )
             if not ok:
-                raise ValueError(f"{name}: expected a number {'>' if low_open else '>='} {low}"
-                                 + (f" and <= {high}" if high != math.inf else "") + f", got {v!r}")
+                raise ValueError(
+                    f"{name}: expected a number {'>' if low_open else '>='} {low}"
+                    + (f" and <= {high}" if high != math.inf else "")
+                    + f", got {v!r}"
+                )
             setattr(self, name, float(v))
 
         integer("steps", 1)
@@ -119,28 +135,42 @@ class AdaptConfig:
         integer("patience", 0)
         integer("seed", 0)
         real("lr", 0, low_open=True)
-        for name in ("photometric_weight", "smoothness_weight", "proxy_weight", "smoothness_edge",
-                     "proxy_lr_tau", "max_grad_norm"):
+        for name in (
+            "photometric_weight",
+            "smoothness_weight",
+            "proxy_weight",
+            "smoothness_edge",
+            "proxy_lr_tau",
+            "max_grad_norm",
+        ):
             real(name, 0)
         real("ssim_alpha", 0, 1)
         real("holdout_fraction", 0, 0.5)
         if self.photometric_weight == 0 and self.proxy_weight == 0:
-            raise ValueError("photometric_weight, proxy_weight: expected at least one above 0 (smoothness alone "
-                             "is lowest for a flat map)")
+            raise ValueError(
+                "photometric_weight, proxy_weight: expected at least one above 0 (smoothness alone "
+                "is lowest for a flat map)"
+            )
         if self.proxy_block % 2 == 0:
             raise ValueError(f"proxy_block: expected an odd integer, got {self.proxy_block}")
         if self.trainable != "all":
             if isinstance(self.trainable, str) or not isinstance(self.trainable, (list, tuple)) or not self.trainable:
-                raise ValueError(f"trainable: expected 'all' or a non-empty list of parts from {PARTS}, "
-                                 f"got {self.trainable!r}")
+                raise ValueError(
+                    f"trainable: expected 'all' or a non-empty list of parts from {PARTS}, got {self.trainable!r}"
+                )
             bad = [p for p in self.trainable if p not in PARTS]
             if bad:
                 raise ValueError(f"trainable: unknown part {bad[0]!r}, expected parts from {PARTS}")
             self.trainable = tuple(self.trainable)
         if not isinstance(self.freeze_bn_stats, bool):
             raise ValueError(f"freeze_bn_stats: expected a bool, got {self.freeze_bn_stats!r}")
-        if not isinstance(self.crop, (list, tuple)) or len(self.crop) != 2 or not all(
-                isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= SIZE_MULTIPLE for c in self.crop):
+        if (
+            not isinstance(self.crop, (list, tuple))
+            or len(self.crop) != 2
+            or not all(
+                isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= SIZE_MULTIPLE for c in self.crop
+            )
+        ):
             raise ValueError(f"crop: expected (h, w), both integers >= {SIZE_MULTIPLE}, got {self.crop!r}")
         self.crop = (int(self.crop[0]), int(self.crop[1]))
         if self.proxy not in ("sgbm", "none"):
@@ -163,8 +193,10 @@ class AdaptConfig:
 
 # ---- proxy labels ------------------------------------------------------------------------------
 
-def filter_proxy(disp_left: np.ndarray, disp_right: np.ndarray, lr_tau: float = 1.0,
-                 max_disp: Optional[float] = None) -> np.ndarray:
+
+def filter_proxy(
+    disp_left: np.ndarray, disp_right: np.ndarray, lr_tau: float = 1.0, max_disp: Optional[float] = None
+) -> np.ndarray:
     """The proxy labels kept from a classical matcher's two views: ``disp_left`` where it is finite,
     above 0 (and below ``max_disp`` when given) and agrees with ``disp_right`` (right-referenced) within
     ``lr_tau`` px at its match; +inf elsewhere. float32 H x W."""
@@ -190,7 +222,7 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp
     dl = classical.sgbm(left, right, **kw)
     # the mirrored run's unsearched left border would be the right view's last columns: replicate
     # columns there instead and crop them off
-    pad = ((0, 0), (num, 0), (0, 0))[:left.ndim]
+    pad = ((0, 0), (num, 0), (0, 0))[: left.ndim]
     ml = np.ascontiguousarray(np.pad(right[:, ::-1], pad, mode="edge"))
     mr = np.ascontiguousarray(np.pad(left[:, ::-1], pad, mode="edge"))
     dr = classical.sgbm(ml, mr, **kw)[:, num:][:, ::-1]
@@ -209,6 +241,7 @@ def _auto_proxy_range(model: GhostStereo, left: np.ndarray, right: np.ndarray) -
 
 
 # ---- pairs -------------------------------------------------------------------------------------
+
 
 def _rgb(img, name: str) -> np.ndarray:
     a = np.asarray(img)
@@ -240,8 +273,10 @@ class _Pair:
 def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
     l, r = _rgb(left, f"pairs[{index}] left"), _rgb(right, f"pairs[{index}] right")
     if l.shape != r.shape:
-        raise ValueError(f"pairs[{index}]: right {r.shape[1]}x{r.shape[0]} differs from left "
-                         f"{l.shape[1]}x{l.shape[0]}; a rectified pair needs equal sizes")
+        raise ValueError(
+            f"pairs[{index}]: right {r.shape[1]}x{r.shape[0]} differs from left "
+            f"{l.shape[1]}x{l.shape[0]}; a rectified pair needs equal sizes"
+        )
     h, w = l.shape[:2]
     hp, wp = -(-h // SIZE_MULTIPLE) * SIZE_MULTIPLE, -(-w // SIZE_MULTIPLE) * SIZE_MULTIPLE
 
@@ -263,11 +298,22 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         p = proxy_labels(l, r, cfg, rng_used)
         proxy[:h, :w] = p
         coverage = float(np.isfinite(p).mean())
-    return _Pair(l01, r01, normalize(l01), normalize(r01), real, hold,
-                 torch.from_numpy(proxy)[None].to(device), (h, w), rng_used, coverage)
+    return _Pair(
+        l01,
+        r01,
+        normalize(l01),
+        normalize(r01),
+        real,
+        hold,
+        torch.from_numpy(proxy)[None].to(device),
+        (h, w),
+        rng_used,
+        coverage,
+    )
 
 
 # ---- the loop ----------------------------------------------------------------------------------
+
 
 def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int, left_n, right_n, keep, proxy):
     """Loss terms on one batch; ``right01_rows`` is the right image's full-width rows of the crop."""
@@ -284,8 +330,11 @@ def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int
     terms["smooth"] = L.smoothness(disp, left01, cfg.smoothness_edge, mask=keep)
     pm = keep & torch.isfinite(proxy)
     terms["proxy"] = masked_smooth_l1(disp, torch.where(pm, proxy, torch.zeros_like(proxy)), pm)
-    total = (cfg.photometric_weight * terms["photo"] + cfg.smoothness_weight * terms["smooth"]
-             + cfg.proxy_weight * terms["proxy"])
+    total = (
+        cfg.photometric_weight * terms["photo"]
+        + cfg.smoothness_weight * terms["smooth"]
+        + cfg.proxy_weight * terms["proxy"]
+    )
     return total, terms
 
 
@@ -321,13 +370,23 @@ def _hardware() -> Dict[str, Any]:
         pass
     from ghoststereo import ops
 
-    return {"cpu": cpu, "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-            "fused_ops": ops.has_fused(), "python": platform.python_version()}
+    return {
+        "cpu": cpu,
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "fused_ops": ops.has_fused(),
+        "python": platform.python_version(),
+    }
 
 
-def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[AdaptConfig] = None,
-                      progress: bool = False, max_val_pairs: int = 4,
-                      callback=None) -> Tuple[GhostStereo, Dict[str, Any]]:
+def adapt_with_report(
+    model: GhostStereo,
+    pairs: Iterable,
+    config: Optional[AdaptConfig] = None,
+    progress: bool = False,
+    max_val_pairs: int = 4,
+    callback=None,
+) -> Tuple[GhostStereo, Dict[str, Any]]:
     """:func:`adapt`, also returning a report: losses per step, held-out losses, selected step, times.
 
     ``callback(step, net, held_out, measure)``, when given, runs before the first step (step 0) and after
@@ -399,8 +458,17 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
             for p, y0, x0 in crops:  # one crop at a time: different x0 need their own right rows
                 ys, xs = slice(y0, y0 + ch), slice(x0, x0 + cw)
                 keep = (p.real & ~p.holdout)[:, ys, xs]
-                loss, terms = _objective(net, cfg, p.left01[:, :, ys, xs], p.right01[:, :, ys, :], x0,
-                                         p.left_n[:, :, ys, xs], p.right_n[:, :, ys, xs], keep, p.proxy[:, ys, xs])
+                loss, terms = _objective(
+                    net,
+                    cfg,
+                    p.left01[:, :, ys, xs],
+                    p.right01[:, :, ys, :],
+                    x0,
+                    p.left_n[:, :, ys, xs],
+                    p.right_n[:, :, ys, xs],
+                    keep,
+                    p.proxy[:, ys, xs],
+                )
                 if not bool(torch.isfinite(loss)):
                     raise _Diverged()
                 (loss / cfg.batch).backward()
@@ -453,25 +521,35 @@ def adapt_with_report(model: GhostStereo, pairs: Iterable, config: Optional[Adap
         p.requires_grad_(True)
     net.eval()
     report = {
-        "steps_run": len(history), "selected_step": best_step, "stopped_early": stopped_early, "diverged": diverged,
+        "steps_run": len(history),
+        "selected_step": best_step,
+        "stopped_early": stopped_early,
+        "diverged": diverged,
         "held_out_best": None if not evaluate else best_val,
-        "seconds_total": time.perf_counter() - t_start, "seconds_prepare": t_prep,
-        "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0, "step_seconds": step_times,
-        "losses": history, "validation": validation,
+        "seconds_total": time.perf_counter() - t_start,
+        "seconds_prepare": t_prep,
+        "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0,
+        "step_seconds": step_times,
+        "losses": history,
+        "validation": validation,
         "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
-        "sizes": [list(p.size) for p in prepared], "hardware": _hardware(), "config": cfg.to_dict(),
+        "sizes": [list(p.size) for p in prepared],
+        "hardware": _hardware(),
+        "config": cfg.to_dict(),
     }
     return net, report
 
 
-def adapt(model: GhostStereo, pairs: Iterable, config: Optional[AdaptConfig] = None,
-          progress: bool = False) -> GhostStereo:
+def adapt(
+    model: GhostStereo, pairs: Iterable, config: Optional[AdaptConfig] = None, progress: bool = False
+) -> GhostStereo:
     """A new GhostStereo (eval mode) adapted to ``pairs``: an iterable of (left, right) uint8 HxWx3 or
     HxW arrays. ``model`` is left untouched; no ground truth is read. See the module doc."""
     return adapt_with_report(model, pairs, config, progress=progress)[0]
 
 
 # ---- predict --adapt ---------------------------------------------------------------------------
+
 
 def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True, **method_kw):
     """A ``predict.Method`` that adapts a fresh copy of ``model`` to each pair before predicting it
@@ -484,13 +562,16 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
         adapted = adapt(model, [(left, right)], cfg, progress=progress)
         return predict.ghoststereo_method(adapted, **method_kw).fn(left, right)
 
-    note = (f"adapt: {cfg.steps} self-supervised steps on each pair before predicting it (photometric + "
-            f"smoothness + {'SGBM proxy' if cfg.proxy == 'sgbm' and cfg.proxy_weight > 0 else 'no proxy'}), "
-            "from the given weights every time")
+    note = (
+        f"adapt: {cfg.steps} self-supervised steps on each pair before predicting it (photometric + "
+        f"smoothness + {'SGBM proxy' if cfg.proxy == 'sgbm' and cfg.proxy_weight > 0 else 'no proxy'}), "
+        "from the given weights every time"
+    )
     return predict.Method(base.name + f" adapted {cfg.steps} steps", fn, base.max_disp, base.notes + [note])
 
 
 # ---- ghoststereo adapt -------------------------------------------------------------------------
+
 
 def _sha256(path) -> str:
     h = hashlib.sha256()
@@ -510,11 +591,26 @@ def cmd_adapt(args) -> int:
         raise ValueError(f"output: expected a .safetensors file name, got {args.output}")
     if out.exists() and out.is_dir():
         raise ValueError(f"output: {out} is a folder; expected a .safetensors file name")
-    given = {k: getattr(args, k) for k in ("steps", "lr", "proxy_weight", "photometric_weight", "smoothness_weight",
-                                           "crop", "eval_every", "seed") if getattr(args, k) is not None}
+    given = {
+        k: getattr(args, k)
+        for k in (
+            "steps",
+            "lr",
+            "proxy_weight",
+            "photometric_weight",
+            "smoothness_weight",
+            "crop",
+            "eval_every",
+            "seed",
+        )
+        if getattr(args, k) is not None
+    }
     if args.trainable is not None:
-        given["trainable"] = "all" if args.trainable.strip() == "all" else tuple(
-            s.strip() for s in args.trainable.split(",") if s.strip())
+        given["trainable"] = (
+            "all"
+            if args.trainable.strip() == "all"
+            else tuple(s.strip() for s in args.trainable.split(",") if s.strip())
+        )
     cfg = AdaptConfig(**given)
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     predict.precheck_pairs(pairs)
@@ -537,15 +633,34 @@ def cmd_adapt(args) -> int:
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "start_weights": {"path": str(start), "sha256": _sha256(start)},
         "weights": {"path": str(out), "sha256": _sha256(out)},
-        "pairs": [{"left": str(lp), "right": str(rp), "left_sha256": _sha256(lp), "right_sha256": _sha256(rp),
-                   "width": s[1], "height": s[0]} for (lp, rp), s in zip(pairs, report["sizes"])],
-        "settings": cfg.to_dict(), "steps": cfg.steps, "steps_run": report["steps_run"],
-        "selected_step": report["selected_step"], "stopped_early": report["stopped_early"],
-        "wall_seconds": wall, "seconds_per_step": report["seconds_per_step"], "hardware": report["hardware"],
-        "proxy": report["proxy"], "losses": report["losses"], "held_out": report["validation"],
+        "pairs": [
+            {
+                "left": str(lp),
+                "right": str(rp),
+                "left_sha256": _sha256(lp),
+                "right_sha256": _sha256(rp),
+                "width": s[1],
+                "height": s[0],
+            }
+            for (lp, rp), s in zip(pairs, report["sizes"])
+        ],
+        "settings": cfg.to_dict(),
+        "steps": cfg.steps,
+        "steps_run": report["steps_run"],
+        "selected_step": report["selected_step"],
+        "stopped_early": report["stopped_early"],
+        "wall_seconds": wall,
+        "seconds_per_step": report["seconds_per_step"],
+        "hardware": report["hardware"],
+        "proxy": report["proxy"],
+        "losses": report["losses"],
+        "held_out": report["validation"],
     }
     prov_path = out.with_suffix(".json")
     prov_path.write_text(json.dumps(provenance, indent=1))
-    print(f"adapted on {len(pairs)} pair(s): {report['steps_run']} steps in {wall:.1f} s, kept the weights of step "
-          f"{report['selected_step']} (lowest held-out loss); wrote {out} and {prov_path}", file=sys.stderr)
+    print(
+        f"adapted on {len(pairs)} pair(s): {report['steps_run']} steps in {wall:.1f} s, kept the weights of step "
+        f"{report['selected_step']} (lowest held-out loss); wrote {out} and {prov_path}",
+        file=sys.stderr,
+    )
     return 0

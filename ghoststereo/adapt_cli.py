@@ -18,10 +18,16 @@ SIZE_MULTIPLE = 32
 
 
 def add_predict_arguments(parser) -> None:
-    parser.add_argument("--adapt", type=positive_int, nargs="?", const=DEFAULT_STEPS, metavar="N",
-                        help=f"adapt the network to each pair for N self-supervised steps before predicting it, "
-                             f"from the given weights every time (default N {DEFAULT_STEPS}; no ground truth; "
-                             "see docs/ADAPT.md)")
+    parser.add_argument(
+        "--adapt",
+        type=positive_int,
+        nargs="?",
+        const=DEFAULT_STEPS,
+        metavar="N",
+        help=f"adapt the network to each pair for N self-supervised steps before predicting it, "
+        f"from the given weights every time (default N {DEFAULT_STEPS}; no ground truth; "
+        "see docs/ADAPT.md)",
+    )
 
 
 def _crop_arg(text: str):
@@ -35,11 +41,14 @@ def _crop_arg(text: str):
 
 
 def add_adapt_parser(sub) -> None:
-    ad = sub.add_parser("adapt", help="adapt the network to your own pairs without ground truth, write the weights",
-                        description="Self-supervised adaptation (photometric + smoothness + SGBM proxy labels) on "
-                                    "pairs given as for predict: two files, two folders, two glob patterns or --list. "
-                                    "Writes weights for predict --checkpoint and a provenance JSON beside them. "
-                                    "Unset flags keep AdaptConfig's defaults (docs/ADAPT.md).")
+    ad = sub.add_parser(
+        "adapt",
+        help="adapt the network to your own pairs without ground truth, write the weights",
+        description="Self-supervised adaptation (photometric + smoothness + SGBM proxy labels) on "
+        "pairs given as for predict: two files, two folders, two glob patterns or --list. "
+        "Writes weights for predict --checkpoint and a provenance JSON beside them. "
+        "Unset flags keep AdaptConfig's defaults (docs/ADAPT.md).",
+    )
     ad.add_argument("left", nargs="?", metavar="LEFT")
     ad.add_argument("right", nargs="?", metavar="RIGHT")
     ad.add_argument("--list", metavar="FILE", help="text file with 'LEFT RIGHT' per line (paths relative to the file)")
@@ -47,14 +56,22 @@ def add_adapt_parser(sub) -> None:
     ad.add_argument("--checkpoint", metavar="FILE", help="start weights (default: the shipped weights)")
     ad.add_argument("--steps", type=positive_int, metavar="N", help=f"optimiser steps (default {DEFAULT_STEPS})")
     ad.add_argument("--lr", type=non_negative_float, metavar="LR", help="Adam learning rate")
-    ad.add_argument("--proxy-weight", type=non_negative_float, metavar="W",
-                    help="weight of the SGBM proxy labels (0: photometric only)")
+    ad.add_argument(
+        "--proxy-weight",
+        type=non_negative_float,
+        metavar="W",
+        help="weight of the SGBM proxy labels (0: photometric only)",
+    )
     ad.add_argument("--photometric-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--smoothness-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--trainable", metavar="PARTS", help=f"'all' or comma-separated parts of {','.join(PARTS)}")
     ad.add_argument("--crop", type=_crop_arg, metavar="HxW", help="random crop size")
-    ad.add_argument("--eval-every", type=non_negative_int, metavar="N",
-                    help="steps between held-out evaluations for the model selection (0: off, keep the last weights)")
+    ad.add_argument(
+        "--eval-every",
+        type=non_negative_int,
+        metavar="N",
+        help="steps between held-out evaluations for the model selection (0: off, keep the last weights)",
+    )
     ad.add_argument("--seed", type=non_negative_int, metavar="S")
     ad.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     ad.add_argument("--threads", type=positive_int, metavar="N", help="CPU threads for torch")

@@ -19,16 +19,17 @@ import torch.nn.functional as F
 
 __all__ = ["warp_right", "ssim", "photometric_error", "occlusion_mask", "smoothness", "masked_mean"]
 
-SSIM_C1 = 0.01 ** 2
-SSIM_C2 = 0.03 ** 2
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
 
 
 def _check_pair(img: torch.Tensor, disp: torch.Tensor, name: str = "image") -> None:
     if img.dim() != 4:
         raise ValueError(f"{name}: expected a (B, C, H, W) tensor, got shape {tuple(img.shape)}")
     if disp.dim() != 3 or disp.shape[0] != img.shape[0] or disp.shape[1:] != img.shape[2:]:
-        raise ValueError(f"disp: expected a (B, H, W) tensor matching {name} {tuple(img.shape)}, "
-                         f"got {tuple(disp.shape)}")
+        raise ValueError(
+            f"disp: expected a (B, H, W) tensor matching {name} {tuple(img.shape)}, got {tuple(disp.shape)}"
+        )
 
 
 def warp_right(right: torch.Tensor, disp: torch.Tensor, x_offset: int = 0) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -42,10 +43,17 @@ def warp_right(right: torch.Tensor, disp: torch.Tensor, x_offset: int = 0) -> Tu
     """
     if right.dim() != 4:
         raise ValueError(f"right: expected a (B, C, H, W) tensor, got shape {tuple(right.shape)}")
-    if disp.dim() != 3 or disp.shape[0] != right.shape[0] or disp.shape[1] != right.shape[2] \
-            or disp.shape[2] + x_offset > right.shape[3] or x_offset < 0:
-        raise ValueError(f"disp: expected a (B, H, W) tensor within right {tuple(right.shape)} at column "
-                         f"{x_offset}, got {tuple(disp.shape)}")
+    if (
+        disp.dim() != 3
+        or disp.shape[0] != right.shape[0]
+        or disp.shape[1] != right.shape[2]
+        or disp.shape[2] + x_offset > right.shape[3]
+        or x_offset < 0
+    ):
+        raise ValueError(
+            f"disp: expected a (B, H, W) tensor within right {tuple(right.shape)} at column "
+            f"{x_offset}, got {tuple(disp.shape)}"
+        )
     b, _, h, wr = right.shape
     w = disp.shape[2]
     xs = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, w) + float(x_offset) - disp
@@ -65,11 +73,11 @@ def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
     yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x, mu_y = F.avg_pool2d(xp, 3, 1), F.avg_pool2d(yp, 3, 1)
-    sxx = F.avg_pool2d(xp * xp, 3, 1) - mu_x ** 2
-    syy = F.avg_pool2d(yp * yp, 3, 1) - mu_y ** 2
+    sxx = F.avg_pool2d(xp * xp, 3, 1) - mu_x**2
+    syy = F.avg_pool2d(yp * yp, 3, 1) - mu_y**2
     sxy = F.avg_pool2d(xp * yp, 3, 1) - mu_x * mu_y
     num = (2 * mu_x * mu_y + SSIM_C1) * (2 * sxy + SSIM_C2)
-    den = (mu_x ** 2 + mu_y ** 2 + SSIM_C1) * (sxx + syy + SSIM_C2)
+    den = (mu_x**2 + mu_y**2 + SSIM_C1) * (sxx + syy + SSIM_C2)
     return num / den
 
 
@@ -101,8 +109,9 @@ def occlusion_mask(disp: torch.Tensor, margin: float = 0.25) -> torch.Tensor:
     return right_min < land - margin
 
 
-def smoothness(disp: torch.Tensor, image: torch.Tensor, edge_weight: float = 10.0,
-               mask: torch.Tensor | None = None) -> torch.Tensor:
+def smoothness(
+    disp: torch.Tensor, image: torch.Tensor, edge_weight: float = 10.0, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """Edge-aware smoothness: mean over neighbouring pixel pairs of ``|d_a - d_b| / mean(d) *
     exp(-edge_weight * mean_c |I_a - I_b|)``, horizontal and vertical pairs summed.
 

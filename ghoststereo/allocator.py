@@ -76,7 +76,9 @@ def reuse_freed_memory() -> bool:
         _state.update(malloc="default", applied=False, reason="not glibc: setting unavailable")
         return False
     if _malloc_interposed(libc):
-        _state.update(malloc="default", applied=False, reason="malloc is not glibc's (preloaded allocator): not applied")
+        _state.update(
+            malloc="default", applied=False, reason="malloc is not glibc's (preloaded allocator): not applied"
+        )
         return False
     libc.mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     libc.mallopt.restype = ctypes.c_int

@@ -29,10 +29,28 @@ import sys
 import time
 from typing import Callable, Dict, List, Optional
 
-__all__ = ["RESOLUTIONS", "QUICK_RESOLUTIONS", "TRAIN_SIZE", "QUICK_TRAIN_SIZE", "MAX_DISP", "FEATURE_CHANNELS",
-           "GROUPS", "TOPK_K", "UPSAMPLE", "op_sizes", "SPEEDUP", "time_call",
-           "time_interleaved", "bench_ops", "bench_model", "make_train_step", "bench_train_step", "thp_mode", "run",
-           "main"]
+__all__ = [
+    "RESOLUTIONS",
+    "QUICK_RESOLUTIONS",
+    "TRAIN_SIZE",
+    "QUICK_TRAIN_SIZE",
+    "MAX_DISP",
+    "FEATURE_CHANNELS",
+    "GROUPS",
+    "TOPK_K",
+    "UPSAMPLE",
+    "op_sizes",
+    "SPEEDUP",
+    "time_call",
+    "time_interleaved",
+    "bench_ops",
+    "bench_model",
+    "make_train_step",
+    "bench_train_step",
+    "thp_mode",
+    "run",
+    "main",
+]
 
 # The benchmarked shapes: one definition for `ghoststereo bench` and the pytest-benchmark suites in benchmarks/.
 # name, height, width (padded to a multiple of 32), the paper's RTX 3090 seconds per pair
@@ -130,23 +148,39 @@ def bench_ops(height: int, width: int, repeat: int, warmup: int, name: str = "")
     disp4 = torch.rand(1, 1, h, w, generator=g) * d
     weights = torch.softmax(torch.randn(1, 9, height, width, generator=g), dim=1)
     cases = [
-        ("gwc_volume", f"features 1x{FEATURE_CHANNELS}x{h}x{w}, D={d}, G={GROUPS}, normalize",
-         lambda m: m.gwc_volume(fl, fr, d, GROUPS, normalize=True)),
+        (
+            "gwc_volume",
+            f"features 1x{FEATURE_CHANNELS}x{h}x{w}, D={d}, G={GROUPS}, normalize",
+            lambda m: m.gwc_volume(fl, fr, d, GROUPS, normalize=True),
+        ),
         ("topk_regression", f"cost 1x{d}x{h}x{w}, k={TOPK_K}", lambda m: m.topk_regression(cost, TOPK_K)),
-        ("context_upsample", f"disp 1x1x{h}x{w}, weights 1x9x{height}x{width}",
-         lambda m: m.context_upsample(disp4, weights)),
+        (
+            "context_upsample",
+            f"disp 1x1x{h}x{w}, weights 1x9x{height}x{width}",
+            lambda m: m.context_upsample(disp4, weights),
+        ),
     ]
     rows = []
     with torch.inference_mode():
         for op, shapes, call in cases:
             fused, ref = time_interleaved(lambda c=call: c(ops), lambda c=call: c(reference), repeat, warmup)
-            rows.append({"op": op, "resolution": name, "height": height, "width": width, "shapes": shapes,
-                         **_row(fused, ref)})
+            rows.append(
+                {"op": op, "resolution": name, "height": height, "width": width, "shapes": shapes, **_row(fused, ref)}
+            )
     return rows
 
 
-def bench_model(name: str, height: int, width: int, paper_s: Optional[float], repeat: int, warmup: int,
-                fold: bool = True, bf16: bool = False, max_disp: int = MAX_DISP) -> dict:
+def bench_model(
+    name: str,
+    height: int,
+    width: int,
+    paper_s: Optional[float],
+    repeat: int,
+    warmup: int,
+    fold: bool = True,
+    bf16: bool = False,
+    max_disp: int = MAX_DISP,
+) -> dict:
     import torch
 
     from ghoststereo.models import GhostStereo, GhostStereoConfig
@@ -164,11 +198,19 @@ def bench_model(name: str, height: int, width: int, paper_s: Optional[float], re
     left = torch.randn(1, 3, height, width, generator=g)
     right = torch.randn(1, 3, height, width, generator=g)
     with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-        fused, ref = time_interleaved(lambda: models[True](left, right), lambda: models[False](left, right),
-                                      repeat, warmup)
-    return {"name": name, "height": height, "width": width, "max_disp": max_disp, **_row(fused, ref),
-            "paper_rtx3090_s": paper_s, "inference_rewrites": fold,
-            "dtype": "bfloat16 autocast" if bf16 else "float32"}
+        fused, ref = time_interleaved(
+            lambda: models[True](left, right), lambda: models[False](left, right), repeat, warmup
+        )
+    return {
+        "name": name,
+        "height": height,
+        "width": width,
+        "max_disp": max_disp,
+        **_row(fused, ref),
+        "paper_rtx3090_s": paper_s,
+        "inference_rewrites": fold,
+        "dtype": "bfloat16 autocast" if bf16 else "float32",
+    }
 
 
 def make_train_step(use_fused_ops: bool, height: int, width: int, batch: int) -> Callable[[], float]:
@@ -210,15 +252,24 @@ def bench_train_step(height: int, width: int, batch: int, repeat: int, warmup: i
     """Seconds per training step (:func:`make_train_step`), fused vs reference, timed alternately."""
     from ghoststereo.train import TrainConfig
 
-    fused, ref = time_interleaved(make_train_step(True, height, width, batch),
-                                  make_train_step(False, height, width, batch), repeat, warmup)
-    return {"height": height, "width": width, "batch": batch, "max_disp": TrainConfig().max_disp, **_row(fused, ref),
-            "dtype": "float32", "optimizer": "Adam", "loss": "losses.stereo_loss",
-            "step": "forward (train mode) + loss + backward + Adam step",
-            # what "reference" switches, so that a small training speedup is not read as the ops' whole effect
-            "reference_path": "use_fused_ops=False: gwc_volume, topk_regression and context_upsample from "
-                              "ghoststereo.reference; the Ghost3D depthwise convs' weight gradient "
-                              "(models.blocks3d) calls ops.depthwise_conv3d_weight_grad on both paths"}
+    fused, ref = time_interleaved(
+        make_train_step(True, height, width, batch), make_train_step(False, height, width, batch), repeat, warmup
+    )
+    return {
+        "height": height,
+        "width": width,
+        "batch": batch,
+        "max_disp": TrainConfig().max_disp,
+        **_row(fused, ref),
+        "dtype": "float32",
+        "optimizer": "Adam",
+        "loss": "losses.stereo_loss",
+        "step": "forward (train mode) + loss + backward + Adam step",
+        # what "reference" switches, so that a small training speedup is not read as the ops' whole effect
+        "reference_path": "use_fused_ops=False: gwc_volume, topk_regression and context_upsample from "
+        "ghoststereo.reference; the Ghost3D depthwise convs' weight gradient "
+        "(models.blocks3d) calls ops.depthwise_conv3d_weight_grad on both paths",
+    }
 
 
 def _cpu_name() -> str:
@@ -232,9 +283,18 @@ def _cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
-def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int] = None,
-        warmup: Optional[int] = None, model: bool = True, log: Callable[[str], None] = None,
-        fold: bool = True, bf16: bool = False, train: bool = False, max_disp: int = MAX_DISP) -> dict:
+def run(
+    quick: bool = False,
+    threads: Optional[int] = None,
+    repeat: Optional[int] = None,
+    warmup: Optional[int] = None,
+    model: bool = True,
+    log: Callable[[str], None] = None,
+    fold: bool = True,
+    bf16: bool = False,
+    train: bool = False,
+    max_disp: int = MAX_DISP,
+) -> dict:
     import torch
 
     from ghoststereo import allocator, ops
@@ -252,12 +312,27 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         torch.set_num_threads(threads)
     resolutions = QUICK_RESOLUTIONS if quick else RESOLUTIONS
     out = {
-        "schema": "ghoststereo.bench/3", "quick": quick, "device": "cpu", "cpu": _cpu_name(),
-        "threads": torch.get_num_threads(), "dtype": "float32", "batch": 1, "torch": torch.__version__,
-        "fused_ops_available": bool(ops.has_fused()), "warmup": warmup, "repeat": repeat, "statistic": "median",
-        "speedup": SPEEDUP, "inference_rewrites": bool(fold), "malloc": allocator.state()["malloc"],
-        "thp": thp_mode(), "thp_mem_alloc_enable": os.environ.get("THP_MEM_ALLOC_ENABLE"),
-        "model_dtype": "bfloat16 autocast" if bf16 else "float32", "model": [], "ops": [], "train": [],
+        "schema": "ghoststereo.bench/3",
+        "quick": quick,
+        "device": "cpu",
+        "cpu": _cpu_name(),
+        "threads": torch.get_num_threads(),
+        "dtype": "float32",
+        "batch": 1,
+        "torch": torch.__version__,
+        "fused_ops_available": bool(ops.has_fused()),
+        "warmup": warmup,
+        "repeat": repeat,
+        "statistic": "median",
+        "speedup": SPEEDUP,
+        "inference_rewrites": bool(fold),
+        "malloc": allocator.state()["malloc"],
+        "thp": thp_mode(),
+        "thp_mem_alloc_enable": os.environ.get("THP_MEM_ALLOC_ENABLE"),
+        "model_dtype": "bfloat16 autocast" if bf16 else "float32",
+        "model": [],
+        "ops": [],
+        "train": [],
     }
     if not out["fused_ops_available"]:
         log("note: the fused C++ ops are not built here, so the 'fused' path runs the reference code too")
@@ -271,8 +346,7 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
         out["ops"].extend(bench_ops(h, w, repeat, warmup, name))
         if model:
             log(f"whole model at {name} {h}x{w} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
-            out["model"].append(bench_model(name, h, w, paper, repeat, warmup, fold=fold, bf16=bf16,
-                                            max_disp=max_disp))
+            out["model"].append(bench_model(name, h, w, paper, repeat, warmup, fold=fold, bf16=bf16, max_disp=max_disp))
     if train:
         h, w, b = QUICK_TRAIN_SIZE if quick else TRAIN_SIZE
         log(f"training step at {h}x{w}, batch {b} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
@@ -281,43 +355,87 @@ def run(quick: bool = False, threads: Optional[int] = None, repeat: Optional[int
 
 
 def format_table(res: dict) -> str:
-    lines = [f"ghoststereo bench: CPU {res['cpu']}, {res['threads']} threads, {res['dtype']}, batch {res['batch']}, "
-             f"torch {res['torch']}, median of {res['repeat']} after {res['warmup']} warm-up"
-             + (", model with inference rewrites (BN folded)" if res.get("inference_rewrites", False) and res["model"]
-                else "")
-             + f", malloc {res.get('malloc', 'default')}"
-             + (f", THP {res['thp']}" if res.get("thp") else "")
-             + (f"; whole model in {res['model_dtype']}" if res["model"] and res.get("model_dtype", "float32") != "float32"
-                else "")
-             + "".join(sorted({f"; whole model at max_disp {r['max_disp']}" for r in res["model"]
-                               if r.get("max_disp", MAX_DISP) != MAX_DISP}))
-             + ("" if res["fused_ops_available"] else "; fused ops NOT built (both columns run the reference code)")]
+    lines = [
+        f"ghoststereo bench: CPU {res['cpu']}, {res['threads']} threads, {res['dtype']}, batch {res['batch']}, "
+        f"torch {res['torch']}, median of {res['repeat']} after {res['warmup']} warm-up"
+        + (
+            ", model with inference rewrites (BN folded)"
+            if res.get("inference_rewrites", False) and res["model"]
+            else ""
+        )
+        + f", malloc {res.get('malloc', 'default')}"
+        + (f", THP {res['thp']}" if res.get("thp") else "")
+        + (
+            f"; whole model in {res['model_dtype']}"
+            if res["model"] and res.get("model_dtype", "float32") != "float32"
+            else ""
+        )
+        + "".join(
+            sorted(
+                {
+                    f"; whole model at max_disp {r['max_disp']}"
+                    for r in res["model"]
+                    if r.get("max_disp", MAX_DISP) != MAX_DISP
+                }
+            )
+        )
+        + ("" if res["fused_ops_available"] else "; fused ops NOT built (both columns run the reference code)")
+    ]
     if res["model"]:
-        lines += ["", f"{'whole model':<22} {'input':>10} {'fused s':>9} {'reference s':>12} {'speedup':>8} "
-                      f"{'paper, RTX 3090 GPU s':>22}"]
+        lines += [
+            "",
+            f"{'whole model':<22} {'input':>10} {'fused s':>9} {'reference s':>12} {'speedup':>8} "
+            f"{'paper, RTX 3090 GPU s':>22}",
+        ]
         for r in res["model"]:
             paper = "-" if r["paper_rtx3090_s"] is None else f"{r['paper_rtx3090_s']:.3f}"
-            lines.append(f"{r['name']:<22} {r['height']:>4}x{r['width']:<5} {r['fused_s']:>9.3f} "
-                         f"{r['reference_s']:>12.3f} {r['speedup']:>7.2f}x {paper:>22}")
+            lines.append(
+                f"{r['name']:<22} {r['height']:>4}x{r['width']:<5} {r['fused_s']:>9.3f} "
+                f"{r['reference_s']:>12.3f} {r['speedup']:>7.2f}x {paper:>22}"
+            )
     if res.get("train"):
-        lines += ["", f"{'training step':<22} {'input':>10} {'batch':>5} {'fused s':>9} {'reference s':>12} "
-                      f"{'speedup':>8}"]
+        lines += [
+            "",
+            f"{'training step':<22} {'input':>10} {'batch':>5} {'fused s':>9} {'reference s':>12} {'speedup':>8}",
+        ]
         for r in res["train"]:
-            lines.append(f"{'float32, Adam':<22} {r['height']:>4}x{r['width']:<5} {r['batch']:>5} {r['fused_s']:>9.3f} "
-                         f"{r['reference_s']:>12.3f} {r['speedup']:>7.2f}x")
+            lines.append(
+                f"{'float32, Adam':<22} {r['height']:>4}x{r['width']:<5} {r['batch']:>5} {r['fused_s']:>9.3f} "
+                f"{r['reference_s']:>12.3f} {r['speedup']:>7.2f}x"
+            )
     lines += ["", f"{'op':<18} {'at':<20} {'fused ms':>9} {'reference ms':>13} {'speedup':>8}  shapes"]
     for r in res["ops"]:
-        lines.append(f"{r['op']:<18} {r['resolution']:<20} {1e3 * r['fused_s']:>9.2f} {1e3 * r['reference_s']:>13.2f} "
-                     f"{r['speedup']:>7.2f}x  {r['shapes']}")
+        lines.append(
+            f"{r['op']:<18} {r['resolution']:<20} {1e3 * r['fused_s']:>9.2f} {1e3 * r['reference_s']:>13.2f} "
+            f"{r['speedup']:>7.2f}x  {r['shapes']}"
+        )
     lines += ["", f"speedup = {res.get('speedup', SPEEDUP)}"]
     return "\n".join(lines)
 
 
-def main(as_json: bool = False, quick: bool = False, threads: Optional[int] = None, repeat: Optional[int] = None,
-         warmup: Optional[int] = None, model: bool = True, fold: bool = True, bf16: bool = False,
-         train: bool = False, max_disp: int = MAX_DISP) -> int:
-    res = run(quick=quick, threads=threads, repeat=repeat, warmup=warmup, model=model, fold=fold, bf16=bf16,
-              train=train, max_disp=max_disp)
+def main(
+    as_json: bool = False,
+    quick: bool = False,
+    threads: Optional[int] = None,
+    repeat: Optional[int] = None,
+    warmup: Optional[int] = None,
+    model: bool = True,
+    fold: bool = True,
+    bf16: bool = False,
+    train: bool = False,
+    max_disp: int = MAX_DISP,
+) -> int:
+    res = run(
+        quick=quick,
+        threads=threads,
+        repeat=repeat,
+        warmup=warmup,
+        model=model,
+        fold=fold,
+        bf16=bf16,
+        train=train,
+        max_disp=max_disp,
+    )
     if as_json:
         print(json.dumps(res))
     else:

@@ -47,12 +47,23 @@ def sgbm_default_max_disp(width: int) -> int:
 
 def sgbm_penalties(block_size: int, channels: int = 3) -> tuple:
     """OpenCV's suggested smoothness penalties (P1, P2) = (8, 32) * channels * block_size^2."""
-    return 8 * channels * block_size ** 2, 32 * channels * block_size ** 2
+    return 8 * channels * block_size**2, 32 * channels * block_size**2
 
 
-def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm",
-         min_disp: int = 0, uniqueness: int = 10, speckle_window: int = 100, speckle_range: int = 2,
-         disp12_max_diff: int = 1, p1: "int | None" = None, p2: "int | None" = None) -> np.ndarray:
+def sgbm(
+    left,
+    right,
+    max_disp: int = 64,
+    block_size: int = 5,
+    mode: str = "sgbm",
+    min_disp: int = 0,
+    uniqueness: int = 10,
+    speckle_window: int = 100,
+    speckle_range: int = 2,
+    disp12_max_diff: int = 1,
+    p1: int | None = None,
+    p2: int | None = None,
+) -> np.ndarray:
     """OpenCV StereoSGBM with the usual defaults; returns float32 HxW disparity, ``inf`` = no estimate.
 
     ``num_disparities`` is ``max_disp`` rounded up to a multiple of 16; ``p1``/``p2`` (the penalties
@@ -75,12 +86,17 @@ def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm
         raise ValueError(f"block_size: expected an odd integer >= 1, got {block_size!r}")
     if mode not in SGBM_MODES:
         raise ValueError(f"mode: expected one of {SGBM_MODES}, got {mode!r}")
-    cv_mode = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-               "hh": cv2.STEREO_SGBM_MODE_HH}[mode]
+    cv_mode = {
+        "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+        "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        "hh": cv2.STEREO_SGBM_MODE_HH,
+    }[mode]
     num = int(np.ceil(max_disp / 16.0)) * 16
     if num + min_disp >= l.shape[1]:
-        raise ValueError(f"max_disp: {max_disp} (numDisparities {num}) leaves no column with a full search on a "
-                         f"{l.shape[1]} px wide image; expected at most {(l.shape[1] - 1 - min_disp) // 16 * 16}")
+        raise ValueError(
+            f"max_disp: {max_disp} (numDisparities {num}) leaves no column with a full search on a "
+            f"{l.shape[1]} px wide image; expected at most {(l.shape[1] - 1 - min_disp) // 16 * 16}"
+        )
     cn = 1 if l.ndim == 2 else 3
     d1, d2 = sgbm_penalties(int(block_size), cn)
     p1 = d1 if p1 is None else p1
@@ -91,10 +107,17 @@ def sgbm(left, right, max_disp: int = 64, block_size: int = 5, mode: str = "sgbm
     if not p2 > p1:
         raise ValueError(f"p2: expected more than p1 ({p1}), got {p2}")
     matcher = cv2.StereoSGBM_create(
-        minDisparity=int(min_disp), numDisparities=num, blockSize=int(block_size),
-        P1=int(p1), P2=int(p2), disp12MaxDiff=disp12_max_diff,
-        uniquenessRatio=uniqueness, speckleWindowSize=speckle_window, speckleRange=speckle_range,
-        mode=cv_mode)
+        minDisparity=int(min_disp),
+        numDisparities=num,
+        blockSize=int(block_size),
+        P1=int(p1),
+        P2=int(p2),
+        disp12MaxDiff=disp12_max_diff,
+        uniquenessRatio=uniqueness,
+        speckleWindowSize=speckle_window,
+        speckleRange=speckle_range,
+        mode=cv_mode,
+    )
     raw = matcher.compute(l, r)  # int16, disparity * 16; invalid = (min_disp - 1) * 16
     disp = raw.astype(np.float32) / 16.0
     disp[raw < min_disp * 16] = np.inf

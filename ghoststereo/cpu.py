@@ -62,9 +62,10 @@ def warn_if_no_native_bf16(what: str = "bf16 autocast", advice: str = "run witho
     if support == "emulated":
         how = "oneDNN emulates it with float32 arithmetic, which is likely no faster than float32 itself"
     else:
-        how = ("oneDNN has no bfloat16 kernels for it, so PyTorch runs bfloat16 convolutions on its slow "
-               "fallback, tens of times slower than float32 (about 40x for this network on a 2-core AVX2 "
-               "AMD EPYC)")
-    warnings.warn(f"{what}: this CPU ({isa}) has no hardware bfloat16; {how}; {advice}", RuntimeWarning,
-                  stacklevel=2)
+        how = (
+            "oneDNN has no bfloat16 kernels for it, so PyTorch runs bfloat16 convolutions on its slow "
+            "fallback, tens of times slower than float32 (about 40x for this network on a 2-core AVX2 "
+            "AMD EPYC)"
+        )
+    warnings.warn(f"{what}: this CPU ({isa}) has no hardware bfloat16; {how}; {advice}", RuntimeWarning, stacklevel=2)
     return True

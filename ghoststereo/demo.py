@@ -36,9 +36,14 @@ def _motorcycle() -> Tuple[np.ndarray, np.ndarray, np.ndarray, geometry.Calibrat
     gt = np.where(valid, gt, np.inf).astype(np.float32)
     h, w = gt.shape
     # the data layer gives f, doffs, baseline; the principal point is not published for this size: centre
-    cal = geometry.Calibration(fx=float(calib["f"]), baseline=float(calib["baseline"]), cx=(w - 1) / 2,
-                               cy=(h - 1) / 2, doffs=float(calib.get("doffs", 0.0)),
-                               unit=str(calib.get("baseline_unit", "mm")))
+    cal = geometry.Calibration(
+        fx=float(calib["f"]),
+        baseline=float(calib["baseline"]),
+        cx=(w - 1) / 2,
+        cy=(h - 1) / 2,
+        doffs=float(calib.get("doffs", 0.0)),
+        unit=str(calib.get("baseline_unit", "mm")),
+    )
     return left, right, gt, cal
 
 
@@ -59,7 +64,9 @@ def load_motorcycle(max_size: Optional[int] = None):
     if max_size is not None and max(left.shape[:2]) > max_size:
         k = -(-max(left.shape[:2]) // max_size)
         if min(left.shape[:2]) // k < 1:
-            raise ValueError(f"max_size: expected at least {-(-max(left.shape[:2]) // min(left.shape[:2]))}, got {max_size}")
+            raise ValueError(
+                f"max_size: expected at least {-(-max(left.shape[:2]) // min(left.shape[:2]))}, got {max_size}"
+            )
         factor = 1.0 / k
         left, right = _downscale_image(left, k), _downscale_image(right, k)
         gt = downscale_disparity(gt, k)
@@ -88,8 +95,14 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-def sgbm_spec(width: int, factor: float = 1.0, block_size: Optional[int] = None, mode: Optional[str] = None,
-              p1: Optional[int] = None, p2: Optional[int] = None):
+def sgbm_spec(
+    width: int,
+    factor: float = 1.0,
+    block_size: Optional[int] = None,
+    mode: Optional[str] = None,
+    p1: Optional[int] = None,
+    p2: Optional[int] = None,
+):
     """The demo's SGBM baseline as a ``predict.MethodSpec``: numDisparities covering the shipped
     pair's 60 px at this scale (``SGBM_FULL_RES_MAX_DISP * factor``, rounded up to 16), MODE_SGBM_3WAY
     (the baseline the shipped weights' provenance scores too) and block 5 unless given."""
@@ -97,16 +110,28 @@ def sgbm_spec(width: int, factor: float = 1.0, block_size: Optional[int] = None,
 
     sgbm_max = int(np.ceil(SGBM_FULL_RES_MAX_DISP * factor / 16.0)) * 16
     if (width - 1) // 16 * 16 < sgbm_max:  # before the network runs: SGBM would refuse this width
-        raise ValueError(f"max_size: the SGBM baseline needs an image at least {sgbm_max + 1} px wide, got {width} px; "
-                         "raise --max-size")
-    return predict.MethodSpec("sgbm", max_disp=sgbm_max, block_size=5 if block_size is None else block_size,
-                              mode=mode or "3way", p1=p1, p2=p2)
+        raise ValueError(
+            f"max_size: the SGBM baseline needs an image at least {sgbm_max + 1} px wide, got {width} px; "
+            "raise --max-size"
+        )
+    return predict.MethodSpec(
+        "sgbm", max_disp=sgbm_max, block_size=5 if block_size is None else block_size, mode=mode or "3way", p1=p1, p2=p2
+    )
 
 
-def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optional[str] = None,
-         device: str = "cpu", as_json: bool = False, bf16: bool = False, sgbm_block: Optional[int] = None,
-         sgbm_mode: Optional[str] = None, sgbm_p1: Optional[int] = None, sgbm_p2: Optional[int] = None,
-         max_memory: Optional[int] = None) -> int:
+def main(
+    out_dir="out/demo",
+    max_size: Optional[int] = None,
+    checkpoint: Optional[str] = None,
+    device: str = "cpu",
+    as_json: bool = False,
+    bf16: bool = False,
+    sgbm_block: Optional[int] = None,
+    sgbm_mode: Optional[str] = None,
+    sgbm_p1: Optional[int] = None,
+    sgbm_p2: Optional[int] = None,
+    max_memory: Optional[int] = None,
+) -> int:
     import dataclasses
 
     import torch
@@ -131,31 +156,53 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
     # the network, SGBM and the colour PNGs run one after the other: the network's peak is the largest
     memory.check_budget(memory.estimate_pair(h, w, ("color",)), max_memory, "Motorcycle pair")
     valid = np.isfinite(gt)
-    say(f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
+    say(
+        f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
         + (f" (downscaled x{factor:.3f})" if factor != 1 else "")
-        + f"; ground truth on {100 * valid.mean():.1f} % of pixels, {np.min(gt[valid]):.1f} .. {np.max(gt[valid]):.1f} px")
+        + f"; ground truth on {100 * valid.mean():.1f} % of pixels, {np.min(gt[valid]):.1f} .. {np.max(gt[valid]):.1f} px"
+    )
 
     ckpt = checkpoint if checkpoint is not None else predict.default_checkpoint_path()
     trained = ckpt is not None
     if not trained:
-        say("No trained GhostStereo checkpoint ships with this package yet: the network below has UNTRAINED "
-            "weights, so its scores show the pipeline, not the method. Pass --checkpoint FILE for real weights.")
+        say(
+            "No trained GhostStereo checkpoint ships with this package yet: the network below has UNTRAINED "
+            "weights, so its scores show the pipeline, not the method. Pass --checkpoint FILE for real weights."
+        )
     quiet = lambda m: None  # noqa: E731  (the rows below describe both methods)
-    network = predict.build_method(predict.MethodSpec("ghoststereo", checkpoint=ckpt, device=device, bf16=bf16),
-                                   log=quiet, warn=lambda m: print(m, file=sys.stderr))
+    network = predict.build_method(
+        predict.MethodSpec("ghoststereo", checkpoint=ckpt, device=device, bf16=bf16),
+        log=quiet,
+        warn=lambda m: print(m, file=sys.stderr),
+    )
     results = {}
     gs_disp, gs_time = _timed(lambda: network.fn(left, right))
-    results["ghoststereo"] = dict(score(gs_disp, gt), seconds=gs_time, trained=trained, bf16_autocast=bf16,
-                                  checkpoint=None if ckpt is None else str(ckpt), max_disp=int(network.max_disp))
+    results["ghoststereo"] = dict(
+        score(gs_disp, gt),
+        seconds=gs_time,
+        trained=trained,
+        bf16_autocast=bf16,
+        checkpoint=None if ckpt is None else str(ckpt),
+        max_disp=int(network.max_disp),
+    )
 
     baseline = predict.build_method(sgbm, log=quiet)
     sg_disp, sg_time = _timed(lambda: baseline.fn(left, right))
     filled, fill_time = _timed(lambda: classical.fill_holes(sg_disp))
     filled_spec = dataclasses.replace(sgbm, fill_holes=True)
-    results["sgbm"] = dict(score(sg_disp, gt), seconds=sg_time, num_disparities=sgbm_max, block_size=sgbm.block_size,
-                           mode=sgbm.mode, p1=sgbm.p1, p2=sgbm.p2, predict_flags=sgbm.predict_flags())
-    results["sgbm_filled"] = dict(score(filled, gt), seconds=sg_time + fill_time,
-                                  predict_flags=filled_spec.predict_flags())
+    results["sgbm"] = dict(
+        score(sg_disp, gt),
+        seconds=sg_time,
+        num_disparities=sgbm_max,
+        block_size=sgbm.block_size,
+        mode=sgbm.mode,
+        p1=sgbm.p1,
+        p2=sgbm.p2,
+        predict_flags=sgbm.predict_flags(),
+    )
+    results["sgbm_filled"] = dict(
+        score(filled, gt), seconds=sg_time + fill_time, predict_flags=filled_spec.predict_flags()
+    )
 
     vmax = float(sgbm_max)
     images = {"ghoststereo": gs_disp, "sgbm": sg_disp, "sgbm_filled": filled, "gt": gt}
@@ -176,43 +223,81 @@ def main(out_dir="out/demo", max_size: Optional[int] = None, checkpoint: Optiona
         return f"{title}: bad-2.0 {r['bad2.0_percent']:.1f} %{epe}"
 
     gs_title = "GhostStereo" + ("" if trained else " (UNTRAINED)") + (" bf16" if bf16 else "")
-    tiles = [left, visualize.colorize_disparity(gt, 0, vmax), right,
-             visualize.colorize_disparity(gs_disp, 0, vmax), visualize.colorize_disparity(sg_disp, 0, vmax),
-             visualize.colorize_disparity(filled, 0, vmax),
-             errors["ghoststereo"], errors["sgbm"], errors["sgbm_filled"]]
+    tiles = [
+        left,
+        visualize.colorize_disparity(gt, 0, vmax),
+        right,
+        visualize.colorize_disparity(gs_disp, 0, vmax),
+        visualize.colorize_disparity(sg_disp, 0, vmax),
+        visualize.colorize_disparity(filled, 0, vmax),
+        errors["ghoststereo"],
+        errors["sgbm"],
+        errors["sgbm_filled"],
+    ]
     sgbm_raw = results["sgbm"]
     sg_title = f"SGBM_{sgbm.mode.upper()}"
-    labels = ["left", "ground truth (magenta: unknown)", "right", gs_title,
-              f"{sg_title} raw: {sgbm_raw['coverage_percent']:.0f} % estimated", f"{sg_title} + hole filling",
-              caption("ghoststereo", "error"), caption("sgbm", "error (holes count)"), caption("sgbm_filled", "error")]
+    labels = [
+        "left",
+        "ground truth (magenta: unknown)",
+        "right",
+        gs_title,
+        f"{sg_title} raw: {sgbm_raw['coverage_percent']:.0f} % estimated",
+        f"{sg_title} + hole filling",
+        caption("ghoststereo", "error"),
+        caption("sgbm", "error (holes count)"),
+        caption("sgbm_filled", "error"),
+    ]
     grid = visualize.side_by_side(tiles, labels, columns=3)
-    legend = visualize.label(visualize.colorbar(min(grid.shape[1], 3 * w), 0, vmax),
-                             "disparity colour map (px), magenta = unknown; error: <0.5 <1 <2 <4 <8 >=8 px, "
-                             "magenta = missing")
+    legend = visualize.label(
+        visualize.colorbar(min(grid.shape[1], 3 * w), 0, vmax),
+        "disparity colour map (px), magenta = unknown; error: <0.5 <1 <2 <4 <8 >=8 px, magenta = missing",
+    )
     panel = visualize.side_by_side([grid, legend], columns=1)
     visualize.save_png(out / "panel.png", panel, meta)
 
     threads = torch.get_num_threads()
-    protocol = (f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
-                f"{w} x {h}, one image, missing predictions counted as errors")
-    rows = [("GhostStereo" + ("" if trained else " (untrained)") + (", bf16 autocast" if bf16 else ""), "ghoststereo"),
-            (f"{sg_title} raw (numDisparities {sgbm_max}, block {sgbm.block_size})", "sgbm"),
-            (f"{sg_title} + hole filling", "sgbm_filled")]
+    protocol = (
+        f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
+        f"{w} x {h}, one image, missing predictions counted as errors"
+    )
+    rows = [
+        ("GhostStereo" + ("" if trained else " (untrained)") + (", bf16 autocast" if bf16 else ""), "ghoststereo"),
+        (f"{sg_title} raw (numDisparities {sgbm_max}, block {sgbm.block_size})", "sgbm"),
+        (f"{sg_title} + hole filling", "sgbm_filled"),
+    ]
     say(f"\nscores: {protocol}")
     say(f"{'method':<42} {'bad-2.0 %':>9} {'EPE px':>8} {'estimated %':>11} {'time s':>7}")
     for title, key in rows:
         r = results[key]
-        say(f"{title:<42} {r['bad2.0_percent']:>9.2f} {r['epe_px']:>8.2f} {r['coverage_percent']:>11.1f} {r['seconds']:>7.2f}")
-    say(f"SGBM raw on the pixels it estimated: bad-2.0 {sgbm_raw['bad2.0_estimated_percent']:.2f} %, "
-        f"EPE {sgbm_raw['epe_estimated_px']:.2f} px (EPE is infinite when holes count)")
+        say(
+            f"{title:<42} {r['bad2.0_percent']:>9.2f} {r['epe_px']:>8.2f} {r['coverage_percent']:>11.1f} {r['seconds']:>7.2f}"
+        )
+    say(
+        f"SGBM raw on the pixels it estimated: bad-2.0 {sgbm_raw['bad2.0_estimated_percent']:.2f} %, "
+        f"EPE {sgbm_raw['epe_estimated_px']:.2f} px (EPE is infinite when holes count)"
+    )
     precision = "bfloat16 autocast for the network" if bf16 else "float32"
-    say(f"timing: one run each, {device}, {precision}, {threads} torch threads; the network's time includes its first-call setup")
-    say(f"the SGBM rows again: ghoststereo predict {out / 'left.png'} {out / 'right.png'} "
-        + " ".join(sgbm.predict_flags()) + " [--fill-holes]")
+    say(
+        f"timing: one run each, {device}, {precision}, {threads} torch threads; the network's time includes its first-call setup"
+    )
+    say(
+        f"the SGBM rows again: ghoststereo predict {out / 'left.png'} {out / 'right.png'} "
+        + " ".join(sgbm.predict_flags())
+        + " [--fill-holes]"
+    )
     say(f"wrote {out / 'panel.png'}, the colour / error maps, the disparities (.pfm) and the pair in {out}/")
-    summary = {"image": "middlebury2014/Motorcycle (scikit-image copy)", "width": w, "height": h,
-               "scale": factor, "protocol": protocol, "device": device, "threads": threads, "bf16_autocast": bf16,
-               "results": results, "panel": str(out / "panel.png")}
+    summary = {
+        "image": "middlebury2014/Motorcycle (scikit-image copy)",
+        "width": w,
+        "height": h,
+        "scale": factor,
+        "protocol": protocol,
+        "device": device,
+        "threads": threads,
+        "bf16_autocast": bf16,
+        "results": results,
+        "panel": str(out / "panel.png"),
+    }
     (out / "scores.json").write_text(json.dumps(summary, indent=2, allow_nan=True))
     if as_json:
         print(json.dumps(summary))

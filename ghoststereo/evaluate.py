@@ -24,14 +24,31 @@ import numpy as np
 
 from ghoststereo import metrics
 
-__all__ = ["Predictor", "EvalResult", "as_predictor", "evaluate", "save_prediction", "halve_resolution",
-           "SAVE_FORMATS", "DATASET_FORMATS", "main"]
+__all__ = [
+    "Predictor",
+    "EvalResult",
+    "as_predictor",
+    "evaluate",
+    "save_prediction",
+    "halve_resolution",
+    "SAVE_FORMATS",
+    "DATASET_FORMATS",
+    "main",
+]
 
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 SAVE_FORMATS = ("kitti", "kitti12", "middlebury", "eth3d", "pfm")
-DATASET_FORMATS = {"kitti12": "kitti12", "kitti15": "kitti", "middlebury": "middlebury", "eth3d": "eth3d",
-                   "sceneflow": "pfm", "folder": "pfm", "synthetic": "pfm", "motorcycle": "pfm"}
+DATASET_FORMATS = {
+    "kitti12": "kitti12",
+    "kitti15": "kitti",
+    "middlebury": "middlebury",
+    "eth3d": "eth3d",
+    "sceneflow": "pfm",
+    "folder": "pfm",
+    "synthetic": "pfm",
+    "motorcycle": "pfm",
+}
 DATASETS = tuple(DATASET_FORMATS)
 
 
@@ -49,8 +66,10 @@ def as_predictor(model_or_fn, device: Optional[str] = None) -> Predictor:
         return predict
     if callable(model_or_fn):
         return model_or_fn
-    raise ValueError(f"predictor: expected a model with .infer or a callable (left, right) -> disparity, "
-                     f"got {type(model_or_fn).__name__}")
+    raise ValueError(
+        f"predictor: expected a model with .infer or a callable (left, right) -> disparity, "
+        f"got {type(model_or_fn).__name__}"
+    )
 
 
 @dataclass
@@ -76,26 +95,33 @@ class EvalResult:
         s = self.seconds
         if not s:
             return "time per image: no images"
-        return (f"time per image: mean {statistics.fmean(s):.4f} s, median {statistics.median(s):.4f} s over "
-                f"{len(s)} image(s) (device {self.device}, {self.threads} thread(s), {self.warmup} untimed warm-up "
-                f"run(s), wall-clock of the predictor call incl. padding and copies)")
+        return (
+            f"time per image: mean {statistics.fmean(s):.4f} s, median {statistics.median(s):.4f} s over "
+            f"{len(s)} image(s) (device {self.device}, {self.threads} thread(s), {self.warmup} untimed warm-up "
+            f"run(s), wall-clock of the predictor call incl. padding and copies)"
+        )
 
     def format_rows(self) -> str:
         names = self.protocol.metrics
         width = max([len("image")] + [len(str(r["name"])) for r in self.rows])
         lines = [f"{'image':<{width}}  " + "  ".join(f"{n:>8}" for n in names) + f"  {'pixels':>9}  {'seconds':>8}"]
         for r in self.rows:
-            lines.append(f"{str(r['name']):<{width}}  " + "  ".join(_fmt(r[n]) for n in names)
-                         + f"  {r['pixels']:>9d}  {r['seconds']:>8.4f}")
+            lines.append(
+                f"{str(r['name']):<{width}}  "
+                + "  ".join(_fmt(r[n]) for n in names)
+                + f"  {r['pixels']:>9d}  {r['seconds']:>8.4f}"
+            )
         return "\n".join(lines)
 
     def format_summary(self) -> str:
         names = self.protocol.metrics
         avg = "per-image mean" if self.protocol.averaging == "per_image" else "pooled"
-        lines = ["summary (" + avg + f", {self.summary['images']} image(s) scored, "
-                 f"{self.summary['images_empty']} without valid pixels)",
-                 "  ".join(f"{n:>8}" for n in names),
-                 "  ".join(_fmt(self.summary[n]) for n in names)]
+        lines = [
+            "summary (" + avg + f", {self.summary['images']} image(s) scored, "
+            f"{self.summary['images_empty']} without valid pixels)",
+            "  ".join(f"{n:>8}" for n in names),
+            "  ".join(_fmt(self.summary[n]) for n in names),
+        ]
         return "\n".join(lines)
 
     def format_confidence(self) -> str:
@@ -103,17 +129,27 @@ class EvalResult:
         if not self.confidence:
             return ""
         names = self.protocol.metrics
-        lines = ["by confidence (each row scores only the pixels whose confidence is at least C, under the same "
-                 "protocol; coverage: their share of all scored pixels; images: those with any such pixel)",
-                 f"{'C':>6}  {'coverage':>8}  " + "  ".join(f"{n:>8}" for n in names) + f"  {'images':>6}"]
+        lines = [
+            "by confidence (each row scores only the pixels whose confidence is at least C, under the same "
+            "protocol; coverage: their share of all scored pixels; images: those with any such pixel)",
+            f"{'C':>6}  {'coverage':>8}  " + "  ".join(f"{n:>8}" for n in names) + f"  {'images':>6}",
+        ]
         for r in self.confidence:
-            lines.append(f"{r['min_confidence']:>6g}  {r['coverage']:>7.2f}%  " + "  ".join(_fmt(r[n]) for n in names)
-                         + f"  {r['images']:>6d}")
+            lines.append(
+                f"{r['min_confidence']:>6g}  {r['coverage']:>7.2f}%  "
+                + "  ".join(_fmt(r[n]) for n in names)
+                + f"  {r['images']:>6d}"
+            )
         return "\n".join(lines)
 
     def report(self) -> str:
-        parts = [f"protocol: {self.protocol.describe()}", self.format_rows(), "",
-                 f"protocol: {self.protocol.describe()}", self.format_summary()]
+        parts = [
+            f"protocol: {self.protocol.describe()}",
+            self.format_rows(),
+            "",
+            f"protocol: {self.protocol.describe()}",
+            self.format_summary(),
+        ]
         if self.confidence:
             parts.append(self.format_confidence())
         return "\n".join(parts + [self.timing_line()])
@@ -140,8 +176,9 @@ def _safe_name(name: str) -> str:
     return os.path.join(*parts)
 
 
-def save_prediction(out_dir: str, name: str, disp: np.ndarray, fmt: str, seconds: Optional[float] = None,
-                    method: str = "GhostStereo") -> str:
+def save_prediction(
+    out_dir: str, name: str, disp: np.ndarray, fmt: str, seconds: Optional[float] = None, method: str = "GhostStereo"
+) -> str:
     """Write one prediction in a benchmark's own layout and return its path.
 
     kitti: ``disp_0/<name>.png`` 16-bit (round(d * 256), 0 = invalid), the KITTI 2015 submission folder;
@@ -217,11 +254,23 @@ def _torch_threads() -> int:
     return torch.get_num_threads()
 
 
-def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[int] = None,
-             save_predictions: Optional[str] = None, save_format: str = "pfm", method: str = "GhostStereo",
-             halve: bool = False, warmup: int = 0, progress: bool = False, device: str = "cpu",
-             csv_path: Optional[str] = None, confidence: Sequence[float] = (),
-             max_memory: Optional[Any] = None) -> EvalResult:
+def evaluate(
+    predictor,
+    dataset,
+    protocol: metrics.Protocol,
+    *,
+    limit: Optional[int] = None,
+    save_predictions: Optional[str] = None,
+    save_format: str = "pfm",
+    method: str = "GhostStereo",
+    halve: bool = False,
+    warmup: int = 0,
+    progress: bool = False,
+    device: str = "cpu",
+    csv_path: Optional[str] = None,
+    confidence: Sequence[float] = (),
+    max_memory: Optional[Any] = None,
+) -> EvalResult:
     """Score ``predictor`` on ``dataset`` under ``protocol``.
 
     predictor: a model with ``infer`` or a callable ``(left_uint8 HxWx3, right_uint8) -> (H, W)``.
@@ -252,8 +301,10 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
         predict = predictor.conf_fn
     elif thresholds:
         if not hasattr(predictor, "infer"):
-            raise ValueError(f"confidence: needs a GhostStereo model (its infer gives a confidence), got "
-                             f"{getattr(predictor, 'name', None) or type(predictor).__name__}")
+            raise ValueError(
+                f"confidence: needs a GhostStereo model (its infer gives a confidence), got "
+                f"{getattr(predictor, 'name', None) or type(predictor).__name__}"
+            )
         model = predictor
 
         def predict(left, right):
@@ -283,8 +334,9 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
             from ghoststereo import memory
 
             md = int(getattr(getattr(predictor, "config", None), "max_disp", 192))
-            est = memory.estimate_pair(left.shape[0], left.shape[1], [save_format] if save_predictions else [],
-                                       max_disp=md)
+            est = memory.estimate_pair(
+                left.shape[0], left.shape[1], [save_format] if save_predictions else [], max_disp=md
+            )
             memory.check_budget(est, None if max_memory == "auto" else max_memory, f"image {item.get('name', i)!r}")
         if i == 0:
             for _ in range(warmup):
@@ -292,16 +344,20 @@ def evaluate(predictor, dataset, protocol: metrics.Protocol, *, limit: Optional[
         start = time.perf_counter()
         out = predict(left, right)
         seconds = time.perf_counter() - start
-        pred, conf = (out if thresholds else (out, None))
+        pred, conf = out if thresholds else (out, None)
         pred = np.squeeze(_array(pred).astype(np.float32))
         if pred.shape != left.shape[:2]:
-            raise ValueError(f"predictor: returned shape {pred.shape} for image {item.get('name', i)!r}, "
-                             f"expected the image shape {left.shape[:2]}")
+            raise ValueError(
+                f"predictor: returned shape {pred.shape} for image {item.get('name', i)!r}, "
+                f"expected the image shape {left.shape[:2]}"
+            )
         if conf is not None:
             conf = np.squeeze(_array(conf))
             if conf.shape != pred.shape:
-                raise ValueError(f"predictor: returned confidence shape {conf.shape} for image "
-                                 f"{item.get('name', i)!r}, expected the image shape {pred.shape}")
+                raise ValueError(
+                    f"predictor: returned confidence shape {conf.shape} for image "
+                    f"{item.get('name', i)!r}, expected the image shape {pred.shape}"
+                )
         name = str(item.get("name", i))
         if item.get("disp") is None:
             # A split without ground truth (e.g. KITTI test): predictions and timing only.
@@ -349,44 +405,78 @@ def build_parser() -> argparse.ArgumentParser:
     from ghoststereo._cli_util import OneLineParser, non_negative_int, positive_int, unit_interval
     from ghoststereo.predict import add_method_arguments
 
-    p = OneLineParser(prog="ghoststereo evaluate",
-                                description="Evaluate under a benchmark's protocol (printed with every number).")
+    p = OneLineParser(
+        prog="ghoststereo evaluate", description="Evaluate under a benchmark's protocol (printed with every number)."
+    )
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", help="dataset root (not needed for synthetic)")
     p.add_argument("--csv", help="write per-image rows to this CSV file")
-    p.add_argument("--save-predictions", metavar="DIR",
-                   help="write predictions in the dataset's format (KITTI disp_0/*.png 16-bit, PFM otherwise)")
-    p.add_argument("--max-disp", type=float,
-                   help="override the protocol's upper bound of the mask 0 < gt < max_disp (0: no bound); "
-                        "scoring only, it does not change the synthetic scenes (see --synthetic-max-disp)")
-    p.add_argument("--synthetic-max-disp", type=positive_int, default=192, metavar="N",
-                   help="synthetic dataset only: largest disparity the generated scenes contain (default 192)")
+    p.add_argument(
+        "--save-predictions",
+        metavar="DIR",
+        help="write predictions in the dataset's format (KITTI disp_0/*.png 16-bit, PFM otherwise)",
+    )
+    p.add_argument(
+        "--max-disp",
+        type=float,
+        help="override the protocol's upper bound of the mask 0 < gt < max_disp (0: no bound); "
+        "scoring only, it does not change the synthetic scenes (see --synthetic-max-disp)",
+    )
+    p.add_argument(
+        "--synthetic-max-disp",
+        type=positive_int,
+        default=192,
+        metavar="N",
+        help="synthetic dataset only: largest disparity the generated scenes contain (default 192)",
+    )
     p.add_argument("--inclusive", action="store_true", help="use gt <= max_disp")
     p.add_argument("--pixels", choices=["all", "noc"], help="override the protocol's pixel set")
     p.add_argument("--averaging", choices=["per_image", "pooled"], help="override the protocol's averaging")
-    p.add_argument("--split", help="dataset split passed to build_dataset (KITTI: all/train/val/test, default "
-                                   "all; SceneFlow: test by default; Middlebury/ETH3D: train/test)")
-    p.add_argument("--resolution", default="H", choices=["F", "H", "Q"],
-                   help="Middlebury resolution to load (default H, the protocol's half resolution)")
-    p.add_argument("--halve", action="store_true",
-                   help="downsample loaded data by 2 (images 2x2 box-averaged, disparity at the blocks' centres and / 2); "
-                        "use with --resolution F for a half-resolution Middlebury evaluation from F data")
-    p.add_argument("--max-memory", type=_memory_size, metavar="SIZE",
-                   help="refuse an image whose estimated peak memory exceeds SIZE (e.g. 8G; default: 90%% of the "
-                        "available memory)")
+    p.add_argument(
+        "--split",
+        help="dataset split passed to build_dataset (KITTI: all/train/val/test, default "
+        "all; SceneFlow: test by default; Middlebury/ETH3D: train/test)",
+    )
+    p.add_argument(
+        "--resolution",
+        default="H",
+        choices=["F", "H", "Q"],
+        help="Middlebury resolution to load (default H, the protocol's half resolution)",
+    )
+    p.add_argument(
+        "--halve",
+        action="store_true",
+        help="downsample loaded data by 2 (images 2x2 box-averaged, disparity at the blocks' centres and / 2); "
+        "use with --resolution F for a half-resolution Middlebury evaluation from F data",
+    )
+    p.add_argument(
+        "--max-memory",
+        type=_memory_size,
+        metavar="SIZE",
+        help="refuse an image whose estimated peak memory exceeds SIZE (e.g. 8G; default: 90%% of the "
+        "available memory)",
+    )
     p.add_argument("--threads", type=positive_int, help="torch intra-op threads")
-    p.add_argument("--limit", type=positive_int, help="evaluate the first N images only (synthetic: number of scenes, "
-                                             "default 16)")
+    p.add_argument(
+        "--limit", type=positive_int, help="evaluate the first N images only (synthetic: number of scenes, default 16)"
+    )
     p.add_argument("--seed", type=int, default=12345, help="synthetic scenes' seed")
-    p.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"),
-                   help="synthetic scene size")
+    p.add_argument("--size", type=int, nargs=2, default=[256, 512], metavar=("H", "W"), help="synthetic scene size")
     p.add_argument("--warmup", type=non_negative_int, default=1, help="untimed warm-up calls before timing")
     add_method_arguments(p, search_flag="--search-max-disp", search_dest="search_max_disp")
-    p.add_argument("--method-name", metavar="NAME",
-                   help="method name in Middlebury file names (default GhostStereo, or SGBM with --method sgbm)")
-    p.add_argument("--confidence", type=unit_interval, nargs="+", metavar="C",
-                   help="also score, for each C in [0, 1], only the pixels whose confidence is at least C, with "
-                        "their coverage (the network's confidence: see predict --min-confidence)")
+    p.add_argument(
+        "--method-name",
+        metavar="NAME",
+        help="method name in Middlebury file names (default GhostStereo, or SGBM with --method sgbm)",
+    )
+    p.add_argument(
+        "--confidence",
+        type=unit_interval,
+        nargs="+",
+        metavar="C",
+        help="also score, for each C in [0, 1], only the pixels whose confidence is at least C, with "
+        "their coverage (the network's confidence: see predict --min-confidence)",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -404,8 +494,12 @@ def _build_eval_set(args):
 
     kwargs: Dict[str, Any] = {}
     if args.dataset == "synthetic":
-        kwargs = {"length": 16 if args.limit is None else args.limit, "size": tuple(args.size), "seed": args.seed,
-                  "max_disp": args.synthetic_max_disp}
+        kwargs = {
+            "length": 16 if args.limit is None else args.limit,
+            "size": tuple(args.size),
+            "seed": args.seed,
+            "max_disp": args.synthetic_max_disp,
+        }
     if args.dataset == "middlebury":
         kwargs["resolution"] = args.resolution
     split = args.split or {"kitti12": "all", "kitti15": "all", "sceneflow": "test"}.get(args.dataset)
@@ -440,8 +534,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.dataset == "middlebury":
         res = {"F": "full (F)", "H": "half (H)", "Q": "quarter (Q)"}[args.resolution]
         if args.halve:
-            res = {"F": "half (F downsampled by 2)", "H": "quarter (H downsampled by 2)",
-                   "Q": "eighth (Q downsampled by 2)"}[args.resolution]
+            res = {
+                "F": "half (F downsampled by 2)",
+                "H": "quarter (H downsampled by 2)",
+                "Q": "eighth (Q downsampled by 2)",
+            }[args.resolution]
         overrides["resolution"] = res
     elif args.halve:
         overrides["resolution"] = "half (downsampled by 2)"
@@ -453,22 +550,34 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         # scikit-image's Middlebury pair ships without a noc mask: the preset's bad-2.0 (pixels of this
         # quarter-size pair, not MiddEval3's full-resolution thresholds) over all known pixels.
         protocol = metrics.get_protocol("middlebury").with_(
-            name="motorcycle", pixels="all", resolution="quarter (scikit-image copy, 741x500)")
+            name="motorcycle", pixels="all", resolution="quarter (scikit-image copy, 741x500)"
+        )
         protocol = protocol.with_(**overrides) if overrides else protocol
     else:
         protocol = metrics.get_protocol(args.dataset, **overrides)
     dataset = _build_eval_set(args)
     model = _load_predictor(spec)
     if args.dataset == "middlebury" and args.resolution != "H" and not (args.resolution == "F" and args.halve):
-        print(f"note: the Middlebury protocol is half resolution; this run scores {protocol.resolution}",
-              file=sys.stderr)
+        print(
+            f"note: the Middlebury protocol is half resolution; this run scores {protocol.resolution}", file=sys.stderr
+        )
     print(f"protocol: {protocol.describe()}")
-    result = evaluate(model, dataset, protocol, limit=None if args.dataset == "synthetic" else args.limit,
-                      save_predictions=args.save_predictions, save_format=DATASET_FORMATS[args.dataset],
-                      method=args.method_name or {"ghoststereo": "GhostStereo", "sgbm": "SGBM"}[spec.method],
-                      halve=args.halve, warmup=args.warmup, progress=not args.no_progress,
-                      device=args.device, csv_path=args.csv, confidence=args.confidence or (),
-                      max_memory=args.max_memory or "auto")
+    result = evaluate(
+        model,
+        dataset,
+        protocol,
+        limit=None if args.dataset == "synthetic" else args.limit,
+        save_predictions=args.save_predictions,
+        save_format=DATASET_FORMATS[args.dataset],
+        method=args.method_name or {"ghoststereo": "GhostStereo", "sgbm": "SGBM"}[spec.method],
+        halve=args.halve,
+        warmup=args.warmup,
+        progress=not args.no_progress,
+        device=args.device,
+        csv_path=args.csv,
+        confidence=args.confidence or (),
+        max_memory=args.max_memory or "auto",
+    )
     print(result.format_rows())
     print()
     print(f"protocol: {protocol.describe()}")

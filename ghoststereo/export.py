@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
-import sys
 import warnings
 from pathlib import Path
 from typing import Optional
@@ -25,14 +24,24 @@ __all__ = ["export_model", "export_onnx", "onnx_op_types", "onnx_metadata", "MET
 
 _CPU_ONLY_SWITCHES = ("use_fused_ops", "conv3d_onednn", "channels_last_3d")
 
-METADATA_KEYS = ("input_range", "mean", "std", "pad_multiple", "padding", "max_disp", "output",
-                 "dynamic_axes", "weights", "weights_sha256")
+METADATA_KEYS = (
+    "input_range",
+    "mean",
+    "std",
+    "pad_multiple",
+    "padding",
+    "max_disp",
+    "output",
+    "dynamic_axes",
+    "weights",
+    "weights_sha256",
+)
 
 
 def export_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None):
     """The eval-mode network on the plain-tensor path: ``checkpoint``, else the shipped weights, else seeded untrained ones."""
     from ghoststereo import predict
-    from ghoststereo.models import GhostStereo, GhostStereoConfig
+    from ghoststereo.models import GhostStereo
 
     src = predict.build_model(checkpoint, max_disp, "cpu")
     # CPU-speed switches that have no ONNX meaning (custom ops, oneDNN calls, memory layouts) go off;
@@ -76,7 +85,7 @@ def _metadata(model, weights_path) -> dict:
         "std": fmt(IMAGENET_STD),
         "pad_multiple": str(SIZE_MULTIPLE),
         "padding": "pad H and W up to multiples of pad_multiple at the top and on the right (replicate), "
-                   "crop the output back",
+        "crop the output back",
         "max_disp": str(model.config.max_disp),
         "output": "disparity (1, H, W) float32, pixels, left image referenced",
         "dynamic_axes": "height, width (multiples of pad_multiple)",
@@ -85,8 +94,14 @@ def _metadata(model, weights_path) -> dict:
     }
 
 
-def export_onnx(path, height: int = 384, width: int = 1248, checkpoint: Optional[str] = None,
-                max_disp: Optional[int] = None, opset: int = 17) -> dict:
+def export_onnx(
+    path,
+    height: int = 384,
+    width: int = 1248,
+    checkpoint: Optional[str] = None,
+    max_disp: Optional[int] = None,
+    opset: int = 17,
+) -> dict:
     """Write ``path`` and return ``{"path", "opset", "height", "width", "exporter", "metadata"}``.
 
     ``height`` and ``width`` are the size the graph is traced at; the file takes any multiples of 32.
@@ -116,10 +131,21 @@ def export_onnx(path, height: int = 384, width: int = 1248, checkpoint: Optional
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-            torch.onnx.export(model, args, tmp, input_names=["left", "right"], output_names=["disparity"],
-                              opset_version=opset, dynamo=False, do_constant_folding=True,
-                              dynamic_axes={"left": {2: "height", 3: "width"}, "right": {2: "height", 3: "width"},
-                                            "disparity": {1: "height", 2: "width"}})
+            torch.onnx.export(
+                model,
+                args,
+                tmp,
+                input_names=["left", "right"],
+                output_names=["disparity"],
+                opset_version=opset,
+                dynamo=False,
+                do_constant_folding=True,
+                dynamic_axes={
+                    "left": {2: "height", 3: "width"},
+                    "right": {2: "height", 3: "width"},
+                    "disparity": {1: "height", 2: "width"},
+                },
+            )
         graph = onnx.load(tmp)
         for key, value in metadata.items():
             graph.metadata_props.add(key=key, value=value)
@@ -128,5 +154,11 @@ def export_onnx(path, height: int = 384, width: int = 1248, checkpoint: Optional
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return {"path": str(path), "opset": opset, "height": height, "width": width, "exporter": "torchscript",
-            "metadata": metadata}
+    return {
+        "path": str(path),
+        "opset": opset,
+        "height": height,
+        "width": width,
+        "exporter": "torchscript",
+        "metadata": metadata,
+    }

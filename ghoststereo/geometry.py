@@ -17,8 +17,15 @@ from typing import Dict, Optional, Tuple, Union
 import numpy as np
 
 __all__ = [
-    "Calibration", "disparity_to_depth", "disparity_to_points", "write_ply", "read_ply",
-    "calibration_from_middlebury", "calibration_from_kitti", "load_calibration", "left_right_consistent",
+    "Calibration",
+    "disparity_to_depth",
+    "disparity_to_points",
+    "write_ply",
+    "read_ply",
+    "calibration_from_middlebury",
+    "calibration_from_kitti",
+    "load_calibration",
+    "left_right_consistent",
 ]
 
 PathLike = Union[str, Path]
@@ -55,7 +62,7 @@ class Calibration:
     def focal_y(self) -> float:
         return self.fx if self.fy is None else self.fy
 
-    def scaled(self, factor: float) -> "Calibration":
+    def scaled(self, factor: float) -> Calibration:
         """Calibration of the same rig after resizing the images by ``factor`` (0.5 = half size).
 
         Pixel centres sit at integer coordinates, and a resize maps pixel *areas* (block means,
@@ -68,9 +75,14 @@ class Calibration:
         factor = float(factor)
         if not np.isfinite(factor) or factor <= 0:
             raise ValueError(f"factor: expected a positive scale, got {factor}")
-        return replace(self, fx=self.fx * factor, fy=None if self.fy is None else self.fy * factor,
-                       cx=(self.cx + 0.5) * factor - 0.5, cy=(self.cy + 0.5) * factor - 0.5,
-                       doffs=self.doffs * factor)
+        return replace(
+            self,
+            fx=self.fx * factor,
+            fy=None if self.fy is None else self.fy * factor,
+            cx=(self.cx + 0.5) * factor - 0.5,
+            cy=(self.cy + 0.5) * factor - 0.5,
+            doffs=self.doffs * factor,
+        )
 
 
 def disparity_to_depth(disp, focal_px: float, baseline: float, doffs: float = 0.0) -> np.ndarray:
@@ -127,8 +139,9 @@ def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray
         return inside & np.isfinite(at_match) & (np.abs(dl - at_match) <= tau)
 
 
-def disparity_to_points(disp, calib: Calibration, image=None, valid=None,
-                        max_depth: Optional[float] = None) -> Tuple[np.ndarray, np.ndarray]:
+def disparity_to_points(
+    disp, calib: Calibration, image=None, valid=None, max_depth: Optional[float] = None
+) -> Tuple[np.ndarray, np.ndarray]:
     """Back-project a left disparity map into 3-D points in the left camera frame.
 
     Returns ``(points (N,3) float32 [x right, y down, z forward] in calib.unit, colors (N,3) uint8)``.
@@ -190,7 +203,8 @@ def write_ply(path: PathLike, points, colors=None, binary: bool = True, comments
         cols = cols.astype(np.uint8)
     fmt = "binary_little_endian" if binary else "ascii"
     header = (
-        f"ply\nformat {fmt} 1.0\ncomment written by ghoststereo\n" + "".join(f"comment {c}\n" for c in comments)
+        f"ply\nformat {fmt} 1.0\ncomment written by ghoststereo\n"
+        + "".join(f"comment {c}\n" for c in comments)
         + f"element vertex {len(pts)}\n"
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
@@ -198,8 +212,9 @@ def write_ply(path: PathLike, points, colors=None, binary: bool = True, comments
     with open(path, "wb") as f:
         f.write(header.encode("ascii"))
         if binary:
-            rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                            ("r", "u1"), ("g", "u1"), ("b", "u1")])
+            rec = np.empty(
+                len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+            )
             rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
             rec["r"], rec["g"], rec["b"] = cols[:, 0], cols[:, 1], cols[:, 2]
             f.write(rec.tobytes())
@@ -216,12 +231,13 @@ def read_ply(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
     if not data.startswith(b"ply\n") or end < 0:
         raise ValueError(f"path: {path} is not a PLY file")
     header = data[:end].decode("ascii").splitlines()
-    body = data[end + len(b"end_header\n"):]
+    body = data[end + len(b"end_header\n") :]
     fmt = next(line.split()[1] for line in header if line.startswith("format"))
     n = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
     if fmt == "binary_little_endian":
-        rec = np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
-                                         ("r", "u1"), ("g", "u1"), ("b", "u1")], count=n)
+        rec = np.frombuffer(
+            body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")], count=n
+        )
         pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
         cols = np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
     elif fmt == "ascii":
@@ -234,6 +250,7 @@ def read_ply(path: PathLike) -> Tuple[np.ndarray, np.ndarray]:
 
 # ---- calibration -------------------------------------------------------------------------------
 
+
 def _numbers(value) -> np.ndarray:
     """Numbers out of a calib value: an array, a list, or text such as ``[f 0 cx; 0 f cy; 0 0 1]``."""
     if isinstance(value, str):
@@ -243,6 +260,7 @@ def _numbers(value) -> np.ndarray:
 
 def _from_keys(keys: Dict, unit: str) -> Calibration:
     """The one place a Calibration is built: from the keys ``data.io`` derives (f, fy, cx, cy, baseline, doffs)."""
+
     def number(key, default=None):
         value = keys.get(key, default)
         try:
@@ -250,8 +268,15 @@ def _from_keys(keys: Dict, unit: str) -> Calibration:
         except (TypeError, ValueError):
             raise ValueError(f"calib: {key} must be a number, got {value!r}") from None
 
-    return Calibration(fx=number("f"), fy=number("fy"), cx=number("cx"), cy=number("cy"),
-                       baseline=number("baseline"), doffs=number("doffs", 0.0), unit=unit)
+    return Calibration(
+        fx=number("f"),
+        fy=number("fy"),
+        cx=number("cx"),
+        cy=number("cy"),
+        baseline=number("baseline"),
+        doffs=number("doffs", 0.0),
+        unit=unit,
+    )
 
 
 def calibration_from_middlebury(calib: Dict) -> Calibration:
@@ -316,4 +341,6 @@ def load_calibration(path: PathLike) -> Calibration:
         raise ValueError(f"calib: {str(path)!r} {exc.problem}") from None
     except ValueError as exc:  # the values parsed but do not make a rig (a zero focal length, ...)
         raise ValueError(f"calib: {str(path)!r}: {str(exc).removeprefix('calib: ')}") from None
-    raise ValueError(f"calib: {path} is neither a Middlebury/ETH3D calib.txt (cam0=...) nor a KITTI calib (P2:/P_rect_02:)")
+    raise ValueError(
+        f"calib: {path} is neither a Middlebury/ETH3D calib.txt (cam0=...) nor a KITTI calib (P2:/P_rect_02:)"
+    )

@@ -13,8 +13,14 @@ from typing import Dict, Optional, Sequence, Tuple
 import torch
 import torch.nn.functional as F
 
-__all__ = ["DEFAULT_WEIGHTS", "cost_distribution_loss", "disparity_mask", "downsample_disparity", "masked_smooth_l1",
-           "stereo_loss"]
+__all__ = [
+    "DEFAULT_WEIGHTS",
+    "cost_distribution_loss",
+    "disparity_mask",
+    "downsample_disparity",
+    "masked_smooth_l1",
+    "stereo_loss",
+]
 
 DEFAULT_WEIGHTS: Tuple[float, float] = (1.0, 0.3)
 
@@ -49,7 +55,8 @@ def masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -
     if pred.shape != gt.shape or mask.shape != gt.shape:
         raise ValueError(
             f"pred/gt/mask: expected equal shapes, got pred {tuple(pred.shape)}, gt {tuple(gt.shape)}, "
-            f"mask {tuple(mask.shape)}")
+            f"mask {tuple(mask.shape)}"
+        )
     if not bool(mask.any()):
         # Multiplying by zero keeps a gradient path so DDP sees every parameter used.
         return pred.sum() * 0.0

@@ -19,8 +19,17 @@ import sys
 from dataclasses import dataclass, field
 from typing import Dict, Iterable, Optional
 
-__all__ = ["MemoryBudgetError", "Estimate", "parse_size", "format_size", "available_bytes", "current_rss",
-           "default_limit", "estimate_pair", "check_budget"]
+__all__ = [
+    "MemoryBudgetError",
+    "Estimate",
+    "parse_size",
+    "format_size",
+    "available_bytes",
+    "current_rss",
+    "default_limit",
+    "estimate_pair",
+    "check_budget",
+]
 
 # Network peak above the loaded model, per padded input pixel: a fixed part (features, 2D decoder)
 # and a part per disparity bin range px (the 4D cost volume and its hourglass).
@@ -134,9 +143,16 @@ def _padded(n: int) -> int:
     return -(-n // _SIZE_MULTIPLE) * _SIZE_MULTIPLE
 
 
-def estimate_pair(height: int, width: int, formats: Iterable[str] = ("pfm", "png16", "npy", "color"),
-                  method: str = "ghoststereo", max_disp: int = 192, scale: float = 1.0, lr_check: bool = False,
-                  resident: Optional[int] = None) -> Estimate:
+def estimate_pair(
+    height: int,
+    width: int,
+    formats: Iterable[str] = ("pfm", "png16", "npy", "color"),
+    method: str = "ghoststereo",
+    max_disp: int = 192,
+    scale: float = 1.0,
+    lr_check: bool = False,
+    resident: Optional[int] = None,
+) -> Estimate:
     """The peak of predicting one ``height`` x ``width`` pair and writing ``formats``."""
     for name, v in (("height", height), ("width", width)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -169,8 +185,9 @@ def check_budget(est: Estimate, limit: Optional[int] = None, what: str = "pair")
     limit = default_limit() if limit is None else int(limit)
     if est.total <= limit:
         return
-    source = ("--max-memory" if explicit
-              else f"{AVAILABLE_FRACTION:.0%} of the available memory; --max-memory changes it")
+    source = (
+        "--max-memory" if explicit else f"{AVAILABLE_FRACTION:.0%} of the available memory; --max-memory changes it"
+    )
     hint = ""
     network = est.parts.get("network", 0.0)
     room = limit - (est.total - network)
@@ -178,11 +195,20 @@ def check_budget(est: Estimate, limit: Optional[int] = None, what: str = "pair")
         hint = f"; --scale {min(0.95, 0.9 * math.sqrt(room / network)):.2f} would fit"
     raise MemoryBudgetError(
         f"memory: the {est.width}x{est.height} {what} ({est.height * est.width / 1e6:.1f} Mpx) needs about "
-        f"{format_size(est.total)} ({est.describe()}), more than the limit of {format_size(limit)} ({source}){hint}")
+        f"{format_size(est.total)} ({est.describe()}), more than the limit of {format_size(limit)} ({source}){hint}"
+    )
 
 
-def check_pairs(pairs, formats: Iterable[str], method: str = "ghoststereo", max_disp: int = 192, scale: float = 1.0,
-                lr_check: bool = False, ply: bool = False, limit: Optional[int] = None) -> Estimate:
+def check_pairs(
+    pairs,
+    formats: Iterable[str],
+    method: str = "ghoststereo",
+    max_disp: int = 192,
+    scale: float = 1.0,
+    lr_check: bool = False,
+    ply: bool = False,
+    limit: Optional[int] = None,
+) -> Estimate:
     """Check the largest of ``pairs`` (sizes from the left images' headers, nothing decoded) against the
     budget; returns its estimate."""
     from ghoststereo.data import io

@@ -168,8 +168,10 @@ class Protocol:
     def describe(self) -> str:
         """One line, e.g. ``sceneflow: pixels=all, mask 0 < gt < 192, per-image mean, resolution full; epe, d1``."""
         avg = "per-image mean" if self.averaging == "per_image" else "pooled over all pixels"
-        return (f"{self.name}: pixels={self.pixels}, mask {self.mask_rule()}, {avg}, "
-                f"resolution {self.resolution}; {', '.join(self.metrics)}; non-finite predictions count as errors")
+        return (
+            f"{self.name}: pixels={self.pixels}, mask {self.mask_rule()}, {avg}, "
+            f"resolution {self.resolution}; {', '.join(self.metrics)}; non-finite predictions count as errors"
+        )
 
     def mask(self, gt, valid=None, noc=None) -> np.ndarray:
         """The scored pixels: ``valid_mask`` rule, AND ``valid`` if given, AND ``noc`` when pixels == 'noc'."""
@@ -195,22 +197,32 @@ class Protocol:
 
 PROTOCOLS: Dict[str, Protocol] = {
     # The paper / CGI-Stereo SceneFlow protocol.
-    "sceneflow": Protocol("sceneflow", 192, False, "all", "per_image", "full (960x540)",
-                          ("epe", "d1", "bad1.0", "bad3.0")),
+    "sceneflow": Protocol(
+        "sceneflow", 192, False, "all", "per_image", "full (960x540)", ("epe", "d1", "bad1.0", "bad3.0")
+    ),
     # KITTI 2015 devkit: every pixel with gt (no upper bound), bad pixels summed over the whole set.
     "kitti": Protocol("kitti", None, False, "all", "pooled", "full", ("d1", "epe", "bad3.0")),
     # KITTI 2012 devkit: absolute thresholds (no 5 % rule), each image's rate first, then the mean
     # over images; the table's headline is Out-Noc at 3 px (disp_noc).
-    "kitti12": Protocol("kitti12", None, False, "noc", "per_image", "full", ("bad3.0", "bad2.0", "bad4.0", "bad5.0", "epe")),
+    "kitti12": Protocol(
+        "kitti12", None, False, "noc", "per_image", "full", ("bad3.0", "bad2.0", "bad4.0", "bad5.0", "epe")
+    ),
     # Middlebury 2014 training set as papers score it: half resolution, non-occluded, plain mean over
     # images, thresholds in pixels of the scored size (MiddEval3's table: full-resolution pixels, weights).
-    "middlebury": Protocol("middlebury", None, False, "noc", "per_image", "half (H)",
-                           ("bad2.0", "bad1.0", "bad4.0", "epe")),
+    "middlebury": Protocol(
+        "middlebury", None, False, "noc", "per_image", "half (H)", ("bad2.0", "bad1.0", "bad4.0", "epe")
+    ),
     # ETH3D two-view: non-occluded pixels, mean over images.
     "eth3d": Protocol("eth3d", None, False, "noc", "per_image", "full", ("bad1.0", "bad2.0", "epe")),
 }
-_ALIASES = {"kitti15": "kitti", "kitti2012": "kitti12", "kitti2015": "kitti",
-            "middlebury2014": "middlebury", "folder": "sceneflow", "synthetic": "sceneflow"}
+_ALIASES = {
+    "kitti15": "kitti",
+    "kitti2012": "kitti12",
+    "kitti2015": "kitti",
+    "middlebury2014": "middlebury",
+    "folder": "sceneflow",
+    "synthetic": "sceneflow",
+}
 
 
 def get_protocol(name: str, **overrides) -> Protocol:
@@ -365,8 +377,9 @@ def _batch(x, name: str) -> list:
     return list(arr)
 
 
-def evaluate_batch(preds, gts, protocol: Protocol, valids=None, nocs=None,
-                   names: Optional[Sequence[str]] = None) -> dict:
+def evaluate_batch(
+    preds, gts, protocol: Protocol, valids=None, nocs=None, names: Optional[Sequence[str]] = None
+) -> dict:
     """Score a set of images in one call: the accumulator's ``summary()`` plus ``"rows"`` (per-image rows)."""
     acc = MetricAccumulator(protocol)
     acc.update_batch(preds, gts, valids, nocs, names)

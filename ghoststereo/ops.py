@@ -18,8 +18,15 @@ import torch
 from ghoststereo import reference
 from ghoststereo._checks import check_same_device
 
-__all__ = ["gwc_volume", "topk_regression", "context_upsample", "depthwise_conv3d_weight_grad", "batch_norm_train",
-           "has_fused", "volume_channels_last"]
+__all__ = [
+    "gwc_volume",
+    "topk_regression",
+    "context_upsample",
+    "depthwise_conv3d_weight_grad",
+    "batch_norm_train",
+    "has_fused",
+    "volume_channels_last",
+]
 
 try:
     from ghoststereo import _C  # noqa: F401  (importing it registers torch.ops.ghoststereo.*)
@@ -48,12 +55,12 @@ def _on_fused_path(t: torch.Tensor) -> bool:
 def volume_channels_last(left: torch.Tensor) -> bool:
     """Whether the fused gwc_volume returns its volume channels_last_3d: when ``left`` is
     channels_last (and not also contiguous), as a convolution's output follows its input."""
-    return (left.dim() == 4 and not left.is_contiguous()
-            and left.is_contiguous(memory_format=torch.channels_last))
+    return left.dim() == 4 and not left.is_contiguous() and left.is_contiguous(memory_format=torch.channels_last)
 
 
-def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int,
-               normalize: bool = False) -> torch.Tensor:
+def gwc_volume(
+    left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int, normalize: bool = False
+) -> torch.Tensor:
     """Group-wise correlation volume, (B, C, H, W) x2 -> (B, G, D, H, W); see reference.gwc_volume.
 
     The same values whatever the layouts; channels_last features give a channels_last_3d volume
@@ -122,6 +129,7 @@ def _same_device(first: str, tensor: torch.Tensor, **others: torch.Tensor) -> No
 
 
 if _FUSED:
+
     @torch.library.register_fake("ghoststereo::depthwise_conv3d_weight_grad")
     def _depthwise_conv3d_weight_grad_fake(grad, input, kernel_size, padding):
         _same_device("input", input, grad=grad)
@@ -140,7 +148,9 @@ if _FUSED:
 
     @torch.library.register_fake("ghoststereo::batch_norm_train_backward")
     def _batch_norm_train_backward_fake(grad, input, weight, mean, invstd):
-        _same_device("input", input, grad=grad, mean=mean, invstd=invstd, **({} if weight is None else {"weight": weight}))
+        _same_device(
+            "input", input, grad=grad, mean=mean, invstd=invstd, **({} if weight is None else {"weight": weight})
+        )
         c = input.shape[1]
         return _bn_like(input), input.new_empty((c,)), input.new_empty((c,))
 
@@ -202,8 +212,9 @@ if _FUSED:
     def _gwc_volume_backward(ctx, grad):
         left, right = ctx.saved_tensors
         if torch.is_grad_enabled() and (ctx.needs_input_grad[0] or ctx.needs_input_grad[1]):
-            gl, gr = _reference_vjp(lambda l, r: reference.gwc_volume(l, r, *ctx.args), (left, right),
-                                    ctx.needs_input_grad[:2], grad)
+            gl, gr = _reference_vjp(
+                lambda l, r: reference.gwc_volume(l, r, *ctx.args), (left, right), ctx.needs_input_grad[:2], grad
+            )
             return gl, gr, None, None, None
         grad_left = grad_right = None
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
@@ -214,9 +225,7 @@ if _FUSED:
             grad_right = None
         return grad_left, grad_right, None, None, None
 
-    torch.library.register_autograd(
-        "ghoststereo::gwc_volume", _gwc_volume_backward, setup_context=_gwc_volume_setup
-    )
+    torch.library.register_autograd("ghoststereo::gwc_volume", _gwc_volume_backward, setup_context=_gwc_volume_setup)
 
     def _topk_regression_setup(ctx, inputs, output):
         cost, _ = inputs
@@ -247,8 +256,7 @@ if _FUSED:
         if torch.is_grad_enabled():
             return tuple(_reference_vjp(reference.context_upsample, (disp, weights), ctx.needs_input_grad[:2], grad))
         grad_disp, grad_weights = torch.ops.ghoststereo.context_upsample_backward(grad, disp, weights)
-        return (grad_disp if ctx.needs_input_grad[0] else None,
-                grad_weights if ctx.needs_input_grad[1] else None)
+        return (grad_disp if ctx.needs_input_grad[0] else None, grad_weights if ctx.needs_input_grad[1] else None)
 
     torch.library.register_autograd(
         "ghoststereo::context_upsample", _context_upsample_backward, setup_context=_context_upsample_setup

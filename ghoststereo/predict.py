@@ -37,18 +37,51 @@ import numpy as np
 from ghoststereo import geometry, visualize
 
 __all__ = [
-    "FORMATS", "IMAGE_EXTENSIONS", "UNTRAINED_SEED", "default_checkpoint_path", "parse_formats",
-    "discover_pairs", "build_model", "predict_pair", "write_outputs", "output_paths", "run",
-    "METHODS", "MethodSpec", "add_method_arguments", "method_spec_from_args", "build_method",
+    "FORMATS",
+    "IMAGE_EXTENSIONS",
+    "UNTRAINED_SEED",
+    "default_checkpoint_path",
+    "parse_formats",
+    "discover_pairs",
+    "build_model",
+    "predict_pair",
+    "write_outputs",
+    "output_paths",
+    "run",
+    "METHODS",
+    "MethodSpec",
+    "add_method_arguments",
+    "method_spec_from_args",
+    "build_method",
 ]
 
-FORMATS = ("pfm", "png16", "npy", "color", "depth", "depth.pfm", "depth.npy",
-           "conf", "conf.pfm", "conf.npy", "conf.png16")
+FORMATS = (
+    "pfm",
+    "png16",
+    "npy",
+    "color",
+    "depth",
+    "depth.pfm",
+    "depth.npy",
+    "conf",
+    "conf.pfm",
+    "conf.npy",
+    "conf.png16",
+)
 DEFAULT_FORMATS = ("pfm", "png16", "npy", "color")
 # a bare name stands for all its file types
 _FORMAT_GROUPS = {"depth": ("depth.pfm", "depth.npy"), "conf": ("conf.pfm", "conf.npy", "conf.png16")}
-_SUFFIX = {"pfm": ".pfm", "png16": ".png", "npy": ".npy", "color": "_color.png", "depth.pfm": "_depth.pfm",
-           "depth.npy": "_depth.npy", "conf.pfm": "_conf.pfm", "conf.npy": "_conf.npy", "conf.png16": "_conf.png"}
+_SUFFIX = {
+    "pfm": ".pfm",
+    "png16": ".png",
+    "npy": ".npy",
+    "color": "_color.png",
+    "depth.pfm": "_depth.pfm",
+    "depth.npy": "_depth.npy",
+    "conf.pfm": "_conf.pfm",
+    "conf.npy": "_conf.npy",
+    "conf.png16": "_conf.png",
+}
 METHODS = ("ghoststereo", "sgbm")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 UNTRAINED_SEED = 0
@@ -87,6 +120,7 @@ def parse_formats(text: str) -> Tuple[str, ...]:
 
 # ---- pair discovery ----------------------------------------------------------------------------
 
+
 def _is_pattern(s: str) -> bool:
     return any(c in s for c in "*?[")
 
@@ -95,7 +129,7 @@ def _images_in(folder: Path) -> Dict[str, Path]:
     return {p.name: p for p in sorted(folder.iterdir()) if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS}
 
 
-def _wildcard_regex(pattern: str) -> Optional["re.Pattern[str]"]:
+def _wildcard_regex(pattern: str) -> Optional[re.Pattern[str]]:
     """``pattern`` as a regex with one group per wildcard (``*``, ``?``, ``[...]``), read as glob reads
     it; None for a pattern the translation cannot express (the caller then pairs in sorted order)."""
     # glob's results never hold a doubled separator, whatever the pattern had (a leading // stays)
@@ -155,7 +189,7 @@ def _reduced_keys(keys: Dict[tuple, str]) -> Dict[tuple, str]:
             continue
         pre = len(os.path.commonprefix(list(col)))
         suf = len(os.path.commonprefix([v[pre:][::-1] for v in col]))
-        kept.append([v[pre:len(v) - suf] for v in col])
+        kept.append([v[pre : len(v) - suf] for v in col])
     reduced = {tuple(vals): path for vals, path in zip(zip(*kept), keys.values())} if kept else {}
     return reduced if len(reduced) == len(keys) else {}
 
@@ -164,9 +198,11 @@ def _match_keys(lk: Dict[tuple, str], rk: Dict[tuple, str], left: str, right: st
     for lonely, other, mine, theirs in ((lk, rk, "right", right), (rk, lk, "left", left)):
         missing = [k for k in lonely if k not in other]
         if missing:
-            raise ValueError(f"{mine}: pattern {theirs!r} has no file to pair with {lonely[missing[0]]} (its "
-                             f"wildcards matched {'/'.join(missing[0])!r})"
-                             + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+            raise ValueError(
+                f"{mine}: pattern {theirs!r} has no file to pair with {lonely[missing[0]]} (its "
+                f"wildcards matched {'/'.join(missing[0])!r})"
+                + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "")
+            )
     return [(Path(lk[k]), Path(rk[k])) for k in lk]
 
 
@@ -189,14 +225,18 @@ def _pair_globs(left: str, right: str) -> List[Tuple[Path, Path]]:
         return _match_keys(lr, rr, left, right)
     if len(ls) != len(rs):
         raise ValueError(f"right: pattern {right!r} matches {len(rs)} files, expected {len(ls)} like the left pattern")
-    warnings.warn(f"left, right: no file's name pairs with one on the other side by what the patterns' wildcards "
-                  f"matched (e.g. {ls[0]!r} and {rs[0]!r}), so the {len(ls)} files pair in sorted order; give "
-                  "--list FILE to pair them explicitly", stacklevel=3)
+    warnings.warn(
+        f"left, right: no file's name pairs with one on the other side by what the patterns' wildcards "
+        f"matched (e.g. {ls[0]!r} and {rs[0]!r}), so the {len(ls)} files pair in sorted order; give "
+        "--list FILE to pair them explicitly",
+        stacklevel=3,
+    )
     return [(Path(a), Path(b)) for a, b in zip(ls, rs)]
 
 
-def discover_pairs(left: Optional[str] = None, right: Optional[str] = None,
-                   list_file: Optional[str] = None) -> List[Tuple[Path, Path]]:
+def discover_pairs(
+    left: Optional[str] = None, right: Optional[str] = None, list_file: Optional[str] = None
+) -> List[Tuple[Path, Path]]:
     """Resolve the user's arguments into (left, right) file pairs; raises ValueError with the reason."""
     if list_file is not None:
         if left is not None or right is not None:
@@ -227,15 +267,20 @@ def discover_pairs(left: Optional[str] = None, right: Optional[str] = None,
     lp, rp = Path(left), Path(right)
     if lp.is_dir() or rp.is_dir():
         if not (lp.is_dir() and rp.is_dir()):
-            raise ValueError(f"right: expected a folder like left ({left}), got {right}" if lp.is_dir()
-                             else f"left: expected a folder like right ({right}), got {left}")
+            raise ValueError(
+                f"right: expected a folder like left ({left}), got {right}"
+                if lp.is_dir()
+                else f"left: expected a folder like right ({right}), got {left}"
+            )
         li, ri = _images_in(lp), _images_in(rp)
         if not li:
             raise ValueError(f"left: folder {left} holds no image ({', '.join(IMAGE_EXTENSIONS)})")
         missing = [n for n in li if n not in ri]
         if missing:
-            raise ValueError(f"right: folder {right} has no {missing[0]!r} to pair with {lp / missing[0]}"
-                             + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+            raise ValueError(
+                f"right: folder {right} has no {missing[0]!r} to pair with {lp / missing[0]}"
+                + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "")
+            )
         return [(li[n], ri[n]) for n in li]
     for name, p in (("left", lp), ("right", rp)):
         if not p.exists():
@@ -264,6 +309,7 @@ def output_paths(out_dir: Path, name: str, formats: Iterable[str], ply: bool = F
 
 # ---- model ---------------------------------------------------------------------------------------
 
+
 def resolve_device(device: str):
     import torch
 
@@ -274,8 +320,13 @@ def resolve_device(device: str):
     return torch.device(device)
 
 
-def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None, device: str = "cpu",
-                use_fused_ops: bool = True, warn: Callable[[str], None] = None):
+def build_model(
+    checkpoint: Optional[str] = None,
+    max_disp: Optional[int] = None,
+    device: str = "cpu",
+    use_fused_ops: bool = True,
+    warn: Callable[[str], None] = None,
+):
     """The network in eval mode: from ``checkpoint``, else ``default_checkpoint_path()``, else untrained
     (seeded random init, announced through ``warn``, default: stderr)."""
     from ghoststereo.models import loading
@@ -284,8 +335,9 @@ def build_model(checkpoint: Optional[str] = None, max_disp: Optional[int] = None
     dev = resolve_device(device)
     if checkpoint is not None and not Path(checkpoint).is_file():
         raise ValueError(f"checkpoint: file not found: {checkpoint}")
-    model = loading.resolve_and_load(checkpoint, default_checkpoint_path, max_disp, use_fused_ops, warn,
-                                     UNTRAINED_WARNING, DEFAULT_MAX_DISP)
+    model = loading.resolve_and_load(
+        checkpoint, default_checkpoint_path, max_disp, use_fused_ops, warn, UNTRAINED_WARNING, DEFAULT_MAX_DISP
+    )
     return model.to(dev).eval()
 
 
@@ -294,6 +346,7 @@ def model_max_disp(model) -> int:
 
 
 # ---- running ----------------------------------------------------------------------------------
+
 
 @dataclass
 class Method:
@@ -308,14 +361,15 @@ class Method:
     conf_fn: Optional[Callable[[np.ndarray, np.ndarray], Tuple[np.ndarray, np.ndarray]]] = None
     # width -> the Method with the settings a pair of that width gets, for a method whose settings
     # depend on it (a wrapper that changes the width must fix them first)
-    for_width: Optional[Callable[[int], "Method"]] = None
+    for_width: Optional[Callable[[int], Method]] = None
 
-    def at_width(self, width: int) -> "Method":
+    def at_width(self, width: int) -> Method:
         return self if self.for_width is None else self.for_width(int(width))
 
 
-def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
-                       min_confidence: Optional[float] = None) -> Method:
+def ghoststereo_method(
+    model, optimize: bool = True, bf16: bool = False, min_confidence: Optional[float] = None
+) -> Method:
     """``model.infer`` as a Method. ``optimize``: run an inference copy with BatchNorm folded and
     channels-last layouts (``models.inference.optimize_for_inference``; exact rewrites, about
     1e-4 px from the trained network); ``model`` itself is left as it is. ``bf16``: run the network
@@ -330,12 +384,16 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
     from ghoststereo.models.inference import optimize_for_inference
 
     if min_confidence is not None:
-        if isinstance(min_confidence, bool) or not isinstance(min_confidence, numbers.Real) \
-                or not 0 <= min_confidence <= 1:
+        if (
+            isinstance(min_confidence, bool)
+            or not isinstance(min_confidence, numbers.Real)
+            or not 0 <= min_confidence <= 1
+        ):
             raise ValueError(f"min_confidence: expected a number in [0, 1], got {min_confidence!r}")
         if not isinstance(model, GhostStereo):
-            raise ValueError(f"min_confidence: needs a GhostStereo model (its cost gives the confidence), got "
-                             f"{type(model).__name__}")
+            raise ValueError(
+                f"min_confidence: needs a GhostStereo model (its cost gives the confidence), got {type(model).__name__}"
+            )
         min_confidence = float(min_confidence)
 
     runner = model
@@ -374,14 +432,20 @@ def ghoststereo_method(model, optimize: bool = True, bf16: bool = False,
     notes = []
     if min_confidence is not None:
         name += f" at confidence >= {min_confidence:g}"
-        notes.append(f"confidence: pixels under {min_confidence:g} are unknown: +inf (PFM/npy), 0 (KITTI PNG), "
-                     "magenta (colour)")
-    return Method(name, fn, model_max_disp(model), notes,
-                  conf_fn=conf_fn if isinstance(model, GhostStereo) else None)
+        notes.append(
+            f"confidence: pixels under {min_confidence:g} are unknown: +inf (PFM/npy), 0 (KITTI PNG), magenta (colour)"
+        )
+    return Method(name, fn, model_max_disp(model), notes, conf_fn=conf_fn if isinstance(model, GhostStereo) else None)
 
 
-def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = None, block_size: int = 5,
-                mode: str = "3way", p1: Optional[int] = None, p2: Optional[int] = None) -> Method:
+def sgbm_method(
+    max_disp: Optional[int] = None,
+    log: Callable[[str], None] = None,
+    block_size: int = 5,
+    mode: str = "3way",
+    p1: Optional[int] = None,
+    p2: Optional[int] = None,
+) -> Method:
     """OpenCV StereoSGBM (``classical.sgbm``) as a Method. ``max_disp`` None: each pair gets
     ``classical.sgbm_default_max_disp(width)`` (an eighth of the width, 16..256 px)."""
     from ghoststereo import classical
@@ -394,17 +458,27 @@ def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = Non
             md = classical.sgbm_default_max_disp(width)
             if md not in said:
                 said.add(md)
-                log(f"note: SGBM searches {md} px (numDisparities) on the {width} px wide pair: "
-                    "an eighth of the width, rounded up to a multiple of 16, 16..256; --max-disp N sets it")
+                log(
+                    f"note: SGBM searches {md} px (numDisparities) on the {width} px wide pair: "
+                    "an eighth of the width, rounded up to a multiple of 16, 16..256; --max-disp N sets it"
+                )
             return sgbm_method(md, log, block_size, mode, p1, p2)
 
         def fn(left, right):
             return for_width(left.shape[1]).fn(left, right)
 
-        return Method("sgbm", fn, None,
-                      [f"SGBM ({mode}, block {block_size}): numDisparities an eighth of each pair's width; the "
-                       "leftmost numDisparities columns get no or partial search, pixels without an estimate are "
-                       "+inf (PFM/npy), 0 (KITTI PNG), magenta (colour)"], left_border=0, for_width=for_width)
+        return Method(
+            "sgbm",
+            fn,
+            None,
+            [
+                f"SGBM ({mode}, block {block_size}): numDisparities an eighth of each pair's width; the "
+                "leftmost numDisparities columns get no or partial search, pixels without an estimate are "
+                "+inf (PFM/npy), 0 (KITTI PNG), magenta (colour)"
+            ],
+            left_border=0,
+            for_width=for_width,
+        )
     md = int(max_disp)
     border = classical.sgbm_left_border(md)
 
@@ -415,10 +489,17 @@ def sgbm_method(max_disp: Optional[int] = None, log: Callable[[str], None] = Non
             return classical.sgbm(left, right, max_disp=width_cap, block_size=block_size, mode=mode, p1=p1, p2=p2)
         return classical.sgbm(left, right, max_disp=md, block_size=block_size, mode=mode, p1=p1, p2=p2)
 
-    return Method("sgbm", fn, md,
-                  [f"SGBM ({mode}, block {block_size}): numDisparities {border}; the leftmost {border} columns get "
-                   "no or partial search, pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), magenta "
-                   "(colour)"], left_border=border)
+    return Method(
+        "sgbm",
+        fn,
+        md,
+        [
+            f"SGBM ({mode}, block {block_size}): numDisparities {border}; the leftmost {border} columns get "
+            "no or partial search, pixels without an estimate are +inf (PFM/npy), 0 (KITTI PNG), magenta "
+            "(colour)"
+        ],
+        left_border=border,
+    )
 
 
 def filled_method(method: Method) -> Method:
@@ -431,14 +512,23 @@ def filled_method(method: Method) -> Method:
 
     conf_fn = None
     if method.conf_fn is not None:
+
         def conf_fn(left, right):
             disp, conf = method.conf_fn(left, right)
             return classical.fill_holes(disp), conf
 
-    return Method(f"{method.name} with holes filled", fn, method.max_disp,
-                  method.notes + ["fill holes: every unknown pixel takes the smaller disparity of its row's nearest "
-                                  "known neighbours (KITTI-devkit style); nothing stays unknown"],
-                  left_border=0, conf_fn=conf_fn)
+    return Method(
+        f"{method.name} with holes filled",
+        fn,
+        method.max_disp,
+        method.notes
+        + [
+            "fill holes: every unknown pixel takes the smaller disparity of its row's nearest "
+            "known neighbours (KITTI-devkit style); nothing stays unknown"
+        ],
+        left_border=0,
+        conf_fn=conf_fn,
+    )
 
 
 def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
@@ -455,7 +545,7 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
         width = ((0, 0), (pad, 0), (0, 0))  # left-edge replicate columns; [:2] for (H, W) images
         # the mirrored run's unsearched left border would be the right view's last columns: give it
         # replicated columns to spend there instead, and crop them off
-        ml, mr = (np.pad(im[:, ::-1], width[:im.ndim], mode="edge") for im in (right, left))
+        ml, mr = (np.pad(im[:, ::-1], width[: im.ndim], mode="edge") for im in (right, left))
         mirrored = m.fn(np.ascontiguousarray(ml), np.ascontiguousarray(mr))
         if mirrored.shape != ml.shape[:2]:
             raise RuntimeError(f"{m.name} returned shape {mirrored.shape} for a {ml.shape[:2]} image")
@@ -468,15 +558,24 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
 
     conf_fn = None
     if method.conf_fn is not None:
+
         def conf_fn(left, right):
             m = method.at_width(left.shape[1])
             disp, conf = m.conf_fn(left, right)
             return check(m, left, right, disp), conf
 
-    return Method(f"{method.name} with a left-right check", fn, method.max_disp,
-                  method.notes + [f"left-right check: pixels whose two views disagree by more than {tau:g} px are "
-                                  "unknown: +inf (PFM/npy), 0 (KITTI PNG), magenta (colour); twice the time"],
-                  left_border=method.left_border, conf_fn=conf_fn)
+    return Method(
+        f"{method.name} with a left-right check",
+        fn,
+        method.max_disp,
+        method.notes
+        + [
+            f"left-right check: pixels whose two views disagree by more than {tau:g} px are "
+            "unknown: +inf (PFM/npy), 0 (KITTI PNG), magenta (colour); twice the time"
+        ],
+        left_border=method.left_border,
+        conf_fn=conf_fn,
+    )
 
 
 def _resize_map(a: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
@@ -491,8 +590,10 @@ def _scaled_size_error(h: int, w: int, scale: float) -> Optional[str]:
     size = (max(1, round(h * scale)), max(1, round(w * scale)))
     if min(size) >= MIN_INPUT_SIDE:
         return None
-    return (f"scale: {scale:g} shrinks the {w}x{h} pair to {size[1]}x{size[0]}, smaller than the network's minimum "
-            f"input of {MIN_INPUT_SIDE} px a side; use --scale {min(1.0, MIN_INPUT_SIDE / min(h, w)):.3g} or more")
+    return (
+        f"scale: {scale:g} shrinks the {w}x{h} pair to {size[1]}x{size[0]}, smaller than the network's minimum "
+        f"input of {MIN_INPUT_SIDE} px a side; use --scale {min(1.0, MIN_INPUT_SIDE / min(h, w)):.3g} or more"
+    )
 
 
 def check_scale(pairs: Sequence[Tuple[Path, Path]], scale: float) -> None:
@@ -532,18 +633,26 @@ def scaled_method(method: Method, scale: float) -> Method:
             return upsample_disparity(small[0], (h, w)), _resize_map(small[1], (h, w))
         return upsample_disparity(small, (h, w))
 
-    search = ("the method's range / " + f"{scale:g}" if method.max_disp is None
-              else f"about {method.max_disp / scale:.0f} px")
-    note = (f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back to the input's size "
-            f"and pixels (search range {search}; pixel counts in the notes above are "
-            f"the resized pair's: divide by {scale:g})")
-    return Method(f"{method.name} at scale {scale:g}", lambda l, r: run_small(l, r, False),
-                  None if method.max_disp is None else method.max_disp / scale, method.notes + [note],
-                  left_border=math.ceil(method.left_border / scale),
-                  conf_fn=None if method.conf_fn is None else (lambda l, r: run_small(l, r, True)))
+    search = (
+        "the method's range / " + f"{scale:g}" if method.max_disp is None else f"about {method.max_disp / scale:.0f} px"
+    )
+    note = (
+        f"scale {scale:g}: run on the pair resized to {scale:g}x, disparity brought back to the input's size "
+        f"and pixels (search range {search}; pixel counts in the notes above are "
+        f"the resized pair's: divide by {scale:g})"
+    )
+    return Method(
+        f"{method.name} at scale {scale:g}",
+        lambda l, r: run_small(l, r, False),
+        None if method.max_disp is None else method.max_disp / scale,
+        method.notes + [note],
+        left_border=math.ceil(method.left_border / scale),
+        conf_fn=None if method.conf_fn is None else (lambda l, r: run_small(l, r, True)),
+    )
 
 
 # ---- choosing and building a method: shared by predict, evaluate and demo -----------------------
+
 
 @dataclass(frozen=True)
 class MethodSpec:
@@ -575,20 +684,38 @@ class MethodSpec:
         md = self.max_disp
         if md is not None and (isinstance(md, bool) or not isinstance(md, numbers.Integral) or md < 1):
             return f"max_disp: expected a positive integer, got {md!r}"
-        sgbm_only = [f for f, v in (("--sgbm-block", self.block_size), ("--sgbm-mode", self.mode),
-                                    ("--sgbm-p1", self.p1), ("--sgbm-p2", self.p2)) if v is not None]
+        sgbm_only = [
+            f
+            for f, v in (
+                ("--sgbm-block", self.block_size),
+                ("--sgbm-mode", self.mode),
+                ("--sgbm-p1", self.p1),
+                ("--sgbm-p2", self.p2),
+            )
+            if v is not None
+        ]
         if self.method == "ghoststereo":
             if md is not None and md % 32:
-                return (f"max_disp: the network searches a multiple of 32 px, got {md} "
-                        f"(e.g. {max(32, md // 32 * 32)} or {-(-md // 32) * 32})")
+                return (
+                    f"max_disp: the network searches a multiple of 32 px, got {md} "
+                    f"(e.g. {max(32, md // 32 * 32)} or {-(-md // 32) * 32})"
+                )
             if sgbm_only:
-                return f"{sgbm_only[0].lstrip('-').replace('-', '_')}: {sgbm_only[0]} is an SGBM setting (--method sgbm)"
+                return (
+                    f"{sgbm_only[0].lstrip('-').replace('-', '_')}: {sgbm_only[0]} is an SGBM setting (--method sgbm)"
+                )
             return None
-        for flag, given in (("checkpoint", self.checkpoint is not None), ("bf16", self.bf16),
-                            ("min_confidence", self.min_confidence is not None)):
+        for flag, given in (
+            ("checkpoint", self.checkpoint is not None),
+            ("bf16", self.bf16),
+            ("min_confidence", self.min_confidence is not None),
+        ):
             if given:
-                what = {"checkpoint": "takes no checkpoint", "bf16": "has no bfloat16 mode",
-                        "min_confidence": "has no confidence"}[flag]
+                what = {
+                    "checkpoint": "takes no checkpoint",
+                    "bf16": "has no bfloat16 mode",
+                    "min_confidence": "has no confidence",
+                }[flag]
                 return f"{flag}: --method sgbm {what} (it is the network's option)"
         if self.device != "cpu":
             return f"device: --method sgbm runs on the CPU, got --device {self.device}"
@@ -614,9 +741,14 @@ class MethodSpec:
         flags = ["--method", self.method]
         if self.max_disp is not None:
             flags += ["--max-disp", str(self.max_disp)]
-        for flag, v in (("--checkpoint", self.checkpoint), ("--min-confidence", self.min_confidence),
-                        ("--sgbm-block", self.block_size), ("--sgbm-mode", self.mode), ("--sgbm-p1", self.p1),
-                        ("--sgbm-p2", self.p2)):
+        for flag, v in (
+            ("--checkpoint", self.checkpoint),
+            ("--min-confidence", self.min_confidence),
+            ("--sgbm-block", self.block_size),
+            ("--sgbm-mode", self.mode),
+            ("--sgbm-p1", self.p1),
+            ("--sgbm-p2", self.p2),
+        ):
             if v is not None:
                 flags += [flag, f"{v:g}" if isinstance(v, float) else str(v)]
         if self.device != "cpu":
@@ -625,9 +757,17 @@ class MethodSpec:
         return flags
 
 
-def add_method_arguments(parser, *, choose: bool = True, search_flag: Optional[str] = "--max-disp",
-                         search_dest: str = "max_disp", network: bool = True, confidence: bool = True,
-                         sgbm: bool = True, fill: bool = True) -> None:
+def add_method_arguments(
+    parser,
+    *,
+    choose: bool = True,
+    search_flag: Optional[str] = "--max-disp",
+    search_dest: str = "max_disp",
+    network: bool = True,
+    confidence: bool = True,
+    sgbm: bool = True,
+    fill: bool = True,
+) -> None:
     """Add the flags a ``MethodSpec`` is read from (``method_spec_from_args``) to an argparse parser:
     ``--method``, ``--checkpoint --device --bf16 [--min-confidence]``, the search range,
     ``--sgbm-block --sgbm-mode --sgbm-p1 --sgbm-p2`` and ``--fill-holes``."""
@@ -635,43 +775,74 @@ def add_method_arguments(parser, *, choose: bool = True, search_flag: Optional[s
     from ghoststereo._cli_util import non_negative_int, positive_int, unit_interval
 
     if choose:
-        parser.add_argument("--method", choices=METHODS, default="ghoststereo",
-                            help="the network (default) or OpenCV StereoSGBM, the classical baseline")
+        parser.add_argument(
+            "--method",
+            choices=METHODS,
+            default="ghoststereo",
+            help="the network (default) or OpenCV StereoSGBM, the classical baseline",
+        )
     if network:
-        parser.add_argument("--checkpoint", metavar="FILE",
-                            help=".safetensors model or training .pt checkpoint (default: the shipped weights)")
+        parser.add_argument(
+            "--checkpoint",
+            metavar="FILE",
+            help=".safetensors model or training .pt checkpoint (default: the shipped weights)",
+        )
         parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-        parser.add_argument("--bf16", action="store_true",
-                            help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
-                                 "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
-                                 "less accurate)")
+        parser.add_argument(
+            "--bf16",
+            action="store_true",
+            help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
+            "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
+            "less accurate)",
+        )
     if search_flag:
-        parser.add_argument(search_flag, dest=search_dest, type=positive_int, metavar="N",
-                            help="disparity search range in px. The network: a multiple of 32, at most the "
-                                 "checkpoint's (default 192; a smaller range is faster, but cannot find larger "
-                                 "disparities). SGBM: rounded up to a multiple of 16 (default: an eighth of each "
-                                 "pair's width, rounded up to a multiple of 16, 16..256)")
+        parser.add_argument(
+            search_flag,
+            dest=search_dest,
+            type=positive_int,
+            metavar="N",
+            help="disparity search range in px. The network: a multiple of 32, at most the "
+            "checkpoint's (default 192; a smaller range is faster, but cannot find larger "
+            "disparities). SGBM: rounded up to a multiple of 16 (default: an eighth of each "
+            "pair's width, rounded up to a multiple of 16, 16..256)",
+        )
     if network and confidence:
-        parser.add_argument("--min-confidence", type=unit_interval, metavar="C",
-                            help="the network only: mark pixels whose confidence (the softmax mass of the disparity "
-                                 "bins it regressed, 0..1) is below C as unknown; docs/USAGE.md's table gives error "
-                                 "and coverage per C")
+        parser.add_argument(
+            "--min-confidence",
+            type=unit_interval,
+            metavar="C",
+            help="the network only: mark pixels whose confidence (the softmax mass of the disparity "
+            "bins it regressed, 0..1) is below C as unknown; docs/USAGE.md's table gives error "
+            "and coverage per C",
+        )
     if sgbm:
-        parser.add_argument("--sgbm-block", type=positive_int, metavar="N",
-                            help="SGBM block size, odd (default 5)")
-        parser.add_argument("--sgbm-mode", choices=classical.SGBM_MODES,
-                            help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
-                                 "(8 directions, full-image memory)")
-        parser.add_argument("--sgbm-p1", type=non_negative_int, metavar="P1",
-                            help="SGBM penalty for a disparity change of 1 px between neighbours "
-                                 "(default 8 * channels * block^2)")
-        parser.add_argument("--sgbm-p2", type=non_negative_int, metavar="P2",
-                            help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)")
+        parser.add_argument("--sgbm-block", type=positive_int, metavar="N", help="SGBM block size, odd (default 5)")
+        parser.add_argument(
+            "--sgbm-mode",
+            choices=classical.SGBM_MODES,
+            help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
+            "(8 directions, full-image memory)",
+        )
+        parser.add_argument(
+            "--sgbm-p1",
+            type=non_negative_int,
+            metavar="P1",
+            help="SGBM penalty for a disparity change of 1 px between neighbours (default 8 * channels * block^2)",
+        )
+        parser.add_argument(
+            "--sgbm-p2",
+            type=non_negative_int,
+            metavar="P2",
+            help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)",
+        )
     if fill:
-        parser.add_argument("--fill-holes", action="store_true",
-                            help="fill every unknown pixel at the end: each run of unknown pixels on a row takes the "
-                                 "smaller disparity of its two known neighbours (KITTI-devkit style: SGBM's holes, "
-                                 "pixels a confidence or left-right check marked unknown)")
+        parser.add_argument(
+            "--fill-holes",
+            action="store_true",
+            help="fill every unknown pixel at the end: each run of unknown pixels on a row takes the "
+            "smaller disparity of its two known neighbours (KITTI-devkit style: SGBM's holes, "
+            "pixels a confidence or left-right check marked unknown)",
+        )
 
 
 def method_spec_from_args(args, method: Optional[str] = None, search_dest: str = "max_disp") -> MethodSpec:
@@ -680,19 +851,34 @@ def method_spec_from_args(args, method: Optional[str] = None, search_dest: str =
     from ghoststereo._cli_util import UsageError
 
     get = lambda name, default=None: getattr(args, name, default)  # noqa: E731
-    spec = MethodSpec(method=method or get("method", "ghoststereo"), max_disp=get(search_dest),
-                      checkpoint=get("checkpoint"), device=get("device", "cpu"), bf16=bool(get("bf16", False)),
-                      min_confidence=get("min_confidence"), block_size=get("sgbm_block"), mode=get("sgbm_mode"),
-                      p1=get("sgbm_p1"), p2=get("sgbm_p2"), fill_holes=bool(get("fill_holes", False)))
+    spec = MethodSpec(
+        method=method or get("method", "ghoststereo"),
+        max_disp=get(search_dest),
+        checkpoint=get("checkpoint"),
+        device=get("device", "cpu"),
+        bf16=bool(get("bf16", False)),
+        min_confidence=get("min_confidence"),
+        block_size=get("sgbm_block"),
+        mode=get("sgbm_mode"),
+        p1=get("sgbm_p1"),
+        p2=get("sgbm_p2"),
+        fill_holes=bool(get("fill_holes", False)),
+    )
     problem = spec.problem()
     if problem:
-        raise UsageError(f"{search_dest}:{problem[len('max_disp:'):]}" if problem.startswith("max_disp:") else problem)
+        raise UsageError(f"{search_dest}:{problem[len('max_disp:') :]}" if problem.startswith("max_disp:") else problem)
     return spec
 
 
-def build_method(spec: MethodSpec, lr_check: Optional[float] = None, scale: float = 1.0,
-                 log: Callable[[str], None] = None, warn: Callable[[str], None] = None,
-                 adapt: Optional[int] = None, progress: bool = True) -> Method:
+def build_method(
+    spec: MethodSpec,
+    lr_check: Optional[float] = None,
+    scale: float = 1.0,
+    log: Callable[[str], None] = None,
+    warn: Callable[[str], None] = None,
+    adapt: Optional[int] = None,
+    progress: bool = True,
+) -> Method:
     """The Method a spec describes, then a left-right check (``lr_check`` px of the input, see
     ``lr_checked_method``), ``scale`` (``scaled_method``) and hole filling, in that order. ``log``
     gets the notes that describe it (default: stderr), ``warn`` the model loader's warnings.
@@ -702,24 +888,35 @@ def build_method(spec: MethodSpec, lr_check: Optional[float] = None, scale: floa
     if problem:
         raise ValueError(problem)
     if spec.method == "sgbm":
-        method = sgbm_method(spec.max_disp, log, 5 if spec.block_size is None else spec.block_size,
-                             spec.mode or "3way", spec.p1, spec.p2)
+        method = sgbm_method(
+            spec.max_disp, log, 5 if spec.block_size is None else spec.block_size, spec.mode or "3way", spec.p1, spec.p2
+        )
     elif adapt is not None:
         from ghoststereo.adapt import AdaptConfig, adapting_method
 
-        method = adapting_method(build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
-                                 AdaptConfig(steps=adapt), progress=progress, bf16=spec.bf16,
-                                 min_confidence=spec.min_confidence)
+        method = adapting_method(
+            build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
+            AdaptConfig(steps=adapt),
+            progress=progress,
+            bf16=spec.bf16,
+            min_confidence=spec.min_confidence,
+        )
     else:
-        method = ghoststereo_method(build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
-                                    bf16=spec.bf16, min_confidence=spec.min_confidence)
+        method = ghoststereo_method(
+            build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
+            bf16=spec.bf16,
+            min_confidence=spec.min_confidence,
+        )
     for note in method.notes:
         log(note)
     if lr_check is not None:  # on the pair the method sees, so TAU is in that pair's pixels
         method = lr_checked_method(method, lr_check * scale)
-        log(method.notes[-1] if scale == 1 else
-            f"left-right check: pixels whose two views disagree by more than {lr_check:g} px of the input "
-            f"({lr_check * scale:g} px of the pair at scale {scale:g}) are unknown; twice the time")
+        log(
+            method.notes[-1]
+            if scale == 1
+            else f"left-right check: pixels whose two views disagree by more than {lr_check:g} px of the input "
+            f"({lr_check * scale:g} px of the pair at scale {scale:g}) are unknown; twice the time"
+        )
     if scale != 1:
         method = scaled_method(method, scale)
         log(method.notes[-1])
@@ -737,8 +934,10 @@ def predict_pair(method: Method, left_path: Path, right_path: Path, with_confide
     left = _read(io, left_path, "left")
     right = _read(io, right_path, "right")
     if left.shape != right.shape:
-        raise ValueError(f"right: {right_path} is {right.shape[1]}x{right.shape[0]} but left {left_path} is "
-                         f"{left.shape[1]}x{left.shape[0]}; a rectified pair needs equal sizes")
+        raise ValueError(
+            f"right: {right_path} is {right.shape[1]}x{right.shape[0]} but left {left_path} is "
+            f"{left.shape[1]}x{left.shape[0]}; a rectified pair needs equal sizes"
+        )
     if with_confidence:
         if method.conf_fn is None:
             raise ValueError(f"format: conf needs a method with a confidence (the network), not {method.name}")
@@ -781,14 +980,23 @@ def _save_color(path, disp, color_range, color_bar) -> None:
     else:
         vmin, vmax = (float(v) for v in color_range)
         source = "fixed (--color-range)"
-    visualize.save_disparity_png(path, disp, vmin, vmax, visualize.disparity_png_metadata(vmin, vmax, "px", source),
-                                 color_bar=color_bar)
+    visualize.save_disparity_png(
+        path, disp, vmin, vmax, visualize.disparity_png_metadata(vmin, vmax, "px", source), color_bar=color_bar
+    )
 
 
-def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.ndarray] = None,
-                  vmax: Optional[float] = None, calib: Optional[geometry.Calibration] = None,
-                  ply_binary: bool = True, *, conf: Optional[np.ndarray] = None,
-                  color_range: Optional[Tuple[float, float]] = None, color_bar: bool = False) -> None:
+def write_outputs(
+    paths: Dict[str, Path],
+    disp: np.ndarray,
+    left: Optional[np.ndarray] = None,
+    vmax: Optional[float] = None,
+    calib: Optional[geometry.Calibration] = None,
+    ply_binary: bool = True,
+    *,
+    conf: Optional[np.ndarray] = None,
+    color_range: Optional[Tuple[float, float]] = None,
+    color_bar: bool = False,
+) -> None:
     """Write every requested file next to its final name first, then rename them all; on any failure
     the temporary files are removed and no final file of this set is created or replaced.
 
@@ -819,8 +1027,12 @@ def write_outputs(paths: Dict[str, Path], disp: np.ndarray, left: Optional[np.nd
         "conf.pfm": lambda p: io.write_pfm(p, conf),
         "conf.npy": lambda p: _write_npy(p, conf.astype(np.float32)),
         "conf.png16": lambda p: _write_png16(p, np.rint(np.clip(conf, 0, 1) * 65535)),
-        "ply": lambda p: geometry.write_ply(p, *geometry.disparity_to_points(disp, calib, left), binary=ply_binary,
-                                            comments=(f"x y z in {unit} (left camera: x right, y down, z forward)",)),
+        "ply": lambda p: geometry.write_ply(
+            p,
+            *geometry.disparity_to_points(disp, calib, left),
+            binary=ply_binary,
+            comments=(f"x y z in {unit} (left camera: x right, y down, z forward)",),
+        ),
     }
     temps: Dict[str, str] = {}
     try:
@@ -862,11 +1074,15 @@ def remove_orphan_temps(folder: Path, log: Callable[[str], None]) -> List[Path]:
             p.unlink()
             removed.append(p)
     if removed:
-        log(f"note: removed {len(removed)} temporary file(s) left by interrupted runs in {folder} "
-            f"(e.g. {removed[0].name})")
+        log(
+            f"note: removed {len(removed)} temporary file(s) left by interrupted runs in {folder} "
+            f"(e.g. {removed[0].name})"
+        )
     if kept:
-        log(f"note: {len(kept)} temporary file(s) in {folder} belong to a running process (e.g. {kept[0].name}); "
-            "left alone")
+        log(
+            f"note: {len(kept)} temporary file(s) in {folder} belong to a running process (e.g. {kept[0].name}); "
+            "left alone"
+        )
     return removed
 
 
@@ -884,12 +1100,15 @@ def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
             except io.FormatError as exc:
                 raise ValueError(f"{what}: cannot read image {p}: {exc.problem}") from None
         if sizes[0] != sizes[1]:
-            raise ValueError(f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
-                             f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes")
+            raise ValueError(
+                f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
+                f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes"
+            )
 
 
-def check_outputs(pairs: Sequence[Tuple[Path, Path]], names: Sequence[str], out_dir: Path,
-                  formats: Iterable[str], ply: bool = False) -> None:
+def check_outputs(
+    pairs: Sequence[Tuple[Path, Path]], names: Sequence[str], out_dir: Path, formats: Iterable[str], ply: bool = False
+) -> None:
     """Refuse, before anything is written, an output that is an input image (``-o`` the input folder:
     the 16-bit ``NAME.png`` would replace ``NAME.png``) or that two pairs would both write
     (``a.png``'s ``a_color.png`` and ``a_color.png``'s ``a_color.png``)."""
@@ -901,15 +1120,26 @@ def check_outputs(pairs: Sequence[Tuple[Path, Path]], names: Sequence[str], out_
             if key in inputs:
                 raise ValueError(f"output: {path} would overwrite an input image; choose another -o folder")
             if key in owner:
-                raise ValueError(f"output: {path} would be written for both {owner[key]!r} and {name!r}; "
-                                 "rename one input or write to separate folders")
+                raise ValueError(
+                    f"output: {path} would be written for both {owner[key]!r} and {name!r}; "
+                    "rename one input or write to separate folders"
+                )
             owner[key] = name
 
 
-def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, formats: Sequence[str],
-        calib=None, ply: bool = False, ply_binary: bool = True, progress: bool = True,
-        log: Callable[[str], None] = None, color_range: Optional[Tuple[float, float]] = None,
-        color_bar: bool = False) -> List[Dict[str, Path]]:
+def run(
+    pairs: Sequence[Tuple[Path, Path]],
+    out_dir: Path,
+    method: Method,
+    formats: Sequence[str],
+    calib=None,
+    ply: bool = False,
+    ply_binary: bool = True,
+    progress: bool = True,
+    log: Callable[[str], None] = None,
+    color_range: Optional[Tuple[float, float]] = None,
+    color_bar: bool = False,
+) -> List[Dict[str, Path]]:
     """Predict every pair and write its files; returns the written paths per pair.
 
     ``calib`` is a ``geometry.Calibration`` or a function ``(H, W) -> Calibration`` (for flags that
@@ -943,20 +1173,33 @@ def run(pairs: Sequence[Tuple[Path, Path]], out_dir: Path, method: Method, forma
             dt = time.perf_counter() - t0
             paths = output_paths(out_dir, name, formats, ply)
             pair_calib = calib(disp.shape) if callable(calib) else calib
-            write_outputs(paths, disp, left, calib=pair_calib, ply_binary=ply_binary, conf=conf[0] if conf else None,
-                          color_range=color_range, color_bar=color_bar)
+            write_outputs(
+                paths,
+                disp,
+                left,
+                calib=pair_calib,
+                ply_binary=ply_binary,
+                conf=conf[0] if conf else None,
+                color_range=color_range,
+                color_bar=color_bar,
+            )
             written.append(paths)
             if bar is not None:
                 bar.update(1)
             else:
                 finite = np.isfinite(disp)
-                log(f"{lp.name}: {disp.shape[1]}x{disp.shape[0]} {method.name} in {dt:.2f} s, disparity "
+                log(
+                    f"{lp.name}: {disp.shape[1]}x{disp.shape[0]} {method.name} in {dt:.2f} s, disparity "
                     f"{np.nanmin(np.where(finite, disp, np.nan)) if finite.any() else float('nan'):.2f}.."
                     f"{np.nanmax(np.where(finite, disp, np.nan)) if finite.any() else float('nan'):.2f} px, "
                     f"{100 * (1 - finite.mean()):.1f} % without estimate -> "
                     + ", ".join(str(p) for p in paths.values())
-                    + (f" (depth in {pair_calib.unit or 'the baseline unit'})"
-                       if pair_calib is not None and any(k.startswith("depth") for k in paths) else ""))
+                    + (
+                        f" (depth in {pair_calib.unit or 'the baseline unit'})"
+                        if pair_calib is not None and any(k.startswith("depth") for k in paths)
+                        else ""
+                    )
+                )
     finally:
         if bar is not None:
             bar.close()

@@ -16,9 +16,18 @@ import operator
 import torch
 import torch.nn.functional as F
 
-from ghoststereo._checks import (check_dims, check_float, check_float32_or_64, check_same_device,
-                                 check_same_dtype, check_same_shape, check_shape, fail, number_str,
-                                 shape_str)
+from ghoststereo._checks import (
+    check_dims,
+    check_float,
+    check_float32_or_64,
+    check_same_device,
+    check_same_dtype,
+    check_same_shape,
+    check_shape,
+    fail,
+    number_str,
+    shape_str,
+)
 
 __all__ = [
     "gwc_volume",
@@ -37,6 +46,7 @@ __all__ = [
 # CGI-Stereo's convention: divide by (norm + eps), the eps outside the root, so
 # an all-zero vector maps to zero instead of NaN.
 NORM_EPS = 1e-5
+
 
 def check_gwc_volume_args(left, right, max_disp, num_groups) -> None:
     check_float("left", left)
@@ -96,8 +106,9 @@ def _normalize_groups(x: torch.Tensor, num_groups: int) -> torch.Tensor:
     return (g / (norm + NORM_EPS)).reshape(b, c, h, w)
 
 
-def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int,
-               normalize: bool = False) -> torch.Tensor:
+def gwc_volume(
+    left: torch.Tensor, right: torch.Tensor, max_disp: int, num_groups: int, normalize: bool = False
+) -> torch.Tensor:
     """Group-wise correlation cost volume (GwcNet), (B, C, H, W) x2 -> (B, G, D, H, W).
 
     out[b, g, d, y, x] = mean over the C/G channels c of group g of
@@ -117,8 +128,10 @@ def gwc_volume(left: torch.Tensor, right: torch.Tensor, max_disp: int, num_group
         # (for finite features), where slicing at the traced width would bake that width in, and
         # stacking needs no volume-sized constant of zeros.
         padded = F.pad(right, (max_disp, 0))
-        planes = [(left * padded[:, :, :, max_disp - d: max_disp - d + w]).reshape(b, num_groups, cpg, h, w)
-                  .mean(dim=2) for d in range(max_disp)]
+        planes = [
+            (left * padded[:, :, :, max_disp - d : max_disp - d + w]).reshape(b, num_groups, cpg, h, w).mean(dim=2)
+            for d in range(max_disp)
+        ]
         return torch.stack(planes, dim=2)
     out = left.new_zeros((b, num_groups, max_disp, h, w))
     for d in range(min(max_disp, w)):
@@ -174,11 +187,14 @@ def check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding) -
     try:  # operator.index: 3.7 is not a kernel size, and a bare int is not three of them
         ks, pad = tuple(operator.index(k) for k in kernel_size), tuple(operator.index(p) for p in padding)
     except TypeError:
-        raise ValueError(f"kernel_size, padding: expected 3 integers each, got kernel_size {kernel_size!r}, "
-                         f"padding {padding!r}") from None
+        raise ValueError(
+            f"kernel_size, padding: expected 3 integers each, got kernel_size {kernel_size!r}, padding {padding!r}"
+        ) from None
     if len(ks) != 3 or len(pad) != 3 or any(k < 1 or k % 2 == 0 or p != k // 2 for k, p in zip(ks, pad)):
-        raise ValueError("kernel_size, padding: expected odd kernel sizes with padding = kernel_size // 2 "
-                         f"(stride 1, same size), got kernel_size {kernel_size}, padding {padding}")
+        raise ValueError(
+            "kernel_size, padding: expected odd kernel sizes with padding = kernel_size // 2 "
+            f"(stride 1, same size), got kernel_size {kernel_size}, padding {padding}"
+        )
 
 
 def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel_size, padding) -> torch.Tensor:
@@ -189,8 +205,7 @@ def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel
     """
     check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding)
     c = input.shape[1]
-    return torch.nn.grad.conv3d_weight(input, (c, 1, *kernel_size), grad, stride=1, padding=tuple(padding),
-                                       groups=c)
+    return torch.nn.grad.conv3d_weight(input, (c, 1, *kernel_size), grad, stride=1, padding=tuple(padding), groups=c)
 
 
 def check_batch_norm_train_args(input, weight, bias, eps) -> None:

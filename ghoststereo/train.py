@@ -35,9 +35,23 @@ from ghoststereo import metrics
 from ghoststereo.data.transforms import pad_to_multiple, unpad
 from ghoststereo.losses import cost_distribution_loss, disparity_mask, stereo_loss
 
-__all__ = ["TrainConfig", "train", "main", "load_checkpoint", "CHECKPOINT_FORMAT", "config_from_args", "config_path",
-           "packaged_configs", "build_train_set", "build_val_set", "val_protocol", "val_settings", "val_set_id",
-           "VAL_SEED_OFFSET", "file_sha256"]
+__all__ = [
+    "TrainConfig",
+    "train",
+    "main",
+    "load_checkpoint",
+    "CHECKPOINT_FORMAT",
+    "config_from_args",
+    "config_path",
+    "packaged_configs",
+    "build_train_set",
+    "build_val_set",
+    "val_protocol",
+    "val_settings",
+    "val_set_id",
+    "VAL_SEED_OFFSET",
+    "file_sha256",
+]
 
 CHECKPOINT_FORMAT = "ghoststereo-train-1"
 
@@ -58,8 +72,9 @@ class TrainConfig:
     dataset: str = _opt("synthetic", "training set name for data.datasets.build_dataset")
     root: Optional[str] = _opt(None, "dataset root folder (unused for synthetic)")
     dataset_options: Dict[str, Any] = _opt({}, "extra build_dataset keyword arguments (KEY=VALUE, JSON values)")
-    val_dataset: Optional[str] = _opt(None, "validation set name; default: synthetic with another seed when "
-                                            "training on synthetic, none otherwise")
+    val_dataset: Optional[str] = _opt(
+        None, "validation set name; default: synthetic with another seed when training on synthetic, none otherwise"
+    )
     val_root: Optional[str] = _opt(None, "validation set root")
     val_options: Dict[str, Any] = _opt({}, "extra build_dataset keyword arguments for the validation set")
     val_limit: Optional[int] = _opt(None, "score at most this many validation images")
@@ -82,30 +97,42 @@ class TrainConfig:
     gamma: float = _opt(0.5, "lr factor at each milestone")
     # loss / model
     loss_weights: List[float] = _opt([1.0, 0.3], "loss weights: full quarter", nargs=2)
-    cost_loss_weight: float = _opt(0.0, "weight of a cross-entropy on the quarter-resolution cost's softmax "
-                                        "against a two-hot ground truth (losses.cost_distribution_loss); 0: off")
+    cost_loss_weight: float = _opt(
+        0.0,
+        "weight of a cross-entropy on the quarter-resolution cost's softmax "
+        "against a two-hot ground truth (losses.cost_distribution_loss); 0: off",
+    )
     max_disp: int = _opt(192, "disparity range of the model and of the loss mask 0 < gt < max_disp")
     model: Dict[str, Any] = _opt({}, "GhostStereoConfig overrides (KEY=VALUE, JSON values)")
-    init_weights: Optional[str] = _opt(None, "start from these weights (safetensors or checkpoint), "
-                                             "fresh optimiser and schedule (e.g. the second SceneFlow run, KITTI)")
+    init_weights: Optional[str] = _opt(
+        None,
+        "start from these weights (safetensors or checkpoint), "
+        "fresh optimiser and schedule (e.g. the second SceneFlow run, KITTI)",
+    )
     # bookkeeping
     seed: int = _opt(0, "seed for initialisation, data order and augmentation")
     val_every: int = _opt(0, "validate every N steps (0: at the end of every epoch); always at the end")
     val_at_start: bool = _opt(True, "validate the untrained network before step 1 (the baseline in the log)")
     checkpoint_dir: Optional[str] = _opt(None, "where last.pt / best.pt (and best.safetensors) go")
     checkpoint_every: int = _opt(0, "write last.pt every N steps (0: at the end of every epoch); always at the end")
-    export_best: bool = _opt(True, "also export the best weights as best.safetensors (models.save_model); "
-                                   "final.safetensors when there is no validation set")
+    export_best: bool = _opt(
+        True,
+        "also export the best weights as best.safetensors (models.save_model); "
+        "final.safetensors when there is no validation set",
+    )
     resume: Optional[str] = _opt(None, "resume exactly from this checkpoint (last.pt)")
-    reschedule: bool = _opt(False, "with resume: lr, milestones and gamma come from this config, not the "
-                                   "checkpoint (the lr at the resumed step follows the new schedule)")
+    reschedule: bool = _opt(
+        False,
+        "with resume: lr, milestones and gamma come from this config, not the "
+        "checkpoint (the lr at the resumed step follows the new schedule)",
+    )
     device: str = _opt("cpu", "cpu, cuda or cuda:N (under torchrun, cuda means cuda:LOCAL_RANK)")
     threads: Optional[int] = _opt(None, "torch intra-op threads per process")
     bf16: bool = _opt(False, "bfloat16 autocast for the forward pass (loss in float32)")
     progress: bool = _opt(True, "show a tqdm progress bar (rank 0)")
 
     @classmethod
-    def from_dict(cls, d: Dict[str, Any]) -> "TrainConfig":
+    def from_dict(cls, d: Dict[str, Any]) -> TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -115,7 +142,7 @@ class TrainConfig:
         return cfg
 
     @classmethod
-    def from_file(cls, path: str) -> "TrainConfig":
+    def from_file(cls, path: str) -> TrainConfig:
         return cls.from_dict(_read_json(path))
 
     def to_dict(self) -> Dict[str, Any]:
@@ -143,8 +170,11 @@ class TrainConfig:
             raise ValueError(f"betas: expected two numbers in [0, 1), got {self.betas!r}")
         if len(self.loss_weights) != 2:
             raise ValueError(f"loss_weights: expected two numbers (full quarter), got {self.loss_weights!r}")
-        if isinstance(self.cost_loss_weight, bool) or not isinstance(self.cost_loss_weight, (int, float)) \
-                or not self.cost_loss_weight >= 0:
+        if (
+            isinstance(self.cost_loss_weight, bool)
+            or not isinstance(self.cost_loss_weight, (int, float))
+            or not self.cost_loss_weight >= 0
+        ):
             raise ValueError(f"cost_loss_weight: expected a number >= 0, got {self.cost_loss_weight!r}")
         if not self.lr > 0:
             raise ValueError(f"lr: expected a positive number, got {self.lr!r}")
@@ -159,8 +189,9 @@ class TrainConfig:
                 raise TypeError
             torch.device(self.device)
         except (RuntimeError, TypeError, ValueError):
-            raise ValueError(f"device: expected a torch device such as 'cpu', 'cuda' or 'cuda:1', "
-                             f"got {self.device!r}") from None
+            raise ValueError(
+                f"device: expected a torch device such as 'cpu', 'cuda' or 'cuda:1', got {self.device!r}"
+            ) from None
         if self.milestone_unit not in ("epoch", "step"):
             raise ValueError(f"milestone_unit: expected 'epoch' or 'step', got {self.milestone_unit!r}")
         if any(int(m) < 1 for m in self.milestones):
@@ -242,16 +273,16 @@ class _AugmentedSet(Dataset):
     def __getitem__(self, key):
         epoch, index = key
         sample = self._make(crop=self.crop, seed=_item_seed(self.seed, epoch, index), **self.options)(self.base[index])
-        return {"left": sample["left"], "right": sample["right"], "disp": sample["disp"],
-                "valid": sample["valid"]}
+        return {"left": sample["left"], "right": sample["right"], "disp": sample["disp"], "valid": sample["valid"]}
 
 
 class _EpochSampler(Sampler):
     """DistributedSampler order for one epoch, yielding (epoch, index) and able to start mid-epoch."""
 
     def __init__(self, length: int, dist: _Dist, seed: int, batch_size: int):
-        self.inner = DistributedSampler(range(length), num_replicas=dist.world, rank=dist.rank,
-                                        shuffle=True, seed=seed, drop_last=True)
+        self.inner = DistributedSampler(
+            range(length), num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=seed, drop_last=True
+        )
         self.batch_size = batch_size
         self.epoch = 0
         self.skip_batches = 0
@@ -266,7 +297,7 @@ class _EpochSampler(Sampler):
 
     def __iter__(self):
         indices = list(self.inner)[: self.steps_per_epoch() * self.batch_size]
-        for i in indices[self.skip_batches * self.batch_size:]:
+        for i in indices[self.skip_batches * self.batch_size :]:
             yield (self.epoch, i)
 
     def __len__(self) -> int:
@@ -277,8 +308,13 @@ def _build_train_set(cfg: TrainConfig):
     from ghoststereo.data.datasets import build_dataset
 
     if cfg.dataset == "synthetic":
-        opts = {"length": cfg.synthetic_length, "size": tuple(cfg.synthetic_size), "max_disp": cfg.max_disp,
-                "seed": cfg.seed, **cfg.dataset_options}
+        opts = {
+            "length": cfg.synthetic_length,
+            "size": tuple(cfg.synthetic_size),
+            "max_disp": cfg.max_disp,
+            "seed": cfg.seed,
+            **cfg.dataset_options,
+        }
         return build_dataset("synthetic", cfg.root, **opts)
     return build_dataset(cfg.dataset, cfg.root, **cfg.dataset_options)
 
@@ -291,8 +327,13 @@ def _build_val_set(cfg: TrainConfig):
         return None
     if name == "synthetic":
         # Another seed: scenes never seen in training.
-        opts = {"length": cfg.val_length, "size": tuple(cfg.synthetic_size), "max_disp": cfg.max_disp,
-                "seed": cfg.seed + VAL_SEED_OFFSET, **cfg.val_options}
+        opts = {
+            "length": cfg.val_length,
+            "size": tuple(cfg.synthetic_size),
+            "max_disp": cfg.max_disp,
+            "seed": cfg.seed + VAL_SEED_OFFSET,
+            **cfg.val_options,
+        }
         return _require_gt(build_dataset("synthetic", cfg.val_root, **opts), name)
     return _require_gt(build_dataset(name, cfg.val_root, **cfg.val_options), name)
 
@@ -301,8 +342,17 @@ VAL_SEED_OFFSET = 1_000_003  # synthetic validation scenes use seed + this: not 
 
 # The fields that decide which scenes validation scores: a resumed run whose values differ has a new
 # validation set, on which the checkpoint's best EPE says nothing.
-_VAL_SETTINGS = ("dataset", "val_dataset", "val_root", "val_options", "val_length", "val_limit", "seed",
-                 "synthetic_size", "max_disp")
+_VAL_SETTINGS = (
+    "dataset",
+    "val_dataset",
+    "val_root",
+    "val_options",
+    "val_length",
+    "val_limit",
+    "seed",
+    "synthetic_size",
+    "max_disp",
+)
 
 
 def _plain_numbers(v):
@@ -316,8 +366,9 @@ def _plain_numbers(v):
 
 def _val_settings(cfg_dict: Dict[str, Any]) -> Dict[str, Any]:
     keys = _VAL_SETTINGS
-    if (cfg_dict.get("val_dataset") or ("synthetic" if cfg_dict.get("dataset") == "synthetic" else None)) \
-            != "synthetic":
+    if (
+        cfg_dict.get("val_dataset") or ("synthetic" if cfg_dict.get("dataset") == "synthetic" else None)
+    ) != "synthetic":
         keys = tuple(k for k in keys if k not in ("seed", "synthetic_size"))  # a real set ignores them
     out = {k: cfg_dict.get(k) for k in keys if k in cfg_dict}
     if "val_options" in out:
@@ -340,8 +391,10 @@ def _require_gt(val_set, name: str):
     if not isinstance(has_gt, bool):
         has_gt = "disp" in val_set[0]
     if not has_gt:
-        raise ValueError(f"val_dataset: {name!r} has no ground-truth disparity ('disp'); validate on a split "
-                         "with ground truth (e.g. KITTI split='val') or set no val_dataset")
+        raise ValueError(
+            f"val_dataset: {name!r} has no ground-truth disparity ('disp'); validate on a split "
+            "with ground truth (e.g. KITTI split='val') or set no val_dataset"
+        )
     return val_set
 
 
@@ -359,8 +412,10 @@ def _build_model(cfg: TrainConfig):
         raise ValueError(f"model: unknown GhostStereoConfig field(s) {unknown}; expected some of {sorted(base)}")
     if "max_disp" in cfg.model and cfg.model["max_disp"] != cfg.max_disp:
         # the loss masks and the cost's bins must agree on the range: one number sets both
-        raise ValueError(f"model: max_disp={cfg.model['max_disp']!r} differs from the config's max_disp="
-                         f"{cfg.max_disp!r}; set the range with max_disp (--max-disp) only")
+        raise ValueError(
+            f"model: max_disp={cfg.model['max_disp']!r} differs from the config's max_disp="
+            f"{cfg.max_disp!r}; set the range with max_disp (--max-disp) only"
+        )
     base.update(cfg.model)
     model_cfg = GhostStereoConfig.from_dict(base)
     return GhostStereo(model_cfg), model_cfg
@@ -371,10 +426,18 @@ def _rng_state() -> Dict[str, Any]:
     py_state = random.getstate()
     state = {
         "torch": torch.get_rng_state(),
-        "numpy": {"kind": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
-                  "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
-        "python": {"version": py_state[0], "state": list(py_state[1]),
-                   "gauss": None if py_state[2] is None else float(py_state[2])},
+        "numpy": {
+            "kind": np_state[0],
+            "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": {
+            "version": py_state[0],
+            "state": list(py_state[1]),
+            "gauss": None if py_state[2] is None else float(py_state[2]),
+        },
     }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         state["cuda"] = torch.cuda.get_rng_state_all()
@@ -384,8 +447,9 @@ def _rng_state() -> Dict[str, Any]:
 def _set_rng_state(state: Dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     n = state["numpy"]
-    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-                         n["cached_gaussian"]))
+    np.random.set_state(
+        (n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+    )
     p = state["python"]
     random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
     if "cuda" in state and torch.cuda.is_available():
@@ -424,7 +488,7 @@ def _state_sha256(module: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def _sync_buffers(module: torch.nn.Module, dist: "_Dist") -> None:
+def _sync_buffers(module: torch.nn.Module, dist: _Dist) -> None:
     """Give every rank rank 0's BN statistics (what DDP broadcasts before each forward anyway), so that
     validation shards and the saved weights use one model."""
     if dist.enabled:
@@ -439,10 +503,11 @@ def _val_name(cfg: TrainConfig) -> Optional[str]:
     return cfg.val_dataset or ("synthetic" if cfg.dataset == "synthetic" else None)
 
 
-def _val_protocol(cfg: TrainConfig) -> "metrics.Protocol":
+def _val_protocol(cfg: TrainConfig) -> metrics.Protocol:
     """The SceneFlow rule at the training range: 0 < gt < max_disp, all pixels, per-image mean."""
-    return metrics.get_protocol("sceneflow", max_disp=cfg.max_disp, metrics=("epe", "d1"),
-                                resolution="as loaded").with_(name=f"validation on {_val_name(cfg)}")
+    return metrics.get_protocol(
+        "sceneflow", max_disp=cfg.max_disp, metrics=("epe", "d1"), resolution="as loaded"
+    ).with_(name=f"validation on {_val_name(cfg)}")
 
 
 # The validation API for tools (tools/release_weights.py) that score a run's scenes as training does.
@@ -487,7 +552,11 @@ def _select_device(cfg: TrainConfig, dist: _Dist) -> torch.device:
     if cfg.device.startswith("cuda"):
         if not torch.cuda.is_available():
             raise ValueError(f"device: {cfg.device!r} requested but CUDA is not available")
-        device = torch.device(f"cuda:{dist.local_rank}") if dist.enabled and cfg.device == "cuda" else torch.device(cfg.device)
+        device = (
+            torch.device(f"cuda:{dist.local_rank}")
+            if dist.enabled and cfg.device == "cuda"
+            else torch.device(cfg.device)
+        )
         torch.cuda.set_device(device)
         return device
     return torch.device(cfg.device)
@@ -502,7 +571,9 @@ def _load_init_weights(model, path: str) -> str:
     src = load_model(path)
     missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
     if missing or unexpected:
-        raise ValueError(f"init_weights: {path} does not match the model (missing {missing[:5]}, unexpected {unexpected[:5]})")
+        raise ValueError(
+            f"init_weights: {path} does not match the model (missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
     return sha
 
 
@@ -531,8 +602,9 @@ def make_optimizer(params, cfg: TrainConfig) -> torch.optim.Adam:
     other float rounding."""
     params = list(params)
     fused = bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
-    return torch.optim.Adam(params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay,
-                            fused=fused or None)
+    return torch.optim.Adam(
+        params, lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay, fused=fused or None
+    )
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: Dict[str, Any]) -> None:
@@ -582,8 +654,10 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     sampler = _EpochSampler(len(train_set), dist, cfg.seed, cfg.batch_size)
     steps_per_epoch = sampler.steps_per_epoch()
     if steps_per_epoch < 1:
-        raise ValueError(f"batch_size: {cfg.batch_size} x {dist.world} process(es) is more than the "
-                         f"{len(train_set)} training samples")
+        raise ValueError(
+            f"batch_size: {cfg.batch_size} x {dist.world} process(es) is more than the "
+            f"{len(train_set)} training samples"
+        )
     total_steps = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * steps_per_epoch
     scale = steps_per_epoch if cfg.milestone_unit == "epoch" else 1
     milestones = sorted(int(m) * scale for m in cfg.milestones)
@@ -596,9 +670,12 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         ckpt = load_checkpoint(cfg.resume, raw_model, optimizer)
         init_sha = ckpt.get("init_weights_sha256")
         if ckpt.get("steps_per_epoch") not in (None, steps_per_epoch):
-            warnings.warn(f"resume: the checkpoint had {ckpt['steps_per_epoch']} steps per epoch, this run has "
-                          f"{steps_per_epoch} (different data, batch size or world size): the data order will "
-                          "not continue exactly")
+            warnings.warn(
+                f"resume: the checkpoint had {ckpt['steps_per_epoch']} steps per epoch, this run has "
+                f"{steps_per_epoch} (different data, batch size or world size): the data order will "
+                "not continue exactly",
+                stacklevel=2,
+            )
         raw_model.load_state_dict(ckpt["model"])
         load_optimizer_state(optimizer, ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -611,12 +688,18 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         before = _val_settings(ckpt.get("train_config") or {})
         now = {k: v for k, v in _val_settings(cfg.to_dict()).items() if k in before}
         if not before and val_set is not None:
-            warnings.warn("resume: the checkpoint records no training config, so a change of validation set "
-                          "cannot be seen: its best EPE is kept")
+            warnings.warn(
+                "resume: the checkpoint records no training config, so a change of validation set "
+                "cannot be seen: its best EPE is kept",
+                stacklevel=2,
+            )
         elif now != before:
             changed = sorted(k for k in now if now[k] != before[k])
-            warnings.warn(f"resume: the validation settings changed ({', '.join(changed)}): best.pt starts again "
-                          f"from this run's scores (the checkpoint's best was {best_epe:.4f} px on other scenes)")
+            warnings.warn(
+                f"resume: the validation settings changed ({', '.join(changed)}): best.pt starts again "
+                f"from this run's scores (the checkpoint's best was {best_epe:.4f} px on other scenes)",
+                stacklevel=2,
+            )
             best_epe, best_step, revalidate = math.inf, None, True
         _set_rng_state(ckpt["rng"])
 
@@ -637,21 +720,27 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         if not (out_dir and dist.main):
             return None
         path = os.path.join(out_dir, name)
-        _atomic_save({
-            "format": CHECKPOINT_FORMAT,
-            "model": {k: v.detach().cpu() for k, v in raw_model.state_dict().items()},
-            "config": model_cfg.to_dict(),
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "step": step, "epoch": epoch, "step_in_epoch": step_in_epoch,
-            "steps_per_epoch": steps_per_epoch,
-            "rng": _rng_state(),
-            "train_config": cfg.to_dict(),
-            "best_val_epe": best_epe, "best_step": best_step,
-            "history": history,
-            "world_size": dist.world,
-            "init_weights_sha256": init_sha,
-        }, path)
+        _atomic_save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "model": {k: v.detach().cpu() for k, v in raw_model.state_dict().items()},
+                "config": model_cfg.to_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "step": step,
+                "epoch": epoch,
+                "step_in_epoch": step_in_epoch,
+                "steps_per_epoch": steps_per_epoch,
+                "rng": _rng_state(),
+                "train_config": cfg.to_dict(),
+                "best_val_epe": best_epe,
+                "best_step": best_step,
+                "history": history,
+                "world_size": dist.world,
+                "init_weights_sha256": init_sha,
+            },
+            path,
+        )
         return path
 
     def validate(epoch: int, step_in_epoch: int) -> None:
@@ -663,8 +752,10 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         res = {"step": step, "epoch": epoch, **res, "val_set": val_id}
         history.append(res)
         if dist.main:
-            bar.write(f"[val] step {step}: EPE {res['epe']:.4f} px, D1 {res['d1']:.2f} % over {res['images']} "
-                      f"image(s) ({_val_protocol(cfg).describe()})")
+            bar.write(
+                f"[val] step {step}: EPE {res['epe']:.4f} px, D1 {res['d1']:.2f} % over {res['images']} "
+                f"image(s) ({_val_protocol(cfg).describe()})"
+            )
             if out_dir:
                 with open(os.path.join(out_dir, "log.jsonl"), "a") as f:
                     f.write(json.dumps(res) + "\n")
@@ -681,8 +772,14 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     losses: List[float] = []
     epes: List[float] = []
     started = time.perf_counter()
-    bar = tqdm(total=total_steps, initial=step, disable=not (cfg.progress and dist.main), dynamic_ncols=True,
-               desc="train", file=sys.stderr)
+    bar = tqdm(
+        total=total_steps,
+        initial=step,
+        disable=not (cfg.progress and dist.main),
+        dynamic_ncols=True,
+        desc="train",
+        file=sys.stderr,
+    )
     if val_set is not None and cfg.val_at_start and step == 0 and not history:
         validate(0, 0)  # the untrained baseline, so the log shows what training bought
     elif val_set is not None and revalidate:
@@ -694,8 +791,15 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
         sampler.set_epoch(epoch, in_epoch)
         # A private generator: creating the loader's iterator must not draw from the global RNG.
         loader_gen.manual_seed(cfg.seed + epoch)
-        loader = DataLoader(train_set, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                            drop_last=True, generator=loader_gen, pin_memory=device.type == "cuda")
+        loader = DataLoader(
+            train_set,
+            batch_size=cfg.batch_size,
+            sampler=sampler,
+            num_workers=cfg.num_workers,
+            drop_last=True,
+            generator=loader_gen,
+            pin_memory=device.type == "cuda",
+        )
         for batch in loader:
             left = batch["left"].to(device, non_blocking=True)
             right = batch["right"].to(device, non_blocking=True)
@@ -723,14 +827,18 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
             losses.append(loss_v)
             epes.append(epe_v)
             bar.update(1)
-            bar.set_postfix(loss=f"{loss_v:.3f}", epe=f"{epe_v:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}",
-                            epoch=epoch)
+            bar.set_postfix(
+                loss=f"{loss_v:.3f}", epe=f"{epe_v:.3f}", lr=f"{scheduler.get_last_lr()[0]:.2e}", epoch=epoch
+            )
             end_of_epoch = in_epoch == steps_per_epoch
             done = step >= total_steps
             if (cfg.val_every and step % cfg.val_every == 0) or (not cfg.val_every and end_of_epoch) or done:
                 validate(epoch, in_epoch)
-            if (cfg.checkpoint_every and step % cfg.checkpoint_every == 0) or \
-                    (not cfg.checkpoint_every and end_of_epoch) or done:
+            if (
+                (cfg.checkpoint_every and step % cfg.checkpoint_every == 0)
+                or (not cfg.checkpoint_every and end_of_epoch)
+                or done
+            ):
                 paths["last"] = checkpoint("last.pt", epoch, in_epoch) or paths["last"]
             if done:
                 break
@@ -763,8 +871,7 @@ def _train(cfg: TrainConfig, dist: _Dist) -> Dict[str, Any]:
     }
     if dist.main and out_dir:
         with open(os.path.join(out_dir, "summary.json"), "w") as f:
-            json.dump({k: v for k, v in summary.items() if k not in ("losses", "train_epe")}, f, indent=2,
-                      default=str)
+            json.dump({k: v for k, v in summary.items() if k not in ("losses", "train_epe")}, f, indent=2, default=str)
     return summary
 
 
@@ -791,8 +898,10 @@ def config_path(name_or_path: str, base_dir: Optional[str] = None) -> str:
     packaged = os.path.join(PACKAGED_CONFIGS, stem + ".json")
     if os.sep not in stem and "/" not in stem and os.path.isfile(packaged):
         return packaged
-    raise ValueError(f"config: file not found: {candidate} (nor a packaged config; packaged: "
-                     f"{', '.join(packaged_configs()) or 'none'})")
+    raise ValueError(
+        f"config: file not found: {candidate} (nor a packaged config; packaged: "
+        f"{', '.join(packaged_configs()) or 'none'})"
+    )
 
 
 def _read_json(path: str, _chain: Sequence[str] = ()) -> Dict[str, Any]:
@@ -843,26 +952,39 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog="ghoststereo train",
         description="Train Ghost-Stereo. Settings come from --config (a JSON object of the fields below) "
-                    "and flags; flags override the file. Run under torchrun for data-parallel training.")
-    p.add_argument("--config", help="JSON file with TrainConfig fields, or a packaged config name: "
-                                    + ", ".join(packaged_configs()))
+        "and flags; flags override the file. Run under torchrun for data-parallel training.",
+    )
+    p.add_argument(
+        "--config",
+        help="JSON file with TrainConfig fields, or a packaged config name: " + ", ".join(packaged_configs()),
+    )
     p.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         kw = dict(f.metadata.get("argparse", {}))
         help_text = f"{f.metadata.get('help', '')} (default: {json.dumps(dataclasses.asdict(TrainConfig())[f.name])})"
         if f.type in ("bool", bool):
-            p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
-                           help=help_text)
+            p.add_argument(
+                flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS, help=help_text
+            )
         elif "Dict" in str(f.type):
-            p.add_argument(flag, dest=f.name, action="append", type=_key_value, default=argparse.SUPPRESS,
-                           metavar="KEY=VALUE", help=help_text)
+            p.add_argument(
+                flag,
+                dest=f.name,
+                action="append",
+                type=_key_value,
+                default=argparse.SUPPRESS,
+                metavar="KEY=VALUE",
+                help=help_text,
+            )
         elif "List" in str(f.type):
-            p.add_argument(flag, dest=f.name, type=_scalar_type(f.type), default=argparse.SUPPRESS,
-                           help=help_text, **kw)
+            p.add_argument(
+                flag, dest=f.name, type=_scalar_type(f.type), default=argparse.SUPPRESS, help=help_text, **kw
+            )
         else:
-            p.add_argument(flag, dest=f.name, type=_scalar_type(f.type), default=argparse.SUPPRESS,
-                           help=help_text, **kw)
+            p.add_argument(
+                flag, dest=f.name, type=_scalar_type(f.type), default=argparse.SUPPRESS, help=help_text, **kw
+            )
     return p
 
 
@@ -895,9 +1017,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if summary["rank"] == 0:
         best = summary["best_val_epe"]
         last_loss = summary["losses"][-1] if summary["losses"] else float("nan")
-        print(f"trained {summary['steps']} steps in {summary['seconds']:.1f} s on {summary['world_size']} "
-              f"process(es); last loss {last_loss:.4f}"
-              + (f"; best validation EPE {best:.4f} px at step {summary['best_step']}" if best is not None else ""))
+        print(
+            f"trained {summary['steps']} steps in {summary['seconds']:.1f} s on {summary['world_size']} "
+            f"process(es); last loss {last_loss:.4f}"
+            + (f"; best validation EPE {best:.4f} px at step {summary['best_step']}" if best is not None else "")
+        )
         for k, v in summary["checkpoints"].items():
             if v:
                 print(f"{k}: {v}")

@@ -26,19 +26,43 @@ from typing import Dict, Optional, Sequence, Union
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont, PngImagePlugin
 
-__all__ = ["DISPARITY_COLORS", "ERROR_BINS", "UNKNOWN_COLOR", "colorize_disparity", "robust_range",
-           "save_disparity_png", "error_map", "colorbar", "side_by_side", "save_png", "label"]
+__all__ = [
+    "DISPARITY_COLORS",
+    "ERROR_BINS",
+    "UNKNOWN_COLOR",
+    "colorize_disparity",
+    "robust_range",
+    "save_disparity_png",
+    "error_map",
+    "colorbar",
+    "side_by_side",
+    "save_png",
+    "label",
+]
 
 PathLike = Union[str, Path]
 
-DISPARITY_COLORS = np.array([
-    [0, 0, 128], [0, 0, 255], [0, 255, 255], [0, 255, 0], [255, 255, 0], [255, 0, 0], [128, 0, 0],
-], dtype=np.float64)
+DISPARITY_COLORS = np.array(
+    [
+        [0, 0, 128],
+        [0, 0, 255],
+        [0, 255, 255],
+        [0, 255, 0],
+        [255, 255, 0],
+        [255, 0, 0],
+        [128, 0, 0],
+    ],
+    dtype=np.float64,
+)
 
 # (upper bound in px, colour); the last bound is +inf
 ERROR_BINS = (
-    (0.5, (49, 54, 149)), (1.0, (69, 117, 180)), (2.0, (116, 173, 209)),
-    (4.0, (254, 224, 144)), (8.0, (244, 109, 67)), (np.inf, (215, 48, 39)),
+    (0.5, (49, 54, 149)),
+    (1.0, (69, 117, 180)),
+    (2.0, (116, 173, 209)),
+    (4.0, (254, 224, 144)),
+    (8.0, (244, 109, 67)),
+    (np.inf, (215, 48, 39)),
 )
 MISSING_COLOR = (255, 0, 255)
 
@@ -83,7 +107,7 @@ def colorize_disparity(disp, vmin: float = 0.0, vmax: float = 192.0, unknown=UNK
     out = np.empty(d.shape + (3,), np.uint8)
     step = max(1, _CHUNK_PIXELS // max(d.shape[1], 1))
     for y in range(0, d.shape[0], step):
-        out[y:y + step] = _colorize_rows(d[y:y + step], vmin, vmax, unknown)
+        out[y : y + step] = _colorize_rows(d[y : y + step], vmin, vmax, unknown)
     return out
 
 
@@ -97,7 +121,7 @@ def robust_range(disp, low: float = 1.0, high: float = 99.0, max_samples: int = 
     if not 0 <= low < high <= 100:
         raise ValueError(f"low, high: expected 0 <= low < high <= 100, got {low} and {high}")
     flat = d.reshape(-1)
-    sample = flat[::max(1, -(-flat.size // max_samples))]
+    sample = flat[:: max(1, -(-flat.size // max_samples))]
     sample = sample[np.isfinite(sample)]
     if sample.size == 0:
         return 0.0, 1.0
@@ -112,12 +136,20 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
 
 
 def _text_chunk(key: str, value: str) -> bytes:
-    return _png_chunk(b"tEXt", str(key)[:79].encode("latin-1", "replace") + b"\0"
-                      + str(value).encode("latin-1", "replace"))
+    return _png_chunk(
+        b"tEXt", str(key)[:79].encode("latin-1", "replace") + b"\0" + str(value).encode("latin-1", "replace")
+    )
 
 
-def save_disparity_png(path: PathLike, disp, vmin: float, vmax: float, metadata: Optional[Dict[str, str]] = None,
-                       color_bar: bool = False, unit: str = "px") -> None:
+def save_disparity_png(
+    path: PathLike,
+    disp,
+    vmin: float,
+    vmax: float,
+    metadata: Optional[Dict[str, str]] = None,
+    color_bar: bool = False,
+    unit: str = "px",
+) -> None:
     """Write ``colorize_disparity(disp, vmin, vmax)`` as an 8-bit RGB PNG a block of rows at a time
     (memory a few MB whatever the map's size), with ``metadata`` as tEXt chunks and, with
     ``color_bar``, a labelled colour bar (ticks in ``unit``) below the map; atomically, as ``save_png``."""
@@ -145,7 +177,7 @@ def save_disparity_png(path: PathLike, disp, vmin: float, vmax: float, metadata:
 
             def blocks():
                 for y in range(0, h, step):
-                    yield colorize_disparity(d[y:y + step], vmin, vmax)
+                    yield colorize_disparity(d[y : y + step], vmin, vmax)
                 if bar is not None:
                     yield bar
 
@@ -204,8 +236,9 @@ def label(image: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(out)
 
 
-def colorbar(width: int, vmin: float = 0.0, vmax: float = 192.0, height: int = 40, ticks: int = 5,
-             unit: str = "px") -> np.ndarray:
+def colorbar(
+    width: int, vmin: float = 0.0, vmax: float = 192.0, height: int = 40, ticks: int = 5, unit: str = "px"
+) -> np.ndarray:
     """A horizontal colour bar for ``colorize_disparity`` with tick labels in ``unit``."""
     ramp = np.linspace(vmin, vmax, max(width, 2))[None, :].repeat(16, axis=0)
     out = Image.new("RGB", (width, height), (255, 255, 255))
@@ -222,8 +255,9 @@ def colorbar(width: int, vmin: float = 0.0, vmax: float = 192.0, height: int = 4
     return np.asarray(out)
 
 
-def side_by_side(images: Sequence[np.ndarray], labels: Optional[Sequence[str]] = None,
-                 columns: Optional[int] = None, gap: int = 4) -> np.ndarray:
+def side_by_side(
+    images: Sequence[np.ndarray], labels: Optional[Sequence[str]] = None, columns: Optional[int] = None, gap: int = 4
+) -> np.ndarray:
     """Tile RGB images (each optionally captioned) in a grid of ``columns``; each row as tall as its tallest tile, each column as wide as its widest; tiles top-left aligned."""
     if not images:
         raise ValueError("images: expected at least one image")
@@ -231,13 +265,13 @@ def side_by_side(images: Sequence[np.ndarray], labels: Optional[Sequence[str]] =
     tiles = [np.repeat(t[:, :, None], 3, axis=2) if t.ndim == 2 else t[:, :, :3] for t in tiles]
     cols = columns or len(tiles)
     rows = (len(tiles) + cols - 1) // cols
-    row_h = [max(t.shape[0] for t in tiles[r * cols:(r + 1) * cols]) for r in range(rows)]
+    row_h = [max(t.shape[0] for t in tiles[r * cols : (r + 1) * cols]) for r in range(rows)]
     col_w = [max(t.shape[1] for t in tiles[c::cols]) for c in range(cols)]
     out = np.full((sum(row_h) + (rows - 1) * gap, sum(col_w) + (cols - 1) * gap, 3), 255, np.uint8)
     for i, t in enumerate(tiles):
         r, c = divmod(i, cols)
         y, x = sum(row_h[:r]) + r * gap, sum(col_w[:c]) + c * gap
-        out[y:y + t.shape[0], x:x + t.shape[1]] = t
+        out[y : y + t.shape[0], x : x + t.shape[1]] = t
     return out
 
 
@@ -276,6 +310,8 @@ def disparity_png_metadata(vmin: float, vmax: float, unit: str = "px", source: O
     meta = {"disparity_vmin": f"{vmin:.6g}", "disparity_vmax": f"{vmax:.6g}", "disparity_unit": unit}
     if source:
         meta["disparity_range"] = source
-    meta["colormap"] = ("ghoststereo piecewise-linear darkblue-blue-cyan-green-yellow-red-darkred, clipped to the "
-                        "range; magenta (255,0,255) = unknown")
+    meta["colormap"] = (
+        "ghoststereo piecewise-linear darkblue-blue-cyan-green-yellow-red-darkred, clipped to the "
+        "range; magenta (255,0,255) = unknown"
+    )
     return meta

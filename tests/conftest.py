@@ -25,6 +25,7 @@ def _hermetic_weights(request, monkeypatch, tmp_path_factory):
 @pytest.fixture
 def same_bits_across_thread_counts():
     """check(run): run() (a list of tensors) gives bitwise-equal results at 1, 2 and 3 threads."""
+
     def check(run, counts=(1, 2, 3)):
         saved = torch.get_num_threads()
         runs = []
@@ -38,4 +39,5 @@ def same_bits_across_thread_counts():
             assert len(other) == len(runs[0])
             for a, b in zip(runs[0], other):
                 assert torch.equal(a, b)
+
     return check

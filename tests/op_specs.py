@@ -15,6 +15,7 @@ import torch
 
 from helpers import layout, tied_free_cost
 
+
 @dataclass(frozen=True)
 class Sample:
     id: str
@@ -53,10 +54,12 @@ def _cotangent(t: torch.Tensor, gen) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ gwc_volume
 
+
 def _gwc(shape, max_disp, groups, normalize, lay="contiguous"):
     def make(dtype, gen):
         left, right = _randn(gen, dtype, *shape), _randn(gen, dtype, *shape)
         return layout(left, lay), layout(right, lay), max_disp, groups, normalize
+
     return make
 
 
@@ -77,40 +80,66 @@ GWC = OpSpec(
         Sample("channels_last", _gwc((1, 6, 2, 5), 7, 2, True, "channels_last")),
         Sample("strided", _gwc((1, 4, 2, 6), 3, 2, True, "strided")),
     ),
-    large=(Sample("large", _gwc((2, 16, 19, 37), 24, 4, False)),
-           Sample("large_channels_last_normalized", _gwc((2, 16, 19, 37), 24, 4, True, "channels_last"))),
+    large=(
+        Sample("large", _gwc((2, 16, 19, 37), 24, 4, False)),
+        Sample("large_channels_last_normalized", _gwc((2, 16, 19, 37), 24, 4, True, "channels_last")),
+    ),
     differentiable=(0, 1),
     backward_args=_gwc_backward,
     bad=(
         BadInput("left_rank", lambda: (_x(8, 4, 6), _x(8, 4, 6), 4, 2), "left: expected a 4-D tensor"),
         BadInput("right_rank", lambda: (_x(1, 8, 4, 6), _x(8, 4, 6), 4, 2), "right: expected a 4-D tensor"),
-        BadInput("shape_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 5), 4, 2),
-                 r"right: expected the shape of left \[1, 8, 4, 6\], got \[1, 8, 4, 5\]"),
-        BadInput("dtype_mismatch", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6).double(), 4, 2),
-                 r"right: expected the dtype of left \(Float\), got Double"),
-        BadInput("device_mismatch", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5).to("meta"), 2, 2),
-                 r"right: expected the device of left \(cpu\), got meta"),
-        BadInput("groups_not_a_divisor", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 3), "num_groups: expected a divisor"),
+        BadInput(
+            "shape_mismatch",
+            lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 5), 4, 2),
+            r"right: expected the shape of left \[1, 8, 4, 6\], got \[1, 8, 4, 5\]",
+        ),
+        BadInput(
+            "dtype_mismatch",
+            lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6).double(), 4, 2),
+            r"right: expected the dtype of left \(Float\), got Double",
+        ),
+        BadInput(
+            "device_mismatch",
+            lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5).to("meta"), 2, 2),
+            r"right: expected the device of left \(cpu\), got meta",
+        ),
+        BadInput(
+            "groups_not_a_divisor", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 3), "num_groups: expected a divisor"
+        ),
         BadInput("zero_groups", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 4, 0), "num_groups: expected an integer >= 1"),
         BadInput("zero_max_disp", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), 0, 2), "max_disp: expected an integer >= 1"),
         BadInput("negative_max_disp", lambda: (_x(1, 8, 4, 6), _x(1, 8, 4, 6), -3, 2), "max_disp: expected an integer"),
-        BadInput("integer_dtype", lambda: (_x(1, 8, 4, 6).long(), _x(1, 8, 4, 6).long(), 4, 2),
-                 "left: expected a floating-point tensor"),
-        BadInput("float8", lambda: (torch.zeros(1, 4, 3, 5).to(torch.float8_e4m3fn),) * 2 + (2, 2),
-                 r"left: expected a floating-point tensor \(float32"),
-        BadInput("zero_channels", lambda: (_x(1, 0, 3, 5), _x(1, 0, 3, 5), 2, 1),
-                 "left: expected at least one channel"),
-        BadInput("bool_max_disp", lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5), True, 2), "max_disp: expected an integer",
-                 raw=False),
+        BadInput(
+            "integer_dtype",
+            lambda: (_x(1, 8, 4, 6).long(), _x(1, 8, 4, 6).long(), 4, 2),
+            "left: expected a floating-point tensor",
+        ),
+        BadInput(
+            "float8",
+            lambda: (torch.zeros(1, 4, 3, 5).to(torch.float8_e4m3fn),) * 2 + (2, 2),
+            r"left: expected a floating-point tensor \(float32",
+        ),
+        BadInput(
+            "zero_channels", lambda: (_x(1, 0, 3, 5), _x(1, 0, 3, 5), 2, 1), "left: expected at least one channel"
+        ),
+        BadInput(
+            "bool_max_disp",
+            lambda: (_x(1, 4, 3, 5), _x(1, 4, 3, 5), True, 2),
+            "max_disp: expected an integer",
+            raw=False,
+        ),
     ),
 )
 
 
 # ------------------------------------------------------------------------- topk_regression
 
+
 def _topk(shape, k, lay="contiguous"):
     def make(dtype, gen):
         return layout(tied_free_cost(*shape, dtype, gen), lay), k
+
     return make
 
 
@@ -146,9 +175,11 @@ TOPK = OpSpec(
 
 # ------------------------------------------------------------------------ context_upsample
 
+
 def _upsample(b, h, w, s, lay="contiguous"):
     def make(dtype, gen):
         return _randn(gen, dtype, b, 1, h, w), layout(_randn(gen, dtype, b, 9, s * h, s * w), lay)
+
     return make
 
 
@@ -176,23 +207,34 @@ UPSAMPLE = OpSpec(
         BadInput("two_factors", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 12)), "weights: expected spatial size"),
         BadInput("disp_channels", lambda: (_x(1, 2, 3, 4), _x(1, 9, 6, 8)), "disp: expected 1 channel"),
         BadInput("disp_rank", lambda: (_x(1, 3, 4), _x(1, 9, 6, 8)), "disp: expected a 4-D tensor"),
-        BadInput("dtype_mismatch", lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).double()),
-                 r"weights: expected the dtype of disp \(Float\), got Double"),
-        BadInput("integer_dtype", lambda: (_x(1, 1, 3, 4).long(), _x(1, 9, 6, 8).long()),
-                 "disp: expected a floating-point tensor"),
+        BadInput(
+            "dtype_mismatch",
+            lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).double()),
+            r"weights: expected the dtype of disp \(Float\), got Double",
+        ),
+        BadInput(
+            "integer_dtype",
+            lambda: (_x(1, 1, 3, 4).long(), _x(1, 9, 6, 8).long()),
+            "disp: expected a floating-point tensor",
+        ),
         BadInput("batch_mismatch", lambda: (_x(2, 1, 3, 4), _x(1, 9, 6, 8)), "weights: expected batch size 2"),
-        BadInput("device_mismatch", lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")),
-                 r"weights: expected the device of disp \(cpu\), got meta"),
+        BadInput(
+            "device_mismatch",
+            lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")),
+            r"weights: expected the device of disp \(cpu\), got meta",
+        ),
     ),
 )
 
 
 # ----------------------------------------------------------- depthwise_conv3d_weight_grad
 
+
 def _dw(shape, kernel, lay="contiguous"):
     def make(dtype, gen):
         grad, x = _randn(gen, dtype, *shape), _randn(gen, dtype, *shape)
         return layout(grad, lay), layout(x, lay), list(kernel), [k // 2 for k in kernel]
+
     return make
 
 
@@ -212,27 +254,43 @@ DEPTHWISE = OpSpec(
     bad=(
         BadInput("rank", lambda: (_v()[0], _v()[0], [3, 3, 3], [1, 1, 1]), "input: expected a 5-D tensor"),
         BadInput("grad_shape", lambda: (_v()[:, :2], _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the shape of input"),
-        BadInput("grad_dtype", lambda: (_v().double(), _v(), [3, 3, 3], [1, 1, 1]),
-                 "grad: expected the dtype of input"),
-        BadInput("half", lambda: (_v().half(), _v().half(), [3, 3, 3], [1, 1, 1]),
-                 "input: expected float32 or float64"),
+        BadInput(
+            "grad_dtype", lambda: (_v().double(), _v(), [3, 3, 3], [1, 1, 1]), "grad: expected the dtype of input"
+        ),
+        BadInput(
+            "half", lambda: (_v().half(), _v().half(), [3, 3, 3], [1, 1, 1]), "input: expected float32 or float64"
+        ),
         BadInput("even_kernel", lambda: (_v(), _v(), [2, 3, 3], [1, 1, 1]), "kernel_size, padding: expected odd"),
         BadInput("not_same_padding", lambda: (_v(), _v(), [3, 3, 3], [0, 1, 1]), "kernel_size, padding: expected odd"),
-        BadInput("integer_dtype", lambda: (_v(), _v().int(), [3, 3, 3], [1, 1, 1]),
-                 "input: expected a floating-point tensor"),
-        BadInput("device_mismatch", lambda: (_v().to("meta"), _v(), [3, 3, 3], [1, 1, 1]),
-                 "grad: expected the device of input"),
-        BadInput("bare_int_kernel", lambda: (_v(), _v(), 3, [1, 1, 1]), "kernel_size, padding: expected 3 integers",
-                 raw=False),
-        BadInput("no_padding", lambda: (_v(), _v(), [3, 3, 3], None), "kernel_size, padding: expected 3 integers",
-                 raw=False),
-        BadInput("float_kernel", lambda: (_v(), _v(), [3.7, 3, 3], [1, 1, 1]), "kernel_size, padding: expected 3 integers",
-                 raw=False),
+        BadInput(
+            "integer_dtype", lambda: (_v(), _v().int(), [3, 3, 3], [1, 1, 1]), "input: expected a floating-point tensor"
+        ),
+        BadInput(
+            "device_mismatch",
+            lambda: (_v().to("meta"), _v(), [3, 3, 3], [1, 1, 1]),
+            "grad: expected the device of input",
+        ),
+        BadInput(
+            "bare_int_kernel",
+            lambda: (_v(), _v(), 3, [1, 1, 1]),
+            "kernel_size, padding: expected 3 integers",
+            raw=False,
+        ),
+        BadInput(
+            "no_padding", lambda: (_v(), _v(), [3, 3, 3], None), "kernel_size, padding: expected 3 integers", raw=False
+        ),
+        BadInput(
+            "float_kernel",
+            lambda: (_v(), _v(), [3.7, 3, 3], [1, 1, 1]),
+            "kernel_size, padding: expected 3 integers",
+            raw=False,
+        ),
     ),
 )
 
 
 # ------------------------------------------------------------------------ batch_norm_train
+
 
 def _bn(shape, affine=True, lay="contiguous", eps=1e-3):
     def make(dtype, gen):
@@ -241,6 +299,7 @@ def _bn(shape, affine=True, lay="contiguous", eps=1e-3):
         w = (torch.rand(c, generator=gen, dtype=torch.float64) + 0.5).to(dtype) if affine else None
         b = _randn(gen, dtype, c) if affine else None
         return x, w, b, eps
+
     return make
 
 
@@ -262,25 +321,42 @@ BATCH_NORM = OpSpec(
         Sample("three_dims", _bn((2, 3, 7))),
         Sample("strided", _bn((2, 3, 3, 4), lay="strided")),
     ),
-    large=(Sample("large_channels_last", _bn((2, 8, 12, 16, 32), lay="channels_last")),
-           Sample("large_no_affine", _bn((3, 24, 40, 50), affine=False))),
+    large=(
+        Sample("large_channels_last", _bn((2, 8, 12, 16, 32), lay="channels_last")),
+        Sample("large_no_affine", _bn((3, 24, 40, 50), affine=False)),
+    ),
     differentiable=(0, 1, 2),
     outputs=lambda r: tuple(r),
     raw_outputs=lambda r: tuple(r),
     backward_args=_bn_backward,
     bad=(
-        BadInput("one_value_per_channel", lambda: (_b()[:1, :, :1, :1], None, None, 1e-5),
-                 "input: expected more than one value per channel"),
-        BadInput("one_dim", lambda: (_b().reshape(-1), None, None, 1e-5),
-                 r"input: expected a tensor \(N, C, ...\) of at least 2 dimensions"),
-        BadInput("weight_shape", lambda: (_b(), torch.ones(3), None, 1e-5),
-                 r"weight: expected shape \(C,\) = \[4\], got \[3\]"),
-        BadInput("bias_dtype", lambda: (_b(), torch.ones(4), torch.ones(4).double(), 1e-5),
-                 "bias: expected the dtype of input"),
+        BadInput(
+            "one_value_per_channel",
+            lambda: (_b()[:1, :, :1, :1], None, None, 1e-5),
+            "input: expected more than one value per channel",
+        ),
+        BadInput(
+            "one_dim",
+            lambda: (_b().reshape(-1), None, None, 1e-5),
+            r"input: expected a tensor \(N, C, ...\) of at least 2 dimensions",
+        ),
+        BadInput(
+            "weight_shape",
+            lambda: (_b(), torch.ones(3), None, 1e-5),
+            r"weight: expected shape \(C,\) = \[4\], got \[3\]",
+        ),
+        BadInput(
+            "bias_dtype",
+            lambda: (_b(), torch.ones(4), torch.ones(4).double(), 1e-5),
+            "bias: expected the dtype of input",
+        ),
         BadInput("negative_eps", lambda: (_b(), None, None, -1.0), "eps: expected a finite number >= 0, got -1$"),
         BadInput("integer_dtype", lambda: (_b().long(), None, None, 1e-5), "input: expected a floating-point tensor"),
-        BadInput("weight_device", lambda: (_b(), torch.ones(4, device="meta"), None, 1e-5),
-                 "weight: expected the device of input"),
+        BadInput(
+            "weight_device",
+            lambda: (_b(), torch.ones(4, device="meta"), None, 1e-5),
+            "weight: expected the device of input",
+        ),
         BadInput("nan_eps", lambda: (_b(), None, None, float("nan")), "eps: expected a finite number", raw=False),
     ),
 )

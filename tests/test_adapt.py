@@ -12,8 +12,8 @@ from ghoststereo import adapt_losses as L
 from ghoststereo import cli
 from ghoststereo.adapt import AdaptConfig, adapt, adapt_with_report, filter_proxy
 
-
 # ---- loss terms ----------------------------------------------------------------------------------
+
 
 def test_warp_integer_shift_lands_exactly():
     torch.manual_seed(0)
@@ -56,14 +56,14 @@ def test_ssim_identical_is_one_and_constants_by_hand():
     assert torch.allclose(L.ssim(a, a), torch.ones_like(a), atol=1e-6)
     x, y = torch.full((1, 1, 5, 5), 0.2), torch.full((1, 1, 5, 5), 0.6)
     c1 = L.SSIM_C1
-    expect = (2 * 0.2 * 0.6 + c1) / (0.2 ** 2 + 0.6 ** 2 + c1)  # no variance: the structure factor is 1
+    expect = (2 * 0.2 * 0.6 + c1) / (0.2**2 + 0.6**2 + c1)  # no variance: the structure factor is 1
     assert torch.allclose(L.ssim(x, y), torch.full_like(x, expect), atol=1e-4)
     assert float(L.ssim(a, 1 - a).mean()) < 0.5
 
 
 def test_photometric_error_by_hand():
     x, y = torch.full((1, 3, 5, 5), 0.2), torch.full((1, 3, 5, 5), 0.6)
-    s = (2 * 0.2 * 0.6 + L.SSIM_C1) / (0.2 ** 2 + 0.6 ** 2 + L.SSIM_C1)
+    s = (2 * 0.2 * 0.6 + L.SSIM_C1) / (0.2**2 + 0.6**2 + L.SSIM_C1)
     err = L.photometric_error(x, y, alpha=0.85)
     assert err.shape == (1, 5, 5)
     assert torch.allclose(err, torch.full((1, 5, 5), 0.85 * (1 - s) / 2 + 0.15 * 0.4), atol=1e-4)
@@ -104,6 +104,7 @@ def test_masked_mean_empty_is_attached_zero():
 
 # ---- proxy filter ------------------------------------------------------------------------------
 
+
 def test_filter_proxy_on_a_hand_made_sgbm_output():
     inf = np.inf
     dl = np.array([[inf, 1, 2, 2, 2, 5, 2, 0]], np.float32)
@@ -118,15 +119,21 @@ def test_filter_proxy_on_a_hand_made_sgbm_output():
 
 
 def test_config_rejects_bad_fields():
-    for kw, name in ((dict(steps=0), "steps"), (dict(lr=0), "lr"), (dict(trainable=("head", "x")), "trainable"),
-                     (dict(photometric_weight=0, proxy_weight=0), "photometric_weight"),
-                     (dict(crop=(16, 64)), "crop"), (dict(proxy="x"), "proxy"), (dict(holdout_fraction=0.9),
-                                                                                  "holdout_fraction")):
+    for kw, name in (
+        (dict(steps=0), "steps"),
+        (dict(lr=0), "lr"),
+        (dict(trainable=("head", "x")), "trainable"),
+        (dict(photometric_weight=0, proxy_weight=0), "photometric_weight"),
+        (dict(crop=(16, 64)), "crop"),
+        (dict(proxy="x"), "proxy"),
+        (dict(holdout_fraction=0.9), "holdout_fraction"),
+    ):
         with pytest.raises(ValueError, match=name):
             AdaptConfig(**kw)
 
 
 # ---- adapt ---------------------------------------------------------------------------------------
+
 
 def _shifted_pair(seed=1):
     from PIL import ImageFilter
@@ -174,8 +181,9 @@ def test_adapt_grey_pair_and_model_selection_keeps_the_start_when_nothing_helps(
     left, right, _ = _shifted_pair()
     grey_l, grey_r = left.mean(2).astype(np.uint8), right.mean(2).astype(np.uint8)
     # a learning rate far too high: the held-out loss rises, so the start weights come back
-    net, report = adapt_with_report(shipped, [(grey_l, grey_r)],
-                                    AdaptConfig(steps=2, lr=1.0, crop=(64, 128), eval_every=1, max_grad_norm=0))
+    net, report = adapt_with_report(
+        shipped, [(grey_l, grey_r)], AdaptConfig(steps=2, lr=1.0, crop=(64, 128), eval_every=1, max_grad_norm=0)
+    )
     if report["selected_step"] == 0:
         assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), shipped.state_dict().values()))
     else:  # the selection never returns a step whose held-out loss is above the start's
@@ -188,6 +196,7 @@ def test_adapt_grey_pair_and_model_selection_keeps_the_start_when_nothing_helps(
 
 
 # ---- CLI -----------------------------------------------------------------------------------------
+
 
 def _write_pair(folder, name, left, right, mode=None):
     folder.mkdir(parents=True, exist_ok=True)
@@ -216,8 +225,21 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
         rows.append(f"{lp.name} {rp.name}")
     lst.write_text("\n".join(rows))
     (tmp_path / "in" / "pairs.txt").write_text("\n".join(rows))
-    rc, _, err = _run(["predict", "--list", tmp_path / "in" / "pairs.txt", "-o", tmp_path / "out", "--format", "npy",
-                       "--no-progress", "--adapt", 2], capsys)
+    rc, _, err = _run(
+        [
+            "predict",
+            "--list",
+            tmp_path / "in" / "pairs.txt",
+            "-o",
+            tmp_path / "out",
+            "--format",
+            "npy",
+            "--no-progress",
+            "--adapt",
+            2,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     for name, shape in (("a_l", (64, 128)), ("b_l", (50, 90)), ("g_l", (45, 70))):
         d = np.load(tmp_path / "out" / f"{name}.npy")
@@ -225,8 +247,9 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
     assert "adapt: 2 self-supervised steps" in err
 
 
-@pytest.mark.parametrize("extra, code", [(["--adapt", "0"], 2), (["--adapt", "-3"], 2),
-                                         (["--method", "sgbm", "--adapt", "2"], 2)])
+@pytest.mark.parametrize(
+    "extra, code", [(["--adapt", "0"], 2), (["--adapt", "-3"], 2), (["--method", "sgbm", "--adapt", "2"], 2)]
+)
 def test_predict_adapt_error_paths(tmp_path, capsys, extra, code):
     left, right, _ = _shifted_pair()
     lp, rp = _write_pair(tmp_path, "p", left, right)
@@ -260,8 +283,11 @@ def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, 
     # and predict takes it
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", out, "--format", "npy"], capsys)
     assert rc == 0, err
-    for argv in (["adapt", lp, rp, "-o", tmp_path / "x.pt", "--steps", 1], ["adapt", lp, rp, "-o", out, "--steps", 0],
-                 ["adapt", lp, rp, "-o", out, "--trainable", "head,nope", "--steps", 1]):
+    for argv in (
+        ["adapt", lp, rp, "-o", tmp_path / "x.pt", "--steps", 1],
+        ["adapt", lp, rp, "-o", out, "--steps", 0],
+        ["adapt", lp, rp, "-o", out, "--trainable", "head,nope", "--steps", 1],
+    ):
         rc, _, err = _run(argv, capsys)
         lines = [l for l in err.splitlines() if l.strip()]
         assert rc in (1, 2) and len(lines) == 1 and lines[0].startswith("error:"), err

@@ -52,8 +52,11 @@ def test_reuse_removes_the_page_faults_of_repeated_passes():
     default = _run(_FAULTS, GHOSTSTEREO_MALLOC="default", THP_MEM_ALLOC_ENABLE="0")
     reuse = _run(_FAULTS, GHOSTSTEREO_MALLOC="reuse", THP_MEM_ALLOC_ENABLE="0")
     assert default["state"]["malloc"] == "default" and not default["state"]["applied"]
-    assert reuse["state"] == {"malloc": "reuse", "applied": True,
-                              "reason": "mallopt(M_MMAP_MAX=0, M_TRIM_THRESHOLD=2^31-1)"}
+    assert reuse["state"] == {
+        "malloc": "reuse",
+        "applied": True,
+        "reason": "mallopt(M_MMAP_MAX=0, M_TRIM_THRESHOLD=2^31-1)",
+    }
     # by default: 3 x 40 MB / 4 KiB = 30720 faults per pass
     assert min(default["faults"]) > 25000
     assert sum(reuse["faults"]) < sum(default["faults"]) / 4
@@ -66,8 +69,12 @@ def test_bad_env_value_names_the_variable(monkeypatch):
 
 
 def test_cli_rejects_a_bad_env_value_with_a_usage_error():
-    out = subprocess.run([sys.executable, "-m", "ghoststereo", "bench", "--help"], capture_output=True, text=True,
-                         env={**os.environ, "GHOSTSTEREO_MALLOC": "nope"})
+    out = subprocess.run(
+        [sys.executable, "-m", "ghoststereo", "bench", "--help"],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "GHOSTSTEREO_MALLOC": "nope"},
+    )
     assert out.returncode == 2
     assert out.stderr.strip().startswith("error: GHOSTSTEREO_MALLOC: expected one of reuse, default")
 
@@ -86,8 +93,13 @@ print(json.dumps(allocator.state()))
 """
     states = {}
     for cmd in ("bench", "train"):
-        out = subprocess.run([sys.executable, "-c", code, cmd], capture_output=True, text=True, check=True,
-                             env={k: v for k, v in os.environ.items() if k != "GHOSTSTEREO_MALLOC"})
+        out = subprocess.run(
+            [sys.executable, "-c", code, cmd],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={k: v for k, v in os.environ.items() if k != "GHOSTSTEREO_MALLOC"},
+        )
         states[cmd] = json.loads(out.stdout.strip().splitlines()[-1])
     assert states["bench"]["malloc"] == "reuse"
     assert states["train"]["malloc"] == "default"

@@ -15,12 +15,12 @@ pytestmark = pytest.mark.skipif(not ops.has_fused(), reason="the compiled extens
 CL = {4: torch.channels_last, 5: torch.channels_last_3d}
 
 SHAPES = [
-    (3, 5, 7, 9),           # odd everything
-    (1, 8, 3, 11, 13),      # batch 1, the network's 8-channel volumes, channels-last in the network
+    (3, 5, 7, 9),  # odd everything
+    (1, 8, 3, 11, 13),  # batch 1, the network's 8-channel volumes, channels-last in the network
     (2, 16, 4, 6, 10),
-    (4, 48, 5, 7),          # a C the kernel has a fixed-width loop for
-    (2, 3, 17),             # 3-D input (BatchNorm1d's layout)
-    (6, 4),                 # 2-D input: no spatial dims
+    (4, 48, 5, 7),  # a C the kernel has a fixed-width loop for
+    (2, 3, 17),  # 3-D input (BatchNorm1d's layout)
+    (6, 4),  # 2-D input: no spatial dims
 ]
 
 
@@ -100,8 +100,9 @@ def test_low_precision_takes_the_reference():
 # ---------------------------------------------------------------- the layers
 
 
-@pytest.mark.parametrize("cls,base,shape", [(BatchNorm2d, nn.BatchNorm2d, (3, 6, 5, 7)),
-                                            (BatchNorm3d, nn.BatchNorm3d, (2, 8, 3, 5, 6))])
+@pytest.mark.parametrize(
+    "cls,base,shape", [(BatchNorm2d, nn.BatchNorm2d, (3, 6, 5, 7)), (BatchNorm3d, nn.BatchNorm3d, (2, 8, 3, 5, 6))]
+)
 @pytest.mark.parametrize("momentum", [0.1, None])
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
 def test_layer_matches_nn_batchnorm_in_training_and_eval(cls, base, shape, momentum, layout, monkeypatch):
@@ -136,7 +137,7 @@ def test_layer_uses_the_fused_op_only_where_it_applies(monkeypatch):
     real = ops.batch_norm_train
     monkeypatch.setattr(ops, "batch_norm_train", lambda *a: calls.append(1) or real(*a))
     bn = BatchNorm2d(4)
-    bn(torch.randn(2, 4, 3, 3))               # few values: nn.BatchNorm's kernel is faster
+    bn(torch.randn(2, 4, 3, 3))  # few values: nn.BatchNorm's kernel is faster
     assert calls == []
     bn(torch.randn(2, 4, 128, 128))
     assert len(calls) == 1
@@ -144,13 +145,13 @@ def test_layer_uses_the_fused_op_only_where_it_applies(monkeypatch):
     x = torch.randn(2, 4, 3, 3)
     bn(x)
     assert len(calls) == 2
-    bn.eval()(x)                              # eval: running statistics, nn.BatchNorm's path
+    bn.eval()(x)  # eval: running statistics, nn.BatchNorm's path
     bn.train()
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        bn(x)                                 # autocast: nn.BatchNorm's path
+        bn(x)  # autocast: nn.BatchNorm's path
     assert len(calls) == 2
     with pytest.raises(ValueError, match="Expected more than 1 value per channel"):
-        bn(torch.randn(1, 4, 1, 1))          # nn.BatchNorm's own error
+        bn(torch.randn(1, 4, 1, 1))  # nn.BatchNorm's own error
 
 
 def test_running_variance_of_a_constant_channel_is_zero_not_negative(monkeypatch):

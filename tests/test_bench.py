@@ -26,14 +26,17 @@ def test_time_call_takes_the_median(monkeypatch):
     assert len(calls) == 6
 
 
-@pytest.mark.parametrize("repeat, warmup, bad", [(0, 1, "repeat"), (-1, 0, "repeat"), (1.5, 0, "repeat"),
-                                                 (1, -1, "warmup")])
+@pytest.mark.parametrize(
+    "repeat, warmup, bad", [(0, 1, "repeat"), (-1, 0, "repeat"), (1.5, 0, "repeat"), (1, -1, "warmup")]
+)
 def test_bad_repeat_or_warmup_is_refused_not_defaulted(repeat, warmup, bad):
     calls = []
     with pytest.raises(ValueError, match=f"^{bad}: expected an integer >= {0 if bad == 'warmup' else 1}"):
         bench.run(quick=True, model=False, repeat=repeat, warmup=warmup, log=lambda m: None)
-    for timer in (lambda: bench.time_call(lambda: calls.append(1), repeat, warmup),
-                  lambda: bench.time_interleaved(lambda: calls.append(1), lambda: calls.append(2), repeat, warmup)):
+    for timer in (
+        lambda: bench.time_call(lambda: calls.append(1), repeat, warmup),
+        lambda: bench.time_interleaved(lambda: calls.append(1), lambda: calls.append(2), repeat, warmup),
+    ):
         with pytest.raises(ValueError, match=f"^{bad}: "):
             timer()
     assert calls == []  # refused before anything ran
@@ -81,7 +84,10 @@ def test_bench_cli_json_quick(capsys, keep_threads):
         assert m["fused_s"] > 0 and m["reference_s"] > 0
     assert len(res["ops"]) == 3 * len(bench.QUICK_RESOLUTIONS)
     # the full run labels the paper's GPU figures at the paper's sizes
-    assert [(n, h, w, p) for n, h, w, p in bench.RESOLUTIONS] == [("SceneFlow", 544, 960, 0.04), ("KITTI", 384, 1248, 0.037)]
+    assert [(n, h, w, p) for n, h, w, p in bench.RESOLUTIONS] == [
+        ("SceneFlow", 544, 960, 0.04),
+        ("KITTI", 384, 1248, 0.037),
+    ]
 
 
 def test_bench_bf16_times_the_model_under_autocast(capsys, keep_threads):

@@ -53,12 +53,15 @@ def test_sgbm_modes_and_rounding(motorcycle):
 
 def test_fill_holes_by_hand():
     inf = np.inf
-    d = np.array([
-        [1.0, inf, inf, 3.0, inf],  # inner run -> min(1, 3); right border run -> its one neighbour
-        [inf, 5.0, 2.0, inf, 4.0],
-        [inf, inf, inf, inf, inf],  # no valid pixel: filled along the column afterwards
-        [7.0, 8.0, inf, 6.0, 9.0],
-    ], np.float32)
+    d = np.array(
+        [
+            [1.0, inf, inf, 3.0, inf],  # inner run -> min(1, 3); right border run -> its one neighbour
+            [inf, 5.0, 2.0, inf, 4.0],
+            [inf, inf, inf, inf, inf],  # no valid pixel: filled along the column afterwards
+            [7.0, 8.0, inf, 6.0, 9.0],
+        ],
+        np.float32,
+    )
     f = classical.fill_holes(d)
     np.testing.assert_array_equal(f[0], [1, 1, 1, 3, 3])
     np.testing.assert_array_equal(f[1], [5, 5, 2, 2, 4])

@@ -20,7 +20,7 @@ def _pair(tmp_path, h=40, w=70, shift=5, mode="RGB"):
     rng = np.random.default_rng(0)
     right = rng.integers(0, 256, (h, w + shift, 3), dtype=np.uint8)
     left = right[:, :w].copy()  # left pixel x matches right x - shift (after the crop)
-    right = right[:, shift:shift + w].copy()
+    right = right[:, shift : shift + w].copy()
     lp, rp = tmp_path / "scene_left.png", tmp_path / "scene_right.png"
     if mode == "L":
         Image.fromarray(left[:, :, 0]).save(lp)
@@ -84,13 +84,16 @@ def test_predict_is_reproducible_and_grey_input_works(tmp_path, capsys):
     for name in ("a", "b"):
         rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / name, "--max-disp", MAX_DISP, "--format", "npy"], capsys)
         assert rc == 0, err
-    np.testing.assert_array_equal(np.load(tmp_path / "a" / "scene_left.npy"), np.load(tmp_path / "b" / "scene_left.npy"))
+    np.testing.assert_array_equal(
+        np.load(tmp_path / "a" / "scene_left.npy"), np.load(tmp_path / "b" / "scene_left.npy")
+    )
 
 
 def test_predict_sgbm_finds_the_shift(tmp_path, capsys):
     lp, rp = _pair(tmp_path, h=60, w=120, shift=7)
-    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32,
-                       "--format", "npy,png16"], capsys)
+    rc, _, err = _run(
+        ["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32, "--format", "npy,png16"], capsys
+    )
     assert rc == 0, err
     d = np.load(tmp_path / "o" / "scene_left.npy")
     est = np.isfinite(d)
@@ -103,8 +106,27 @@ def test_predict_sgbm_finds_the_shift(tmp_path, capsys):
 def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(tmp_path, capsys):
     # a 14 px shift is 7 px at half size: SGBM (range 32) finds 7, and the output says 14 at full size
     lp, rp = _pair(tmp_path, h=80, w=240, shift=14)
-    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32, "--scale", 0.5,
-                       "--format", "npy,color", "--color-range", 0, 64], capsys)
+    rc, _, err = _run(
+        [
+            "predict",
+            lp,
+            rp,
+            "-o",
+            tmp_path / "o",
+            "--method",
+            "sgbm",
+            "--max-disp",
+            32,
+            "--scale",
+            0.5,
+            "--format",
+            "npy,color",
+            "--color-range",
+            0,
+            64,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert "scale 0.5" in err and "search range about 64 px" in err
     d = np.load(tmp_path / "o" / "scene_left.npy")
@@ -115,8 +137,26 @@ def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(
     with Image.open(tmp_path / "o" / "scene_left_color.png") as im:
         assert im.size == (240, 80) and im.text["disparity_vmax"] == "64" and "fixed" in im.text["disparity_range"]
     # with a left-right check as well: the check runs on the resized pair, unknown pixels stay unknown
-    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "lr", "--method", "sgbm", "--max-disp", 32, "--scale", 0.5,
-                       "--lr-check", 2, "--format", "npy"], capsys)
+    rc, _, err = _run(
+        [
+            "predict",
+            lp,
+            rp,
+            "-o",
+            tmp_path / "lr",
+            "--method",
+            "sgbm",
+            "--max-disp",
+            32,
+            "--scale",
+            0.5,
+            "--lr-check",
+            2,
+            "--format",
+            "npy",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     d2 = np.load(tmp_path / "lr" / "scene_left.npy")
     assert d2.shape == (80, 240) and not np.isfinite(d2[:, :14]).any()
@@ -129,8 +169,24 @@ def test_predict_scale_runs_on_the_resized_pair_and_returns_full_size_disparity(
 
 def test_predict_lr_check_marks_the_unmatched_border_unknown(tmp_path, capsys):
     lp, rp = _pair(tmp_path, h=60, w=120, shift=7)
-    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--method", "sgbm", "--max-disp", 32,
-                       "--lr-check", 1, "--format", "npy"], capsys)
+    rc, _, err = _run(
+        [
+            "predict",
+            lp,
+            rp,
+            "-o",
+            tmp_path / "o",
+            "--method",
+            "sgbm",
+            "--max-disp",
+            32,
+            "--lr-check",
+            1,
+            "--format",
+            "npy",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert "left-right check" in err
     d = np.load(tmp_path / "o" / "scene_left.npy")
@@ -152,8 +208,10 @@ def test_predict_min_confidence_is_the_networks_option(tmp_path, capsys, monkeyp
     model = predict.build_model(None, MAX_DISP, "cpu", warn=lambda m: None)
     disp, conf = model.infer(io.read_image(lp), io.read_image(rp), return_confidence=True)
     cut = round(float(np.quantile(conf, 0.3)), 4)
-    rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--max-disp", MAX_DISP, "--format", "npy",
-                       "--min-confidence", cut], capsys)
+    rc, _, err = _run(
+        ["predict", lp, rp, "-o", tmp_path / "o", "--max-disp", MAX_DISP, "--format", "npy", "--min-confidence", cut],
+        capsys,
+    )
     assert rc == 0, err
     assert f"confidence: pixels under {cut:g} are unknown" in err
     d = np.load(tmp_path / "o" / "scene_left.npy")
@@ -181,8 +239,24 @@ def test_predict_lr_check_tau_is_in_input_pixels_at_any_scale(tmp_path, capsys, 
     monkeypatch.setattr(predict, "sgbm_method", fake_sgbm)
     lp, rp = _pair(tmp_path, h=40, w=80)
     for tau, known in ((1, False), (2, True)):
-        rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / str(tau), "--method", "sgbm", "--scale", 0.5,
-                           "--lr-check", tau, "--format", "npy"], capsys)
+        rc, _, err = _run(
+            [
+                "predict",
+                lp,
+                rp,
+                "-o",
+                tmp_path / str(tau),
+                "--method",
+                "sgbm",
+                "--scale",
+                0.5,
+                "--lr-check",
+                tau,
+                "--format",
+                "npy",
+            ],
+            capsys,
+        )
         assert rc == 0, err
         d = np.load(tmp_path / str(tau) / "scene_left.npy")
         fin = np.isfinite(d[:, 20:])
@@ -199,8 +273,22 @@ def test_rgba_and_16_bit_inputs(tmp_path, capsys):
     Image.fromarray(rgba[:, 4:]).save(tmp_path / "rgba_l.png")
     Image.fromarray(rgba[:, :-4]).save(tmp_path / "rgba_r.png")
     for kind in ("g16", "rgba"):
-        rc, _, err = _run(["predict", tmp_path / f"{kind}_l.png", tmp_path / f"{kind}_r.png", "-o", tmp_path / "o",
-                           "--method", "sgbm", "--max-disp", 16, "--format", "npy"], capsys)
+        rc, _, err = _run(
+            [
+                "predict",
+                tmp_path / f"{kind}_l.png",
+                tmp_path / f"{kind}_r.png",
+                "-o",
+                tmp_path / "o",
+                "--method",
+                "sgbm",
+                "--max-disp",
+                16,
+                "--format",
+                "npy",
+            ],
+            capsys,
+        )
         assert rc == 0, err
     a, b = np.load(tmp_path / "o" / "g16_l.npy"), np.load(tmp_path / "o" / "rgba_l.npy")
     np.testing.assert_array_equal(a, b)  # 16-bit grey is scaled to the same 8-bit image as the RGBA copy
@@ -219,8 +307,12 @@ def test_predict_with_checkpoint_file(tmp_path, capsys):
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", ckpt, "--format", "npy"], capsys)
     assert rc == 0, err
     assert "UNTRAINED" not in err
-    np.testing.assert_allclose(np.load(tmp_path / "o" / "scene_left.npy"),
-                               model.infer(io.read_image(lp), io.read_image(rp)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.load(tmp_path / "o" / "scene_left.npy"),
+        model.infer(io.read_image(lp), io.read_image(rp)),
+        rtol=1e-5,
+        atol=1e-5,
+    )
 
 
 def _assert_nothing_written(out):
@@ -316,10 +408,12 @@ def test_usage_errors_exit_2_before_the_model_loads(tmp_path, capsys, monkeypatc
 
 
 def test_usage_errors_are_found_before_torch_is_imported(tmp_path):
-    code = ("import sys; from ghoststereo import cli; "
-            "codes = [cli.main(a) for a in (['predict', 'x.png'], ['predict', 'x.png', 'y.png', '--max-disp', '100'], "
-            "['evaluate', '--dataset', 'synthetic', '--method', 'sgbm', '--bf16'])]; "
-            "print(codes, 'torch' in sys.modules)")
+    code = (
+        "import sys; from ghoststereo import cli; "
+        "codes = [cli.main(a) for a in (['predict', 'x.png'], ['predict', 'x.png', 'y.png', '--max-disp', '100'], "
+        "['evaluate', '--dataset', 'synthetic', '--method', 'sgbm', '--bf16'])]; "
+        "print(codes, 'torch' in sys.modules)"
+    )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == ["[2,", "2,", "2]", "False"], (res.stdout, res.stderr)
@@ -330,8 +424,10 @@ def test_ply_needs_calibration_and_cuda_must_exist(tmp_path, capsys, monkeypatch
     lp, rp = _pair(tmp_path)
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--ply"], capsys)
     assert rc == cli.EXIT_USAGE and "needs a calibration" in _error_line(err)
-    for flags, message in ((["--focal", "nan", "--baseline", "0.2"], "--focal and --baseline must be positive"),
-                           (["--focal", "500", "--baseline", "0.2", "--cx", "inf"], "--cx must be a finite")):
+    for flags, message in (
+        (["--focal", "nan", "--baseline", "0.2"], "--focal and --baseline must be positive"),
+        (["--focal", "500", "--baseline", "0.2", "--cx", "inf"], "--cx must be a finite"),
+    ):
         rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--ply", *flags], capsys)
         assert rc == cli.EXIT_USAGE and message in _error_line(err)
     import torch
@@ -370,19 +466,45 @@ def test_train_and_evaluate_dispatch_their_argv(monkeypatch):
 
 
 def test_python_dash_m_entry_point():
-    res = subprocess.run([sys.executable, "-m", "ghoststereo", "predict", "--help"], capture_output=True, text=True,
-                         cwd=Path(__file__).resolve().parents[1], timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "ghoststereo", "predict", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        timeout=120,
+    )
     assert res.returncode == 0, res.stderr
     assert "--format" in res.stdout and "--method" in res.stdout
 
 
-@pytest.mark.parametrize("suffix, payload", [(".safetensors", b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!"),
-                                             (".pt", b"PK\x03\x04 this is not a torch zip archive")])
+@pytest.mark.parametrize(
+    "suffix, payload",
+    [
+        (".safetensors", b"\x10\x00\x00\x00\x00\x00\x00\x00not json at all!"),
+        (".pt", b"PK\x03\x04 this is not a torch zip archive"),
+    ],
+)
 def test_evaluate_corrupt_checkpoint_is_one_error_line(tmp_path, capsys, suffix, payload):
     bad = tmp_path / f"bad{suffix}"
     bad.write_bytes(payload)
-    rc, _, err = _run(["evaluate", "--dataset", "synthetic", "--limit", "1", "--size", "32", "64",
-                       "--synthetic-max-disp", "16", "--checkpoint", bad, "--no-progress"], capsys)
+    rc, _, err = _run(
+        [
+            "evaluate",
+            "--dataset",
+            "synthetic",
+            "--limit",
+            "1",
+            "--size",
+            "32",
+            "64",
+            "--synthetic-max-disp",
+            "16",
+            "--checkpoint",
+            bad,
+            "--no-progress",
+        ],
+        capsys,
+    )
     line = _error_line(err)
     assert rc == cli.EXIT_INPUT
     assert line.startswith("error: checkpoint: cannot load") and str(bad) in line
@@ -397,12 +519,19 @@ def test_predict_corrupt_checkpoint_names_it(tmp_path, capsys):
     assert rc == cli.EXIT_INPUT and str(bad) in _error_line(err) and "weights_only=False" not in err
 
 
-@pytest.mark.parametrize("argv", [["train", "--no-such-flag"], ["evaluate", "--dataset", "no-such-set"],
-                                  ["evaluate"], ["evaluate", "--dataset", "synthetic", "--limit", "0"],
-                                  ["evaluate", "--dataset", "synthetic", "--warmup", "-1"],
-                                  ["evaluate", "--dataset", "synthetic", "--threads", "0"],
-                                  ["evaluate", "--dataset", "synthetic", "--confidence", "1.5"],
-                                  ["bench", "--warmup", "-1"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--no-such-flag"],
+        ["evaluate", "--dataset", "no-such-set"],
+        ["evaluate"],
+        ["evaluate", "--dataset", "synthetic", "--limit", "0"],
+        ["evaluate", "--dataset", "synthetic", "--warmup", "-1"],
+        ["evaluate", "--dataset", "synthetic", "--threads", "0"],
+        ["evaluate", "--dataset", "synthetic", "--confidence", "1.5"],
+        ["bench", "--warmup", "-1"],
+    ],
+)
 def test_train_evaluate_usage_errors_are_one_line_exit_2(capsys, argv):
     rc, _, err = _run(argv, capsys)
     assert rc == cli.EXIT_USAGE
@@ -414,9 +543,26 @@ def test_train_evaluate_bad_input_exit_1(tmp_path, capsys):
     rc, _, err = _run(["evaluate", "--dataset", "kitti15", "--root", tmp_path / "missing", "--no-progress"], capsys)
     assert rc == cli.EXIT_INPUT and _error_line(err).startswith("error: ") and "missing" in err
     assert "ghoststereo evaluate: error" not in err
-    rc, _, err = _run(["evaluate", "--dataset", "synthetic", "--device", "cuda", "--limit", "1", "--size", "32", "64",
-                       "--synthetic-max-disp", "16", "--no-progress"], capsys)
+    rc, _, err = _run(
+        [
+            "evaluate",
+            "--dataset",
+            "synthetic",
+            "--device",
+            "cuda",
+            "--limit",
+            "1",
+            "--size",
+            "32",
+            "64",
+            "--synthetic-max-disp",
+            "16",
+            "--no-progress",
+        ],
+        capsys,
+    )
     import torch
+
     if not torch.cuda.is_available():
         assert rc == cli.EXIT_INPUT and _error_line(err).startswith("error: device:")
     rc, _, err = _run(["train", "--config", tmp_path / "nothing.json"], capsys)
@@ -456,8 +602,9 @@ def test_predict_bf16_is_close_to_float32(tmp_path, capsys, monkeypatch):
     lp, rp = _pair(tmp_path, h=64, w=96)
     outs = {}
     for name, extra in (("fp32", []), ("bf16", ["--bf16"])):
-        rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / name, "--max-disp", MAX_DISP, "--format", "npy"] + extra,
-                          capsys)
+        rc, _, err = _run(
+            ["predict", lp, rp, "-o", tmp_path / name, "--max-disp", MAX_DISP, "--format", "npy"] + extra, capsys
+        )
         assert rc == 0, err
         outs[name] = np.load(tmp_path / name / "scene_left.npy")
     assert outs["bf16"].dtype == np.float32 and np.isfinite(outs["bf16"]).all()

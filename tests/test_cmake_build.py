@@ -24,12 +24,24 @@ def cmake_lib(tmp_path_factory):
     build = tmp_path_factory.mktemp("cmake") / "build"
     env = dict(os.environ)
     subprocess.run(
-        ["cmake", "-S", str(ROOT), "-B", str(build), "-DCMAKE_BUILD_TYPE=Release",
-         f"-DCMAKE_PREFIX_PATH={torch.utils.cmake_prefix_path}"],
-        check=True, capture_output=True, text=True, env=env, timeout=300,
+        [
+            "cmake",
+            "-S",
+            str(ROOT),
+            "-B",
+            str(build),
+            "-DCMAKE_BUILD_TYPE=Release",
+            f"-DCMAKE_PREFIX_PATH={torch.utils.cmake_prefix_path}",
+        ],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
-    subprocess.run(["cmake", "--build", str(build), "-j", "2"], check=True, capture_output=True, text=True,
-                   env=env, timeout=900)
+    subprocess.run(
+        ["cmake", "--build", str(build), "-j", "2"], check=True, capture_output=True, text=True, env=env, timeout=900
+    )
     libs = sorted(build.glob("libghoststereo_ops*.so"))
     assert libs, list(build.iterdir())
     return libs[0]
@@ -60,8 +72,9 @@ def test_cmake_build_loads_and_matches_reference(cmake_lib):
 
 
 def _run(script: str):
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(script)], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(script)], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
 
 
 @pytest.mark.slow

@@ -43,8 +43,9 @@ def test_an_unknown_config_names_the_packaged_ones(tmp_path):
 def test_extends_inherits_and_overrides(tmp_path):
     (tmp_path / "sub").mkdir()
     (tmp_path / "base.json").write_text(json.dumps({"extends": "synthetic", "batch_size": 2, "lr": 0.5}))
-    (tmp_path / "sub" / "child.json").write_text(json.dumps({"extends": "../base.json", "lr": 0.25,
-                                                              "model": {"variant": "lite"}}))
+    (tmp_path / "sub" / "child.json").write_text(
+        json.dumps({"extends": "../base.json", "lr": 0.25, "model": {"variant": "lite"}})
+    )
     cfg = config_from_args(["--config", str(tmp_path / "sub" / "child.json"), "--seed", "4"])
     packaged = TrainConfig.from_file("synthetic")
     assert (cfg.batch_size, cfg.lr, cfg.seed) == (2, 0.25, 4)  # base, child, flag
@@ -88,8 +89,12 @@ def test_experiment_phases_resolve_to_the_recorded_configs():
 
 
 def test_the_cli_accepts_a_packaged_name():
-    r = subprocess.run([sys.executable, "-m", "ghoststereo", "train", "--config", "pretrain_synthetic",
-                        "--print-config"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "ghoststereo", "train", "--config", "pretrain_synthetic", "--print-config"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["max_steps"] == 12000
 
@@ -101,8 +106,10 @@ def test_the_release_tool_finds_a_launch_config_by_name_or_path(tmp_path):
     by_name = {"command": "python -m ghoststereo train --config pretrain_synthetic", "cwd": str(tmp_path)}
     assert release._launch_config_path(by_name) == pathlib.Path(config_path("pretrain_synthetic"))
     assert release._launch_config(by_name)["max_steps"] == 12000
-    by_path = {"command": "python -m ghoststereo train --config experiments/pretrain/phase11.json --seed 3",
-               "cwd": str(REPO)}
+    by_path = {
+        "command": "python -m ghoststereo train --config experiments/pretrain/phase11.json --seed 3",
+        "cwd": str(REPO),
+    }
     assert release._launch_config_path(by_path) == REPO / "experiments" / "pretrain" / "phase11.json"
     resolved = release._launch_config(by_path)
     assert (resolved["cost_loss_weight"], resolved["seed"], resolved["crop"]) == (0.3, 3, [256, 512])

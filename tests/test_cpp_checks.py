@@ -23,38 +23,102 @@ def test_topk_regression_backward_names_the_tensor_whose_dtype_is_wrong():
     out, idx = G.topk_regression(cost, 2)
     grad = torch.randn(1, 1, 3, 4)
     # a float64 out used to be reported as "grad: expected the dtype of cost (Float), got Float"
-    raises("out: expected the dtype of cost (Float), got Double", G.topk_regression_backward,
-           grad, cost, out.double(), idx)
-    raises("grad: expected the dtype of cost (Float), got Double", G.topk_regression_backward,
-           grad.double(), cost, out, idx)
-    raises("grad: expected shape (B, 1, H, W) = [1, 1, 3, 4], got [1, 2, 3, 4]", G.topk_regression_backward,
-           torch.randn(1, 2, 3, 4), cost, out, idx)
+    raises(
+        "out: expected the dtype of cost (Float), got Double", G.topk_regression_backward, grad, cost, out.double(), idx
+    )
+    raises(
+        "grad: expected the dtype of cost (Float), got Double",
+        G.topk_regression_backward,
+        grad.double(),
+        cost,
+        out,
+        idx,
+    )
+    raises(
+        "grad: expected shape (B, 1, H, W) = [1, 1, 3, 4], got [1, 2, 3, 4]",
+        G.topk_regression_backward,
+        torch.randn(1, 2, 3, 4),
+        cost,
+        out,
+        idx,
+    )
     raises("cost: expected a 4-D tensor (B, D, H, W), got shape [5, 3, 4]", G.topk_regression, cost[0], 2)
 
 
 def test_the_other_kernels_use_the_same_wording():
     x = torch.randn(1, 4, 3, 5)
     raises("right: expected the dtype of left (Float), got Double", G.gwc_volume, x, x.double(), 2, 2)
-    raises("right: expected the shape of left [1, 4, 3, 5], got [1, 4, 3, 6]", G.gwc_volume, x,
-           torch.randn(1, 4, 3, 6), 2, 2)
-    raises("grad: expected the dtype of left (Float), got Double", G.gwc_volume_backward,
-           torch.randn(1, 2, 3, 3, 5, dtype=torch.float64), x, x, 3, 2, False)
-    raises("grad: expected shape (B, G, D, H, W) = [1, 2, 3, 3, 5], got [1, 2, 3, 3, 4]", G.gwc_volume_backward,
-           torch.randn(1, 2, 3, 3, 4), x, x, 3, 2, False)
+    raises(
+        "right: expected the shape of left [1, 4, 3, 5], got [1, 4, 3, 6]",
+        G.gwc_volume,
+        x,
+        torch.randn(1, 4, 3, 6),
+        2,
+        2,
+    )
+    raises(
+        "grad: expected the dtype of left (Float), got Double",
+        G.gwc_volume_backward,
+        torch.randn(1, 2, 3, 3, 5, dtype=torch.float64),
+        x,
+        x,
+        3,
+        2,
+        False,
+    )
+    raises(
+        "grad: expected shape (B, G, D, H, W) = [1, 2, 3, 3, 5], got [1, 2, 3, 3, 4]",
+        G.gwc_volume_backward,
+        torch.randn(1, 2, 3, 3, 4),
+        x,
+        x,
+        3,
+        2,
+        False,
+    )
     d, w = torch.randn(1, 1, 2, 2), torch.randn(1, 9, 4, 4)
     raises("weights: expected the dtype of disp (Float), got Double", G.context_upsample, d, w.double())
-    raises("grad: expected the dtype of disp (Float), got Double", G.context_upsample_backward,
-           torch.randn(1, 1, 4, 4, dtype=torch.float64), d, w)
+    raises(
+        "grad: expected the dtype of disp (Float), got Double",
+        G.context_upsample_backward,
+        torch.randn(1, 1, 4, 4, dtype=torch.float64),
+        d,
+        w,
+    )
     v = torch.randn(1, 2, 3, 4, 5)
-    raises("grad: expected the dtype of input (Float), got Double", G.depthwise_conv3d_weight_grad,
-           v.double(), v, [3, 3, 3], [1, 1, 1])
-    raises("grad: expected the shape of input [1, 2, 3, 4, 5], got [1, 2, 3, 4, 4]", G.depthwise_conv3d_weight_grad,
-           torch.randn(1, 2, 3, 4, 4), v, [3, 3, 3], [1, 1, 1])
-    raises("input: expected a 5-D tensor (N, C, D, H, W), got shape [2, 3, 4, 5]", G.depthwise_conv3d_weight_grad,
-           v[0], v[0], [3, 3, 3], [1, 1, 1])
+    raises(
+        "grad: expected the dtype of input (Float), got Double",
+        G.depthwise_conv3d_weight_grad,
+        v.double(),
+        v,
+        [3, 3, 3],
+        [1, 1, 1],
+    )
+    raises(
+        "grad: expected the shape of input [1, 2, 3, 4, 5], got [1, 2, 3, 4, 4]",
+        G.depthwise_conv3d_weight_grad,
+        torch.randn(1, 2, 3, 4, 4),
+        v,
+        [3, 3, 3],
+        [1, 1, 1],
+    )
+    raises(
+        "input: expected a 5-D tensor (N, C, D, H, W), got shape [2, 3, 4, 5]",
+        G.depthwise_conv3d_weight_grad,
+        v[0],
+        v[0],
+        [3, 3, 3],
+        [1, 1, 1],
+    )
     t = torch.randn(2, 3, 4, 4)
-    raises("weight: expected the dtype of input (Float), got Double", G.batch_norm_train, t,
-           torch.ones(3, dtype=torch.float64), None, 1e-5)
+    raises(
+        "weight: expected the dtype of input (Float), got Double",
+        G.batch_norm_train,
+        t,
+        torch.ones(3, dtype=torch.float64),
+        None,
+        1e-5,
+    )
 
 
 def _every_plain_dtype():
@@ -82,7 +146,7 @@ def test_python_checks_name_every_dtype_as_the_cpp_checks_do():
     assert names > 20
 
 
-@pytest.mark.parametrize("eps", [-1.0, -1e-5, -0.5, -123456789.0, -2.0 ** -40, float("-inf"), -3])
+@pytest.mark.parametrize("eps", [-1.0, -1e-5, -0.5, -123456789.0, -(2.0**-40), float("-inf"), -3])
 def test_python_checks_print_numbers_as_the_cpp_checks_do(eps):
     t = torch.randn(2, 3, 4)
     with pytest.raises(ValueError) as cpp:

@@ -17,23 +17,29 @@ def _fake_cpu(monkeypatch, machine="x86_64", avx512_bf16=False, amx=False, onedn
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
     if onednn is None:  # a torch whose oneDNN probe raises
+
         def probe():
             raise RuntimeError("no mkldnn")
     else:
+
         def probe():
             return onednn
+
     monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", probe, raising=False)
 
 
-@pytest.mark.parametrize("machine, avx512_bf16, amx, onednn, expected", [
-    ("x86_64", False, True, True, "native"),      # AMX Xeon
-    ("x86_64", True, False, True, "native"),      # AVX512-BF16
-    ("x86_64", False, False, True, "emulated"),   # AVX-512 without BF16
-    ("x86_64", False, False, False, "fallback"),  # AVX2 (Zen 3)
-    ("x86_64", False, False, None, "fallback"),   # no oneDNN
-    ("aarch64", False, False, True, "native"),    # oneDNN's check is the hardware's there
-    ("aarch64", False, False, False, "fallback"),
-])
+@pytest.mark.parametrize(
+    "machine, avx512_bf16, amx, onednn, expected",
+    [
+        ("x86_64", False, True, True, "native"),  # AMX Xeon
+        ("x86_64", True, False, True, "native"),  # AVX512-BF16
+        ("x86_64", False, False, True, "emulated"),  # AVX-512 without BF16
+        ("x86_64", False, False, False, "fallback"),  # AVX2 (Zen 3)
+        ("x86_64", False, False, None, "fallback"),  # no oneDNN
+        ("aarch64", False, False, True, "native"),  # oneDNN's check is the hardware's there
+        ("aarch64", False, False, False, "fallback"),
+    ],
+)
 def test_bf16_support_cases(monkeypatch, machine, avx512_bf16, amx, onednn, expected):
     _fake_cpu(monkeypatch, machine, avx512_bf16, amx, onednn)
     assert cpu.bf16_support() == expected

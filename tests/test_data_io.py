@@ -15,7 +15,6 @@ from ghoststereo.data.io import (
     write_pfm,
 )
 
-
 # ----------------------------------------------------------------- PFM
 
 
@@ -60,7 +59,6 @@ def test_pfm_little_endian_with_comments_and_crlf(tmp_path):
     np.testing.assert_array_equal(read_pfm(p), np.array([[7, 6], [9, 8]], np.float32))
 
 
-
 def test_pfm_first_sample_byte_that_looks_like_whitespace(tmp_path):
     # The first data byte is 0x20 (a space) and the file has a trailing newline: the reader must not
     # take that byte for part of the header's line end.
@@ -73,6 +71,7 @@ def test_pfm_first_sample_byte_that_looks_like_whitespace(tmp_path):
     p.write_bytes(b"Pf\n2 1\n-1.0\n" + struct.pack("<6f", *range(6)))
     with pytest.raises(ValueError, match="bytes after the 2x1x1 samples"):
         read_pfm(p)
+
 
 def test_pfm_big_endian_colour_hand_made(tmp_path):
     body = struct.pack(">6f", 10, 11, 12, 20, 21, 22)  # 1 wide, 2 high; bottom pixel first
@@ -246,9 +245,11 @@ def test_read_calib_middlebury(tmp_path):
 
 def test_read_calib_eth3d_without_doffs_derives_it(tmp_path):
     p = tmp_path / "calib.txt"
-    p.write_text("cam0=[541.764 0 553.869; 0 541.764 232.396; 0 0 1]\n"
-                 "cam1=[541.764 0 563.869; 0 541.764 232.396; 0 0 1]\n"
-                 "baseline=59.9544\nwidth=941\nheight=490\nndisp=32\n")
+    p.write_text(
+        "cam0=[541.764 0 553.869; 0 541.764 232.396; 0 0 1]\n"
+        "cam1=[541.764 0 563.869; 0 541.764 232.396; 0 0 1]\n"
+        "baseline=59.9544\nwidth=941\nheight=490\nndisp=32\n"
+    )
     c = read_calib(p)
     assert c["doffs"] == pytest.approx(10.0)
     assert c["baseline"] == pytest.approx(59.9544) and c["ndisp"] == 32
@@ -287,7 +288,6 @@ def test_read_kitti_calib_both_styles(tmp_path):
     assert read_kitti_calib(q)["baseline"] == pytest.approx(c["baseline"])
     with pytest.raises(ValueError, match="P_rect_01"):
         read_kitti_calib(p, cams=(0, 1))
-
 
 
 def test_derived_calib_keys_by_hand():

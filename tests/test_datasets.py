@@ -56,12 +56,14 @@ def _check(sample, has_noc=False):
 
 def _sceneflow_tree(root):
     files = {}
-    for i, rel in enumerate([
-        "FlyingThings3D/{f}/TRAIN/A/0000/{s}/0006",
-        "FlyingThings3D/{f}/TEST/A/0001/{s}/0007",
-        "Driving/{f}/15mm_focallength/scene_forwards/fast/{s}/0001",
-        "Monkaa/{f}/treeflight_x2/{s}/0000",
-    ]):
+    for i, rel in enumerate(
+        [
+            "FlyingThings3D/{f}/TRAIN/A/0000/{s}/0006",
+            "FlyingThings3D/{f}/TEST/A/0001/{s}/0007",
+            "Driving/{f}/15mm_focallength/scene_forwards/fast/{s}/0001",
+            "Monkaa/{f}/treeflight_x2/{s}/0000",
+        ]
+    ):
         left = _img(os.path.join(root, rel.format(f="frames_finalpass", s="left") + ".png"), 2 * i)
         _img(os.path.join(root, rel.format(f="frames_finalpass", s="right") + ".png"), 2 * i + 1)
         _img(os.path.join(root, rel.format(f="frames_cleanpass", s="left") + ".png"), 99)  # must be ignored
@@ -89,12 +91,12 @@ def test_sceneflow_glob_layout_splits(tmp_path):
     assert len(SceneFlow(things, split="train")) == 1 and len(SceneFlow(things, split="test")) == 1
 
 
-
 def test_sceneflow_merged_archive_layout_keeps_test_out_of_train(tmp_path):
     # The FlyingThings3D archives unpack to frames_finalpass/TRAIN|TEST and disparity/ with no
     # FlyingThings3D folder above, often beside Driving's and Monkaa's scenes.
-    for i, rel in enumerate(["{f}/TRAIN/A/0000/{s}/0006", "{f}/TEST/A/0001/{s}/0007",
-                             "{f}/15mm_focallength/scene_forwards/fast/{s}/0001"]):
+    for i, rel in enumerate(
+        ["{f}/TRAIN/A/0000/{s}/0006", "{f}/TEST/A/0001/{s}/0007", "{f}/15mm_focallength/scene_forwards/fast/{s}/0001"]
+    ):
         _img(os.path.join(tmp_path, rel.format(f="frames_finalpass", s="left") + ".png"), 2 * i)
         _img(os.path.join(tmp_path, rel.format(f="frames_finalpass", s="right") + ".png"), 2 * i + 1)
         _pfm(os.path.join(tmp_path, rel.format(f="disparity", s="left") + ".pfm"), 10.0 + i)
@@ -103,12 +105,15 @@ def test_sceneflow_merged_archive_layout_keeps_test_out_of_train(tmp_path):
     assert len(SceneFlow(tmp_path, split="train")) == 2 and not any("TEST" in n for n in train)
     assert len(test) == 1 and "TEST" in test[0]["name"] and np.all(test[0]["disp"] == 11.0)
 
+
 def test_sceneflow_list_file(tmp_path):
     _sceneflow_tree(str(tmp_path))
     lst = tmp_path / "list.txt"
-    lst.write_text("# left right disp\n"
-                   "Monkaa/frames_finalpass/treeflight_x2/left/0000.png Monkaa/frames_finalpass/treeflight_x2/right/0000.png "
-                   "Monkaa/disparity/treeflight_x2/left/0000.pfm\n\n")
+    lst.write_text(
+        "# left right disp\n"
+        "Monkaa/frames_finalpass/treeflight_x2/left/0000.png Monkaa/frames_finalpass/treeflight_x2/right/0000.png "
+        "Monkaa/disparity/treeflight_x2/left/0000.pfm\n\n"
+    )
     ds = SceneFlow(tmp_path, list_file=lst)
     assert len(ds) == 1 and np.all(ds[0]["disp"] == 13.0)
     lst.write_text("a.png b.png missing.pfm\n")
@@ -127,7 +132,10 @@ def test_sceneflow_missing_root_names_expected_path(tmp_path):
 
 
 def _kitti_tree(root, year, n=6):
-    lay = {2015: ("image_2", "image_3", "disp_occ_0", "disp_noc_0"), 2012: ("colored_0", "colored_1", "disp_occ", "disp_noc")}[year]
+    lay = {
+        2015: ("image_2", "image_3", "disp_occ_0", "disp_noc_0"),
+        2012: ("colored_0", "colored_1", "disp_occ", "disp_noc"),
+    }[year]
     for i in range(n):
         f = f"{i:06d}_10.png"
         _img(os.path.join(root, "training", lay[0], f), i)
@@ -194,7 +202,8 @@ def test_kitti_calib_from_tree(tmp_path):
     calib.mkdir()
     (calib / "000000.txt").write_text(
         "P_rect_02: 721.5 0 609.5 44.9 0 721.5 172.8 0.2 0 0 1 0.003\n"
-        "P_rect_03: 721.5 0 609.5 -339.5 0 721.5 172.8 2.2 0 0 1 0.003\n")
+        "P_rect_03: 721.5 0 609.5 -339.5 0 721.5 172.8 2.2 0 0 1 0.003\n"
+    )
     c = KITTI(tmp_path, split="all").calib(0)
     assert c["baseline"] == pytest.approx((44.9 + 339.5) / 721.5)
 
@@ -206,8 +215,10 @@ def _middlebury_scene(d, seed, with_gt=True):
     _img(os.path.join(d, "im0.png"), seed)
     _img(os.path.join(d, "im1.png"), seed + 1)
     with open(os.path.join(d, "calib.txt"), "w") as fh:
-        fh.write("cam0=[1000 0 300; 0 1000 200; 0 0 1]\ncam1=[1000 0 330; 0 1000 200; 0 0 1]\n"
-                 "doffs=30\nbaseline=176.252\nwidth=8\nheight=6\nndisp=64\n")
+        fh.write(
+            "cam0=[1000 0 300; 0 1000 200; 0 0 1]\ncam1=[1000 0 330; 0 1000 200; 0 0 1]\n"
+            "doffs=30\nbaseline=176.252\nwidth=8\nheight=6\nndisp=64\n"
+        )
     if with_gt:
         _pfm(os.path.join(d, "disp0GT.pfm"), 33.0, inf_at=(slice(0, 1), slice(None)))
         m = np.full((H, W), 255)

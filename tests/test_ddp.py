@@ -25,22 +25,52 @@ SCRIPT = textwrap.dedent("""
 @pytest.mark.slow
 def test_two_process_gloo_run_keeps_parameters_in_sync(tmp_path):
     import torch
+
     from ghoststereo.models import load_model
-    from ghoststereo.train import _build_model, _state_sha256, TrainConfig
+    from ghoststereo.train import TrainConfig, _build_model, _state_sha256
 
     script = tmp_path / "run_train.py"
     script.write_text(SCRIPT)
     out = tmp_path / "out"
     out.mkdir()
-    cfg = dict(dataset="synthetic", synthetic_length=8, synthetic_size=[96, 160], crop=[64, 96], batch_size=2,
-               max_disp=64, val_length=2, max_steps=3, seed=0, progress=False, threads=1,
-               checkpoint_dir=str(tmp_path / "ckpt"), milestones=[2], milestone_unit="step")
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=os.pathsep.join(
-        [os.path.dirname(os.path.dirname(os.path.abspath(__file__)))] + sys.path))
+    cfg = dict(
+        dataset="synthetic",
+        synthetic_length=8,
+        synthetic_size=[96, 160],
+        crop=[64, 96],
+        batch_size=2,
+        max_disp=64,
+        val_length=2,
+        max_steps=3,
+        seed=0,
+        progress=False,
+        threads=1,
+        checkpoint_dir=str(tmp_path / "ckpt"),
+        milestones=[2],
+        milestone_unit="step",
+    )
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.dirname(os.path.abspath(__file__)))] + sys.path),
+    )
     proc = subprocess.run(
-        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         str(script), json.dumps(cfg), str(out)],
-        env=env, capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            str(script),
+            json.dumps(cfg),
+            str(out),
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
 
     r0 = json.loads((out / "rank0.json").read_text())

@@ -53,8 +53,16 @@ def test_demo_cli_writes_pictures_and_scores(tmp_path, capsys, monkeypatch):
     assert not np.isfinite(res["sgbm"]["epe_px"])  # missing estimates make EPE infinite, by the metrics contract
     assert res["sgbm_filled"]["bad2.0_percent"] < res["sgbm"]["bad2.0_percent"] < 35
     assert res["sgbm"]["bad2.0_estimated_percent"] < 15
-    for name in ("panel.png", "ghoststereo_color.png", "ghoststereo_error.png", "sgbm_color.png",
-                 "sgbm_error.png", "sgbm_filled_color.png", "sgbm_filled_error.png", "gt_color.png"):
+    for name in (
+        "panel.png",
+        "ghoststereo_color.png",
+        "ghoststereo_error.png",
+        "sgbm_color.png",
+        "sgbm_error.png",
+        "sgbm_filled_color.png",
+        "sgbm_filled_error.png",
+        "gt_color.png",
+    ):
         with Image.open(out / name) as im:
             assert im.mode == "RGB"
             if name != "panel.png":
@@ -111,16 +119,36 @@ def test_predict_with_the_demos_flags_reproduces_its_sgbm_rows_bit_for_bit(tmp_p
     captured = capsys.readouterr()
     assert rc == 0, captured.err
     res = json.loads(captured.out)["results"]
-    assert res["sgbm"]["predict_flags"] == ["--method", "sgbm", "--max-disp", "32", "--sgbm-block", "5",
-                                            "--sgbm-mode", "3way", "--sgbm-p2", "3000"]
+    assert res["sgbm"]["predict_flags"] == [
+        "--method",
+        "sgbm",
+        "--max-disp",
+        "32",
+        "--sgbm-block",
+        "5",
+        "--sgbm-mode",
+        "3way",
+        "--sgbm-p2",
+        "3000",
+    ]
     assert res["sgbm_filled"]["predict_flags"] == res["sgbm"]["predict_flags"] + ["--fill-holes"]
     assert "the SGBM rows again: ghoststereo predict" in captured.err
     left, right = demo.load_motorcycle(256)[:2]
     np.testing.assert_array_equal(io.read_image(out / "left.png"), left)
     np.testing.assert_array_equal(io.read_image(out / "right.png"), right)
     for row in ("sgbm", "sgbm_filled"):
-        rc = cli.main(["predict", str(out / "left.png"), str(out / "right.png"), "-o", str(tmp_path / row),
-                       "--format", "pfm", *res[row]["predict_flags"]])
+        rc = cli.main(
+            [
+                "predict",
+                str(out / "left.png"),
+                str(out / "right.png"),
+                "-o",
+                str(tmp_path / row),
+                "--format",
+                "pfm",
+                *res[row]["predict_flags"],
+            ]
+        )
         assert rc == 0, capsys.readouterr().err
         mine, demos = io.read_pfm(tmp_path / row / "left.pfm"), io.read_pfm(out / f"{row}.pfm")
         assert mine.tobytes() == demos.tobytes()

@@ -44,19 +44,19 @@ class LookupPredictor:
 def _case():
     """Two images. a: 30 valid px, EPE 34/30, D1 8/30. b: 31 valid px under gt < 192, EPE 36/31, D1 2/31."""
     gt_a = np.full((H, W), 10.0, np.float32)
-    gt_a[0, 0] = np.inf          # unknown
-    gt_a[0, 1] = 0.0             # unknown
+    gt_a[0, 0] = np.inf  # unknown
+    gt_a[0, 1] = 0.0  # unknown
     pred_a = np.full((H, W), 10.0, np.float32)
-    pred_a[0, :2] = 99.0         # on unknown pixels: never scored
-    pred_a[1, :] = 14.0          # 8 px, error 4: > 3 px and > 5 % of 10 -> D1 errors, bad-3 errors
-    pred_a[2, 0] = 12.0          # error 2: bad-1 only
+    pred_a[0, :2] = 99.0  # on unknown pixels: never scored
+    pred_a[1, :] = 14.0  # 8 px, error 4: > 3 px and > 5 % of 10 -> D1 errors, bad-3 errors
+    pred_a[2, 0] = 12.0  # error 2: bad-1 only
 
     gt_b = np.full((H, W), 100.0, np.float32)
-    gt_b[3, 7] = 195.0           # outside 0 < gt < 192 (the SceneFlow rule), inside KITTI's no-bound rule
+    gt_b[3, 7] = 195.0  # outside 0 < gt < 192 (the SceneFlow rule), inside KITTI's no-bound rule
     pred_b = np.full((H, W), 100.0, np.float32)
-    pred_b[0, :4] = 104.0        # error 4: > 3 px but < 5 % of 100 -> not D1, but bad-3
-    pred_b[1, :2] = 110.0        # error 10: D1
-    pred_b[3, 7] = 0.0           # error 195 if counted
+    pred_b[0, :4] = 104.0  # error 4: > 3 px but < 5 % of 100 -> not D1, but bad-3
+    pred_b[1, :2] = 110.0  # error 10: D1
+    pred_b[3, 7] = 0.0  # error 195 if counted
     return {1: pred_a, 2: pred_b}, {1: gt_a, 2: gt_b}
 
 
@@ -75,8 +75,9 @@ def test_folder_per_image_hand_values(tmp_path):
     ds = build_dataset("folder", str(tmp_path / "tree"))
     proto = metrics.get_protocol("folder")  # SceneFlow rule: 0 < gt < 192, all pixels, per-image mean
     csv_path = tmp_path / "rows.csv"
-    res = evaluate(predictor, ds, proto, save_predictions=str(tmp_path / "pred"), save_format="pfm",
-                   csv_path=str(csv_path))
+    res = evaluate(
+        predictor, ds, proto, save_predictions=str(tmp_path / "pred"), save_format="pfm", csv_path=str(csv_path)
+    )
     a, b = res.rows
     assert (a["name"], b["name"]) == ("a", "b")
     assert (a["pixels"], b["pixels"]) == (30, 31)
@@ -115,9 +116,9 @@ def test_confidence_rows_score_only_the_confident_pixels(tmp_path):
     _folder_tree(tmp_path / "tree")
     preds, _ = _case()
     conf_a = np.full((H, W), 0.9, np.float32)
-    conf_a[1, :] = 0.2          # the 8 D1 errors of image a
+    conf_a[1, :] = 0.2  # the 8 D1 errors of image a
     conf_b = np.full((H, W), 0.9, np.float32)
-    conf_b[1, :2] = 0.4         # the two error-10 pixels of b
+    conf_b[1, :2] = 0.4  # the two error-10 pixels of b
     model = ConfidentLookup(preds, {1: conf_a, 2: conf_b})
     ds = build_dataset("folder", str(tmp_path / "tree"))
     proto = metrics.get_protocol("folder")
@@ -197,21 +198,20 @@ def test_kitti_pooled_d1_and_submission_folder(tmp_path):
         assert valid.sum() == np.count_nonzero(np.round(preds[key] * 256) > 0)
 
 
-
 def test_kitti2012_out_noc_per_image_and_submission_layout(tmp_path):
     # KITTI 2012 devkit: |error| > 3 px with no 5 % rule, over disp_noc, each image's rate then the
     # mean over images; the submission holds the PNGs at its top level.
     sub = tmp_path / "kitti12" / "training"
     gt_a = np.full((H, W), 10.0, np.float32)
     noc_a = gt_a.copy()
-    noc_a[:, 7] = 0.0                      # last column occluded: outside Out-Noc
+    noc_a[:, 7] = 0.0  # last column occluded: outside Out-Noc
     pred_a = gt_a.copy()
-    pred_a[1, :4] = 13.5                   # 4 noc px, error 3.5
-    pred_a[:, 7] = 60.0                    # occluded, never scored
+    pred_a[1, :4] = 13.5  # 4 noc px, error 3.5
+    pred_a[:, 7] = 60.0  # occluded, never scored
     gt_b = np.full((H, W), 100.0, np.float32)
     pred_b = gt_b.copy()
-    pred_b[0, :] = 104.0                   # 8 px, error 4 (4 % of gt: not a D1 error, a bad-3 error)
-    pred_b[2, :2] = 103.0                  # error exactly 3: not > 3
+    pred_b[0, :] = 104.0  # 8 px, error 4 (4 % of gt: not a D1 error, a bad-3 error)
+    pred_b[2, :2] = 103.0  # error exactly 3: not > 3
     for key, frame, gt, noc in ((1, "000000_10", gt_a, noc_a), (2, "000001_10", gt_b, gt_b)):
         for folder in ("colored_0", "colored_1"):
             _png(str(sub / folder / f"{frame}.png"), _image(key))
@@ -222,12 +222,12 @@ def test_kitti2012_out_noc_per_image_and_submission_layout(tmp_path):
     proto = metrics.get_protocol("kitti12")
     assert proto.primary == "bad3.0" and proto.pixels == "noc" and proto.averaging == "per_image"
     out = tmp_path / "submission"
-    res = evaluate(LookupPredictor({1: pred_a, 2: pred_b}), ds, proto, save_predictions=str(out),
-                   save_format="kitti12")
+    res = evaluate(LookupPredictor({1: pred_a, 2: pred_b}), ds, proto, save_predictions=str(out), save_format="kitti12")
     assert [r["pixels"] for r in res.rows] == [28, 32]
     assert res.summary["bad3.0"] == pytest.approx(100 * (4 / 28 + 8 / 32) / 2)
     assert metrics.get_protocol("kitti2012").primary == "bad3.0"
     assert (out / "000000_10.png").is_file() and (out / "000001_10.png").is_file() and not (out / "disp_0").exists()
+
 
 def _middlebury_tree(root):
     """MiddEval3/trainingH/Scene with a noc mask that hides the large errors."""
@@ -240,8 +240,10 @@ def _middlebury_tree(root):
     noc[1, :4] = 128  # occluded: 4 of the 8 pixels with error 4
     _png(os.path.join(d, "mask0nocc.png"), noc)
     with open(os.path.join(d, "calib.txt"), "w") as f:
-        f.write("cam0=[100 0 4; 0 100 2; 0 0 1]\ncam1=[100 0 4; 0 100 2; 0 0 1]\ndoffs=0\nbaseline=100\n"
-                f"width={W}\nheight={H}\nndisp=16\n")
+        f.write(
+            "cam0=[100 0 4; 0 100 2; 0 0 1]\ncam1=[100 0 4; 0 100 2; 0 0 1]\ndoffs=0\nbaseline=100\n"
+            f"width={W}\nheight={H}\nndisp=16\n"
+        )
     return LookupPredictor(preds)
 
 
@@ -249,8 +251,9 @@ def test_middlebury_noc_bad2_and_pfm_layout(tmp_path):
     predictor = _middlebury_tree(tmp_path / "mb")
     ds = build_dataset("middlebury", str(tmp_path / "mb"), resolution="H")
     proto = metrics.get_protocol("middlebury")  # bad-2.0, non-occluded, half resolution
-    res = evaluate(predictor, ds, proto, save_predictions=str(tmp_path / "out"), save_format="middlebury",
-                   method="Test")
+    res = evaluate(
+        predictor, ds, proto, save_predictions=str(tmp_path / "out"), save_format="middlebury", method="Test"
+    )
     # 30 known px, 4 occluded -> 26 scored; errors > 2 px: the 4 visible pixels with error 4 (error 2 is not > 2)
     row = res.rows[0]
     assert row["pixels"] == 26
@@ -279,8 +282,21 @@ def test_halve_resolution_by_hand():
 def test_synthetic_max_disp_is_separate_from_the_scoring_bound():
     from ghoststereo.evaluate import _build_eval_set, build_parser
 
-    args = build_parser().parse_args(["--dataset", "synthetic", "--max-disp", "8", "--synthetic-max-disp", "24",
-                                      "--limit", "2", "--size", "32", "64"])
+    args = build_parser().parse_args(
+        [
+            "--dataset",
+            "synthetic",
+            "--max-disp",
+            "8",
+            "--synthetic-max-disp",
+            "24",
+            "--limit",
+            "2",
+            "--size",
+            "32",
+            "64",
+        ]
+    )
     ds = _build_eval_set(args)
     gt = np.concatenate([np.asarray(ds[i]["disp"])[np.asarray(ds[i]["valid"])] for i in range(2)])
     assert gt.max() > 8 and gt.max() <= 24  # the scenes use the generator's range, not the mask bound
@@ -326,9 +342,27 @@ def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys, monkeypatc
     ckpt = tmp_path / "model.safetensors"
     save_model(GhostStereo(GhostStereoConfig(max_disp=64)), str(ckpt))
 
-    rc = main(["--dataset", "folder", "--root", str(root), "--checkpoint", str(ckpt), "--csv",
-               str(tmp_path / "r.csv"), "--save-predictions", str(tmp_path / "pred"), "--threads", "1",
-               "--limit", "1", "--warmup", "0", "--no-progress"])
+    rc = main(
+        [
+            "--dataset",
+            "folder",
+            "--root",
+            str(root),
+            "--checkpoint",
+            str(ckpt),
+            "--csv",
+            str(tmp_path / "r.csv"),
+            "--save-predictions",
+            str(tmp_path / "pred"),
+            "--threads",
+            "1",
+            "--limit",
+            "1",
+            "--warmup",
+            "0",
+            "--no-progress",
+        ]
+    )
     out = capsys.readouterr()
     assert rc == 0
     assert "protocol: folder: pixels=all, mask 0 < gt < 192" in out.out
@@ -341,8 +375,26 @@ def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys, monkeypatc
     assert pred.shape == (64, 96) and np.isfinite(pred).all()
     assert float(rows[0]["epe"]) == pytest.approx(float(np.abs(pred - 4.0).mean()), rel=1e-5)
 
-    rc = main(["--dataset", "folder", "--root", str(root), "--checkpoint", str(ckpt), "--limit", "1", "--warmup",
-               "0", "--no-progress", "--threads", "1", "--confidence", "0", "0.99"])
+    rc = main(
+        [
+            "--dataset",
+            "folder",
+            "--root",
+            str(root),
+            "--checkpoint",
+            str(ckpt),
+            "--limit",
+            "1",
+            "--warmup",
+            "0",
+            "--no-progress",
+            "--threads",
+            "1",
+            "--confidence",
+            "0",
+            "0.99",
+        ]
+    )
     out = capsys.readouterr()
     assert rc == 0 and "by confidence" in out.out
     rows = out.out.splitlines()
@@ -350,8 +402,9 @@ def test_main_with_checkpoint_and_untrained_warning(tmp_path, capsys, monkeypatc
     summary_values = rows[rows.index(next(l for l in rows if l.startswith("summary"))) + 2].split()
     assert at_zero.split()[2:-1] == summary_values  # C = 0 keeps every pixel: the summary again
 
-    rc = main(["--dataset", "folder", "--root", str(root), "--limit", "1", "--warmup", "0", "--no-progress",
-               "--threads", "1"])
+    rc = main(
+        ["--dataset", "folder", "--root", str(root), "--limit", "1", "--warmup", "0", "--no-progress", "--threads", "1"]
+    )
     out = capsys.readouterr()
     assert rc == 0 and "UNTRAINED" in out.err
     with pytest.raises((ValueError, FileNotFoundError), match="missing"):
@@ -365,8 +418,13 @@ def test_kitti_test_split_writes_a_submission_without_scoring(tmp_path):
         for folder in ("image_2", "image_3"):
             _png(str(sub / folder / f"{frame}.png"), _image(key))
     ds = build_dataset("kitti15", str(tmp_path / "kitti"), split="test")
-    res = evaluate(LookupPredictor(preds), ds, metrics.get_protocol("kitti15"),
-                   save_predictions=str(tmp_path / "sub"), save_format="kitti")
+    res = evaluate(
+        LookupPredictor(preds),
+        ds,
+        metrics.get_protocol("kitti15"),
+        save_predictions=str(tmp_path / "sub"),
+        save_format="kitti",
+    )
     assert [r["pixels"] for r in res.rows] == [0, 0] and res.summary["images"] == 0
     assert all(math.isnan(r["d1"]) for r in res.rows)
     disp, valid = read_kitti_disparity(tmp_path / "sub" / "disp_0" / "000001_10.png")
@@ -389,9 +447,26 @@ def test_method_sgbm_scores_sgbm_with_the_same_protocol_and_fills_holes(tmp_path
     assert 0 < np.isinf(raw).mean() < 0.5  # holes to fill
     for extra, expected in (([], raw), (["--fill-holes"], classical.fill_holes(raw))):
         out = tmp_path / ("filled" if extra else "raw")
-        rc = main(["--dataset", "folder", "--root", str(root), "--method", "sgbm", "--search-max-disp", "32",
-                   "--save-predictions", str(out), "--csv", str(out / "r.csv"), "--warmup", "0", "--no-progress",
-                   *extra])
+        rc = main(
+            [
+                "--dataset",
+                "folder",
+                "--root",
+                str(root),
+                "--method",
+                "sgbm",
+                "--search-max-disp",
+                "32",
+                "--save-predictions",
+                str(out),
+                "--csv",
+                str(out / "r.csv"),
+                "--warmup",
+                "0",
+                "--no-progress",
+                *extra,
+            ]
+        )
         captured = capsys.readouterr()
         assert rc == 0, captured.err
         assert "UNTRAINED" not in captured.err and "SGBM (3way, block 5): numDisparities 32" in captured.err

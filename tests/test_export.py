@@ -30,8 +30,12 @@ def test_export_argument_errors(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_onnx_export_is_lean_dynamic_and_self_describing(tmp_path, capsys):
-    onnx = pytest.importorskip("onnx", reason="the ONNX exporter needs the 'onnx' package (not a ghoststereo dependency)")
-    ort = pytest.importorskip("onnxruntime", reason="the parity check needs 'onnxruntime' (not a ghoststereo dependency)")
+    onnx = pytest.importorskip(
+        "onnx", reason="the ONNX exporter needs the 'onnx' package (not a ghoststereo dependency)"
+    )
+    ort = pytest.importorskip(
+        "onnxruntime", reason="the parity check needs 'onnxruntime' (not a ghoststereo dependency)"
+    )
     import hashlib
     from pathlib import Path
 
@@ -40,8 +44,21 @@ def test_onnx_export_is_lean_dynamic_and_self_describing(tmp_path, capsys):
     before = torch.get_num_threads()
     torch.set_num_threads(1)  # a small graph: one thread is quicker than two on a shared CPU
     try:
-        rc = cli.main(["export", "--onnx", str(path), "--height", str(H), "--width", str(W), "--max-disp",
-                       str(2 * MAX_DISP), "--checkpoint", str(weights)])
+        rc = cli.main(
+            [
+                "export",
+                "--onnx",
+                str(path),
+                "--height",
+                str(H),
+                "--width",
+                str(W),
+                "--max-disp",
+                str(2 * MAX_DISP),
+                "--checkpoint",
+                str(weights),
+            ]
+        )
         assert rc == 0, capsys.readouterr().err
         onnx.checker.check_model(str(path))
         graph = onnx.load(str(path)).graph
@@ -80,6 +97,9 @@ def test_onnx_export_is_lean_dynamic_and_self_describing(tmp_path, capsys):
             assert diff < 1e-3
         fused = predict.build_model(str(weights), 2 * MAX_DISP, "cpu", warn=lambda s: None)
         with torch.inference_mode():  # the default (fused) path gives the same disparity
-            assert float((fused(torch.from_numpy(left), torch.from_numpy(right)) - torch.from_numpy(want)).abs().max()) < 1e-3
+            assert (
+                float((fused(torch.from_numpy(left), torch.from_numpy(right)) - torch.from_numpy(want)).abs().max())
+                < 1e-3
+            )
     finally:
         torch.set_num_threads(before)

@@ -26,9 +26,13 @@ from ghoststereo.models import loading  # noqa: E402
 SECONDS_PER_INPUT = 2.0  # on a contended 2-core CI machine; every input here decodes in milliseconds
 PEAK_GROWTH_MIB = 256  # no input may take the process's high-water mark up by more than this
 
-FUZZ = settings(max_examples=120, deadline=None, derandomize=True, database=None,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
-                                       HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=120,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture, HealthCheck.data_too_large],
+)
 
 
 def _peak_mib() -> float:
@@ -80,7 +84,7 @@ def _mutate(data: bytes, draw) -> bytes:
         data[i:i] = draw(st.binary(min_size=1, max_size=16))
     elif kind == "big_int" and len(data) >= 8:
         i = draw(st.integers(0, min(len(data), 64) - 4))
-        data[i:i + 4] = struct.pack(draw(st.sampled_from(["<I", ">I"])), draw(st.integers(2 ** 16, 2 ** 32 - 1)))
+        data[i : i + 4] = struct.pack(draw(st.sampled_from(["<I", ">I"])), draw(st.integers(2**16, 2**32 - 1)))
     return bytes(data)
 
 
@@ -90,12 +94,12 @@ def _mutate(data: bytes, draw) -> bytes:
 @st.composite
 def pfm_files(draw):
     magic = draw(st.sampled_from([b"Pf", b"PF", b"pf", b"P6", b""]))
-    w = draw(st.one_of(st.integers(1, 6), st.integers(-3, 0), st.integers(2 ** 20, 2 ** 40)))
-    h = draw(st.one_of(st.integers(1, 6), st.integers(-3, 0), st.integers(2 ** 20, 2 ** 40)))
+    w = draw(st.one_of(st.integers(1, 6), st.integers(-3, 0), st.integers(2**20, 2**40)))
+    h = draw(st.one_of(st.integers(1, 6), st.integers(-3, 0), st.integers(2**20, 2**40)))
     scale = draw(st.sampled_from([b"-1.0", b"1", b"0", b"nan", b"-inf", b"x", b"1e400"]))
     sep = draw(st.sampled_from([b"\n", b"\r\n", b" ", b"\n# comment\n"]))
     channels = 3 if magic == b"PF" else 1
-    n = max(w, 0) * max(h, 0) * channels if max(w, h) < 2 ** 20 else draw(st.integers(0, 8))
+    n = max(w, 0) * max(h, 0) * channels if max(w, h) < 2**20 else draw(st.integers(0, 8))
     extra = draw(st.integers(-4, 4))
     payload = draw(st.binary(min_size=max(0, 4 * n + extra), max_size=max(0, 4 * n + extra)))
     return magic + sep + str(w).encode() + b" " + str(h).encode() + sep + scale + b"\n" + payload, (w, h, channels)
@@ -161,8 +165,18 @@ def test_fuzz_read_image(tmp_path, bounded, case):
 
 
 def _tiff(width, height, rows, strip_bytes, bits, sample_format, spp, compression):
-    entries = [(256, 4, width), (257, 4, height), (258, 3, bits), (259, 3, compression), (262, 3, 1 if spp == 1 else 2),
-               (273, 4, 0), (277, 3, spp), (278, 4, rows), (279, 4, strip_bytes), (339, 3, sample_format)]
+    entries = [
+        (256, 4, width),
+        (257, 4, height),
+        (258, 3, bits),
+        (259, 3, compression),
+        (262, 3, 1 if spp == 1 else 2),
+        (273, 4, 0),
+        (277, 3, spp),
+        (278, 4, rows),
+        (279, 4, strip_bytes),
+        (339, 3, sample_format),
+    ]
     off = 8 + 2 + 12 * len(entries) + 4
     out = b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", len(entries))
     for tag, typ, value in entries:
@@ -172,10 +186,16 @@ def _tiff(width, height, rows, strip_bytes, bits, sample_format, spp, compressio
 
 
 @FUZZ
-@given(w=st.one_of(st.integers(1, 8), st.integers(2 ** 10, 2 ** 24)), h=st.one_of(st.integers(1, 8),
-       st.integers(2 ** 10, 2 ** 24)), rows=st.integers(1, 2 ** 24), strip=st.integers(0, 4096),
-       bits=st.sampled_from([1, 8, 16, 32]), fmt=st.sampled_from([1, 2, 3]), spp=st.sampled_from([1, 3]),
-       compression=st.sampled_from([1, 5, 8, 32773]))
+@given(
+    w=st.one_of(st.integers(1, 8), st.integers(2**10, 2**24)),
+    h=st.one_of(st.integers(1, 8), st.integers(2**10, 2**24)),
+    rows=st.integers(1, 2**24),
+    strip=st.integers(0, 4096),
+    bits=st.sampled_from([1, 8, 16, 32]),
+    fmt=st.sampled_from([1, 2, 3]),
+    spp=st.sampled_from([1, 3]),
+    compression=st.sampled_from([1, 5, 8, 32773]),
+)
 def test_fuzz_tiff_headers(tmp_path, bounded, w, h, rows, strip, bits, fmt, spp, compression):
     out = bounded(io.read_image, _write(tmp_path, "t.tif", _tiff(w, h, rows, strip, bits, fmt, spp, compression)))
     if isinstance(out, np.ndarray):
@@ -191,10 +211,13 @@ def _png(width, height, depth, colour, idat: bytes) -> bytes:
 
 
 @FUZZ
-@given(w=st.one_of(st.integers(1, 16), st.integers(2 ** 12, 2 ** 31 - 1)),
-       h=st.one_of(st.integers(1, 16), st.integers(2 ** 12, 2 ** 31 - 1)),
-       depth=st.sampled_from([1, 8, 16]), colour=st.sampled_from([0, 2, 4, 6]),
-       fill=st.integers(0, 4096))
+@given(
+    w=st.one_of(st.integers(1, 16), st.integers(2**12, 2**31 - 1)),
+    h=st.one_of(st.integers(1, 16), st.integers(2**12, 2**31 - 1)),
+    depth=st.sampled_from([1, 8, 16]),
+    colour=st.sampled_from([0, 2, 4, 6]),
+    fill=st.integers(0, 4096),
+)
 def test_fuzz_png_headers_and_kitti(tmp_path, bounded, w, h, depth, colour, fill):
     data = _png(w, h, depth, colour, zlib.compress(bytes(fill)))
     p = _write(tmp_path, "d.png", data)
@@ -230,9 +253,12 @@ def test_fuzz_read_kitti_disparity(tmp_path, bounded, case):
 
 
 @FUZZ
-@given(shape=st.lists(st.integers(0, 2 ** 40), min_size=0, max_size=3), descr=st.sampled_from(["<f4", "<f8", "|O",
-       "<i2", "<c8", "V8", "<U4"]), body=st.integers(0, 512), version=st.sampled_from([b"\x01\x00", b"\x02\x00",
-       b"\x03\x00", b"\x09\x00"]))
+@given(
+    shape=st.lists(st.integers(0, 2**40), min_size=0, max_size=3),
+    descr=st.sampled_from(["<f4", "<f8", "|O", "<i2", "<c8", "V8", "<U4"]),
+    body=st.integers(0, 512),
+    version=st.sampled_from([b"\x01\x00", b"\x02\x00", b"\x03\x00", b"\x09\x00"]),
+)
 def test_fuzz_read_npy_headers(tmp_path, bounded, shape, descr, body, version):
     header = repr({"descr": descr, "fortran_order": False, "shape": tuple(shape)}).encode().ljust(117) + b"\n"
     size = struct.pack("<H", len(header)) if version == b"\x01\x00" else struct.pack("<I", len(header))
@@ -244,15 +270,19 @@ def test_fuzz_read_npy_headers(tmp_path, bounded, shape, descr, body, version):
 
 # ---- calibration ----------------------------------------------------------------------------------
 
-_NUM = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32).map(repr), st.integers(-5, 5000).map(str),
-                 st.sampled_from(["", "x", "1e999", "--1", "[", "]", ";"]))
+_NUM = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=32).map(repr),
+    st.integers(-5, 5000).map(str),
+    st.sampled_from(["", "x", "1e999", "--1", "[", "]", ";"]),
+)
 
 
 @st.composite
 def middlebury_texts(draw):
     lines = []
-    for key in draw(st.lists(st.sampled_from(["cam0", "cam1", "doffs", "baseline", "width", "ndisp", "vmin", "junk"]),
-                             max_size=8)):
+    for key in draw(
+        st.lists(st.sampled_from(["cam0", "cam1", "doffs", "baseline", "width", "ndisp", "vmin", "junk"]), max_size=8)
+    ):
         if key in ("cam0", "cam1"):
             rows = draw(st.integers(1, 4))
             cols = draw(st.integers(1, 4))
@@ -286,8 +316,7 @@ def test_fuzz_read_calib(tmp_path, bounded, data):
 @st.composite
 def kitti_texts(draw):
     lines = []
-    for key in draw(st.lists(st.sampled_from(["P2", "P3", "P_rect_02", "P_rect_03", "calib_time", "R0"]),
-                             max_size=6)):
+    for key in draw(st.lists(st.sampled_from(["P2", "P3", "P_rect_02", "P_rect_03", "calib_time", "R0"]), max_size=6)):
         n = draw(st.sampled_from([12, 12, 9, 3, 0]))
         lines.append(f"{key}: " + " ".join(draw(_NUM) for _ in range(n)))
     return "\n".join(lines).encode(draw(st.sampled_from(["utf-8", "utf-16", "utf-16-be"])))
@@ -304,15 +333,37 @@ def test_fuzz_read_kitti_calib(tmp_path, bounded, data):
 # ---- checkpoints ----------------------------------------------------------------------------------
 
 
-_CONFIG_VALUES = st.one_of(st.integers(-2, 2 ** 40), st.floats(allow_nan=True, allow_infinity=True),
-                           st.booleans(), st.none(), st.text(max_size=4),
-                           st.lists(st.integers(-1, 2 ** 20), max_size=4))
+_CONFIG_VALUES = st.one_of(
+    st.integers(-2, 2**40),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.booleans(),
+    st.none(),
+    st.text(max_size=4),
+    st.lists(st.integers(-1, 2**20), max_size=4),
+)
 
 
 @FUZZ
-@given(changes=st.dictionaries(st.sampled_from(["max_disp", "groups", "k", "cva_channels", "ghost3d_dw_size",
-                                                "cva_down_expansion", "cva_up_expansion", "variant", "se3d", "extra"]),
-                               _CONFIG_VALUES, max_size=3))
+@given(
+    changes=st.dictionaries(
+        st.sampled_from(
+            [
+                "max_disp",
+                "groups",
+                "k",
+                "cva_channels",
+                "ghost3d_dw_size",
+                "cva_down_expansion",
+                "cva_up_expansion",
+                "variant",
+                "se3d",
+                "extra",
+            ]
+        ),
+        _CONFIG_VALUES,
+        max_size=3,
+    )
+)
 def test_fuzz_config_validation(bounded, changes):
     from ghoststereo.models import GhostStereoConfig
 
@@ -335,11 +386,16 @@ def model_file(tmp_path_factory):
     save_model(GhostStereo(GhostStereoConfig(max_disp=32, cva_channels=(8, 8, 8))), p)
     raw = p.read_bytes()
     n = struct.unpack("<Q", raw[:8])[0]
-    return json.loads(raw[8:8 + n]), raw[8 + n:]
+    return json.loads(raw[8 : 8 + n]), raw[8 + n :]
 
 
-@settings(max_examples=40, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 @given(data=st.data())
 def test_fuzz_safetensors_headers(tmp_path, bounded, model_file, data):
     header, body = model_file
@@ -353,7 +409,7 @@ def test_fuzz_safetensors_headers(tmp_path, bounded, model_file, data):
         if what == "dtype":
             header[key]["dtype"] = data.draw(st.sampled_from(["F16", "I16", "I32", "F32", "BF16", "U8", "BOOL", "F64"]))
         elif what == "shape":
-            header[key]["shape"] = data.draw(st.lists(st.integers(0, 2 ** 31), max_size=5))
+            header[key]["shape"] = data.draw(st.lists(st.integers(0, 2**31), max_size=5))
         elif what == "offsets":
             a = data.draw(st.integers(0, len(body) + 64))
             header[key]["data_offsets"] = [a, data.draw(st.integers(0, len(body) + 64))]
@@ -370,8 +426,13 @@ def test_fuzz_safetensors_headers(tmp_path, bounded, model_file, data):
         assert all(bool(torch.isfinite(t).all()) for t in out.state_dict().values() if t.is_floating_point())
 
 
-@settings(max_examples=40, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=40,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 @given(data=st.binary(max_size=512), kind=st.sampled_from(["pt", "safetensors"]))
 def test_fuzz_checkpoint_raw_bytes(tmp_path, bounded, data, kind):
     bounded(loading.load, _write(tmp_path, f"c.{kind}", data), allowed=(loading.CheckpointError,))

@@ -23,14 +23,16 @@ def test_depth_formula_by_hand():
         geometry.disparity_to_depth(d, 0, 1)
 
 
-
-@pytest.mark.parametrize("field, value", [("cx", float("nan")), ("cy", float("inf")), ("doffs", float("nan")),
-                                          ("fy", 0.0), ("fy", float("nan"))])
+@pytest.mark.parametrize(
+    "field, value",
+    [("cx", float("nan")), ("cy", float("inf")), ("doffs", float("nan")), ("fy", 0.0), ("fy", float("nan"))],
+)
 def test_calibration_refuses_non_finite_or_zero_fields(field, value):
     fields = dict(fx=100.0, baseline=0.5, cx=10.0, cy=8.0)
     Calibration(**fields)
     with pytest.raises(ValueError, match=f"^{field}: expected"):
         Calibration(**{**fields, field: value})
+
 
 def test_points_by_hand_and_dropping_rules():
     calib = Calibration(fx=100.0, baseline=0.5, cx=1.0, cy=0.5, doffs=0.0, unit="m")
@@ -58,7 +60,14 @@ def _parse_binary_ply_by_hand(path):
     assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
     n = int([l for l in lines if l.startswith("element vertex")][0].split()[-1])
     props = [l.split()[1:] for l in lines if l.startswith("property")]
-    assert props == [["float", "x"], ["float", "y"], ["float", "z"], ["uchar", "red"], ["uchar", "green"], ["uchar", "blue"]]
+    assert props == [
+        ["float", "x"],
+        ["float", "y"],
+        ["float", "z"],
+        ["uchar", "red"],
+        ["uchar", "green"],
+        ["uchar", "blue"],
+    ]
     assert len(body) == n * 15
     return [struct.unpack_from("<fffBBB", body, 15 * i) for i in range(n)]
 
@@ -134,7 +143,13 @@ def test_calibration_is_built_from_the_io_derived_keys(tmp_path):
     keys = io.read_kitti_calib(tmp_path / "k.txt")
     k = geometry.load_calibration(tmp_path / "k.txt")
     assert (k.fx, k.fy, k.cx, k.cy, k.baseline, k.doffs) == (
-        keys["f"], keys["fy"], keys["cx"], keys["cy"], keys["baseline"], keys["doffs"])
+        keys["f"],
+        keys["fy"],
+        keys["cx"],
+        keys["cy"],
+        keys["baseline"],
+        keys["doffs"],
+    )
     assert k.baseline == pytest.approx(44.85728 / 721.5377 + 339.5242 / 730.0, rel=1e-12)
     assert geometry.calibration_from_kitti(keys) == k
     assert geometry.calibration_from_kitti({key: str(v) for key, v in keys.items() if key in ("P2", "P3")}) == k
@@ -149,8 +164,11 @@ def test_calibration_is_built_from_the_io_derived_keys(tmp_path):
     m = geometry.load_calibration(tmp_path / "calib.txt")
     assert (m.fx, m.cx, m.cy, m.doffs, m.baseline) == (mk["f"], mk["cx"], mk["cy"], mk["doffs"], mk["baseline"])
     assert m.doffs == pytest.approx(1307.839 - 1176.728)
-    text = {"cam0": "[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]",
-            "cam1": "[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]", "baseline": "193.001"}
+    text = {
+        "cam0": "[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]",
+        "cam1": "[3997.684 0 1307.839; 0 3997.684 1011.728; 0 0 1]",
+        "baseline": "193.001",
+    }
     assert geometry.calibration_from_middlebury(text) == m
     assert geometry.calibration_from_middlebury({**text, "doffs": 5}).doffs == 5.0
     assert geometry.calibration_from_middlebury({"cam0": text["cam0"], "baseline": 1.0}).doffs == 0.0
@@ -169,8 +187,24 @@ def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
     Image.fromarray(base[:, 6:]).save(tmp_path / "l.png")
     Image.fromarray(base[:, :-6]).save(tmp_path / "r.png")
     (tmp_path / "calib.txt").write_text(MIDDLEBURY)
-    rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "o"),
-                   "--method", "sgbm", "--max-disp", "32", "--format", "npy", "--calib", str(tmp_path / "calib.txt"), "--ply"])
+    rc = cli.main(
+        [
+            "predict",
+            str(tmp_path / "l.png"),
+            str(tmp_path / "r.png"),
+            "-o",
+            str(tmp_path / "o"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "32",
+            "--format",
+            "npy",
+            "--calib",
+            str(tmp_path / "calib.txt"),
+            "--ply",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     disp = np.load(tmp_path / "o" / "l.npy")
     pts, cols = geometry.read_ply(tmp_path / "o" / "l.ply")
@@ -178,13 +212,33 @@ def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
     keep = np.isfinite(disp) & (disp + 131.111 > 0) & (xs - disp >= 0)
     assert len(pts) == keep.sum() > 0
     np.testing.assert_allclose(np.sort(pts[:, 2]), np.sort(3997.684 * 193.001 / (disp[keep] + 131.111)), rtol=1e-5)
-    rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "-o", str(tmp_path / "f"),
-                   "--method", "sgbm", "--max-disp", "32", "--format", "npy", "--focal", "500", "--baseline", "0.1",
-                   "--ply", "--ply-ascii"])
+    rc = cli.main(
+        [
+            "predict",
+            str(tmp_path / "l.png"),
+            str(tmp_path / "r.png"),
+            "-o",
+            str(tmp_path / "f"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "32",
+            "--format",
+            "npy",
+            "--focal",
+            "500",
+            "--baseline",
+            "0.1",
+            "--ply",
+            "--ply-ascii",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     assert b"format ascii 1.0" in (tmp_path / "f" / "l.ply").read_bytes()[:100]
     p2, _ = geometry.read_ply(tmp_path / "f" / "l.ply")
-    np.testing.assert_allclose(np.sort(p2[:, 2]), np.sort(500 * 0.1 / disp[np.isfinite(disp) & (disp > 0) & (xs - disp >= 0)]), rtol=1e-5)
+    np.testing.assert_allclose(
+        np.sort(p2[:, 2]), np.sort(500 * 0.1 / disp[np.isfinite(disp) & (disp > 0) & (xs - disp >= 0)]), rtol=1e-5
+    )
     rc = cli.main(["predict", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--focal", "500", "--ply"])
     assert rc == cli.EXIT_USAGE and "go together" in capsys.readouterr().err
 

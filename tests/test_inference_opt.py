@@ -8,9 +8,16 @@ import torch.nn as nn
 from ghoststereo.models import VARIANTS, GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck, SqueezeExcite
-from ghoststereo.models.inference import (FOLDED_ATTR, ConvAct, InferenceGhostBottleneck, OneDNNConv2d,
-                                          PhaseConvTranspose, count_batchnorm, fold_batchnorm,
-                                          optimize_for_inference)
+from ghoststereo.models.inference import (
+    FOLDED_ATTR,
+    ConvAct,
+    InferenceGhostBottleneck,
+    OneDNNConv2d,
+    PhaseConvTranspose,
+    count_batchnorm,
+    fold_batchnorm,
+    optimize_for_inference,
+)
 
 H, W = 64, 128
 
@@ -43,8 +50,10 @@ def _run_with_cost(model, left, right, seen=None):
     """Disparity and the aggregated cost (B, D, h, w) that its top-k regression read; ``seen`` also
     gets the upsampling weights of the head."""
     seen = {} if seen is None else seen
-    handles = [model.cva.register_forward_hook(lambda mod, inp, out: seen.update(cost=out.squeeze(1))),
-               model.head.register_forward_hook(lambda mod, inp, out: seen.update(weights=out))]
+    handles = [
+        model.cva.register_forward_hook(lambda mod, inp, out: seen.update(cost=out.squeeze(1))),
+        model.head.register_forward_hook(lambda mod, inp, out: seen.update(weights=out)),
+    ]
     try:
         with torch.no_grad():
             disp = model(left, right)
@@ -67,8 +76,9 @@ def _assert_same_prediction(model, fast, left, right):
     # Compare the disparity, to ~1e-4 px, wherever both runs selected the same bins at every
     # quarter-resolution pixel that the 3x3 context upsampling reads.
     k = model.config.k
-    same = (cost_got.topk(k, dim=1).indices.sort(dim=1).values
-            == cost_want.topk(k, dim=1).indices.sort(dim=1).values).all(dim=1, keepdim=True)
+    same = (
+        cost_got.topk(k, dim=1).indices.sort(dim=1).values == cost_want.topk(k, dim=1).indices.sort(dim=1).values
+    ).all(dim=1, keepdim=True)
     differ = torch.nn.functional.max_pool2d((~same).float(), 3, 1, 1)
     mask = torch.nn.functional.interpolate(differ, scale_factor=4, mode="nearest")[:, 0] == 0
     assert mask.float().mean() > 0.9, "the rewrite changed the top-k choice at many pixels"
@@ -202,8 +212,11 @@ def _deconv(dims, cin, cout, k, s, p, bias=True):
 
 
 @pytest.mark.parametrize("bias", [True, False])
-@pytest.mark.parametrize("geometry", [(4, 2, 1), (2, 2, 0), (6, 2, 2), (5, 3, 1), (3, 3, 0)],
-                         ids=["k4s2p1", "k2s2", "k6s2p2", "k5s3p1", "k3s3"])
+@pytest.mark.parametrize(
+    "geometry",
+    [(4, 2, 1), (2, 2, 0), (6, 2, 2), (5, 3, 1), (3, 3, 0)],
+    ids=["k4s2p1", "k2s2", "k6s2p2", "k5s3p1", "k3s3"],
+)
 @pytest.mark.parametrize("cout", [1, 3])
 @pytest.mark.parametrize("dims", [2, 3])
 def test_phase_deconv_is_exact(dims, cout, geometry, bias):
@@ -222,8 +235,11 @@ def test_phase_deconv_is_exact(dims, cout, geometry, bias):
     torch.testing.assert_close(plain, want.double(), rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("kwargs", [dict(k=4, s=2, p=0), dict(k=3, s=2, p=1), dict(k=4, s=2, p=1, groups=2)],
-                         ids=["k-2p!=s", "asymmetric", "groups"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(k=4, s=2, p=0), dict(k=3, s=2, p=1), dict(k=4, s=2, p=1, groups=2)],
+    ids=["k-2p!=s", "asymmetric", "groups"],
+)
 def test_phase_deconv_refuses_other_geometries(kwargs):
     groups = kwargs.pop("groups", 1)
     deconv = nn.ConvTranspose2d(4, 2, kwargs["k"], kwargs["s"], kwargs["p"], groups=groups)
@@ -251,11 +267,14 @@ def test_optimized_model_routes_2d_convs_to_onednn_and_has_one_phase_deconv(one_
     assert len(in_se) > 10 and all((type(m) is OneDNNConv2d) == (id(m) not in in_se) for m in convs)
     phases = [m for m in fast.modules() if isinstance(m, PhaseConvTranspose)]
     assert len(phases) == 1 and fast.cva.up1.conv is phases[0]  # the 16 -> 1 deconv; wider ones stay
-    with torch.no_grad(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU],
-                                                 record_shapes=True) as prof:
+    with (
+        torch.no_grad(),
+        torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof,
+    ):
         fast(*_pair())
-    slow = [e.input_shapes[0] for e in prof.key_averages(group_by_input_shape=True)
-            if e.key == "aten::_slow_conv2d_forward"]
+    slow = [
+        e.input_shapes[0] for e in prof.key_averages(group_by_input_shape=True) if e.key == "aten::_slow_conv2d_forward"
+    ]
     assert slow and all(s[2:] == [1, 1] for s in slow), slow  # only the SE convs, on pooled maps
 
 
@@ -273,10 +292,14 @@ def _conv_of(kind: str, cin: int = 6, cout: int = 8) -> nn.Module:
 
 
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
-@pytest.mark.parametrize("act", [nn.ReLU(inplace=True), nn.LeakyReLU(0.01, inplace=True), nn.LeakyReLU(0.2)],
-                         ids=["relu", "leaky0.01", "leaky0.2"])
-@pytest.mark.parametrize("kind", ["conv2d", "conv2d_s2", "conv3d", "depthwise3d", "conv3d_1x5x5", "deconv2d",
-                                  "deconv3d"])
+@pytest.mark.parametrize(
+    "act",
+    [nn.ReLU(inplace=True), nn.LeakyReLU(0.01, inplace=True), nn.LeakyReLU(0.2)],
+    ids=["relu", "leaky0.01", "leaky0.2"],
+)
+@pytest.mark.parametrize(
+    "kind", ["conv2d", "conv2d_s2", "conv3d", "depthwise3d", "conv3d_1x5x5", "deconv2d", "deconv3d"]
+)
 def test_conv_act_is_bitwise_act_of_conv(kind, act, layout):
     conv = _conv_of(kind)
     dims = conv.weight.dim() - 2

@@ -1,12 +1,17 @@
 """Hand-computed values for the two-scale smooth-L1 loss."""
 
+import math
+
 import pytest
 import torch
 
-import math
-
-from ghoststereo.losses import (cost_distribution_loss, disparity_mask, downsample_disparity, masked_smooth_l1,
-                                stereo_loss)
+from ghoststereo.losses import (
+    cost_distribution_loss,
+    disparity_mask,
+    downsample_disparity,
+    masked_smooth_l1,
+    stereo_loss,
+)
 
 
 def test_full_term_hand_values():
@@ -23,9 +28,9 @@ def _two_scale_case():
     gt = torch.full((1, 8, 8), 5.0)
     gt[0, 0, 0] = 10.0
     gt[0, 0, 4] = 20.0
-    gt[0, 4, 0] = 0.0      # invalid at both scales
-    gt[0, 4, 4] = 192.0    # invalid: the upper bound is strict
-    full = gt + 3.0        # smooth-L1 of an error of 3 is 2.5
+    gt[0, 4, 0] = 0.0  # invalid at both scales
+    gt[0, 4, 4] = 192.0  # invalid: the upper bound is strict
+    full = gt + 3.0  # smooth-L1 of an error of 3 is 2.5
     quarter = torch.tensor([[[10.5, 23.0], [50.0, 50.0]]])
     return full, quarter, gt
 
@@ -90,10 +95,12 @@ def test_cost_distribution_hand_values():
     # 3 bins, quarter 1 x 2 from a full 4 x 8 ground truth: a bin is 4 full-resolution pixels.
     cost = torch.tensor([[[[0.0, 0.0]], [[math.log(2.0), 0.0]], [[0.0, 0.0]]]])  # (1, 3, 1, 2)
     gt = torch.zeros(1, 4, 8)
-    gt[0, 0, 0] = 5.0   # bin 1.25: 3/4 on bin 1 (p 1/2), 1/4 on bin 2 (p 1/4)
-    gt[0, 0, 4] = 8.0   # bin 2.0, the last bin: all on bin 2 (p 1/3)
+    gt[0, 0, 0] = 5.0  # bin 1.25: 3/4 on bin 1 (p 1/2), 1/4 on bin 2 (p 1/4)
+    gt[0, 0, 4] = 8.0  # bin 2.0, the last bin: all on bin 2 (p 1/3)
     first = -(0.75 * math.log(0.5) + 0.25 * math.log(0.25))
-    assert cost_distribution_loss(cost, gt, max_disp=12).item() == pytest.approx((first - math.log(1 / 3)) / 2, rel=1e-6)
+    assert cost_distribution_loss(cost, gt, max_disp=12).item() == pytest.approx(
+        (first - math.log(1 / 3)) / 2, rel=1e-6
+    )
     # valid drops the first pixel; max_disp 8 drops the second (gt 8 is not < 8), as in the smooth-L1 terms.
     valid = torch.ones(1, 4, 8, dtype=torch.bool)
     valid[0, 0, 0] = False

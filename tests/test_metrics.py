@@ -8,10 +8,8 @@ from ghoststereo import metrics
 from ghoststereo.metrics import MetricAccumulator, Protocol, evaluate_batch, get_protocol
 
 # 2 x 4 image, hand-computed: gt and pred chosen so each threshold splits differently.
-GT = np.array([[10.0, 100.0, 50.0, 0.0],
-               [192.0, 20.0, np.inf, 4.0]], np.float32)
-PRED = np.array([[10.5, 104.0, 56.0, 7.0],
-                 [180.0, 23.5, 3.0, 4.0]], np.float32)
+GT = np.array([[10.0, 100.0, 50.0, 0.0], [192.0, 20.0, np.inf, 4.0]], np.float32)
+PRED = np.array([[10.5, 104.0, 56.0, 7.0], [180.0, 23.5, 3.0, 4.0]], np.float32)
 # errors: 0.5, 4.0, 6.0, (gt 0), 12.0, 3.5, (gt inf), 0.0
 
 

@@ -62,8 +62,13 @@ _SE_RD = {72: 20, 120: 32, 480: 120, 672: 168, 960: 240}
 
 
 def _bn(prefix, c):
-    return {f"{prefix}.weight": (c,), f"{prefix}.bias": (c,), f"{prefix}.running_mean": (c,),
-            f"{prefix}.running_var": (c,), f"{prefix}.num_batches_tracked": ()}
+    return {
+        f"{prefix}.weight": (c,),
+        f"{prefix}.bias": (c,),
+        f"{prefix}.running_mean": (c,),
+        f"{prefix}.running_var": (c,),
+        f"{prefix}.num_batches_tracked": (),
+    }
 
 
 def _ghost(prefix, cin, cout):
@@ -88,8 +93,14 @@ def expected_encoder_keys(last_block=8):
                 keys.update(_bn(f"{p}.bn_dw", mid))
             if se:
                 rd = _SE_RD[mid]
-                keys.update({f"{p}.se.conv_reduce.weight": (rd, mid, 1, 1), f"{p}.se.conv_reduce.bias": (rd,),
-                             f"{p}.se.conv_expand.weight": (mid, rd, 1, 1), f"{p}.se.conv_expand.bias": (mid,)})
+                keys.update(
+                    {
+                        f"{p}.se.conv_reduce.weight": (rd, mid, 1, 1),
+                        f"{p}.se.conv_reduce.bias": (rd,),
+                        f"{p}.se.conv_expand.weight": (mid, rd, 1, 1),
+                        f"{p}.se.conv_expand.bias": (mid,),
+                    }
+                )
             keys.update(_ghost(f"{p}.ghost2", mid, out))
             if s == 2 or cin != out:
                 keys[f"{p}.shortcut.0.weight"] = (cin, 1, k, k)
@@ -105,11 +116,18 @@ def timm_checkpoint(seed=0):
     keys = expected_encoder_keys()
     keys.update({"blocks.9.0.conv.weight": (960, 160, 1, 1)})
     keys.update(_bn("blocks.9.0.bn1", 960))
-    keys.update({"conv_head.weight": (1280, 960, 1, 1), "conv_head.bias": (1280,),
-                 "classifier.weight": (1000, 1280), "classifier.bias": (1000,)})
+    keys.update(
+        {
+            "conv_head.weight": (1280, 960, 1, 1),
+            "conv_head.bias": (1280,),
+            "classifier.weight": (1000, 1280),
+            "classifier.bias": (1000,),
+        }
+    )
     g = torch.Generator().manual_seed(seed)
-    return {k: (torch.randint(0, 100, (), generator=g) if not s else torch.randn(s, generator=g))
-            for k, s in keys.items()}
+    return {
+        k: (torch.randint(0, 100, (), generator=g) if not s else torch.randn(s, generator=g)) for k, s in keys.items()
+    }
 
 
 def test_encoder_key_names_and_shapes_match_timm_ghostnet_100():
@@ -139,13 +157,16 @@ def test_load_backbone_weights_from_local_file(tmp_path, fmt):
         torch.save(state, path)
     else:
         from safetensors.torch import save_file
+
         save_file(state, str(path))
     model = GhostStereo(GhostStereoConfig())
     report = model.load_backbone_weights(path)
     own = model.encoder.state_dict()
     for k, v in own.items():
         assert torch.equal(v, state[k]), k
-    assert sorted(report["ignored"]) == sorted(k for k in state if k.startswith(("blocks.9.", "conv_head.", "classifier.")))
+    assert sorted(report["ignored"]) == sorted(
+        k for k in state if k.startswith(("blocks.9.", "conv_head.", "classifier."))
+    )
     assert len(report["loaded"]) == len(own)
 
 
@@ -180,11 +201,19 @@ def test_shapes_at_every_stage(full_model):
     b, h4, w4, d = 1, H // 4, W // 4, 48
     with torch.no_grad():
         feats = m.encoder(torch.cat([left, right]))
-        assert [tuple(f.shape) for f in feats] == [(2, 24, h4, w4), (2, 40, h4 // 2, w4 // 2),
-                                                    (2, 112, h4 // 4, w4 // 4), (2, 160, h4 // 8, w4 // 8)]
+        assert [tuple(f.shape) for f in feats] == [
+            (2, 24, h4, w4),
+            (2, 40, h4 // 2, w4 // 2),
+            (2, 112, h4 // 4, w4 // 4),
+            (2, 160, h4 // 8, w4 // 8),
+        ]
         dec = m.decoder(feats)
-        assert [tuple(f.shape) for f in dec] == [(2, 48, h4, w4), (2, 80, h4 // 2, w4 // 2),
-                                                  (2, 224, h4 // 4, w4 // 4), (2, 160, h4 // 8, w4 // 8)]
+        assert [tuple(f.shape) for f in dec] == [
+            (2, 48, h4, w4),
+            (2, 80, h4 // 2, w4 // 2),
+            (2, 224, h4 // 4, w4 // 4),
+            (2, 160, h4 // 8, w4 // 8),
+        ]
         s2, s4 = m.stem(torch.cat([left, right]))
         assert tuple(s2.shape) == (2, 32, H // 2, W // 2) and tuple(s4.shape) == (2, 48, h4, w4)
         fused = torch.cat([dec[0], s4], 1)
@@ -261,8 +290,10 @@ def test_eval_confidence_is_the_regressed_bins_softmax_mass_upsampled():
         # the quarter-resolution mass by hand, to bound the upsampled map: convex weights keep it
         # within the 3 x 3 neighbourhood's range, so within the map's range
         feats = {}
-        hooks = [fused.cva.register_forward_hook(lambda m, i, o: feats.setdefault("cost", o.squeeze(1))),
-                 fused.head.register_forward_hook(lambda m, i, o: feats.setdefault("weights", o))]
+        hooks = [
+            fused.cva.register_forward_hook(lambda m, i, o: feats.setdefault("cost", o.squeeze(1))),
+            fused.head.register_forward_hook(lambda m, i, o: feats.setdefault("weights", o)),
+        ]
         fused(left, right)
         for h in hooks:
             h.remove()
@@ -277,8 +308,9 @@ def test_eval_confidence_is_the_regressed_bins_softmax_mass_upsampled():
     # by hand: the softmax at the regression's own top-k indices, summed, through the reference upsampling
     p = torch.softmax(feats["cost"], 1)
     picked = p.gather(1, feats["cost"].topk(2, dim=1).indices).sum(1, keepdim=True)
-    torch.testing.assert_close(conf, reference.context_upsample(picked, feats["weights"]).squeeze(1),
-                               rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        conf, reference.context_upsample(picked, feats["weights"]).squeeze(1), rtol=1e-5, atol=1e-6
+    )
     torch.testing.assert_close(conf, conf_r, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(disp, disp_r, rtol=1e-4, atol=1e-3)
     with pytest.raises(ValueError, match="return_confidence: eval mode only"):
@@ -341,9 +373,17 @@ def test_full_variant_parameter_count_matches_architecture():
 @pytest.mark.slow
 def test_config_choices_change_the_network():
     left, right = _pair()
-    for kw in (dict(feature_taps="timm"), dict(correlate="fused"), dict(cve_order="product_first"),
-               dict(se3d=False), dict(cva_channels=(8, 16, 24)), dict(cva_down_expansion=1.0),
-               dict(ghost3d_dw_size=5), dict(groups=4, k=3), dict(max_disp=96)):
+    for kw in (
+        dict(feature_taps="timm"),
+        dict(correlate="fused"),
+        dict(cve_order="product_first"),
+        dict(se3d=False),
+        dict(cva_channels=(8, 16, 24)),
+        dict(cva_down_expansion=1.0),
+        dict(ghost3d_dw_size=5),
+        dict(groups=4, k=3),
+        dict(max_disp=96),
+    ):
         m = GhostStereo(GhostStereoConfig(**kw)).eval()
         with torch.no_grad():
             out = m(left, right)
@@ -357,6 +397,7 @@ def test_config_round_trip_and_validation():
     cfg = GhostStereoConfig(variant="cva", max_disp=128, cva_channels=(8, 16, 24), use_fused_ops=False)
     d = cfg.to_dict()
     import json
+
     assert GhostStereoConfig.from_dict(json.loads(json.dumps(d))) == cfg
     with pytest.raises(ValueError, match="unknown GhostStereoConfig keys.*'bogus'"):
         GhostStereoConfig.from_dict({**d, "bogus": 1})
@@ -370,10 +411,13 @@ def test_config_round_trip_and_validation():
         GhostStereoConfig(max_disp=32, k=9)
     with pytest.raises(ValueError, match="cve_order"):
         GhostStereoConfig(cve_order="sideways")
-    for bad, message in (({"cva_channels": 16}, "cva_channels: expected 3"), ({"variant": ["full"]}, "variant: expected a string"),
-                         ({"feature_taps": ["timm"]}, "feature_taps: expected a string"),
-                         ({"cva_up_expansion": float("nan")}, "cva_up_expansion: expected a positive finite"),
-                         ({"cva_down_expansion": float("inf")}, "cva_down_expansion: expected a positive finite")):
+    for bad, message in (
+        ({"cva_channels": 16}, "cva_channels: expected 3"),
+        ({"variant": ["full"]}, "variant: expected a string"),
+        ({"feature_taps": ["timm"]}, "feature_taps: expected a string"),
+        ({"cva_up_expansion": float("nan")}, "cva_up_expansion: expected a positive finite"),
+        ({"cva_down_expansion": float("inf")}, "cva_down_expansion: expected a positive finite"),
+    ):
         with pytest.raises(ValueError, match=message):
             GhostStereoConfig(**bad)
 
@@ -435,8 +479,10 @@ def test_fused_and_reference_paths_agree_in_eval():
 def _grads(model, left, right):
     model.train()
     full, quarter = model(left, right)
-    (torch.nn.functional.smooth_l1_loss(full, torch.full_like(full, 20.0))
-     + 0.3 * torch.nn.functional.smooth_l1_loss(quarter, torch.full_like(quarter, 20.0))).backward()
+    (
+        torch.nn.functional.smooth_l1_loss(full, torch.full_like(full, 20.0))
+        + 0.3 * torch.nn.functional.smooth_l1_loss(quarter, torch.full_like(quarter, 20.0))
+    ).backward()
     return full.detach(), {k: p.grad.clone() for k, p in model.named_parameters()}
 
 
@@ -456,9 +502,14 @@ def test_fused_and_reference_paths_agree_in_training_gradients(dtype):
         torch.testing.assert_close(ga[k], gb[k], **tol, msg=k)
 
 
-@pytest.mark.parametrize("fast_kw", [dict(conv3d_onednn=True, channels_last_3d=True),
-                                     dict(conv3d_onednn=True, channels_last_3d=False),
-                                     dict(conv3d_onednn=False, channels_last_3d=True)])
+@pytest.mark.parametrize(
+    "fast_kw",
+    [
+        dict(conv3d_onednn=True, channels_last_3d=True),
+        dict(conv3d_onednn=True, channels_last_3d=False),
+        dict(conv3d_onednn=False, channels_last_3d=True),
+    ],
+)
 def test_onednn_and_channels_last_3d_match_plain_dispatch_in_eval(fast_kw):
     assert GhostStereoConfig().conv3d_onednn and GhostStereoConfig().channels_last_3d  # the defaults
     fast, slow = _twin(fast_kw, conv3d_onednn=False, channels_last_3d=False)
@@ -470,19 +521,22 @@ def test_onednn_and_channels_last_3d_match_plain_dispatch_in_eval(fast_kw):
 
 
 @pytest.mark.parametrize("layout", [torch.contiguous_format, torch.channels_last_3d])
-@pytest.mark.parametrize("shape,kernel,stride,padding,groups", [
-    ((1, 32, 6, 10, 12), 3, 1, 1, 1),       # small dense volume: PyTorch would pick slow_conv3d
-    ((1, 16, 8, 12, 16), 3, 2, 1, 16),      # depthwise stride 2
-    ((1, 8, 8, 12, 16), 1, 1, 0, 1),        # Ghost3D primary 1x1x1
-    ((1, 8, 8, 12, 16), (1, 5, 5), 1, (0, 2, 2), 1),
-    ((2, 12, 5, 7, 9), 3, 1, 1, 12),        # Ghost3D cheap op: depthwise 3x3x3, own backward
-    ((2, 7, 5, 7, 9), (1, 5, 5), 1, (0, 2, 2), 7),  # depthwise, anisotropic kernel, odd C
-    ((2, 6, 5, 7, 9), 1, 1, 0, 1),          # 1x1x1 at batch 2, own backward
-    ((2, 6, 5, 7, 9), 3, 2, 1, 6),          # depthwise stride 2 on odd sizes, own backward
-    ((1, 4, 5, 8, 9), (1, 5, 5), (1, 2, 2), (0, 2, 2), 4),  # per-axis strides
-    ((2, 1, 5, 7, 9), 3, 1, 1, 1),          # one channel: groups == 1, but the depthwise formulas
-    ((2, 1, 5, 7, 9), 3, 2, 1, 1),
-])
+@pytest.mark.parametrize(
+    "shape,kernel,stride,padding,groups",
+    [
+        ((1, 32, 6, 10, 12), 3, 1, 1, 1),  # small dense volume: PyTorch would pick slow_conv3d
+        ((1, 16, 8, 12, 16), 3, 2, 1, 16),  # depthwise stride 2
+        ((1, 8, 8, 12, 16), 1, 1, 0, 1),  # Ghost3D primary 1x1x1
+        ((1, 8, 8, 12, 16), (1, 5, 5), 1, (0, 2, 2), 1),
+        ((2, 12, 5, 7, 9), 3, 1, 1, 12),  # Ghost3D cheap op: depthwise 3x3x3, own backward
+        ((2, 7, 5, 7, 9), (1, 5, 5), 1, (0, 2, 2), 7),  # depthwise, anisotropic kernel, odd C
+        ((2, 6, 5, 7, 9), 1, 1, 0, 1),  # 1x1x1 at batch 2, own backward
+        ((2, 6, 5, 7, 9), 3, 2, 1, 6),  # depthwise stride 2 on odd sizes, own backward
+        ((1, 4, 5, 8, 9), (1, 5, 5), (1, 2, 2), (0, 2, 2), 4),  # per-axis strides
+        ((2, 1, 5, 7, 9), 3, 1, 1, 1),  # one channel: groups == 1, but the depthwise formulas
+        ((2, 1, 5, 7, 9), 3, 2, 1, 1),
+    ],
+)
 def test_conv3d_onednn_route_forward_and_backward(layout, shape, kernel, stride, padding, groups):
     torch.manual_seed(0)
     conv = Conv3d(shape[1], shape[1], kernel, stride, padding, groups=groups, bias=True)
@@ -505,24 +559,26 @@ def test_conv3d_own_backward_selection_and_gradcheck():
     own = lambda *a, **k: Conv3d(*a, **k)._own_backward()
     assert own(8, 8, 3, 1, 1, groups=8) and own(8, 8, (1, 5, 5), 1, (0, 2, 2), groups=8) and own(4, 6, 1)
     assert own(8, 8, 3, 2, 1, groups=8) and own(8, 8, (1, 5, 5), (1, 2, 2), (0, 2, 2), groups=8)
-    assert not own(4, 6, 1, 2)                       # strided 1x1x1: not in the network, oneDNN's backward
-    assert not own(8, 8, 3, 1, 0, groups=8)          # not "same" padding
-    assert not own(8, 8, 3, 1, 1)                    # dense 3x3x3: oneDNN's own backward is as fast
+    assert not own(4, 6, 1, 2)  # strided 1x1x1: not in the network, oneDNN's backward
+    assert not own(8, 8, 3, 1, 0, groups=8)  # not "same" padding
+    assert not own(8, 8, 3, 1, 1)  # dense 3x3x3: oneDNN's own backward is as fast
     assert not own(8, 8, 3, 1, 1, groups=8, dilation=2)
     torch.manual_seed(0)
     x = torch.randn(2, 3, 2, 3, 4, dtype=torch.float64, requires_grad=True)
-    for w, b, pad, groups in [(torch.randn(3, 1, 3, 3, 3), torch.randn(3), (1, 1, 1), 3),
-                              (torch.randn(3, 1, 1, 3, 5), None, (0, 1, 2), 3),
-                              (torch.randn(5, 3, 1, 1, 1), torch.randn(5), (0, 0, 0), 1)]:
+    for w, b, pad, groups in [
+        (torch.randn(3, 1, 3, 3, 3), torch.randn(3), (1, 1, 1), 3),
+        (torch.randn(3, 1, 1, 3, 5), None, (0, 1, 2), 3),
+        (torch.randn(5, 3, 1, 1, 1), torch.randn(5), (0, 0, 0), 1),
+    ]:
         inputs = (x, w.double().requires_grad_()) + (() if b is None else (b.double().requires_grad_(),))
-        fn = lambda x, w, *bb: _OneDNNConv3d.apply(x, w, bb[0] if bb else None, pad, groups)
+        fn = lambda x, w, *bb, pad=pad, groups=groups: _OneDNNConv3d.apply(x, w, bb[0] if bb else None, pad, groups)
         assert torch.autograd.gradcheck(fn, inputs, fast_mode=True)
     # strided depthwise, odd sizes (the last output reads the zero padding), bias included
     x = torch.randn(2, 3, 5, 4, 7, dtype=torch.float64, requires_grad=True)
     for stride, k, pad in [((2, 2, 2), 3, (1, 1, 1)), ((1, 2, 3), (3, 1, 5), (1, 0, 2))]:
         w = torch.randn(3, 1, *((k,) * 3 if isinstance(k, int) else k), dtype=torch.float64, requires_grad=True)
         b = torch.randn(3, dtype=torch.float64, requires_grad=True)
-        fn = lambda x, w, b: _OneDNNConv3d.apply(x, w, b, pad, 3, stride)
+        fn = lambda x, w, b, pad=pad, stride=stride: _OneDNNConv3d.apply(x, w, b, pad, 3, stride)
         assert torch.autograd.gradcheck(fn, (x, w, b))
 
 
@@ -568,7 +624,7 @@ def test_infer_odd_size_pads_crops_and_accepts_grey_and_float():
     rt = torch.from_numpy(right).permute(2, 0, 1).float() / 255
     pad = lambda t: torch.nn.functional.pad(normalize(t)[None], (0, 96 - 65, 64 - 33, 0), mode="replicate")
     with torch.no_grad():
-        want = m(pad(lt), pad(rt))[0, 64 - 33:, :65].numpy()
+        want = m(pad(lt), pad(rt))[0, 64 - 33 :, :65].numpy()
     np.testing.assert_allclose(disp, want, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(m.infer(lt, rt), disp, rtol=1e-6, atol=1e-6)
     grey = m.infer(left[..., 0], right[..., 0])
@@ -585,16 +641,19 @@ def test_infer_rejects_mismatched_sizes(full_model):
         full_model.infer(left, right)
 
 
-@pytest.mark.parametrize("requested, actual, same", [
-    ("cuda", "cuda:0", True),  # torch.device("cuda") != torch.device("cuda:0"), yet model.cuda() gives cuda:0
-    ("cuda", "cuda:1", True),
-    ("cuda:0", "cuda:0", True),
-    ("cuda:1", "cuda:0", False),
-    ("cpu", "cuda:0", False),
-    ("cuda", "cpu", False),
-    ("cpu", "cpu", True),
-    ("cpu:0", "cpu", True),
-])
+@pytest.mark.parametrize(
+    "requested, actual, same",
+    [
+        ("cuda", "cuda:0", True),  # torch.device("cuda") != torch.device("cuda:0"), yet model.cuda() gives cuda:0
+        ("cuda", "cuda:1", True),
+        ("cuda:0", "cuda:0", True),
+        ("cuda:1", "cuda:0", False),
+        ("cpu", "cuda:0", False),
+        ("cuda", "cpu", False),
+        ("cpu", "cpu", True),
+        ("cpu:0", "cpu", True),
+    ],
+)
 def test_infer_device_comparison(requested, actual, same):
     assert _same_device(torch.device(requested), torch.device(actual)) is same
 

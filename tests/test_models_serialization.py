@@ -34,6 +34,7 @@ def test_safetensors_round_trip_gives_identical_outputs(tmp_path):
     path = tmp_path / "model.safetensors"
     save_model(m, path)
     from safetensors import safe_open
+
     with safe_open(str(path), framework="pt") as f:
         assert json.loads(f.metadata()[CONFIG_METADATA_KEY]) == m.config.to_dict()
     loaded = load_model(path)
@@ -49,8 +50,7 @@ def test_safetensors_round_trip_gives_identical_outputs(tmp_path):
 def test_training_checkpoint_loads_with_weights_only(tmp_path):
     m = _model()
     path = tmp_path / "ckpt.pt"
-    torch.save({"model": m.state_dict(), "config": m.config.to_dict(), "epoch": 3,
-                "optimizer": {"lr": 1e-3}}, path)
+    torch.save({"model": m.state_dict(), "config": m.config.to_dict(), "epoch": 3, "optimizer": {"lr": 1e-3}}, path)
     loaded = load_model(path, map_location="cpu")
     left, right = _pair()
     with torch.no_grad():
@@ -71,6 +71,7 @@ def test_load_model_rejects_foreign_files(tmp_path):
     with pytest.raises(ValueError, match="unknown GhostStereoConfig keys"):
         load_model(path)
     from safetensors.torch import save_file
+
     st = tmp_path / "nometa.safetensors"
     save_file({"x": torch.zeros(2)}, str(st))
     with pytest.raises(ValueError, match="metadata"):
@@ -100,12 +101,14 @@ def test_mac_counts_match_architecture_and_scale_with_area():
     assert "| total | 4.144 M |" in count_table(GhostStereoConfig())
 
 
-@pytest.mark.parametrize("name, payload", [("bad.safetensors", b"\xff" * 40), ("bad.pt", b"not a pickle"),
-                                           ("foreign.pt", None)])
+@pytest.mark.parametrize(
+    "name, payload", [("bad.safetensors", b"\xff" * 40), ("bad.pt", b"not a pickle"), ("foreign.pt", None)]
+)
 def test_unreadable_or_foreign_file_is_one_value_error(tmp_path, name, payload):
     path = tmp_path / name
     if payload is None:  # a pickle that needs code execution: refused, and we never advise weights_only=False
         import argparse
+
         torch.save({"model": argparse.Namespace(x=1), "config": {}}, path)
     else:
         path.write_bytes(payload)
@@ -122,10 +125,25 @@ def test_config_limits_accept_every_shipped_setting_and_their_bounds():
 
     for variant in VARIANTS:
         assert validate_config(GhostStereoConfig(variant=variant).to_dict()).variant == variant
-    top = validate_config({"max_disp": 1024, "cva_channels": [256, 256, 256], "ghost3d_dw_size": 9,
-                           "cva_down_expansion": 8.0, "groups": 48, "k": 64})
+    top = validate_config(
+        {
+            "max_disp": 1024,
+            "cva_channels": [256, 256, 256],
+            "ghost3d_dw_size": 9,
+            "cva_down_expansion": 8.0,
+            "groups": 48,
+            "k": 64,
+        }
+    )
     assert top.max_disp == CONFIG_LIMITS["max_disp"][1]
-    for key, value in (("max_disp", 1056), ("cva_channels", [16, 32, 257]), ("cva_up_expansion", 8.5),
-                       ("groups", 0), ("k", True), ("max_disp", 192.5), ("cva_channels", ["16", 32, 48])):
+    for key, value in (
+        ("max_disp", 1056),
+        ("cva_channels", [16, 32, 257]),
+        ("cva_up_expansion", 8.5),
+        ("groups", 0),
+        ("k", True),
+        ("max_disp", 192.5),
+        ("cva_channels", ["16", 32, 48]),
+    ):
         with pytest.raises(CheckpointError, match=f"in.safetensors.*config {key}="):
             validate_config({**GhostStereoConfig().to_dict(), key: value}, "in.safetensors")

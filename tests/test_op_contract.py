@@ -37,8 +37,10 @@ BAD = _params(lambda s: s.bad)
 
 
 def _with_grad(args, positions):
-    return tuple(a.detach().clone().requires_grad_(True) if i in positions and isinstance(a, torch.Tensor)
-                 else a for i, a in enumerate(args))
+    return tuple(
+        a.detach().clone().requires_grad_(True) if i in positions and isinstance(a, torch.Tensor) else a
+        for i, a in enumerate(args)
+    )
 
 
 def _grad_leaves(args, positions):
@@ -56,8 +58,9 @@ def _close(got, want, dtype, what):
 
 
 def test_every_registered_op_has_a_spec():
-    registered = {n.split("::")[1].split(".")[0] for n in torch._C._dispatch_get_all_op_names()
-                  if n.startswith("ghoststereo::")}
+    registered = {
+        n.split("::")[1].split(".")[0] for n in torch._C._dispatch_get_all_op_names() if n.startswith("ghoststereo::")
+    }
     forward = {n for n in registered if not n.endswith("_backward")}
     assert forward == {s.name for s in SPECS}
     for spec in SPECS:
@@ -82,7 +85,9 @@ def test_reference_parity(spec, sample, dtype):
     cot = torch.randn(want[0].shape, generator=gen, dtype=torch.float64)
     got[0].backward(cot.to(dtype))
     want[0].backward(cot)
-    for i, (a, r) in enumerate(zip(_grad_leaves(args, spec.differentiable), _grad_leaves(ref_args, spec.differentiable))):
+    for i, (a, r) in enumerate(
+        zip(_grad_leaves(args, spec.differentiable), _grad_leaves(ref_args, spec.differentiable))
+    ):
         assert a.grad is not None and a.grad.dtype == dtype, f"argument {i} got no gradient"
         _close(a.grad, r.grad, dtype, f"gradient of differentiable argument {i}")
 
@@ -106,8 +111,10 @@ def test_gradcheck_float64(spec, sample):
     assert torch.autograd.gradcheck(*_differentiable_fn(spec, args))
 
 
-@pytest.mark.parametrize("spec,sample", _params(lambda s: [x for i, x in enumerate(s.samples) if s.gradcheck and (
-    i == 0 or "channels_last" in x.id)]))
+@pytest.mark.parametrize(
+    "spec,sample",
+    _params(lambda s: [x for i, x in enumerate(s.samples) if s.gradcheck and (i == 0 or "channels_last" in x.id)]),
+)
 def test_gradgradcheck_float64(spec, sample):
     """Double backward goes through the reference (create_graph=True), and agrees with finite differences."""
     args = _with_grad(sample.make(torch.float64, _gen(spec.name, sample.id, "gradgrad")), spec.differentiable)
@@ -122,8 +129,9 @@ def test_opcheck(spec, sample):
     torch.library.opcheck(op.default, args)
     if spec.backward_args is not None:
         raw = op(*(a.detach() if isinstance(a, torch.Tensor) else a for a in args))
-        torch.library.opcheck(getattr(torch.ops.ghoststereo, spec.name + "_backward").default,
-                              spec.backward_args(args, raw, gen))
+        torch.library.opcheck(
+            getattr(torch.ops.ghoststereo, spec.name + "_backward").default, spec.backward_args(args, raw, gen)
+        )
 
 
 @pytest.mark.parametrize("spec,bad", BAD)

@@ -25,6 +25,7 @@ def _seed(*params) -> int:
     # not hash(): string hashes change with every process, and a failure could not be reproduced
     return zlib.crc32(repr(params).encode())
 
+
 # ---------------------------------------------------------------------------- gwc_volume
 
 GWC_CASES = [
@@ -241,6 +242,7 @@ def test_context_upsample_matches_reference(dtype, case, layout):
 
 # ------------------------------------------------------------------- double backward
 
+
 def test_double_backward_through_the_reference():
     # create_graph=True: the VJP goes through the reference, so second derivatives exist and agree
     # with finite differences; its first derivatives equal the C++ backward's.
@@ -267,6 +269,7 @@ def test_double_backward_through_the_reference():
 
 
 # ------------------------------------------------------------------------ torch.compile
+
 
 def test_torch_compile_fullgraph():
     def pipeline(left, right, weights):
@@ -309,6 +312,7 @@ def test_torch_compile_fullgraph_inductor():
 
 # -------------------------------------------------------------------- reduced precision
 
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_low_precision_inputs_accumulate_in_float32(dtype):
     gen = torch.Generator().manual_seed(12)
@@ -321,24 +325,39 @@ def test_low_precision_inputs_accumulate_in_float32(dtype):
         assert got.dtype == dtype
         expected = reference.gwc_volume(left.float(), right.float(), 9, 8, normalize)
         torch.testing.assert_close(got.float(), expected, rtol=rtol, atol=1e-5)
-        got_cl = ops.gwc_volume(left.contiguous(memory_format=torch.channels_last),
-                                right.contiguous(memory_format=torch.channels_last), 9, 8, normalize)
+        got_cl = ops.gwc_volume(
+            left.contiguous(memory_format=torch.channels_last),
+            right.contiguous(memory_format=torch.channels_last),
+            9,
+            8,
+            normalize,
+        )
         assert got_cl.dtype == dtype and torch.equal(got_cl, got)
     up_d = torch.randn(1, 1, 4, 5, generator=gen).to(dtype)
     up_w = torch.randn(1, 9, 8, 10, generator=gen).to(dtype)
-    assert torch.equal(ops.context_upsample(up_d, up_w.contiguous(memory_format=torch.channels_last)),
-                       ops.context_upsample(up_d, up_w))
+    assert torch.equal(
+        ops.context_upsample(up_d, up_w.contiguous(memory_format=torch.channels_last)), ops.context_upsample(up_d, up_w)
+    )
     odd_l = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)  # C/G = 5: generic channel loop
     odd_r = torch.randn(1, 10, 3, 8, generator=gen).to(dtype)
-    torch.testing.assert_close(ops.gwc_volume(odd_l, odd_r, 4, 2).float(),
-                               reference.gwc_volume(odd_l.float(), odd_r.float(), 4, 2), rtol=rtol, atol=1e-5)
+    torch.testing.assert_close(
+        ops.gwc_volume(odd_l, odd_r, 4, 2).float(),
+        reference.gwc_volume(odd_l.float(), odd_r.float(), 4, 2),
+        rtol=rtol,
+        atol=1e-5,
+    )
     cost = _tied_free_cost(1, 12, 4, 9, torch.float32, gen).to(dtype)
-    torch.testing.assert_close(ops.topk_regression(cost, 2).float(), reference.topk_regression(cost.float(), 2),
-                               rtol=rtol, atol=1e-5)
+    torch.testing.assert_close(
+        ops.topk_regression(cost, 2).float(), reference.topk_regression(cost.float(), 2), rtol=rtol, atol=1e-5
+    )
     disp = torch.randn(1, 1, 4, 5, generator=gen).to(dtype)
     weights = torch.randn(1, 9, 8, 10, generator=gen).to(dtype)
-    torch.testing.assert_close(ops.context_upsample(disp, weights).float(),
-                               reference.context_upsample(disp.float(), weights.float()), rtol=rtol, atol=1e-4)
+    torch.testing.assert_close(
+        ops.context_upsample(disp, weights).float(),
+        reference.context_upsample(disp.float(), weights.float()),
+        rtol=rtol,
+        atol=1e-4,
+    )
     # Backward runs in the same precision scheme.
     lg = left.clone().requires_grad_()
     ops.gwc_volume(lg, right, 9, 8, True).sum().backward()
@@ -349,6 +368,7 @@ def test_low_precision_inputs_accumulate_in_float32(dtype):
 
 
 # ----------------------------------------------------------------- other devices, fallback
+
 
 def test_meta_device_runs_reference_path():
     left = torch.empty(2, 8, 5, 7, device="meta")
@@ -387,6 +407,7 @@ def test_fallback_when_extension_fails_to_import():
 
 # ------------------------------------------------- bad input (the rest: tests/op_specs.py)
 
+
 def test_backward_ops_check_their_inputs():
     x = torch.randn(1, 4, 3, 5)
     with pytest.raises(ValueError, match="grad"):
@@ -396,24 +417,29 @@ def test_backward_ops_check_their_inputs():
     with pytest.raises(ValueError, match="indices"):
         torch.ops.ghoststereo.topk_regression_backward(torch.randn(1, 1, 3, 4), c, out, idx + 5)
     with pytest.raises(ValueError, match="grad"):
-        torch.ops.ghoststereo.context_upsample_backward(torch.randn(1, 1, 3, 3), torch.randn(1, 1, 2, 2),
-                                                        torch.randn(1, 9, 4, 4))
+        torch.ops.ghoststereo.context_upsample_backward(
+            torch.randn(1, 1, 3, 3), torch.randn(1, 1, 2, 2), torch.randn(1, 9, 4, 4)
+        )
 
 
 # ------------------------------------------------------------------- depthwise conv3d weight gradient
 
+
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("shape,kernel", [
-    ((2, 8, 5, 7, 9), (3, 3, 3)),     # a compile-time channel count
-    ((1, 7, 4, 3, 5), (3, 3, 3)),     # odd C, W and H smaller than usual
-    ((3, 16, 2, 6, 4), (1, 5, 5)),    # kernel wider than the map (W = 4 < 5)
-    ((2, 5, 3, 4, 6), (1, 1, 1)),
-    ((1, 32, 3, 3, 2), (3, 1, 3)),
-    # the other compile-time channel counts
-    ((1, 24, 3, 4, 5), (3, 3, 3)),
-    ((2, 48, 2, 3, 4), (3, 3, 3)),
-    ((1, 64, 2, 3, 3), (3, 3, 3)),
-])
+@pytest.mark.parametrize(
+    "shape,kernel",
+    [
+        ((2, 8, 5, 7, 9), (3, 3, 3)),  # a compile-time channel count
+        ((1, 7, 4, 3, 5), (3, 3, 3)),  # odd C, W and H smaller than usual
+        ((3, 16, 2, 6, 4), (1, 5, 5)),  # kernel wider than the map (W = 4 < 5)
+        ((2, 5, 3, 4, 6), (1, 1, 1)),
+        ((1, 32, 3, 3, 2), (3, 1, 3)),
+        # the other compile-time channel counts
+        ((1, 24, 3, 4, 5), (3, 3, 3)),
+        ((2, 48, 2, 3, 4), (3, 3, 3)),
+        ((1, 64, 2, 3, 3), (3, 3, 3)),
+    ],
+)
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last_3d", "strided"])
 def test_depthwise_conv3d_weight_grad_matches_reference(dtype, shape, kernel, layout):
     gen = torch.Generator().manual_seed(11)

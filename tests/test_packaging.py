@@ -28,14 +28,18 @@ WHEEL_LIMIT_BYTES = 10 * 1024 * 1024
 
 
 def _source_files(pattern: str):
-    return sorted(p.relative_to(ROOT).as_posix() for p in ROOT.glob(pattern)
-                  if p.is_file() and "__pycache__" not in p.parts)
+    return sorted(
+        p.relative_to(ROOT).as_posix() for p in ROOT.glob(pattern) if p.is_file() and "__pycache__" not in p.parts
+    )
 
 
 def _package_files():
     """Files the installed package needs: its modules, the shipped weights and the packaged configs."""
-    return _source_files("ghoststereo/**/*.py") + _source_files("ghoststereo/weights/*") + \
-        _source_files("ghoststereo/configs/*.json")
+    return (
+        _source_files("ghoststereo/**/*.py")
+        + _source_files("ghoststereo/weights/*")
+        + _source_files("ghoststereo/configs/*.json")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -43,8 +47,13 @@ def sdist(tmp_path_factory):
     """(member names relative to the top folder, PKG-INFO text) of an sdist built from this tree."""
     out = tmp_path_factory.mktemp("sdist")
     # what `python -m build --sdist --no-isolation` runs, without needing the build package
-    res = subprocess.run([sys.executable, "-c", "import sys, setuptools.build_meta as b; print(b.build_sdist(sys.argv[1]))",
-                          str(out)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-c", "import sys, setuptools.build_meta as b; print(b.build_sdist(sys.argv[1]))", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     path = out / res.stdout.strip().splitlines()[-1]
     with tarfile.open(path) as tar:
@@ -81,8 +90,19 @@ def test_sdist_includes_resolve_inside_the_sdist(sdist):
 def test_sdist_has_nothing_a_build_does_not(sdist):
     names, _, _ = sdist
     top_level = {n.split("/")[0] for n in names}
-    allowed = {"LICENSE", "README.md", "CMakeLists.txt", "setup.py", "setup.cfg", "pyproject.toml", "MANIFEST.in",
-               "PKG-INFO", "csrc", "ghoststereo", "ghoststereo.egg-info"}
+    allowed = {
+        "LICENSE",
+        "README.md",
+        "CMakeLists.txt",
+        "setup.py",
+        "setup.cfg",
+        "pyproject.toml",
+        "MANIFEST.in",
+        "PKG-INFO",
+        "csrc",
+        "ghoststereo",
+        "ghoststereo.egg-info",
+    }
     assert top_level <= allowed, f"unexpected in the sdist: {sorted(top_level - allowed)}"
     junk = [n for n in names if n.endswith((".so", ".o", ".pyc")) or "__pycache__" in n]
     assert not junk, junk
@@ -99,6 +119,7 @@ def test_sdist_metadata_pins_the_build_torch_and_names_the_license(sdist):
 
 # --- the wheel (built by .ci/run) -------------------------------------------------------------------------------
 
+
 def _wheel() -> Path:
     path = os.environ.get("GHOSTSTEREO_WHEEL")
     if not path:
@@ -109,12 +130,12 @@ def _wheel() -> Path:
 def _elf_section_names(data: bytes):
     """Section names of an ELF64 little-endian file (enough to see whether debug info is in it)."""
     assert data[:4] == b"\x7fELF" and data[4] == 2 and data[5] == 1, "not an ELF64 little-endian file"
-    shoff, = struct.unpack_from("<Q", data, 0x28)
+    (shoff,) = struct.unpack_from("<Q", data, 0x28)
     shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
     headers = [struct.unpack_from("<IIQQQQ", data, shoff + i * shentsize) for i in range(shnum)]
     str_off, str_size = headers[shstrndx][4], headers[shstrndx][5]
-    table = data[str_off:str_off + str_size]
-    return [table[h[0]:table.index(b"\0", h[0])].decode() for h in headers]
+    table = data[str_off : str_off + str_size]
+    return [table[h[0] : table.index(b"\0", h[0])].decode() for h in headers]
 
 
 def test_wheel_is_small_and_carries_the_license_weights_and_configs():
@@ -147,6 +168,7 @@ def test_wheel_extension_has_no_debug_info():
 
 # --- optional dependencies ---------------------------------------------------------------------------------------
 
+
 def _pair(tmp_path):
     from PIL import Image
 
@@ -159,19 +181,25 @@ def _pair(tmp_path):
     return paths
 
 
-@pytest.mark.parametrize("command, blocked, package", [
-    ("demo", "skimage", "scikit-image"),
-    ("demo", "cv2", "opencv-python-headless"),
-    ("evaluate_motorcycle", "skimage", "scikit-image"),
-    ("predict_sgbm", "cv2", "opencv-python-headless"),
-])
-def test_missing_optional_dependency_is_one_error_line_naming_the_extra(command, blocked, package, tmp_path,
-                                                                         monkeypatch, capsys):
+@pytest.mark.parametrize(
+    "command, blocked, package",
+    [
+        ("demo", "skimage", "scikit-image"),
+        ("demo", "cv2", "opencv-python-headless"),
+        ("evaluate_motorcycle", "skimage", "scikit-image"),
+        ("predict_sgbm", "cv2", "opencv-python-headless"),
+    ],
+)
+def test_missing_optional_dependency_is_one_error_line_naming_the_extra(
+    command, blocked, package, tmp_path, monkeypatch, capsys
+):
     from ghoststereo.cli import main
 
-    argv = {"demo": ["demo", "-o", str(tmp_path / "demo")],
-            "evaluate_motorcycle": ["evaluate", "--dataset", "motorcycle"],
-            "predict_sgbm": ["predict", "--method", "sgbm", *_pair(tmp_path), "-o", str(tmp_path / "out")]}[command]
+    argv = {
+        "demo": ["demo", "-o", str(tmp_path / "demo")],
+        "evaluate_motorcycle": ["evaluate", "--dataset", "motorcycle"],
+        "predict_sgbm": ["predict", "--method", "sgbm", *_pair(tmp_path), "-o", str(tmp_path / "out")],
+    }[command]
     monkeypatch.setitem(sys.modules, blocked, None)  # makes `import <blocked>` raise ModuleNotFoundError
     rc = main(argv)
     err = capsys.readouterr().err
@@ -199,8 +227,11 @@ def test_require_says_when_an_installed_package_fails_to_import(monkeypatch):
         raise ImportError("libGL.so.1: cannot open shared object file")
 
     monkeypatch.setattr(_optional.importlib, "import_module", broken)
-    with pytest.raises(_optional.MissingDependency, match=r"the SGBM baseline: needs opencv-python-headless, "
-                                                          r"which failed to import \(libGL\.so\.1.*ghoststereo\[demo\]"):
+    with pytest.raises(
+        _optional.MissingDependency,
+        match=r"the SGBM baseline: needs opencv-python-headless, "
+        r"which failed to import \(libGL\.so\.1.*ghoststereo\[demo\]",
+    ):
         _optional.require("cv2", "the SGBM baseline")
     with pytest.raises(ValueError, match="module: expected one of"):
         _optional.require("scipy", "anything")
@@ -208,9 +239,16 @@ def test_require_says_when_an_installed_package_fails_to_import(monkeypatch):
 
 # --- one build of the ops per process ----------------------------------------------------------------------------
 
+
 def _run(script: str, tmp_path):
-    return subprocess.run([sys.executable, "-c", textwrap.dedent(script)], capture_output=True, text=True,
-                          cwd=tmp_path, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(script)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
 
 
 @pytest.fixture
@@ -229,21 +267,25 @@ def second_copy(tmp_path):
 
 
 def test_extension_after_another_build_refuses_with_an_error_not_an_abort(second_copy, tmp_path):
-    res = _run(f"""
+    res = _run(
+        f"""
         import torch
         torch.ops.load_library({str(second_copy)!r})
         try:
             import ghoststereo.ops
         except RuntimeError as exc:
             print("REFUSED", exc)
-        """, tmp_path)
+        """,
+        tmp_path,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert "REFUSED ghoststereo: ghoststereo._C registered no ops" in res.stdout, res.stdout + res.stderr
     assert "load one build per process" in res.stdout
 
 
 def test_another_build_after_the_extension_stays_inert(second_copy, tmp_path):
-    res = _run(f"""
+    res = _run(
+        f"""
         import torch
         import ghoststereo.ops as ops
         torch.ops.load_library({str(second_copy)!r})
@@ -252,6 +294,8 @@ def test_another_build_after_the_extension_stays_inert(second_copy, tmp_path):
         ops.gwc_volume(x, y, 4, 2).sum().backward()  # still ghoststereo._C's ops, autograd included
         assert ops.has_fused() and x.grad is not None
         print("INERT_OK")
-        """, tmp_path)
+        """,
+        tmp_path,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     assert "INERT_OK" in res.stdout

@@ -95,15 +95,20 @@ def test_glob_keys_pair_once_what_each_side_shares_is_set_aside(tmp_path):
     (tmp_path / "R" / "R_003.png").unlink()
     _img(tmp_path / "R" / "R_002.png")
     pairs = predict.discover_pairs(left, right)
-    assert [(a.name, b.name) for a, b in pairs] == [("L_001.png", "R_001.png"), ("L_002.png", "R_002.png"),
-                                                    ("L_010.png", "R_010.png")]
+    assert [(a.name, b.name) for a, b in pairs] == [
+        ("L_001.png", "R_001.png"),
+        ("L_002.png", "R_002.png"),
+        ("L_010.png", "R_010.png"),
+    ]
     # a wildcard that differs between the sides by design (im[0] vs im[1]) is set aside too
     for scene in ("A", "B"):
         for v in "01":
             _img(tmp_path / "s" / scene / f"im{v}.png")
     pairs = predict.discover_pairs(str(tmp_path / "s" / "*" / "im[0].png"), str(tmp_path / "s" / "*" / "im[1].png"))
     assert [(a.parent.name, a.name, b.parent.name, b.name) for a, b in pairs] == [
-        ("A", "im0.png", "A", "im1.png"), ("B", "im0.png", "B", "im1.png")]
+        ("A", "im0.png", "A", "im1.png"),
+        ("B", "im0.png", "B", "im1.png"),
+    ]
 
 
 def test_glob_patterns_with_no_common_key_pair_in_sorted_order_with_a_warning(tmp_path):
@@ -143,17 +148,20 @@ def test_glob_pairing_survives_doubled_slashes_and_odd_brackets(tmp_path):
     assert [(a.name, b.name) for a, b in pairs] == [("im0.png", "im1.png")]
 
 
-@pytest.mark.parametrize("pattern,path,groups", [
-    ("a/*/im0.png", "a/Bike/im0.png", ("Bike",)),
-    ("a/**.png", "a/x.png", ("x",)),
-    ("a/?_[0-9][!a].p[n]g", "a/q_7b.png", ("q", "7", "b", "n")),
-    ("a/[]x]/*.png", "a/]/k.png", ("]", "k")),
-    ("a/[!]x]b", "a/qb", ("q",)),
-    ("a/[^&]b", "a/^b", ("^",)),
-    ("a/[[]b", "a/[b", ("[",)),
-    ("a//*.png", "a/k.png", ("k",)),
-    ("a/im(1)+.png", "a/im(1)+.png", ()),
-])
+@pytest.mark.parametrize(
+    "pattern,path,groups",
+    [
+        ("a/*/im0.png", "a/Bike/im0.png", ("Bike",)),
+        ("a/**.png", "a/x.png", ("x",)),
+        ("a/?_[0-9][!a].p[n]g", "a/q_7b.png", ("q", "7", "b", "n")),
+        ("a/[]x]/*.png", "a/]/k.png", ("]", "k")),
+        ("a/[!]x]b", "a/qb", ("q",)),
+        ("a/[^&]b", "a/^b", ("^",)),
+        ("a/[[]b", "a/[b", ("[",)),
+        ("a//*.png", "a/k.png", ("k",)),
+        ("a/im(1)+.png", "a/im(1)+.png", ()),
+    ],
+)
 def test_wildcard_regex_captures_each_wildcard(pattern, path, groups):
     m = predict._wildcard_regex(pattern).fullmatch(path)
     assert m is not None and m.groups() == groups
@@ -190,13 +198,32 @@ def test_many_pairs_through_the_cli_with_progress(tmp_path, capsys):
     for n in ("b.png", "a.png", "c.png"):
         _img(tmp_path / "L" / n, h=32, w=64, seed=1)
         _img(tmp_path / "R" / n, h=32, w=64, seed=2)
-    rc = cli.main(["predict", str(tmp_path / "L"), str(tmp_path / "R"), "-o", str(tmp_path / "o"),
-                   "--method", "sgbm", "--max-disp", "16", "--format", "npy,color"])
+    rc = cli.main(
+        [
+            "predict",
+            str(tmp_path / "L"),
+            str(tmp_path / "R"),
+            "-o",
+            str(tmp_path / "o"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "16",
+            "--format",
+            "npy,color",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     assert "3/3" in err  # the progress bar
     assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [
-        "a.npy", "a_color.png", "b.npy", "b_color.png", "c.npy", "c_color.png"]
+        "a.npy",
+        "a_color.png",
+        "b.npy",
+        "b_color.png",
+        "c.npy",
+        "c_color.png",
+    ]
 
 
 def test_batch_precheck_stops_before_writing_anything(tmp_path, capsys):
@@ -210,13 +237,25 @@ def test_batch_precheck_stops_before_writing_anything(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-
 def test_outputs_never_overwrite_inputs_or_each_other(tmp_path, capsys):
     left, right = _img(tmp_path / "L" / "a.png", seed=1), _img(tmp_path / "R" / "a.png", seed=2)
     before = left.read_bytes()
     # -o the left folder: the 16-bit a.png would replace the left image itself
-    rc = cli.main(["predict", str(left), str(right), "-o", str(tmp_path / "L"), "--method", "sgbm",
-                   "--max-disp", "16", "--format", "png16"])
+    rc = cli.main(
+        [
+            "predict",
+            str(left),
+            str(right),
+            "-o",
+            str(tmp_path / "L"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "16",
+            "--format",
+            "png16",
+        ]
+    )
     assert rc == cli.EXIT_INPUT
     assert "would overwrite an input image" in capsys.readouterr().err
     assert left.read_bytes() == before and sorted(p.name for p in (tmp_path / "L").iterdir()) == ["a.png"]
@@ -226,6 +265,7 @@ def test_outputs_never_overwrite_inputs_or_each_other(tmp_path, capsys):
     with pytest.raises(ValueError, match="written for both"):
         predict.check_outputs(pairs, predict.output_names(pairs), tmp_path / "o", ("png16", "color"))
     predict.check_outputs(pairs, predict.output_names(pairs), tmp_path / "o", ("npy", "pfm"))  # no clash
+
 
 def test_write_outputs_cleans_temporaries_on_failure(tmp_path):
     disp = np.full((8, 10), 3.5, np.float32)
@@ -293,7 +333,7 @@ def test_scaled_method_resizes_the_pair_and_brings_disparity_back():
     rng = np.random.default_rng(0)
     left = rng.integers(0, 256, (33, 65, 3), dtype=np.uint8)
     disp = m.fn(left, left.copy())
-    assert seen == [((16, 32, 3), (16, 32, 3))]   # round(16.5), round(32.5)
+    assert seen == [((16, 32, 3), (16, 32, 3))]  # round(16.5), round(32.5)
     assert disp.shape == (33, 65)
     np.testing.assert_allclose(disp, 5.0 * 65 / 32, rtol=1e-6)  # scaled by the exact width ratio
     assert predict.scaled_method(m, 1) is m
@@ -388,7 +428,7 @@ def test_lr_check_maps_the_mirrored_run_back_column_for_column_and_pads_a_left_b
         img = np.zeros((4, 16, 3), np.uint8)
         disp = m.fn(img, img)
         assert calls == [(4, 16, 3), (4, 16 + pad, 3)]  # the mirrored pair gets the border's columns
-        assert np.isinf(disp[:, 11]).all()   # left 11 matches right 7
+        assert np.isinf(disp[:, 11]).all()  # left 11 matches right 7
         assert np.isfinite(disp[:, [4, 10, 12, 15]]).all()
         assert m.left_border == pad
 
@@ -414,8 +454,24 @@ def test_depth_files_are_in_the_calibrations_unit_and_say_so(tmp_path, capsys):
 
     lp, rp = _shifted_pair(tmp_path)
     (tmp_path / "calib.txt").write_text(MIDDLEBURY_CALIB)
-    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "o"), "--method", "sgbm", "--max-disp", "32",
-                   "--format", "npy,depth", "--calib", str(tmp_path / "calib.txt"), "--ply"])
+    rc = cli.main(
+        [
+            "predict",
+            str(lp),
+            str(rp),
+            "-o",
+            str(tmp_path / "o"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "32",
+            "--format",
+            "npy,depth",
+            "--calib",
+            str(tmp_path / "calib.txt"),
+            "--ply",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     out = tmp_path / "o"
     assert sorted(p.name for p in out.iterdir()) == ["l.npy", "l.ply", "l_depth.npy", "l_depth.pfm"]
@@ -432,8 +488,25 @@ def test_depth_files_are_in_the_calibrations_unit_and_say_so(tmp_path, capsys):
     assert b"comment x y z in mm" in (out / "l.ply").read_bytes()[:300]
     assert "(depth in mm)" in capsys.readouterr().err
     # one file type of a group, and the flags' calibration (its unit: the baseline's)
-    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "f"), "--method", "sgbm", "--max-disp", "32",
-                   "--format", "depth.pfm", "--focal", "500", "--baseline", "0.1"])
+    rc = cli.main(
+        [
+            "predict",
+            str(lp),
+            str(rp),
+            "-o",
+            str(tmp_path / "f"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "32",
+            "--format",
+            "depth.pfm",
+            "--focal",
+            "500",
+            "--baseline",
+            "0.1",
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     assert [p.name for p in (tmp_path / "f").iterdir()] == ["l_depth.pfm"]
     d2 = io.read_pfm(tmp_path / "f" / "l_depth.pfm")
@@ -444,7 +517,9 @@ def test_parse_formats_expands_depth_and_conf():
     assert predict.parse_formats("npy,depth") == ("npy", "depth.pfm", "depth.npy")
     assert predict.parse_formats("conf.png16,conf") == ("conf.png16", "conf.pfm", "conf.npy")
     assert predict.output_paths(Path("o"), "a", ("conf.png16", "depth.npy")) == {
-        "conf.png16": Path("o/a_conf.png"), "depth.npy": Path("o/a_depth.npy")}
+        "conf.png16": Path("o/a_conf.png"),
+        "depth.npy": Path("o/a_depth.npy"),
+    }
 
 
 def test_conf_files_are_the_networks_confidence(tmp_path, capsys, monkeypatch):
@@ -453,8 +528,7 @@ def test_conf_files_are_the_networks_confidence(tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(pretrained, "SHIPPED_WEIGHTS", tmp_path / "no_shipped.safetensors")
     lp, rp = _shifted_pair(tmp_path, h=32, w=64)
-    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "o"), "--max-disp", "32", "--format",
-                   "npy,conf"])
+    rc = cli.main(["predict", str(lp), str(rp), "-o", str(tmp_path / "o"), "--max-disp", "32", "--format", "npy,conf"])
     assert rc == 0, capsys.readouterr().err
     out = tmp_path / "o"
     conf = np.load(out / "l_conf.npy")
@@ -485,8 +559,9 @@ def test_sgbm_default_range_follows_each_pairs_width_and_the_lr_check_keeps_it()
     notes = []
     m = predict.build_method(predict.MethodSpec("sgbm"), log=notes.append)
     assert m.max_disp is None and m.at_width(400).max_disp == 64 and m.at_width(741).max_disp == 96
-    np.testing.assert_array_equal(m.fn(left, right), classical.sgbm(left, right, max_disp=64, block_size=5,
-                                                                      mode="3way"))
+    np.testing.assert_array_equal(
+        m.fn(left, right), classical.sgbm(left, right, max_disp=64, block_size=5, mode="3way")
+    )
     assert any("searches 64 px" in n for n in notes)
     # the mirrored run sees a wider (padded) pair but searches the same 64 px
     seen = []
@@ -549,8 +624,22 @@ def test_cli_warnings_print_as_one_line_without_a_source_path(tmp_path, capsys):
         _img(tmp_path / "L" / f"{a}.png", h=24, w=64)
         _img(tmp_path / "R" / f"{b}.png", h=24, w=64)
     before = warnings.showwarning
-    rc = cli.main(["predict", str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"), "-o", str(tmp_path / "o"),
-                   "--method", "sgbm", "--max-disp", "16", "--format", "npy", "--no-progress"])
+    rc = cli.main(
+        [
+            "predict",
+            str(tmp_path / "L" / "*.png"),
+            str(tmp_path / "R" / "*.png"),
+            "-o",
+            str(tmp_path / "o"),
+            "--method",
+            "sgbm",
+            "--max-disp",
+            "16",
+            "--format",
+            "npy",
+            "--no-progress",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 0, err
     lines = [l for l in err.splitlines() if "pair in sorted order" in l]
@@ -562,9 +651,11 @@ def test_cli_warnings_print_as_one_line_without_a_source_path(tmp_path, capsys):
 def test_write_outputs_colour_range_default_fixed_and_legacy_vmax(tmp_path):
     disp = np.linspace(0, 50, 8 * 100, dtype=np.float32).reshape(8, 100)
     disp[0, 0] = np.inf
-    for name, kwargs, expected in (("auto", {}, np.percentile(disp[np.isfinite(disp)], [1, 99])),
-                                   ("fixed", {"color_range": (5.0, 45.0)}, (5.0, 45.0)),
-                                   ("vmax", {"vmax": 64}, (0.0, 64.0))):
+    for name, kwargs, expected in (
+        ("auto", {}, np.percentile(disp[np.isfinite(disp)], [1, 99])),
+        ("fixed", {"color_range": (5.0, 45.0)}, (5.0, 45.0)),
+        ("vmax", {"vmax": 64}, (0.0, 64.0)),
+    ):
         paths = predict.output_paths(tmp_path / name, "x", ("color",))
         predict.write_outputs(paths, disp, **kwargs)
         with Image.open(paths["color"]) as im:

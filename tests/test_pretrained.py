@@ -1,14 +1,12 @@
 """The shipped weights, their loader, the default-checkpoint wiring and the export step."""
 
-import argparse
 import json
 
 import numpy as np
 import pytest
 import torch
 
-from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, load_pretrained
-from ghoststereo.models import pretrained
+from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, load_pretrained, pretrained
 
 from helpers import load_tool
 
@@ -18,7 +16,7 @@ def _small_model(seed=0):
     model = GhostStereo(GhostStereoConfig(max_disp=64))
     # non-trivial BN statistics, so the buffers' round trip is checked too
     with torch.no_grad():
-        for name, b in model.named_buffers():
+        for _name, b in model.named_buffers():
             if b.is_floating_point():
                 b.copy_(torch.rand_like(b) + 0.5)
     return model.eval()
@@ -130,21 +128,52 @@ def test_export_writes_weights_and_provenance(tmp_path):
     model = _small_model(seed=5)
     run = tmp_path / "run"
     run.mkdir()
-    cfg = TrainConfig(max_disp=64, batch_size=3, synthetic_length=20, val_length=4, synthetic_size=[64, 128],
-                      crop=[64, 96], seed=11, checkpoint_dir=str(run))
-    history = [{"step": 0, "epoch": 0, "epe": 9.0, "d1": 80.0, "images": 4},
-               {"step": 5, "epoch": 1, "epe": 4.0, "d1": 40.0, "images": 4}]
-    torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
-                "step": 5, "epoch": 1, "train_config": cfg.to_dict(), "best_val_epe": 4.0, "best_step": 5,
-                "history": history, "world_size": 2}, run / "best.pt")
+    cfg = TrainConfig(
+        max_disp=64,
+        batch_size=3,
+        synthetic_length=20,
+        val_length=4,
+        synthetic_size=[64, 128],
+        crop=[64, 96],
+        seed=11,
+        checkpoint_dir=str(run),
+    )
+    history = [
+        {"step": 0, "epoch": 0, "epe": 9.0, "d1": 80.0, "images": 4},
+        {"step": 5, "epoch": 1, "epe": 4.0, "d1": 40.0, "images": 4},
+    ]
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model": model.state_dict(),
+            "config": model.config.to_dict(),
+            "step": 5,
+            "epoch": 1,
+            "train_config": cfg.to_dict(),
+            "best_val_epe": 4.0,
+            "best_step": 5,
+            "history": history,
+            "world_size": 2,
+        },
+        run / "best.pt",
+    )
     (run / "log.jsonl").write_text("".join(json.dumps(h) + "\n" for h in history))
     phase = tmp_path / "phase.json"
     phase.write_text(json.dumps({"seed": 12, "val_options": {"range_scale": [0.5, 1.0]}}))
-    (run / "launches.jsonl").write_text(json.dumps({"command": "python -m ghoststereo train --seed 11",
-                                                    "started_utc": "2000-01-01T00:00:00+00:00",
-                                                    "log": str(run / "missing.log")}) + "\n"
-                                        + json.dumps({"command": f"python -m ghoststereo train --config {phase}",
-                                                      "started_utc": "2000-01-01T01:00:00+00:00"}) + "\n")
+    (run / "launches.jsonl").write_text(
+        json.dumps(
+            {
+                "command": "python -m ghoststereo train --seed 11",
+                "started_utc": "2000-01-01T00:00:00+00:00",
+                "log": str(run / "missing.log"),
+            }
+        )
+        + "\n"
+        + json.dumps(
+            {"command": f"python -m ghoststereo train --config {phase}", "started_utc": "2000-01-01T01:00:00+00:00"}
+        )
+        + "\n"
+    )
     out = tmp_path / "weights"
     rc = release_weights.main(["export", str(run), "--out-dir", str(out), "--no-evaluate"])
     assert rc == 0
@@ -178,19 +207,41 @@ def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tm
     weights.mkdir()
     start = pretrained.save_pretrained(_small_model(seed=2), weights / "ghoststereo_synthetic.safetensors")
     start_sha = release_weights._sha256(start)
-    (weights / "ghoststereo_synthetic.json").write_text(json.dumps({
-        "weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}}))
+    (weights / "ghoststereo_synthetic.json").write_text(
+        json.dumps({"weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}})
+    )
     model = _small_model(seed=5)
     run = tmp_path / "run"
     run.mkdir()
-    cfg = TrainConfig(max_disp=64, batch_size=1, synthetic_length=4, val_length=2, synthetic_size=[64, 128],
-                      crop=[64, 96], seed=3, checkpoint_dir=str(run), init_weights=str(start))
-    torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
-                "step": 7, "epoch": 0, "train_config": cfg.to_dict(), "best_val_epe": 4.0, "best_step": 7,
-                "history": []}, run / "last.pt")
+    cfg = TrainConfig(
+        max_disp=64,
+        batch_size=1,
+        synthetic_length=4,
+        val_length=2,
+        synthetic_size=[64, 128],
+        crop=[64, 96],
+        seed=3,
+        checkpoint_dir=str(run),
+        init_weights=str(start),
+    )
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model": model.state_dict(),
+            "config": model.config.to_dict(),
+            "step": 7,
+            "epoch": 0,
+            "train_config": cfg.to_dict(),
+            "best_val_epe": 4.0,
+            "best_step": 7,
+            "history": [],
+        },
+        run / "last.pt",
+    )
     # the export replaces the very file the run started from: the chain is read before that
-    rc = release_weights.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
-                               "--no-evaluate"])
+    rc = release_weights.main(
+        ["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights), "--no-evaluate"]
+    )
     assert rc == 0
     prov = json.loads((weights / "ghoststereo_synthetic.json").read_text())
     init = prov["training"]["initialised_from"]
@@ -201,40 +252,73 @@ def test_export_of_a_run_started_from_shipped_weights_chains_their_provenance(tm
     # a later phase resumed with a config that names no init_weights: the launch that started the run does
     start = pretrained.save_pretrained(_small_model(seed=2), weights / "ghoststereo_synthetic.safetensors")
     start_sha = release_weights._sha256(start)
-    (weights / "ghoststereo_synthetic.json").write_text(json.dumps({
-        "weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}}))
+    (weights / "ghoststereo_synthetic.json").write_text(
+        json.dumps({"weights": {"sha256": start_sha}, "training": {"steps": 100}, "source": {"checkpoint": "last.pt"}})
+    )
     (tmp_path / "phase1.json").write_text(json.dumps({"init_weights": str(start)}))
     (tmp_path / "phase2.json").write_text(json.dumps({}))
-    (run / "launches.jsonl").write_text("".join(json.dumps(r) + "\n" for r in (
-        {"command": f"python -m ghoststereo train --config {tmp_path / 'phase1.json'}", "resume": None,
-         "started_utc": "2026-01-01T00:00:00+00:00"},
-        {"command": f"python -m ghoststereo train --config {tmp_path / 'phase2.json'} --resume x", "resume": "x",
-         "started_utc": "2026-01-01T01:00:00+00:00"})))
+    (run / "launches.jsonl").write_text(
+        "".join(
+            json.dumps(r) + "\n"
+            for r in (
+                {
+                    "command": f"python -m ghoststereo train --config {tmp_path / 'phase1.json'}",
+                    "resume": None,
+                    "started_utc": "2026-01-01T00:00:00+00:00",
+                },
+                {
+                    "command": f"python -m ghoststereo train --config {tmp_path / 'phase2.json'} --resume x",
+                    "resume": "x",
+                    "started_utc": "2026-01-01T01:00:00+00:00",
+                },
+            )
+        )
+    )
     resumed = {**cfg.to_dict(), "init_weights": None}
-    torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
-                "step": 9, "epoch": 0, "train_config": resumed, "best_val_epe": 4.0, "best_step": 9,
-                "history": [], "init_weights_sha256": start_sha}, run / "last.pt")
-    assert release_weights.main(["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights),
-                                 "--no-evaluate"]) == 0
+    torch.save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model": model.state_dict(),
+            "config": model.config.to_dict(),
+            "step": 9,
+            "epoch": 0,
+            "train_config": resumed,
+            "best_val_epe": 4.0,
+            "best_step": 9,
+            "history": [],
+            "init_weights_sha256": start_sha,
+        },
+        run / "last.pt",
+    )
+    assert (
+        release_weights.main(
+            ["export", str(run), "--checkpoint", "last.pt", "--out-dir", str(weights), "--no-evaluate"]
+        )
+        == 0
+    )
     prov = json.loads((weights / "ghoststereo_synthetic.json").read_text())
     assert prov["training"]["initialised_from"]["file"] == str(start)
     assert prov["training"]["steps_including_initialisation"] == 109
-    launches = [{"command": "train --init-weights a.safetensors", "resume": None},
-                {"command": "train --resume last.pt", "resume": "last.pt"}]
+    launches = [
+        {"command": "train --init-weights a.safetensors", "resume": None},
+        {"command": "train --resume last.pt", "resume": "last.pt"},
+    ]
     assert release_weights._started_from(launches) == "a.safetensors"
     assert release_weights._started_from([{"command": "train", "resume": None}]) is None
 
     # a provenance file that describes another file breaks the chain instead of lending its steps
-    (weights / "ghoststereo_synthetic.json").write_text(json.dumps({"weights": {"sha256": "0" * 64},
-                                                                    "training": {"steps": 100}}))
+    (weights / "ghoststereo_synthetic.json").write_text(
+        json.dumps({"weights": {"sha256": "0" * 64}, "training": {"steps": 100}})
+    )
     chain = release_weights._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path)
     assert chain["provenance"] is None and chain["steps_total"] == 0 and "describes another file" in chain["note"]
     assert release_weights._initialisation(None, tmp_path) is None
     gone = release_weights._initialisation("missing.safetensors", tmp_path)
     assert gone["sha256_at_export"] is None and "no longer exists" in gone["note"]
     # a run that recorded another hash than the file's now: the file was replaced after it started
-    changed = release_weights._initialisation(str(weights / "ghoststereo_synthetic.safetensors"), tmp_path,
-                                              loaded_sha256="f" * 64)
+    changed = release_weights._initialisation(
+        str(weights / "ghoststereo_synthetic.safetensors"), tmp_path, loaded_sha256="f" * 64
+    )
     assert changed["provenance"] is None and "changed after the run loaded it" in changed["note"]
 
 
@@ -250,9 +334,11 @@ def _motorcycle_bad2(model) -> float:
 
 @pytest.mark.slow
 @pytest.mark.shipped_weights
-@pytest.mark.skipif(pretrained.shipped_checkpoint_path() is None,
-                    reason="ghoststereo/weights/ghoststereo_synthetic.safetensors is not shipped in this checkout "
-                           "(export it with `python tools/release_weights.py export RUN_DIR`)")
+@pytest.mark.skipif(
+    pretrained.shipped_checkpoint_path() is None,
+    reason="ghoststereo/weights/ghoststereo_synthetic.safetensors is not shipped in this checkout "
+    "(export it with `python tools/release_weights.py export RUN_DIR`)",
+)
 def test_shipped_weights_far_better_than_untrained():
     untrained_network = load_tool("release_weights").untrained_network
 
@@ -270,13 +356,33 @@ def _tiny_run(tmp_path, models, size=(72, 136)):
 
     run = tmp_path / "run"
     run.mkdir()
-    cfg = TrainConfig(max_disp=64, batch_size=2, synthetic_length=20, val_length=3, synthetic_size=list(size),
-                      crop=[64, 96], seed=11, checkpoint_dir=str(run))
+    cfg = TrainConfig(
+        max_disp=64,
+        batch_size=2,
+        synthetic_length=20,
+        val_length=3,
+        synthetic_size=list(size),
+        crop=[64, 96],
+        seed=11,
+        checkpoint_dir=str(run),
+    )
     (run / "train_config.json").write_text(json.dumps(cfg.to_dict()))
     for i, (name, model) in enumerate(models.items()):
-        torch.save({"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": model.config.to_dict(),
-                    "step": 10 * (i + 1), "epoch": 0, "train_config": cfg.to_dict(), "best_val_epe": 4.0,
-                    "best_step": 10, "history": [], "world_size": 1}, run / name)
+        torch.save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "model": model.state_dict(),
+                "config": model.config.to_dict(),
+                "step": 10 * (i + 1),
+                "epoch": 0,
+                "train_config": cfg.to_dict(),
+                "best_val_epe": 4.0,
+                "best_step": 10,
+                "history": [],
+                "world_size": 1,
+            },
+            run / name,
+        )
     return run, cfg
 
 
@@ -303,16 +409,22 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
 
     a, b = _small_model(seed=1), _small_model(seed=2)
     run, cfg = _tiny_run(tmp_path, {"a.pt": a, "b.pt": b})
-    assert release_weights.main(["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "4",
-                                 "--threads", "1"]) == 0
+    assert (
+        release_weights.main(
+            ["compare", str(run), "--checkpoints", "a.pt", "b.pt", "--val-length", "4", "--threads", "1"]
+        )
+        == 0
+    )
     assert "lowest mean EPE" in capsys.readouterr().out
     res = json.loads((run / "compare.json").read_text())
     assert [c["label"] for c in res["candidates"]] == ["a.pt", "b.pt"]
     v = res["validation"]
     # the run chose best.pt on its 3 validation scenes: compare scores the next 4 of the same seed
     assert (v["scenes"], v["first_scene"], v["seed"]) == (4, 3, cfg.seed + 1_000_003)
-    scenes = [build_dataset("synthetic", length=7, size=(72, 136), max_disp=64, seed=cfg.seed + 1_000_003)[i]
-              for i in range(3, 7)]
+    scenes = [
+        build_dataset("synthetic", length=7, size=(72, 136), max_disp=64, seed=cfg.seed + 1_000_003)[i]
+        for i in range(3, 7)
+    ]
     ea, eb = _independent_epe(a, scenes), _independent_epe(b, scenes)
     first, second = res["candidates"]
     assert first["epe_per_scene"] == pytest.approx(ea, rel=1e-5)
@@ -329,8 +441,22 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
 
     # export records the selection, with the rank the comparison gives it
     out = tmp_path / "weights"
-    assert release_weights.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(out),
-                                 "--no-evaluate", "--comparison", str(run / "compare.json")]) == 0
+    assert (
+        release_weights.main(
+            [
+                "export",
+                str(run),
+                "--checkpoint",
+                "b.pt",
+                "--out-dir",
+                str(out),
+                "--no-evaluate",
+                "--comparison",
+                str(run / "compare.json"),
+            ]
+        )
+        == 0
+    )
     prov = json.loads((out / "ghoststereo_synthetic.json").read_text())
     sel = prov["source"]["selected_by"]
     assert "4 fresh synthetic validation scenes" in sel
@@ -345,29 +471,65 @@ def test_compare_scores_fresh_validation_scenes_with_paired_errors(tmp_path, cap
     assert res2["candidates"][1]["step"] == 20
     assert res2["candidates"][1]["epe_per_scene"] == pytest.approx(eb[:2], rel=0.05)
     # a comparison that did not score the exported file is refused
-    assert release_weights.main(["export", str(run), "--checkpoint", "b.pt", "--out-dir", str(tmp_path / "w2"),
-                                 "--no-evaluate", "--comparison", str(tmp_path / "two.json")]) == 2
+    assert (
+        release_weights.main(
+            [
+                "export",
+                str(run),
+                "--checkpoint",
+                "b.pt",
+                "--out-dir",
+                str(tmp_path / "w2"),
+                "--no-evaluate",
+                "--comparison",
+                str(tmp_path / "two.json"),
+            ]
+        )
+        == 2
+    )
     assert "does not score" in capsys.readouterr().err
 
     # a candidate validated on other scenes, duplicate names, bad arguments: errors that name the argument
     # (another seed is fine: its scenes come from other random streams)
-    for name, theirs in (("other.pt", dict(cfg.to_dict(), val_options={"range_scale": [0.5, 1.0]})),
-                         ("seed12.pt", dict(cfg.to_dict(), seed=12)),
-                         ("trained_on_val.pt", dict(cfg.to_dict(), seed=cfg.seed + 1_000_003)),
-                         ("val_options_seed.pt", dict(cfg.to_dict(), seed=12, val_options={"seed": cfg.seed + 1_000_003})),
-                         ("longer_val.pt", dict(cfg.to_dict(), val_length=cfg.val_length + 1))):
-        torch.save({"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1,
-                    "train_config": theirs}, run / name)
-    assert release_weights.main(["compare", str(run), "--checkpoints", "seed12.pt", "--val-length", "2",
-                                 "--out", str(tmp_path / "seed12.json")]) == 0
+    for name, theirs in (
+        ("other.pt", dict(cfg.to_dict(), val_options={"range_scale": [0.5, 1.0]})),
+        ("seed12.pt", dict(cfg.to_dict(), seed=12)),
+        ("trained_on_val.pt", dict(cfg.to_dict(), seed=cfg.seed + 1_000_003)),
+        ("val_options_seed.pt", dict(cfg.to_dict(), seed=12, val_options={"seed": cfg.seed + 1_000_003})),
+        ("longer_val.pt", dict(cfg.to_dict(), val_length=cfg.val_length + 1)),
+    ):
+        torch.save(
+            {"format": "x", "model": a.state_dict(), "config": a.config.to_dict(), "step": 1, "train_config": theirs},
+            run / name,
+        )
+    assert (
+        release_weights.main(
+            [
+                "compare",
+                str(run),
+                "--checkpoints",
+                "seed12.pt",
+                "--val-length",
+                "2",
+                "--out",
+                str(tmp_path / "seed12.json"),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
-    for bad, word in ((["--checkpoints", "other.pt"], "val_options="),
-                      (["--checkpoints", "trained_on_val.pt"], "has seen the scenes"),
-                      (["--checkpoints", "val_options_seed.pt"], "seed=12"),
-                      (["--checkpoints", "longer_val.pt"], "more than this run's"), (["--checkpoints", "a.pt", "a.pt"], "once"),
-                      (["--val-length", "1"], "val_length"), (["--checkpoints", "missing.pt"], "checkpoints"),
-                      (["--checkpoints"], "checkpoints"), (["--out", str(tmp_path / "no" / "x.json")], "out"),
-                      (["--checkpoints", "a.pt", "--shipped"], None)):
+    for bad, word in (
+        (["--checkpoints", "other.pt"], "val_options="),
+        (["--checkpoints", "trained_on_val.pt"], "has seen the scenes"),
+        (["--checkpoints", "val_options_seed.pt"], "seed=12"),
+        (["--checkpoints", "longer_val.pt"], "more than this run's"),
+        (["--checkpoints", "a.pt", "a.pt"], "once"),
+        (["--val-length", "1"], "val_length"),
+        (["--checkpoints", "missing.pt"], "checkpoints"),
+        (["--checkpoints"], "checkpoints"),
+        (["--out", str(tmp_path / "no" / "x.json")], "out"),
+        (["--checkpoints", "a.pt", "--shipped"], None),
+    ):
         monkeypatch.setattr(pretrained, "SHIPPED_PROVENANCE", tmp_path / "absent.json")
         assert release_weights.main(["compare", str(run), *bad]) == 2, bad
         assert (word or "shipped:") in capsys.readouterr().err

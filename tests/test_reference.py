@@ -33,7 +33,7 @@ def test_gwc_volume_peaks_at_the_true_shift(impl):
 
 
 def test_gwc_volume_hand_values_and_zero_region(impl):
-    left = torch.arange(1.0, 7.0, dtype=torch.float64).view(1, 2, 1, 3)    # channels [1,2,3], [4,5,6]
+    left = torch.arange(1.0, 7.0, dtype=torch.float64).view(1, 2, 1, 3)  # channels [1,2,3], [4,5,6]
     right = torch.tensor([[[[1.0, 10.0, 100.0]], [[2.0, 20.0, 200.0]]]], dtype=torch.float64)
     vol = impl.gwc_volume(left, right, 5, 1)
     # out[d, x] = mean_c L[c, x] * R[c, x - d]
@@ -59,7 +59,9 @@ def test_topk_regression_hand_values(impl):
     assert impl.topk_regression(cost, 2).item() == pytest.approx(p1 * 1 + (1 - p1) * 3, abs=1e-12)
     assert impl.topk_regression(cost, 1).item() == pytest.approx(1.0)
     w = torch.softmax(cost.flatten(), 0)
-    assert impl.topk_regression(cost, 5).item() == pytest.approx(float((w * torch.arange(5.0, dtype=torch.float64)).sum()), abs=1e-12)
+    assert impl.topk_regression(cost, 5).item() == pytest.approx(
+        float((w * torch.arange(5.0, dtype=torch.float64)).sum()), abs=1e-12
+    )
 
 
 def test_context_upsample_matches_the_loop_formula(impl):

@@ -30,8 +30,18 @@ def _peak_mib() -> float:
 def tiff_bytes(width, height, rows_per_strip=None, strip_bytes=48, bits=32, sample_format=3, spp=1):
     """An uncompressed little-endian TIFF with one strip of ``strip_bytes`` zero bytes."""
     rows = height if rows_per_strip is None else rows_per_strip
-    entries = [(256, 4, width), (257, 4, height), (258, 3, bits), (259, 3, 1), (262, 3, 1), (273, 4, 0),
-               (277, 3, spp), (278, 4, rows), (279, 4, strip_bytes), (339, 3, sample_format)]
+    entries = [
+        (256, 4, width),
+        (257, 4, height),
+        (258, 3, bits),
+        (259, 3, 1),
+        (262, 3, 1),
+        (273, 4, 0),
+        (277, 3, spp),
+        (278, 4, rows),
+        (279, 4, strip_bytes),
+        (339, 3, sample_format),
+    ]
     data_offset = 8 + 2 + 12 * len(entries) + 4
     out = b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", len(entries))
     for tag, typ, value in entries:
@@ -132,8 +142,16 @@ def test_truncated_image_error_names_the_file(tmp_path):
         io.read_image(p)
 
 
-@pytest.mark.parametrize("payload", [b"P6\n2 2\n-5\n" + bytes(12), b"P6\nx y\n255\n", b"BM" + bytes(60),
-                                     b"GIF89a" + bytes(20), b"\x89PNG\r\n\x1a\n" + bytes(30)])
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"P6\n2 2\n-5\n" + bytes(12),
+        b"P6\nx y\n255\n",
+        b"BM" + bytes(60),
+        b"GIF89a" + bytes(20),
+        b"\x89PNG\r\n\x1a\n" + bytes(30),
+    ],
+)
 def test_malformed_headers_end_in_our_error(tmp_path, payload):
     p = tmp_path / "bad.img"
     p.write_bytes(payload)
@@ -180,8 +198,10 @@ def test_npy_object_arrays_and_npz_are_refused_by_name(tmp_path):
 
 # ---- calibration ----------------------------------------------------------------------------------
 
-CALIB = ("cam0=[1000 0 300; 0 1000 200; 0 0 1]\ncam1=[1000 0 310; 0 1000 200; 0 0 1]\n"
-         "doffs=10\nbaseline=100\nwidth=640\nheight=480\nndisp=64\n")
+CALIB = (
+    "cam0=[1000 0 300; 0 1000 200; 0 0 1]\ncam1=[1000 0 310; 0 1000 200; 0 0 1]\n"
+    "doffs=10\nbaseline=100\nwidth=640\nheight=480\nndisp=64\n"
+)
 
 
 @pytest.mark.parametrize("encoding", ["utf-8-sig", "utf-16", "utf-16-le-bom", "utf-32"])
@@ -231,7 +251,7 @@ def small_model():
 def _safetensors_parts(path):
     raw = Path(path).read_bytes()
     n = struct.unpack("<Q", raw[:8])[0]
-    return json.loads(raw[8:8 + n]), raw[8 + n:]
+    return json.loads(raw[8 : 8 + n]), raw[8 + n :]
 
 
 def _safetensors_write(path, header, body):
@@ -239,8 +259,17 @@ def _safetensors_write(path, header, body):
     Path(path).write_bytes(struct.pack("<Q", len(text)) + text + body)
 
 
-@pytest.mark.parametrize("field, value", [("cva_channels", [4096] * 3), ("max_disp", 2 ** 20), ("groups", 10 ** 6),
-                                          ("ghost3d_dw_size", 1001), ("cva_down_expansion", 1e6), ("k", 10 ** 5)])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("cva_channels", [4096] * 3),
+        ("max_disp", 2**20),
+        ("groups", 10**6),
+        ("ghost3d_dw_size", 1001),
+        ("cva_down_expansion", 1e6),
+        ("k", 10**5),
+    ],
+)
 def test_config_sizes_are_checked_before_anything_is_built(tmp_path, small_model, field, value):
     p = tmp_path / "m.safetensors"
     save_model(small_model, p)
@@ -283,14 +312,18 @@ def test_weights_must_be_float_and_finite(tmp_path, small_model, kind):
         state[key][0] = -1.0
     p = tmp_path / "w.pt"
     torch.save({"model": state, "config": small_model.config.to_dict()}, p)
-    with pytest.raises(loading.CheckpointError, match=r"w.pt.*tensor '.*' (has dtype torch.int32|has \d+ non-finite|"
-                                                      r"\(a batch-norm variance\) has negative)"):
+    with pytest.raises(
+        loading.CheckpointError,
+        match=r"w.pt.*tensor '.*' (has dtype torch.int32|has \d+ non-finite|"
+        r"\(a batch-norm variance\) has negative)",
+    ):
         load_model(p)
 
 
 def test_predict_with_nan_weights_exits_1_and_writes_nothing(tmp_path, capsys, pair, small_model):
-    state = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
-             for k, v in small_model.state_dict().items()}
+    state = {
+        k: torch.full_like(v, float("nan")) if v.is_floating_point() else v for k, v in small_model.state_dict().items()
+    }
     p = tmp_path / "nan.pt"
     torch.save({"model": state, "config": small_model.config.to_dict()}, p)
     rc, _, err = _run(["predict", *pair, "-o", tmp_path / "o", "--checkpoint", p], capsys)
@@ -323,8 +356,20 @@ def test_named_weights_registry(tmp_path, monkeypatch, small_model):
 
 # ---- train --resume -------------------------------------------------------------------------------
 
-TRAIN = dict(dataset="synthetic", synthetic_length=1, synthetic_size=[64, 96], crop=[64, 96], batch_size=1,
-             max_disp=32, val_length=1, seed=0, progress=False, threads=1, val_at_start=False, max_steps=1)
+TRAIN = dict(
+    dataset="synthetic",
+    synthetic_length=1,
+    synthetic_size=[64, 96],
+    crop=[64, 96],
+    batch_size=1,
+    max_disp=32,
+    val_length=1,
+    seed=0,
+    progress=False,
+    threads=1,
+    val_at_start=False,
+    max_steps=1,
+)
 
 
 @pytest.fixture(scope="module")
@@ -336,9 +381,16 @@ def resume_files(tmp_path_factory):
     model, model_cfg = _build_model(cfg)
     opt = make_optimizer(model.parameters(), cfg)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[10], gamma=0.5)
-    good = {"format": "ghoststereo-train-1", "model": model.state_dict(), "config": model_cfg.to_dict(),
-            "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "step": 0, "epoch": 0,
-            "rng": _rng_state()}
+    good = {
+        "format": "ghoststereo-train-1",
+        "model": model.state_dict(),
+        "config": model_cfg.to_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "step": 0,
+        "epoch": 0,
+        "rng": _rng_state(),
+    }
 
     class Evil:
         def __reduce__(self):
@@ -405,13 +457,31 @@ def test_train_resume_on_the_command_line(resume_files, capsys, tmp_path, kind):
 def test_python_m_train_behaves_like_the_cli(resume_files):
     root, files = resume_files
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
-    res = subprocess.run([sys.executable, "-m", "ghoststereo.train", "--config", str(root / "cfg.json"),
-                          "--resume", str(files["truncated"])], capture_output=True, text=True, env=env, timeout=300)
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ghoststereo.train",
+            "--config",
+            str(root / "cfg.json"),
+            "--resume",
+            str(files["truncated"]),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert res.returncode == 1, res.stderr
     assert "Traceback" not in res.stderr
     assert res.stderr.strip().splitlines()[-1].startswith("error: checkpoint: cannot load")
-    res = subprocess.run([sys.executable, "-m", "ghoststereo.train", "--no-such-flag"], capture_output=True,
-                         text=True, env=env, timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "ghoststereo.train", "--no-such-flag"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert res.returncode == 2 and res.stderr.startswith("error:") and "Traceback" not in res.stderr
 
 
@@ -425,8 +495,9 @@ def test_nan_prediction_is_written_as_unknown(tmp_path, pair):
         return d
 
     method = predict.Method("nan-maker", fn, 64.0)
-    written = predict.run([pair], tmp_path / "o", method, ("pfm", "png16", "npy", "color"), progress=False,
-                          log=lambda m: None)[0]
+    written = predict.run(
+        [pair], tmp_path / "o", method, ("pfm", "png16", "npy", "color"), progress=False, log=lambda m: None
+    )[0]
     for key in ("pfm", "npy"):
         got = io.read_pfm(written[key]) if key == "pfm" else np.load(written[key])
         assert not np.isnan(got).any()
@@ -485,16 +556,35 @@ def test_memory_estimate_of_a_100_mpx_pair_exceeds_this_machine():
     small, big = memory.estimate_pair(544, 960), memory.estimate_pair(10_000, 10_000)
     assert big.parts["network"] > 150 * small.parts["network"]
     assert memory.estimate_pair(10_000, 10_000, scale=0.25).parts["network"] < big.parts["network"] / 10
-    with pytest.raises(memory.MemoryBudgetError, match=r"10000x10000 pair \(100.0 Mpx\) needs about .* GiB .*"
-                                                       r"--scale 0\.\d+ would fit"):
+    with pytest.raises(
+        memory.MemoryBudgetError,
+        match=r"10000x10000 pair \(100.0 Mpx\) needs about .* GiB .*"
+        r"--scale 0\.\d+ would fit",
+    ):
         memory.check_budget(big, limit=16 << 30)
     assert memory.parse_size("8G") == 8 << 30 and memory.parse_size("1.5GiB") == 3 << 29
     assert memory.default_limit() > memory.current_rss()
 
 
 def test_evaluate_refuses_an_image_over_the_memory_budget(capsys):
-    rc, _, err = _run(["evaluate", "--dataset", "synthetic", "--limit", "1", "--size", "64", "96",
-                       "--synthetic-max-disp", "32", "--max-memory", "64M", "--no-progress"], capsys)
+    rc, _, err = _run(
+        [
+            "evaluate",
+            "--dataset",
+            "synthetic",
+            "--limit",
+            "1",
+            "--size",
+            "64",
+            "96",
+            "--synthetic-max-disp",
+            "32",
+            "--max-memory",
+            "64M",
+            "--no-progress",
+        ],
+        capsys,
+    )
     assert rc == cli.EXIT_INPUT
     (line,) = _error_lines(err)
     assert "memory: the 96x64 image '" in line and "more than the limit of 64.0 MiB (--max-memory)" in line

@@ -115,9 +115,11 @@ def test_default_scenes_are_those_rendered_before_range_scale_existed():
     # step-14,400 weights were trained on): the option must not change the default scenes
     import hashlib
 
-    want = ["906f5ef6a97a344cc29a71c718c1cc80249f7eaf32b83b1f8b5bd9d7b00ec2e4",
-            "24ed07046ff46b598ab3496973b90c956d18a06a2fae645acd03e04b069529c1",
-            "ff98a69ac11f3e8eb02e1db09d6f90b254bd1832452ea6ead5ee47f576d16c1c"]
+    want = [
+        "906f5ef6a97a344cc29a71c718c1cc80249f7eaf32b83b1f8b5bd9d7b00ec2e4",
+        "24ed07046ff46b598ab3496973b90c956d18a06a2fae645acd03e04b069529c1",
+        "ff98a69ac11f3e8eb02e1db09d6f90b254bd1832452ea6ead5ee47f576d16c1c",
+    ]
     ds = SyntheticStereo(3, size=(48, 96), max_disp=40, seed=7)
     for i, w in enumerate(want):
         h = hashlib.sha256()
@@ -155,8 +157,9 @@ def test_range_scale_moves_mass_to_small_disparities_per_scene():
 
 
 def test_transform_and_factory():
-    ds = build_dataset("synthetic", length=3, size=(32, 48), max_disp=16,
-                       transform=lambda s: {**s, "tag": s["disp"].shape})
+    ds = build_dataset(
+        "synthetic", length=3, size=(32, 48), max_disp=16, transform=lambda s: {**s, "tag": s["disp"].shape}
+    )
     assert len(ds) == 3 and ds[0]["tag"] == (32, 48)
 
 

@@ -21,8 +21,9 @@ def spec_indices(cost: torch.Tensor, k: int) -> torch.Tensor:
         for y in range(h):
             for x in range(w):
                 col = [float(v) for v in c[bi, :, y, x]]
-                rank = sorted(range(d), key=lambda i: (0 if math.isnan(col[i]) else 1,
-                                                       0.0 if math.isnan(col[i]) else -col[i], i))
+                rank = sorted(
+                    range(d), key=lambda i: (0 if math.isnan(col[i]) else 1, 0.0 if math.isnan(col[i]) else -col[i], i)
+                )
                 out[bi, :, y, x] = torch.tensor(rank[:k])
     return out
 

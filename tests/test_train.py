@@ -10,19 +10,35 @@ import torch
 
 from ghoststereo import cpu
 from ghoststereo.models import load_model
-from ghoststereo.train import (CHECKPOINT_FORMAT, TrainConfig, config_from_args, load_checkpoint, main, train,
-                               val_set_id)
+from ghoststereo.train import CHECKPOINT_FORMAT, TrainConfig, config_from_args, load_checkpoint, main, train, val_set_id
 
 # Tiny but real: synthetic scenes, 64 x 128 crops, max_disp 64 (the smallest the hourglass allows).
-TINY = dict(dataset="synthetic", synthetic_length=8, synthetic_size=[96, 160], crop=[64, 128], batch_size=2,
-            max_disp=64, val_length=4, seed=0, progress=False, threads=2)
+TINY = dict(
+    dataset="synthetic",
+    synthetic_length=8,
+    synthetic_size=[96, 160],
+    crop=[64, 128],
+    batch_size=2,
+    max_disp=64,
+    val_length=4,
+    seed=0,
+    progress=False,
+    threads=2,
+)
 
 
 def test_cli_warns_when_nothing_will_be_saved(monkeypatch, capsys, tmp_path):
     import ghoststereo.train as train_module
 
-    summary = {"rank": 0, "best_val_epe": None, "losses": [1.0], "steps": 1, "seconds": 0.1, "world_size": 1,
-               "checkpoints": {}}
+    summary = {
+        "rank": 0,
+        "best_val_epe": None,
+        "losses": [1.0],
+        "steps": 1,
+        "seconds": 0.1,
+        "world_size": 1,
+        "checkpoints": {},
+    }
     seen = []
     monkeypatch.setattr(train_module, "train", lambda cfg: seen.append(cfg.checkpoint_dir) or summary)
     assert main(["--max-steps", "1"]) == 0
@@ -35,8 +51,22 @@ def test_cli_warns_when_nothing_will_be_saved(monkeypatch, capsys, tmp_path):
 def test_config_file_then_flags(tmp_path, capsys):
     path = tmp_path / "cfg.json"
     path.write_text(json.dumps({"batch_size": 3, "crop": [64, 128], "model": {"k": 3}, "lr": 0.01}))
-    cfg = config_from_args(["--config", str(path), "--batch-size", "5", "--model", "groups=4",
-                            "--no-progress", "--milestones", "2", "4", "--milestone-unit", "step"])
+    cfg = config_from_args(
+        [
+            "--config",
+            str(path),
+            "--batch-size",
+            "5",
+            "--model",
+            "groups=4",
+            "--no-progress",
+            "--milestones",
+            "2",
+            "4",
+            "--milestone-unit",
+            "step",
+        ]
+    )
     assert cfg.batch_size == 5 and cfg.lr == 0.01 and cfg.crop == [64, 128]
     assert cfg.model == {"k": 3, "groups": 4}
     assert cfg.progress is False and cfg.milestones == [2, 4] and cfg.milestone_unit == "step"
@@ -63,10 +93,22 @@ def test_config_file_then_flags(tmp_path, capsys):
         train(TrainConfig.from_dict({**TINY, "model": {"max_disp": 128}, "max_steps": 1}))
 
 
-@pytest.mark.parametrize("field, value", [("gamma", 0.0), ("gamma", -0.5), ("weight_decay", -1e-4),
-                                          ("threads", 0), ("threads", 1.5), ("device", "gpu"),
-                                          ("device", "cuda:x"), ("device", 0), ("cost_loss_weight", -0.1),
-                                          ("cost_loss_weight", True), ("cost_loss_weight", "0.3")])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("gamma", 0.0),
+        ("gamma", -0.5),
+        ("weight_decay", -1e-4),
+        ("threads", 0),
+        ("threads", 1.5),
+        ("device", "gpu"),
+        ("device", "cuda:x"),
+        ("device", 0),
+        ("cost_loss_weight", -0.1),
+        ("cost_loss_weight", True),
+        ("cost_loss_weight", "0.3"),
+    ],
+)
 def test_config_rejects_bad_values_by_field(field, value):
     with pytest.raises(ValueError, match=f"^{field}: expected"):
         TrainConfig.from_dict({field: value})
@@ -80,8 +122,15 @@ def test_validation_set_without_ground_truth_fails_before_training(tmp_path):
     for view in ("left", "right"):
         (tmp_path / view).mkdir()
         Image.fromarray(np.zeros((64, 128, 3), np.uint8)).save(tmp_path / view / "0001.png")
-    cfg = TrainConfig.from_dict({**TINY, "max_steps": 1, "val_dataset": "folder", "val_root": str(tmp_path),
-                                 "checkpoint_dir": str(tmp_path / "run")})
+    cfg = TrainConfig.from_dict(
+        {
+            **TINY,
+            "max_steps": 1,
+            "val_dataset": "folder",
+            "val_root": str(tmp_path),
+            "checkpoint_dir": str(tmp_path / "run"),
+        }
+    )
     with pytest.raises(ValueError, match="val_dataset: 'folder' has no ground-truth disparity"):
         train(cfg)
     assert not (tmp_path / "run" / "last.pt").exists()  # nothing trained
@@ -93,10 +142,22 @@ def test_short_run_lowers_loss_and_validation_epe(tmp_path):
     # 30 steps on 2 cores show learning; validation scenes come from another seed. Measured with 2 threads:
     # validation EPE 14.90 px untrained -> 7.68 px; mean loss of the first 10 steps 11.0 -> last 10 9.07.
     easy = {"num_layers": [0, 2], "thin": False, "curved": False, "photometric": False}
-    cfg = TrainConfig.from_dict({**TINY, "synthetic_length": 80, "val_length": 8, "max_steps": 30, "val_every": 30,
-                                 "milestones": [20], "milestone_unit": "step", "jitter": False, "occlusion": False,
-                                 "dataset_options": easy, "val_options": easy,
-                                 "checkpoint_dir": str(tmp_path / "run")})
+    cfg = TrainConfig.from_dict(
+        {
+            **TINY,
+            "synthetic_length": 80,
+            "val_length": 8,
+            "max_steps": 30,
+            "val_every": 30,
+            "milestones": [20],
+            "milestone_unit": "step",
+            "jitter": False,
+            "occlusion": False,
+            "dataset_options": easy,
+            "val_options": easy,
+            "checkpoint_dir": str(tmp_path / "run"),
+        }
+    )
     summary = train(cfg)
     losses = summary["losses"]
     assert len(losses) == 30 and all(math.isfinite(v) for v in losses)
@@ -125,15 +186,32 @@ def test_short_run_lowers_loss_and_validation_epe(tmp_path):
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     # 3 scenes / batch 1 = 3 steps an epoch: stop mid-epoch (step 2), then cross the epoch boundary
     # and an lr milestone (step 3) after resuming. Jitter and occlusion stay on: their seeding is tested too.
-    base = {**TINY, "synthetic_length": 3, "batch_size": 1, "crop": [64, 96], "val_every": 2, "val_length": 1,
-            "val_at_start": False, "milestones": [3], "milestone_unit": "step"}
+    base = {
+        **TINY,
+        "synthetic_length": 3,
+        "batch_size": 1,
+        "crop": [64, 96],
+        "val_every": 2,
+        "val_length": 1,
+        "val_at_start": False,
+        "milestones": [3],
+        "milestone_unit": "step",
+    }
     full = train(TrainConfig.from_dict({**base, "max_steps": 4, "checkpoint_dir": str(tmp_path / "full")}))
     first = train(TrainConfig.from_dict({**base, "max_steps": 2, "checkpoint_dir": str(tmp_path / "part")}))
     assert first["losses"] == full["losses"][:2]
     # A different global RNG state before resuming must not matter: it is restored from the checkpoint.
     torch.manual_seed(1234)
-    resumed = train(TrainConfig.from_dict({**base, "max_steps": 4, "checkpoint_dir": str(tmp_path / "part"),
-                                           "resume": str(tmp_path / "part" / "last.pt")}))
+    resumed = train(
+        TrainConfig.from_dict(
+            {
+                **base,
+                "max_steps": 4,
+                "checkpoint_dir": str(tmp_path / "part"),
+                "resume": str(tmp_path / "part" / "last.pt"),
+            }
+        )
+    )
     assert len(resumed["losses"]) == 2 and resumed["losses"] == full["losses"][2:]
     assert resumed["params_sha256"] == full["params_sha256"]
     assert [v["step"] for v in resumed["val"]] == [2, 4]
@@ -149,8 +227,16 @@ def test_init_weights_starts_from_the_file_and_checkpoints_record_its_hash(tmp_p
 
     from ghoststereo.models import GhostStereo, GhostStereoConfig, save_model
 
-    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
-            "val_at_start": False, "threads": 1, "max_steps": 1}
+    base = {
+        **TINY,
+        "synthetic_length": 2,
+        "batch_size": 1,
+        "crop": [64, 96],
+        "val_length": 1,
+        "val_at_start": False,
+        "threads": 1,
+        "max_steps": 1,
+    }
     torch.manual_seed(7)
     start = tmp_path / "start.safetensors"
     save_model(GhostStereo(GhostStereoConfig(max_disp=64)), start)
@@ -162,15 +248,32 @@ def test_init_weights_starts_from_the_file_and_checkpoints_record_its_hash(tmp_p
     assert load_checkpoint(str(run / "last.pt"))["init_weights_sha256"] == sha
     assert load_checkpoint(str(tmp_path / "fresh" / "last.pt"))["init_weights_sha256"] is None
     # a resumed run does not reload the file but keeps the record
-    train(TrainConfig.from_dict({**base, "init_weights": str(start), "checkpoint_dir": str(run), "max_steps": 2,
-                                 "resume": str(run / "last.pt")}))
+    train(
+        TrainConfig.from_dict(
+            {
+                **base,
+                "init_weights": str(start),
+                "checkpoint_dir": str(run),
+                "max_steps": 2,
+                "resume": str(run / "last.pt"),
+            }
+        )
+    )
     ckpt = load_checkpoint(str(run / "last.pt"))
     assert ckpt["step"] == 2 and ckpt["init_weights_sha256"] == sha
 
 
 def test_cost_loss_weight_adds_the_cost_distribution_term():
-    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
-            "val_at_start": False, "threads": 1, "max_steps": 1}
+    base = {
+        **TINY,
+        "synthetic_length": 2,
+        "batch_size": 1,
+        "crop": [64, 96],
+        "val_length": 1,
+        "val_at_start": False,
+        "threads": 1,
+        "max_steps": 1,
+    }
     plain = train(TrainConfig.from_dict(base))["losses"][0]
     with_cost = train(TrainConfig.from_dict({**base, "cost_loss_weight": 0.5}))["losses"][0]
     # same seed, same first batch and weights: the difference is 0.5 x a cross-entropy over 16 bins
@@ -179,9 +282,19 @@ def test_cost_loss_weight_adds_the_cost_distribution_term():
 
 
 def test_resume_with_a_new_schedule(tmp_path):
-    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
-            "val_at_start": False, "milestones": [10], "milestone_unit": "step", "threads": 1,
-            "checkpoint_dir": str(tmp_path / "run"), "checkpoint_every": 1}
+    base = {
+        **TINY,
+        "synthetic_length": 2,
+        "batch_size": 1,
+        "crop": [64, 96],
+        "val_length": 1,
+        "val_at_start": False,
+        "milestones": [10],
+        "milestone_unit": "step",
+        "threads": 1,
+        "checkpoint_dir": str(tmp_path / "run"),
+        "checkpoint_every": 1,
+    }
     train(TrainConfig.from_dict({**base, "max_steps": 2}))
     last = str(tmp_path / "run" / "last.pt")
     lr_at = lambda: torch.load(last, map_location="cpu", weights_only=True)["optimizer"]["param_groups"][0]["lr"]
@@ -190,8 +303,19 @@ def test_resume_with_a_new_schedule(tmp_path):
     train(TrainConfig.from_dict({**base, "max_steps": 3, "resume": last, "lr": 0.1, "milestones": [1]}))
     assert lr_at() == pytest.approx(1e-3)
     # With it: two milestones already passed at step 3 (1 and 2), the third (4) is crossed after resuming.
-    train(TrainConfig.from_dict({**base, "max_steps": 4, "resume": last, "reschedule": True, "lr": 0.1,
-                                 "milestones": [1, 2, 4], "gamma": 0.1}))
+    train(
+        TrainConfig.from_dict(
+            {
+                **base,
+                "max_steps": 4,
+                "resume": last,
+                "reschedule": True,
+                "lr": 0.1,
+                "milestones": [1, 2, 4],
+                "gamma": 0.1,
+            }
+        )
+    )
     assert lr_at() == pytest.approx(1e-4)
     ckpt = torch.load(last, map_location="cpu", weights_only=True)
     assert sorted(ckpt["scheduler"]["milestones"]) == [1, 2, 4] and ckpt["scheduler"]["gamma"] == 0.1
@@ -200,8 +324,17 @@ def test_resume_with_a_new_schedule(tmp_path):
 
 
 def test_resume_onto_a_new_validation_set_starts_best_again(tmp_path):
-    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1, "val_every": 1,
-            "val_at_start": False, "threads": 1, "checkpoint_dir": str(tmp_path / "run")}
+    base = {
+        **TINY,
+        "synthetic_length": 2,
+        "batch_size": 1,
+        "crop": [64, 96],
+        "val_length": 1,
+        "val_every": 1,
+        "val_at_start": False,
+        "threads": 1,
+        "checkpoint_dir": str(tmp_path / "run"),
+    }
     train(TrainConfig.from_dict({**base, "max_steps": 2}))
     last = str(tmp_path / "run" / "last.pt")
     old = torch.load(last, map_location="cpu", weights_only=True)
@@ -231,8 +364,15 @@ def test_resume_onto_a_new_validation_set_starts_best_again(tmp_path):
 @pytest.mark.slow
 def test_worker_count_and_bf16(tmp_path):
     # Augmentation is seeded per (seed, epoch, index), so worker processes give the very same batches.
-    base = {**TINY, "synthetic_length": 2, "batch_size": 1, "crop": [64, 96], "val_length": 1,
-            "val_at_start": False, "max_steps": 2}
+    base = {
+        **TINY,
+        "synthetic_length": 2,
+        "batch_size": 1,
+        "crop": [64, 96],
+        "val_length": 1,
+        "val_at_start": False,
+        "max_steps": 2,
+    }
     in_process = train(TrainConfig.from_dict({**base, "num_workers": 0}))
     workers = train(TrainConfig.from_dict({**base, "num_workers": 2}))
     assert workers["losses"] == in_process["losses"]
@@ -260,7 +400,8 @@ class _ConstantDisparity(torch.nn.Module):
 
 
 def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypatch):
-    from ghoststereo import metrics, train as train_mod
+    from ghoststereo import metrics
+    from ghoststereo import train as train_mod
     from ghoststereo.data.datasets import build_dataset
     from ghoststereo.data.transforms import eval_transform
 
@@ -292,6 +433,7 @@ def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypat
         def fake_all_sum(values, dist, device):
             local[rank] = list(values)
             return [float(v) for v in values]
+
         return fake_all_sum
 
     for rank in (0, 1):

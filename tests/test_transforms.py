@@ -77,10 +77,10 @@ def test_random_crop_same_window_everywhere():
     d = out["disp"]
     assert d.shape == (16, 24) and out["left"].shape == (16, 24, 3)
     y0, x0 = int(d[0, 0]) // 1000, int(d[0, 0]) % 1000
-    np.testing.assert_array_equal(out["left"], s["left"][y0:y0 + 16, x0:x0 + 24])
-    np.testing.assert_array_equal(out["right"], s["right"][y0:y0 + 16, x0:x0 + 24])
-    np.testing.assert_array_equal(out["valid"], s["valid"][y0:y0 + 16, x0:x0 + 24])
-    np.testing.assert_array_equal(out["noc"], s["noc"][y0:y0 + 16, x0:x0 + 24])
+    np.testing.assert_array_equal(out["left"], s["left"][y0 : y0 + 16, x0 : x0 + 24])
+    np.testing.assert_array_equal(out["right"], s["right"][y0 : y0 + 16, x0 : x0 + 24])
+    np.testing.assert_array_equal(out["valid"], s["valid"][y0 : y0 + 16, x0 : x0 + 24])
+    np.testing.assert_array_equal(out["noc"], s["noc"][y0 : y0 + 16, x0 : x0 + 24])
     assert out["name"] == "s"
     # windows vary and cover the range
     crop = RandomCrop(16, 24, seed=4)
@@ -131,7 +131,7 @@ def test_photometric_apply_by_hand():
     np.testing.assert_array_equal(bright, np.clip(img.astype(int) * 2, 0, 255))
     grey = PhotometricJitter.apply(img, 1.0, 1.0, 0.0, 1.0)
     assert (grey[..., 0] == grey[..., 1]).all() and (grey[..., 1] == grey[..., 2]).all()
-    expected = round((0.299 * 100 + 0.587 * 50 + 0.114 * 200))
+    expected = round(0.299 * 100 + 0.587 * 50 + 0.114 * 200)
     assert abs(int(grey[0, 0, 0]) - expected) <= 1
     g = PhotometricJitter.apply(img, 1.0, 1.0, 1.0, 2.0)
     assert abs(int(g[0, 0, 0]) - round(255 * (100 / 255) ** 2)) <= 1
@@ -152,8 +152,9 @@ def test_photometric_per_view_and_seeded():
         o = jit(s)
         ratios.append((o["left"].mean() / s["left"].mean()) / (o["right"].mean() / s["right"].mean()))
     assert np.std(ratios) > 0.01
-    sym = PhotometricJitter(seed=2, asymmetric=False, contrast=(1, 1), saturation=(1, 1), gamma=(1, 1),
-                            brightness=(0.5, 0.9))(s)
+    sym = PhotometricJitter(
+        seed=2, asymmetric=False, contrast=(1, 1), saturation=(1, 1), gamma=(1, 1), brightness=(0.5, 0.9)
+    )(s)
     assert abs(sym["left"].mean() / s["left"].mean() - sym["right"].mean() / s["right"].mean()) < 0.01
     assert a["disp"] is s["disp"]  # geometry untouched
     with pytest.raises(ValueError, match="brightness"):
@@ -172,7 +173,7 @@ def test_right_occlusion_patches():
     assert changed.any()
     h, w = ys.max() - ys.min() + 1, xs.max() - xs.min() + 1
     assert 10 <= h <= 20 and 10 <= w <= 20
-    patch = out["right"][ys.min():ys.max() + 1, xs.min():xs.max() + 1]
+    patch = out["right"][ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
     fill = s["right"].reshape(-1, 3).mean(axis=0).round()
     np.testing.assert_array_equal(patch, np.broadcast_to(fill.astype(np.uint8), patch.shape))
     np.testing.assert_array_equal(out["disp"], s["disp"])
@@ -216,7 +217,7 @@ def test_train_and_eval_transform():
     plain = train_transform(crop=(32, 32), seed=1, jitter=False, occlusion=False)(s)
     d = plain["disp"]
     y0, x0 = int(d[0, 0]) // 1000, int(d[0, 0]) % 1000
-    torch.testing.assert_close(plain["left"], normalize(image_to_tensor(s["left"][y0:y0 + 32, x0:x0 + 32])))
+    torch.testing.assert_close(plain["left"], normalize(image_to_tensor(s["left"][y0 : y0 + 32, x0 : x0 + 32])))
 
 
 def test_downscale_disparity_by_hand():
@@ -274,7 +275,8 @@ def test_upsample_disparity_scales_values_and_never_blends_unknown_pixels():
     np.testing.assert_allclose(up[rest], 6.0, rtol=1e-6)  # known pixels keep their value next to unknown ones
     ramp = np.tile(np.arange(4, dtype=np.float32), (2, 1))
     # pixel centres aligned: output column x samples input column (x + 0.5) / 2 - 0.5, then x 2
-    np.testing.assert_allclose(upsample_disparity(ramp, (2, 8))[0, 2:6], 2 * np.array([0.75, 1.25, 1.75, 2.25]),
-                               rtol=1e-6)
+    np.testing.assert_allclose(
+        upsample_disparity(ramp, (2, 8))[0, 2:6], 2 * np.array([0.75, 1.25, 1.75, 2.25]), rtol=1e-6
+    )
     with pytest.raises(ValueError, match="disp: expected an"):
         upsample_disparity(np.zeros(3), (2, 2))

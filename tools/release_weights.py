@@ -49,9 +49,11 @@ __all__ = ["motorcycle_scores", "compare", "export", "launch", "main", "SGBM_SET
 
 SGBM_SETTINGS = {"mode": "3way", "block_size": 5, "max_disp": 64}
 _REPO = Path(__file__).resolve().parent.parent
-_PROTOCOL = ("Middlebury 2014 Motorcycle, scikit-image copy (quarter size, 741 x 500): every pixel with finite "
-             "ground truth (occluded pixels included, no mask ships), one image, full 741 x 500 resolution; "
-             "bad-t = % of those pixels with |d - gt| > t px")
+_PROTOCOL = (
+    "Middlebury 2014 Motorcycle, scikit-image copy (quarter size, 741 x 500): every pixel with finite "
+    "ground truth (occluded pixels included, no mask ships), one image, full 741 x 500 resolution; "
+    "bad-t = % of those pixels with |d - gt| > t px"
+)
 
 
 def _scores(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> Dict[str, float]:
@@ -102,8 +104,15 @@ def motorcycle_scores(model, untrained: bool = True) -> Dict[str, Any]:
         with torch.inference_mode():
             pred_u, sec = timed(lambda: np.asarray(net.infer(left, right), dtype=np.float32))
         results["ghoststereo_untrained_seed0"] = dict(_scores(pred_u, gt, valid), seconds=sec)
-    raw, sec = timed(lambda: classical.sgbm(left, right, max_disp=SGBM_SETTINGS["max_disp"],
-                                            block_size=SGBM_SETTINGS["block_size"], mode=SGBM_SETTINGS["mode"]))
+    raw, sec = timed(
+        lambda: classical.sgbm(
+            left,
+            right,
+            max_disp=SGBM_SETTINGS["max_disp"],
+            block_size=SGBM_SETTINGS["block_size"],
+            mode=SGBM_SETTINGS["mode"],
+        )
+    )
     results["sgbm_3way_holes_as_errors"] = dict(_scores(raw, gt, valid), seconds=sec, **SGBM_SETTINGS)
     filled, fsec = timed(lambda: classical.fill_holes(raw))
     results["sgbm_3way_filled"] = dict(_scores(filled, gt, valid), seconds=sec + fsec, **SGBM_SETTINGS)
@@ -128,8 +137,12 @@ def _sha256(path: Path) -> str:
 
 
 def hardware() -> Dict[str, Any]:
-    info: Dict[str, Any] = {"platform": platform.platform(), "python": platform.python_version(),
-                            "torch": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    info: Dict[str, Any] = {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+    }
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=20).stdout
     except (OSError, subprocess.SubprocessError):
@@ -217,8 +230,10 @@ def _synthetic_streams(d: Dict[str, Any]) -> tuple:
     from ghoststereo.train import VAL_SEED_OFFSET
 
     seed = d.get("seed", 0)
-    return ((d.get("dataset_options") or {}).get("seed", seed),
-            (d.get("val_options") or {}).get("seed", seed + VAL_SEED_OFFSET))
+    return (
+        (d.get("dataset_options") or {}).get("seed", seed),
+        (d.get("val_options") or {}).get("seed", seed + VAL_SEED_OFFSET),
+    )
 
 
 def _launch_config_path(rec: Dict[str, Any]) -> Optional[Path]:
@@ -245,7 +260,7 @@ def _launch_config(rec: Dict[str, Any]) -> Optional[Dict[str, Any]]:
     argv = shlex.split(rec.get("command", ""))
     if "train" not in argv:
         return None
-    argv = argv[argv.index("train") + 1:]
+    argv = argv[argv.index("train") + 1 :]
     if "--config" in argv[:-1]:
         argv[argv.index("--config") + 1] = str(_launch_config_path(rec))
     try:
@@ -279,8 +294,10 @@ def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
     our_val = _synthetic_streams(ours)[1]
     their_train, their_val = _synthetic_streams(theirs) if "seed" in theirs else (None, our_val)
     if their_train == our_val and theirs.get("dataset", "synthetic") == "synthetic":
-        raise ValueError(f"checkpoints: {label} was trained on seed {their_train}, this run's validation seed: "
-                         "it has seen the scenes it would be scored on")
+        raise ValueError(
+            f"checkpoints: {label} was trained on seed {their_train}, this run's validation seed: "
+            "it has seen the scenes it would be scored on"
+        )
     if their_val != our_val:
         return
     from ghoststereo.train import val_settings
@@ -288,19 +305,28 @@ def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
     mine, other = val_settings(ours), val_settings(theirs)
     for k in sorted(other.keys() - {"val_length", "val_limit", "val_root"}):  # how many scenes: checked below
         if other[k] != mine.get(k):
-            raise ValueError(f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "
-                             f"{ours.get(k)!r}: its validation scenes are not this run's")
+            raise ValueError(
+                f"checkpoints: {label} was trained with {k}={theirs[k]!r}, the run with "
+                f"{ours.get(k)!r}: its validation scenes are not this run's"
+            )
     if "val_length" in theirs:
         limit = theirs.get("val_limit")
         chosen_on = theirs["val_length"] if limit is None else min(limit, theirs["val_length"])
         seen = ours["val_length"] if ours.get("val_limit") is None else min(ours["val_limit"], ours["val_length"])
         if chosen_on > seen:
-            raise ValueError(f"checkpoints: {label} was validated on {chosen_on} scenes, more than this run's "
-                             f"{seen}: some of the fresh scenes scored here chose it")
+            raise ValueError(
+                f"checkpoints: {label} was validated on {chosen_on} scenes, more than this run's "
+                f"{seen}: some of the fresh scenes scored here chose it"
+            )
 
 
-def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt", "last.pt"), shipped: bool = False,
-            val_length: int = 64, out: str | os.PathLike | None = None) -> Dict[str, Any]:
+def compare(
+    run_dir: str | os.PathLike,
+    checkpoints: Sequence[str] = ("best.pt", "last.pt"),
+    shipped: bool = False,
+    val_length: int = 64,
+    out: str | os.PathLike | None = None,
+) -> Dict[str, Any]:
     """Score candidates on ``val_length`` fresh scenes of the run's synthetic validation seed.
 
     The scenes are indices ``[n, n + val_length)`` of the run's validation sequence, where ``n`` is
@@ -330,8 +356,10 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
         if pretrained.shipped_checkpoint_path() is None:
             raise FileNotFoundError(f"shipped: {pretrained.SHIPPED_WEIGHTS} is not in this checkout")
         if not pretrained.SHIPPED_PROVENANCE.is_file():
-            raise FileNotFoundError(f"shipped: {pretrained.SHIPPED_PROVENANCE} is missing; the shipped weights must "
-                                    "come with their provenance")
+            raise FileNotFoundError(
+                f"shipped: {pretrained.SHIPPED_PROVENANCE} is missing; the shipped weights must "
+                "come with their provenance"
+            )
     if not paths and not shipped:
         raise ValueError("checkpoints: expected at least one candidate (or --shipped)")
     labels = [os.path.relpath(p, run_dir) if not os.path.isabs(c) else str(p) for c, p in zip(checkpoints, paths)]
@@ -340,8 +368,10 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
         raise ValueError(f"checkpoints: each candidate must be named once, got {labels}")
     cfg = _run_config(run_dir, paths)
     if cfg.dataset != "synthetic" or cfg.val_dataset not in (None, "synthetic"):
-        raise ValueError(f"run_dir: compare needs a run validated on synthetic scenes, this one trains on "
-                         f"{cfg.dataset!r} and validates on {cfg.val_dataset!r}")
+        raise ValueError(
+            f"run_dir: compare needs a run validated on synthetic scenes, this one trains on "
+            f"{cfg.dataset!r} and validates on {cfg.val_dataset!r}"
+        )
     if "length" in cfg.val_options:
         raise ValueError("val_length: the run's val_options set 'length', which would override it")
     seen = cfg.val_length if cfg.val_limit is None else min(cfg.val_limit, cfg.val_length)
@@ -357,19 +387,27 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
                 ck = load_checkpoint(str(copy))
                 step = ck.get("step")
                 _check_same_validation(label, ck.get("train_config") or {}, cfg)
-            candidates.append({"label": label, "file": str(p), "sha256": sha, "step": step,
-                               "model": load_model(str(copy))})
+            candidates.append(
+                {"label": label, "file": str(p), "sha256": sha, "step": step, "model": load_model(str(copy))}
+            )
         if shipped:
             prov = json.loads(pretrained.SHIPPED_PROVENANCE.read_text())
             _check_same_validation("shipped", (prov.get("training") or {}).get("resolved_config") or {}, cfg)
             copy, sha = _snapshot(pretrained.SHIPPED_WEIGHTS, Path(tmp))
-            candidates.append({"label": "shipped", "file": str(pretrained.SHIPPED_WEIGHTS), "sha256": sha,
-                               "step": (prov.get("training") or {}).get("steps"),
-                               "model": pretrained.load_pretrained(copy)})
+            candidates.append(
+                {
+                    "label": "shipped",
+                    "file": str(pretrained.SHIPPED_WEIGHTS),
+                    "sha256": sha,
+                    "step": (prov.get("training") or {}).get("steps"),
+                    "model": pretrained.load_pretrained(copy),
+                }
+            )
     for c in candidates:
         if int(c["model"].config.max_disp) != int(cfg.max_disp):
-            raise ValueError(f"checkpoints: {c['label']} has max_disp {c['model'].config.max_disp}, the run "
-                             f"{cfg.max_disp}")
+            raise ValueError(
+                f"checkpoints: {c['label']} has max_disp {c['model'].config.max_disp}, the run {cfg.max_disp}"
+            )
     accs = [metrics.MetricAccumulator(protocol) for _ in candidates]
     # visible pixels only, as a second view: about half the all-pixel EPE is occluded or out-of-view pixels
     noc_protocol = protocol.with_(pixels="noc")
@@ -404,14 +442,25 @@ def compare(run_dir: str | os.PathLike, checkpoints: Sequence[str] = ("best.pt",
             diff = np.array(c["epe_per_scene"]) - np.array(ref["epe_per_scene"])
             c[f"epe_minus_{key}"] = float(diff.mean())
             c[f"epe_minus_{key}_stderr"] = float(diff.std(ddof=1) / np.sqrt(len(diff)))
-    result = {"format": "ghoststereo-compare-1", "run_dir": str(run_dir),
-              "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-              "validation": {"seed": val_set.seed, "scenes": len(val_set) - seen, "first_scene": seen,
-                             "size": list(val_set.size), "textures": len(val_set.photos) + len(val_set.patterns),
-                             "run_validated_on_first": seen, "dtype": "bfloat16 autocast" if cfg.bf16 else "float32",
-                             "protocol": protocol.describe()},
-              "threads": torch.get_num_threads(), "candidates": rows,
-              "best": best["label"], "best_sha256": best["sha256"]}
+    result = {
+        "format": "ghoststereo-compare-1",
+        "run_dir": str(run_dir),
+        "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "validation": {
+            "seed": val_set.seed,
+            "scenes": len(val_set) - seen,
+            "first_scene": seen,
+            "size": list(val_set.size),
+            "textures": len(val_set.photos) + len(val_set.patterns),
+            "run_validated_on_first": seen,
+            "dtype": "bfloat16 autocast" if cfg.bf16 else "float32",
+            "protocol": protocol.describe(),
+        },
+        "threads": torch.get_num_threads(),
+        "candidates": rows,
+        "best": best["label"],
+        "best_sha256": best["sha256"],
+    }
     out.write_text(json.dumps(result, indent=2) + "\n")
     return result
 
@@ -426,14 +475,24 @@ def _selected_by(name: str, comparison: Optional[Dict[str, Any]], chosen: Option
         if comparison.get("best_sha256") == chosen.get("sha256"):
             others = [c for c in comparison["candidates"] if c.get("sha256") != chosen.get("sha256")]
             runner = min(others, key=lambda c: c["epe"]) if others else None
-            margin = (f", {runner['epe_minus_best']:+.3f} +- {runner['epe_minus_best_stderr']:.3f} px ahead of "
-                      f"{runner['label']}") if runner else ""
+            margin = (
+                (
+                    f", {runner['epe_minus_best']:+.3f} +- {runner['epe_minus_best_stderr']:.3f} px ahead of "
+                    f"{runner['label']}"
+                )
+                if runner
+                else ""
+            )
             rank = f"the lowest mean EPE ({chosen['epe']:.3f} px{margin})"
         else:
-            rank = (f"not the lowest mean EPE ({chosen['epe']:.3f} px, {chosen['epe_minus_best']:+.3f} +- "
-                    f"{chosen['epe_minus_best_stderr']:.3f} px behind {comparison.get('best')})")
-        return (f"{name}: {rank} of {n} candidates on {v.get('scenes')} fresh synthetic validation scenes "
-                f"(seed {v.get('seed')}, from scene {v.get('first_scene')}; release_weights compare)")
+            rank = (
+                f"not the lowest mean EPE ({chosen['epe']:.3f} px, {chosen['epe_minus_best']:+.3f} +- "
+                f"{chosen['epe_minus_best_stderr']:.3f} px behind {comparison.get('best')})"
+            )
+        return (
+            f"{name}: {rank} of {n} candidates on {v.get('scenes')} fresh synthetic validation scenes "
+            f"(seed {v.get('seed')}, from scene {v.get('first_scene')}; release_weights compare)"
+        )
     if name == "best.pt":
         return "lowest synthetic validation EPE (best.pt)"
     return f"explicitly chosen file {name}"
@@ -467,8 +526,9 @@ def _started_from(launches: List[Dict[str, Any]]) -> Optional[str]:
     return None
 
 
-def _initialisation(init_weights: Optional[str], launches_cwd: Path,
-                    loaded_sha256: Optional[str] = None) -> Optional[Dict[str, Any]]:
+def _initialisation(
+    init_weights: Optional[str], launches_cwd: Path, loaded_sha256: Optional[str] = None
+) -> Optional[Dict[str, Any]]:
     """What a run that started from ``init_weights`` started from: the file's hash and, where the
     provenance beside it describes that very file, that provenance (a chain, for the steps in all).
 
@@ -478,10 +538,16 @@ def _initialisation(init_weights: Optional[str], launches_cwd: Path,
         return None
     path = Path(init_weights)
     path = path if path.is_absolute() else launches_cwd / path
-    out: Dict[str, Any] = {"file": init_weights, "sha256_loaded": loaded_sha256, "sha256_at_export": None,
-                           "provenance": None, "steps_total": 0,
-                           "note": "the run recorded the hash it loaded" if loaded_sha256 else
-                           "the run recorded no hash: the file as it was at export stands in"}
+    out: Dict[str, Any] = {
+        "file": init_weights,
+        "sha256_loaded": loaded_sha256,
+        "sha256_at_export": None,
+        "provenance": None,
+        "steps_total": 0,
+        "note": "the run recorded the hash it loaded"
+        if loaded_sha256
+        else "the run recorded no hash: the file as it was at export stands in",
+    }
     if not path.is_file():
         out["note"] = "the file no longer exists at export"
         return out
@@ -495,17 +561,34 @@ def _initialisation(init_weights: Optional[str], launches_cwd: Path,
         prior = json.loads(beside.read_text())
         if (prior.get("weights") or {}).get("sha256") == started_from:
             training = prior.get("training") or {}
-            out["provenance"] = {k: prior.get(k) for k in ("created_utc", "source", "training", "data", "hardware",
-                                                           "software", "validation_curve", "throughput_measurements",
-                                                           "motorcycle") if k in prior}
+            out["provenance"] = {
+                k: prior.get(k)
+                for k in (
+                    "created_utc",
+                    "source",
+                    "training",
+                    "data",
+                    "hardware",
+                    "software",
+                    "validation_curve",
+                    "throughput_measurements",
+                    "motorcycle",
+                )
+                if k in prior
+            }
             out["steps_total"] = int(training.get("steps_including_initialisation", training.get("steps") or 0))
         else:
             out["note"] = f"{beside.name} describes another file (its sha256 differs); the chain stops here"
     return out
 
 
-def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str | os.PathLike | None = None,
-           evaluate: bool = True, comparison: str | os.PathLike | None = None) -> Dict[str, Any]:
+def export(
+    run_dir: str | os.PathLike,
+    checkpoint: str = "best.pt",
+    out_dir: str | os.PathLike | None = None,
+    evaluate: bool = True,
+    comparison: str | os.PathLike | None = None,
+) -> Dict[str, Any]:
     """Write the float16 weights and the provenance JSON from ``RUN_DIR/checkpoint``; returns the provenance.
 
     ``comparison``: a ``compare`` result that scored this checkpoint, recorded as the selection.
@@ -517,8 +600,9 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     run_dir = Path(run_dir)
     ckpt_path = Path(checkpoint) if os.path.isabs(checkpoint) else run_dir / checkpoint
     if not ckpt_path.is_file():
-        raise FileNotFoundError(f"checkpoint: not found: {ckpt_path} (a ghoststereo train checkpoint directory "
-                                "holds last.pt and best.pt)")
+        raise FileNotFoundError(
+            f"checkpoint: not found: {ckpt_path} (a ghoststereo train checkpoint directory holds last.pt and best.pt)"
+        )
     out_dir = Path(out_dir) if out_dir is not None else pretrained.WEIGHTS_DIR
     mtime = os.path.getmtime(ckpt_path)
     with tempfile.TemporaryDirectory() as tmp:  # one read: the training run may replace the file meanwhile
@@ -536,11 +620,21 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     # read before the weights are written: the run may have started from the file this export replaces.
     # A resumed phase's config need not name the file the run started from; the launch that started it does.
     init_weights = cfg.init_weights or (_started_from(launches) if ckpt.get("init_weights_sha256") else None)
-    initialised_from = _initialisation(init_weights, Path(launches[0].get("cwd") or _REPO) if launches else _REPO,
-                                       loaded_sha256=ckpt.get("init_weights_sha256"))
+    initialised_from = _initialisation(
+        init_weights,
+        Path(launches[0].get("cwd") or _REPO) if launches else _REPO,
+        loaded_sha256=ckpt.get("init_weights_sha256"),
+    )
     weights_path = out_dir / pretrained.SHIPPED_WEIGHTS.name
-    pretrained.save_pretrained(model, weights_path, extra_metadata={
-        "source_checkpoint": ckpt_path.name, "step": str(step), "provenance": pretrained.SHIPPED_PROVENANCE.name})
+    pretrained.save_pretrained(
+        model,
+        weights_path,
+        extra_metadata={
+            "source_checkpoint": ckpt_path.name,
+            "step": str(step),
+            "provenance": pretrained.SHIPPED_PROVENANCE.name,
+        },
+    )
     shipped = pretrained.load_pretrained(weights_path)
 
     config_files = {}
@@ -558,15 +652,32 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
     prov: Dict[str, Any] = {
         "format": "ghoststereo-provenance-1",
         "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "weights": {"file": weights_path.name, "sha256": _sha256(weights_path), "bytes": weights_path.stat().st_size,
-                    "parameter_dtype_on_disk": "float16", "buffers_dtype_on_disk": "float32",
-                    "dtype_after_load": "float32", "parameters": params, "model_config": shipped.config.to_dict()},
-        "source": {"run_dir": str(run_dir), "checkpoint": ckpt_path.name, "checkpoint_sha256": ckpt_sha,
-                   "selected_by": _selected_by(ckpt_path.name, comparison, chosen),
-                   "best_val_epe_px": ckpt.get("best_val_epe"), "best_step": ckpt.get("best_step")},
+        "weights": {
+            "file": weights_path.name,
+            "sha256": _sha256(weights_path),
+            "bytes": weights_path.stat().st_size,
+            "parameter_dtype_on_disk": "float16",
+            "buffers_dtype_on_disk": "float32",
+            "dtype_after_load": "float32",
+            "parameters": params,
+            "model_config": shipped.config.to_dict(),
+        },
+        "source": {
+            "run_dir": str(run_dir),
+            "checkpoint": ckpt_path.name,
+            "checkpoint_sha256": ckpt_sha,
+            "selected_by": _selected_by(ckpt_path.name, comparison, chosen),
+            "best_val_epe_px": ckpt.get("best_val_epe"),
+            "best_step": ckpt.get("best_step"),
+        },
         "training": {
-            "commands": [{k: rec.get(k) for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit",
-                                                  "git_dirty", "torch")} for rec in launches],
+            "commands": [
+                {
+                    k: rec.get(k)
+                    for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit", "git_dirty", "torch")
+                }
+                for rec in launches
+            ],
             "config_files_at_export": config_files,
             "resolved_config": cfg_dict,
             "steps": step,
@@ -578,31 +689,48 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
             "crop": cfg.crop,
             "wall_time_s": _wall_time(launches, run_dir, mtime),
             "wall_time_note": "from each launch to its log's last write, the last cut at the checkpoint's write; "
-                              "includes periodic validation and checkpointing; machine shared with other work",
-            "checkpoint_written_utc": datetime.datetime.fromtimestamp(mtime, datetime.timezone.utc)
-            .isoformat(timespec="seconds"),
+            "includes periodic validation and checkpointing; machine shared with other work",
+            "checkpoint_written_utc": datetime.datetime.fromtimestamp(mtime, datetime.timezone.utc).isoformat(
+                timespec="seconds"
+            ),
         },
         "data": {
             "generator": "ghoststereo.data.synthetic.SyntheticStereo",
             "generator_source_sha256": _sha256(synthetic_py),
             "generator_last_commit": _git("log", "-1", "--format=%H", "--", "ghoststereo/data/synthetic.py"),
-            "train": None if train_set is None else {"seed": train_set.seed, "length": len(train_set),
-                                                     "size": list(train_set.size), "max_disp": train_set.max_disp,
-                                                     "options": cfg.dataset_options,
-                                                     "augmentation_seed": f"SeedSequence([{cfg.seed}, epoch, index])"},
-            "validation": None if val_set is None else {
-                "seed": getattr(val_set, "seed", None), "length": len(val_set),
-                "size": list(getattr(val_set, "size", [])), "limit": cfg.val_limit, "options": cfg.val_options,
+            "train": None
+            if train_set is None
+            else {
+                "seed": train_set.seed,
+                "length": len(train_set),
+                "size": list(train_set.size),
+                "max_disp": train_set.max_disp,
+                "options": cfg.dataset_options,
+                "augmentation_seed": f"SeedSequence([{cfg.seed}, epoch, index])",
+            },
+            "validation": None
+            if val_set is None
+            else {
+                "seed": getattr(val_set, "seed", None),
+                "length": len(val_set),
+                "size": list(getattr(val_set, "size", [])),
+                "limit": cfg.val_limit,
+                "options": cfg.val_options,
                 "val_set": val_set_id(cfg_dict),
-                "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels"},
+                "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels",
+            },
             # each launch's validation set, by the id its log entries carry (entries written before
             # the id existed have none: they follow the launches' order)
             "validation_set_by_launch": [_launch_val_set(rec) for rec in launches],
             "test_set_note": "the Motorcycle pair is never trained on nor used to choose hyper-parameters or checkpoints",
         },
-        "software": {"ghoststereo": ghoststereo.__version__, "git_commit_at_export": _git("rev-parse", "HEAD"),
-                     "git_dirty_at_export": bool(_git("status", "--porcelain", "ghoststereo")),
-                     "torch": torch.__version__, "numpy": np.__version__},
+        "software": {
+            "ghoststereo": ghoststereo.__version__,
+            "git_commit_at_export": _git("rev-parse", "HEAD"),
+            "git_dirty_at_export": bool(_git("status", "--porcelain", "ghoststereo")),
+            "torch": torch.__version__,
+            "numpy": np.__version__,
+        },
         "hardware": dict(hardware(), torch_threads_training=cfg.threads),
         "validation_curve": curve,
     }
@@ -624,8 +752,9 @@ def export(run_dir: str | os.PathLike, checkpoint: str = "best.pt", out_dir: str
 # --------------------------------------------------------------------------- launch
 
 
-def launch(run_dir: str | os.PathLike, config: str = "pretrain_synthetic", resume: bool = False,
-           extra: Sequence[str] = ()) -> int:
+def launch(
+    run_dir: str | os.PathLike, config: str = "pretrain_synthetic", resume: bool = False, extra: Sequence[str] = ()
+) -> int:
     """Start ``ghoststereo train`` detached (own session, nice 19), logging to RUN_DIR; returns its pid."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -639,15 +768,27 @@ def launch(run_dir: str | os.PathLike, config: str = "pretrain_synthetic", resum
     n = len(_read_jsonl(run_dir / "launches.jsonl"))
     log = run_dir / ("train.log" if n == 0 else f"train.{n}.log")
     command = shlex.join(["python"] + argv[1:])
-    rec = {"command": command, "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "cwd": os.getcwd(), "log": str(log), "launcher": f"setsid nice -n 19 <command> > {log} 2>&1",
-           "resume": str(run_dir / "last.pt") if resume else None, "git_commit": _git("rev-parse", "HEAD"),
-           "git_dirty": bool(_git("status", "--porcelain", "ghoststereo")), "torch": torch.__version__}
+    rec = {
+        "command": command,
+        "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "cwd": os.getcwd(),
+        "log": str(log),
+        "launcher": f"setsid nice -n 19 <command> > {log} 2>&1",
+        "resume": str(run_dir / "last.pt") if resume else None,
+        "git_commit": _git("rev-parse", "HEAD"),
+        "git_dirty": bool(_git("status", "--porcelain", "ghoststereo")),
+        "torch": torch.__version__,
+    }
     with open(run_dir / "launches.jsonl", "a") as f:
         f.write(json.dumps(rec) + "\n")
     with open(log, "ab") as out:
-        proc = subprocess.Popen(["nice", "-n", "19"] + argv, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+        proc = subprocess.Popen(
+            ["nice", "-n", "19"] + argv,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
     return proc.pid
 
 
@@ -655,32 +796,50 @@ def launch(run_dir: str | os.PathLike, config: str = "pretrain_synthetic", resum
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    p = argparse.ArgumentParser(prog="python tools/release_weights.py",
-                                description="Ship the weights of a synthetic pre-training run, with provenance.")
+    p = argparse.ArgumentParser(
+        prog="python tools/release_weights.py",
+        description="Ship the weights of a synthetic pre-training run, with provenance.",
+    )
     sub = p.add_subparsers(dest="cmd", required=True)
     e = sub.add_parser("export", help="write ghoststereo/weights/ghoststereo_synthetic.{safetensors,json}")
     e.add_argument("run_dir", help="the --checkpoint-dir of the training run")
-    e.add_argument("--checkpoint", default="best.pt", help="file in RUN_DIR (default best.pt: best synthetic "
-                                                           "validation EPE)")
+    e.add_argument(
+        "--checkpoint", default="best.pt", help="file in RUN_DIR (default best.pt: best synthetic validation EPE)"
+    )
     e.add_argument("--out-dir", help="where to write (default: the package's weights folder)")
     e.add_argument("--no-evaluate", action="store_true", help="skip the Motorcycle scores")
     e.add_argument("--threads", type=int, help="torch threads for the evaluation")
-    e.add_argument("--comparison", help="a `compare` result (compare.json) that scored the checkpoint: recorded "
-                                        "in the provenance as the selection")
-    c = sub.add_parser("compare", help="score candidate checkpoints on a larger copy of the run's synthetic "
-                                       "validation set (paired differences with standard errors)")
+    e.add_argument(
+        "--comparison",
+        help="a `compare` result (compare.json) that scored the checkpoint: recorded "
+        "in the provenance as the selection",
+    )
+    c = sub.add_parser(
+        "compare",
+        help="score candidate checkpoints on a larger copy of the run's synthetic "
+        "validation set (paired differences with standard errors)",
+    )
     c.add_argument("run_dir")
-    c.add_argument("--checkpoints", nargs="*", default=["best.pt", "last.pt"],
-                   help="files in RUN_DIR or absolute paths (default: best.pt last.pt); the first is the reference")
+    c.add_argument(
+        "--checkpoints",
+        nargs="*",
+        default=["best.pt", "last.pt"],
+        help="files in RUN_DIR or absolute paths (default: best.pt last.pt); the first is the reference",
+    )
     c.add_argument("--shipped", action="store_true", help="add the package's shipped weights as a candidate")
-    c.add_argument("--val-length", type=int, default=64,
-                   help="fresh scenes of the run's validation seed, after the ones the run validated on (default 64)")
+    c.add_argument(
+        "--val-length",
+        type=int,
+        default=64,
+        help="fresh scenes of the run's validation seed, after the ones the run validated on (default 64)",
+    )
     c.add_argument("--out", help="where to write the result (default RUN_DIR/compare.json)")
     c.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
     l = sub.add_parser("launch", help="start (or --resume) the training run detached, recording the command")
     l.add_argument("run_dir")
-    l.add_argument("--config", default="pretrain_synthetic",
-                   help="a config file or packaged name (default: pretrain_synthetic)")
+    l.add_argument(
+        "--config", default="pretrain_synthetic", help="a config file or packaged name (default: pretrain_synthetic)"
+    )
     l.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     args, extra = p.parse_known_args(argv)
     try:
@@ -695,30 +854,39 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.cmd == "compare":
             res = compare(args.run_dir, args.checkpoints, args.shipped, args.val_length, args.out)
             v = res["validation"]
-            print(f"{v['scenes']} fresh synthetic validation scenes (seed {v['seed']}, scenes {v['first_scene']}.."
-                  f"{v['first_scene'] + v['scenes'] - 1}, {v['size'][0]} x {v['size'][1]}); paired EPE differences")
+            print(
+                f"{v['scenes']} fresh synthetic validation scenes (seed {v['seed']}, scenes {v['first_scene']}.."
+                f"{v['first_scene'] + v['scenes'] - 1}, {v['size'][0]} x {v['size'][1]}); paired EPE differences"
+            )
             for r in res["candidates"]:
                 step = "?" if r["step"] is None else r["step"]
-                print(f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
-                      f"(visible {r['epe_noc']:6.3f} px)  "
-                      f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
-                      f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px")
+                print(
+                    f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
+                    f"(visible {r['epe_noc']:6.3f} px)  "
+                    f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
+                    f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px"
+                )
             print(f"lowest mean EPE: {res['best']}")
             return 0
-        prov = export(args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate,
-                      comparison=args.comparison)
+        prov = export(
+            args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate, comparison=args.comparison
+        )
     except (FileNotFoundError, ValueError) as exc:
         print(f"release_weights: error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {prov['weights']['file']} ({prov['weights']['bytes'] / 1e6:.1f} MB) from {prov['source']['checkpoint']} "
-          f"at step {prov['training']['steps']}; selected by: {prov['source']['selected_by']}")
+    print(
+        f"wrote {prov['weights']['file']} ({prov['weights']['bytes'] / 1e6:.1f} MB) from {prov['source']['checkpoint']} "
+        f"at step {prov['training']['steps']}; selected by: {prov['source']['selected_by']}"
+    )
     if "motorcycle" in prov:
         m = prov["motorcycle"]
         print(f"Motorcycle: {m['protocol']}")
         for key in ("ghoststereo", "ghoststereo_untrained_seed0", "sgbm_3way_filled", "sgbm_3way_holes_as_errors"):
             r = m[key]
-            print(f"  {key:<28} EPE {r['epe_px']:7.2f} px  bad-1.0 {r['bad1.0_percent']:6.2f} %  "
-                  f"bad-2.0 {r['bad2.0_percent']:6.2f} %  coverage {r['coverage_percent']:5.1f} %")
+            print(
+                f"  {key:<28} EPE {r['epe_px']:7.2f} px  bad-1.0 {r['bad1.0_percent']:6.2f} %  "
+                f"bad-2.0 {r['bad2.0_percent']:6.2f} %  coverage {r['coverage_percent']:5.1f} %"
+            )
     return 0
 
 

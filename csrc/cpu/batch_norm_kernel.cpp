@@ -150,8 +150,8 @@ inline void cl_affine(const T* __restrict u, const T* __restrict v, int64_t r0, 
 }
 
 template <typename T>
-inline void cl_affine_any(const T* u, const T* v, int64_t r0, int64_t r1, int64_t C, const T* a, const T* b,
-                          const T* d, T* out) {
+inline void cl_affine_any(const T* u, const T* v, int64_t r0, int64_t r1, int64_t C, const T* a, const T* b, const T* d,
+                          T* out) {
   switch (C) {
     case 8: return cl_affine<T, 8>(u, v, r0, r1, C, a, b, d, out);
     case 16: return cl_affine<T, 16>(u, v, r0, r1, C, a, b, d, out);
@@ -175,12 +175,12 @@ inline void run_affine(const T* __restrict u, const T* __restrict v, int64_t n, 
 // Entry points compiled per ISA (GS_CLONES) with the loops above inlined into each clone
 // (flatten: without it GCC may keep them out of line, leaving every clone a jump to one copy).
 #define GS_HOT GS_CLONES __attribute__((flatten))
-GS_HOT void hot_cl_rows(const float* x, const float* g, int64_t r0, int64_t r1, int64_t C, const double* mu,
-                        int mode, double* acc) {
+GS_HOT void hot_cl_rows(const float* x, const float* g, int64_t r0, int64_t r1, int64_t C, const double* mu, int mode,
+                        double* acc) {
   cl_rows_any(x, g, r0, r1, C, mu, mode, acc);
 }
-GS_HOT void hot_cl_rows(const double* x, const double* g, int64_t r0, int64_t r1, int64_t C, const double* mu,
-                        int mode, double* acc) {
+GS_HOT void hot_cl_rows(const double* x, const double* g, int64_t r0, int64_t r1, int64_t C, const double* mu, int mode,
+                        double* acc) {
   cl_rows_any(x, g, r0, r1, C, mu, mode, acc);
 }
 GS_HOT void hot_run_sums(const float* x, const float* g, int64_t n, double m, int mode, double* out) {
@@ -298,8 +298,7 @@ std::vector<double> per_channel_values(const std::optional<at::Tensor>& t, int64
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_cpu(const at::Tensor& input_in,
                                                                     const std::optional<at::Tensor>& weight,
-                                                                    const std::optional<at::Tensor>& bias,
-                                                                    double eps) {
+                                                                    const std::optional<at::Tensor>& bias, double eps) {
   check_input(input_in);
   check_per_channel(weight, input_in, "weight");
   check_per_channel(bias, input_in, "bias");
@@ -335,9 +334,11 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_cpu(const at::Te
   return {out, mean, invstd};
 }
 
-std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(
-    const at::Tensor& grad_in, const at::Tensor& input_in, const std::optional<at::Tensor>& weight,
-    const at::Tensor& mean, const at::Tensor& invstd) {
+std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(const at::Tensor& grad_in,
+                                                                             const at::Tensor& input_in,
+                                                                             const std::optional<at::Tensor>& weight,
+                                                                             const at::Tensor& mean,
+                                                                             const at::Tensor& invstd) {
   check_input(input_in);
   check_float_tensor(grad_in, "grad");
   check_same_shape(grad_in, "grad", input_in, "input");

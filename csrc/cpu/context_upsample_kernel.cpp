@@ -37,8 +37,12 @@ template <typename T>
 inline void mul_row_impl(const T* __restrict g, const T* __restrict b, int64_t n, T* __restrict a) {
   for (int64_t x = 0; x < n; ++x) a[x] = g[x] * b[x];
 }
-GS_CLONES void mul_row(const float* g, const float* b, int64_t n, float* a) { mul_row_impl(g, b, n, a); }
-GS_CLONES void mul_row(const double* g, const double* b, int64_t n, double* a) { mul_row_impl(g, b, n, a); }
+GS_CLONES void mul_row(const float* g, const float* b, int64_t n, float* a) {
+  mul_row_impl(g, b, n, a);
+}
+GS_CLONES void mul_row(const double* g, const double* b, int64_t n, double* a) {
+  mul_row_impl(g, b, n, a);
+}
 
 // tap[k][X] = disp[y0 + ky - 1][X / s + kx - 1] (0 outside), for the 9 taps k = 3 ky + kx.
 template <typename scalar_t, typename T>
@@ -72,15 +76,14 @@ UpShape check_upsample_args(const at::Tensor& disp, const at::Tensor& weights) {
   check_dims(disp, "disp", 4, "(B, 1, h, w)");
   check_dims(weights, "weights", 4, "(B, 9, s*h, s*w)");
   TORCH_CHECK_VALUE(disp.size(1) == 1, "disp: expected 1 channel (B, 1, h, w), got shape ", disp.sizes());
-  TORCH_CHECK_VALUE(weights.size(1) == 9, "weights: expected 9 channels (B, 9, s*h, s*w), got shape ",
-                    weights.sizes());
-  TORCH_CHECK_VALUE(weights.size(0) == disp.size(0), "weights: expected batch size ", disp.size(0),
-                    " like disp, got ", weights.size(0));
+  TORCH_CHECK_VALUE(weights.size(1) == 9, "weights: expected 9 channels (B, 9, s*h, s*w), got shape ", weights.sizes());
+  TORCH_CHECK_VALUE(weights.size(0) == disp.size(0), "weights: expected batch size ", disp.size(0), " like disp, got ",
+                    weights.size(0));
   check_same_dtype(weights, "weights", disp, "disp");
   const int64_t h = disp.size(2), w = disp.size(3), bh = weights.size(2), bw = weights.size(3);
   TORCH_CHECK_VALUE(h >= 1 && w >= 1 && bh % h == 0 && bw % w == 0 && bh / h == bw / w && bh / h >= 1,
-                    "weights: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size (h, w) = (",
-                    h, ", ", w, "), got (", bh, ", ", bw, ")");
+                    "weights: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size (h, w) = (", h,
+                    ", ", w, "), got (", bh, ", ", bw, ")");
   return {disp.size(0), h, w, bh / h};
 }
 
@@ -136,8 +139,8 @@ void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at
 }
 
 template <typename scalar_t>
-void upsample_backward_impl(const at::Tensor& grad, const at::Tensor& disp, const at::Tensor& weights,
-                            at::Tensor& gd, at::Tensor& gw, const UpShape& u) {
+void upsample_backward_impl(const at::Tensor& grad, const at::Tensor& disp, const at::Tensor& weights, at::Tensor& gd,
+                            at::Tensor& gw, const UpShape& u) {
   using T = at::opmath_type<scalar_t>;
   constexpr bool kDirect = std::is_same_v<scalar_t, T>;
   const int64_t h = u.h, w = u.w, s = u.s, bh = s * h, bw = s * w;
@@ -227,9 +230,8 @@ at::Tensor context_upsample_cpu(const at::Tensor& disp_in, const at::Tensor& wei
   const at::Tensor disp = disp_in.contiguous();
   at::Tensor out = at::empty({u.B, 1, u.s * u.h, u.s * u.w}, disp.options());
   if (out.numel() == 0) return out;
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample", [&] {
-    upsample_forward_impl<scalar_t>(disp, weights_in, out, u);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample",
+                                  [&] { upsample_forward_impl<scalar_t>(disp, weights_in, out, u); });
   return out;
 }
 
@@ -246,9 +248,8 @@ std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tenso
   at::Tensor gw = at::empty({u.B, 9, u.s * u.h, u.s * u.w}, weights.options());
   if (gd.numel() == 0) return {gd, gw};
   advise_huge_pages(gw);
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample_backward", [&] {
-    upsample_backward_impl<scalar_t>(grad, disp, weights, gd, gw, u);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample_backward",
+                                  [&] { upsample_backward_impl<scalar_t>(grad, disp, weights, gd, gw, u); });
   return {gd, gw};
 }
 

@@ -115,12 +115,12 @@ at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad_in, const at:
   TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
                     "input: expected float32 or float64, got ", input_in.scalar_type());
   TORCH_CHECK_VALUE(kernel_size.size() == 3 && padding.size() == 3,
-                    "kernel_size, padding: expected 3 values each, got ", kernel_size.size(), " and ",
-                    padding.size());
+                    "kernel_size, padding: expected 3 values each, got ", kernel_size.size(), " and ", padding.size());
   for (int a = 0; a < 3; ++a) {
     TORCH_CHECK_VALUE(kernel_size[a] >= 1 && kernel_size[a] % 2 == 1 && padding[a] == kernel_size[a] / 2,
                       "kernel_size, padding: expected odd kernel sizes with padding = kernel_size // 2 "
-                      "(stride 1, same size), got kernel_size ", kernel_size, ", padding ", padding);
+                      "(stride 1, same size), got kernel_size ",
+                      kernel_size, ", padding ", padding);
   }
   const auto cl = at::MemoryFormat::ChannelsLast3d;
   const at::Tensor grad = grad_in.contiguous(cl);
@@ -128,8 +128,8 @@ at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad_in, const at:
   at::Tensor out = at::empty({input.size(1), 1, kernel_size[0], kernel_size[1], kernel_size[2]}, input.options());
   if (input.numel() == 0) return out.zero_();
   AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "depthwise_conv3d_weight_grad", [&] {
-    weight_grad_impl<scalar_t>(grad, input, out, kernel_size[0], kernel_size[1], kernel_size[2], padding[0],
-                               padding[1], padding[2]);
+    weight_grad_impl<scalar_t>(grad, input, out, kernel_size[0], kernel_size[1], kernel_size[2], padding[0], padding[1],
+                               padding[2]);
   });
   return out;
 }

@@ -60,12 +60,11 @@ inline void corr_row_impl(const T* __restrict l, const T* __restrict r, int64_t 
 // Baseline code on every CPU, not GS_CLONES: GCC kept corr_row_impl out of line, so the clones
 // were jumps to one SSE2 copy. Inlined into AVX2 clones (flatten) the forward was no faster on a
 // 2-core Zen 3 (8-10 ms either way at 48 x 136 x 240, D = 48): the volume's writes bound it.
-void corr_row(const float* l, const float* r, int64_t cpg, int64_t w, int64_t d, float inv, float* acc,
-              float* out) {
+void corr_row(const float* l, const float* r, int64_t cpg, int64_t w, int64_t d, float inv, float* acc, float* out) {
   corr_row_impl(l, r, cpg, w, d, inv, acc, out);
 }
-void corr_row(const double* l, const double* r, int64_t cpg, int64_t w, int64_t d, double inv,
-              double* acc, double* out) {
+void corr_row(const double* l, const double* r, int64_t cpg, int64_t w, int64_t d, double inv, double* acc,
+              double* out) {
   corr_row_impl(l, r, cpg, w, d, inv, acc, out);
 }
 
@@ -84,7 +83,9 @@ inline void normalize_cols_impl(T* __restrict v, int64_t cpg, int64_t w, T* __re
     for (int64_t x = 0; x < w; ++x) vc[x] = vc[x] / (nrm[x] + eps);
   }
 }
-GS_CLONES void normalize_cols(float* v, int64_t cpg, int64_t w, float* nrm) { normalize_cols_impl(v, cpg, w, nrm); }
+GS_CLONES void normalize_cols(float* v, int64_t cpg, int64_t w, float* nrm) {
+  normalize_cols_impl(v, cpg, w, nrm);
+}
 GS_CLONES void normalize_cols(double* v, int64_t cpg, int64_t w, double* nrm) {
   normalize_cols_impl(v, cpg, w, nrm);
 }
@@ -116,8 +117,8 @@ GS_CLONES void corr_backward(const float* g, const float* l, const float* r, int
                              float* dl, float* dr) {
   corr_backward_impl(g, l, r, cpg, w, nd, dl, dr);
 }
-GS_CLONES void corr_backward(const double* g, const double* l, const double* r, int64_t cpg, int64_t w,
-                             int64_t nd, double* dl, double* dr) {
+GS_CLONES void corr_backward(const double* g, const double* l, const double* r, int64_t cpg, int64_t w, int64_t nd,
+                             double* dl, double* dr) {
   corr_backward_impl(g, l, r, cpg, w, nd, dl, dr);
 }
 
@@ -148,8 +149,7 @@ inline void normalize_backward_impl(T* __restrict dy, const T* __restrict v, con
 GS_CLONES void normalize_backward(float* dy, const float* v, const float* nrm, int64_t cpg, int64_t w, float* tmp) {
   normalize_backward_impl(dy, v, nrm, cpg, w, tmp);
 }
-GS_CLONES void normalize_backward(double* dy, const double* v, const double* nrm, int64_t cpg, int64_t w,
-                                  double* tmp) {
+GS_CLONES void normalize_backward(double* dy, const double* v, const double* nrm, int64_t cpg, int64_t w, double* tmp) {
   normalize_backward_impl(dy, v, nrm, cpg, w, tmp);
 }
 
@@ -157,8 +157,8 @@ GS_CLONES void normalize_backward(double* dy, const double* v, const double* nrm
 
 // dst[c][x] = src[b, c0 + c, y, x] as opmath.
 template <typename scalar_t, typename T>
-inline void load_rows(const scalar_t* base, const int64_t* st, int64_t b, int64_t c0, int64_t nc, int64_t y,
-                      int64_t w, T* dst) {
+inline void load_rows(const scalar_t* base, const int64_t* st, int64_t b, int64_t c0, int64_t nc, int64_t y, int64_t w,
+                      T* dst) {
   for (int64_t c = 0; c < nc; ++c) {
     const scalar_t* src = base + b * st[0] + (c0 + c) * st[1] + y * st[2];
     T* out = dst + c * w;
@@ -274,8 +274,8 @@ void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Te
     T* rb = lb + cw;
     T* acc = rb + cw;
     T* nrm = acc + W;
-    T* planes = nrm + W;         // G rows of one plane, (g, x)
-    T* block = planes + G * W;   // the same, interleaved (x, g)
+    T* planes = nrm + W;        // G rows of one plane, (g, x)
+    T* block = planes + G * W;  // the same, interleaved (x, g)
     for (int64_t item = begin; item < end; ++item) {
       const int64_t y = item % H;
       const int64_t b = item / H;
@@ -396,9 +396,9 @@ at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64
                           bool normalize) {
   const GwcShape s = check_gwc_args(left, right, max_disp, num_groups);
   const bool cl = volume_channels_last(left);
-  at::Tensor out = at::empty({s.B, s.G, s.D, s.H, s.W},
-                             left.options().memory_format(cl ? at::MemoryFormat::ChannelsLast3d
-                                                             : at::MemoryFormat::Contiguous));
+  at::Tensor out =
+      at::empty({s.B, s.G, s.D, s.H, s.W},
+                left.options().memory_format(cl ? at::MemoryFormat::ChannelsLast3d : at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume", [&] {
@@ -422,9 +422,8 @@ std::tuple<at::Tensor, at::Tensor> gwc_volume_backward_cpu(const at::Tensor& gra
   at::Tensor gl = at::empty({s.B, s.C, s.H, s.W}, opts);
   at::Tensor gr = at::empty({s.B, s.C, s.H, s.W}, opts);
   if (gl.numel() == 0) return {gl, gr};
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume_backward", [&] {
-    gwc_backward_impl<scalar_t>(grad, left, right, gl, gr, s, normalize);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume_backward",
+                                  [&] { gwc_backward_impl<scalar_t>(grad, left, right, gl, gr, s, normalize); });
   return {gl, gr};
 }
 

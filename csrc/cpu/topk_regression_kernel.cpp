@@ -20,8 +20,8 @@ constexpr int64_t kChunk = 256;
 constexpr int64_t kRowBlock = 16;  // rows per staged block of the backward's gradient
 
 template <typename T>
-inline void select_topk_impl(const T* __restrict src, int64_t ld, int64_t D, int64_t n, int64_t k,
-                             T* __restrict tv, int32_t* __restrict ti, T* __restrict cv, int32_t* __restrict ci) {
+inline void select_topk_impl(const T* __restrict src, int64_t ld, int64_t D, int64_t n, int64_t k, T* __restrict tv,
+                             int32_t* __restrict ti, T* __restrict cv, int32_t* __restrict ci) {
   for (int64_t j = 0; j < k; ++j) {
     for (int64_t x = 0; x < n; ++x) {
       tv[j * kChunk + x] = -std::numeric_limits<T>::infinity();
@@ -55,8 +55,8 @@ GS_CLONES void select_topk(const float* src, int64_t ld, int64_t D, int64_t n, i
                            float* cv, int32_t* ci) {
   select_topk_impl(src, ld, D, n, k, tv, ti, cv, ci);
 }
-GS_CLONES void select_topk(const double* src, int64_t ld, int64_t D, int64_t n, int64_t k, double* tv,
-                           int32_t* ti, double* cv, int32_t* ci) {
+GS_CLONES void select_topk(const double* src, int64_t ld, int64_t D, int64_t n, int64_t k, double* tv, int32_t* ti,
+                           double* cv, int32_t* ci) {
   select_topk_impl(src, ld, D, n, k, tv, ti, cv, ci);
 }
 
@@ -108,8 +108,7 @@ GS_CLONES void select_top2(const double* src, int64_t ld, int64_t D, int64_t n, 
 }
 
 template <typename T>
-void select_any(const T* src, int64_t ld, int64_t D, int64_t n, int64_t k, T* tv, int32_t* ti, T* cv,
-                int32_t* ci) {
+void select_any(const T* src, int64_t ld, int64_t D, int64_t n, int64_t k, T* tv, int32_t* ti, T* cv, int32_t* ci) {
   if (k == 2) {
     select_top2(src, ld, D, n, tv, ti);
   } else {
@@ -120,8 +119,8 @@ void select_any(const T* src, int64_t ld, int64_t D, int64_t n, int64_t k, T* tv
 // dst[d][x] = the gradient of the lane whose index is d, else 0, for every d: each element
 // is written once, with no read-modify-write of the (cold) output for k = 2.
 template <typename T>
-inline void scatter_rows_impl(const T* __restrict gj, const int32_t* __restrict ij, int64_t k, int64_t n,
-                              int64_t D, T* __restrict dst, int64_t ld) {
+inline void scatter_rows_impl(const T* __restrict gj, const int32_t* __restrict ij, int64_t k, int64_t n, int64_t D,
+                              T* __restrict dst, int64_t ld) {
   for (int64_t d = 0; d < D; ++d) {
     T* __restrict row = dst + d * ld;
     const int32_t di = static_cast<int32_t>(d);
@@ -227,8 +226,8 @@ void topk_forward_impl(const at::Tensor& cost, int64_t k, at::Tensor& out, at::T
 }
 
 template <typename scalar_t>
-void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& out,
-                        const at::Tensor& idx, at::Tensor& gc) {
+void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at::Tensor& out, const at::Tensor& idx,
+                        at::Tensor& gc) {
   using T = at::opmath_type<scalar_t>;
   const int64_t B = cost.size(0), D = cost.size(1), HW = cost.size(2) * cost.size(3);
   const int64_t k = idx.size(1);
@@ -267,8 +266,7 @@ void topk_backward_impl(const at::Tensor& grad, const at::Tensor& cost, const at
         softmax_lanes(tv, ti, k, x, prob, unused);
         const T g = static_cast<T>(gp[b * HW + p0 + x]);
         const T o = static_cast<T>(op[b * HW + p0 + x]);
-        for (int64_t j = 0; j < k; ++j)
-          gj[j * kChunk + x] = g * (prob[j] * (static_cast<T>(ti[j * kChunk + x]) - o));
+        for (int64_t j = 0; j < k; ++j) gj[j * kChunk + x] = g * (prob[j] * (static_cast<T>(ti[j * kChunk + x]) - o));
       }
       scalar_t* dst = gcp + b * D * HW + p0;
       if constexpr (std::is_same_v<scalar_t, T>) {
@@ -306,14 +304,13 @@ std::tuple<at::Tensor, at::Tensor> topk_regression_cpu(const at::Tensor& cost_in
   at::Tensor out = at::empty({B, 1, H, W}, cost.options());
   at::Tensor idx = at::empty({B, k, H, W}, cost.options().dtype(at::kLong));
   if (out.numel() == 0) return {out, idx};
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression", [&] {
-    topk_forward_impl<scalar_t>(cost, k, out, idx);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression",
+                                  [&] { topk_forward_impl<scalar_t>(cost, k, out, idx); });
   return {out, idx};
 }
 
-at::Tensor topk_regression_backward_cpu(const at::Tensor& grad_in, const at::Tensor& cost_in,
-                                        const at::Tensor& out_in, const at::Tensor& idx_in) {
+at::Tensor topk_regression_backward_cpu(const at::Tensor& grad_in, const at::Tensor& cost_in, const at::Tensor& out_in,
+                                        const at::Tensor& idx_in) {
   check_cost(cost_in);
   check_float_tensor(grad_in, "grad");
   check_float_tensor(out_in, "out");
@@ -334,9 +331,8 @@ at::Tensor topk_regression_backward_cpu(const at::Tensor& grad_in, const at::Ten
   at::Tensor gc = at::empty({B, D, H, W}, cost.options());
   if (gc.numel() == 0) return gc;
   advise_huge_pages(gc);
-  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression_backward", [&] {
-    topk_backward_impl<scalar_t>(grad, cost, out, idx, gc);
-  });
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, cost.scalar_type(), "topk_regression_backward",
+                                  [&] { topk_backward_impl<scalar_t>(grad, cost, out, idx, gc); });
   return gc;
 }
 

@@ -12,10 +12,27 @@ import importlib
 # Names resolve lazily (PEP 562) so that ``ghoststereo.data.io`` stays a numpy + Pillow import
 # for numpy-level callers; datasets / synthetic / transforms pull in torch.
 _EXPORTS = {
-    "io": ("read_calib", "read_disparity", "read_image", "read_kitti_calib", "read_kitti_disparity", "read_pfm",
-           "write_kitti_disparity", "write_pfm"),
-    "datasets": ("ETH3D", "KITTI", "MOTORCYCLE_CALIB", "Middlebury2014", "MotorcyclePair", "SceneFlow",
-                 "StereoFolder", "build_dataset", "motorcycle_pair"),
+    "io": (
+        "read_calib",
+        "read_disparity",
+        "read_image",
+        "read_kitti_calib",
+        "read_kitti_disparity",
+        "read_pfm",
+        "write_kitti_disparity",
+        "write_pfm",
+    ),
+    "datasets": (
+        "ETH3D",
+        "KITTI",
+        "MOTORCYCLE_CALIB",
+        "Middlebury2014",
+        "MotorcyclePair",
+        "SceneFlow",
+        "StereoFolder",
+        "build_dataset",
+        "motorcycle_pair",
+    ),
     "synthetic": ("SyntheticStereo",),
     "transforms": ("eval_transform", "train_transform"),
 }

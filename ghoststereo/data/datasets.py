@@ -67,8 +67,10 @@ def _read_mask(path: str, positive: Union[int, str] = "nonzero") -> np.ndarray:
 
 def _and_valid(mask: np.ndarray, valid: np.ndarray, path: str) -> np.ndarray:
     if mask.shape != valid.shape:
-        raise ValueError(f"noc: {path!r} is {mask.shape[1]}x{mask.shape[0]}, expected the disparity's size "
-                         f"{valid.shape[1]}x{valid.shape[0]}")
+        raise ValueError(
+            f"noc: {path!r} is {mask.shape[1]}x{mask.shape[0]}, expected the disparity's size "
+            f"{valid.shape[1]}x{valid.shape[0]}"
+        )
     return mask & valid
 
 
@@ -79,7 +81,9 @@ class StereoDataset(Dataset):
 
     def __init__(self, transform: Optional[Callable[[dict], dict]] = None):
         if transform is not None and not callable(transform):
-            raise ValueError(f"transform: expected a callable taking and returning a sample dict, got {type(transform).__name__}")
+            raise ValueError(
+                f"transform: expected a callable taking and returning a sample dict, got {type(transform).__name__}"
+            )
         self.transform = transform
         self.samples: List[dict] = []
 
@@ -102,7 +106,9 @@ class StereoDataset(Dataset):
         left = read_image(_need_file(s["left"], "left"))
         right = read_image(_need_file(s["right"], "right"))
         if left.shape != right.shape:
-            raise ValueError(f"right: {s['right']!r} is {right.shape[:2]}, expected the left view's size {left.shape[:2]}")
+            raise ValueError(
+                f"right: {s['right']!r} is {right.shape[:2]}, expected the left view's size {left.shape[:2]}"
+            )
         out = {"left": left, "right": right}
         if s.get("disp") is not None:
             gt = self._load_gt(s)
@@ -143,8 +149,14 @@ class SceneFlow(StereoDataset):
     ``render_pass="cleanpass"`` selects ``frames_cleanpass`` instead.
     """
 
-    def __init__(self, root: str, split: str = "train", list_file: Optional[str] = None,
-                 render_pass: str = "finalpass", transform=None):
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        list_file: Optional[str] = None,
+        render_pass: str = "finalpass",
+        transform=None,
+    ):
         super().__init__(transform)
         if split not in ("train", "test"):
             raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
@@ -165,10 +177,18 @@ class SceneFlow(StereoDataset):
                     continue
                 parts = line.split()
                 if len(parts) not in (2, 3):
-                    raise ValueError(f"list_file: {list_file!r} line {lineno}: expected 'left right disp', got {line!r}")
+                    raise ValueError(
+                        f"list_file: {list_file!r} line {lineno}: expected 'left right disp', got {line!r}"
+                    )
                 paths = [os.path.join(self.root, p) for p in parts]
-                self.samples.append({"left": paths[0], "right": paths[1],
-                                     "disp": paths[2] if len(paths) == 3 else None, "name": parts[0]})
+                self.samples.append(
+                    {
+                        "left": paths[0],
+                        "right": paths[1],
+                        "disp": paths[2] if len(paths) == 3 else None,
+                        "name": parts[0],
+                    }
+                )
         if not self.samples:
             raise ValueError(f"list_file: {list_file!r} lists no samples")
 
@@ -190,26 +210,40 @@ class SceneFlow(StereoDataset):
             if (self.split == "test") != in_test:
                 continue
             k = lower.index(frames)
-            disp_dir = os.path.join(self.root, *parts[:k], "disparity", *parts[k + 1:])
-            right_dir = os.path.join(self.root, *parts[:-1], parts[-1].replace("left", "right").replace("Left", "Right"))
+            disp_dir = os.path.join(self.root, *parts[:k], "disparity", *parts[k + 1 :])
+            right_dir = os.path.join(
+                self.root, *parts[:-1], parts[-1].replace("left", "right").replace("Left", "Right")
+            )
             for fn in sorted(filenames):
                 stem, ext = os.path.splitext(fn)
                 if ext.lower() not in IMAGE_EXTS:
                     continue
-                self.samples.append({"left": os.path.join(dirpath, fn), "right": os.path.join(right_dir, fn),
-                                     "disp": os.path.join(disp_dir, stem + ".pfm"),
-                                     "name": os.path.join(rel, stem)})
+                self.samples.append(
+                    {
+                        "left": os.path.join(dirpath, fn),
+                        "right": os.path.join(right_dir, fn),
+                        "disp": os.path.join(disp_dir, stem + ".pfm"),
+                        "name": os.path.join(rel, stem),
+                    }
+                )
         if not self.samples:
             raise FileNotFoundError(
                 f"root: no SceneFlow {self.split} images found under {self.root!r}; expected e.g. "
                 f"{os.path.join(self.root, 'FlyingThings3D', frames, 'TRAIN' if self.split == 'train' else 'TEST', 'A', '0000', 'left', '0006.png')}"
-                " (or pass list_file)")
+                " (or pass list_file)"
+            )
 
 
 # --------------------------------------------------------------------------- KITTI
 
 _KITTI_LAYOUT = {
-    2015: {"left": "image_2", "right": "image_3", "occ": "disp_occ_0", "noc": "disp_noc_0", "calib": "calib_cam_to_cam"},
+    2015: {
+        "left": "image_2",
+        "right": "image_3",
+        "occ": "disp_occ_0",
+        "noc": "disp_noc_0",
+        "calib": "calib_cam_to_cam",
+    },
     2012: {"left": "colored_0", "right": "colored_1", "occ": "disp_occ", "noc": "disp_noc", "calib": "calib"},
 }
 
@@ -328,27 +362,46 @@ class Middlebury2014(StereoDataset):
         if folder is not None:
             for scene in _scene_dirs(folder, "im0.png"):
                 d = os.path.join(folder, scene)
-                self.samples.append({"left": os.path.join(d, "im0.png"), "right": os.path.join(d, "im1.png"),
-                                     "disp": None if split == "test" else os.path.join(d, "disp0GT.pfm"),
-                                     "noc": os.path.join(d, "mask0nocc.png"), "calib": os.path.join(d, "calib.txt"),
-                                     "name": scene})
+                self.samples.append(
+                    {
+                        "left": os.path.join(d, "im0.png"),
+                        "right": os.path.join(d, "im1.png"),
+                        "disp": None if split == "test" else os.path.join(d, "disp0GT.pfm"),
+                        "noc": os.path.join(d, "mask0nocc.png"),
+                        "calib": os.path.join(d, "calib.txt"),
+                        "name": scene,
+                    }
+                )
         else:
-            flat = [s for s in _scene_dirs(self.root, "im0.png")
-                    if os.path.isfile(os.path.join(self.root, s, "disp0.pfm"))
-                    or os.path.isfile(os.path.join(self.root, s, "disp0GT.pfm"))]
+            flat = [
+                s
+                for s in _scene_dirs(self.root, "im0.png")
+                if os.path.isfile(os.path.join(self.root, s, "disp0.pfm"))
+                or os.path.isfile(os.path.join(self.root, s, "disp0GT.pfm"))
+            ]
             if not flat or split == "test":
-                raise FileNotFoundError(f"root: expected Middlebury scenes in {candidates[1]!r} "
-                                        f"(or {candidates[0]!r}), e.g. {os.path.join(candidates[1], 'Adirondack', 'im0.png')}")
+                raise FileNotFoundError(
+                    f"root: expected Middlebury scenes in {candidates[1]!r} "
+                    f"(or {candidates[0]!r}), e.g. {os.path.join(candidates[1], 'Adirondack', 'im0.png')}"
+                )
             if resolution != "F":
-                raise ValueError(f"resolution: the scene folders in {self.root!r} hold full-size images; pass "
-                                 f"resolution='F' (or use MiddEval3/training{resolution}/)")
+                raise ValueError(
+                    f"resolution: the scene folders in {self.root!r} hold full-size images; pass "
+                    f"resolution='F' (or use MiddEval3/training{resolution}/)"
+                )
             for scene in flat:
                 d = os.path.join(self.root, scene)
                 gt = os.path.join(d, "disp0GT.pfm")
-                self.samples.append({"left": os.path.join(d, "im0.png"), "right": os.path.join(d, "im1.png"),
-                                     "disp": gt if os.path.isfile(gt) else os.path.join(d, "disp0.pfm"),
-                                     "noc": os.path.join(d, "mask0nocc.png"), "calib": os.path.join(d, "calib.txt"),
-                                     "name": scene})
+                self.samples.append(
+                    {
+                        "left": os.path.join(d, "im0.png"),
+                        "right": os.path.join(d, "im1.png"),
+                        "disp": gt if os.path.isfile(gt) else os.path.join(d, "disp0.pfm"),
+                        "noc": os.path.join(d, "mask0nocc.png"),
+                        "calib": os.path.join(d, "calib.txt"),
+                        "name": scene,
+                    }
+                )
         if not self.samples:
             raise FileNotFoundError(f"root: no scene with im0.png in {folder!r}")
 
@@ -395,12 +448,19 @@ class ETH3D(StereoDataset):
         folder = sub if os.path.isdir(sub) else self.root
         scenes = _scene_dirs(folder, "im0.png")
         if not scenes:
-            raise FileNotFoundError(f"root: expected ETH3D scenes like {os.path.join(sub, 'delivery_area_1l', 'im0.png')}")
+            raise FileNotFoundError(
+                f"root: expected ETH3D scenes like {os.path.join(sub, 'delivery_area_1l', 'im0.png')}"
+            )
         gt_root = os.path.join(self.root, "two_view_training_gt")
         for scene in scenes:
             d = os.path.join(folder, scene)
-            s = {"left": os.path.join(d, "im0.png"), "right": os.path.join(d, "im1.png"),
-                 "calib": os.path.join(d, "calib.txt"), "name": scene, "disp": None}
+            s = {
+                "left": os.path.join(d, "im0.png"),
+                "right": os.path.join(d, "im1.png"),
+                "calib": os.path.join(d, "calib.txt"),
+                "name": scene,
+                "disp": None,
+            }
             if split == "train":
                 g = d if os.path.isfile(os.path.join(d, "disp0GT.pfm")) else os.path.join(gt_root, scene)
                 s["disp"] = os.path.join(g, "disp0GT.pfm")
@@ -425,7 +485,9 @@ def _stems(folder: str, exts: Sequence[str]) -> Dict[str, str]:
         stem, ext = os.path.splitext(fn)
         if ext.lower() in exts and os.path.isfile(os.path.join(folder, fn)):
             if stem in out:
-                raise ValueError(f"root: two files with stem {stem!r} in {folder!r}: {os.path.basename(out[stem])!r} and {fn!r}")
+                raise ValueError(
+                    f"root: two files with stem {stem!r} in {folder!r}: {os.path.basename(out[stem])!r} and {fn!r}"
+                )
             out[stem] = os.path.join(folder, fn)
     return out
 
@@ -452,15 +514,21 @@ class StereoFolder(StereoDataset):
             raise FileNotFoundError(f"root: no images in {os.path.join(self.root, 'left')!r}")
         for stem, lp in lefts.items():
             if stem not in rights:
-                raise FileNotFoundError(f"right: expected a file at {os.path.join(self.root, 'right', stem + os.path.splitext(lp)[1])!r}, found none")
+                raise FileNotFoundError(
+                    f"right: expected a file at {os.path.join(self.root, 'right', stem + os.path.splitext(lp)[1])!r}, found none"
+                )
             s = {"left": lp, "right": rights[stem], "name": stem, "disp": None}
             if disps is not None:
                 if stem not in disps:
-                    raise FileNotFoundError(f"disp: expected a file at {os.path.join(disp_dir, stem + '.pfm')!r} (or .png/.npy), found none")
+                    raise FileNotFoundError(
+                        f"disp: expected a file at {os.path.join(disp_dir, stem + '.pfm')!r} (or .png/.npy), found none"
+                    )
                 s["disp"] = disps[stem]
                 if nocs is not None:
                     if stem not in nocs:
-                        raise FileNotFoundError(f"noc: expected a file at {os.path.join(noc_dir, stem + '.png')!r}, found none")
+                        raise FileNotFoundError(
+                            f"noc: expected a file at {os.path.join(noc_dir, stem + '.png')!r}, found none"
+                        )
                     s["noc"] = nocs[stem]
             self.samples.append(s)
 
@@ -474,8 +542,14 @@ class StereoFolder(StereoDataset):
 # --------------------------------------------------------------------------- the bundled real pair
 
 #: Calibration of scikit-image's quarter-size Middlebury 2014 Motorcycle pair (741 x 500).
-MOTORCYCLE_CALIB = {"f": 994.978, "doffs": 31.086, "baseline": 193.001, "baseline_unit": "mm",
-                    "width": 741, "height": 500}
+MOTORCYCLE_CALIB = {
+    "f": 994.978,
+    "doffs": 31.086,
+    "baseline": 193.001,
+    "baseline_unit": "mm",
+    "width": 741,
+    "height": 500,
+}
 
 
 def motorcycle_pair() -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
@@ -494,8 +568,13 @@ def motorcycle_pair() -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, d
         disp = disp[..., 0]
     disp = np.where(np.isfinite(disp), disp, np.float32(np.inf)).astype(np.float32)
     valid = np.isfinite(disp) & (disp > 0)
-    return (np.ascontiguousarray(left[..., :3], dtype=np.uint8), np.ascontiguousarray(right[..., :3], dtype=np.uint8),
-            disp, valid, dict(MOTORCYCLE_CALIB))
+    return (
+        np.ascontiguousarray(left[..., :3], dtype=np.uint8),
+        np.ascontiguousarray(right[..., :3], dtype=np.uint8),
+        disp,
+        valid,
+        dict(MOTORCYCLE_CALIB),
+    )
 
 
 class MotorcyclePair(StereoDataset):

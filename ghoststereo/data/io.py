@@ -159,11 +159,15 @@ def read_pfm(path: PathLike) -> np.ndarray:
     if len(payload) > expected and data[offset - 1 : offset] == b"\r" and payload[:1] == b"\n":
         payload = payload[1:]
     if len(payload) < expected:
-        raise FormatError(path, f"is truncated: {len(payload)} data bytes, expected {expected} for "
-                                f"{width}x{height}x{channels}")
+        raise FormatError(
+            path, f"is truncated: {len(payload)} data bytes, expected {expected} for {width}x{height}x{channels}"
+        )
     if payload[expected:].strip():  # trailing whitespace is harmless; more data means the header lies
-        raise FormatError(path, f"has {len(payload) - expected} bytes after the {width}x{height}x{channels} "
-                          "samples: the header's size or type does not match the data")
+        raise FormatError(
+            path,
+            f"has {len(payload) - expected} bytes after the {width}x{height}x{channels} "
+            "samples: the header's size or type does not match the data",
+        )
     dtype = np.dtype("<f4") if scale < 0 else np.dtype(">f4")
     arr = np.frombuffer(payload[:expected], dtype=dtype).reshape(height, width, channels)
     arr = np.flipud(arr).astype(np.float32)  # rows are stored bottom to top; astype copies to native order
@@ -193,8 +197,13 @@ def write_pfm(path: PathLike, array, comment: str = "") -> None:
     h, w = arr.shape[:2]
     body = np.ascontiguousarray(np.flipud(arr).astype("<f4"))
     with open(os.fspath(path), "wb") as fh:
-        fh.write(magic + b"\n" + (f"# {comment}\n".encode("ascii") if comment else b"")
-                 + f"{w} {h}\n".encode("ascii") + b"-1.0\n")
+        fh.write(
+            magic
+            + b"\n"
+            + (f"# {comment}\n".encode("ascii") if comment else b"")
+            + f"{w} {h}\n".encode("ascii")
+            + b"-1.0\n"
+        )
         fh.write(body.tobytes())
 
 
@@ -253,8 +262,9 @@ def _npy_header(fh, path: str):
             return np.lib.format.read_array_header_2_0(fh)
     except (ValueError, EOFError, SyntaxError, TypeError) as exc:  # empty, truncated or a mangled header
         raise FormatError(path, f"is not a readable .npy array ({_first_line(exc)})") from None
-    raise FormatError(path, f"is not a readable .npy array (format version {version[0]}.{version[1]}, expected 1.0 "
-                            "or 2.0)")
+    raise FormatError(
+        path, f"is not a readable .npy array (format version {version[0]}.{version[1]}, expected 1.0 or 2.0)"
+    )
 
 
 @_reader
@@ -265,16 +275,21 @@ def read_npy(path: PathLike, max_bytes: Optional[int] = None) -> np.ndarray:
     with open(path, "rb") as fh:
         shape, fortran, dtype = _npy_header(fh, path)
         if dtype.hasobject or dtype.fields is not None or dtype.kind not in "biuf":
-            raise FormatError(path, f"is not a readable .npy array: dtype {dtype} (expected numbers; pickled "
-                                    "objects are never loaded)")
+            raise FormatError(
+                path,
+                f"is not a readable .npy array: dtype {dtype} (expected numbers; pickled objects are never loaded)",
+            )
         if any(not isinstance(n, int) or n < 0 for n in shape):
             raise FormatError(path, f"is not a readable .npy array: shape {shape!r}")
         count = math.prod(shape)
         need = count * dtype.itemsize
         have = os.fstat(fh.fileno()).st_size - fh.tell()
         if need != have:
-            raise FormatError(path, f"is not a readable .npy array: its header declares shape {shape} {dtype} "
-                                    f"({need} bytes) but {have} data bytes follow")
+            raise FormatError(
+                path,
+                f"is not a readable .npy array: its header declares shape {shape} {dtype} "
+                f"({need} bytes) but {have} data bytes follow",
+            )
         if max_bytes is not None and need > max_bytes:
             raise FormatError(path, f"holds {need} bytes ({shape} {dtype}), more than the limit of {max_bytes}")
         arr = np.fromfile(fh, dtype=dtype, count=count)
@@ -318,8 +333,11 @@ def _check_header(im: Image.Image, path: str, max_pixels: Optional[int]) -> None
     if w <= 0 or h <= 0:
         raise FormatError(path, f"declares a {w}x{h} image, expected positive width and height")
     if w * h > limit:
-        raise FormatError(path, f"declares {w}x{h} = {w * h / 1e6:.1f} Mpx, more than the limit of "
-                                f"{limit / 1e6:.1f} Mpx (read_image's max_pixels)")
+        raise FormatError(
+            path,
+            f"declares {w}x{h} = {w * h / 1e6:.1f} Mpx, more than the limit of "
+            f"{limit / 1e6:.1f} Mpx (read_image's max_pixels)",
+        )
     # A tile list that covers part of the canvas leaves the rest as zeros without an error; GIF
     # frames may legitimately be smaller than their canvas.
     extents = [t[1] for t in getattr(im, "tile", None) or []]
@@ -330,8 +348,11 @@ def _check_header(im: Image.Image, path: str, max_pixels: Optional[int]) -> None
     decoded = w * h * _MODE_BYTES.get(im.mode, len(im.getbands()))
     size = os.path.getsize(path)
     if decoded > _EXPANSION_SLACK and decoded > MAX_EXPANSION * size:
-        raise FormatError(path, f"declares {w}x{h} {im.mode} ({decoded / 2**20:.0f} MiB decoded) in a {size}-byte "
-                                f"file: more than {MAX_EXPANSION}:1, which no real image compresses to")
+        raise FormatError(
+            path,
+            f"declares {w}x{h} {im.mode} ({decoded / 2**20:.0f} MiB decoded) in a {size}-byte "
+            f"file: more than {MAX_EXPANSION}:1, which no real image compresses to",
+        )
 
 
 @contextlib.contextmanager
@@ -438,17 +459,29 @@ def read_text(path: PathLike, what: str = "path") -> str:
             data = fh.read(MAX_TEXT_BYTES + 1)
     except OSError as exc:
         raise ReadError(path, f"cannot be read ({_first_line(exc)})", what) from None
-    boms = ((codecs.BOM_UTF32_LE, "utf-32"), (codecs.BOM_UTF32_BE, "utf-32"), (codecs.BOM_UTF8, "utf-8-sig"),
-            (codecs.BOM_UTF16_LE, "utf-16"), (codecs.BOM_UTF16_BE, "utf-16"))
+    boms = (
+        (codecs.BOM_UTF32_LE, "utf-32"),
+        (codecs.BOM_UTF32_BE, "utf-32"),
+        (codecs.BOM_UTF8, "utf-8-sig"),
+        (codecs.BOM_UTF16_LE, "utf-16"),
+        (codecs.BOM_UTF16_BE, "utf-16"),
+    )
     encoding = next((enc for bom, enc in boms if data.startswith(bom)), None)
     if encoding is None and b"\x00" in data:
-        raise FormatError(path, "holds NUL bytes: UTF-16/UTF-32 text without a byte-order mark or a binary file, "
-                                "expected UTF-8 text", what)
+        raise FormatError(
+            path,
+            "holds NUL bytes: UTF-16/UTF-32 text without a byte-order mark or a binary file, expected UTF-8 text",
+            what,
+        )
     try:
         text = data.decode(encoding or "utf-8")
     except UnicodeDecodeError as exc:
-        raise FormatError(path, f"is not {(encoding or 'utf-8').upper()} text (byte {data[exc.start:exc.start + 1]!r} "
-                                f"at offset {exc.start}); save it as UTF-8", what) from None
+        raise FormatError(
+            path,
+            f"is not {(encoding or 'utf-8').upper()} text (byte {data[exc.start : exc.start + 1]!r} "
+            f"at offset {exc.start}); save it as UTF-8",
+            what,
+        ) from None
     if "\x00" in text:
         raise FormatError(path, "holds NUL characters, expected a text file", what)
     return text

@@ -39,8 +39,25 @@ from torch.utils.data import Dataset
 
 __all__ = ["SyntheticStereo", "photo_textures", "procedural_textures", "warp_right_to_left"]
 
-_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "brick", "grass", "gravel",
-           "immunohistochemistry", "hubble_deep_field", "retina", "page", "moon", "text", "coins", "cell", "logo")
+_PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "camera",
+    "brick",
+    "grass",
+    "gravel",
+    "immunohistochemistry",
+    "hubble_deep_field",
+    "retina",
+    "page",
+    "moon",
+    "text",
+    "coins",
+    "cell",
+    "logo",
+)
 
 
 def _as_rgb_float(img: np.ndarray, max_side: int) -> np.ndarray:
@@ -80,8 +97,12 @@ def _load_photos(max_side: int) -> List[np.ndarray]:
         from skimage import data as skdata
     except ImportError:
         # the scenes still render, but not the ones the shipped weights were trained on
-        warnings.warn("scikit-image is not installed: synthetic scenes use procedural textures only, and differ "
-                      "from the shipped run's (pip install 'ghoststereo[demo]')", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            "scikit-image is not installed: synthetic scenes use procedural textures only, and differ "
+            "from the shipped run's (pip install 'ghoststereo[demo]')",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return []
     out = []
     for name in _PHOTOS:
@@ -142,8 +163,25 @@ def _soften(t: np.ndarray, passes: int = 2) -> np.ndarray:
 class _Layer:
     """One surface: its disparity function, its silhouette in left coordinates and its appearance."""
 
-    __slots__ = ("a", "b", "c", "qx", "qy", "cx", "cy", "lo", "hi", "shape", "box", "tex", "tex_a", "tex_t",
-                 "gain", "bias", "shade")
+    __slots__ = (
+        "a",
+        "b",
+        "c",
+        "qx",
+        "qy",
+        "cx",
+        "cy",
+        "lo",
+        "hi",
+        "shape",
+        "box",
+        "tex",
+        "tex_a",
+        "tex_t",
+        "gain",
+        "bias",
+        "shade",
+    )
 
     def disparity(self, x, y):
         dx, dy = x - self.cx, y - self.cy
@@ -189,7 +227,9 @@ class _Layer:
         if kind == "rect":
             return (np.abs(ru) <= p["ra"]) & (np.abs(rv) <= p["rb"])
         if kind == "polygon":
-            m = (ru / (1.2 * p["ra"])) ** 2 + (rv / (1.2 * p["rb"])) ** 2 <= 1.0  # bounded even if the normals leave a gap
+            m = (ru / (1.2 * p["ra"])) ** 2 + (
+                rv / (1.2 * p["rb"])
+            ) ** 2 <= 1.0  # bounded even if the normals leave a gap
             for nx, ny, off in p["edges"]:
                 m &= ru * nx + rv * ny <= off
             return m
@@ -314,11 +354,21 @@ class SyntheticStereo(Dataset):
     view), ``name`` ``"synthetic_<seed>_<index>"``.
     """
 
-    def __init__(self, length: int, size: Tuple[int, int] = (256, 512), max_disp: float = 192, seed: int = 0,
-                 transform: Optional[Callable[[dict], dict]] = None, num_layers: Tuple[int, int] = (3, 10),
-                 thin: bool = True, curved: bool = True, photometric: bool = True, min_disp: float = 0.5,
-                 textures: Optional[Sequence[np.ndarray]] = None,
-                 range_scale: Optional[Tuple[float, float]] = None):
+    def __init__(
+        self,
+        length: int,
+        size: Tuple[int, int] = (256, 512),
+        max_disp: float = 192,
+        seed: int = 0,
+        transform: Optional[Callable[[dict], dict]] = None,
+        num_layers: Tuple[int, int] = (3, 10),
+        thin: bool = True,
+        curved: bool = True,
+        photometric: bool = True,
+        min_disp: float = 0.5,
+        textures: Optional[Sequence[np.ndarray]] = None,
+        range_scale: Optional[Tuple[float, float]] = None,
+    ):
         if int(length) != length or length < 0:
             raise ValueError(f"length: expected an integer >= 0, got {length}")
         if len(size) != 2 or min(size) < 8:
@@ -330,13 +380,18 @@ class SyntheticStereo(Dataset):
         if len(num_layers) != 2 or not 0 <= num_layers[0] <= num_layers[1]:
             raise ValueError(f"num_layers: expected (lo, hi) with 0 <= lo <= hi, got {num_layers}")
         if range_scale is not None:
-            ok = (isinstance(range_scale, (tuple, list)) and len(range_scale) == 2
-                  and all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in range_scale))
+            ok = (
+                isinstance(range_scale, (tuple, list))
+                and len(range_scale) == 2
+                and all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in range_scale)
+            )
             if not ok or not 0 < range_scale[0] <= range_scale[1] <= 1:
                 raise ValueError(f"range_scale: expected (lo, hi) with 0 < lo <= hi <= 1, got {range_scale!r}")
             if max_disp * range_scale[0] <= min_disp + 1:
-                raise ValueError(f"range_scale: the smallest top disparity max_disp * lo = {max_disp * range_scale[0]:g} "
-                                 f"must exceed min_disp + 1 = {min_disp + 1:g}")
+                raise ValueError(
+                    f"range_scale: the smallest top disparity max_disp * lo = {max_disp * range_scale[0]:g} "
+                    f"must exceed min_disp + 1 = {min_disp + 1:g}"
+                )
             range_scale = (float(range_scale[0]), float(range_scale[1]))
         self.range_scale = range_scale
         if transform is not None and not callable(transform):
@@ -380,9 +435,12 @@ class SyntheticStereo(Dataset):
         return self.length
 
     def __repr__(self) -> str:
-        return (f"SyntheticStereo(length={self.length}, size={self.size}, max_disp={self.max_disp:g}, "
-                f"seed={self.seed}, photos={len(self.photos)}"
-                + (f", range_scale={self.range_scale}" if self.range_scale else "") + ")")
+        return (
+            f"SyntheticStereo(length={self.length}, size={self.size}, max_disp={self.max_disp:g}, "
+            f"seed={self.seed}, photos={len(self.photos)}"
+            + (f", range_scale={self.range_scale}" if self.range_scale else "")
+            + ")"
+        )
 
     # ------------------------------------------------------------------ scene sampling
 
@@ -495,8 +553,12 @@ class SyntheticStereo(Dataset):
             f = {"blob": 1.0 + sum(amp for _, amp, _ in p.get("harm", ())), "polygon": 1.2}.get(kind, 1.0)
             ra, rb = f * p["ra"], f * p["rb"]
             ex, ey = math.hypot(ra * c, rb * sn), math.hypot(ra * sn, rb * c)
-        lay.box = (int(max(0, math.floor(cy - ey - 1))), int(min(h, math.ceil(cy + ey) + 2)),
-                   int(max(0, math.floor(cx - ex - 1))), int(min(w, math.ceil(cx + ex) + 2)))
+        lay.box = (
+            int(max(0, math.floor(cy - ey - 1))),
+            int(min(h, math.ceil(cy + ey) + 2)),
+            int(max(0, math.floor(cx - ex - 1))),
+            int(min(w, math.ceil(cx + ex) + 2)),
+        )
         self._appearance(rng, lay)
         return lay
 
@@ -575,10 +637,28 @@ class SyntheticStereo(Dataset):
     def _shade(self, layers: List[_Layer], ids: np.ndarray, xl: np.ndarray) -> np.ndarray:
         """Texture every pixel from its layer in one vectorised bilinear read of the texture atlas."""
         h, w = ids.shape
-        table = np.array([[l.tex_a[0, 0], l.tex_a[0, 1], l.tex_t[0], l.tex_a[1, 0], l.tex_a[1, 1], l.tex_t[1],
-                           self._atlas_w[l.tex] - 1, self._atlas_h[l.tex] - 1, self._atlas_off[l.tex],
-                           l.shade[0], l.shade[1], 1.0 - l.shade[0] * l.cx - l.shade[1] * l.cy,
-                           *l.gain, *l.bias] for l in layers], np.float32).T.copy()
+        table = np.array(
+            [
+                [
+                    l.tex_a[0, 0],
+                    l.tex_a[0, 1],
+                    l.tex_t[0],
+                    l.tex_a[1, 0],
+                    l.tex_a[1, 1],
+                    l.tex_t[1],
+                    self._atlas_w[l.tex] - 1,
+                    self._atlas_h[l.tex] - 1,
+                    self._atlas_off[l.tex],
+                    l.shade[0],
+                    l.shade[1],
+                    1.0 - l.shade[0] * l.cx - l.shade[1] * l.cy,
+                    *l.gain,
+                    *l.bias,
+                ]
+                for l in layers
+            ],
+            np.float32,
+        ).T.copy()
         p = np.take(table, ids.ravel().astype(np.intp), axis=1)  # (18, N): one contiguous row per parameter
         u = xl.ravel()
         v = np.repeat(np.arange(h, dtype=np.float32), w)
@@ -588,8 +668,13 @@ class SyntheticStereo(Dataset):
         grid = np.empty((1, h, w, 2), np.float32)
         grid[0, :, :, 0] = (tu * np.float32(2.0 / (wa - 1)) - 1.0).reshape(h, w)
         grid[0, :, :, 1] = (tv * np.float32(2.0 / (ha - 1)) - 1.0).reshape(h, w)
-        col = F.grid_sample(self._atlas, torch.from_numpy(grid), mode="bilinear", padding_mode="border",
-                            align_corners=True)[0].numpy().reshape(3, -1)
+        col = (
+            F.grid_sample(
+                self._atlas, torch.from_numpy(grid), mode="bilinear", padding_mode="border", align_corners=True
+            )[0]
+            .numpy()
+            .reshape(3, -1)
+        )
         shading = p[9] * u + p[10] * v + p[11]
         out = np.empty((h * w, 3), np.float32)
         for c in range(3):
@@ -638,8 +723,14 @@ class SyntheticStereo(Dataset):
         else:
             left, right = _to_uint8(left), _to_uint8(right)
         disp = disp.astype(np.float32)
-        out = {"left": left, "right": right, "disp": disp,
-               "valid": np.isfinite(disp) & (disp > 0), "noc": noc, "name": f"synthetic_{self.seed}_{index}"}
+        out = {
+            "left": left,
+            "right": right,
+            "disp": disp,
+            "valid": np.isfinite(disp) & (disp > 0),
+            "noc": noc,
+            "name": f"synthetic_{self.seed}_{index}",
+        }
         if right_disparity:
             out["disp_right"] = disp_r.astype(np.float32)
         return out

@@ -40,8 +40,9 @@ def image_to_tensor(image) -> torch.Tensor:
         if image.numel():
             lo, hi = (float(v) for v in torch.aminmax(image))  # one pass over the image
             if not (lo >= 0.0 and hi <= 1.0):  # also false for NaN
-                raise ValueError(f"image: expected float values in [0, 1], got [{lo:g}, {hi:g}]; "
-                                 "pass uint8 data or divide by 255")
+                raise ValueError(
+                    f"image: expected float values in [0, 1], got [{lo:g}, {hi:g}]; pass uint8 data or divide by 255"
+                )
     else:
         raise ValueError(f"image: expected uint8 or floating-point data, got {image.dtype}")
     return image.contiguous()
@@ -126,8 +127,11 @@ def resize_image(image: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
     t = torch.from_numpy(np.ascontiguousarray(image)).float()
     t = t[None, None] if image.ndim == 2 else t.permute(2, 0, 1)[None]
     shrink = h <= image.shape[0] and w <= image.shape[1]
-    t = F.interpolate(t, size=(h, w), mode="area") if shrink else \
-        F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False)
+    t = (
+        F.interpolate(t, size=(h, w), mode="area")
+        if shrink
+        else F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False)
+    )
     out = t[0, 0] if image.ndim == 2 else t[0].permute(1, 2, 0)
     return out.round_().clamp_(0, 255).to(torch.uint8).numpy()
 
@@ -262,22 +266,40 @@ class PhotometricJitter:
     Default ranges follow CGI-Stereo's loader. ``asymmetric=False`` draws one set for both views.
     """
 
-    def __init__(self, brightness=(0.5, 2.0), contrast=(0.8, 1.2), saturation=(0.0, 1.4), gamma=(0.8, 1.2),
-                 asymmetric: bool = True, p: float = 1.0, seed: Optional[int] = None,
-                 rng: Optional[np.random.Generator] = None):
-        for name, r in (("brightness", brightness), ("contrast", contrast), ("saturation", saturation), ("gamma", gamma)):
+    def __init__(
+        self,
+        brightness=(0.5, 2.0),
+        contrast=(0.8, 1.2),
+        saturation=(0.0, 1.4),
+        gamma=(0.8, 1.2),
+        asymmetric: bool = True,
+        p: float = 1.0,
+        seed: Optional[int] = None,
+        rng: Optional[np.random.Generator] = None,
+    ):
+        for name, r in (
+            ("brightness", brightness),
+            ("contrast", contrast),
+            ("saturation", saturation),
+            ("gamma", gamma),
+        ):
             if len(r) != 2 or not 0 <= r[0] <= r[1] or (name in ("brightness", "gamma") and r[0] <= 0):
                 raise ValueError(f"{name}: expected a (low, high) range with 0 <= low <= high, got {r}")
         if not 0 <= p <= 1:
             raise ValueError(f"p: expected a probability in [0, 1], got {p}")
-        self.brightness, self.contrast, self.saturation, self.gamma = (tuple(map(float, r)) for r in
-                                                                       (brightness, contrast, saturation, gamma))
+        self.brightness, self.contrast, self.saturation, self.gamma = (
+            tuple(map(float, r)) for r in (brightness, contrast, saturation, gamma)
+        )
         self.asymmetric, self.p = bool(asymmetric), float(p)
         self._rng = _Random(seed, rng)
 
     def _params(self, rng) -> Tuple[float, float, float, float]:
-        return (rng.uniform(*self.brightness), rng.uniform(*self.contrast),
-                rng.uniform(*self.saturation), rng.uniform(*self.gamma))
+        return (
+            rng.uniform(*self.brightness),
+            rng.uniform(*self.contrast),
+            rng.uniform(*self.saturation),
+            rng.uniform(*self.gamma),
+        )
 
     @staticmethod
     def apply(image: np.ndarray, brightness: float, contrast: float, saturation: float, gamma: float) -> np.ndarray:
@@ -305,8 +327,10 @@ class PhotometricJitter:
         return out
 
     def __repr__(self) -> str:
-        return (f"PhotometricJitter(brightness={self.brightness}, contrast={self.contrast}, "
-                f"saturation={self.saturation}, gamma={self.gamma}, asymmetric={self.asymmetric})")
+        return (
+            f"PhotometricJitter(brightness={self.brightness}, contrast={self.contrast}, "
+            f"saturation={self.saturation}, gamma={self.gamma}, asymmetric={self.asymmetric})"
+        )
 
 
 class RightOcclusion:
@@ -317,8 +341,14 @@ class RightOcclusion:
     true disparity, the right view just stops showing it.
     """
 
-    def __init__(self, p: float = 0.5, size=(50, 100), count=(1, 1), seed: Optional[int] = None,
-                 rng: Optional[np.random.Generator] = None):
+    def __init__(
+        self,
+        p: float = 0.5,
+        size=(50, 100),
+        count=(1, 1),
+        seed: Optional[int] = None,
+        rng: Optional[np.random.Generator] = None,
+    ):
         if not 0 <= p <= 1:
             raise ValueError(f"p: expected a probability in [0, 1], got {p}")
         if len(size) != 2 or not 1 <= size[0] <= size[1]:
@@ -374,8 +404,9 @@ class ToTensorNormalize:
         return "ToTensorNormalize()"
 
 
-def train_transform(crop: Tuple[int, int] = (256, 512), seed: Optional[int] = None, jitter: bool = True,
-                    occlusion: bool = True) -> Compose:
+def train_transform(
+    crop: Tuple[int, int] = (256, 512), seed: Optional[int] = None, jitter: bool = True, occlusion: bool = True
+) -> Compose:
     """The paper's training augmentation: random crop, per-view photometric jitter, right-view
     occlusion patches, ImageNet normalisation. ``seed`` makes the whole chain a pure function of it."""
     if len(crop) != 2:

@@ -15,8 +15,7 @@ LEAKY_SLOPE = 0.01
 class BasicConv(nn.Module):
     """Conv (no bias) + BN + LeakyReLU(0.01)."""
 
-    def __init__(self, in_chs: int, out_chs: int, kernel_size: int = 3, stride: int = 1,
-                 padding: int | None = None):
+    def __init__(self, in_chs: int, out_chs: int, kernel_size: int = 3, stride: int = 1, padding: int | None = None):
         super().__init__()
         padding = kernel_size // 2 if padding is None else padding
         self.conv = nn.Conv2d(in_chs, out_chs, kernel_size, stride, padding, bias=False)

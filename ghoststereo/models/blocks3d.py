@@ -50,14 +50,14 @@ _ONES3 = (1, 1, 1)
 
 
 def _conv3d_same(x: torch.Tensor, w: torch.Tensor, bias, padding, groups: int, stride=_ONES3) -> torch.Tensor:
-    """"Same"-padded conv3d: oneDNN for float32 on CPU, else F.conv3d (float64 gradchecks)."""
+    """ "Same"-padded conv3d: oneDNN for float32 on CPU, else F.conv3d (float64 gradchecks)."""
     if x.dtype == torch.float32 and x.device.type == "cpu":
         return torch.mkldnn_convolution(x, w, bias, padding, stride, _ONES3, groups)
     return F.conv3d(x, w, bias, stride, padding, 1, groups)
 
 
 class _OneDNNConv3d(torch.autograd.Function):
-    """"Same"-padded conv3d (depthwise kxkxk of any stride, or dense 1x1x1) with a forward-conv backward.
+    """ "Same"-padded conv3d (depthwise kxkxk of any stride, or dense 1x1x1) with a forward-conv backward.
 
     y[p] = sum_k w[k] x[p + k - pad] with pad = (K - 1) / 2, so dL/dx = conv(dL/dy, w flipped in
     space and transposed in channels) with the same padding: the same sums, in a fast kernel.
@@ -75,8 +75,9 @@ class _OneDNNConv3d(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad):
         x, w = ctx.saved_tensors
-        layout = torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) \
-            else torch.contiguous_format
+        layout = (
+            torch.channels_last_3d if x.is_contiguous(memory_format=torch.channels_last_3d) else torch.contiguous_format
+        )
         if ctx.has_bias and ctx.needs_input_grad[2]:
             gb = grad.sum((0, 2, 3, 4))  # before the spreading below, which adds only zeros
         else:
@@ -113,17 +114,28 @@ class Conv3d(nn.Conv3d):
         depthwise = self.groups == self.in_channels == self.out_channels
         pointwise = self.groups == 1 and self.kernel_size == _ONES3
         # strided: depthwise only (the spreading in the backward; no strided 1x1x1 conv here)
-        return (same and self.dilation == _ONES3 and isinstance(self.padding, tuple)
-                and (depthwise or (pointwise and self.stride == _ONES3)))
+        return (
+            same
+            and self.dilation == _ONES3
+            and isinstance(self.padding, tuple)
+            and (depthwise or (pointwise and self.stride == _ONES3))
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if (self.force_onednn and x.device.type == "cpu" and x.dtype == torch.float32
-                and self.weight.dtype == torch.float32 and self.padding_mode == "zeros"
-                and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling()):
+        if (
+            self.force_onednn
+            and x.device.type == "cpu"
+            and x.dtype == torch.float32
+            and self.weight.dtype == torch.float32
+            and self.padding_mode == "zeros"
+            and not torch.is_autocast_enabled("cpu")
+            and not torch.compiler.is_compiling()
+        ):
             if torch.is_grad_enabled() and self._own_backward():
                 return _OneDNNConv3d.apply(x, self.weight, self.bias, self.padding, self.groups, self.stride)
-            return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
-                                            self.dilation, self.groups)
+            return torch.mkldnn_convolution(
+                x, self.weight, self.bias, self.padding, self.stride, self.dilation, self.groups
+            )
         return super().forward(x)
 
 
@@ -137,8 +149,9 @@ def set_force_onednn(module: nn.Module, enabled: bool) -> None:
 class BasicConv3d(nn.Module):
     """Conv3d (no bias) + BN3d + LeakyReLU(0.01)."""
 
-    def __init__(self, in_chs: int, out_chs: int, kernel_size: Size3 = 3, stride: Size3 = 1,
-                 padding: Size3 | None = None):
+    def __init__(
+        self, in_chs: int, out_chs: int, kernel_size: Size3 = 3, stride: Size3 = 1, padding: Size3 | None = None
+    ):
         super().__init__()
         if padding is None:
             ks = (kernel_size,) * 3 if isinstance(kernel_size, int) else tuple(kernel_size)
@@ -212,8 +225,7 @@ class Ghost3DBottleneck(nn.Module):
     No activation after the sum, as in GhostNet.
     """
 
-    def __init__(self, in_chs: int, mid_chs: int, out_chs: int, stride: int = 1, se: bool = True,
-                 dw_size: int = 3):
+    def __init__(self, in_chs: int, mid_chs: int, out_chs: int, stride: int = 1, se: bool = True, dw_size: int = 3):
         super().__init__()
         pad = dw_size // 2
         self.ghost1 = Ghost3D(in_chs, mid_chs, relu=True, dw_size=dw_size)

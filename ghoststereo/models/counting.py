@@ -33,8 +33,9 @@ def parameter_counts(model: GhostStereo) -> Dict[str, int]:
     return counts
 
 
-def mac_counts(config: GhostStereoConfig | GhostStereo, height: int = 544, width: int = 960,
-               batch: int = 1) -> Dict[str, int]:
+def mac_counts(
+    config: GhostStereoConfig | GhostStereo, height: int = 544, width: int = 960, batch: int = 1
+) -> Dict[str, int]:
     """MACs per part for one forward pass at ``height`` x ``width`` (multiples of 32), plus ``"total"``."""
     if isinstance(config, GhostStereo):
         config = config.config

@@ -18,7 +18,7 @@ import copy
 import dataclasses
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, List, Sequence, Tuple
 
 import numpy as np
@@ -28,8 +28,7 @@ import torch.nn as nn
 from ghoststereo import ops, reference
 from ghoststereo.data.transforms import image_to_tensor, normalize, pad_to_multiple, unpad
 from ghoststereo.models.blocks2d import BasicConv, ConvBnReLU, UpBlock
-from ghoststereo.models.blocks3d import (CGF, BasicConv3d, DeconvBnAct3d, Ghost3DBottleneck,
-                                         set_force_onednn)
+from ghoststereo.models.blocks3d import CGF, BasicConv3d, DeconvBnAct3d, Ghost3DBottleneck, set_force_onednn
 from ghoststereo.models.ghostnet import FEATURE_TAPS, BackboneLoadReport, GhostNetEncoder
 
 __all__ = [
@@ -104,7 +103,12 @@ class GhostStereoConfig:
         if not isinstance(self.cva_channels, (list, tuple)):
             raise ValueError(f"cva_channels: expected 3 positive integers, got {self.cva_channels!r}")
         self.cva_channels = tuple(self.cva_channels)
-        for name in ("variant", "feature_taps", "correlate", "cve_order"):  # before the `in` tests: a list is unhashable
+        for name in (
+            "variant",
+            "feature_taps",
+            "correlate",
+            "cve_order",
+        ):  # before the `in` tests: a list is unhashable
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name}: expected a string, got {getattr(self, name)!r}")
         if self.variant not in VARIANTS:
@@ -126,8 +130,9 @@ class GhostStereoConfig:
             raise ValueError(f"correlate: expected 'descriptor' or 'fused', got {self.correlate!r}")
         if self.cve_order not in ("conv_first", "product_first"):
             raise ValueError(f"cve_order: expected 'conv_first' or 'product_first', got {self.cve_order!r}")
-        if len(self.cva_channels) != 3 or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 1
-                                                  for c in self.cva_channels):
+        if len(self.cva_channels) != 3 or not all(
+            isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in self.cva_channels
+        ):
             raise ValueError(f"cva_channels: expected 3 positive integers, got {self.cva_channels!r}")
         for name in ("cva_down_expansion", "cva_up_expansion"):
             v = getattr(self, name)
@@ -152,7 +157,7 @@ class GhostStereoConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Dict[str, Any]) -> "GhostStereoConfig":
+    def from_dict(cls, d: Dict[str, Any]) -> GhostStereoConfig:
         if not isinstance(d, dict):
             raise ValueError(f"d: expected a dict of config fields, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
@@ -246,8 +251,16 @@ class GhostCVE(nn.Module):
 class GhostCVA(nn.Module):
     """Ghost-CVA: an hourglass of Ghost3D-Bottlenecks with CGF at 1/32, 1/16 and 1/8 -> (B,1,D,h,w)."""
 
-    def __init__(self, in_chs: int, image_chs: Sequence[int], channels: Sequence[int] = (16, 32, 48),
-                 down_expansion: float = 2.0, up_expansion: float = 1.0, se: bool = True, dw_size: int = 3):
+    def __init__(
+        self,
+        in_chs: int,
+        image_chs: Sequence[int],
+        channels: Sequence[int] = (16, 32, 48),
+        down_expansion: float = 2.0,
+        up_expansion: float = 1.0,
+        se: bool = True,
+        dw_size: int = 3,
+    ):
         super().__init__()
         c1, c2, c3 = channels
         i8, i16, i32 = image_chs
@@ -361,9 +374,15 @@ class GhostStereo(nn.Module):
         else:
             self.cve = VolumeStem(config.groups)
         if parts["cva"]:
-            self.cva = GhostCVA(config.groups, (f8_chs, f16_chs, f32_chs), config.cva_channels,
-                                config.cva_down_expansion, config.cva_up_expansion, config.se3d,
-                                config.ghost3d_dw_size)
+            self.cva = GhostCVA(
+                config.groups,
+                (f8_chs, f16_chs, f32_chs),
+                config.cva_channels,
+                config.cva_down_expansion,
+                config.cva_up_expansion,
+                config.se3d,
+                config.ghost3d_dw_size,
+            )
         else:
             self.cva = PlainHourglass(config.groups, config.cva_channels)
         self.head = UpsampleHead(fused_chs, self.stem.out_channels[0])
@@ -385,7 +404,7 @@ class GhostStereo(nn.Module):
         self.config.conv3d_onednn = bool(enabled)
         set_force_onednn(self, enabled)
 
-    def with_max_disp(self, max_disp: int) -> "GhostStereo":
+    def with_max_disp(self, max_disp: int) -> GhostStereo:
         """An independent copy of this network that searches disparities 0 .. ``max_disp`` px only.
 
         No parameter depends on the number of disparity bins, so a network trained at 192 runs
@@ -399,8 +418,10 @@ class GhostStereo(nn.Module):
         if isinstance(max_disp, bool) or not isinstance(max_disp, int):
             raise ValueError(f"max_disp: expected an integer, got {max_disp!r}")
         if max_disp > self.config.max_disp:
-            raise ValueError(f"max_disp: expected at most this network's range {self.config.max_disp} "
-                             f"(it can be narrowed, not widened), got {max_disp}")
+            raise ValueError(
+                f"max_disp: expected at most this network's range {self.config.max_disp} "
+                f"(it can be narrowed, not widened), got {max_disp}"
+            )
         config = dataclasses.replace(self.config, max_disp=max_disp)  # validates: multiple of 32, k <= D
         new = copy.deepcopy(self)
         new.config = config
@@ -422,8 +443,10 @@ class GhostStereo(nn.Module):
         if left.shape != right.shape:
             raise ValueError(f"right: expected the same shape as left {tuple(left.shape)}, got {tuple(right.shape)}")
         if right.dtype != left.dtype or right.device != left.device:
-            raise ValueError(f"right: expected left's dtype and device ({left.dtype}, {left.device}), "
-                             f"got {right.dtype}, {right.device}")
+            raise ValueError(
+                f"right: expected left's dtype and device ({left.dtype}, {left.device}), "
+                f"got {right.dtype}, {right.device}"
+            )
         param = next(self.parameters(), None)
         if param is not None and left.device != param.device:
             raise ValueError(f"left: expected a tensor on the model's device {param.device}, got {left.device}")
@@ -434,8 +457,9 @@ class GhostStereo(nn.Module):
                 "ghoststereo.data.transforms.pad_to_multiple"
             )
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, return_cost: bool = False,
-                return_confidence: bool = False):
+    def forward(
+        self, left: torch.Tensor, right: torch.Tensor, return_cost: bool = False, return_confidence: bool = False
+    ):
         """Eval mode: the (B, H, W) disparity, and with ``return_confidence`` also a (B, H, W) confidence
         in [0, 1]: the softmax mass of the bins the regression used, upsampled with the disparity's own
         weights (a weight on a tap outside the map, which pulls the disparity towards 0, adds nothing to
@@ -477,8 +501,7 @@ class GhostStereo(nn.Module):
         return full
 
     @torch.no_grad()
-    def infer(self, left_img, right_img, device: torch.device | str | None = None,
-              return_confidence: bool = False):
+    def infer(self, left_img, right_img, device: torch.device | str | None = None, return_confidence: bool = False):
         """Disparity (H x W float32 numpy, pixels, left-referenced) for one pair of any size, and with
         ``return_confidence`` a (disparity, confidence) pair, confidence H x W float32 in [0, 1]
         (see ``forward``).
@@ -495,9 +518,12 @@ class GhostStereo(nn.Module):
             )
         width = left.shape[-1]
         if self.config.max_disp > width:
-            warnings.warn(f"the search range (0-{self.config.max_disp} px) exceeds the image width ({width} px): "
-                          f"disparities of {width} px or more cannot be matched in this pair, so treat them as unknown",
-                          UserWarning, stacklevel=3)  # past torch.no_grad's wrapper, to the caller
+            warnings.warn(
+                f"the search range (0-{self.config.max_disp} px) exceeds the image width ({width} px): "
+                f"disparities of {width} px or more cannot be matched in this pair, so treat them as unknown",
+                UserWarning,
+                stacklevel=3,
+            )  # past torch.no_grad's wrapper, to the caller
         param_device = next(self.parameters()).device
         device = param_device if device is None else torch.device(device)
         if not _same_device(device, param_device):

@@ -40,8 +40,7 @@ GHOSTNET_100_CFGS: Tuple[Tuple[Tuple[int, int, int, float, int], ...], ...] = (
     ((5, 72, 40, 0.25, 2),),
     ((5, 120, 40, 0.25, 1),),
     ((3, 240, 80, 0.0, 2),),
-    ((3, 200, 80, 0.0, 1), (3, 184, 80, 0.0, 1), (3, 184, 80, 0.0, 1),
-     (3, 480, 112, 0.25, 1), (3, 672, 112, 0.25, 1)),
+    ((3, 200, 80, 0.0, 1), (3, 184, 80, 0.0, 1), (3, 184, 80, 0.0, 1), (3, 480, 112, 0.25, 1), (3, 672, 112, 0.25, 1)),
     ((5, 672, 160, 0.25, 2),),
     ((5, 960, 160, 0.0, 1), (5, 960, 160, 0.25, 1), (5, 960, 160, 0.0, 1), (5, 960, 160, 0.25, 1)),
 )
@@ -108,8 +107,9 @@ class GhostModule(nn.Module):
 class GhostBottleneck(nn.Module):
     """ghost1 (expand, ReLU) -> [depthwise stride-2] -> [SE] -> ghost2 (project, linear) + shortcut."""
 
-    def __init__(self, in_chs: int, mid_chs: int, out_chs: int, dw_kernel_size: int = 3,
-                 stride: int = 1, se_ratio: float = 0.0):
+    def __init__(
+        self, in_chs: int, mid_chs: int, out_chs: int, dw_kernel_size: int = 3, stride: int = 1, se_ratio: float = 0.0
+    ):
         super().__init__()
         self.stride = stride
         pad = (dw_kernel_size - 1) // 2
@@ -180,8 +180,11 @@ class GhostNetEncoder(nn.Module):
     blocks after the last tap are not built.
     """
 
-    def __init__(self, taps: Sequence[int] = FEATURE_TAPS["stage_ends"],
-                 cfgs: Sequence[Sequence[Tuple[int, int, int, float, int]]] = GHOSTNET_100_CFGS):
+    def __init__(
+        self,
+        taps: Sequence[int] = FEATURE_TAPS["stage_ends"],
+        cfgs: Sequence[Sequence[Tuple[int, int, int, float, int]]] = GHOSTNET_100_CFGS,
+    ):
         super().__init__()
         taps = tuple(int(t) for t in taps)
         if len(taps) != 4 or list(taps) != sorted(taps) or taps[-1] >= len(cfgs) or taps[0] < 0:
@@ -229,12 +232,16 @@ class GhostNetEncoder(nn.Module):
         unexpected = sorted(k for k in state if k not in own and k not in ignored)
         bad_shape = sorted(
             f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-            for k in own if k in state and state[k].shape != own[k].shape
+            for k in own
+            if k in state and state[k].shape != own[k].shape
         )
         if missing or unexpected or bad_shape:
             lines = [f"path: {os.fspath(path)!r} is not a ghostnet_100 state dict matching this encoder"]
-            for title, keys in (("missing keys", missing), ("unexpected keys", unexpected),
-                                ("shape mismatches", bad_shape)):
+            for title, keys in (
+                ("missing keys", missing),
+                ("unexpected keys", unexpected),
+                ("shape mismatches", bad_shape),
+            ):
                 if keys:
                     shown = ", ".join(keys[:20]) + (f", ... ({len(keys) - 20} more)" if len(keys) > 20 else "")
                     lines.append(f"  {len(keys)} {title}: {shown}")

@@ -33,8 +33,16 @@ from ghoststereo.models.blocks2d import BasicConv, ConvBnReLU, DeconvBnAct
 from ghoststereo.models.blocks3d import BasicConv3d, DeconvBnAct3d, Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck, GhostNetEncoder, SqueezeExcite
 
-__all__ = ["fold_batchnorm", "count_batchnorm", "optimize_for_inference", "InferenceGhostBottleneck",
-           "OneDNNConv2d", "PhaseConvTranspose", "ConvAct", "FOLDED_ATTR"]
+__all__ = [
+    "fold_batchnorm",
+    "count_batchnorm",
+    "optimize_for_inference",
+    "InferenceGhostBottleneck",
+    "OneDNNConv2d",
+    "PhaseConvTranspose",
+    "ConvAct",
+    "FOLDED_ATTR",
+]
 
 # Set to True on a copy made by fold_batchnorm, so callers can tell it from a trainable model.
 FOLDED_ATTR = "bn_folded"
@@ -82,8 +90,7 @@ def _fold_into(conv: nn.Module, bn: nn.Module) -> None:
         # group g comes from weight[g * (in / groups) : (g + 1) * (in / groups), j].
         g = conv.groups
         cin, cout_g = w.shape[0], w.shape[1]
-        w64 = (w64.reshape(g, cin // g, cout_g, *w.shape[2:])
-               * scale.reshape(g, 1, cout_g, *spatial)).reshape(w.shape)
+        w64 = (w64.reshape(g, cin // g, cout_g, *w.shape[2:]) * scale.reshape(g, 1, cout_g, *spatial)).reshape(w.shape)
     else:
         w64 = w64 * scale.reshape(-1, 1, *spatial)
     new_bias = (bias - mean) * scale + beta
@@ -126,8 +133,10 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
     if not isinstance(model, nn.Module):
         raise ValueError(f"model: expected an nn.Module, got {type(model).__name__}")
     if model.training:
-        raise ValueError("model: expected a model in eval mode (call model.eval() first); BatchNorm folding "
-                         "uses the running statistics, which a training-mode forward does not")
+        raise ValueError(
+            "model: expected a model in eval mode (call model.eval() first); BatchNorm folding "
+            "uses the running statistics, which a training-mode forward does not"
+        )
     folded = copy.deepcopy(model)
     for m in list(folded.modules()):
         _fold_module(m)
@@ -135,7 +144,6 @@ def fold_batchnorm(model: nn.Module) -> nn.Module:
         p.requires_grad_(False)
     setattr(folded, FOLDED_ATTR, True)
     return folded.eval()
-
 
 
 # ---- exact rewrites of the Ghost bottlenecks -------------------------------------------------
@@ -227,8 +235,13 @@ def _replace_bottlenecks(model: nn.Module) -> int:
 
 def _onednn_ok(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether ``torch.mkldnn_convolution`` may run: the guards of ``blocks3d.Conv3d``."""
-    return (x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
-            and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling())
+    return (
+        x.device.type == "cpu"
+        and x.dtype == torch.float32
+        and weight.dtype == torch.float32
+        and not torch.is_autocast_enabled("cpu")
+        and not torch.compiler.is_compiling()
+    )
 
 
 class OneDNNConv2d(nn.Conv2d):
@@ -244,14 +257,24 @@ class OneDNNConv2d(nn.Conv2d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if _onednn_ok(x, self.weight):
-            return torch.mkldnn_convolution(x, self.weight, self.bias, self.padding, self.stride,
-                                            self.dilation, self.groups)
+            return torch.mkldnn_convolution(
+                x, self.weight, self.bias, self.padding, self.stride, self.dilation, self.groups
+            )
         return super().forward(x)
 
 
 def _to_onednn_conv2d(conv: nn.Conv2d) -> OneDNNConv2d:
-    new = OneDNNConv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, conv.padding,
-                       conv.dilation, conv.groups, bias=conv.bias is not None, device="meta")
+    new = OneDNNConv2d(
+        conv.in_channels,
+        conv.out_channels,
+        conv.kernel_size,
+        conv.stride,
+        conv.padding,
+        conv.dilation,
+        conv.groups,
+        bias=conv.bias is not None,
+        device="meta",
+    )
     new.weight, new.bias = conv.weight, conv.bias
     return new.train(conv.training)
 
@@ -286,11 +309,20 @@ class PhaseConvTranspose(nn.Module):
         d = deconv.weight.dim() - 2
         s, k, p = deconv.stride[0], deconv.kernel_size[0], deconv.padding[0]
         taps = _deconv_taps(s, k, p)
-        if (deconv.groups != 1 or taps is None or any(v != 1 for v in deconv.dilation)
-                or any(v != 0 for v in deconv.output_padding) or deconv.padding_mode != "zeros"
-                or len({*deconv.stride}) != 1 or len({*deconv.kernel_size}) != 1 or len({*deconv.padding}) != 1):
-            raise ValueError("deconv: expected a groups=1 transposed conv with equal stride, kernel and padding "
-                             "per axis, kernel - 2 * padding == stride, no dilation and no output_padding")
+        if (
+            deconv.groups != 1
+            or taps is None
+            or any(v != 1 for v in deconv.dilation)
+            or any(v != 0 for v in deconv.output_padding)
+            or deconv.padding_mode != "zeros"
+            or len({*deconv.stride}) != 1
+            or len({*deconv.kernel_size}) != 1
+            or len({*deconv.padding}) != 1
+        ):
+            raise ValueError(
+                "deconv: expected a groups=1 transposed conv with equal stride, kernel and padding "
+                "per axis, kernel - 2 * padding == stride, no dilation and no output_padding"
+            )
         r = taps[1]
         w = deconv.weight.detach()  # (in, out, k, ..., k)
         cin, cout = w.shape[:2]
@@ -301,12 +333,12 @@ class PhaseConvTranspose(nn.Module):
                 ks = tuple(ai + p - s * (ti - r) for ai, ti in zip(a, t))
                 if all(0 <= kk < k for kk in ks):
                     phase_w[(slice(None),) + a + (slice(None),) + t] = w[(slice(None), slice(None)) + ks].t()
-        phase_w = phase_w.reshape(cout * s ** d, cin, *(width,) * d)
+        phase_w = phase_w.reshape(cout * s**d, cin, *(width,) * d)
         fmt = torch.channels_last if d == 2 else torch.channels_last_3d
         if deconv.weight.is_contiguous(memory_format=fmt):
             phase_w = phase_w.contiguous(memory_format=fmt)
         self.weight = nn.Parameter(phase_w, requires_grad=False)
-        bias = deconv.bias.detach().repeat_interleave(s ** d) if deconv.bias is not None else None
+        bias = deconv.bias.detach().repeat_interleave(s**d) if deconv.bias is not None else None
         self.bias = None if bias is None else nn.Parameter(bias, requires_grad=False)
         self.dims, self.stride, self.radius, self.out_channels = d, s, r, cout
 
@@ -328,11 +360,15 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> Non
         for name, child in list(parent._modules.items()):
             # Not the SE convs: on their 1x1 pooled maps the slow path's lower call overhead wins
             # (0.05 vs 0.2 ms each).
-            if (onednn_2d and type(child) is nn.Conv2d and child.padding_mode == "zeros"
-                    and not isinstance(child.padding, str) and not isinstance(parent, SqueezeExcite)):
+            if (
+                onednn_2d
+                and type(child) is nn.Conv2d
+                and child.padding_mode == "zeros"
+                and not isinstance(child.padding, str)
+                and not isinstance(parent, SqueezeExcite)
+            ):
                 parent._modules[name] = _to_onednn_conv2d(child)
-            elif (phase_deconv and type(child) in (nn.ConvTranspose2d, nn.ConvTranspose3d)
-                  and child.out_channels == 1):
+            elif phase_deconv and type(child) in (nn.ConvTranspose2d, nn.ConvTranspose3d) and child.out_channels == 1:
                 try:
                     parent._modules[name] = PhaseConvTranspose(child)
                 except ValueError:
@@ -370,8 +406,12 @@ class ConvAct(nn.Module):
     def __init__(self, conv: nn.Module, act: nn.Module):
         super().__init__()
         attr = _activation_attr(act)
-        if attr is None or not isinstance(conv, _CONVS + _DECONVS) or conv.padding_mode != "zeros" \
-                or isinstance(conv.padding, str):
+        if (
+            attr is None
+            or not isinstance(conv, _CONVS + _DECONVS)
+            or conv.padding_mode != "zeros"
+            or isinstance(conv.padding, str)
+        ):
             raise ValueError("conv, act: expected a zero-padded conv and a ReLU or LeakyReLU")
         self.conv, self.act = conv, act
         self.attr, self.scalars = attr
@@ -383,8 +423,19 @@ class ConvAct(nn.Module):
         c = self.conv
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
-                return op(x, c.weight, c.bias, c.padding, c.output_padding, c.stride, c.dilation, c.groups,
-                          self.attr, self.scalars, "")
+                return op(
+                    x,
+                    c.weight,
+                    c.bias,
+                    c.padding,
+                    c.output_padding,
+                    c.stride,
+                    c.dilation,
+                    c.groups,
+                    self.attr,
+                    self.scalars,
+                    "",
+                )
             return op(x, c.weight, c.bias, c.padding, c.stride, c.dilation, c.groups, self.attr, self.scalars, "")
         return self.act(c(x))
 
@@ -437,9 +488,15 @@ def _fuse_activations(model: nn.Module) -> int:
     return n
 
 
-def optimize_for_inference(model: nn.Module, channels_last: bool = True, channels_last_3d: bool = True,
-                           rewrite_blocks: bool = True, onednn_2d: bool = True,
-                           phase_deconv: bool = True, fuse_activations: bool = True) -> nn.Module:
+def optimize_for_inference(
+    model: nn.Module,
+    channels_last: bool = True,
+    channels_last_3d: bool = True,
+    rewrite_blocks: bool = True,
+    onednn_2d: bool = True,
+    phase_deconv: bool = True,
+    fuse_activations: bool = True,
+) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
     channels_last: store 2D conv weights channels_last, so oneDNN runs every 2D conv (and the

@@ -29,9 +29,19 @@ import torch
 from ghoststereo.data.io import FormatError, MissingFileError
 from ghoststereo.models.ghost_stereo import GhostStereo, GhostStereoConfig
 
-__all__ = ["CheckpointError", "MissingCheckpointError", "CONFIG_LIMITS", "CONFIG_METADATA_KEY", "UNTRAINED_SEED",
-           "validate_config", "read_model_file", "check_state", "load", "untrained_model",
-           "read_training_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "MissingCheckpointError",
+    "CONFIG_LIMITS",
+    "CONFIG_METADATA_KEY",
+    "UNTRAINED_SEED",
+    "validate_config",
+    "read_model_file",
+    "check_state",
+    "load",
+    "untrained_model",
+    "read_training_checkpoint",
+]
 
 CONFIG_METADATA_KEY = "ghoststereo_config"
 UNTRAINED_SEED = 0
@@ -70,8 +80,11 @@ def _one_line(exc: BaseException) -> str:
     import pickle
 
     lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
-    lines = [l.split("WeightsUnpickler error:", 1)[-1].strip() for l in lines
-             if "weights_only" not in l and "arbitrary code" not in l and "Weights only load failed" not in l]
+    lines = [
+        l.split("WeightsUnpickler error:", 1)[-1].strip()
+        for l in lines
+        if "weights_only" not in l and "arbitrary code" not in l and "Weights only load failed" not in l
+    ]
     detail = lines[0].split(". ")[0].rstrip(".")[:200] if lines else ""
     if isinstance(exc, pickle.UnpicklingError) and "Weights only load failed" in str(exc):
         return f"its pickle needs code to run, refused ({detail or 'a global outside the allowed types'})"
@@ -80,13 +93,15 @@ def _one_line(exc: BaseException) -> str:
 
 # ---- config -------------------------------------------------------------------------------------
 
+
 def validate_config(config: Any, path: str = "<config>") -> GhostStereoConfig:
     """A GhostStereoConfig from a file's config dict, every size field checked against ``CONFIG_LIMITS`` first."""
     if isinstance(config, GhostStereoConfig):
         config = config.to_dict()
     if not isinstance(config, Mapping) or not all(isinstance(k, str) for k in config):
-        raise CheckpointError(path, f"its config is a {type(config).__name__}, expected a dict of GhostStereoConfig "
-                                    "fields")
+        raise CheckpointError(
+            path, f"its config is a {type(config).__name__}, expected a dict of GhostStereoConfig fields"
+        )
     config = dict(config)
     for key, (low, high) in CONFIG_LIMITS.items():
         if key not in config:
@@ -94,12 +109,20 @@ def validate_config(config: Any, path: str = "<config>") -> GhostStereoConfig:
         values = config[key] if key == "cva_channels" and isinstance(config[key], (list, tuple)) else [config[key]]
         for v in values:
             whole = key not in ("cva_down_expansion", "cva_up_expansion")
-            ok = (not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
-                  and (not whole or float(v).is_integer()) and low <= v <= high)
+            ok = (
+                not isinstance(v, bool)
+                and isinstance(v, (int, float))
+                and math.isfinite(v)
+                and (not whole or float(v).is_integer())
+                and low <= v <= high
+            )
             if not ok:
-                raise CheckpointError(path, f"config {key}={config[key]!r} is outside {low:g}..{high:g}"
-                                      if isinstance(v, (int, float)) and not isinstance(v, bool)
-                                      else f"config {key}={config[key]!r}, expected numbers in {low:g}..{high:g}")
+                raise CheckpointError(
+                    path,
+                    f"config {key}={config[key]!r} is outside {low:g}..{high:g}"
+                    if isinstance(v, (int, float)) and not isinstance(v, bool)
+                    else f"config {key}={config[key]!r}, expected numbers in {low:g}..{high:g}",
+                )
     try:
         return GhostStereoConfig.from_dict(config)
     except (TypeError, ValueError) as exc:
@@ -107,6 +130,7 @@ def validate_config(config: Any, path: str = "<config>") -> GhostStereoConfig:
 
 
 # ---- reading ------------------------------------------------------------------------------------
+
 
 def _torch_load(path: str) -> Any:
     if os.path.getsize(path) == 0:
@@ -117,8 +141,9 @@ def _torch_load(path: str) -> Any:
         raise CheckpointError(path, _one_line(exc)) from None
 
 
-def read_model_file(path, formats: Tuple[str, ...] = ("safetensors", "pt")
-                    ) -> Tuple[Dict[str, Any], Any, Dict[str, str]]:
+def read_model_file(
+    path, formats: Tuple[str, ...] = ("safetensors", "pt")
+) -> Tuple[Dict[str, Any], Any, Dict[str, str]]:
     """``(state, config, metadata)`` of a ``.safetensors`` model file or a torch training checkpoint."""
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -133,13 +158,17 @@ def read_model_file(path, formats: Tuple[str, ...] = ("safetensors", "pt")
         except Exception as exc:
             raise CheckpointError(path, f"not a readable safetensors file: {_one_line(exc)}") from None
         if CONFIG_METADATA_KEY not in meta:
-            raise CheckpointError(path, f"it has no {CONFIG_METADATA_KEY!r} metadata: not written by ghoststereo "
-                                        "(save_model / save_pretrained)")
+            raise CheckpointError(
+                path,
+                f"it has no {CONFIG_METADATA_KEY!r} metadata: not written by ghoststereo "
+                "(save_model / save_pretrained)",
+            )
         try:
             config = json.loads(meta[CONFIG_METADATA_KEY])
         except (json.JSONDecodeError, RecursionError) as exc:
-            raise CheckpointError(path, f"it has an unusable {CONFIG_METADATA_KEY!r} metadata entry: "
-                                        f"{_one_line(exc)}") from None
+            raise CheckpointError(
+                path, f"it has an unusable {CONFIG_METADATA_KEY!r} metadata entry: {_one_line(exc)}"
+            ) from None
         return state, config, meta
     if "pt" not in formats:
         raise CheckpointError(path, "expected a .safetensors file (training .pt files load with models.load_model)")
@@ -157,13 +186,19 @@ def check_state(state: Any, own: Mapping[str, torch.Tensor], path: str, what: st
     missing = sorted(k for k in own if k not in state)
     unexpected = sorted(str(k) for k in state if k not in own)
     if missing or unexpected:
-        raise CheckpointError(path, f"the state dict does not match {what}: {len(missing)} missing keys "
-                                    f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}")
+        raise CheckpointError(
+            path,
+            f"the state dict does not match {what}: {len(missing)} missing keys "
+            f"{missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]}",
+        )
     wrong = [k for k in own if isinstance(state[k], torch.Tensor) and tuple(state[k].shape) != tuple(own[k].shape)]
     if wrong:  # shapes before values: a stride-0 view can declare any size over a few bytes
         k = wrong[0]
-        raise CheckpointError(path, f"the state dict does not match {what}: {len(wrong)} tensors of another shape, "
-                                    f"e.g. {k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}")
+        raise CheckpointError(
+            path,
+            f"the state dict does not match {what}: {len(wrong)} tensors of another shape, "
+            f"e.g. {k} {tuple(state[k].shape)} vs {tuple(own[k].shape)}",
+        )
     for k, ref in own.items():
         t = state[k]
         if not isinstance(t, torch.Tensor):
@@ -171,8 +206,9 @@ def check_state(state: Any, own: Mapping[str, torch.Tensor], path: str, what: st
         allowed = _FLOAT_DTYPES if ref.is_floating_point() else _INT_DTYPES
         if t.dtype not in allowed:
             kind = "floating-point" if ref.is_floating_point() else "integer"
-            raise CheckpointError(path, f"tensor {k!r} has dtype {t.dtype}, expected a {kind} dtype like the "
-                                        f"network's {ref.dtype}")
+            raise CheckpointError(
+                path, f"tensor {k!r} has dtype {t.dtype}, expected a {kind} dtype like the network's {ref.dtype}"
+            )
         if t.is_floating_point():
             bad = int((~torch.isfinite(t)).sum())
             if bad:
@@ -182,6 +218,7 @@ def check_state(state: Any, own: Mapping[str, torch.Tensor], path: str, what: st
 
 
 # ---- building -----------------------------------------------------------------------------------
+
 
 def load(path, map_location="cpu", formats: Tuple[str, ...] = ("safetensors", "pt")) -> GhostStereo:
     """The network in eval mode, float32, from a ``save_model`` / ``save_pretrained`` file or a training checkpoint."""
@@ -221,8 +258,9 @@ def _check_rng(rng: Mapping, path: str) -> None:
         keys = n["keys"]
         if not isinstance(keys, torch.Tensor) or keys.dtype != torch.int64 or keys.numel() != 624:
             raise ValueError("numpy keys: expected 624 int64 values")
-        np.random.RandomState().set_state((n["kind"], keys.numpy().astype(np.uint32), n["pos"], n["has_gauss"],
-                                           n["cached_gaussian"]))
+        np.random.RandomState().set_state(
+            (n["kind"], keys.numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
+        )
         p = rng["python"]
         random.Random().setstate((p["version"], tuple(p["state"]), p["gauss"]))
     except Exception as exc:
@@ -243,14 +281,18 @@ def _check_optimizer_state(saved: Mapping, optimizer: torch.optim.Optimizer, pat
             if not isinstance(t, torch.Tensor) or name == "step":
                 continue
             if tuple(t.shape) != tuple(param.shape):
-                raise CheckpointError(path, f"its optimizer state {name!r} of parameter {idx} has shape "
-                                            f"{tuple(t.shape)}, the parameter {tuple(param.shape)}")
+                raise CheckpointError(
+                    path,
+                    f"its optimizer state {name!r} of parameter {idx} has shape "
+                    f"{tuple(t.shape)}, the parameter {tuple(param.shape)}",
+                )
             if t.is_floating_point() and not bool(torch.isfinite(t).all()):
                 raise CheckpointError(path, f"its optimizer state {name!r} of parameter {idx} has non-finite values")
 
 
-def read_training_checkpoint(path, model: Optional[torch.nn.Module] = None,
-                             optimizer: Optional[torch.optim.Optimizer] = None) -> Dict[str, Any]:
+def read_training_checkpoint(
+    path, model: Optional[torch.nn.Module] = None, optimizer: Optional[torch.optim.Optimizer] = None
+) -> Dict[str, Any]:
     """A ``train`` checkpoint (``last.pt``) read safely and checked for resuming: its entries, and with
     ``model`` / ``optimizer`` that its weights and optimizer state fit them, each failure one CheckpointError."""
     path = os.fspath(path)
@@ -264,28 +306,41 @@ def read_training_checkpoint(path, model: Optional[torch.nn.Module] = None,
         return ckpt
     missing = [k for k in _RESUME_KEYS if k not in ckpt]
     if missing:
-        raise CheckpointError(path, f"it cannot be resumed: missing {missing} (a last.pt of `ghoststereo train` "
-                                    "has them; to start from weights only, use init_weights)")
+        raise CheckpointError(
+            path,
+            f"it cannot be resumed: missing {missing} (a last.pt of `ghoststereo train` "
+            "has them; to start from weights only, use init_weights)",
+        )
     for key, kind in _RESUME_KEYS.items():
         if isinstance(ckpt[key], bool) or not isinstance(ckpt[key], kind) or (kind is int and ckpt[key] < 0):
-            raise CheckpointError(path, f"its {key!r} entry is a {type(ckpt[key]).__name__} {ckpt[key]!r:.40}, "
-                                        f"expected a {'non-negative int' if kind is int else 'dict'}")
+            raise CheckpointError(
+                path,
+                f"its {key!r} entry is a {type(ckpt[key]).__name__} {ckpt[key]!r:.40}, "
+                f"expected a {'non-negative int' if kind is int else 'dict'}",
+            )
     check_state(ckpt["model"], model.state_dict(), path, "this run's network")
     if optimizer is not None:
         groups = ckpt["optimizer"].get("param_groups")
         sizes = [len(g.get("params", ())) if isinstance(g, Mapping) else -1 for g in groups or ()]
         want = [len(g["params"]) for g in optimizer.param_groups]
         if not isinstance(ckpt["optimizer"].get("state"), Mapping) or sizes != want:
-            raise CheckpointError(path, f"its optimizer state holds parameter groups of sizes {sizes}, this run's "
-                                        f"are {want}")
+            raise CheckpointError(
+                path, f"its optimizer state holds parameter groups of sizes {sizes}, this run's are {want}"
+            )
         _check_optimizer_state(ckpt["optimizer"], optimizer, path)
     _check_rng(ckpt["rng"], path)
     return ckpt
 
 
-def resolve_and_load(checkpoint: Optional[str], default: Callable[[], Optional[str]], max_disp: Optional[int],
-                     use_fused_ops: bool, warn: Callable[[str], None], untrained_warning: str,
-                     default_max_disp: int = 192) -> GhostStereo:
+def resolve_and_load(
+    checkpoint: Optional[str],
+    default: Callable[[], Optional[str]],
+    max_disp: Optional[int],
+    use_fused_ops: bool,
+    warn: Callable[[str], None],
+    untrained_warning: str,
+    default_max_disp: int = 192,
+) -> GhostStereo:
     """``checkpoint``, else ``default()``, else the untrained network (announced through ``warn``);
     ``max_disp`` narrows a checkpoint's range (never widens it) or sets the untrained one's."""
     path = checkpoint if checkpoint is not None else default()
@@ -297,10 +352,14 @@ def resolve_and_load(checkpoint: Optional[str], default: Callable[[], Optional[s
     model.config.use_fused_ops = use_fused_ops  # which op path runs is an inference choice, not part of the weights
     trained = model.config.max_disp
     if max_disp is not None and max_disp > trained:
-        warn(f"warning: --max-disp {max_disp} ignored: the checkpoint searches up to {trained} px, "
-             "and its range can be narrowed, not widened")
+        warn(
+            f"warning: --max-disp {max_disp} ignored: the checkpoint searches up to {trained} px, "
+            "and its range can be narrowed, not widened"
+        )
     elif max_disp is not None and max_disp < trained:
         model = model.with_max_disp(max_disp)  # a clear ValueError unless a multiple of 32
-        warn(f"note: searching disparities up to {max_disp} px instead of the checkpoint's {trained}: "
-             "faster, and larger disparities cannot be found")
+        warn(
+            f"note: searching disparities up to {max_disp} px instead of the checkpoint's {trained}: "
+            "faster, and larger disparities cannot be found"
+        )
     return model

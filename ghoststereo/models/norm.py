@@ -26,10 +26,17 @@ FUSED_MIN_NUMEL = 1 << 17
 
 class _FusedTrainingBatchNorm:
     def _fused_ok(self, x: torch.Tensor) -> bool:
-        return (self.training and x.device.type == "cpu" and x.dtype in (torch.float32, torch.float64)
-                and ops.has_fused() and x.dim() >= 2 and x.numel() >= max(FUSED_MIN_NUMEL, x.shape[1] + 1)
-                and (self.weight is None or self.weight.dtype == x.dtype)
-                and not torch.is_autocast_enabled("cpu") and not torch.compiler.is_compiling())
+        return (
+            self.training
+            and x.device.type == "cpu"
+            and x.dtype in (torch.float32, torch.float64)
+            and ops.has_fused()
+            and x.dim() >= 2
+            and x.numel() >= max(FUSED_MIN_NUMEL, x.shape[1] + 1)
+            and (self.weight is None or self.weight.dtype == x.dtype)
+            and not torch.is_autocast_enabled("cpu")
+            and not torch.compiler.is_compiling()
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self._fused_ok(x):

@@ -23,8 +23,17 @@ from ghoststereo.models import loading
 from ghoststereo.models.ghost_stereo import GhostStereo
 from ghoststereo.models.serialization import CONFIG_METADATA_KEY, FORMAT_METADATA_KEY
 
-__all__ = ["WEIGHTS_DIR", "SHIPPED_WEIGHTS", "SHIPPED_PROVENANCE", "WEIGHTS", "shipped_checkpoint_path",
-           "load_pretrained", "save_pretrained", "list_weights", "weights_path"]
+__all__ = [
+    "WEIGHTS_DIR",
+    "SHIPPED_WEIGHTS",
+    "SHIPPED_PROVENANCE",
+    "WEIGHTS",
+    "shipped_checkpoint_path",
+    "load_pretrained",
+    "save_pretrained",
+    "list_weights",
+    "weights_path",
+]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 SHIPPED_WEIGHTS = WEIGHTS_DIR / "ghoststereo_synthetic.safetensors"
@@ -38,7 +47,9 @@ def shipped_checkpoint_path() -> Optional[Path]:
     return SHIPPED_WEIGHTS if SHIPPED_WEIGHTS.is_file() else None
 
 
-def save_pretrained(model: GhostStereo, path: str | os.PathLike, extra_metadata: Optional[Dict[str, str]] = None) -> Path:
+def save_pretrained(
+    model: GhostStereo, path: str | os.PathLike, extra_metadata: Optional[Dict[str, str]] = None
+) -> Path:
     """Write ``model`` as a shippable file: float16 parameters, float32 buffers, config in the metadata.
 
     Raises ``ValueError`` if a parameter does not fit float16 (|w| > 65504), rather than writing inf.
@@ -59,8 +70,11 @@ def save_pretrained(model: GhostStereo, path: str | os.PathLike, extra_metadata:
             # BN running statistics: tiny variances would lose most of their digits in float16
             t = t.to(torch.float32)
         state[name] = t.contiguous().clone()
-    metadata = {CONFIG_METADATA_KEY: json.dumps(model.config.to_dict()), FORMAT_METADATA_KEY: PRETRAINED_FORMAT,
-                DTYPE_METADATA_KEY: "float16"}
+    metadata = {
+        CONFIG_METADATA_KEY: json.dumps(model.config.to_dict()),
+        FORMAT_METADATA_KEY: PRETRAINED_FORMAT,
+        DTYPE_METADATA_KEY: "float16",
+    }
     for k, v in (extra_metadata or {}).items():
         if k in metadata:
             raise ValueError(f"extra_metadata: key {k!r} is reserved")
@@ -89,7 +103,8 @@ def load_pretrained(path: str | os.PathLike | None = None, map_location: str | t
                 f"load_pretrained: no pretrained weights ship with this installation (expected {SHIPPED_WEIGHTS}). "
                 "Train them with `ghoststereo train --config pretrain_synthetic --checkpoint-dir runs/pretrain` "
                 "and export with `python tools/release_weights.py export runs/pretrain` (a source checkout), "
-                "or pass path=FILE.")
+                "or pass path=FILE."
+            )
         path = SHIPPED_WEIGHTS
     elif isinstance(path, str) and path in WEIGHTS:
         path = weights_path(path)
