@@ -596,3 +596,21 @@ def test_demo_refuses_over_the_memory_budget(tmp_path, capsys):
     assert rc == cli.EXIT_INPUT
     (line,) = _error_lines(err)
     assert "Motorcycle pair" in line and "more than the limit of 16.0 MiB (--max-memory)" in line
+
+
+def test_dataset_masks_are_read_with_the_header_checks(tmp_path):
+    # a mask whose header declares more pixels than the limit is refused before decoding, naming the file
+    from PIL import Image
+
+    from ghoststereo.data import io
+    from ghoststereo.data.datasets import _read_mask
+
+    path = tmp_path / "mask0nocc.png"
+    Image.fromarray(np.array([[0, 255, 128]], np.uint8)).save(path)
+    np.testing.assert_array_equal(_read_mask(str(path), 255), [[False, True, False]])
+    np.testing.assert_array_equal(_read_mask(str(path)), [[False, True, True]])
+    with pytest.raises(io.FormatError, match="mask0nocc.png"):
+        io.read_mask(path, max_pixels=2)
+    path.write_bytes(path.read_bytes()[:30])  # truncated: our error, with the file's name
+    with pytest.raises(io.FormatError, match="mask0nocc.png"):
+        _read_mask(str(path))

@@ -20,10 +20,9 @@ import re
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
-from PIL import Image
 from torch.utils.data import Dataset
 
-from .io import read_calib, read_disparity, read_image, read_kitti_calib, read_kitti_disparity, read_pfm
+from .io import read_calib, read_disparity, read_image, read_kitti_calib, read_kitti_disparity, read_mask, read_pfm
 
 __all__ = [
     "StereoDataset",
@@ -57,12 +56,7 @@ def _need_file(path: str, what: str) -> str:
 
 def _read_mask(path: str, positive: Union[int, str] = "nonzero") -> np.ndarray:
     """A mask PNG as bool: ``== positive`` (e.g. 255 in Middlebury/ETH3D mask0nocc) or any non-zero value."""
-    with Image.open(_need_file(path, "mask")) as im:
-        # a 1-bit mask goes through "L" too: 0/255, so "== 255" keeps working
-        arr = np.array(im.convert("L") if im.mode not in ("L", "I;16", "I") else im)
-    if arr.ndim == 3:
-        arr = arr[..., 0]
-    return arr != 0 if positive == "nonzero" else arr == positive
+    return read_mask(_need_file(path, "mask"), positive)
 
 
 def _and_valid(mask: np.ndarray, valid: np.ndarray, path: str) -> np.ndarray:

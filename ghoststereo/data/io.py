@@ -32,6 +32,7 @@ __all__ = [
     "read_kitti_disparity",
     "write_kitti_disparity",
     "read_image",
+    "read_mask",
     "read_calib",
     "read_kitti_calib",
     "read_text",
@@ -445,6 +446,24 @@ def read_image(path: PathLike, max_pixels: Optional[int] = None) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- calibration
+
+
+def read_mask(path: PathLike, positive="nonzero", max_pixels: Optional[int] = None) -> np.ndarray:
+    """A mask image as an HxW bool array, ``== positive`` (e.g. 255 in Middlebury/ETH3D mask0nocc) or
+    any non-zero value, with ``read_image``'s header checks before decoding."""
+    return _read_mask(path, positive, max_pixels)
+
+
+@_reader
+def _read_mask(path, positive, max_pixels):
+    path = _require_file(path, "mask")
+    with _open_image(path, max_pixels) as im:
+        hw = _load(im, path)
+        # a 1-bit or palette mask goes through "L": 0/255, so "== 255" keeps working
+        arr = _checked(np.array(im.convert("L") if im.mode not in ("L", "I;16", "I") else im), hw, path)
+    if arr.ndim == 3:
+        arr = arr[..., 0]
+    return arr != 0 if positive == "nonzero" else arr == positive
 
 
 def read_text(path: PathLike, what: str = "path") -> str:
