@@ -41,7 +41,7 @@ from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE, GhostStereo
 
 from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
 
-__all__ = ["AdaptConfig", "adapt", "adapt_with_report", "filter_proxy", "proxy_labels", "PARTS",
+__all__ = ["AdaptConfig", "adapt", "adapt_with_report", "filter_proxy", "filter_disagreement", "proxy_labels", "PARTS",
            "DEFAULT_STEPS", "adapting_method", "cmd_adapt"]
 
 
@@ -65,6 +65,8 @@ class AdaptConfig:
     proxy_block: SGBM block size.
     proxy_uniqueness: SGBM uniquenessRatio (%).
     proxy_lr_tau: left-right check threshold in px for keeping a proxy pixel.
+    proxy_max_disagreement: drop proxy pixels further than this (px) from the unadapted network's own
+        disparity (None: keep them); SGBM matched at the wrong period of a periodic texture in both views.
     holdout_fraction: share of 32 x 32 pixel blocks held out of training for the model selection.
     eval_every: steps between held-out evaluations (0: none; the last weights are returned).
     patience: stop after this many evaluations without a lower held-out loss (0: never stop early).
@@ -89,6 +91,7 @@ class AdaptConfig:
     proxy_block: int = 5
     proxy_uniqueness: int = 10
     proxy_lr_tau: float = 1.0
+    proxy_max_disagreement: Optional[float] = None
     holdout_fraction: float = 0.1
     eval_every: int = 10
     patience: int = 2
@@ -153,6 +156,8 @@ class AdaptConfig:
             raise ValueError(f"proxy_mode: expected one of {SGBM_MODES}, got {self.proxy_mode!r}")
         if self.proxy_max_disp is not None:
             integer("proxy_max_disp", 1)
+        if self.proxy_max_disagreement is not None:
+            real("proxy_max_disagreement", 0, low_open=True)
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -197,13 +202,29 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp
     return filter_proxy(dl, dr, cfg.proxy_lr_tau, max_disp=num)
 
 
-def _auto_proxy_range(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> int:
-    # the search range of the classical matcher from the network's own guess: no ground truth involved
+def filter_disagreement(proxy: np.ndarray, reference: np.ndarray, max_disagreement: float) -> np.ndarray:
+    """``proxy`` with +inf where it differs from ``reference`` (e.g. the unadapted network's disparity)
+    by more than ``max_disagreement`` px or where ``reference`` is not finite. float32 H x W."""
+    p = np.asarray(proxy, dtype=np.float32)
+    ref = np.asarray(reference, dtype=np.float32)
+    if ref.shape != p.shape:
+        raise ValueError(f"reference: expected shape {p.shape} like proxy, got {ref.shape}")
+    with np.errstate(invalid="ignore"):
+        keep = np.abs(p - ref) <= max_disagreement
+    return np.where(keep, p, np.float32(np.inf)).astype(np.float32)
+
+
+def _infer_quiet(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> np.ndarray:
     import warnings
 
     with warnings.catch_warnings():  # a narrow pair's range warning is the user's to see from predict, not here
         warnings.simplefilter("ignore", UserWarning)
-        d = model.infer(left, right)
+        return model.infer(left, right)
+
+
+def _auto_proxy_range(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> int:
+    # the search range of the classical matcher from the network's own guess: no ground truth involved
+    d = _infer_quiet(model, left, right)
     top = float(np.percentile(d[np.isfinite(d)], 99.5)) if np.isfinite(d).any() else 64.0
     return int(math.ceil(max(16.0, 1.25 * top) / 16.0)) * 16
 
@@ -261,6 +282,8 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         rng_used = cfg.proxy_max_disp or _auto_proxy_range(model, l, r)
         rng_used = min(rng_used, model.config.max_disp)
         p = proxy_labels(l, r, cfg, rng_used)
+        if cfg.proxy_max_disagreement is not None:
+            p = filter_disagreement(p, _infer_quiet(model, l, r), cfg.proxy_max_disagreement)
         proxy[:h, :w] = p
         coverage = float(np.isfinite(p).mean())
     return _Pair(l01, r01, normalize(l01), normalize(r01), real, hold,

@@ -10,7 +10,7 @@ from PIL import Image
 
 from ghoststereo import adapt_losses as L
 from ghoststereo import cli
-from ghoststereo.adapt import AdaptConfig, adapt, adapt_with_report, filter_proxy
+from ghoststereo.adapt import AdaptConfig, adapt, adapt_with_report, filter_disagreement, filter_proxy
 
 
 # ---- loss terms ----------------------------------------------------------------------------------
@@ -117,11 +117,35 @@ def test_filter_proxy_on_a_hand_made_sgbm_output():
     assert not np.isfinite(filter_proxy(dl, dr, lr_tau=0.5, max_disp=2)).any()
 
 
+def test_filter_disagreement_on_a_hand_made_periodic_mismatch():
+    inf = np.inf
+    # SGBM one period (8 px) off on x=2..3, no label on x=5, the network's own guess unknown on x=6
+    proxy = np.array([[10, 10.5, 18, 18.2, 11, inf, 10]], np.float32)
+    net = np.array([[10, 10, 10, 10, 10, 10, np.nan]], np.float32)
+    out = filter_disagreement(proxy, net, 3.0)
+    assert np.isfinite(out[0]).tolist() == [True, True, False, False, True, False, False]
+    assert out[0][:2].tolist() == [10, 10.5] and out[0][4] == 11
+    assert np.isfinite(filter_disagreement(proxy, net, 8.5)[0]).tolist()[2:4] == [True, True]
+    with pytest.raises(ValueError, match="reference"):
+        filter_disagreement(proxy, net[:, :3], 3.0)
+
+
+@pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
+def test_disagreement_filter_is_applied_to_the_proxy(shipped):
+    left, right, _ = _shifted_pair()
+    cov = [adapt_with_report(shipped, [(left, right)], AdaptConfig(steps=1, eval_every=0, crop=(64, 128),
+                                                                   proxy_max_disagreement=t))[1]["proxy"][0]["coverage"]
+           for t in (None, 1e-3)]
+    assert cov[0] > 0.3 and cov[1] < 0.05
+
+
 def test_config_rejects_bad_fields():
     for kw, name in ((dict(steps=0), "steps"), (dict(lr=0), "lr"), (dict(trainable=("head", "x")), "trainable"),
                      (dict(photometric_weight=0, proxy_weight=0), "photometric_weight"),
                      (dict(crop=(16, 64)), "crop"), (dict(proxy="x"), "proxy"), (dict(holdout_fraction=0.9),
-                                                                                  "holdout_fraction")):
+                                                                                  "holdout_fraction"),
+                     (dict(proxy_max_disagreement=0), "proxy_max_disagreement")):
         with pytest.raises(ValueError, match=name):
             AdaptConfig(**kw)
 
