@@ -11,7 +11,7 @@ from ghoststereo._cli_util import non_negative_float, non_negative_int, positive
 
 __all__ = ["DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_adapt_parser"]
 
-DEFAULT_STEPS = 20
+DEFAULT_STEPS = 60
 # the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
 PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")
 SIZE_MULTIPLE = 32
