@@ -17,26 +17,34 @@ import torch
 torch.set_num_threads(1)  # 2 OpenMP threads on 2 cores shared with others spin 10x slower
 
 import trajectory
-from ghoststereo import classical, ops, predict
-from ghoststereo.adapt import AdaptConfig, adapt_with_report, _hardware
+
+from ghoststereo import classical, metrics, ops, predict
+from ghoststereo.adapt import AdaptConfig, _hardware, adapt_with_report
 from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle
-from ghoststereo import metrics
 from ghoststereo.models import load_pretrained
 
 
 def score(pred, gt):
     valid = np.isfinite(gt)
     est = valid & np.isfinite(pred)
-    return {"bad1": float(metrics.bad(pred, gt, valid, 1.0)), "bad2": float(metrics.bad(pred, gt, valid, 2.0)),
-            "epe": float(metrics.epe(pred, gt, valid)), "coverage": float(100 * est.sum() / valid.sum()),
-            "epe_estimated": float(metrics.epe(pred, gt, est))}
+    return {
+        "bad1": float(metrics.bad(pred, gt, valid, 1.0)),
+        "bad2": float(metrics.bad(pred, gt, valid, 2.0)),
+        "epe": float(metrics.epe(pred, gt, valid)),
+        "coverage": float(100 * est.sum() / valid.sum()),
+        "epe_estimated": float(metrics.epe(pred, gt, est)),
+    }
 
 
 out_path = sys.argv[1]
 left, right, gt, _, _ = load_motorcycle()
 model = load_pretrained()
-res = {"image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT", "hardware": _hardware(),
-       "config": AdaptConfig().to_dict(), "rows": {}}
+res = {
+    "image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT",
+    "hardware": _hardware(),
+    "config": AdaptConfig().to_dict(),
+    "rows": {},
+}
 
 
 def save():
@@ -55,14 +63,21 @@ res["rows"]["sgbm_3way_filled"] = dict(score(classical.fill_holes(sg), gt), seco
 print(json.dumps(res["rows"]), flush=True)
 save()
 
-report, snaps = trajectory.run(model, left, right, AdaptConfig(), [5, 20, 50],
-                               lambda net: predict.ghoststereo_method(net).fn(left, right))
+report, snaps = trajectory.run(
+    model, left, right, AdaptConfig(), [5, 20, 50], lambda net: predict.ghoststereo_method(net).fn(left, right)
+)
 for n, e in snaps.items():
-    res["rows"][f"adapt_{n}"] = dict(score(e["pred"], gt), selected_step=e["selected_step"], stopped_at=e["stopped_at"],
-                                     seconds_adapt=e["seconds_adapt"], seconds_predict=e["seconds_predict"],
-                                     seconds_pair=e["seconds_adapt"] + e["seconds_predict"])
-res["adapt_report"] = {k: report[k] for k in ("seconds_per_step", "seconds_prepare", "seconds_total", "losses",
-                                               "validation", "proxy")}
+    res["rows"][f"adapt_{n}"] = dict(
+        score(e["pred"], gt),
+        selected_step=e["selected_step"],
+        stopped_at=e["stopped_at"],
+        seconds_adapt=e["seconds_adapt"],
+        seconds_predict=e["seconds_predict"],
+        seconds_pair=e["seconds_adapt"] + e["seconds_predict"],
+    )
+res["adapt_report"] = {
+    k: report[k] for k in ("seconds_per_step", "seconds_prepare", "seconds_total", "losses", "validation", "proxy")
+}
 print(json.dumps({k: v for k, v in res["rows"].items() if k.startswith("adapt")}), flush=True)
 save()
 

@@ -14,6 +14,7 @@ import torch
 torch.set_num_threads(1)  # 2 OpenMP threads on 2 cores shared with others spin 10x slower
 
 from common import scores, shifted_scenes
+
 from ghoststereo import classical, predict
 from ghoststereo.adapt import AdaptConfig, adapt_with_report
 
@@ -31,9 +32,13 @@ for i, (l, r, gt) in enumerate(scenes, first):
     row["sgbm_filled"] = scores(classical.fill_holes(sg), gt)
     t0 = time.perf_counter()
     net, rep = adapt_with_report(model, [(l, r)], AdaptConfig(steps=steps))
-    row["adapted"] = dict(scores(predict.ghoststereo_method(net).fn(l, r), gt), seconds=time.perf_counter() - t0,
-                          step_s=rep["seconds_per_step"], selected=rep["selected_step"],
-                          proxy_coverage=rep["proxy"][0]["coverage"])
+    row["adapted"] = dict(
+        scores(predict.ghoststereo_method(net).fn(l, r), gt),
+        seconds=time.perf_counter() - t0,
+        step_s=rep["seconds_per_step"],
+        selected=rep["selected_step"],
+        proxy_coverage=rep["proxy"][0]["coverage"],
+    )
     rows.append(row)
     print(json.dumps(row), flush=True)
     json.dump({"steps": steps, "size": [128, 256], "seed": 1000, "threads": 1, "rows": rows}, open(out, "w"), indent=1)

@@ -33,14 +33,22 @@ for name in ("fused", "reference", "fused_again"):
         _, rep = adapt_with_report(m, [(left, right)], AdaptConfig(steps=6, eval_every=0))
     finally:
         ops._FUSED = saved
-    res[name] = {"seconds_per_step": rep["seconds_per_step"], "step_seconds": [round(t, 3) for t in rep["step_seconds"]],
-                 "seconds_prepare": rep["seconds_prepare"], "seconds_total": time.perf_counter() - t0}
+    res[name] = {
+        "seconds_per_step": rep["seconds_per_step"],
+        "step_seconds": [round(t, 3) for t in rep["step_seconds"]],
+        "seconds_prepare": rep["seconds_prepare"],
+        "seconds_total": time.perf_counter() - t0,
+    }
     print(name, res[name], flush=True)
 t0 = time.perf_counter()
 p = proxy_labels(left, right, AdaptConfig(), 80)
 valid = np.isfinite(gt)
 kept = valid & np.isfinite(p)
-res["proxy"] = {"seconds": time.perf_counter() - t0, "coverage_of_gt_pixels": float(100 * kept.sum() / valid.sum()),
-                "bad2_on_kept": float(metrics.bad(p, gt, kept, 2.0)), "epe_on_kept": float(metrics.epe(p, gt, kept))}
+res["proxy"] = {
+    "seconds": time.perf_counter() - t0,
+    "coverage_of_gt_pixels": float(100 * kept.sum() / valid.sum()),
+    "bad2_on_kept": float(metrics.bad(p, gt, kept, 2.0)),
+    "epe_on_kept": float(metrics.epe(p, gt, kept)),
+}
 print(res["proxy"])
 json.dump(res, open(sys.argv[1], "w"), indent=1)

@@ -14,15 +14,17 @@ import copy
 import math
 import time
 
-
 from ghoststereo.adapt import AdaptConfig, adapt_with_report
 
 
 def run(model, left, right, cfg: AdaptConfig, checkpoints, predict_fn, score_fn=None, raw=False):
     """-> (report, {N: {"selected_step", "seconds", "pred", "raw_pred"?}})."""
     checkpoints = sorted(set(int(n) for n in checkpoints))
-    cfg = copy.replace(cfg, steps=max(checkpoints)) if hasattr(copy, "replace") else \
-        AdaptConfig(**{**cfg.to_dict(), "steps": max(checkpoints), "crop": tuple(cfg.crop)})
+    cfg = (
+        copy.replace(cfg, steps=max(checkpoints))
+        if hasattr(copy, "replace")
+        else AdaptConfig(**{**cfg.to_dict(), "steps": max(checkpoints), "crop": tuple(cfg.crop)})
+    )
     evals = {}  # step -> (held_out, state)
     results = {}
     t0 = time.perf_counter()
@@ -66,7 +68,13 @@ def run(model, left, right, cfg: AdaptConfig, checkpoints, predict_fn, score_fn=
             results[step] = entry
 
     # the full run must not stop early, so every N gets its own selection above
-    full_cfg = AdaptConfig(**{**cfg.to_dict(), "patience": 0, "crop": tuple(cfg.crop),
-                              "trainable": cfg.trainable if cfg.trainable == "all" else tuple(cfg.trainable)})
+    full_cfg = AdaptConfig(
+        **{
+            **cfg.to_dict(),
+            "patience": 0,
+            "crop": tuple(cfg.crop),
+            "trainable": cfg.trainable if cfg.trainable == "all" else tuple(cfg.trainable),
+        }
+    )
     _, report = adapt_with_report(model, [(left, right)], full_cfg, callback=callback)
     return report, results

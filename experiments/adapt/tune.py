@@ -10,8 +10,8 @@ import time
 sys.path.insert(0, "experiments/adapt")
 import numpy as np
 import torch
-
 from common import scores, shifted_scenes
+
 from ghoststereo.adapt import AdaptConfig, adapt_with_report
 from ghoststereo.models import load_pretrained
 
@@ -36,12 +36,25 @@ for i, (l, r, gt) in enumerate(scenes):
         cfg = AdaptConfig(steps=steps, crop=(128, 256), **kw)
         t0 = time.perf_counter()
         net, rep = adapt_with_report(model, [(l, r)], cfg)
-        row[name] = dict(scores(net.infer(l, r), gt), seconds=time.perf_counter() - t0,
-                         step_s=rep["seconds_per_step"], selected=rep["selected_step"])
+        row[name] = dict(
+            scores(net.infer(l, r), gt),
+            seconds=time.perf_counter() - t0,
+            step_s=rep["seconds_per_step"],
+            selected=rep["selected_step"],
+        )
     rows.append(row)
     print(json.dumps(row), flush=True)
-    json.dump({"steps": steps, "size": [128, 256], "candidates": CANDIDATES, "rows": rows,
-               "threads": torch.get_num_threads()}, open(out, "w"), indent=1)
+    json.dump(
+        {
+            "steps": steps,
+            "size": [128, 256],
+            "candidates": CANDIDATES,
+            "rows": rows,
+            "threads": torch.get_num_threads(),
+        },
+        open(out, "w"),
+        indent=1,
+    )
 keys = ["unadapted"] + list(CANDIDATES)
 for k in keys:
     print(k, {m: round(float(np.mean([r[k][m] for r in rows])), 3) for m in ("bad1", "bad2", "epe")})
