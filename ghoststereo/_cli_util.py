@@ -11,7 +11,7 @@ import sys
 import warnings
 from typing import Callable, Iterator, NoReturn
 
-__all__ = ["UsageError", "OneLineParser", "exit_with", "one_line_warnings"]
+__all__ = ["UsageError", "OneLineParser", "exit_with", "run_main", "one_line", "one_line_warnings", "memory_size"]
 
 
 def positive_int(text: str) -> int:
@@ -68,6 +68,16 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
+def memory_size(text: str) -> int:
+    """argparse type: a byte count such as 8G or 512M (``memory.parse_size``)."""
+    from ghoststereo.memory import parse_size
+
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     text = " ".join(str(message).split())  # one line, as errors are; no source path or code line
     try:
@@ -90,28 +100,36 @@ def one_line(exc: BaseException) -> str:
     return lines[0] if lines else type(exc).__name__
 
 
-def exit_with(main: Callable[[], int]) -> NoReturn:
-    """Run a ``main`` as ``python -m`` does, with the ``ghoststereo`` command's exit codes: usage errors
-    exit 2, bad input 1, an interrupt 130, one ``error:`` line each and no traceback (unless
-    ``GHOSTSTEREO_DEBUG`` is set)."""
+def run_main(main: Callable[[], int]) -> int:
+    """``main()``'s exit code under the ``ghoststereo`` command's rules: usage errors 2, bad input
+    (ValueError, OSError, a missing optional dependency) 1, an interrupt 130, a bug 1 as "internal
+    error"; each one ``error:`` line, the traceback only with ``GHOSTSTEREO_DEBUG`` set; warnings as
+    one ``warning:`` line."""
     import os
     import traceback
+
+    from ghoststereo._optional import MissingDependency
 
     debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
     try:
         with one_line_warnings():
-            code = main()
+            return main()
+    except SystemExit as exc:  # --help / --version, or a sub-main that exits itself
+        if exc.code is None or isinstance(exc.code, int):
+            return exc.code or 0
+        print(f"error: {exc.code}", file=sys.stderr)
+        return 1
     except UsageError as exc:
         print(f"error: {one_line(exc)}", file=sys.stderr)
-        code = 2
+        return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
-        code = 130
-    except (ValueError, OSError, ImportError) as exc:  # ImportError: a missing optional dependency, named
+        return 130
+    except (ValueError, OSError, MissingDependency) as exc:
         if debug:
             traceback.print_exc()
         print(f"error: {one_line(exc)}", file=sys.stderr)
-        code = 1
+        return 1
     except Exception as exc:  # a bug: still one line, the traceback on request
         if debug:
             traceback.print_exc()
@@ -120,5 +138,9 @@ def exit_with(main: Callable[[], int]) -> NoReturn:
             "for the traceback",
             file=sys.stderr,
         )
-        code = 1
-    sys.exit(code)
+        return 1
+
+
+def exit_with(main: Callable[[], int]) -> NoReturn:
+    """Run a ``main`` as ``python -m`` does, with the ``ghoststereo`` command's exit codes (``run_main``)."""
+    sys.exit(run_main(main))

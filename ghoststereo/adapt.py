@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import json
 import math
 import numbers
@@ -36,6 +35,7 @@ import torch.nn as nn
 
 from ghoststereo import adapt_losses as L
 from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
+from ghoststereo.data.io import file_sha256
 from ghoststereo.data.transforms import normalize
 from ghoststereo.losses import masked_smooth_l1
 from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE, GhostStereo
@@ -225,14 +225,13 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp
     if num < 16:
         return np.full(left.shape[:2], np.inf, np.float32)
     kw = dict(max_disp=num, block_size=cfg.proxy_block, mode=cfg.proxy_mode, uniqueness=cfg.proxy_uniqueness)
-    dl = classical.sgbm(left, right, **kw)
-    # the mirrored run's unsearched left border would be the right view's last columns: replicate
-    # columns there instead and crop them off
-    pad = ((0, 0), (num, 0), (0, 0))[: left.ndim]
-    ml = np.ascontiguousarray(np.pad(right[:, ::-1], pad, mode="edge"))
-    mr = np.ascontiguousarray(np.pad(left[:, ::-1], pad, mode="edge"))
-    dr = classical.sgbm(ml, mr, **kw)[:, num:][:, ::-1]
-    return filter_proxy(dl, dr, cfg.proxy_lr_tau, max_disp=num)
+    from ghoststereo.geometry import right_view_disparity
+
+    def match(a, b):
+        return classical.sgbm(a, b, **kw)
+
+    dr = right_view_disparity(match, left, right, border=num)
+    return filter_proxy(match(left, right), dr, cfg.proxy_lr_tau, max_disp=num)
 
 
 def filter_disagreement(proxy: np.ndarray, reference: np.ndarray, max_disagreement: float) -> np.ndarray:
@@ -255,9 +254,8 @@ def _infer_quiet(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> np.
         return model.infer(left, right)
 
 
-def _auto_proxy_range(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> int:
+def _auto_proxy_range(d: np.ndarray) -> int:
     # the search range of the classical matcher from the network's own guess: no ground truth involved
-    d = _infer_quiet(model, left, right)
     top = float(np.percentile(d[np.isfinite(d)], 99.5)) if np.isfinite(d).any() else 64.0
     return int(math.ceil(max(16.0, 1.25 * top) / 16.0)) * 16
 
@@ -315,11 +313,13 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     proxy = np.full((hp, wp), np.inf, np.float32)
     rng_used, coverage = 0, 0.0
     if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
-        rng_used = cfg.proxy_max_disp or _auto_proxy_range(model, l, r)
+        need_ref = cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None
+        ref = _infer_quiet(model, l, r) if need_ref else None  # the unadapted network, run once
+        rng_used = cfg.proxy_max_disp or _auto_proxy_range(ref)
         rng_used = min(rng_used, model.config.max_disp)
         p = proxy_labels(l, r, cfg, rng_used)
         if cfg.proxy_max_disagreement is not None:
-            p = filter_disagreement(p, _infer_quiet(model, l, r), cfg.proxy_max_disagreement)
+            p = filter_disagreement(p, ref, cfg.proxy_max_disagreement)
         proxy[:h, :w] = p
         coverage = float(np.isfinite(p).mean())
     return _Pair(
@@ -386,16 +386,11 @@ def _held_out(net: GhostStereo, cfg: AdaptConfig, pairs: Sequence[_Pair]) -> flo
 
 
 def _hardware() -> Dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), cpu)
-    except OSError:
-        pass
     from ghoststereo import ops
+    from ghoststereo.cpu import cpu_name
 
     return {
-        "cpu": cpu,
+        "cpu": cpu_name(),
         "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "fused_ops": ops.has_fused(),
@@ -527,19 +522,14 @@ def adapt_with_report(
         # weights that give a non-finite loss are never returned (nor differentiated: the fused
         # backward ops do not expect NaN); the selection below falls back to the best evaluated step
         diverged = True
-        best_state = best_state if evaluate else None
     finally:
         if bar is not None:
             bar.close()
-    if diverged and not evaluate:
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    elif evaluate or diverged:  # no evaluation beat the start, or no evaluated weights to fall back on
         net.load_state_dict(model.state_dict())
-        best_step = 0
-    elif evaluate:
-        if best_state is None:  # no evaluation beat the start: return the start weights
-            net.load_state_dict(model.state_dict())
-        else:
-            net.load_state_dict(best_state)
-    elif not diverged:
+    else:
         best_step = len(history)
     for p in net.parameters():
         p.requires_grad_(True)
@@ -558,7 +548,6 @@ def adapt_with_report(
         "validation": validation,
         "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
         "sizes": [list(p.size) for p in prepared],
-        "hardware": _hardware(),
         "config": cfg.to_dict(),
     }
     return net, report
@@ -582,27 +571,26 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
 
     base = predict.ghoststereo_method(model, optimize=False, **method_kw)  # for its name and notes only
 
+    def adapted(left, right):
+        return predict.ghoststereo_method(adapt(model, [(left, right)], cfg, progress=progress), **method_kw)
+
     def fn(left, right):
-        adapted = adapt(model, [(left, right)], cfg, progress=progress)
-        return predict.ghoststereo_method(adapted, **method_kw).fn(left, right)
+        return adapted(left, right).fn(left, right)
+
+    def conf_fn(left, right):  # --format conf: the adapted network's confidence
+        return adapted(left, right).conf_fn(left, right)
 
     note = (
         f"adapt: {cfg.steps} self-supervised steps on each pair before predicting it (photometric + "
         f"smoothness + {'SGBM proxy' if cfg.proxy == 'sgbm' and cfg.proxy_weight > 0 else 'no proxy'}), "
         "from the given weights every time"
     )
-    return predict.Method(base.name + f" adapted {cfg.steps} steps", fn, base.max_disp, base.notes + [note])
+    return predict.Method(
+        base.name + f" adapted {cfg.steps} steps", fn, base.max_disp, base.notes + [note], conf_fn=conf_fn
+    )
 
 
 # ---- ghoststereo adapt -------------------------------------------------------------------------
-
-
-def _sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def cmd_adapt(args) -> int:
@@ -655,14 +643,14 @@ def cmd_adapt(args) -> int:
     provenance = {
         "format": "ghoststereo-adapt-v1",
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "start_weights": {"path": str(start), "sha256": _sha256(start)},
-        "weights": {"path": str(out), "sha256": _sha256(out)},
+        "start_weights": {"path": str(start), "sha256": file_sha256(start)},
+        "weights": {"path": str(out), "sha256": file_sha256(out)},
         "pairs": [
             {
                 "left": str(lp),
                 "right": str(rp),
-                "left_sha256": _sha256(lp),
-                "right_sha256": _sha256(rp),
+                "left_sha256": file_sha256(lp),
+                "right_sha256": file_sha256(rp),
                 "width": s[1],
                 "height": s[0],
             }
@@ -675,7 +663,7 @@ def cmd_adapt(args) -> int:
         "stopped_early": report["stopped_early"],
         "wall_seconds": wall,
         "seconds_per_step": report["seconds_per_step"],
-        "hardware": report["hardware"],
+        "hardware": _hardware(),
         "proxy": report["proxy"],
         "losses": report["losses"],
         "held_out": report["validation"],

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -183,15 +182,11 @@ def bench_model(
 ) -> dict:
     import torch
 
-    from ghoststereo.models import GhostStereo, GhostStereoConfig
     from ghoststereo.models.inference import optimize_for_inference
+    from ghoststereo.models.loading import untrained_model
 
-    models = {}
-    for fused in (True, False):
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
-            models[fused] = GhostStereo(GhostStereoConfig(max_disp=max_disp, use_fused_ops=fused)).eval()
-    models[False].load_state_dict(models[True].state_dict())
+    models = {fused: untrained_model(max_disp, fused, seed=0) for fused in (True, False)}
+    models[False].load_state_dict(models[True].state_dict())  # the same weights on both paths, whatever the seed
     if fold:
         models = {k: optimize_for_inference(m) for k, m in models.items()}
     g = torch.Generator().manual_seed(0)
@@ -222,13 +217,11 @@ def make_train_step(use_fused_ops: bool, height: int, width: int, batch: int) ->
     import torch
 
     from ghoststereo.losses import stereo_loss
-    from ghoststereo.models import GhostStereo, GhostStereoConfig
+    from ghoststereo.models.loading import untrained_model
     from ghoststereo.train import TrainConfig, make_optimizer
 
     cfg = TrainConfig()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        model = GhostStereo(GhostStereoConfig(max_disp=cfg.max_disp, use_fused_ops=use_fused_ops)).train()
+    model = untrained_model(cfg.max_disp, use_fused_ops, seed=0).train()
     optimizer = make_optimizer(model.parameters(), cfg)
     g = torch.Generator().manual_seed(0)
     left = torch.randn(batch, 3, height, width, generator=g)
@@ -272,17 +265,6 @@ def bench_train_step(height: int, width: int, batch: int, repeat: int, warmup: i
     }
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def run(
     quick: bool = False,
     threads: Optional[int] = None,
@@ -298,6 +280,7 @@ def run(
     import torch
 
     from ghoststereo import allocator, ops
+    from ghoststereo.cpu import cpu_name
 
     log = log or (lambda m: print(m, file=sys.stderr))
     # None means the default; 0 is a mistake, not a request for it
@@ -315,7 +298,7 @@ def run(
         "schema": "ghoststereo.bench/3",
         "quick": quick,
         "device": "cpu",
-        "cpu": _cpu_name(),
+        "cpu": cpu_name(),
         "threads": torch.get_num_threads(),
         "dtype": "float32",
         "batch": 1,

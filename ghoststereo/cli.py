@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
-import traceback
 from pathlib import Path
 from typing import List, Optional
 
@@ -29,12 +27,11 @@ EXIT_USAGE = 2
 
 
 from ghoststereo._cli_util import OneLineParser as _Parser  # noqa: E402  (shared with train/evaluate)
-from ghoststereo._cli_util import UsageError, one_line_warnings  # noqa: E402
+from ghoststereo._cli_util import UsageError, memory_size, run_main  # noqa: E402
 from ghoststereo._cli_util import non_negative_float as _non_negative_float  # noqa: E402
 from ghoststereo._cli_util import non_negative_int as _non_negative_int  # noqa: E402
 from ghoststereo._cli_util import positive_int as _positive_int  # noqa: E402
 from ghoststereo._cli_util import unit_fraction as _unit_fraction  # noqa: E402
-from ghoststereo._optional import MissingDependency  # noqa: E402
 
 
 def _formats(text: str):
@@ -44,15 +41,6 @@ def _formats(text: str):
         return parse_formats(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc).removeprefix("format: ")) from None
-
-
-def _memory_size(text: str) -> int:
-    from ghoststereo.memory import parse_size
-
-    try:
-        return parse_size(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -138,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--no-progress", action="store_true", help="no progress bar for many pairs")
     pr.add_argument(
         "--max-memory",
-        type=_memory_size,
+        type=memory_size,
         metavar="SIZE",
         help="refuse, before any work, a pair whose estimated peak memory exceeds SIZE (e.g. 8G; default: "
         "90%% of the available memory)",
@@ -160,7 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--json", action="store_true", help="print the scores as one JSON object on stdout")
     de.add_argument(
         "--max-memory",
-        type=_memory_size,
+        type=memory_size,
         metavar="SIZE",
         help="refuse, before the network runs, if the estimated peak memory exceeds SIZE (default: 90%% of "
         "the available memory)",
@@ -289,6 +277,8 @@ def _check_predict_usage(args):
             if args.color_range is not None
             else "color_bar: --color-bar applies to the colour PNG; add color to --format"
         )
+    if args.adapt is not None and spec.method == "sgbm":
+        raise UsageError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
     return spec
 
 
@@ -318,8 +308,6 @@ def _cmd_predict(args) -> int:
     from ghoststereo import predict
 
     spec = _check_predict_usage(args)
-    if args.adapt is not None and spec.method == "sgbm":
-        raise UsageError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     calib = _calibration(args)
     predict.precheck_pairs(pairs)
@@ -446,46 +434,6 @@ def _dispatch(argv: List[str]) -> int:
     return {"predict": _cmd_predict, "demo": _cmd_demo, "bench": _cmd_bench, "export": _cmd_export}[args.command](args)
 
 
-def _one_line(exc) -> str:
-    """The first non-empty line of an exception's message (some libraries raise multi-line essays)."""
-    lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
-    return lines[0] if lines else type(exc).__name__
-
-
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    debug = bool(os.environ.get("GHOSTSTEREO_DEBUG"))
-    with one_line_warnings():
-        return _main(argv, debug)
-
-
-def _main(argv: List[str], debug: bool) -> int:
-    try:
-        return _dispatch(argv)
-    except SystemExit as exc:  # --help / --version, or a sub-main that exits itself
-        code = exc.code
-        if code is None:
-            return 0
-        if isinstance(code, int):
-            return code
-        print(f"error: {code}", file=sys.stderr)
-        return EXIT_INPUT
-    except UsageError as exc:
-        print(f"error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except (ValueError, FileNotFoundError, OSError, MissingDependency) as exc:
-        if debug:
-            traceback.print_exc()
-        print(f"error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_INPUT
-    except Exception as exc:  # a bug: still one line, the traceback on request
-        if debug:
-            traceback.print_exc()
-        print(
-            f"error: internal error ({type(exc).__name__}: {_one_line(exc)}); rerun with GHOSTSTEREO_DEBUG=1 for the traceback",
-            file=sys.stderr,
-        )
-        return EXIT_INPUT
+    return run_main(lambda: _dispatch(argv))

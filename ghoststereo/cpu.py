@@ -19,9 +19,21 @@ from __future__ import annotations
 import platform
 import warnings
 
-__all__ = ["bf16_support", "native_bf16", "warn_if_no_native_bf16"]
+__all__ = ["cpu_name", "bf16_support", "native_bf16", "warn_if_no_native_bf16"]
 
 _X86 = ("x86_64", "amd64", "i386", "i686")
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), for the records that timings are written beside."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def _probe(fn) -> bool:

@@ -322,6 +322,15 @@ def evaluate(
         from tqdm import tqdm
 
         iterator = tqdm(iterator, desc="evaluate", file=sys.stderr, dynamic_ncols=True)
+    if max_memory is not None:
+        from ghoststereo import memory
+
+        # a predict.Method (the CLI's) knows its range and kind; a bare model its config's range
+        budget_method = "sgbm" if str(getattr(predictor, "name", "")).startswith("sgbm") else "ghoststereo"
+        budget_max_disp = getattr(predictor, "max_disp", None) or getattr(
+            getattr(predictor, "config", None), "max_disp", 192
+        )
+        budget_max_disp = int(budget_max_disp)
     for i in iterator:
         item = dataset[i]
         if halve:
@@ -331,11 +340,12 @@ def evaluate(
         if left.dtype != np.uint8 or right.dtype != np.uint8:
             raise ValueError(f"dataset: expected raw uint8 images (no transform), got {left.dtype}/{right.dtype}")
         if max_memory is not None:
-            from ghoststereo import memory
-
-            md = int(getattr(getattr(predictor, "config", None), "max_disp", 192))
             est = memory.estimate_pair(
-                left.shape[0], left.shape[1], [save_format] if save_predictions else [], max_disp=md
+                left.shape[0],
+                left.shape[1],
+                [save_format] if save_predictions else [],
+                method=budget_method,
+                max_disp=budget_max_disp,
             )
             memory.check_budget(est, None if max_memory == "auto" else max_memory, f"image {item.get('name', i)!r}")
         if i == 0:
@@ -392,17 +402,8 @@ def evaluate(
 # --------------------------------------------------------------------------- command line
 
 
-def _memory_size(text: str) -> int:
-    from ghoststereo.memory import parse_size
-
-    try:
-        return parse_size(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc).removeprefix("max-memory: ")) from None
-
-
 def build_parser() -> argparse.ArgumentParser:
-    from ghoststereo._cli_util import OneLineParser, non_negative_int, positive_int, unit_interval
+    from ghoststereo._cli_util import OneLineParser, memory_size, non_negative_int, positive_int, unit_interval
     from ghoststereo.predict import add_method_arguments
 
     p = OneLineParser(
@@ -451,7 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--max-memory",
-        type=_memory_size,
+        type=memory_size,
         metavar="SIZE",
         help="refuse an image whose estimated peak memory exceeds SIZE (e.g. 8G; default: 90%% of the "
         "available memory)",

@@ -14,7 +14,6 @@ normalisation, the padding multiple, max_disp and the weights' sha256; docs/EXPO
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import warnings
 from pathlib import Path
@@ -66,15 +65,8 @@ def onnx_metadata(path) -> dict:
     return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
 
 
-def _sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _metadata(model, weights_path) -> dict:
+    from ghoststereo.data.io import file_sha256
     from ghoststereo.data.transforms import IMAGENET_MEAN, IMAGENET_STD
     from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE
 
@@ -90,7 +82,7 @@ def _metadata(model, weights_path) -> dict:
         "output": "disparity (1, H, W) float32, pixels, left image referenced",
         "dynamic_axes": "height, width (multiples of pad_multiple)",
         "weights": Path(weights_path).name if weights_path is not None else "untrained (seeded random init)",
-        "weights_sha256": _sha256(weights_path) if weights_path is not None else "none",
+        "weights_sha256": file_sha256(weights_path) if weights_path is not None else "none",
     }
 
 

@@ -26,6 +26,7 @@ __all__ = [
     "calibration_from_kitti",
     "load_calibration",
     "left_right_consistent",
+    "right_view_disparity",
 ]
 
 PathLike = Union[str, Path]
@@ -100,6 +101,19 @@ def disparity_to_depth(disp, focal_px: float, baseline: float, doffs: float = 0.
     depth = np.full(d.shape, np.inf, dtype=np.float64)
     depth[ok] = focal_px * baseline / d[ok]
     return depth.astype(np.float32)
+
+
+def right_view_disparity(match, left, right, border: int = 0) -> np.ndarray:
+    """The right view's disparity from a left-referenced matcher ``match(left, right) -> HxW``: run on
+    the mirrored, swapped pair. A matcher that leaves its first ``border`` columns unsearched (SGBM)
+    gets replicated columns to spend there instead, cropped off again, so the image's right edge is
+    searched too."""
+    width = ((0, 0), (int(border), 0), (0, 0))  # [:2] for (H, W) images
+    ml, mr = (np.ascontiguousarray(np.pad(im[:, ::-1], width[: im.ndim], mode="edge")) for im in (right, left))
+    mirrored = match(ml, mr)
+    if mirrored.shape != ml.shape[:2]:
+        raise RuntimeError(f"the matcher returned shape {mirrored.shape} for a {ml.shape[:2]} image")
+    return mirrored[:, int(border) :][:, ::-1]
 
 
 def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray:

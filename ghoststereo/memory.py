@@ -174,7 +174,8 @@ def estimate_pair(
     if scale != 1:
         est.parts["upsample"] = UPSAMPLE_BYTES_PER_PIXEL * px
     est.parts["disparity"] = DISP_BYTES_PER_PIXEL * px
-    writers = [WRITER_BYTES_PER_PIXEL.get(f, 0.0) for f in formats]
+    # a grouped format (depth.pfm, conf.png16) costs what its file type costs
+    writers = [WRITER_BYTES_PER_PIXEL.get(f.rsplit(".", 1)[-1], 0.0) for f in formats]
     est.parts["writers"] = max(writers, default=0.0) * px
     return est
 

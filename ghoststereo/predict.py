@@ -541,15 +541,7 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
     tau = float(tau)
 
     def check(m: Method, left, right, disp):
-        pad = int(m.left_border)
-        width = ((0, 0), (pad, 0), (0, 0))  # left-edge replicate columns; [:2] for (H, W) images
-        # the mirrored run's unsearched left border would be the right view's last columns: give it
-        # replicated columns to spend there instead, and crop them off
-        ml, mr = (np.pad(im[:, ::-1], width[: im.ndim], mode="edge") for im in (right, left))
-        mirrored = m.fn(np.ascontiguousarray(ml), np.ascontiguousarray(mr))
-        if mirrored.shape != ml.shape[:2]:
-            raise RuntimeError(f"{m.name} returned shape {mirrored.shape} for a {ml.shape[:2]} image")
-        ok = geometry.left_right_consistent(disp, mirrored[:, pad:][:, ::-1], tau)
+        ok = geometry.left_right_consistent(disp, geometry.right_view_disparity(m.fn, left, right, m.left_border), tau)
         return np.where(ok, disp, np.float32(np.inf)).astype(np.float32, copy=False)
 
     def fn(left, right):

@@ -32,6 +32,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from torch.utils.data.distributed import DistributedSampler
 
 from ghoststereo import metrics
+from ghoststereo.data.io import file_sha256
 from ghoststereo.data.transforms import pad_to_multiple, unpad
 from ghoststereo.losses import cost_distribution_loss, disparity_mask, stereo_loss
 
@@ -470,15 +471,6 @@ def _atomic_save(obj, path: str) -> None:
     os.replace(tmp, path)
 
 
-def file_sha256(path) -> str:
-    """sha256 of a file's bytes, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _state_sha256(module: torch.nn.Module) -> str:
     """Digest of the state dict (parameters and BN buffers) in name order: equal digests = bit-identical."""
     h = hashlib.sha256()
@@ -565,16 +557,11 @@ def _select_device(cfg: TrainConfig, dist: _Dist) -> torch.device:
 def _load_init_weights(model, path: str) -> str:
     """Load ``path``'s weights into ``model``; returns the file's sha256 (checkpoints record it, so an
     export can tell which file the run started from)."""
-    from ghoststereo.models import load_model
+    from ghoststereo.models import loading
 
-    sha = file_sha256(path)
-    src = load_model(path)
-    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
-    if missing or unexpected:
-        raise ValueError(
-            f"init_weights: {path} does not match the model (missing {missing[:5]}, unexpected {unexpected[:5]})"
-        )
-    return sha
+    state, _, _ = loading.read_model_file(path)
+    loading.apply_state(model, state, path, "this run's network")
+    return file_sha256(path)
 
 
 def train(cfg: TrainConfig) -> Dict[str, Any]:

@@ -44,3 +44,19 @@ def tied_free_cost(b, d, h, w, dtype, gen):
     """A random permutation of distinct values per pixel: no ties for top-k."""
     ranks = torch.argsort(torch.rand(b, d, h, w, generator=gen), dim=1).to(dtype)
     return ranks * 0.37 + 0.01 * torch.rand(b, d, h, w, generator=gen).to(dtype)
+
+
+def reset_peak_memory() -> None:
+    """Start a new resident-memory high-water mark (Linux): ``ru_maxrss`` never comes down, so growth
+    measured against it misses any allocation below the process's earlier peak."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
+def peak_memory_mib() -> float:
+    """The resident-memory high-water mark since the last ``reset_peak_memory``, in MiB."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")

@@ -211,10 +211,11 @@ def test_adapt_grey_pair_and_model_selection_keeps_the_start_when_nothing_helps(
     net, report = adapt_with_report(
         shipped, [(grey_l, grey_r)], AdaptConfig(steps=2, lr=1.0, crop=(64, 128), eval_every=1, max_grad_norm=0)
     )
+    # the returned step is the first with the lowest held-out loss, the start (step 0) included
+    best = min(report["validation"], key=lambda v: v["held_out"])
+    assert report["selected_step"] == best["step"] and report["held_out_best"] == best["held_out"]
     if report["selected_step"] == 0:
         assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), shipped.state_dict().values()))
-    else:  # the selection never returns a step whose held-out loss is above the start's
-        assert report["held_out_best"] < report["validation"][0]["held_out"]
     assert net.infer(grey_l, grey_r).shape == grey_l.shape
     with pytest.raises(ValueError, match="pairs"):
         adapt(shipped, [])
@@ -240,7 +241,12 @@ def _run(argv, capsys):
 
 
 @pytest.mark.shipped_weights
-def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, capsys):
+def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, capsys, monkeypatch):
+    import ghoststereo.adapt as adapt_mod
+
+    calls = []
+    real_adapt = adapt_mod.adapt
+    monkeypatch.setattr(adapt_mod, "adapt", lambda *a, **k: calls.append(a[1]) or real_adapt(*a, **k))
     left, right, _ = _shifted_pair()
     lst = tmp_path / "pairs.txt"
     rows = []
@@ -260,7 +266,7 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
             "-o",
             tmp_path / "out",
             "--format",
-            "npy",
+            "npy,conf.npy",
             "--no-progress",
             "--adapt",
             2,
@@ -271,7 +277,15 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
     for name, shape in (("a_l", (64, 128)), ("b_l", (50, 90)), ("g_l", (45, 70))):
         d = np.load(tmp_path / "out" / f"{name}.npy")
         assert d.shape == shape and np.isfinite(d).all()
+        c = np.load(tmp_path / "out" / f"{name}_conf.npy")  # the adapted network's confidence
+        assert c.shape == shape and (c >= 0).all() and (c <= 1).all()
     assert "adapt: 2 self-supervised steps" in err
+    # each pair was adapted once, on its own images (nothing carried from one pair to the next)
+    assert [len(p) for p in calls] == [1, 1, 1] and [p[0][0].shape[:2] for p in calls] == [
+        (64, 128),
+        (50, 90),
+        (45, 70),
+    ]
 
 
 @pytest.mark.parametrize(

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import io as _bytes_io
 import json
-import resource
 import struct
 import time
 import zlib
@@ -23,6 +22,8 @@ from hypothesis import strategies as st  # noqa: E402
 from ghoststereo.data import io  # noqa: E402
 from ghoststereo.models import loading  # noqa: E402
 
+from helpers import peak_memory_mib, reset_peak_memory  # noqa: E402
+
 SECONDS_PER_INPUT = 2.0  # on a contended 2-core CI machine; every input here decodes in milliseconds
 PEAK_GROWTH_MIB = 256  # no input may take the process's high-water mark up by more than this
 
@@ -36,16 +37,15 @@ FUZZ = settings(
 
 
 def _peak_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return peak_memory_mib()
 
 
 class Bounded:
     """Runs a reader: it must return or raise one of ``allowed``, in time; tracks the memory high-water."""
 
-    def __init__(self):
-        self.start = _peak_mib()
-
     def __call__(self, fn, *args, allowed=(io.FormatError,)):
+        reset_peak_memory()
+        self.start = _peak_mib()
         t0 = time.perf_counter()
         try:
             result = fn(*args)

@@ -285,3 +285,19 @@ def test_left_right_consistent_interpolates_the_right_view():
     assert not left_right_consistent(dl, dr, 0.1)[0, 5]
     dr[0, 3] = 3.25  # both known: 0.25 * 2.25 + 0.75 * 3.25 = 3.0, off by 0.75
     assert not left_right_consistent(dl, dr, 0.7)[0, 5] and left_right_consistent(dl, dr, 0.8)[0, 5]
+
+
+def test_right_view_disparity_runs_the_mirrored_swapped_pair_and_crops_its_border():
+    seen = []
+
+    def match(a, b):
+        seen.append((a.copy(), b.copy()))
+        return np.tile(np.arange(a.shape[1], dtype=np.float32), (a.shape[0], 1))
+
+    left = np.arange(5, dtype=np.uint8)[None, :].repeat(3, 0)
+    right = left + 10
+    d = geometry.right_view_disparity(match, left, right, border=2)
+    ((a, b),) = seen
+    np.testing.assert_array_equal(a[0], [14, 14, 14, 13, 12, 11, 10])  # right mirrored, its new left edge replicated
+    np.testing.assert_array_equal(b[0], [4, 4, 4, 3, 2, 1, 0])
+    np.testing.assert_array_equal(d[0], [6, 5, 4, 3, 2])  # column x of the result is column border + (W-1-x)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import struct
 import subprocess
 import sys
@@ -22,9 +21,11 @@ from ghoststereo.data import io
 from ghoststereo.models import GhostStereo, GhostStereoConfig, load_model, loading, save_model
 from ghoststereo.models.pretrained import load_pretrained
 
+from helpers import peak_memory_mib, reset_peak_memory
+
 
 def _peak_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return peak_memory_mib()
 
 
 def tiff_bytes(width, height, rows_per_strip=None, strip_bytes=48, bits=32, sample_format=3, spp=1):
@@ -78,6 +79,7 @@ def test_tiny_tiff_declaring_33_mpx_is_refused_fast(tmp_path, name):
     p = tmp_path / name
     p.write_bytes(tiff_bytes(4, 8_388_611, rows_per_strip=3))
     assert p.stat().st_size == 182
+    reset_peak_memory()
     before, t0 = _peak_mib(), time.perf_counter()
     with pytest.raises(io.FormatError, match=f"{name}.*declares 4x8388611 pixels but its data covers only 12"):
         io.read_image(p)
@@ -180,6 +182,7 @@ def test_npy_declaring_37_gib_is_refused_before_allocation(tmp_path):
     p = tmp_path / "huge.npy"
     p.write_bytes(_npy_header((100_000, 50_000)))
     assert p.stat().st_size == 128
+    reset_peak_memory()
     before = _peak_mib()
     with pytest.raises(io.FormatError, match=r"huge.npy.*\(100000, 50000\) float64 \(40000000000 bytes\) but 0"):
         io.read_disparity(p)
@@ -278,6 +281,7 @@ def test_config_sizes_are_checked_before_anything_is_built(tmp_path, small_model
     cfg[field] = value
     header["__metadata__"][loading.CONFIG_METADATA_KEY] = json.dumps(cfg)
     _safetensors_write(p, header, body)
+    reset_peak_memory()
     before, t0 = _peak_mib(), time.perf_counter()
     with pytest.raises(loading.CheckpointError, match=rf"m.safetensors.*config {field}=.* is outside"):
         load_model(p)
@@ -614,3 +618,12 @@ def test_dataset_masks_are_read_with_the_header_checks(tmp_path):
     path.write_bytes(path.read_bytes()[:30])  # truncated: our error, with the file's name
     with pytest.raises(io.FormatError, match="mask0nocc.png"):
         _read_mask(str(path))
+
+
+def test_grouped_formats_cost_what_their_file_type_costs():
+    # depth.pfm / conf.png16 are written like pfm / png16: an estimate that priced them at 0 let too much through
+    from ghoststereo import memory
+
+    for grouped, plain in (("depth.pfm", "pfm"), ("conf.png16", "png16"), ("conf.npy", "npy")):
+        a = memory.estimate_pair(500, 700, [grouped]).parts["writers"]
+        assert a == memory.estimate_pair(500, 700, [plain]).parts["writers"] > 0, grouped

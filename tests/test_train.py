@@ -474,3 +474,17 @@ def test_the_optimizer_is_fused_adam_and_stays_fused_after_loading_older_state()
     # no parameters at all: Adam's own error
     with pytest.raises(ValueError, match="empty parameter list"):
         make_optimizer([], cfg)
+
+
+def test_init_weights_of_another_network_is_one_error_naming_the_tensor(tmp_path):
+    # a file whose shapes differ is refused by the loader's checks (naming a tensor), not by torch's
+    # multi-line load_state_dict error
+    from ghoststereo.models import GhostStereo, GhostStereoConfig, save_model
+    from ghoststereo.models.loading import CheckpointError
+    from ghoststereo.train import _load_init_weights
+
+    other = tmp_path / "other.safetensors"
+    save_model(GhostStereo(GhostStereoConfig(max_disp=64, cva_channels=(8, 16, 24))), other)
+    with pytest.raises(CheckpointError, match=r"does not match this run's network: .* of another shape") as e:
+        _load_init_weights(GhostStereo(GhostStereoConfig(max_disp=64)), str(other))
+    assert "\n" not in str(e.value)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import codecs
 import contextlib
 import functools
+import hashlib
 import math
 import os
 import re
@@ -22,6 +23,7 @@ PathLike = Union[str, os.PathLike]
 
 __all__ = [
     "FormatError",
+    "file_sha256",
     "ReadError",
     "MissingFileError",
     "MAX_IMAGE_PIXELS",
@@ -79,6 +81,15 @@ def _require_file(path: PathLike, what: str) -> str:
 def _first_line(exc: BaseException) -> str:
     lines = [l.strip() for l in str(exc).splitlines() if l.strip()]
     return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
+
+
+def file_sha256(path: PathLike) -> str:
+    """sha256 of a file's bytes, read in 1 MiB chunks (weights, provenance, inputs)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _reader(fn):

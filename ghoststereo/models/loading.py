@@ -38,6 +38,7 @@ __all__ = [
     "validate_config",
     "read_model_file",
     "check_state",
+    "apply_state",
     "load",
     "untrained_model",
     "read_training_checkpoint",
@@ -226,15 +227,16 @@ def load(path, map_location="cpu", formats: Tuple[str, ...] = ("safetensors", "p
     state, config, _ = read_model_file(path, formats)
     model_config = validate_config(config, path)
     model = GhostStereo(model_config)
-    own = model.state_dict()
-    check_state(state, own, path)
-    # float16 on disk, float32 in memory: the network is trained and run in float32
-    state = {k: state[k].to(own[k].dtype) for k in own}
-    try:
-        model.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        raise CheckpointError(path, _one_line(exc)) from None
+    apply_state(model, state, path)
     return model.to(map_location).eval()
+
+
+def apply_state(model: GhostStereo, state: Any, path, what: str = "the config's network") -> None:
+    """Load a file's ``state`` into ``model`` after :func:`check_state` (keys, shapes, dtypes, values)."""
+    own = model.state_dict()
+    check_state(state, own, os.fspath(path), what)
+    # float16 on disk, float32 in memory: the network is trained and run in float32
+    model.load_state_dict({k: state[k].to(own[k].dtype) for k in own}, strict=True)
 
 
 def untrained_model(max_disp: int = 192, use_fused_ops: bool = True, seed: int = UNTRAINED_SEED) -> GhostStereo:
