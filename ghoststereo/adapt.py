@@ -46,6 +46,7 @@ __all__ = [
     "adapt_with_report",
     "filter_proxy",
     "filter_disagreement",
+    "filter_ambiguous",
     "proxy_labels",
     "PARTS",
     "DEFAULT_STEPS",
@@ -76,6 +77,10 @@ class AdaptConfig:
     proxy_lr_tau: left-right check threshold in px for keeping a proxy pixel.
     proxy_max_disagreement: drop proxy pixels further than this (px) from the unadapted network's own
         disparity (None: keep them); SGBM matched at the wrong period of a periodic texture in both views.
+    proxy_ambiguity: where a proxy label is more than ``proxy_agree`` px from the unadapted network's
+        disparity, keep it only if its photometric error (7 x 7 mean) is below this share of the
+        network's; both being good matches means the texture is ambiguous there (None: keep them).
+    proxy_agree: px within which a proxy label counts as agreeing with the unadapted network.
     holdout_fraction: share of 32 x 32 pixel blocks held out of training for the model selection.
     eval_every: steps between held-out evaluations (0: none; the last weights are returned).
     patience: stop after this many evaluations without a lower held-out loss (0: never stop early).
@@ -101,6 +106,8 @@ class AdaptConfig:
     proxy_uniqueness: int = 10
     proxy_lr_tau: float = 1.0
     proxy_max_disagreement: Optional[float] = None
+    proxy_ambiguity: Optional[float] = None
+    proxy_agree: float = 2.0
     holdout_fraction: float = 0.1
     eval_every: int = 10
     patience: int = 2
@@ -145,6 +152,7 @@ class AdaptConfig:
             "proxy_weight",
             "smoothness_edge",
             "proxy_lr_tau",
+            "proxy_agree",
             "max_grad_norm",
         ):
             real(name, 0)
@@ -189,6 +197,8 @@ class AdaptConfig:
             integer("proxy_max_disp", 1)
         if self.proxy_max_disagreement is not None:
             real("proxy_max_disagreement", 0, low_open=True)
+        if self.proxy_ambiguity is not None:
+            real("proxy_ambiguity", 0, 1, low_open=True)
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -244,6 +254,38 @@ def filter_disagreement(proxy: np.ndarray, reference: np.ndarray, max_disagreeme
     with np.errstate(invalid="ignore"):
         keep = np.abs(p - ref) <= max_disagreement
     return np.where(keep, p, np.float32(np.inf)).astype(np.float32)
+
+
+def _window_photometric_error(left01: torch.Tensor, right01: torch.Tensor, disp: np.ndarray, size: int = 7):
+    d = torch.from_numpy(np.ascontiguousarray(disp, dtype=np.float32))[None].to(left01.device)
+    warped, inside = L.warp_right(right01, d)
+    err = L.photometric_error(left01, warped)[:, None]
+    err = torch.nn.functional.avg_pool2d(err, size, 1, size // 2, count_include_pad=False)[:, 0]
+    return torch.where(inside, err, torch.full_like(err, math.inf))[0].cpu().numpy()
+
+
+def filter_ambiguous(
+    proxy: np.ndarray,
+    reference: np.ndarray,
+    left01: torch.Tensor,
+    right01: torch.Tensor,
+    ratio: float,
+    agree: float = 2.0,
+) -> np.ndarray:
+    """``proxy`` with +inf where it disagrees with ``reference`` by more than ``agree`` px and does not
+    explain the images clearly better: its windowed photometric error not below ``ratio`` times
+    the reference's. ``left01``, ``right01``: (1, 3, H, W) in [0, 1]. float32 H x W."""
+    p = np.asarray(proxy, dtype=np.float32)
+    ref = np.asarray(reference, dtype=np.float32)
+    if ref.shape != p.shape:
+        raise ValueError(f"reference: expected shape {p.shape} like proxy, got {ref.shape}")
+    finite = np.isfinite(p)
+    e_proxy = _window_photometric_error(left01, right01, np.where(finite, p, np.nan_to_num(ref, posinf=0.0)))
+    e_ref = _window_photometric_error(left01, right01, np.nan_to_num(ref, nan=0.0, posinf=0.0, neginf=0.0))
+    with np.errstate(invalid="ignore"):
+        # the 1e-3 margin: two matches at the float-rounding floor are equally good, not one better
+        keep = (np.abs(p - ref) <= agree) | (e_proxy < ratio * e_ref - 1e-3)
+    return np.where(finite & keep, p, np.float32(np.inf)).astype(np.float32)
 
 
 def _infer_quiet(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -313,13 +355,17 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     proxy = np.full((hp, wp), np.inf, np.float32)
     rng_used, coverage = 0, 0.0
     if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
-        need_ref = cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None
+        need_ref = (
+            cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None
+        )
         ref = _infer_quiet(model, l, r) if need_ref else None  # the unadapted network, run once
         rng_used = cfg.proxy_max_disp or _auto_proxy_range(ref)
         rng_used = min(rng_used, model.config.max_disp)
         p = proxy_labels(l, r, cfg, rng_used)
         if cfg.proxy_max_disagreement is not None:
             p = filter_disagreement(p, ref, cfg.proxy_max_disagreement)
+        if cfg.proxy_ambiguity is not None:
+            p = filter_ambiguous(p, ref, l01[:, :, :h, :w], r01[:, :, :h, :w], cfg.proxy_ambiguity, cfg.proxy_agree)
         proxy[:h, :w] = p
         coverage = float(np.isfinite(p).mean())
     return _Pair(

@@ -10,7 +10,14 @@ from PIL import Image
 
 from ghoststereo import adapt_losses as L
 from ghoststereo import cli
-from ghoststereo.adapt import AdaptConfig, adapt, adapt_with_report, filter_disagreement, filter_proxy
+from ghoststereo.adapt import (
+    AdaptConfig,
+    adapt,
+    adapt_with_report,
+    filter_ambiguous,
+    filter_disagreement,
+    filter_proxy,
+)
 
 # ---- loss terms ----------------------------------------------------------------------------------
 
@@ -131,6 +138,35 @@ def test_filter_disagreement_on_a_hand_made_periodic_mismatch():
         filter_disagreement(proxy, net[:, :3], 3.0)
 
 
+def _views(texture: np.ndarray, d: int):
+    """(left, right) (1, 3, H, W) tensors in [0, 1] of a fronto-parallel surface at disparity d."""
+    left = torch.from_numpy(texture[:, :-d]).float()
+    right = torch.from_numpy(texture[:, d:]).float()  # right(x) = left(x + d)
+    return left.expand(1, 3, *left.shape).contiguous(), right.expand(1, 3, *right.shape).contiguous()
+
+
+def test_filter_ambiguous_drops_a_wrong_period_and_keeps_a_correction():
+    h, w, d, period = 24, 96, 6, 8
+    # a periodic texture: one period off is as good a match as the truth, so the label is dropped
+    stripes = np.tile((0.5 + 0.4 * np.sin(2 * np.pi * np.arange(w + d) / period))[None], (h, 1))
+    left, right = _views(stripes, d)
+    truth = np.full((h, w), float(d), np.float32)
+    wrong_period = truth + period
+    out = filter_ambiguous(wrong_period, truth, left, right, ratio=0.5)
+    assert not np.isfinite(out[:, 30:]).any()
+    # a random texture: the network 5 px off, the proxy right; the proxy explains the images far better
+    noise = np.random.default_rng(0).random((h, w + d))
+    left, right = _views(noise, d)
+    out = filter_ambiguous(truth, truth + 5, left, right, ratio=0.5)
+    assert np.isfinite(out[:, 30:-8]).all() and np.all(out[:, 30:-8] == d)
+    # a wrong proxy against a right network is dropped; labels that agree within 2 px are always kept
+    assert not np.isfinite(filter_ambiguous(truth + 5, truth, left, right, 0.5)[:, 30:-8]).any()
+    agree = filter_ambiguous(truth + 1.5, truth, left, right, ratio=0.5)
+    assert np.all(agree[:, 12:] == d + 1.5)
+    with pytest.raises(ValueError, match="reference"):
+        filter_ambiguous(truth, truth[:, :10], left, right, 0.5)
+
+
 @pytest.mark.shipped_weights
 @pytest.mark.filterwarnings("ignore:the search range")
 def test_disagreement_filter_is_applied_to_the_proxy(shipped):
@@ -154,6 +190,8 @@ def test_config_rejects_bad_fields():
         (dict(proxy="x"), "proxy"),
         (dict(holdout_fraction=0.9), "holdout_fraction"),
         (dict(proxy_max_disagreement=0), "proxy_max_disagreement"),
+        (dict(proxy_ambiguity=0), "proxy_ambiguity"),
+        (dict(proxy_ambiguity=1.5), "proxy_ambiguity"),
     ):
         with pytest.raises(ValueError, match=name):
             AdaptConfig(**kw)
