@@ -100,6 +100,23 @@ for n, e in sorted(snaps.items()):
     print(n, json.dumps(res["rows"][f"adapt_{n}"]), flush=True)
 save()
 
+# not defaults: the third round's proxy-heavy candidates, scored here after plan3.md fixed the defaults
+EXTRA = {
+    "proxy1_lr2e-4_ambiguity0.5": dict(proxy_weight=1.0, lr=2e-4, proxy_ambiguity=0.5),
+    "proxy1_lr2e-4_ambiguity0.5_all": dict(proxy_weight=1.0, lr=2e-4, proxy_ambiguity=0.5, trainable="all"),
+}
+for name, kw in EXTRA.items():
+    t = time.perf_counter()
+    net, r = adapt_with_report(model, [(left, right)], AdaptConfig(**kw))
+    t_ad = time.perf_counter() - t
+    d = predict.ghoststereo_method(net).fn(left, right)
+    res["rows"][f"extra_{name}"] = dict(
+        score(d, gt), selected_step=r["selected_step"], steps_run=r["steps_run"], seconds_adapt=t_ad,
+        proxy=r["proxy"], settings=kw,
+    )
+    print(name, json.dumps(res["rows"][f"extra_{name}"]), flush=True)
+    save()
+
 # step time, fused vs reference ops, same run (crop 256 x 512, batch 1, no evaluations)
 for name in ("fused", "reference", "fused_again"):
     m = copy.deepcopy(model)
