@@ -76,17 +76,9 @@ def load_motorcycle(max_size: Optional[int] = None):
 
 def score(pred: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
     """EPE and bad-2.0 (%) over finite ground truth; predictions that are not finite count as errors."""
-    from ghoststereo import metrics
+    from ghoststereo.scoring import pair_scores
 
-    valid = np.isfinite(gt)
-    est = valid & np.isfinite(pred)
-    return {
-        "bad2.0_percent": float(metrics.bad(pred, gt, valid, 2.0)),
-        "epe_px": float(metrics.epe(pred, gt, valid)),
-        "epe_estimated_px": float(metrics.epe(pred, gt, est)) if est.any() else float("nan"),
-        "bad2.0_estimated_percent": float(metrics.bad(pred, gt, est, 2.0)) if est.any() else float("nan"),
-        "coverage_percent": float(100.0 * est.sum() / max(valid.sum(), 1)),
-    }
+    return pair_scores(pred, gt, np.isfinite(gt), names=("bad2.0", "epe"))
 
 
 def _timed(fn):

@@ -22,7 +22,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ghoststereo import metrics
+from ghoststereo import metrics, scoring
 
 __all__ = [
     "Predictor",
@@ -254,6 +254,91 @@ def _torch_threads() -> int:
     return torch.get_num_threads()
 
 
+def _check_thresholds(confidence: Sequence[float]) -> List[float]:
+    try:
+        thresholds = [float(c) for c in confidence if not isinstance(c, (bool, str))]
+        ok = len(thresholds) == len(confidence) and all(0 <= c <= 1 for c in thresholds)
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"confidence: expected a sequence of thresholds in [0, 1], got {confidence!r}")
+    return thresholds
+
+
+def _prediction_fn(predictor, with_confidence: bool):
+    """``(left, right) -> (disparity, confidence or None)`` for a predictor that evaluate accepts."""
+    if with_confidence and getattr(predictor, "conf_fn", None) is not None:
+        return predictor.conf_fn
+    if with_confidence:
+        if not hasattr(predictor, "infer"):
+            raise ValueError(
+                f"confidence: needs a GhostStereo model (its infer gives a confidence), got "
+                f"{getattr(predictor, 'name', None) or type(predictor).__name__}"
+            )
+        model = predictor
+        return lambda left, right: model.infer(left, right, return_confidence=True)
+    plain = as_predictor(predictor)
+    return lambda left, right: (plain(left, right), None)
+
+
+def _budget_check(predictor, max_memory, save_formats: Sequence[str]):
+    """``check(item, index)``: refuses, before the predictor runs, a pair over ``max_memory``."""
+    if max_memory is None:
+        return lambda item, i: None
+    from ghoststereo import memory
+
+    # a predict.Method (the CLI's) knows its range and kind; a bare model its config's range
+    method = "sgbm" if str(getattr(predictor, "name", "")).startswith("sgbm") else "ghoststereo"
+    max_disp = int(getattr(predictor, "max_disp", None) or getattr(getattr(predictor, "config", None), "max_disp", 192))
+    limit = None if max_memory == "auto" else max_memory
+
+    def check(item, i):
+        h, w = item["left"].shape[:2]
+        est = memory.estimate_pair(h, w, list(save_formats), method=method, max_disp=max_disp)
+        memory.check_budget(est, limit, f"image {item.get('name', i)!r}")
+
+    return check
+
+
+def _raw_items(dataset, n: int, halve: bool, progress: bool):
+    """``(index, item)`` with numpy images, float32 ground truth (or None) and bool masks."""
+    iterator = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="evaluate", file=sys.stderr, dynamic_ncols=True)
+    for i in iterator:
+        item = dataset[i]
+        if halve:
+            item = halve_resolution(item)
+        out = dict(item, left=_array(item["left"]), right=_array(item["right"]))
+        if out["left"].dtype != np.uint8 or out["right"].dtype != np.uint8:
+            raise ValueError(
+                f"dataset: expected raw uint8 images (no transform), got {out['left'].dtype}/{out['right'].dtype}"
+            )
+        out["disp"] = _array(item["disp"]).astype(np.float32) if item.get("disp") is not None else None
+        for key in ("valid", "noc"):
+            out[key] = None if item.get(key) is None else _array(item[key]).astype(bool)
+        yield i, out
+
+
+def _checked(pred, conf, item, name) -> tuple:
+    pred = np.squeeze(_array(pred).astype(np.float32))
+    if pred.shape != item["left"].shape[:2]:
+        raise ValueError(
+            f"predictor: returned shape {pred.shape} for image {name!r}, expected the image shape "
+            f"{item['left'].shape[:2]}"
+        )
+    if conf is not None:
+        conf = np.squeeze(_array(conf))
+        if conf.shape != pred.shape:
+            raise ValueError(
+                f"predictor: returned confidence shape {conf.shape} for image {name!r}, expected the "
+                f"image shape {pred.shape}"
+            )
+    return pred, conf
+
+
 def evaluate(
     predictor,
     dataset,
@@ -271,7 +356,7 @@ def evaluate(
     confidence: Sequence[float] = (),
     max_memory: Optional[Any] = None,
 ) -> EvalResult:
-    """Score ``predictor`` on ``dataset`` under ``protocol``.
+    """Score ``predictor`` on ``dataset`` under ``protocol`` (through ``scoring.score_items``).
 
     predictor: a model with ``infer`` or a callable ``(left_uint8 HxWx3, right_uint8) -> (H, W)``.
     dataset: indexable raw items (uint8 images, float32 disparity, bool valid, name, optional noc).
@@ -290,110 +375,39 @@ def evaluate(
         raise ValueError(f"limit: expected an integer >= 1, got {limit}")
     if save_predictions is not None and save_format not in SAVE_FORMATS:
         raise ValueError(f"save_format: expected one of {SAVE_FORMATS}, got {save_format!r}")
-    try:
-        thresholds = [float(c) for c in confidence if not isinstance(c, (bool, str))]
-        ok = len(thresholds) == len(confidence) and all(0 <= c <= 1 for c in thresholds)
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"confidence: expected a sequence of thresholds in [0, 1], got {confidence!r}")
-    if thresholds and getattr(predictor, "conf_fn", None) is not None:
-        predict = predictor.conf_fn
-    elif thresholds:
-        if not hasattr(predictor, "infer"):
-            raise ValueError(
-                f"confidence: needs a GhostStereo model (its infer gives a confidence), got "
-                f"{getattr(predictor, 'name', None) or type(predictor).__name__}"
-            )
-        model = predictor
-
-        def predict(left, right):
-            return model.infer(left, right, return_confidence=True)
-    else:
-        predict = as_predictor(predictor)
-    by_confidence = {c: metrics.MetricAccumulator(protocol) for c in thresholds}
+    thresholds = _check_thresholds(confidence)
+    predict = _prediction_fn(predictor, bool(thresholds))
+    check_budget = _budget_check(predictor, max_memory, [save_format] if save_predictions else [])
     n = len(dataset) if limit is None else min(limit, len(dataset))
-    acc = metrics.MetricAccumulator(protocol)
+    scorer = scoring.Scorer(protocol, thresholds)
     rows: List[Dict[str, Any]] = []
     saved: List[str] = []
+    seconds: List[float] = []
 
-    iterator = range(n)
-    if progress:
-        from tqdm import tqdm
+    def items():
+        for i, item in _raw_items(dataset, n, halve, progress):
+            check_budget(item, i)
+            if i == 0:
+                for _ in range(warmup):
+                    predict(item["left"], item["right"])
+            item.setdefault("name", i)
+            yield str(item["name"]), item
 
-        iterator = tqdm(iterator, desc="evaluate", file=sys.stderr, dynamic_ncols=True)
-    if max_memory is not None:
-        from ghoststereo import memory
-
-        # a predict.Method (the CLI's) knows its range and kind; a bare model its config's range
-        budget_method = "sgbm" if str(getattr(predictor, "name", "")).startswith("sgbm") else "ghoststereo"
-        budget_max_disp = getattr(predictor, "max_disp", None) or getattr(
-            getattr(predictor, "config", None), "max_disp", 192
-        )
-        budget_max_disp = int(budget_max_disp)
-    for i in iterator:
-        item = dataset[i]
-        if halve:
-            item = halve_resolution(item)
-        left, right = _array(item["left"]), _array(item["right"])
-        gt = _array(item["disp"]).astype(np.float32) if item.get("disp") is not None else None
-        if left.dtype != np.uint8 or right.dtype != np.uint8:
-            raise ValueError(f"dataset: expected raw uint8 images (no transform), got {left.dtype}/{right.dtype}")
-        if max_memory is not None:
-            est = memory.estimate_pair(
-                left.shape[0],
-                left.shape[1],
-                [save_format] if save_predictions else [],
-                method=budget_method,
-                max_disp=budget_max_disp,
-            )
-            memory.check_budget(est, None if max_memory == "auto" else max_memory, f"image {item.get('name', i)!r}")
-        if i == 0:
-            for _ in range(warmup):
-                predict(left, right)
+    def timed(item):
         start = time.perf_counter()
-        out = predict(left, right)
-        seconds = time.perf_counter() - start
-        pred, conf = out if thresholds else (out, None)
-        pred = np.squeeze(_array(pred).astype(np.float32))
-        if pred.shape != left.shape[:2]:
-            raise ValueError(
-                f"predictor: returned shape {pred.shape} for image {item.get('name', i)!r}, "
-                f"expected the image shape {left.shape[:2]}"
-            )
-        if conf is not None:
-            conf = np.squeeze(_array(conf))
-            if conf.shape != pred.shape:
-                raise ValueError(
-                    f"predictor: returned confidence shape {conf.shape} for image "
-                    f"{item.get('name', i)!r}, expected the image shape {pred.shape}"
-                )
-        name = str(item.get("name", i))
-        if item.get("disp") is None:
-            # A split without ground truth (e.g. KITTI test): predictions and timing only.
-            row = {"name": name, **{m: math.nan for m in protocol.metrics}, "pixels": 0, "seconds": seconds}
-            rows.append(row)
-            if save_predictions:
-                saved.append(save_prediction(save_predictions, name, pred, save_format, seconds, method))
-            continue
-        valid = item.get("valid")
-        valid = None if valid is None else _array(valid).astype(bool)
-        noc = item.get("noc")
-        noc = None if noc is None else _array(noc).astype(bool)
-        row = acc.update(pred, gt, valid=valid, noc=noc, name=name)
-        row["seconds"] = seconds
-        for c, c_acc in by_confidence.items():
-            sure = conf >= c
-            c_acc.update(pred, gt, valid=sure if valid is None else valid & sure, noc=noc, name=name)
+        pred, conf = predict(item["left"], item["right"])
+        seconds.append(time.perf_counter() - start)
+        return _checked(pred, conf, item, item["name"])
+
+    def keep(name, item, pred, row):
+        row["seconds"] = seconds[-1]
         rows.append(row)
         if save_predictions:
-            saved.append(save_prediction(save_predictions, name, pred, save_format, seconds, method))
-    result = EvalResult(protocol, rows, acc.summary(), _torch_threads(), str(device), warmup, saved)
-    scored = result.summary.get("pixels", 0)
-    for c, c_acc in by_confidence.items():
-        summary = c_acc.summary()
-        coverage = 100.0 * summary.get("pixels", 0) / scored if scored else math.nan
-        result.confidence.append({"min_confidence": c, "coverage": coverage, **summary})
+            saved.append(save_prediction(save_predictions, name, pred, save_format, seconds[-1], method))
+
+    scoring.score_items(items(), [(timed, [scorer])], on_row=keep)
+    result = EvalResult(protocol, rows, scorer.summary(), _torch_threads(), str(device), warmup, saved)
+    result.confidence.extend(scorer.confidence_summaries())
     if csv_path:
         result.to_csv(csv_path)
     return result

@@ -27,7 +27,7 @@ def test_two_process_gloo_run_keeps_parameters_in_sync(tmp_path):
     import torch
 
     from ghoststereo.models import load_model
-    from ghoststereo.train import TrainConfig, _build_model, _state_sha256
+    from ghoststereo.train import TrainConfig, build_model, state_sha256
 
     script = tmp_path / "run_train.py"
     script.write_text(SCRIPT)
@@ -88,10 +88,10 @@ def test_two_process_gloo_run_keeps_parameters_in_sync(tmp_path):
     ckpt_dir = tmp_path / "ckpt"
     assert (ckpt_dir / "last.pt").is_file() and not list(ckpt_dir.glob("*.tmp"))
     saved = load_model(str(ckpt_dir / "last.pt"))
-    assert _state_sha256(saved) == r0["params_sha256"]
+    assert state_sha256(saved) == r0["params_sha256"]
     ckpt = torch.load(ckpt_dir / "last.pt", map_location="cpu", weights_only=True)
     assert ckpt["world_size"] == 2 and ckpt["step"] == 3
     # ... and training moved them away from the shared initialisation.
     torch.manual_seed(0)
-    init, _ = _build_model(TrainConfig.from_dict(cfg))
-    assert _state_sha256(init) != r0["params_sha256"]
+    init, _ = build_model(TrainConfig.from_dict(cfg))
+    assert state_sha256(init) != r0["params_sha256"]

@@ -378,11 +378,11 @@ TRAIN = dict(
 
 @pytest.fixture(scope="module")
 def resume_files(tmp_path_factory):
-    from ghoststereo.train import TrainConfig, _build_model, _rng_state, make_optimizer
+    from ghoststereo.train import TrainConfig, build_model, make_optimizer, rng_state
 
     root = tmp_path_factory.mktemp("resume")
     cfg = TrainConfig.from_dict(TRAIN)
-    model, model_cfg = _build_model(cfg)
+    model, model_cfg = build_model(cfg)
     opt = make_optimizer(model.parameters(), cfg)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[10], gamma=0.5)
     good = {
@@ -393,7 +393,7 @@ def resume_files(tmp_path_factory):
         "scheduler": sched.state_dict(),
         "step": 0,
         "epoch": 0,
-        "rng": _rng_state(),
+        "rng": rng_state(),
     }
 
     class Evil:
@@ -435,11 +435,11 @@ RESUME_CASES = {
 
 @pytest.mark.parametrize("kind", sorted(RESUME_CASES))
 def test_resume_gives_one_error_line_per_failure_kind(resume_files, kind):
-    from ghoststereo.train import TrainConfig, _build_model, load_checkpoint, make_optimizer
+    from ghoststereo.train import TrainConfig, build_model, load_checkpoint, make_optimizer
 
     _, files = resume_files
     cfg = TrainConfig.from_dict(TRAIN)
-    model, _ = _build_model(cfg)
+    model, _ = build_model(cfg)
     with pytest.raises(loading.CheckpointError) as info:
         load_checkpoint(str(files[kind]), model, make_optimizer(model.parameters(), cfg))
     msg = str(info.value)

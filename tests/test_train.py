@@ -389,7 +389,7 @@ def test_worker_count_and_bf16(tmp_path):
 
 
 class _ConstantDisparity(torch.nn.Module):
-    """Predicts the same disparity everywhere: _validate's scoring is then checkable by hand."""
+    """Predicts the same disparity everywhere: validation's scoring is then checkable by hand."""
 
     def __init__(self, value):
         super().__init__()
@@ -401,7 +401,7 @@ class _ConstantDisparity(torch.nn.Module):
 
 def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypatch):
     from ghoststereo import metrics
-    from ghoststereo import train as train_mod
+    from ghoststereo.train import distributed, val_protocol, validate
     from ghoststereo.data.datasets import build_dataset
     from ghoststereo.data.transforms import eval_transform
 
@@ -409,9 +409,12 @@ def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypat
     items = list(build_dataset("synthetic", length=3, size=(32, 64), max_disp=48, seed=5))
     items.append({**items[0], "disp": np.zeros_like(items[0]["disp"])})  # no pixel to score: skipped
     model = _ConstantDisparity(7.0)
-    res = train_mod._validate(model, items, cfg, train_mod._Dist(), torch.device("cpu"))
+    proto = val_protocol(cfg)
 
-    proto = train_mod._val_protocol(cfg)
+    def run(dist):
+        return validate(model, items, proto, limit=cfg.val_limit, device="cpu", bf16=cfg.bf16, dist=dist)
+
+    res = run(distributed.Dist())
     assert (proto.max_disp, proto.pixels, proto.averaging, proto.metrics) == (48, "all", "per_image", ("epe", "d1"))
     acc = metrics.MetricAccumulator(proto)
     for it in map(eval_transform(), items):
@@ -437,15 +440,15 @@ def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypat
         return fake_all_sum
 
     for rank in (0, 1):
-        monkeypatch.setattr(train_mod, "_all_sum", record(rank))
-        train_mod._validate(model, items, cfg, train_mod._Dist(rank=rank, world=2), torch.device("cpu"))
-    monkeypatch.setattr(train_mod, "_all_sum", lambda values, dist, device: [a + b for a, b in zip(local[0], local[1])])
-    sharded = train_mod._validate(model, items, cfg, train_mod._Dist(rank=0, world=2), torch.device("cpu"))
+        monkeypatch.setattr(distributed, "all_sum", record(rank))
+        run(distributed.Dist(rank=rank, world=2))
+    monkeypatch.setattr(distributed, "all_sum", lambda values, dist, device: [a + b for a, b in zip(local[0], local[1])])
+    sharded = run(distributed.Dist(rank=0, world=2))
     assert sharded["images"] == 3 and sharded["epe"] == pytest.approx(res["epe"], rel=1e-12)
     assert sharded["d1"] == pytest.approx(res["d1"], rel=1e-12)
-    # _all_mean is _all_sum / world: two ranks with 2 and 6 give 4.
-    monkeypatch.setattr(train_mod, "_all_sum", lambda values, dist, device: [v + (v + 4.0) for v in values])
-    assert train_mod._all_mean([2.0], train_mod._Dist(rank=0, world=2), None) == [4.0]
+    # all_mean is all_sum / world: two ranks with 2 and 6 give 4.
+    monkeypatch.setattr(distributed, "all_sum", lambda values, dist, device: [v + (v + 4.0) for v in values])
+    assert distributed.all_mean([2.0], distributed.Dist(rank=0, world=2), None) == [4.0]
 
 
 def test_the_optimizer_is_fused_adam_and_stays_fused_after_loading_older_state():
@@ -481,10 +484,10 @@ def test_init_weights_of_another_network_is_one_error_naming_the_tensor(tmp_path
     # multi-line load_state_dict error
     from ghoststereo.models import GhostStereo, GhostStereoConfig, save_model
     from ghoststereo.models.loading import CheckpointError
-    from ghoststereo.train import _load_init_weights
+    from ghoststereo.train import load_init_weights
 
     other = tmp_path / "other.safetensors"
     save_model(GhostStereo(GhostStereoConfig(max_disp=64, cva_channels=(8, 16, 24))), other)
     with pytest.raises(CheckpointError, match=r"does not match this run's network: .* of another shape") as e:
-        _load_init_weights(GhostStereo(GhostStereoConfig(max_disp=64)), str(other))
+        load_init_weights(GhostStereo(GhostStereoConfig(max_disp=64)), str(other))
     assert "\n" not in str(e.value)

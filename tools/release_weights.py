@@ -43,7 +43,8 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from ghoststereo import classical, metrics
+from ghoststereo import classical
+from ghoststereo.scoring import Scorer, network_predict, pair_scores, score_items
 
 __all__ = ["motorcycle_scores", "compare", "export", "launch", "main", "SGBM_SETTINGS"]
 
@@ -57,17 +58,7 @@ _PROTOCOL = (
 
 
 def _scores(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> Dict[str, float]:
-    est = valid & np.isfinite(pred)
-    out = {
-        "epe_px": metrics.epe(pred, gt, valid),
-        "bad1.0_percent": metrics.bad(pred, gt, valid, 1.0),
-        "bad2.0_percent": metrics.bad(pred, gt, valid, 2.0),
-        "coverage_percent": float(100.0 * est.sum() / max(int(valid.sum()), 1)),
-    }
-    if not est.all() and est.any():
-        out["epe_estimated_px"] = metrics.epe(pred, gt, est)
-        out["bad2.0_estimated_percent"] = metrics.bad(pred, gt, est, 2.0)
-    return {k: float(v) for k, v in out.items()}
+    return pair_scores(pred, gt, valid, names=("epe", "bad1.0", "bad2.0"))
 
 
 def untrained_network(max_disp: int = 192, seed: int = 0):
@@ -338,7 +329,7 @@ def compare(
     """
     import dataclasses
 
-    from ghoststereo.data.transforms import eval_transform, pad_to_multiple, unpad
+    from ghoststereo.data.transforms import eval_transform
     from ghoststereo.models import load_model, pretrained
     from ghoststereo.train import build_val_set, load_checkpoint, val_protocol
 
@@ -408,31 +399,23 @@ def compare(
             raise ValueError(
                 f"checkpoints: {c['label']} has max_disp {c['model'].config.max_disp}, the run {cfg.max_disp}"
             )
-    accs = [metrics.MetricAccumulator(protocol) for _ in candidates]
     # visible pixels only, as a second view: about half the all-pixel EPE is occluded or out-of-view pixels
-    noc_protocol = protocol.with_(pixels="noc")
-    noc_accs = [metrics.MetricAccumulator(noc_protocol) for _ in candidates]
+    scorers = [(Scorer(protocol), Scorer(protocol.with_(pixels="noc"))) for _ in candidates]
     if cfg.bf16:
         from ghoststereo.cpu import warn_if_no_native_bf16
 
         warn_if_no_native_bf16("compare", advice="the run's config asks for bf16, so this comparison will be slow")
     transform = eval_transform()
+    scenes = ((str(i), transform(val_set[i])) for i in range(seen, len(val_set)))
+    methods = [(network_predict(c["model"].eval(), bf16=cfg.bf16), pair) for c, pair in zip(candidates, scorers)]
     with torch.inference_mode():
-        for i in range(seen, len(val_set)):  # each scene rendered once, scored by every candidate
-            item = transform(val_set[i])
-            left, pads = pad_to_multiple(item["left"][None], 32)
-            right, _ = pad_to_multiple(item["right"][None], 32)
-            for c, acc, noc_acc in zip(candidates, accs, noc_accs):
-                with torch.autocast(device_type="cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
-                    pred = unpad(c["model"].eval()(left, right).float(), pads)[0]
-                acc.update(pred, item["disp"], valid=item.get("valid"), name=str(i))
-                noc_acc.update(pred, item["disp"], valid=item.get("valid"), noc=item["noc"], name=str(i))
+        score_items(scenes, methods)  # each scene rendered once, scored by every candidate
     rows = []
-    for c, acc, noc_acc in zip(candidates, accs, noc_accs):
+    for c, (scorer, noc_scorer) in zip(candidates, scorers):
         del c["model"]
-        c["epe_noc"] = float(np.mean([r["epe"] for r in noc_acc.rows]))
-        c["epe_per_scene"] = [float(r["epe"]) for r in acc.rows]
-        c["d1_per_scene"] = [float(r["d1"]) for r in acc.rows]
+        c["epe_noc"] = float(np.mean([r["epe"] for r in noc_scorer.rows]))
+        c["epe_per_scene"] = [float(r["epe"]) for r in scorer.rows]
+        c["d1_per_scene"] = [float(r["d1"]) for r in scorer.rows]
         c["epe"] = float(np.mean(c["epe_per_scene"]))
         c["d1"] = float(np.mean(c["d1_per_scene"]))
         rows.append(c)
