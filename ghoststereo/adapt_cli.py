@@ -9,7 +9,7 @@ import argparse
 
 from ghoststereo._cli_util import non_negative_float, non_negative_int, positive_int
 
-__all__ = ["DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_adapt_parser"]
+__all__ = ["DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_arguments", "run"]
 
 DEFAULT_STEPS = 60
 # the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
@@ -40,14 +40,13 @@ def _crop_arg(text: str):
     return (h, w)
 
 
-def add_adapt_parser(sub) -> None:
-    ad = sub.add_parser(
-        "adapt",
-        help="adapt the network to your own pairs without ground truth, write the weights",
-        description="Self-supervised adaptation (photometric + smoothness + SGBM proxy labels) on "
+def add_arguments(ad) -> None:
+    """The flags of ``ghoststereo adapt``."""
+    ad.description = (
+        "Self-supervised adaptation (photometric + smoothness + SGBM proxy labels) on "
         "pairs given as for predict: two files, two folders, two glob patterns or --list. "
         "Writes weights for predict --checkpoint and a provenance JSON beside them. "
-        "Unset flags keep AdaptConfig's defaults (docs/ADAPT.md).",
+        "Unset flags keep AdaptConfig's defaults (docs/ADAPT.md)."
     )
     ad.add_argument("left", nargs="?", metavar="LEFT")
     ad.add_argument("right", nargs="?", metavar="RIGHT")
@@ -76,3 +75,13 @@ def add_adapt_parser(sub) -> None:
     ad.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     ad.add_argument("--threads", type=positive_int, metavar="N", help="CPU threads for torch")
     ad.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from ghoststereo import adapt
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    return adapt.cmd_adapt(args)

@@ -111,48 +111,11 @@ def sgbm_spec(
     )
 
 
-def main(
-    out_dir="out/demo",
-    max_size: Optional[int] = None,
-    checkpoint: Optional[str] = None,
-    device: str = "cpu",
-    as_json: bool = False,
-    bf16: bool = False,
-    sgbm_block: Optional[int] = None,
-    sgbm_mode: Optional[str] = None,
-    sgbm_p1: Optional[int] = None,
-    sgbm_p2: Optional[int] = None,
-    max_memory: Optional[int] = None,
-) -> int:
+def _run_methods(left, right, gt, sgbm, checkpoint, device: str, bf16: bool, say):
+    """Both methods on the pair: ``(results, disparities, trained)``."""
     import dataclasses
 
-    import torch
-
     from ghoststereo import predict
-    from ghoststereo._optional import require
-    from ghoststereo.data import io
-
-    for module in ("skimage", "cv2"):  # before any work: the demo's stereo pair and its SGBM baseline
-        require(module, "demo")
-    say = (lambda m: print(m, file=sys.stderr)) if as_json else print
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"output: {out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    left, right, gt, calib, factor = load_motorcycle(max_size)
-    sgbm = sgbm_spec(left.shape[1], factor, sgbm_block, sgbm_mode, sgbm_p1, sgbm_p2)
-    sgbm_max = sgbm.max_disp
-    h, w = gt.shape
-    from ghoststereo import memory
-
-    # the network, SGBM and the colour PNGs run one after the other: the network's peak is the largest
-    memory.check_budget(memory.estimate_pair(h, w, ("color",)), max_memory, "Motorcycle pair")
-    valid = np.isfinite(gt)
-    say(
-        f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
-        + (f" (downscaled x{factor:.3f})" if factor != 1 else "")
-        + f"; ground truth on {100 * valid.mean():.1f} % of pixels, {np.min(gt[valid]):.1f} .. {np.max(gt[valid]):.1f} px"
-    )
 
     ckpt = checkpoint if checkpoint is not None else predict.default_checkpoint_path()
     trained = ckpt is not None
@@ -177,7 +140,6 @@ def main(
         checkpoint=None if ckpt is None else str(ckpt),
         max_disp=int(network.max_disp),
     )
-
     baseline = predict.build_method(sgbm, log=quiet)
     sg_disp, sg_time = _timed(lambda: baseline.fn(left, right))
     filled, fill_time = _timed(lambda: classical.fill_holes(sg_disp))
@@ -185,7 +147,7 @@ def main(
     results["sgbm"] = dict(
         score(sg_disp, gt),
         seconds=sg_time,
-        num_disparities=sgbm_max,
+        num_disparities=sgbm.max_disp,
         block_size=sgbm.block_size,
         mode=sgbm.mode,
         p1=sgbm.p1,
@@ -195,9 +157,15 @@ def main(
     results["sgbm_filled"] = dict(
         score(filled, gt), seconds=sg_time + fill_time, predict_flags=filled_spec.predict_flags()
     )
+    return results, {"ghoststereo": gs_disp, "sgbm": sg_disp, "sgbm_filled": filled, "gt": gt}, trained
 
-    vmax = float(sgbm_max)
-    images = {"ghoststereo": gs_disp, "sgbm": sg_disp, "sgbm_filled": filled, "gt": gt}
+
+def _write_maps(out: Path, left, right, images, results, sgbm, trained: bool, bf16: bool) -> None:
+    """The colour and error maps, the disparities (.pfm), the pair and the panel of all of them."""
+    from ghoststereo.data import io
+
+    gt = images["gt"]
+    vmax = float(sgbm.max_disp)
     meta = visualize.disparity_png_metadata(0.0, vmax, "px", "fixed: 0 to the SGBM search range, for every map")
     for name, disp in images.items():
         visualize.save_disparity_png(out / f"{name}_color.png", disp, 0.0, vmax, meta)
@@ -215,25 +183,16 @@ def main(
         return f"{title}: bad-2.0 {r['bad2.0_percent']:.1f} %{epe}"
 
     gs_title = "GhostStereo" + ("" if trained else " (UNTRAINED)") + (" bf16" if bf16 else "")
-    tiles = [
-        left,
-        visualize.colorize_disparity(gt, 0, vmax),
-        right,
-        visualize.colorize_disparity(gs_disp, 0, vmax),
-        visualize.colorize_disparity(sg_disp, 0, vmax),
-        visualize.colorize_disparity(filled, 0, vmax),
-        errors["ghoststereo"],
-        errors["sgbm"],
-        errors["sgbm_filled"],
-    ]
-    sgbm_raw = results["sgbm"]
+    tiles = [left, visualize.colorize_disparity(gt, 0, vmax), right]
+    tiles += [visualize.colorize_disparity(images[k], 0, vmax) for k in ("ghoststereo", "sgbm", "sgbm_filled")]
+    tiles += [errors["ghoststereo"], errors["sgbm"], errors["sgbm_filled"]]
     sg_title = f"SGBM_{sgbm.mode.upper()}"
     labels = [
         "left",
         "ground truth (magenta: unknown)",
         "right",
         gs_title,
-        f"{sg_title} raw: {sgbm_raw['coverage_percent']:.0f} % estimated",
+        f"{sg_title} raw: {results['sgbm']['coverage_percent']:.0f} % estimated",
         f"{sg_title} + hole filling",
         caption("ghoststereo", "error"),
         caption("sgbm", "error (holes count)"),
@@ -241,20 +200,18 @@ def main(
     ]
     grid = visualize.side_by_side(tiles, labels, columns=3)
     legend = visualize.label(
-        visualize.colorbar(min(grid.shape[1], 3 * w), 0, vmax),
+        visualize.colorbar(min(grid.shape[1], 3 * gt.shape[1]), 0, vmax),
         "disparity colour map (px), magenta = unknown; error: <0.5 <1 <2 <4 <8 >=8 px, magenta = missing",
     )
     panel = visualize.side_by_side([grid, legend], columns=1)
     visualize.save_png(out / "panel.png", panel, meta)
 
-    threads = torch.get_num_threads()
-    protocol = (
-        f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
-        f"{w} x {h}, one image, missing predictions counted as errors"
-    )
+
+def _print_table(say, protocol: str, results, sgbm, trained: bool, bf16: bool, device: str, threads: int, out):
+    sg_title = f"SGBM_{sgbm.mode.upper()}"
     rows = [
         ("GhostStereo" + ("" if trained else " (untrained)") + (", bf16 autocast" if bf16 else ""), "ghoststereo"),
-        (f"{sg_title} raw (numDisparities {sgbm_max}, block {sgbm.block_size})", "sgbm"),
+        (f"{sg_title} raw (numDisparities {sgbm.max_disp}, block {sgbm.block_size})", "sgbm"),
         (f"{sg_title} + hole filling", "sgbm_filled"),
     ]
     say(f"\nscores: {protocol}")
@@ -264,6 +221,7 @@ def main(
         say(
             f"{title:<42} {r['bad2.0_percent']:>9.2f} {r['epe_px']:>8.2f} {r['coverage_percent']:>11.1f} {r['seconds']:>7.2f}"
         )
+    sgbm_raw = results["sgbm"]
     say(
         f"SGBM raw on the pixels it estimated: bad-2.0 {sgbm_raw['bad2.0_estimated_percent']:.2f} %, "
         f"EPE {sgbm_raw['epe_estimated_px']:.2f} px (EPE is infinite when holes count)"
@@ -278,6 +236,52 @@ def main(
         + " [--fill-holes]"
     )
     say(f"wrote {out / 'panel.png'}, the colour / error maps, the disparities (.pfm) and the pair in {out}/")
+
+
+def main(
+    out_dir="out/demo",
+    max_size: Optional[int] = None,
+    checkpoint: Optional[str] = None,
+    device: str = "cpu",
+    as_json: bool = False,
+    bf16: bool = False,
+    sgbm_block: Optional[int] = None,
+    sgbm_mode: Optional[str] = None,
+    sgbm_p1: Optional[int] = None,
+    sgbm_p2: Optional[int] = None,
+    max_memory: Optional[int] = None,
+) -> int:
+    import torch
+
+    from ghoststereo import memory
+    from ghoststereo._optional import require
+
+    for module in ("skimage", "cv2"):  # before any work: the demo's stereo pair and its SGBM baseline
+        require(module, "demo")
+    say = (lambda m: print(m, file=sys.stderr)) if as_json else print
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"output: {out} exists and is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    left, right, gt, calib, factor = load_motorcycle(max_size)
+    sgbm = sgbm_spec(left.shape[1], factor, sgbm_block, sgbm_mode, sgbm_p1, sgbm_p2)
+    h, w = gt.shape
+    # the network, SGBM and the colour PNGs run one after the other: the network's peak is the largest
+    memory.check_budget(memory.estimate_pair(h, w, ("color",)), max_memory, "Motorcycle pair")
+    valid = np.isfinite(gt)
+    say(
+        f"Middlebury 2014 Motorcycle (the copy shipped in scikit-image), {w} x {h}"
+        + (f" (downscaled x{factor:.3f})" if factor != 1 else "")
+        + f"; ground truth on {100 * valid.mean():.1f} % of pixels, {np.min(gt[valid]):.1f} .. {np.max(gt[valid]):.1f} px"
+    )
+    results, images, trained = _run_methods(left, right, gt, sgbm, checkpoint, device, bf16, say)
+    _write_maps(out, left, right, images, results, sgbm, trained, bf16)
+    threads = torch.get_num_threads()
+    protocol = (
+        f"all pixels with finite ground truth ({int(valid.sum())} of {h * w}, occluded included), "
+        f"{w} x {h}, one image, missing predictions counted as errors"
+    )
+    _print_table(say, protocol, results, sgbm, trained, bf16, device, threads, out)
     summary = {
         "image": "middlebury2014/Motorcycle (scikit-image copy)",
         "width": w,

@@ -416,13 +416,24 @@ def evaluate(
 # --------------------------------------------------------------------------- command line
 
 
+DESCRIPTION = "Evaluate under a benchmark's protocol (printed with every number)."
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from ghoststereo._cli_util import OneLineParser, memory_size, non_negative_int, positive_int, unit_interval
+    from ghoststereo._cli_util import OneLineParser
+
+    p = OneLineParser(prog="ghoststereo evaluate", description=DESCRIPTION)
+    add_arguments(p)
+    return p
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of ``ghoststereo evaluate``: the data set and its protocol's overrides, the method
+    (``predict.add_method_arguments``), timing and outputs."""
+    from ghoststereo._cli_util import memory_size, non_negative_int, positive_int, unit_interval
     from ghoststereo.predict import add_method_arguments
 
-    p = OneLineParser(
-        prog="ghoststereo evaluate", description="Evaluate under a benchmark's protocol (printed with every number)."
-    )
+    p.description = DESCRIPTION
     p.add_argument("--dataset", required=True, choices=DATASETS)
     p.add_argument("--root", help="dataset root (not needed for synthetic)")
     p.add_argument("--csv", help="write per-image rows to this CSV file")
@@ -493,7 +504,6 @@ def build_parser() -> argparse.ArgumentParser:
         "their coverage (the network's confidence: see predict --min-confidence)",
     )
     p.add_argument("--no-progress", action="store_true")
-    return p
 
 
 def _load_predictor(spec):
@@ -523,20 +533,8 @@ def _build_eval_set(args):
     return build_dataset(args.dataset, args.root, **kwargs)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    """``ghoststereo evaluate``. Bad input raises ValueError and bad usage ``_cli_util.UsageError``;
-    ``cli.main`` turns them into one ``error:`` line with exit 1 and 2."""
-    from ghoststereo._cli_util import UsageError
-    from ghoststereo.predict import method_spec_from_args
-
-    args = build_parser().parse_args(argv)
-    spec = method_spec_from_args(args, search_dest="search_max_disp")  # a UsageError before torch loads
-    if args.confidence and spec.method == "sgbm":
-        raise UsageError("confidence: --method sgbm has no confidence (it is the network's)")
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(args.threads)
+def _protocol(args) -> metrics.Protocol:
+    """The data set's protocol with the flags' overrides and the resolution this run scores."""
     overrides: Dict[str, Any] = {}
     if args.max_disp is not None:
         overrides["max_disp"] = None if args.max_disp == 0 else args.max_disp
@@ -567,9 +565,29 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         protocol = metrics.get_protocol("middlebury").with_(
             name="motorcycle", pixels="all", resolution="quarter (scikit-image copy, 741x500)"
         )
-        protocol = protocol.with_(**overrides) if overrides else protocol
-    else:
-        protocol = metrics.get_protocol(args.dataset, **overrides)
+        return protocol.with_(**overrides) if overrides else protocol
+    return metrics.get_protocol(args.dataset, **overrides)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """``ghoststereo evaluate``. Bad input raises ValueError and bad usage ``_cli_util.UsageError``;
+    ``cli.main`` turns them into one ``error:`` line with exit 1 and 2."""
+    return run(build_parser().parse_args(argv))
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate as the parsed flags say and print the rows, the summary and the timing."""
+    from ghoststereo._cli_util import UsageError
+    from ghoststereo.predict import method_spec_from_args
+
+    spec = method_spec_from_args(args, search_dest="search_max_disp")  # a UsageError before torch loads
+    if args.confidence and spec.method == "sgbm":
+        raise UsageError("confidence: --method sgbm has no confidence (it is the network's)")
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    protocol = _protocol(args)
     dataset = _build_eval_set(args)
     model = _load_predictor(spec)
     if args.dataset == "middlebury" and args.resolution != "H" and not (args.resolution == "F" and args.halve):

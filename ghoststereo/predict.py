@@ -763,8 +763,7 @@ def add_method_arguments(
     """Add the flags a ``MethodSpec`` is read from (``method_spec_from_args``) to an argparse parser:
     ``--method``, ``--checkpoint --device --bf16 [--min-confidence]``, the search range,
     ``--sgbm-block --sgbm-mode --sgbm-p1 --sgbm-p2`` and ``--fill-holes``."""
-    from ghoststereo import classical
-    from ghoststereo._cli_util import non_negative_int, positive_int, unit_interval
+    from ghoststereo._cli_util import positive_int, unit_interval
 
     if choose:
         parser.add_argument(
@@ -774,19 +773,7 @@ def add_method_arguments(
             help="the network (default) or OpenCV StereoSGBM, the classical baseline",
         )
     if network:
-        parser.add_argument(
-            "--checkpoint",
-            metavar="FILE",
-            help=".safetensors model or training .pt checkpoint (default: the shipped weights)",
-        )
-        parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-        parser.add_argument(
-            "--bf16",
-            action="store_true",
-            help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
-            "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
-            "less accurate)",
-        )
+        _add_network_arguments(parser)
     if search_flag:
         parser.add_argument(
             search_flag,
@@ -808,25 +795,7 @@ def add_method_arguments(
             "and coverage per C",
         )
     if sgbm:
-        parser.add_argument("--sgbm-block", type=positive_int, metavar="N", help="SGBM block size, odd (default 5)")
-        parser.add_argument(
-            "--sgbm-mode",
-            choices=classical.SGBM_MODES,
-            help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
-            "(8 directions, full-image memory)",
-        )
-        parser.add_argument(
-            "--sgbm-p1",
-            type=non_negative_int,
-            metavar="P1",
-            help="SGBM penalty for a disparity change of 1 px between neighbours (default 8 * channels * block^2)",
-        )
-        parser.add_argument(
-            "--sgbm-p2",
-            type=non_negative_int,
-            metavar="P2",
-            help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)",
-        )
+        _add_sgbm_arguments(parser)
     if fill:
         parser.add_argument(
             "--fill-holes",
@@ -835,6 +804,47 @@ def add_method_arguments(
             "smaller disparity of its two known neighbours (KITTI-devkit style: SGBM's holes, "
             "pixels a confidence or left-right check marked unknown)",
         )
+
+
+def _add_network_arguments(parser) -> None:
+    parser.add_argument(
+        "--checkpoint",
+        metavar="FILE",
+        help=".safetensors model or training .pt checkpoint (default: the shipped weights)",
+    )
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    parser.add_argument(
+        "--bf16",
+        action="store_true",
+        help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
+        "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
+        "less accurate)",
+    )
+
+
+def _add_sgbm_arguments(parser) -> None:
+    from ghoststereo import classical
+    from ghoststereo._cli_util import non_negative_int, positive_int
+
+    parser.add_argument("--sgbm-block", type=positive_int, metavar="N", help="SGBM block size, odd (default 5)")
+    parser.add_argument(
+        "--sgbm-mode",
+        choices=classical.SGBM_MODES,
+        help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
+        "(8 directions, full-image memory)",
+    )
+    parser.add_argument(
+        "--sgbm-p1",
+        type=non_negative_int,
+        metavar="P1",
+        help="SGBM penalty for a disparity change of 1 px between neighbours (default 8 * channels * block^2)",
+    )
+    parser.add_argument(
+        "--sgbm-p2",
+        type=non_negative_int,
+        metavar="P2",
+        help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)",
+    )
 
 
 def method_spec_from_args(args, method: Optional[str] = None, search_dest: str = "max_disp") -> MethodSpec:

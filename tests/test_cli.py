@@ -454,15 +454,26 @@ def test_failure_while_writing_leaves_no_partial_files(tmp_path, capsys, monkeyp
     assert (out / "scene_left.npy").read_bytes() == b"old"
 
 
-def test_train_and_evaluate_dispatch_their_argv(monkeypatch):
+def test_commands_are_registered_modules_with_add_arguments_and_run(monkeypatch):
+    # cli only registers: a command is its module's flags and its run's exit code
     seen = {}
-    for name in ("train", "evaluate"):
-        mod = types.ModuleType(f"ghoststereo.{name}")
-        mod.main = lambda argv, name=name: seen.setdefault(name, argv) and 3
-        monkeypatch.setitem(sys.modules, f"ghoststereo.{name}", mod)
-    assert cli.main(["train", "--epochs", "2", "--help"]) == 3
-    assert cli.main(["evaluate", "kitti15", "--root", "x"]) == 3
-    assert seen == {"train": ["--epochs", "2", "--help"], "evaluate": ["kitti15", "--root", "x"]}
+    for name, module, _ in cli.COMMANDS:
+        if name not in ("train", "evaluate"):
+            continue
+        mod = types.ModuleType(module)
+        mod.add_arguments = lambda p: p.add_argument("--epochs", type=int) and p.add_argument("--root")
+        mod.run = lambda args, name=name: seen.setdefault(name, (args.command, args.epochs, args.root)) and 3
+        monkeypatch.setitem(sys.modules, module, mod)
+    assert cli.main(["train", "--epochs", "2"]) == 3
+    assert cli.main(["evaluate", "--root", "x"]) == 3
+    assert seen == {"train": ("train", 2, None), "evaluate": ("evaluate", None, "x")}
+    assert [c[0] for c in cli.COMMANDS] == ["predict", "demo", "bench", "export", "adapt", "train", "evaluate"]
+    import importlib
+
+    for name, module, _ in cli.COMMANDS:
+        if name not in ("train", "evaluate"):
+            mod = importlib.import_module(module)
+            assert callable(mod.add_arguments) and callable(mod.run), module
 
 
 def test_python_dash_m_entry_point():

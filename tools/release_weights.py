@@ -311,34 +311,10 @@ def _check_same_validation(label: str, theirs: Dict[str, Any], cfg) -> None:
             )
 
 
-def compare(
-    run_dir: str | os.PathLike,
-    checkpoints: Sequence[str] = ("best.pt", "last.pt"),
-    shipped: bool = False,
-    val_length: int = 64,
-    out: str | os.PathLike | None = None,
-) -> Dict[str, Any]:
-    """Score candidates on ``val_length`` fresh scenes of the run's synthetic validation seed.
+def _candidate_files(run_dir: Path, checkpoints: Sequence[str], shipped: bool) -> tuple:
+    """``(paths, labels)`` of the candidates, each checked to exist and named once."""
+    from ghoststereo.models import pretrained
 
-    The scenes are indices ``[n, n + val_length)`` of the run's validation sequence, where ``n`` is
-    the number the run validated on: ``best.pt`` was chosen on those ``n``, so scoring them again
-    would favour it. ``checkpoints`` are files in RUN_DIR (or absolute paths): training ``.pt``
-    checkpoints or model files; ``shipped`` adds the package's shipped weights. Each candidate gets
-    its mean EPE and D1, and its paired per-scene EPE difference, with the standard error, to the
-    first candidate and to the best one. Writes ``out`` (default ``RUN_DIR/compare.json``).
-    """
-    import dataclasses
-
-    from ghoststereo.data.transforms import eval_transform
-    from ghoststereo.models import load_model, pretrained
-    from ghoststereo.train import build_val_set, load_checkpoint, val_protocol
-
-    run_dir = Path(run_dir)
-    if isinstance(val_length, bool) or int(val_length) != val_length or val_length < 2:
-        raise ValueError(f"val_length: expected an integer >= 2 (a standard error needs two scenes), got {val_length}")
-    out = Path(out) if out is not None else run_dir / "compare.json"
-    if not out.parent.is_dir():
-        raise FileNotFoundError(f"out: the folder {out.parent} does not exist")
     paths = [Path(c) if os.path.isabs(c) else run_dir / c for c in checkpoints]
     for p in paths:
         if not p.is_file():
@@ -357,17 +333,13 @@ def compare(
     labels += ["shipped"] if shipped else []
     if len(set(labels)) != len(labels):
         raise ValueError(f"checkpoints: each candidate must be named once, got {labels}")
-    cfg = _run_config(run_dir, paths)
-    if cfg.dataset != "synthetic" or cfg.val_dataset not in (None, "synthetic"):
-        raise ValueError(
-            f"run_dir: compare needs a run validated on synthetic scenes, this one trains on "
-            f"{cfg.dataset!r} and validates on {cfg.val_dataset!r}"
-        )
-    if "length" in cfg.val_options:
-        raise ValueError("val_length: the run's val_options set 'length', which would override it")
-    seen = cfg.val_length if cfg.val_limit is None else min(cfg.val_limit, cfg.val_length)
-    val_set = build_val_set(dataclasses.replace(cfg, val_length=seen + int(val_length), val_limit=None))
-    protocol = val_protocol(cfg)
+    return paths, labels
+
+
+def _load_candidates(labels: Sequence[str], paths: Sequence[Path], shipped: bool, cfg) -> List[Dict[str, Any]]:
+    """Each candidate's label, file, sha256, step and network, from one private copy of its file."""
+    from ghoststereo.models import load_model, pretrained
+    from ghoststereo.train import load_checkpoint
 
     candidates = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -399,15 +371,22 @@ def compare(
             raise ValueError(
                 f"checkpoints: {c['label']} has max_disp {c['model'].config.max_disp}, the run {cfg.max_disp}"
             )
+    return candidates
+
+
+def _score_candidates(candidates, val_set, seen: int, protocol, bf16: bool) -> List[Dict[str, Any]]:
+    """Per-scene EPE and D1 of every candidate on scenes ``seen..``, and its mean EPE on visible pixels."""
+    from ghoststereo.data.transforms import eval_transform
+
     # visible pixels only, as a second view: about half the all-pixel EPE is occluded or out-of-view pixels
     scorers = [(Scorer(protocol), Scorer(protocol.with_(pixels="noc"))) for _ in candidates]
-    if cfg.bf16:
+    if bf16:
         from ghoststereo.cpu import warn_if_no_native_bf16
 
         warn_if_no_native_bf16("compare", advice="the run's config asks for bf16, so this comparison will be slow")
     transform = eval_transform()
     scenes = ((str(i), transform(val_set[i])) for i in range(seen, len(val_set)))
-    methods = [(network_predict(c["model"].eval(), bf16=cfg.bf16), pair) for c, pair in zip(candidates, scorers)]
+    methods = [(network_predict(c["model"].eval(), bf16=bf16), pair) for c, pair in zip(candidates, scorers)]
     with torch.inference_mode():
         score_items(scenes, methods)  # each scene rendered once, scored by every candidate
     rows = []
@@ -419,6 +398,50 @@ def compare(
         c["epe"] = float(np.mean(c["epe_per_scene"]))
         c["d1"] = float(np.mean(c["d1_per_scene"]))
         rows.append(c)
+    return rows
+
+
+def compare(
+    run_dir: str | os.PathLike,
+    checkpoints: Sequence[str] = ("best.pt", "last.pt"),
+    shipped: bool = False,
+    val_length: int = 64,
+    out: str | os.PathLike | None = None,
+) -> Dict[str, Any]:
+    """Score candidates on ``val_length`` fresh scenes of the run's synthetic validation seed.
+
+    The scenes are indices ``[n, n + val_length)`` of the run's validation sequence, where ``n`` is
+    the number the run validated on: ``best.pt`` was chosen on those ``n``, so scoring them again
+    would favour it. ``checkpoints`` are files in RUN_DIR (or absolute paths): training ``.pt``
+    checkpoints or model files; ``shipped`` adds the package's shipped weights. Each candidate gets
+    its mean EPE and D1, and its paired per-scene EPE difference, with the standard error, to the
+    first candidate and to the best one. Writes ``out`` (default ``RUN_DIR/compare.json``).
+    """
+    import dataclasses
+
+    from ghoststereo.train import build_val_set, val_protocol
+
+    run_dir = Path(run_dir)
+    if isinstance(val_length, bool) or int(val_length) != val_length or val_length < 2:
+        raise ValueError(f"val_length: expected an integer >= 2 (a standard error needs two scenes), got {val_length}")
+    out = Path(out) if out is not None else run_dir / "compare.json"
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"out: the folder {out.parent} does not exist")
+    paths, labels = _candidate_files(run_dir, checkpoints, shipped)
+    cfg = _run_config(run_dir, paths)
+    if cfg.dataset != "synthetic" or cfg.val_dataset not in (None, "synthetic"):
+        raise ValueError(
+            f"run_dir: compare needs a run validated on synthetic scenes, this one trains on "
+            f"{cfg.dataset!r} and validates on {cfg.val_dataset!r}"
+        )
+    if "length" in cfg.val_options:
+        raise ValueError("val_length: the run's val_options set 'length', which would override it")
+    seen = cfg.val_length if cfg.val_limit is None else min(cfg.val_limit, cfg.val_length)
+    val_set = build_val_set(dataclasses.replace(cfg, val_length=seen + int(val_length), val_limit=None))
+    protocol = val_protocol(cfg)
+
+    candidates = _load_candidates(labels, paths, shipped, cfg)
+    rows = _score_candidates(candidates, val_set, seen, protocol, cfg.bf16)
     best = min(rows, key=lambda r: r["epe"])
     for c in rows:
         for ref, key in ((rows[0], "first"), (best, "best")):
@@ -565,6 +588,108 @@ def _initialisation(
     return out
 
 
+def _training_entry(launches, cfg, cfg_dict, ckpt, step: int, world: int, initialised_from, mtime: float, run_dir):
+    """The provenance's ``training``: commands, configs, steps, images seen and wall time."""
+    config_files = {}
+    for rec in launches:
+        p = _launch_config_path(rec)
+        if p is not None and p.is_file():
+            argv = shlex.split(rec.get("command", ""))
+            config_files[argv[argv.index("--config") + 1]] = json.loads(p.read_text())
+    return {
+        "commands": [
+            {
+                k: rec.get(k)
+                for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit", "git_dirty", "torch")
+            }
+            for rec in launches
+        ],
+        "config_files_at_export": config_files,
+        "resolved_config": cfg_dict,
+        "steps": step,
+        "steps_including_initialisation": step + (initialised_from or {}).get("steps_total", 0),
+        "initialised_from": initialised_from,
+        "epoch": ckpt.get("epoch"),
+        "world_size": world,
+        "images_seen": step * cfg.batch_size * world,
+        "crop": cfg.crop,
+        "wall_time_s": _wall_time(launches, run_dir, mtime),
+        "wall_time_note": "from each launch to its log's last write, the last cut at the checkpoint's write; "
+        "includes periodic validation and checkpointing; machine shared with other work",
+        "checkpoint_written_utc": datetime.datetime.fromtimestamp(mtime, datetime.timezone.utc).isoformat(
+            timespec="seconds"
+        ),
+    }
+
+
+def _data_entry(launches, cfg, cfg_dict) -> Dict[str, Any]:
+    """The provenance's ``data``: the generator's source and the training and validation scenes."""
+    import ghoststereo
+    from ghoststereo.train import build_train_set, build_val_set, val_set_id
+
+    train_set = build_train_set(cfg) if cfg.dataset == "synthetic" else None
+    val_set = build_val_set(cfg)
+    synthetic_py = Path(ghoststereo.__file__).resolve().parent / "data" / "synthetic.py"
+    return {
+        "generator": "ghoststereo.data.synthetic.SyntheticStereo",
+        "generator_source_sha256": _sha256(synthetic_py),
+        "generator_last_commit": _git("log", "-1", "--format=%H", "--", "ghoststereo/data/synthetic.py"),
+        "train": None
+        if train_set is None
+        else {
+            "seed": train_set.seed,
+            "length": len(train_set),
+            "size": list(train_set.size),
+            "max_disp": train_set.max_disp,
+            "options": cfg.dataset_options,
+            "augmentation_seed": f"SeedSequence([{cfg.seed}, epoch, index])",
+        },
+        "validation": None
+        if val_set is None
+        else {
+            "seed": getattr(val_set, "seed", None),
+            "length": len(val_set),
+            "size": list(getattr(val_set, "size", [])),
+            "limit": cfg.val_limit,
+            "options": cfg.val_options,
+            "val_set": val_set_id(cfg_dict),
+            "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels",
+        },
+        # each launch's validation set, by the id its log entries carry (entries written before
+        # the id existed have none: they follow the launches' order)
+        "validation_set_by_launch": [_launch_val_set(rec) for rec in launches],
+        "test_set_note": "the Motorcycle pair is never trained on nor used to choose hyper-parameters or checkpoints",
+    }
+
+
+def _write_weights(model, out_dir: Path, source: str, step: int) -> tuple:
+    """Save the float16 weights; ``(path, the network loaded back from them, the provenance's entry)``."""
+    from ghoststereo.models import pretrained
+
+    weights_path = out_dir / pretrained.SHIPPED_WEIGHTS.name
+    pretrained.save_pretrained(
+        model,
+        weights_path,
+        extra_metadata={
+            "source_checkpoint": source,
+            "step": str(step),
+            "provenance": pretrained.SHIPPED_PROVENANCE.name,
+        },
+    )
+    shipped = pretrained.load_pretrained(weights_path)
+    entry = {
+        "file": weights_path.name,
+        "sha256": _sha256(weights_path),
+        "bytes": weights_path.stat().st_size,
+        "parameter_dtype_on_disk": "float16",
+        "buffers_dtype_on_disk": "float32",
+        "dtype_after_load": "float32",
+        "parameters": sum(p.numel() for p in shipped.parameters()),
+        "model_config": shipped.config.to_dict(),
+    }
+    return weights_path, shipped, entry
+
+
 def export(
     run_dir: str | os.PathLike,
     checkpoint: str = "best.pt",
@@ -578,7 +703,7 @@ def export(
     """
     import ghoststereo
     from ghoststereo.models import load_model, pretrained
-    from ghoststereo.train import TrainConfig, build_train_set, build_val_set, load_checkpoint, val_set_id
+    from ghoststereo.train import TrainConfig, load_checkpoint
 
     run_dir = Path(run_dir)
     ckpt_path = Path(checkpoint) if os.path.isabs(checkpoint) else run_dir / checkpoint
@@ -608,43 +733,12 @@ def export(
         Path(launches[0].get("cwd") or _REPO) if launches else _REPO,
         loaded_sha256=ckpt.get("init_weights_sha256"),
     )
-    weights_path = out_dir / pretrained.SHIPPED_WEIGHTS.name
-    pretrained.save_pretrained(
-        model,
-        weights_path,
-        extra_metadata={
-            "source_checkpoint": ckpt_path.name,
-            "step": str(step),
-            "provenance": pretrained.SHIPPED_PROVENANCE.name,
-        },
-    )
-    shipped = pretrained.load_pretrained(weights_path)
-
-    config_files = {}
-    for rec in launches:
-        p = _launch_config_path(rec)
-        if p is not None and p.is_file():
-            argv = shlex.split(rec.get("command", ""))
-            config_files[argv[argv.index("--config") + 1]] = json.loads(p.read_text())
+    weights_path, shipped, weights_entry = _write_weights(model, out_dir, ckpt_path.name, step)
     curve = _read_jsonl(run_dir / "log.jsonl") or list(ckpt.get("history", []))
-    train_set = build_train_set(cfg) if cfg.dataset == "synthetic" else None
-    val_set = build_val_set(cfg)
-    synthetic_py = Path(ghoststereo.__file__).resolve().parent / "data" / "synthetic.py"
-    params = sum(p.numel() for p in shipped.parameters())
-
     prov: Dict[str, Any] = {
         "format": "ghoststereo-provenance-1",
         "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "weights": {
-            "file": weights_path.name,
-            "sha256": _sha256(weights_path),
-            "bytes": weights_path.stat().st_size,
-            "parameter_dtype_on_disk": "float16",
-            "buffers_dtype_on_disk": "float32",
-            "dtype_after_load": "float32",
-            "parameters": params,
-            "model_config": shipped.config.to_dict(),
-        },
+        "weights": weights_entry,
         "source": {
             "run_dir": str(run_dir),
             "checkpoint": ckpt_path.name,
@@ -653,60 +747,8 @@ def export(
             "best_val_epe_px": ckpt.get("best_val_epe"),
             "best_step": ckpt.get("best_step"),
         },
-        "training": {
-            "commands": [
-                {
-                    k: rec.get(k)
-                    for k in ("command", "started_utc", "cwd", "launcher", "resume", "git_commit", "git_dirty", "torch")
-                }
-                for rec in launches
-            ],
-            "config_files_at_export": config_files,
-            "resolved_config": cfg_dict,
-            "steps": step,
-            "steps_including_initialisation": step + (initialised_from or {}).get("steps_total", 0),
-            "initialised_from": initialised_from,
-            "epoch": ckpt.get("epoch"),
-            "world_size": world,
-            "images_seen": step * cfg.batch_size * world,
-            "crop": cfg.crop,
-            "wall_time_s": _wall_time(launches, run_dir, mtime),
-            "wall_time_note": "from each launch to its log's last write, the last cut at the checkpoint's write; "
-            "includes periodic validation and checkpointing; machine shared with other work",
-            "checkpoint_written_utc": datetime.datetime.fromtimestamp(mtime, datetime.timezone.utc).isoformat(
-                timespec="seconds"
-            ),
-        },
-        "data": {
-            "generator": "ghoststereo.data.synthetic.SyntheticStereo",
-            "generator_source_sha256": _sha256(synthetic_py),
-            "generator_last_commit": _git("log", "-1", "--format=%H", "--", "ghoststereo/data/synthetic.py"),
-            "train": None
-            if train_set is None
-            else {
-                "seed": train_set.seed,
-                "length": len(train_set),
-                "size": list(train_set.size),
-                "max_disp": train_set.max_disp,
-                "options": cfg.dataset_options,
-                "augmentation_seed": f"SeedSequence([{cfg.seed}, epoch, index])",
-            },
-            "validation": None
-            if val_set is None
-            else {
-                "seed": getattr(val_set, "seed", None),
-                "length": len(val_set),
-                "size": list(getattr(val_set, "size", [])),
-                "limit": cfg.val_limit,
-                "options": cfg.val_options,
-                "val_set": val_set_id(cfg_dict),
-                "metric": "per-image mean EPE over 0 < gt < max_disp, all pixels",
-            },
-            # each launch's validation set, by the id its log entries carry (entries written before
-            # the id existed have none: they follow the launches' order)
-            "validation_set_by_launch": [_launch_val_set(rec) for rec in launches],
-            "test_set_note": "the Motorcycle pair is never trained on nor used to choose hyper-parameters or checkpoints",
-        },
+        "training": _training_entry(launches, cfg, cfg_dict, ckpt, step, world, initialised_from, mtime, run_dir),
+        "data": _data_entry(launches, cfg, cfg_dict),
         "software": {
             "ghoststereo": ghoststereo.__version__,
             "git_commit_at_export": _git("rev-parse", "HEAD"),
@@ -725,11 +767,14 @@ def export(
     if evaluate:
         prov["motorcycle"] = motorcycle_scores(shipped)
         prov["motorcycle"]["evaluated_file"] = weights_path.name
-    prov_path = out_dir / pretrained.SHIPPED_PROVENANCE.name
-    tmp = prov_path.with_name(prov_path.name + ".tmp")
-    tmp.write_text(json.dumps(prov, indent=2, allow_nan=True) + "\n")
-    os.replace(tmp, prov_path)
+    _write_json_atomically(out_dir / pretrained.SHIPPED_PROVENANCE.name, prov)
     return prov
+
+
+def _write_json_atomically(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, allow_nan=True) + "\n")
+    os.replace(tmp, path)
 
 
 # --------------------------------------------------------------------------- launch
@@ -778,7 +823,7 @@ def launch(
 # --------------------------------------------------------------------------- command line
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python tools/release_weights.py",
         description="Ship the weights of a synthetic pre-training run, with provenance.",
@@ -824,39 +869,27 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         "--config", default="pretrain_synthetic", help="a config file or packaged name (default: pretrain_synthetic)"
     )
     l.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
-    args, extra = p.parse_known_args(argv)
-    try:
-        if args.cmd == "launch":
-            pid = launch(args.run_dir, args.config, args.resume, extra)
-            print(f"started pid {pid}; log and checkpoints in {args.run_dir}")
-            return 0
-        if extra:
-            p.error(f"unrecognized arguments: {' '.join(extra)}")
-        if args.threads:
-            torch.set_num_threads(args.threads)
-        if args.cmd == "compare":
-            res = compare(args.run_dir, args.checkpoints, args.shipped, args.val_length, args.out)
-            v = res["validation"]
-            print(
-                f"{v['scenes']} fresh synthetic validation scenes (seed {v['seed']}, scenes {v['first_scene']}.."
-                f"{v['first_scene'] + v['scenes'] - 1}, {v['size'][0]} x {v['size'][1]}); paired EPE differences"
-            )
-            for r in res["candidates"]:
-                step = "?" if r["step"] is None else r["step"]
-                print(
-                    f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
-                    f"(visible {r['epe_noc']:6.3f} px)  "
-                    f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
-                    f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px"
-                )
-            print(f"lowest mean EPE: {res['best']}")
-            return 0
-        prov = export(
-            args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate, comparison=args.comparison
+    return p
+
+
+def _print_comparison(res: Dict[str, Any]) -> None:
+    v = res["validation"]
+    print(
+        f"{v['scenes']} fresh synthetic validation scenes (seed {v['seed']}, scenes {v['first_scene']}.."
+        f"{v['first_scene'] + v['scenes'] - 1}, {v['size'][0]} x {v['size'][1]}); paired EPE differences"
+    )
+    for r in res["candidates"]:
+        step = "?" if r["step"] is None else r["step"]
+        print(
+            f"  {r['label']:<20} step {step:>6}  EPE {r['epe']:6.3f} px  D1 {r['d1']:6.2f} %  "
+            f"(visible {r['epe_noc']:6.3f} px)  "
+            f"vs first {r['epe_minus_first']:+.3f} +- {r['epe_minus_first_stderr']:.3f} px  "
+            f"vs best {r['epe_minus_best']:+.3f} +- {r['epe_minus_best_stderr']:.3f} px"
         )
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"release_weights: error: {exc}", file=sys.stderr)
-        return 2
+    print(f"lowest mean EPE: {res['best']}")
+
+
+def _print_export(prov: Dict[str, Any]) -> None:
     print(
         f"wrote {prov['weights']['file']} ({prov['weights']['bytes'] / 1e6:.1f} MB) from {prov['source']['checkpoint']} "
         f"at step {prov['training']['steps']}; selected by: {prov['source']['selected_by']}"
@@ -870,6 +903,31 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 f"  {key:<28} EPE {r['epe_px']:7.2f} px  bad-1.0 {r['bad1.0_percent']:6.2f} %  "
                 f"bad-2.0 {r['bad2.0_percent']:6.2f} %  coverage {r['coverage_percent']:5.1f} %"
             )
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = _parser()
+    args, extra = p.parse_known_args(argv)
+    try:
+        if args.cmd == "launch":
+            pid = launch(args.run_dir, args.config, args.resume, extra)
+            print(f"started pid {pid}; log and checkpoints in {args.run_dir}")
+            return 0
+        if extra:
+            p.error(f"unrecognized arguments: {' '.join(extra)}")
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        if args.cmd == "compare":
+            res = compare(args.run_dir, args.checkpoints, args.shipped, args.val_length, args.out)
+            _print_comparison(res)
+            return 0
+        prov = export(
+            args.run_dir, args.checkpoint, args.out_dir, evaluate=not args.no_evaluate, comparison=args.comparison
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"release_weights: error: {exc}", file=sys.stderr)
+        return 2
+    _print_export(prov)
     return 0
 
 

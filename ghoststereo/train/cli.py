@@ -41,6 +41,7 @@ def _scalar_type(annotation) -> Any:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """``--config``, ``--print-config`` and one flag per ``TrainConfig`` field (defaults suppressed, so
     that a flag left out keeps the file's value)."""
+    p.description = DESCRIPTION
     p.add_argument(
         "--config",
         help="JSON file with TrainConfig fields, or a packaged config name: " + ", ".join(packaged_configs()),
@@ -72,6 +73,7 @@ def _config(args: argparse.Namespace) -> TrainConfig:
     """File values first, then flags on top; KEY=VALUE dict flags merge into the file's dict."""
     values = dict(vars(args))
     values.pop("print_config", None)
+    values.pop("command", None)  # the subcommand's name, when the ghoststereo parser read the flags
     path = values.pop("config", None)
     merged = read_config(path) if path else {}
     for key, value in values.items():
