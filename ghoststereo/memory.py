@@ -17,7 +17,7 @@ import os
 import re
 import sys
 from dataclasses import dataclass, field
-from typing import Dict, Iterable, Optional
+from typing import Dict, Iterable, Optional, Sequence, Tuple
 
 __all__ = [
     "MemoryBudgetError",
@@ -209,12 +209,14 @@ def check_pairs(
     lr_check: bool = False,
     ply: bool = False,
     limit: Optional[int] = None,
+    sizes: Optional[Sequence[Tuple[int, int]]] = None,
 ) -> Estimate:
-    """Check the largest of ``pairs`` (sizes from the left images' headers, nothing decoded) against the
-    budget; returns its estimate."""
+    """Check the largest of ``pairs`` (sizes from the left images' headers, nothing decoded; or
+    ``sizes``, their (w, h) as the caller read them) against the budget; returns its estimate."""
     from ghoststereo.data import io
 
-    biggest = max((io.image_size(left) for left, _ in pairs), key=lambda wh: wh[0] * wh[1])
+    sizes = sizes if sizes is not None else [io.image_size(left) for left, _ in pairs]
+    biggest = max(sizes, key=lambda wh: wh[0] * wh[1])
     formats = list(formats) + (["ply"] if ply else [])
     est = estimate_pair(biggest[1], biggest[0], formats, method, max_disp, scale, lr_check)
     check_budget(est, limit)

@@ -588,12 +588,10 @@ def _scaled_size_error(h: int, w: int, scale: float) -> Optional[str]:
     )
 
 
-def check_scale(pairs: Sequence[Tuple[Path, Path]], scale: float) -> None:
-    """Refuse, from the headers, a ``--scale`` that would shrink a pair below the network's minimum input."""
-    from ghoststereo.data import io
-
-    for left, _ in pairs if scale != 1 else ():
-        w, h = io.image_size(left)
+def check_scale(sizes: Sequence[Tuple[int, int]], scale: float) -> None:
+    """Refuse a ``--scale`` that would shrink a pair (``sizes``: (w, h) from ``precheck_pairs``) below the
+    network's minimum input."""
+    for w, h in sizes if scale != 1 else ():
         msg = _scaled_size_error(h, w, scale)
         if msg:
             raise ValueError(msg)
@@ -1088,10 +1086,12 @@ def remove_orphan_temps(folder: Path, log: Callable[[str], None]) -> List[Path]:
     return removed
 
 
-def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
-    """Catch unreadable files and size mismatches from the headers before any output is written."""
+def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> List[Tuple[int, int]]:
+    """Catch unreadable files and size mismatches from the headers before any output is written;
+    returns each pair's (w, h), so that later checks need not read the headers again."""
     from ghoststereo.data import io
 
+    checked = []
     for lp, rp in pairs:
         sizes = []
         for what, p in (("left", lp), ("right", rp)):
@@ -1106,6 +1106,8 @@ def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
                 f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
                 f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes"
             )
+        checked.append(sizes[0])
+    return checked
 
 
 def check_outputs(

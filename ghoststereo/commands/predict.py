@@ -207,18 +207,18 @@ def run(args: argparse.Namespace) -> int:
     spec = check_usage(args)
     pairs = predict.discover_pairs(args.left, args.right, args.list)
     calib = _calibration(args)
-    predict.precheck_pairs(pairs)
-    predict.check_scale(pairs, args.scale)
+    sizes = predict.precheck_pairs(pairs)
+    predict.check_scale(sizes, args.scale)
     # before any weights load, at the range asked for; again below if the checkpoint's is wider
     assumed = args.max_disp or predict.DEFAULT_MAX_DISP
     budget = (args.format, args.method, assumed, args.scale, args.lr_check is not None, args.ply, args.max_memory)
-    memory.check_pairs(pairs, *budget)
+    memory.check_pairs(pairs, *budget, sizes=sizes)
     set_threads(args.threads)
     method = predict.build_method(
         spec, lr_check=args.lr_check, scale=args.scale, adapt=args.adapt, progress=not args.no_progress
     )
     if method.max_disp is not None and int(method.max_disp) > assumed:  # a checkpoint with a wider range
-        memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:])
+        memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:], sizes=sizes)
     predict.run(
         pairs,
         Path(args.output),
