@@ -28,7 +28,11 @@ EXIT_USAGE = 2
 
 # (name, module, help): each module exposes add_arguments(parser) and run(args) -> int.
 COMMANDS = (
-    ("predict", "ghoststereo.commands.predict", "disparity for one pair, two folders, two glob patterns or a list file"),
+    (
+        "predict",
+        "ghoststereo.commands.predict",
+        "disparity for one pair, two folders, two glob patterns or a list file",
+    ),
     (
         "demo",
         "ghoststereo.commands.demo",

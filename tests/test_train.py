@@ -401,9 +401,9 @@ class _ConstantDisparity(torch.nn.Module):
 
 def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypatch):
     from ghoststereo import metrics
-    from ghoststereo.train import distributed, val_protocol, validate
     from ghoststereo.data.datasets import build_dataset
     from ghoststereo.data.transforms import eval_transform
+    from ghoststereo.train import distributed, val_protocol, validate
 
     cfg = TrainConfig.from_dict({**TINY, "max_disp": 48})
     items = list(build_dataset("synthetic", length=3, size=(32, 64), max_disp=48, seed=5))
@@ -442,7 +442,9 @@ def test_validation_scores_with_the_metrics_protocol_and_shards_add_up(monkeypat
     for rank in (0, 1):
         monkeypatch.setattr(distributed, "all_sum", record(rank))
         run(distributed.Dist(rank=rank, world=2))
-    monkeypatch.setattr(distributed, "all_sum", lambda values, dist, device: [a + b for a, b in zip(local[0], local[1])])
+    monkeypatch.setattr(
+        distributed, "all_sum", lambda values, dist, device: [a + b for a, b in zip(local[0], local[1])]
+    )
     sharded = run(distributed.Dist(rank=0, world=2))
     assert sharded["images"] == 3 and sharded["epe"] == pytest.approx(res["epe"], rel=1e-12)
     assert sharded["d1"] == pytest.approx(res["d1"], rel=1e-12)
@@ -491,3 +493,33 @@ def test_init_weights_of_another_network_is_one_error_naming_the_tensor(tmp_path
     with pytest.raises(CheckpointError, match=r"does not match this run's network: .* of another shape") as e:
         load_init_weights(GhostStereo(GhostStereoConfig(max_disp=64)), str(other))
     assert "\n" not in str(e.value)
+
+
+def test_trainer_steps_validates_saves_and_resumes_by_hand(tmp_path):
+    import dataclasses
+
+    from torch.utils.data import default_collate
+
+    from ghoststereo.train import Trainer, state_sha256
+
+    cfg = TrainConfig.from_dict(
+        {**TINY, "max_steps": 2, "val_length": 2, "export_best": False, "checkpoint_dir": str(tmp_path / "a")}
+    )
+    t = Trainer(cfg)
+    assert (t.step, t.epoch, t.in_epoch, t.total_steps, t.history) == (0, 0, 0, 2, [])
+    batch = default_collate([t.train_set[(0, i)] for i in range(cfg.batch_size)])
+    loss, epe = t.train_step(batch)
+    assert t.step == 1 and t.in_epoch == 1 and t.losses == [loss] and t.train_epe == [epe]
+    assert math.isfinite(loss) and epe > 0
+    res = t.validate()
+    assert res["step"] == 1 and res["images"] == 2 and t.history == [res]
+    assert (t.best_step, t.best_epe) == (1, res["epe"]) and (tmp_path / "a" / "best.pt").is_file()
+    path = t.save("mine.pt")
+    ck = load_checkpoint(path)
+    assert (ck["step"], ck["step_in_epoch"], ck["best_step"], ck["history"]) == (1, 1, 1, [res])
+    # a Trainer built on that checkpoint holds the same state and runs the rest of the schedule
+    u = Trainer(dataclasses.replace(cfg, resume=path, checkpoint_dir=str(tmp_path / "b")))
+    assert (u.step, u.in_epoch, u.best_step, u.history) == (1, 1, 1, [res])
+    assert state_sha256(u.model) == state_sha256(t.model)
+    summary = u.run()
+    assert summary["steps"] == 2 and len(summary["losses"]) == 1 and summary["val"][0] == res
