@@ -78,7 +78,9 @@ def score(pred: np.ndarray, gt: np.ndarray) -> Dict[str, float]:
     """EPE and bad-2.0 (%) over finite ground truth; predictions that are not finite count as errors."""
     from ghoststereo.scoring import pair_scores
 
-    return pair_scores(pred, gt, np.isfinite(gt), names=("bad2.0", "epe"))
+    scores = pair_scores(pred, gt, np.isfinite(gt), names=("bad2.0", "epe"))
+    keys = ("bad2.0_percent", "epe_px", "epe_estimated_px", "bad2.0_estimated_percent", "coverage_percent")
+    return {k: scores[k] for k in keys}  # scores.json keeps this key order
 
 
 def _timed(fn):

@@ -62,12 +62,10 @@ def _scores(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> Dict[str, fl
 
 
 def untrained_network(max_disp: int = 192, seed: int = 0):
-    """The seeded random-init network (what predict/demo run without weights), RNG of the caller untouched."""
-    from ghoststereo.models import GhostStereo, GhostStereoConfig
+    """The seeded random-init network (``models.loading.untrained_model``), RNG of the caller untouched."""
+    from ghoststereo.models.loading import untrained_model
 
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return GhostStereo(GhostStereoConfig(max_disp=max_disp)).eval()
+    return untrained_model(max_disp, seed=seed)
 
 
 def motorcycle_scores(model, untrained: bool = True) -> Dict[str, Any]:
