@@ -2,6 +2,6 @@
 
 Each command module (here, and ``ghoststereo.evaluate``, ``ghoststereo.train.cli``,
 ``ghoststereo.adapt_cli``) exposes ``add_arguments(parser)`` and ``run(args) -> int``;
-``ghoststereo.cli`` registers them. Adding the flags must not import torch: usage errors are
-reported before it loads.
+``ghoststereo.cli`` registers them. Only ``train``'s flags import torch (they come from
+``TrainConfig``): the others' usage errors are reported before it loads.
 """
