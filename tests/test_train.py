@@ -495,6 +495,7 @@ def test_init_weights_of_another_network_is_one_error_naming_the_tensor(tmp_path
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_trainer_steps_validates_saves_and_resumes_by_hand(tmp_path):
     import dataclasses
 
