@@ -588,12 +588,10 @@ def _scaled_size_error(h: int, w: int, scale: float) -> Optional[str]:
     )
 
 
-def check_scale(pairs: Sequence[Tuple[Path, Path]], scale: float) -> None:
-    """Refuse, from the headers, a ``--scale`` that would shrink a pair below the network's minimum input."""
-    from ghoststereo.data import io
-
-    for left, _ in pairs if scale != 1 else ():
-        w, h = io.image_size(left)
+def check_scale(sizes: Sequence[Tuple[int, int]], scale: float) -> None:
+    """Refuse a ``--scale`` that would shrink a pair (``sizes``: (w, h) from ``precheck_pairs``) below the
+    network's minimum input."""
+    for w, h in sizes if scale != 1 else ():
         msg = _scaled_size_error(h, w, scale)
         if msg:
             raise ValueError(msg)
@@ -763,8 +761,7 @@ def add_method_arguments(
     """Add the flags a ``MethodSpec`` is read from (``method_spec_from_args``) to an argparse parser:
     ``--method``, ``--checkpoint --device --bf16 [--min-confidence]``, the search range,
     ``--sgbm-block --sgbm-mode --sgbm-p1 --sgbm-p2`` and ``--fill-holes``."""
-    from ghoststereo import classical
-    from ghoststereo._cli_util import non_negative_int, positive_int, unit_interval
+    from ghoststereo._cli_util import positive_int, unit_interval
 
     if choose:
         parser.add_argument(
@@ -774,19 +771,7 @@ def add_method_arguments(
             help="the network (default) or OpenCV StereoSGBM, the classical baseline",
         )
     if network:
-        parser.add_argument(
-            "--checkpoint",
-            metavar="FILE",
-            help=".safetensors model or training .pt checkpoint (default: the shipped weights)",
-        )
-        parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
-        parser.add_argument(
-            "--bf16",
-            action="store_true",
-            help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
-            "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
-            "less accurate)",
-        )
+        _add_network_arguments(parser)
     if search_flag:
         parser.add_argument(
             search_flag,
@@ -808,25 +793,7 @@ def add_method_arguments(
             "and coverage per C",
         )
     if sgbm:
-        parser.add_argument("--sgbm-block", type=positive_int, metavar="N", help="SGBM block size, odd (default 5)")
-        parser.add_argument(
-            "--sgbm-mode",
-            choices=classical.SGBM_MODES,
-            help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
-            "(8 directions, full-image memory)",
-        )
-        parser.add_argument(
-            "--sgbm-p1",
-            type=non_negative_int,
-            metavar="P1",
-            help="SGBM penalty for a disparity change of 1 px between neighbours (default 8 * channels * block^2)",
-        )
-        parser.add_argument(
-            "--sgbm-p2",
-            type=non_negative_int,
-            metavar="P2",
-            help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)",
-        )
+        _add_sgbm_arguments(parser)
     if fill:
         parser.add_argument(
             "--fill-holes",
@@ -835,6 +802,47 @@ def add_method_arguments(
             "smaller disparity of its two known neighbours (KITTI-devkit style: SGBM's holes, "
             "pixels a confidence or left-right check marked unknown)",
         )
+
+
+def _add_network_arguments(parser) -> None:
+    parser.add_argument(
+        "--checkpoint",
+        metavar="FILE",
+        help=".safetensors model or training .pt checkpoint (default: the shipped weights)",
+    )
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    parser.add_argument(
+        "--bf16",
+        action="store_true",
+        help="run the network under bfloat16 autocast (about 1.5x faster on CPUs with AMX, slower "
+        "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
+        "less accurate)",
+    )
+
+
+def _add_sgbm_arguments(parser) -> None:
+    from ghoststereo import classical
+    from ghoststereo._cli_util import non_negative_int, positive_int
+
+    parser.add_argument("--sgbm-block", type=positive_int, metavar="N", help="SGBM block size, odd (default 5)")
+    parser.add_argument(
+        "--sgbm-mode",
+        choices=classical.SGBM_MODES,
+        help="SGBM mode: 3way (OpenCV's MODE_SGBM_3WAY, default), sgbm (5 directions) or hh "
+        "(8 directions, full-image memory)",
+    )
+    parser.add_argument(
+        "--sgbm-p1",
+        type=non_negative_int,
+        metavar="P1",
+        help="SGBM penalty for a disparity change of 1 px between neighbours (default 8 * channels * block^2)",
+    )
+    parser.add_argument(
+        "--sgbm-p2",
+        type=non_negative_int,
+        metavar="P2",
+        help="SGBM penalty for larger changes, more than P1 (default 32 * channels * block^2)",
+    )
 
 
 def method_spec_from_args(args, method: Optional[str] = None, search_dest: str = "max_disp") -> MethodSpec:
@@ -1078,10 +1086,12 @@ def remove_orphan_temps(folder: Path, log: Callable[[str], None]) -> List[Path]:
     return removed
 
 
-def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
-    """Catch unreadable files and size mismatches from the headers before any output is written."""
+def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> List[Tuple[int, int]]:
+    """Catch unreadable files and size mismatches from the headers before any output is written;
+    returns each pair's (w, h), so that later checks need not read the headers again."""
     from ghoststereo.data import io
 
+    checked = []
     for lp, rp in pairs:
         sizes = []
         for what, p in (("left", lp), ("right", rp)):
@@ -1096,6 +1106,8 @@ def precheck_pairs(pairs: Sequence[Tuple[Path, Path]]) -> None:
                 f"right: {rp} is {sizes[1][0]}x{sizes[1][1]} but left {lp} is "
                 f"{sizes[0][0]}x{sizes[0][1]}; a rectified pair needs equal sizes"
             )
+        checked.append(sizes[0])
+    return checked
 
 
 def check_outputs(
