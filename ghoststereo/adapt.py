@@ -55,6 +55,31 @@ __all__ = [
 ]
 
 
+def _check_integer(cfg, name: str, low: int) -> None:
+    v = getattr(cfg, name)
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
+        raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
+    setattr(cfg, name, int(v))
+
+
+def _check_real(cfg, name: str, low: float, high: float = math.inf, low_open: bool = False) -> None:
+    v = getattr(cfg, name)
+    ok = (
+        isinstance(v, numbers.Real)
+        and not isinstance(v, bool)
+        and math.isfinite(v)
+        and (v > low if low_open else v >= low)
+        and v <= high
+    )
+    if not ok:
+        raise ValueError(
+            f"{name}: expected a number {'>' if low_open else '>='} {low}"
+            + (f" and <= {high}" if high != math.inf else "")
+            + f", got {v!r}"
+        )
+    setattr(cfg, name, float(v))
+
+
 @dataclass
 class AdaptConfig:
     """Every choice of the adaptation; docs/ADAPT.md gives the measurement behind each default.
@@ -115,37 +140,11 @@ class AdaptConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        def integer(name, low):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < low:
-                raise ValueError(f"{name}: expected an integer >= {low}, got {v!r}")
-            setattr(self, name, int(v))
-
-        def real(name, low, high=math.inf, low_open=False):
-            v = getattr(self, name)
-            ok = (
-                isinstance(v, numbers.Real)
-                and not isinstance(v, bool)
-                and math.isfinite(v)
-                and (v > low if low_open else v >= low)
-                and v <= high
-            )
-            if not ok:
-                raise ValueError(
-                    f"{name}: expected a number {'>' if low_open else '>='} {low}"
-                    + (f" and <= {high}" if high != math.inf else "")
-                    + f", got {v!r}"
-                )
-            setattr(self, name, float(v))
-
-        integer("steps", 1)
-        integer("batch", 1)
-        integer("proxy_block", 1)
-        integer("proxy_uniqueness", 0)
-        integer("eval_every", 0)
-        integer("patience", 0)
-        integer("seed", 0)
-        real("lr", 0, low_open=True)
+        for name, low in (("steps", 1), ("batch", 1), ("proxy_block", 1), ("proxy_uniqueness", 0)):
+            _check_integer(self, name, low)
+        for name in ("eval_every", "patience", "seed"):
+            _check_integer(self, name, 0)
+        _check_real(self, "lr", 0, low_open=True)
         for name in (
             "photometric_weight",
             "smoothness_weight",
@@ -155,9 +154,9 @@ class AdaptConfig:
             "proxy_agree",
             "max_grad_norm",
         ):
-            real(name, 0)
-        real("ssim_alpha", 0, 1)
-        real("holdout_fraction", 0, 0.5)
+            _check_real(self, name, 0)
+        _check_real(self, "ssim_alpha", 0, 1)
+        _check_real(self, "holdout_fraction", 0, 0.5)
         if self.photometric_weight == 0 and self.proxy_weight == 0:
             raise ValueError(
                 "photometric_weight, proxy_weight: expected at least one above 0 (smoothness alone "
@@ -165,26 +164,37 @@ class AdaptConfig:
             )
         if self.proxy_block % 2 == 0:
             raise ValueError(f"proxy_block: expected an odd integer, got {self.proxy_block}")
-        if self.trainable != "all":
-            if isinstance(self.trainable, str) or not isinstance(self.trainable, (list, tuple)) or not self.trainable:
-                raise ValueError(
-                    f"trainable: expected 'all' or a non-empty list of parts from {PARTS}, got {self.trainable!r}"
-                )
-            bad = [p for p in self.trainable if p not in PARTS]
-            if bad:
-                raise ValueError(f"trainable: unknown part {bad[0]!r}, expected parts from {PARTS}")
-            self.trainable = tuple(self.trainable)
+        self._check_trainable()
         if not isinstance(self.freeze_bn_stats, bool):
             raise ValueError(f"freeze_bn_stats: expected a bool, got {self.freeze_bn_stats!r}")
-        if (
-            not isinstance(self.crop, (list, tuple))
-            or len(self.crop) != 2
-            or not all(
+        self._check_crop()
+        self._check_proxy()
+
+    def _check_trainable(self) -> None:
+        if self.trainable == "all":
+            return
+        if isinstance(self.trainable, str) or not isinstance(self.trainable, (list, tuple)) or not self.trainable:
+            raise ValueError(
+                f"trainable: expected 'all' or a non-empty list of parts from {PARTS}, got {self.trainable!r}"
+            )
+        bad = [p for p in self.trainable if p not in PARTS]
+        if bad:
+            raise ValueError(f"trainable: unknown part {bad[0]!r}, expected parts from {PARTS}")
+        self.trainable = tuple(self.trainable)
+
+    def _check_crop(self) -> None:
+        ok = (
+            isinstance(self.crop, (list, tuple))
+            and len(self.crop) == 2
+            and all(
                 isinstance(c, numbers.Integral) and not isinstance(c, bool) and c >= SIZE_MULTIPLE for c in self.crop
             )
-        ):
+        )
+        if not ok:
             raise ValueError(f"crop: expected (h, w), both integers >= {SIZE_MULTIPLE}, got {self.crop!r}")
         self.crop = (int(self.crop[0]), int(self.crop[1]))
+
+    def _check_proxy(self) -> None:
         if self.proxy not in ("sgbm", "none"):
             raise ValueError(f"proxy: expected 'sgbm' or 'none', got {self.proxy!r}")
         if self.proxy == "none" and self.photometric_weight == 0:
@@ -194,11 +204,11 @@ class AdaptConfig:
         if self.proxy_mode not in SGBM_MODES:
             raise ValueError(f"proxy_mode: expected one of {SGBM_MODES}, got {self.proxy_mode!r}")
         if self.proxy_max_disp is not None:
-            integer("proxy_max_disp", 1)
+            _check_integer(self, "proxy_max_disp", 1)
         if self.proxy_max_disagreement is not None:
-            real("proxy_max_disagreement", 0, low_open=True)
+            _check_real(self, "proxy_max_disagreement", 0, low_open=True)
         if self.proxy_ambiguity is not None:
-            real("proxy_ambiguity", 0, 1, low_open=True)
+            _check_real(self, "proxy_ambiguity", 0, 1, low_open=True)
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -444,6 +454,137 @@ def _hardware() -> Dict[str, Any]:
     }
 
 
+def _trainable_params(net: GhostStereo, cfg: AdaptConfig) -> List[torch.Tensor]:
+    for p in net.parameters():
+        p.requires_grad_(False)
+    parts = PARTS if cfg.trainable == "all" else cfg.trainable
+    params = [p for name in parts for p in getattr(net, name).parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    return params
+
+
+def _pick_crops(prepared: Sequence[_Pair], order, step: int, cfg: AdaptConfig, rng: np.random.Generator):
+    """The batch of one step: (pair, y0, x0) crops of one size, the largest that fits every pair picked."""
+    picks = [prepared[order[(step * cfg.batch + k) % len(prepared)]] for k in range(cfg.batch)]
+    ch = min([cfg.crop[0]] + [p.left01.shape[2] for p in picks]) // SIZE_MULTIPLE * SIZE_MULTIPLE
+    cw = min([cfg.crop[1]] + [p.left01.shape[3] for p in picks]) // SIZE_MULTIPLE * SIZE_MULTIPLE
+    crops = []
+    for p in picks:
+        y0 = int(rng.integers(0, p.left01.shape[2] - ch + 1))
+        x0 = int(rng.integers(0, p.left01.shape[3] - cw + 1))
+        crops.append((p, y0, x0))
+    return crops, ch, cw
+
+
+def _train_step(net: GhostStereo, cfg: AdaptConfig, opt, params, crops, ch: int, cw: int):
+    """One optimiser step over ``crops``; -> (total loss, {term: value}). Raises _Diverged."""
+    opt.zero_grad(set_to_none=True)
+    total = 0.0
+    terms_sum = {"photo": 0.0, "smooth": 0.0, "proxy": 0.0}
+    for p, y0, x0 in crops:  # one crop at a time: different x0 need their own right rows
+        ys, xs = slice(y0, y0 + ch), slice(x0, x0 + cw)
+        keep = (p.real & ~p.holdout)[:, ys, xs]
+        loss, terms = _objective(
+            net,
+            cfg,
+            p.left01[:, :, ys, xs],
+            p.right01[:, :, ys, :],
+            x0,
+            p.left_n[:, :, ys, xs],
+            p.right_n[:, :, ys, xs],
+            keep,
+            p.proxy[:, ys, xs],
+        )
+        if not bool(torch.isfinite(loss)):
+            raise _Diverged()
+        (loss / cfg.batch).backward()
+        total += float(loss.detach()) / cfg.batch
+        for k in terms_sum:
+            terms_sum[k] += float(terms[k].detach()) / cfg.batch
+    if cfg.max_grad_norm > 0:
+        torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+    opt.step()
+    return total, terms_sum
+
+
+class _Selection:
+    """The held-out model selection: the weights with the lowest held-out loss, the start included."""
+
+    def __init__(self, start_loss: float):
+        self.best_state, self.best_val, self.best_step, self.since_best = None, start_loss, 0, 0
+
+    def update(self, step: int, val: float, net: GhostStereo) -> None:
+        if val < self.best_val:
+            self.best_val, self.best_step, self.since_best = val, step, 0
+            self.best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        else:
+            self.since_best += 1
+
+
+class _Loop:
+    """The optimisation steps of one adaptation, with the held-out evaluations and the early stop."""
+
+    def __init__(self, net, cfg: AdaptConfig, opt, params, val_pairs, sel: _Selection, evaluate: bool, callback):
+        self.net, self.cfg, self.opt, self.params = net, cfg, opt, params
+        self.val_pairs, self.sel, self.evaluate, self.callback = val_pairs, sel, evaluate, callback
+        self.history: List[Dict[str, float]] = []
+        self.validation: List[Dict[str, float]] = []
+        self.step_times: List[float] = []
+        self.stopped_early = self.diverged = False
+
+    def measure(self) -> float:
+        return _held_out(self.net, self.cfg, self.val_pairs)
+
+    def steps(self, prepared, order, rng, bar) -> None:
+        cfg = self.cfg
+        try:
+            for step in range(1, cfg.steps + 1):
+                if self.one_step(step, prepared, order, rng, bar):
+                    self.stopped_early = True
+                    break
+        except _Diverged:
+            # weights that give a non-finite loss are never returned (nor differentiated: the fused
+            # backward ops do not expect NaN); the selection falls back to the best evaluated step
+            self.diverged = True
+
+    def one_step(self, step: int, prepared, order, rng, bar) -> bool:
+        """One step and its evaluation; True when the early stop says to end the run."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        total, terms = _train_step(self.net, cfg, self.opt, self.params, *_pick_crops(prepared, order, step, cfg, rng))
+        self.step_times.append(time.perf_counter() - t0)
+        self.history.append({"step": step, "loss": total, **terms})
+        post = {"loss": f"{total:.4f}", "photo": f"{terms['photo']:.4f}", "proxy": f"{terms['proxy']:.3f}"}
+        val = None
+        if self.evaluate and (step % cfg.eval_every == 0 or step == cfg.steps):
+            val = self.measure()
+            self.validation.append({"step": step, "held_out": val})
+            self.sel.update(step, val, self.net)
+            post["held_out"] = f"{val:.4f}"
+        if self.callback is not None:
+            self.callback(step, self.net, val, self.measure)
+        if bar is not None:
+            bar.set_postfix(post, refresh=False)
+            bar.update(1)
+        return bool(self.evaluate and cfg.patience and self.sel.since_best >= cfg.patience)
+
+
+def _check_inputs(model, pairs, config) -> Tuple[AdaptConfig, list]:
+    cfg = AdaptConfig() if config is None else config
+    if not isinstance(cfg, AdaptConfig):
+        raise ValueError(f"config: expected an AdaptConfig, got {type(cfg).__name__}")
+    if not isinstance(model, GhostStereo):
+        raise ValueError(f"model: expected a GhostStereo, got {type(model).__name__}")
+    pairs = list(pairs)
+    if not pairs:
+        raise ValueError("pairs: expected at least one (left, right) pair")
+    for i, p in enumerate(pairs):
+        if not isinstance(p, (tuple, list)) or len(p) != 2:
+            raise ValueError(f"pairs[{i}]: expected a (left, right) pair of images, got {type(p).__name__}")
+    return cfg, pairs
+
+
 def adapt_with_report(
     model: GhostStereo,
     pairs: Iterable,
@@ -458,121 +599,44 @@ def adapt_with_report(
     every step on the network being adapted (``held_out``: that step's held-out loss or None;
     ``measure()`` computes it); it must not change ``net``.
     """
-    cfg = AdaptConfig() if config is None else config
-    if not isinstance(cfg, AdaptConfig):
-        raise ValueError(f"config: expected an AdaptConfig, got {type(cfg).__name__}")
-    if not isinstance(model, GhostStereo):
-        raise ValueError(f"model: expected a GhostStereo, got {type(model).__name__}")
     t_start = time.perf_counter()
-    pairs = list(pairs)
-    if not pairs:
-        raise ValueError("pairs: expected at least one (left, right) pair")
-    for i, p in enumerate(pairs):
-        if not isinstance(p, (tuple, list)) or len(p) != 2:
-            raise ValueError(f"pairs[{i}]: expected a (left, right) pair of images, got {type(p).__name__}")
+    cfg, pairs = _check_inputs(model, pairs, config)
     device = next(model.parameters()).device
     net = copy.deepcopy(model)
     net.eval()
     rng = np.random.default_rng(cfg.seed)
     prepared = [_prepare(net, l, r, cfg, rng, device, i) for i, (l, r) in enumerate(pairs)]
     t_prep = time.perf_counter() - t_start
-
-    for p in net.parameters():
-        p.requires_grad_(False)
-    parts = PARTS if cfg.trainable == "all" else cfg.trainable
-    params = [p for name in parts for p in getattr(net, name).parameters()]
-    for p in params:
-        p.requires_grad_(True)
+    params = _trainable_params(net, cfg)
     fused = all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=fused or None)
     _set_mode(net, cfg)
 
     val_pairs = prepared[:max_val_pairs]
     evaluate = cfg.eval_every > 0 and cfg.holdout_fraction > 0
-    history: List[Dict[str, float]] = []
     validation: List[Dict[str, float]] = []
-    best_state, best_val, best_step, since_best = None, math.inf, 0, 0
+    sel = _Selection(_held_out(net, cfg, val_pairs) if evaluate else math.inf)
     if evaluate:
-        best_val = _held_out(net, cfg, val_pairs)
-        validation.append({"step": 0, "held_out": best_val})
+        validation.append({"step": 0, "held_out": sel.best_val})
     if callback is not None:
-        callback(0, net, best_val if evaluate else None, lambda: _held_out(net, cfg, val_pairs))
+        callback(0, net, sel.best_val if evaluate else None, lambda: _held_out(net, cfg, val_pairs))
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, desc="adapt", unit="step", file=sys.stderr, leave=False)
-    step_times = []
-    stopped_early = diverged = False
     order = rng.permutation(len(prepared))
+    run = _Loop(net, cfg, opt, params, val_pairs, sel, evaluate, callback)
     try:
-        for step in range(1, cfg.steps + 1):
-            t0 = time.perf_counter()
-            picks = [prepared[order[(step * cfg.batch + k) % len(prepared)]] for k in range(cfg.batch)]
-            # one crop size per batch: the largest that fits every pair picked
-            ch = min([cfg.crop[0]] + [p.left01.shape[2] for p in picks]) // SIZE_MULTIPLE * SIZE_MULTIPLE
-            cw = min([cfg.crop[1]] + [p.left01.shape[3] for p in picks]) // SIZE_MULTIPLE * SIZE_MULTIPLE
-            crops = []
-            for p in picks:
-                y0 = int(rng.integers(0, p.left01.shape[2] - ch + 1))
-                x0 = int(rng.integers(0, p.left01.shape[3] - cw + 1))
-                crops.append((p, y0, x0))
-            opt.zero_grad(set_to_none=True)
-            total = 0.0
-            terms_sum = {"photo": 0.0, "smooth": 0.0, "proxy": 0.0}
-            for p, y0, x0 in crops:  # one crop at a time: different x0 need their own right rows
-                ys, xs = slice(y0, y0 + ch), slice(x0, x0 + cw)
-                keep = (p.real & ~p.holdout)[:, ys, xs]
-                loss, terms = _objective(
-                    net,
-                    cfg,
-                    p.left01[:, :, ys, xs],
-                    p.right01[:, :, ys, :],
-                    x0,
-                    p.left_n[:, :, ys, xs],
-                    p.right_n[:, :, ys, xs],
-                    keep,
-                    p.proxy[:, ys, xs],
-                )
-                if not bool(torch.isfinite(loss)):
-                    raise _Diverged()
-                (loss / cfg.batch).backward()
-                total += float(loss.detach()) / cfg.batch
-                for k in terms_sum:
-                    terms_sum[k] += float(terms[k].detach()) / cfg.batch
-            if cfg.max_grad_norm > 0:
-                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-            opt.step()
-            step_times.append(time.perf_counter() - t0)
-            history.append({"step": step, "loss": total, **terms_sum})
-            post = {"loss": f"{total:.4f}", "photo": f"{terms_sum['photo']:.4f}", "proxy": f"{terms_sum['proxy']:.3f}"}
-            val = None
-            if evaluate and (step % cfg.eval_every == 0 or step == cfg.steps):
-                val = _held_out(net, cfg, val_pairs)
-                validation.append({"step": step, "held_out": val})
-                if val < best_val:
-                    best_val, best_step, since_best = val, step, 0
-                    best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-                else:
-                    since_best += 1
-                post["held_out"] = f"{val:.4f}"
-            if callback is not None:
-                callback(step, net, val, lambda: _held_out(net, cfg, val_pairs))
-            if bar is not None:
-                bar.set_postfix(post, refresh=False)
-                bar.update(1)
-            if evaluate and cfg.patience and since_best >= cfg.patience:
-                stopped_early = True
-                break
-    except _Diverged:
-        # weights that give a non-finite loss are never returned (nor differentiated: the fused
-        # backward ops do not expect NaN); the selection below falls back to the best evaluated step
-        diverged = True
+        run.steps(prepared, order, rng, bar)
     finally:
         if bar is not None:
             bar.close()
-    if best_state is not None:
-        net.load_state_dict(best_state)
+    history, validation, step_times = run.history, validation + run.validation, run.step_times
+    stopped_early, diverged = run.stopped_early, run.diverged
+    best_step = sel.best_step
+    if sel.best_state is not None:
+        net.load_state_dict(sel.best_state)
     elif evaluate or diverged:  # no evaluation beat the start, or no evaluated weights to fall back on
         net.load_state_dict(model.state_dict())
     else:
@@ -585,7 +649,7 @@ def adapt_with_report(
         "selected_step": best_step,
         "stopped_early": stopped_early,
         "diverged": diverged,
-        "held_out_best": None if not evaluate else best_val,
+        "held_out_best": None if not evaluate else sel.best_val,
         "seconds_total": time.perf_counter() - t_start,
         "seconds_prepare": t_prep,
         "seconds_per_step": float(np.mean(step_times)) if step_times else 0.0,
@@ -639,54 +703,30 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
 # ---- ghoststereo adapt -------------------------------------------------------------------------
 
 
-def cmd_adapt(args) -> int:
-    from ghoststereo import predict
-    from ghoststereo.data import io
-    from ghoststereo.models import save_model
-
-    out = Path(args.output)
-    if out.suffix != ".safetensors":
-        raise ValueError(f"output: expected a .safetensors file name, got {args.output}")
-    if out.exists() and out.is_dir():
-        raise ValueError(f"output: {out} is a folder; expected a .safetensors file name")
-    given = {
-        k: getattr(args, k)
-        for k in (
-            "steps",
-            "lr",
-            "proxy_weight",
-            "photometric_weight",
-            "smoothness_weight",
-            "crop",
-            "eval_every",
-            "seed",
-        )
-        if getattr(args, k) is not None
-    }
+def _config_from_args(args) -> AdaptConfig:
+    names = (
+        "steps",
+        "lr",
+        "proxy_weight",
+        "proxy_ambiguity",
+        "photometric_weight",
+        "smoothness_weight",
+        "crop",
+        "eval_every",
+        "seed",
+    )
+    given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
     if args.trainable is not None:
         given["trainable"] = (
             "all"
             if args.trainable.strip() == "all"
             else tuple(s.strip() for s in args.trainable.split(",") if s.strip())
         )
-    cfg = AdaptConfig(**given)
-    pairs = predict.discover_pairs(args.left, args.right, args.list)
-    predict.precheck_pairs(pairs)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    start = args.checkpoint if args.checkpoint is not None else predict.default_checkpoint_path()
-    if start is None:
-        raise ValueError("checkpoint: no shipped weights in this installation; pass --checkpoint FILE")
-    model = predict.build_model(str(start), None, args.device)
-    images = []
-    for lp, rp in pairs:
-        images.append((predict._read(io, lp, "left"), predict._read(io, rp, "right")))
-    t0 = time.perf_counter()
-    adapted, report = adapt_with_report(model, images, cfg, progress=not args.no_progress)
-    wall = time.perf_counter() - t0
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_model(adapted, out)
-    provenance = {
+    return AdaptConfig(**given)
+
+
+def _provenance(cfg: AdaptConfig, start, out: Path, pairs, report: Dict[str, Any], wall: float) -> Dict[str, Any]:
+    return {
         "format": "ghoststereo-adapt-v1",
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "start_weights": {"path": str(start), "sha256": file_sha256(start)},
@@ -714,8 +754,35 @@ def cmd_adapt(args) -> int:
         "losses": report["losses"],
         "held_out": report["validation"],
     }
+
+
+def cmd_adapt(args) -> int:
+    from ghoststereo import predict
+    from ghoststereo.data import io
+    from ghoststereo.models import save_model
+
+    out = Path(args.output)
+    if out.suffix != ".safetensors":
+        raise ValueError(f"output: expected a .safetensors file name, got {args.output}")
+    if out.exists() and out.is_dir():
+        raise ValueError(f"output: {out} is a folder; expected a .safetensors file name")
+    cfg = _config_from_args(args)
+    pairs = predict.discover_pairs(args.left, args.right, args.list)
+    predict.precheck_pairs(pairs)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    start = args.checkpoint if args.checkpoint is not None else predict.default_checkpoint_path()
+    if start is None:
+        raise ValueError("checkpoint: no shipped weights in this installation; pass --checkpoint FILE")
+    model = predict.build_model(str(start), None, args.device)
+    images = [(predict._read(io, lp, "left"), predict._read(io, rp, "right")) for lp, rp in pairs]
+    t0 = time.perf_counter()
+    adapted, report = adapt_with_report(model, images, cfg, progress=not args.no_progress)
+    wall = time.perf_counter() - t0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_model(adapted, out)
     prov_path = out.with_suffix(".json")
-    prov_path.write_text(json.dumps(provenance, indent=1))
+    prov_path.write_text(json.dumps(_provenance(cfg, start, out, pairs, report, wall), indent=1))
     print(
         f"adapted on {len(pairs)} pair(s): {report['steps_run']} steps in {wall:.1f} s, kept the weights of step "
         f"{report['selected_step']} (lowest held-out loss); wrote {out} and {prov_path}",

@@ -61,6 +61,13 @@ def add_arguments(ad) -> None:
         metavar="W",
         help="weight of the SGBM proxy labels (0: photometric only)",
     )
+    ad.add_argument(
+        "--proxy-ambiguity",
+        type=non_negative_float,
+        metavar="R",
+        help="keep a proxy label that disagrees with the unadapted network only if its photometric error is "
+        "below R times the network's (0 < R <= 1; default off)",
+    )
     ad.add_argument("--photometric-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--smoothness-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--trainable", metavar="PARTS", help=f"'all' or comma-separated parts of {','.join(PARTS)}")

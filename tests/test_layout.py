@@ -10,13 +10,6 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 MAX_FUNCTION_LINES = 80
 
-# Functions over the limit in files this layout check does not own yet (ghoststereo/adapt.py is
-# being changed elsewhere); each entry must still be over the limit, so the list can only shrink.
-KNOWN_LONG = {
-    ("ghoststereo/adapt.py", "AdaptConfig.__post_init__"),
-    ("ghoststereo/adapt.py", "adapt_with_report"),
-    ("ghoststereo/adapt.py", "cmd_adapt"),
-}
 
 # Layer of each top-level part of the package, lowest first: a module may import its own layer and
 # the ones below it, never one above (lazy imports inside functions included).
@@ -77,10 +70,7 @@ def _long_functions():
 
 def test_no_function_over_80_lines_in_the_package_and_tools():
     long = _long_functions()
-    new = {k: v for k, v in long.items() if k not in KNOWN_LONG}
-    assert not new, f"functions over {MAX_FUNCTION_LINES} lines (split them): {new}"
-    fixed = KNOWN_LONG - set(long)
-    assert not fixed, f"no longer over the limit, remove from KNOWN_LONG: {sorted(fixed)}"
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them): {long}"
 
 
 def test_the_length_check_sees_methods_and_nested_functions(tmp_path):

@@ -111,8 +111,12 @@ for name, kw in EXTRA.items():
     t_ad = time.perf_counter() - t
     d = predict.ghoststereo_method(net).fn(left, right)
     res["rows"][f"extra_{name}"] = dict(
-        score(d, gt), selected_step=r["selected_step"], steps_run=r["steps_run"], seconds_adapt=t_ad,
-        proxy=r["proxy"], settings=kw,
+        score(d, gt),
+        selected_step=r["selected_step"],
+        steps_run=r["steps_run"],
+        seconds_adapt=t_ad,
+        proxy=r["proxy"],
+        settings=kw,
     )
     print(name, json.dumps(res["rows"][f"extra_{name}"]), flush=True)
     save()

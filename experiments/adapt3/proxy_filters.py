@@ -29,10 +29,14 @@ for i, (l, r, gt) in enumerate(shifted_scenes(n, seed=2000)):
     t = lambda a: torch.from_numpy(a).permute(2, 0, 1).float().div(255)[None]
     valid = np.isfinite(gt) & (gt > 0)
 
-    def q(lab):
+    def q(lab, valid=valid, gt=gt):
         k = np.isfinite(lab) & valid
         e = np.abs(lab[k] - gt[k])
-        return {"kept": float(k.mean() * 100), "bad2": float((e > 2).mean() * 100) if k.any() else 0, "epe": float(e.mean()) if k.any() else 0}
+        return {
+            "kept": float(k.mean() * 100),
+            "bad2": float((e > 2).mean() * 100) if k.any() else 0,
+            "epe": float(e.mean()) if k.any() else 0,
+        }
 
     row = {"scene": i, "net_epe": float(np.abs(ref - gt)[valid].mean()), "lrcheck": q(p)}
     for d in (3.0,):
