@@ -347,7 +347,8 @@ def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, 
     left, right, _ = _shifted_pair()
     lp, rp = _write_pair(tmp_path / "in", "scene", left, right)
     out = tmp_path / "w" / "adapted.safetensors"
-    rc, _, err = _run(["adapt", lp, rp, "-o", out, "--steps", 2, "--crop", "64x128", "--no-progress"], capsys)
+    argv = ["adapt", lp, rp, "-o", out, "--steps", 2, "--crop", "64x128", "--proxy-ambiguity", 0.5, "--no-progress"]
+    rc, _, err = _run(argv, capsys)
     assert rc == 0, err
     net = load_model(out)
     assert net.infer(left, right).shape == left.shape[:2]
@@ -358,6 +359,7 @@ def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, 
     assert prov["pairs"][0]["left_sha256"] == hashlib.sha256(lp.read_bytes()).hexdigest()
     assert prov["start_weights"]["sha256"] == hashlib.sha256(SHIPPED_WEIGHTS.read_bytes()).hexdigest()
     assert prov["steps"] == 2 and len(prov["losses"]) == prov["steps_run"] and prov["settings"]["crop"] == [64, 128]
+    assert prov["settings"]["proxy_ambiguity"] == 0.5
     assert prov["wall_seconds"] > 0 and prov["hardware"]["torch_threads"] >= 1
     # and predict takes it
     rc, _, err = _run(["predict", lp, rp, "-o", tmp_path / "o", "--checkpoint", out, "--format", "npy"], capsys)
@@ -366,6 +368,7 @@ def test_adapt_command_writes_loadable_weights_and_provenance(tmp_path, capsys, 
         ["adapt", lp, rp, "-o", tmp_path / "x.pt", "--steps", 1],
         ["adapt", lp, rp, "-o", out, "--steps", 0],
         ["adapt", lp, rp, "-o", out, "--trainable", "head,nope", "--steps", 1],
+        ["adapt", lp, rp, "-o", out, "--proxy-ambiguity", 1.5, "--steps", 1],
     ):
         rc, _, err = _run(argv, capsys)
         lines = [l for l in err.splitlines() if l.strip()]
