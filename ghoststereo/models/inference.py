@@ -166,6 +166,31 @@ def _depthwise_slice(conv: nn.Module, start: int, stop: int) -> nn.Module:
     return new
 
 
+_ADD_INTO = None  # oneDNN's conv with an in-place "add" post-op, resolved on first use
+
+
+def _conv_add_into(other: torch.Tensor, x: torch.Tensor, conv: nn.Module) -> torch.Tensor:
+    """``other += conv(x)`` in one oneDNN call (``other`` may be a channel slice of a channels-last map)."""
+    global _ADD_INTO
+    if _ADD_INTO is None:
+        _ADD_INTO = torch.ops.mkldnn._convolution_pointwise_.binary
+    return _ADD_INTO(
+        other, x, conv.weight, conv.bias, conv.padding, conv.stride, conv.dilation, conv.groups, "add", 1.0, None, [], None
+    )
+
+
+def _plain_conv(conv: nn.Module):
+    """The conv of a ``Sequential(conv, Identity, Identity)`` (a folded, linear Ghost half), else None."""
+    if not isinstance(conv, nn.Sequential) or len(conv) == 0:
+        return None
+    first = conv[0]
+    if not isinstance(first, _CONVS) or first.padding_mode != "zeros" or isinstance(first.padding, str):
+        return None
+    if not all(isinstance(m, nn.Identity) for m in list(conv)[1:]):
+        return None
+    return first
+
+
 class InferenceGhostBottleneck(nn.Module):
     """A folded GhostBottleneck / Ghost3DBottleneck, computed with fewer full-size copies.
 
@@ -173,12 +198,20 @@ class InferenceGhostBottleneck(nn.Module):
     - with a stride-2 depthwise conv after ghost1, that conv is per channel, so
       ``dw(cat(x1, x2)) == cat(dw_a(x1), dw_b(x2))``: the concatenation happens at the strided
       (4x / 8x smaller) resolution instead of the full one;
-    (Writing ``cat(y1, y2) + shortcut`` as two adds into channel slices of one output was
-    measured too: no faster than the copy + add on this CPU, so it is not done.)
-    Built only from a BN-folded block (:func:`fold_batchnorm`); inference only.
+    - ``shortcut_in_place``: when the shortcut is a conv (a fresh map of this call), ghost2's two
+      halves are added into its channel slices in place, the cheap half as the depthwise conv's
+      oneDNN "add" post-op, so ``cat(y1, y2)`` and ``y2`` are never written (exact up to the order
+      of one float add per element); an identity shortcut keeps ``cat(y1, y2) + x`` (x is the
+      caller's tensor);
+    - ``fold_se``: squeeze-excitation's gate ``g`` scales ghost2's 1x1 primary conv weights per
+      input channel instead of the map (``W (g * x) == (W g) x``), so the gated map is never
+      written (float rounding differs, about 1e-6 relative).
+    The rewrites other than the split depthwise conv run only in no-grad float32 oneDNN inference
+    and fall back to the original order elsewhere. Built only from a BN-folded block
+    (:func:`fold_batchnorm`); inference only.
     """
 
-    def __init__(self, block: nn.Module):
+    def __init__(self, block: nn.Module, shortcut_in_place: bool = False, fold_se: bool = False):
         super().__init__()
         self.shortcut = block.shortcut
         self.se = block.se
@@ -196,6 +229,34 @@ class InferenceGhostBottleneck(nn.Module):
         p2, c2, init2, out2 = _ghost_parts(block.ghost2)
         self.primary2, self.cheap2 = p2, c2
         self.init2, self.out_chs = init2, out2
+        # the in-place add needs a shortcut this call allocates (a conv, never the identity)
+        self.shortcut_in_place = bool(shortcut_in_place) and len(self.shortcut) > 0 and _plain_conv(c2) is not None
+        pw = _plain_conv(p2)
+        pointwise = (
+            pw is not None
+            and pw.groups == 1
+            and all(k == 1 for k in pw.kernel_size)
+            and all(v == 1 for v in (*pw.stride, *pw.dilation))
+            and all(v == 0 for v in pw.padding)
+        )
+        self.fold_se = bool(fold_se) and self.se is not None and pointwise
+
+    def _fast(self, x: torch.Tensor, weight: torch.Tensor) -> bool:
+        return not torch.is_grad_enabled() and _onednn_ok(x, weight)
+
+    def _gated_primary2(self, x: torch.Tensor) -> torch.Tensor:
+        """primary2(se(x)) with the SE gate folded into the 1x1 conv's weights, one conv per sample."""
+        se, conv = self.se, _plain_conv(self.primary2)
+        dims = tuple(range(2, x.dim()))
+        s = x.mean(dims, keepdim=True)
+        gate = F.hardsigmoid(se.conv_expand(se.act1(se.conv_reduce(s))))  # (N, C, 1, ...)
+        ones = (1,) * len(dims)
+        fmt = torch.channels_last if len(dims) == 2 else torch.channels_last_3d
+        outs = []
+        for n in range(x.shape[0]):
+            w = (conv.weight * gate[n].reshape(1, -1, *ones)).contiguous(memory_format=fmt)
+            outs.append(torch.mkldnn_convolution(x[n : n + 1], w, conv.bias, (0,) * len(dims), ones, ones, 1))
+        return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shortcut = self.shortcut(x)
@@ -207,9 +268,28 @@ class InferenceGhostBottleneck(nn.Module):
             x = torch.cat([x1, x2], dim=1)
             if x.shape[1] != self.mid_chs:
                 x = x[:, : self.mid_chs]
-        if self.se is not None:
-            x = self.se(x)
-        y1 = self.primary2(x)
+        if self.fold_se and self._fast(x, _plain_conv(self.primary2).weight):
+            y1 = self._gated_primary2(x)
+        else:
+            if self.se is not None:
+                x = self.se(x)
+            y1 = self.primary2(x)
+        n2 = self.out_chs - self.init2
+        if (
+            self.shortcut_in_place
+            and self._fast(y1, _plain_conv(self.cheap2).weight)
+            and shortcut.dtype == y1.dtype
+            and shortcut.shape[1] == self.out_chs
+            and shortcut.shape[0] == y1.shape[0]
+            and shortcut.shape[2:] == y1.shape[2:]
+        ):
+            cheap = _plain_conv(self.cheap2)
+            if n2 == self.init2:
+                _conv_add_into(shortcut[:, self.init2 :], y1, cheap)
+            else:
+                shortcut[:, self.init2 :].add_(self.cheap2(y1)[:, :n2])
+            shortcut[:, : self.init2].add_(y1)
+            return shortcut
         y2 = self.cheap2(y1)
         y = torch.cat([y1, y2], dim=1)
         y = y if y.shape[1] == self.out_chs else y[:, : self.out_chs]
@@ -220,12 +300,12 @@ class InferenceGhostBottleneck(nn.Module):
         return y.add_(shortcut)
 
 
-def _replace_bottlenecks(model: nn.Module) -> int:
+def _replace_bottlenecks(model: nn.Module, shortcut_in_place: bool = False, fold_se: bool = False) -> int:
     n = 0
     for parent in list(model.modules()):
         for name, child in list(parent._modules.items()):
             if type(child) in (GhostBottleneck, Ghost3DBottleneck):
-                parent._modules[name] = InferenceGhostBottleneck(child)
+                parent._modules[name] = InferenceGhostBottleneck(child, shortcut_in_place, fold_se)
                 n += 1
     return n
 
@@ -496,6 +576,8 @@ def optimize_for_inference(
     onednn_2d: bool = True,
     phase_deconv: bool = True,
     fuse_activations: bool = True,
+    shortcut_in_place: bool = True,
+    fold_se: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -511,10 +593,14 @@ def optimize_for_inference(
     phase_deconv: replace each single-output-channel transposed conv by :class:`PhaseConvTranspose`.
     fuse_activations: run each ReLU / LeakyReLU that follows a conv as that conv's oneDNN post-op
         (:class:`ConvAct`), in no-grad inference.
+    shortcut_in_place: with ``rewrite_blocks``, add ghost2's halves into a conv shortcut's channel
+        slices in place (no ``cat``; see :class:`InferenceGhostBottleneck`).
+    fold_se: with ``rewrite_blocks``, fold each squeeze-excitation gate into the next 1x1 conv's
+        weights (no gated map; float rounding differs, see the tests for the tolerance).
     """
     folded = fold_batchnorm(model)
     if rewrite_blocks:
-        _replace_bottlenecks(folded)
+        _replace_bottlenecks(folded, shortcut_in_place, fold_se)
     for m in folded.modules():
         if channels_last and isinstance(m, (nn.Conv2d, nn.ConvTranspose2d)):
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)

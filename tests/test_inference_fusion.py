@@ -1,0 +1,139 @@
+"""The data-movement rewrites of the Ghost bottlenecks (in-place shortcut, SE gate folded into the
+1x1 conv) and the optimised copy against the eager float32 model at a size that needs padding."""
+
+import numpy as np
+import pytest
+import torch
+
+from ghoststereo.models import GhostStereo, GhostStereoConfig
+from ghoststereo.models.blocks3d import Ghost3DBottleneck
+from ghoststereo.models.ghostnet import GhostBottleneck
+from ghoststereo.models.inference import InferenceGhostBottleneck, fold_batchnorm, optimize_for_inference
+from ghoststereo.models.pretrained import load_pretrained, shipped_checkpoint_path
+
+
+def _randomize_bn(model, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                n = m.num_features
+                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
+                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                m.bias.copy_((torch.rand(n, generator=g) - 0.5) * 0.4)
+    return model
+
+
+def _block(dims, stride, mid, se, cin=8, cout=10):
+    torch.manual_seed(0)
+    if dims == 2:
+        block = GhostBottleneck(cin, mid, cout, 3, stride, se_ratio=0.25 if se else 0.0)
+        x = torch.randn(2, cin, 12, 16).contiguous(memory_format=torch.channels_last)
+    else:
+        block = Ghost3DBottleneck(cin, mid, cout, stride, se=se)
+        x = torch.randn(2, cin, 6, 8, 10).contiguous(memory_format=torch.channels_last_3d)
+    # different samples in the batch: a gate taken from the wrong sample must show
+    x[1] = x[1] * 3 - 1
+    block = _randomize_bn(block).eval()
+    fmt = torch.channels_last if dims == 2 else torch.channels_last_3d
+    folded = fold_batchnorm(block)
+    for m in folded.modules():
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d)) and m.weight.dim() == x.dim():
+            m.weight.data = m.weight.data.contiguous(memory_format=fmt)
+    return block, folded, x
+
+
+@pytest.mark.parametrize("cout", [10, 9])  # 9: an odd width, ghost2's cheap half is cut by one
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("dims", [2, 3])
+def test_shortcut_in_place_is_exact(dims, stride, cout):
+    block, folded, x = _block(dims, stride, 12, se=False, cout=cout)
+    plain = InferenceGhostBottleneck(folded)
+    fast = InferenceGhostBottleneck(folded, shortcut_in_place=True)
+    assert fast.shortcut_in_place  # 8 -> cout channels: a conv shortcut
+    before = x.clone()
+    with torch.no_grad():
+        want = plain(x)
+        got = fast(x)
+    assert torch.equal(x, before)  # the caller's tensor is never written
+    assert got.shape == want.shape and got.is_contiguous(memory_format=torch.channels_last if dims == 2 else torch.channels_last_3d)
+    assert torch.equal(got, want)
+    torch.testing.assert_close(got, block(x), rtol=1e-5, atol=1e-5)
+
+
+def test_identity_shortcut_is_not_written():
+    block, folded, x = _block(2, 1, 12, se=True, cin=10, cout=10)
+    fast = InferenceGhostBottleneck(folded, shortcut_in_place=True, fold_se=True)
+    assert not fast.shortcut_in_place and fast.fold_se
+    before = x.clone()
+    with torch.no_grad():
+        got = fast(x)
+    assert torch.equal(x, before)
+    torch.testing.assert_close(got, block(x), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("dims", [2, 3])
+def test_folded_se_gate_matches(dims, stride):
+    block, folded, x = _block(dims, stride, 12, se=True)
+    plain = InferenceGhostBottleneck(folded)
+    fast = InferenceGhostBottleneck(folded, shortcut_in_place=True, fold_se=True)
+    assert fast.fold_se and not plain.fold_se
+    with torch.no_grad():
+        want = plain(x)
+        got = fast(x)
+        # the gate matters: without it the output moves far more than the tolerance
+        ungated = InferenceGhostBottleneck(folded)
+        ungated.se = None
+        assert (ungated(x) - want).abs().max() > 1e-2
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # one sample alone gives its own rows of the batched result (the gate is per sample)
+    with torch.no_grad():
+        torch.testing.assert_close(fast(x[1:2]), got[1:2], rtol=1e-5, atol=1e-5)
+
+
+def test_rewrites_fall_back_with_grad_and_in_float64():
+    block, folded, x = _block(3, 2, 12, se=True)
+    fast = InferenceGhostBottleneck(folded, shortcut_in_place=True, fold_se=True)
+    with torch.no_grad():
+        want = InferenceGhostBottleneck(folded)(x)
+    got = fast(x)  # grad enabled: the original order
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    with torch.no_grad():
+        torch.testing.assert_close(fast.double()(x.double()), want.double(), rtol=1e-5, atol=1e-5)
+
+
+def _pair_images(h, w, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    left = (torch.rand(h, w, 3, generator=g) * 255).to(torch.uint8).numpy()
+    shift = np.roll(left, -7, axis=1)  # a plausible pair: the right view is the left one shifted
+    return left, shift
+
+
+def _compare_infer(model, fast, h, w, tol_px):
+    left, right = _pair_images(h, w)
+    want = model.infer(left, right)
+    got = fast.infer(left, right)
+    assert got.shape == want.shape == (h, w)
+    diff = np.abs(got - want)
+    # top-k regression may flip a near-tied bin at a few pixels; elsewhere the disparity agrees
+    assert (diff <= tol_px).mean() > 0.99, float(diff.max())
+    assert float(np.median(diff)) <= tol_px / 10
+
+
+def test_optimized_copy_matches_eager_random_weights_odd_size():
+    torch.manual_seed(0)
+    model = _randomize_bn(GhostStereo(GhostStereoConfig())).eval()
+    fast = optimize_for_inference(model)
+    assert any(m.fold_se for m in fast.modules() if isinstance(m, InferenceGhostBottleneck))
+    assert any(m.shortcut_in_place for m in fast.modules() if isinstance(m, InferenceGhostBottleneck))
+    _compare_infer(model, fast, 75, 150, tol_px=1e-3)
+
+
+@pytest.mark.shipped_weights
+@pytest.mark.skipif(shipped_checkpoint_path() is None, reason="no shipped weights in this installation")
+def test_optimized_copy_matches_eager_shipped_weights_odd_size():
+    model = load_pretrained()
+    fast = optimize_for_inference(model)
+    _compare_infer(model, fast, 75, 150, tol_px=1e-3)
