@@ -8,7 +8,12 @@ import torch
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck
-from ghoststereo.models.inference import InferenceGhostBottleneck, fold_batchnorm, optimize_for_inference
+from ghoststereo.models.inference import (
+    InferenceGhostBottleneck,
+    compile_for_inference,
+    fold_batchnorm,
+    optimize_for_inference,
+)
 from ghoststereo.models.pretrained import load_pretrained, shipped_checkpoint_path
 
 
@@ -57,7 +62,9 @@ def test_shortcut_in_place_is_exact(dims, stride, cout):
         want = plain(x)
         got = fast(x)
     assert torch.equal(x, before)  # the caller's tensor is never written
-    assert got.shape == want.shape and got.is_contiguous(memory_format=torch.channels_last if dims == 2 else torch.channels_last_3d)
+    assert got.shape == want.shape and got.is_contiguous(
+        memory_format=torch.channels_last if dims == 2 else torch.channels_last_3d
+    )
     assert torch.equal(got, want)
     torch.testing.assert_close(got, block(x), rtol=1e-5, atol=1e-5)
 
@@ -137,3 +144,24 @@ def test_optimized_copy_matches_eager_shipped_weights_odd_size():
     model = load_pretrained()
     fast = optimize_for_inference(model)
     _compare_infer(model, fast, 75, 150, tol_px=1e-3)
+
+
+def test_compile_for_inference_refuses_unknown_mode_and_training_mode():
+    model = _randomize_bn(GhostStereo(GhostStereoConfig())).eval()
+    with pytest.raises(ValueError, match="mode: expected one of"):
+        compile_for_inference(model, mode="fast")
+    with pytest.raises(ValueError, match="model: expected a model in eval mode"):
+        compile_for_inference(model.train())
+
+
+@pytest.mark.slow
+def test_compile_for_inference_matches_the_eager_copy():
+    # one Ghost3D bottleneck (compiling the whole network takes minutes on a 2-core CI machine)
+    block, folded, x = _block(3, 2, 12, se=True)
+    compiled = compile_for_inference(torch.nn.Sequential(block).eval())
+    with torch.inference_mode():
+        want = optimize_for_inference(torch.nn.Sequential(block).eval())(x)
+        got = compiled(x)
+        again = compiled(x)
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
+    assert torch.equal(got, again)

@@ -37,6 +37,8 @@ __all__ = [
     "fold_batchnorm",
     "count_batchnorm",
     "optimize_for_inference",
+    "compile_for_inference",
+    "COMPILE_MODES",
     "InferenceGhostBottleneck",
     "OneDNNConv2d",
     "PhaseConvTranspose",
@@ -611,3 +613,31 @@ def optimize_for_inference(
     if fuse_activations:
         _fuse_activations(folded)
     return folded
+
+
+# Inductor options per mode of compile_for_inference; "freezing" folds the weights into the graph
+# as constants, which lets inductor prepack them for oneDNN and fuse the elementwise ops around
+# the convolutions.
+COMPILE_MODES: Dict[str, Dict[str, bool]] = {
+    "default": {},
+    "freezing": {"freezing": True},
+    "max-autotune": {"freezing": True, "max_autotune": True},
+    "cpp-wrapper": {"freezing": True, "cpp_wrapper": True},
+}
+
+
+def compile_for_inference(model: nn.Module, mode: str = "freezing", **optimize_kwargs) -> nn.Module:
+    """``torch.compile`` (inductor, CPU) of :func:`optimize_for_inference`'s copy, for repeated same-size calls.
+
+    mode: a key of ``COMPILE_MODES``. The first call at each input size compiles (minutes on a
+    small CPU) and the compiled code is kept per size (dynamo's recompile limit applies), so
+    it pays only for many calls at one size. Call the result under ``torch.inference_mode()`` or
+    ``torch.no_grad()`` (freezing requires it). The fused C++ ops enter the graph as they are (they
+    have fake kernels: no graph break); the oneDNN routing of the eager copy steps aside while
+    compiling (``torch.compiler.is_compiling``), so inductor chooses its own conv kernels.
+    ``optimize_kwargs`` go to :func:`optimize_for_inference`.
+    """
+    if not isinstance(mode, str) or mode not in COMPILE_MODES:
+        raise ValueError(f"mode: expected one of {sorted(COMPILE_MODES)}, got {mode!r}")
+    fast = optimize_for_inference(model, **optimize_kwargs)
+    return torch.compile(fast, dynamic=False, options=dict(COMPILE_MODES[mode]))
