@@ -64,6 +64,8 @@ def main(argv=None):
                 f(left, right)
                 times[k].append(time.perf_counter() - t)
     med = {k: statistics.median(v) for k, v in times.items()}
+    # each round's ratio to the eager run beside it: robust to the load drifting between rounds
+    paired = {k: statistics.median(t / e for t, e in zip(v, times["eager"])) for k, v in times.items()}
     res = dict(
         cpu=cpu.cpu_name(),
         torch=torch.__version__,
@@ -75,11 +77,14 @@ def main(argv=None):
         times_s=times,
         median_s=med,
         ratio_to_eager={k: med[k] / med["eager"] for k in med},
+        paired_ratio_to_eager=paired,
+        min_s={k: min(v) for k, v in times.items()},
         max_abs_diff={k: float((outs[k] - outs["eager"]).abs().max()) for k in outs},
     )
     for k in med:
         print(
-            f"{k:24s} median {med[k] * 1e3:8.0f} ms  x{res['ratio_to_eager'][k]:.3f} of eager  "
+            f"{k:24s} median {med[k] * 1e3:8.0f} ms  x{res['ratio_to_eager'][k]:.3f} of eager (paired "
+            f"{paired[k]:.3f})  "
             f"max|d| {res['max_abs_diff'][k]:.2e}  compile {compile_s.get(k, 0):.0f} s"
         )
     if a.out:

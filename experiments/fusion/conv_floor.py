@@ -81,10 +81,11 @@ def main(argv=None):
         macs[s] = dict(hook=hm, hook_total=hm["conv"] + hm["deconv"], counting=mac_counts(model.config, h, w)["total"])
         fns[f"pass_{s}"] = lambda l=left, r=right: fast(l, r)
     for name, (shape, cout, k) in {
-        "conv2d_256x256_3x3_136x240": ((1, 256, 136, 240), 256, 3),
-        "conv2d_128x128_3x3_272x480": ((1, 128, 272, 480), 128, 3),
-        "conv3d_32x32_3x3x3_48x136x240": ((1, 32, 48, 136, 240), 32, 3),
-        "conv3d_64x64_3x3x3_24x68x120": ((1, 64, 24, 68, 120), 64, 3),
+        "conv2d_256x256_3x3_68x120": ((1, 256, 68, 120), 256, 3),
+        "conv2d_128x128_3x3_136x240": ((1, 128, 136, 240), 128, 3),
+        "conv2d_64x64_3x3_192x624": ((1, 64, 192, 624), 64, 3),
+        "conv3d_32x32_3x3x3_24x68x120": ((1, 32, 24, 68, 120), 32, 3),
+        "conv3d_64x64_3x3x3_12x34x60": ((1, 64, 12, 34, 60), 64, 3),
     }.items():
         fns[name], macs[name] = dense(shape, cout, k)
     times = {k: [] for k in fns}
