@@ -177,7 +177,19 @@ def _conv_add_into(other: torch.Tensor, x: torch.Tensor, conv: nn.Module) -> tor
     if _ADD_INTO is None:
         _ADD_INTO = torch.ops.mkldnn._convolution_pointwise_.binary
     return _ADD_INTO(
-        other, x, conv.weight, conv.bias, conv.padding, conv.stride, conv.dilation, conv.groups, "add", 1.0, None, [], None
+        other,
+        x,
+        conv.weight,
+        conv.bias,
+        conv.padding,
+        conv.stride,
+        conv.dilation,
+        conv.groups,
+        "add",
+        1.0,
+        None,
+        [],
+        None,
     )
 
 
@@ -232,7 +244,10 @@ class InferenceGhostBottleneck(nn.Module):
         self.primary2, self.cheap2 = p2, c2
         self.init2, self.out_chs = init2, out2
         # the in-place add needs a shortcut this call allocates (a conv, never the identity)
-        self.shortcut_in_place = bool(shortcut_in_place) and len(self.shortcut) > 0 and _plain_conv(c2) is not None
+        onednn = torch.backends.mkldnn.is_available()
+        self.shortcut_in_place = (
+            bool(shortcut_in_place) and onednn and len(self.shortcut) > 0 and _plain_conv(c2) is not None
+        )
         pw = _plain_conv(p2)
         pointwise = (
             pw is not None
@@ -241,7 +256,7 @@ class InferenceGhostBottleneck(nn.Module):
             and all(v == 1 for v in (*pw.stride, *pw.dilation))
             and all(v == 0 for v in pw.padding)
         )
-        self.fold_se = bool(fold_se) and self.se is not None and pointwise
+        self.fold_se = bool(fold_se) and onednn and self.se is not None and pointwise
 
     def _fast(self, x: torch.Tensor, weight: torch.Tensor) -> bool:
         return not torch.is_grad_enabled() and _onednn_ok(x, weight)
