@@ -219,7 +219,7 @@ class InferenceGhostBottleneck(nn.Module):
       caller's tensor);
     - ``fold_se``: squeeze-excitation's gate ``g`` scales ghost2's 1x1 primary conv weights per
       input channel instead of the map (``W (g * x) == (W g) x``), so the gated map is never
-      written (float rounding differs, about 1e-6 relative).
+      written (float rounding differs: within 1e-5 of the original order in the tests).
     The rewrites other than the split depthwise conv run only in no-grad float32 oneDNN inference
     and fall back to the original order elsewhere. Built only from a BN-folded block
     (:func:`fold_batchnorm`); inference only.
@@ -650,7 +650,8 @@ def compile_for_inference(model: nn.Module, mode: str = "freezing", **optimize_k
     ``torch.no_grad()`` (freezing requires it). The fused C++ ops enter the graph as they are (they
     have fake kernels: no graph break); the oneDNN routing of the eager copy steps aside while
     compiling (``torch.compiler.is_compiling``), so inductor chooses its own conv kernels.
-    ``optimize_kwargs`` go to :func:`optimize_for_inference`.
+    ``optimize_kwargs`` go to :func:`optimize_for_inference`. Opt-in: on the 2-core AMD EPYC of
+    docs/SPEED.md every mode ran slower than the eager copy.
     """
     if not isinstance(mode, str) or mode not in COMPILE_MODES:
         raise ValueError(f"mode: expected one of {sorted(COMPILE_MODES)}, got {mode!r}")
