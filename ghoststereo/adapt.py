@@ -679,7 +679,8 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
     (nothing carries from one pair to the next)."""
     from ghoststereo import predict
 
-    base = predict.ghoststereo_method(model, optimize=False, **method_kw)  # for its name and notes only
+    # for its name and notes only: no inference copy, and no int8 calibration
+    base = predict.ghoststereo_method(model, optimize=False, **{**method_kw, "int8": False})
 
     def adapted(left, right):
         return predict.ghoststereo_method(adapt(model, [(left, right)], cfg, progress=progress), **method_kw)

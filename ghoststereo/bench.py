@@ -179,6 +179,7 @@ def bench_model(
     fold: bool = True,
     bf16: bool = False,
     max_disp: int = MAX_DISP,
+    int8: bool = False,
 ) -> dict:
     import torch
 
@@ -196,7 +197,7 @@ def bench_model(
         fused, ref = time_interleaved(
             lambda: models[True](left, right), lambda: models[False](left, right), repeat, warmup
         )
-    return {
+    row = {
         "name": name,
         "height": height,
         "width": width,
@@ -206,6 +207,23 @@ def bench_model(
         "inference_rewrites": fold,
         "dtype": "bfloat16 autocast" if bf16 else "float32",
     }
+    if int8:
+        row.update(_int8_row(models[True], left, right, repeat, warmup))
+    return row
+
+
+def _int8_row(float_model, left, right, repeat: int, warmup: int) -> dict:
+    """The int8 copy of ``float_model`` (fused ops) against it, timed alternately in the same run."""
+    import torch
+
+    from ghoststereo.models.quantize import calibration_pairs, quantize_int8
+
+    t0 = time.perf_counter()
+    q = quantize_int8(float_model, calibration_pairs())
+    calibration = time.perf_counter() - t0
+    with torch.inference_mode():
+        q_s, f_s = time_interleaved(lambda: q(left, right), lambda: float_model(left, right), repeat, warmup)
+    return {"int8_s": q_s, "float32_s": f_s, "int8_speedup": f_s / q_s, "int8_calibration_s": calibration}
 
 
 def make_train_step(use_fused_ops: bool, height: int, width: int, batch: int) -> Callable[[], float]:
@@ -276,6 +294,7 @@ def run(
     bf16: bool = False,
     train: bool = False,
     max_disp: int = MAX_DISP,
+    int8: bool = False,
 ) -> dict:
     import torch
 
@@ -329,7 +348,8 @@ def run(
         out["ops"].extend(bench_ops(h, w, repeat, warmup, name))
         if model:
             log(f"whole model at {name} {h}x{w} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
-            out["model"].append(bench_model(name, h, w, paper, repeat, warmup, fold=fold, bf16=bf16, max_disp=max_disp))
+            row = bench_model(name, h, w, paper, repeat, warmup, fold=fold, bf16=bf16, max_disp=max_disp, int8=int8)
+            out["model"].append(row)
     if train:
         h, w, b = QUICK_TRAIN_SIZE if quick else TRAIN_SIZE
         log(f"training step at {h}x{w}, batch {b} (fused and reference, {warmup} warm-up + {repeat} timed each) ...")
@@ -375,6 +395,11 @@ def format_table(res: dict) -> str:
             lines.append(
                 f"{r['name']:<22} {r['height']:>4}x{r['width']:<5} {r['fused_s']:>9.3f} "
                 f"{r['reference_s']:>12.3f} {r['speedup']:>7.2f}x {paper:>22}"
+                + (
+                    f"  int8 {r['int8_s']:.3f} s: {r['int8_speedup']:.2f}x float32 in the same run"
+                    if "int8_s" in r
+                    else ""
+                )
             )
     if res.get("train"):
         lines += [
@@ -407,6 +432,7 @@ def main(
     bf16: bool = False,
     train: bool = False,
     max_disp: int = MAX_DISP,
+    int8: bool = False,
 ) -> int:
     res = run(
         quick=quick,
@@ -418,6 +444,7 @@ def main(
         bf16=bf16,
         train=train,
         max_disp=max_disp,
+        int8=int8,
     )
     if as_json:
         print(json.dumps(res))

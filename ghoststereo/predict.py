@@ -367,8 +367,39 @@ class Method:
         return self if self.for_width is None else self.for_width(int(width))
 
 
+def _checked_min_confidence(model, min_confidence) -> Optional[float]:
+    from ghoststereo.models import GhostStereo
+
+    if min_confidence is None:
+        return None
+    if isinstance(min_confidence, bool) or not isinstance(min_confidence, numbers.Real) or not 0 <= min_confidence <= 1:
+        raise ValueError(f"min_confidence: expected a number in [0, 1], got {min_confidence!r}")
+    if not isinstance(model, GhostStereo):
+        raise ValueError(
+            f"min_confidence: needs a GhostStereo model (its cost gives the confidence), got {type(model).__name__}"
+        )
+    return float(min_confidence)
+
+
+def _inference_runner(model, optimize: bool, int8: bool):
+    """The module that runs: ``model``, its inference copy, or that copy with int8 convolutions."""
+    from ghoststereo.models import GhostStereo
+    from ghoststereo.models.inference import optimize_for_inference
+
+    if int8 and (not isinstance(model, GhostStereo) or model.training):
+        raise ValueError("int8: needs a GhostStereo model in eval mode")
+    if not (optimize or int8) or not isinstance(model, GhostStereo) or model.training:
+        return model
+    runner = optimize_for_inference(model)
+    if int8:
+        from ghoststereo.models.quantize import calibration_pairs, quantize_int8
+
+        runner = quantize_int8(runner, calibration_pairs())
+    return runner
+
+
 def ghoststereo_method(
-    model, optimize: bool = True, bf16: bool = False, min_confidence: Optional[float] = None
+    model, optimize: bool = True, bf16: bool = False, min_confidence: Optional[float] = None, int8: bool = False
 ) -> Method:
     """``model.infer`` as a Method. ``optimize``: run an inference copy with BatchNorm folded and
     channels-last layouts (``models.inference.optimize_for_inference``; exact rewrites, about
@@ -377,28 +408,17 @@ def ghoststereo_method(
     accuracy cost: see docs/BENCHMARKS.md; on a CPU without hardware bf16 it is slower, and warns: see
     ``ghoststereo.cpu``); the output stays float32. ``min_confidence`` (in [0, 1]): pixels whose
     confidence (``GhostStereo.forward``'s, the softmax mass of the regressed bins) is below it
-    become unknown (+inf). The Method's ``conf_fn`` gives the confidence as well (GhostStereo models)."""
+    become unknown (+inf). The Method's ``conf_fn`` gives the confidence as well (GhostStereo models).
+    ``int8``: the inference copy with its dense 2D and 3D convolutions in oneDNN int8, calibrated on
+    synthetic scenes (``models.quantize``; docs/INT8.md gives the speed and the accuracy cost)."""
     import torch
 
     from ghoststereo.models import GhostStereo
-    from ghoststereo.models.inference import optimize_for_inference
 
-    if min_confidence is not None:
-        if (
-            isinstance(min_confidence, bool)
-            or not isinstance(min_confidence, numbers.Real)
-            or not 0 <= min_confidence <= 1
-        ):
-            raise ValueError(f"min_confidence: expected a number in [0, 1], got {min_confidence!r}")
-        if not isinstance(model, GhostStereo):
-            raise ValueError(
-                f"min_confidence: needs a GhostStereo model (its cost gives the confidence), got {type(model).__name__}"
-            )
-        min_confidence = float(min_confidence)
-
-    runner = model
-    if optimize and isinstance(model, GhostStereo) and not model.training:
-        runner = optimize_for_inference(model)
+    min_confidence = _checked_min_confidence(model, min_confidence)
+    if int8 and bf16:
+        raise ValueError("int8: --int8 and --bf16 exclude each other")
+    runner = _inference_runner(model, optimize, int8)
     tensors = itertools.chain(model.parameters(), model.buffers()) if isinstance(model, torch.nn.Module) else iter(())
     first = next(tensors, None)
     device_type = first.device.type if first is not None else "cpu"
@@ -428,8 +448,10 @@ def ghoststereo_method(
         with torch.inference_mode(), precision():
             return np.asarray(runner.infer(left, right), dtype=np.float32)
 
-    name = "ghoststereo (bf16 autocast)" if bf16 else "ghoststereo"
+    name = "ghoststereo (bf16 autocast)" if bf16 else "ghoststereo (int8 convs)" if int8 else "ghoststereo"
     notes = []
+    if int8:
+        notes.append("int8: the dense 2D and 3D convolutions run in oneDNN int8, calibrated on synthetic scenes")
     if min_confidence is not None:
         name += f" at confidence >= {min_confidence:g}"
         notes.append(
@@ -647,7 +669,7 @@ def scaled_method(method: Method, scale: float) -> Method:
 @dataclass(frozen=True)
 class MethodSpec:
     """Which method runs, with which settings. ``method``: 'ghoststereo' (the network: ``checkpoint``,
-    default the shipped weights; ``device``; ``bf16``; ``min_confidence``) or 'sgbm' (OpenCV
+    default the shipped weights; ``device``; ``bf16``; ``int8``; ``min_confidence``) or 'sgbm' (OpenCV
     StereoSGBM: ``block_size`` default 5, ``mode`` default '3way', penalties ``p1``/``p2`` default
     ``classical.sgbm_penalties``). ``max_disp``: the search range in px (the network: a multiple of
     32, default the checkpoint's; SGBM: rounded up to a multiple of 16, default an eighth of each
@@ -658,6 +680,7 @@ class MethodSpec:
     checkpoint: Optional[str] = None
     device: str = "cpu"
     bf16: bool = False
+    int8: bool = False
     min_confidence: Optional[float] = None
     block_size: Optional[int] = None
     mode: Optional[str] = None
@@ -685,6 +708,10 @@ class MethodSpec:
             if v is not None
         ]
         if self.method == "ghoststereo":
+            if self.int8 and self.bf16:
+                return "int8: --int8 and --bf16 exclude each other"
+            if self.int8 and self.device != "cpu":
+                return f"int8: runs on the CPU (oneDNN), got --device {self.device}"
             if md is not None and md % 32:
                 return (
                     f"max_disp: the network searches a multiple of 32 px, got {md} "
@@ -698,12 +725,14 @@ class MethodSpec:
         for flag, given in (
             ("checkpoint", self.checkpoint is not None),
             ("bf16", self.bf16),
+            ("int8", self.int8),
             ("min_confidence", self.min_confidence is not None),
         ):
             if given:
                 what = {
                     "checkpoint": "takes no checkpoint",
                     "bf16": "has no bfloat16 mode",
+                    "int8": "has no int8 mode",
                     "min_confidence": "has no confidence",
                 }[flag]
                 return f"{flag}: --method sgbm {what} (it is the network's option)"
@@ -743,7 +772,7 @@ class MethodSpec:
                 flags += [flag, f"{v:g}" if isinstance(v, float) else str(v)]
         if self.device != "cpu":
             flags += ["--device", self.device]
-        flags += ["--bf16"] * self.bf16 + ["--fill-holes"] * self.fill_holes
+        flags += ["--bf16"] * self.bf16 + ["--int8"] * self.int8 + ["--fill-holes"] * self.fill_holes
         return flags
 
 
@@ -818,6 +847,12 @@ def _add_network_arguments(parser) -> None:
         "on CPUs without hardware bf16, tens of times on AVX2, which get a warning; slightly "
         "less accurate)",
     )
+    parser.add_argument(
+        "--int8",
+        action="store_true",
+        help="run the dense 2D and 3D convolutions in oneDNN int8, calibrated on synthetic scenes "
+        "(CPU; a few seconds of calibration per run; docs/INT8.md gives the speed and accuracy cost)",
+    )
 
 
 def _add_sgbm_arguments(parser) -> None:
@@ -857,6 +892,7 @@ def method_spec_from_args(args, method: Optional[str] = None, search_dest: str =
         checkpoint=get("checkpoint"),
         device=get("device", "cpu"),
         bf16=bool(get("bf16", False)),
+        int8=bool(get("int8", False)),
         min_confidence=get("min_confidence"),
         block_size=get("sgbm_block"),
         mode=get("sgbm_mode"),
@@ -899,12 +935,14 @@ def build_method(
             AdaptConfig(steps=adapt),
             progress=progress,
             bf16=spec.bf16,
+            int8=spec.int8,
             min_confidence=spec.min_confidence,
         )
     else:
         method = ghoststereo_method(
             build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
             bf16=spec.bf16,
+            int8=spec.int8,
             min_confidence=spec.min_confidence,
         )
     for note in method.notes:

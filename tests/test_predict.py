@@ -585,6 +585,18 @@ def test_method_spec_round_trips_through_the_predict_flags():
     assert predict.MethodSpec("ghoststereo", max_disp=100).problem().startswith("max_disp: the network searches")
     with pytest.raises(ValueError, match="sgbm_mode"):
         predict.build_method(predict.MethodSpec("sgbm", mode="fast"))
+    q = predict.MethodSpec("ghoststereo", int8=True, min_confidence=0.25)
+    assert predict.method_spec_from_args(parser.parse_args(["predict", "l", "r", *q.predict_flags()])) == q
+
+
+def test_int8_method_spec_problems_name_the_flag():
+    assert predict.MethodSpec(int8=True).problem() is None
+    for spec, text in (
+        (predict.MethodSpec(int8=True, bf16=True), "int8: --int8 and --bf16 exclude each other"),
+        (predict.MethodSpec(int8=True, device="cuda"), "int8: runs on the CPU"),
+        (predict.MethodSpec("sgbm", int8=True), "int8: --method sgbm has no int8 mode"),
+    ):
+        assert spec.problem().startswith(text), spec.problem()
 
 
 def test_fill_holes_fills_after_the_check_and_keeps_known_pixels():

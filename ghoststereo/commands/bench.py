@@ -34,6 +34,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "CPU without hardware bf16)",
     )
     parser.add_argument(
+        "--int8",
+        action="store_true",
+        help="also time an int8 copy of the whole model (dense 2D and 3D convs in oneDNN int8) against "
+        "the float32 one, in the same run",
+    )
+    parser.add_argument(
         "--max-disp",
         type=positive_int,
         default=192,
@@ -58,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.bf16 and args.no_model:
         raise ValueError("bf16: applies to the whole-model rows, which --no-model leaves out")
+    if args.int8 and (args.no_model or args.bf16):
+        raise UsageError("int8: times the whole model in float32 against int8; drop --no-model and --bf16")
     if args.max_disp % 32:
         raise UsageError(f"max_disp: the network searches a multiple of 32 px, got {args.max_disp}")
     return bench.main(
@@ -71,4 +79,5 @@ def run(args: argparse.Namespace) -> int:
         bf16=args.bf16,
         train=args.train,
         max_disp=args.max_disp,
+        int8=args.int8,
     )
