@@ -1,7 +1,7 @@
 """int8 accuracy against float32: 64 synthetic scenes (not the calibration ones) and Motorcycle.
 
 Usage: python experiments/int8/accuracy.py OUT.json VARIANT [VARIANT ...]
-VARIANT is kinds[:keep_float], e.g. ``dense3d,dense2d`` or ``dense3d,dense2d:head,cve.corr_stem``.
+VARIANT is kinds[:keep_float][@ranges], e.g. ``dense3d,dense2d`` or ``dense3d:cva.cgf8.agg@minmax``.
 Per variant: EPE and bad-2.0 of float32 and int8 against the ground truth, and max / mean
 |int8 - float32| disparity over all pixels. Calibration: calibration_pairs(8) (seed 2401, 256 x 512).
 """
@@ -73,9 +73,12 @@ result = {
 }
 print("float32", result["float32"], flush=True)
 for spec in specs:
-    kinds, _, keep = spec.partition(":")
+    body, _, ranges = spec.partition("@")
+    kinds, _, keep = body.partition(":")
     t = time.perf_counter()
-    q = quantize_int8(fp, cal, kinds=kinds.split(","), keep_float=[k for k in keep.split(",") if k])
+    q = quantize_int8(
+        fp, cal, kinds=kinds.split(","), keep_float=[k for k in keep.split(",") if k], ranges=ranges or "search"
+    )
     calib_s = time.perf_counter() - t
     q_syn, q_moto = run_all(q)
     r = {"int8_convs": count_int8(q), "calibration_s": round(calib_s, 1), **scores(q_syn, q_moto)}

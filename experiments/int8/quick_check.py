@@ -32,4 +32,6 @@ with torch.no_grad():
             a = time.perf_counter()
             m(left, right)
             acc.append(time.perf_counter() - a)
-    print(f"384x1248 2 threads: float {statistics.median(tf):.3f}s int8 {statistics.median(tq):.3f}s ratio {statistics.median(tf) / statistics.median(tq):.2f}")
+    print(
+        f"384x1248 2 threads: float {statistics.median(tf):.3f}s int8 {statistics.median(tq):.3f}s ratio {statistics.median(tf) / statistics.median(tq):.2f}"
+    )

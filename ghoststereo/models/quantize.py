@@ -58,9 +58,7 @@ def int8_available() -> bool:
     """Whether this torch build has oneDNN's quantised convolution (the kernels this module calls)."""
     onednn = getattr(torch.ops, "onednn", None)
     return (
-        torch.backends.mkldnn.is_available()
-        and hasattr(onednn, "qconv_pointwise")
-        and hasattr(onednn, "qconv_prepack")
+        torch.backends.mkldnn.is_available() and hasattr(onednn, "qconv_pointwise") and hasattr(onednn, "qconv_prepack")
     )
 
 
@@ -122,16 +120,22 @@ def _kind(conv: nn.Module) -> str | None:
 
 
 class _Observer(nn.Module):
-    """Runs ``inner`` unchanged and records the minimum and maximum of its input."""
+    """Runs ``inner`` unchanged; records its input's minimum, maximum and an evenly strided sample."""
+
+    SAMPLE = 1 << 18  # values kept per call: enough for the 1e-4 quantiles the range search tries
 
     def __init__(self, inner: nn.Module):
         super().__init__()
         self.inner = inner
         self.lo, self.hi, self.calls = 0.0, 0.0, 0
+        self.samples: List[torch.Tensor] = []
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        lo, hi = torch.aminmax(x.detach())
+        flat = x.detach().reshape(-1)
+        lo, hi = torch.aminmax(flat)
         self.lo, self.hi = min(self.lo, float(lo)), max(self.hi, float(hi))
+        step = max(1, flat.numel() // self.SAMPLE)
+        self.samples.append(flat[::step].clone())
         self.calls += 1
         return self.inner(x)
 
@@ -144,6 +148,29 @@ def _act_scale(lo: float, hi: float) -> Tuple[float, int]:
     scale = (hi - lo) / 255.0
     zp = int(round(-lo / scale))
     return scale, max(0, min(255, zp))
+
+
+# Candidate clipping ranges of the range search: quantile pairs (the first is min/max itself).
+_QUANTILES = (0.0, 1e-5, 1e-4, 1e-3)
+
+
+def _searched_scale(obs: _Observer) -> Tuple[float, int]:
+    """The (scale, zero point) among min/max and a few quantile clips with the least squared error on the sample."""
+    sample = torch.cat(obs.samples).to(torch.float64)
+    best, best_err = _act_scale(obs.lo, obs.hi), None
+    for q in _QUANTILES:
+        if q == 0.0:
+            lo, hi = obs.lo, obs.hi
+        else:
+            lo, hi = (
+                float(v) for v in torch.quantile(sample[: 1 << 24], torch.tensor([q, 1 - q], dtype=torch.float64))
+            )
+        scale, zp = _act_scale(lo, hi)
+        deq = (torch.round(sample / scale) + zp).clamp_(0, 255).sub_(zp).mul_(scale)
+        err = float(((deq - sample) ** 2).sum())
+        if best_err is None or err < best_err:
+            best, best_err = (scale, zp), err
+    return best
 
 
 class Int8Conv(nn.Module):
@@ -164,13 +191,15 @@ class Int8Conv(nn.Module):
         wq = torch.round(w / w_scale.to(torch.float32).reshape(shape)).clamp_(-127, 127).to(torch.int8)
         fmt = torch.channels_last if dims == 2 else torch.channels_last_3d
         wq = wq.contiguous(memory_format=fmt)
-        self.dims = dims
+        self.dims, self.kind = dims, _kind(conv)
         self.stride, self.padding = list(conv.stride), list(conv.padding)
         self.dilation, self.groups = list(conv.dilation), conv.groups
         self.in_channels, self.out_channels = conv.in_channels, conv.out_channels
         self.kernel_size = tuple(conv.kernel_size)
         self.x_scale, self.x_zp = float(x_scale), int(x_zp)
         self.attr, self.scalars = attr, list(scalars)
+        # oneDNN's int8 conv takes ReLU as a post-op in 2D only (not LeakyReLU, nothing in 3D)
+        self._post_op = "relu" if attr == "relu" and dims == 2 else "none"
         self.register_buffer("w_int8", wq)
         self.register_buffer("w_scale", w_scale)
         self.register_buffer("w_zp", torch.zeros(w.shape[0], dtype=torch.long))
@@ -209,7 +238,7 @@ class Int8Conv(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, stride={tuple(self.stride)}, "
-            f"groups={self.groups}, x_scale={self.x_scale:.4g}, x_zp={self.x_zp}, act={self.attr}"
+            f"groups={self.groups}, kind={self.kind}, x_scale={self.x_scale:.4g}, x_zp={self.x_zp}, act={self.attr}"
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -240,11 +269,11 @@ class Int8Conv(nn.Module):
             1.0,
             0,
             torch.float32,
-            "none",
+            self._post_op,
             [],
             "",
         )
-        if self.attr == "relu":
+        if self.attr == "relu" and self._post_op == "none":
             y = y.relu_()
         elif self.attr == "leaky_relu":
             y = torch.nn.functional.leaky_relu_(y, self.scalars[0])
@@ -275,6 +304,7 @@ def quantize_int8(
     pairs: Sequence[Tuple[torch.Tensor, torch.Tensor]],
     kinds: Sequence[str] = DEFAULT_KINDS,
     keep_float: Sequence[str] = (),
+    ranges: str = "search",
 ) -> nn.Module:
     """A new int8 inference module from ``model`` (left untouched), calibrated on ``pairs``.
 
@@ -284,6 +314,9 @@ def quantize_int8(
         and W multiples of 32 (:func:`calibration_pairs`); never the pairs it will be scored on.
     kinds: which convs to quantise, a subset of :data:`KINDS`.
     keep_float: qualified module names (and everything below them) left in float32.
+    ranges: each conv input's uint8 range: ``"minmax"`` (what calibration saw) or ``"search"``
+        (min/max or a 1e-5 / 1e-4 / 1e-3 quantile clip, whichever quantises the calibration
+        values with the least squared error).
     """
     _require_int8()
     if not isinstance(model, nn.Module):
@@ -292,13 +325,17 @@ def quantize_int8(
         raise ValueError(f"kinds: expected a sequence of {', '.join(KINDS)}, got {kinds!r}")
     if isinstance(keep_float, str):
         raise ValueError(f"keep_float: expected a sequence of module names, got the string {keep_float!r}")
+    if ranges not in ("minmax", "search"):
+        raise ValueError(f"ranges: expected 'minmax' or 'search', got {ranges!r}")
     pairs = list(pairs)
     if not pairs:
         raise ValueError("pairs: expected at least one calibration pair")
     for i, p in enumerate(pairs):
         ok = isinstance(p, (tuple, list)) and len(p) == 2 and all(isinstance(t, torch.Tensor) for t in p)
         if not ok or p[0].dtype != torch.float32 or p[0].dim() != 4 or p[0].shape != p[1].shape:
-            raise ValueError(f"pairs: expected (left, right) float32 (B, 3, H, W) tensors of one shape, item {i} is not")
+            raise ValueError(
+                f"pairs: expected (left, right) float32 (B, 3, H, W) tensors of one shape, item {i} is not"
+            )
     if getattr(model, FOLDED_ATTR, False):
         if model.training:
             raise ValueError("model: expected an inference copy in eval mode")
@@ -314,13 +351,13 @@ def quantize_int8(
         observers.append((parent, name, qual, spec, obs))
     for left, right in pairs:
         qmodel(left, right)
-    for parent, name, qual, (conv, attr, scalars), obs in observers:
+    for parent, name, _qual, (conv, attr, scalars), obs in observers:
         if obs.calls == 0:
             parent._modules[name] = obs.inner  # never ran on these inputs: nothing to calibrate it with
             continue
-        scale, zp = _act_scale(obs.lo, obs.hi)
+        scale, zp = _act_scale(obs.lo, obs.hi) if ranges == "minmax" else _searched_scale(obs)
         parent._modules[name] = Int8Conv(conv, attr, scalars, scale, zp)
-    setattr(qmodel, "int8_kinds", tuple(kinds))
+    qmodel.int8_kinds = tuple(kinds)
     return qmodel
 
 

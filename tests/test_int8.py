@@ -1,0 +1,155 @@
+"""int8 inference copy (ghoststereo.models.quantize): accuracy against float32, purity, determinism, errors."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from ghoststereo.models import optimize_for_inference, quantize
+from ghoststereo.models.ghost_stereo import GhostStereo, GhostStereoConfig
+from ghoststereo.models.pretrained import WEIGHTS_DIR, load_pretrained
+from ghoststereo.models.quantize import (
+    DEFAULT_KINDS,
+    Int8Conv,
+    calibration_pairs,
+    count_int8,
+    int8_available,
+    quantize_int8,
+)
+
+pytestmark = pytest.mark.skipif(not int8_available(), reason="this torch build has no oneDNN int8 convolution")
+
+SIZE = (96, 192)
+SHIPPED = WEIGHTS_DIR / "ghoststereo_synthetic.safetensors"
+
+
+@pytest.fixture(scope="module")
+def trained():
+    if not SHIPPED.is_file():
+        pytest.skip("no shipped weights")
+    return load_pretrained(SHIPPED).eval()
+
+
+@pytest.fixture(scope="module")
+def fp32(trained):
+    return optimize_for_inference(trained)
+
+
+@pytest.fixture(scope="module")
+def int8(fp32):
+    return quantize_int8(fp32, calibration_pairs(2, size=SIZE))
+
+
+@pytest.fixture(scope="module")
+def test_pair():
+    return calibration_pairs(1, seed=9, size=SIZE)[0]  # not a calibration scene (those are seed 2401)
+
+
+def test_quantizes_the_default_kinds(int8, fp32):
+    n = count_int8(int8)
+    assert n > 0
+    assert count_int8(fp32) == 0
+    kinds = [m.kind for m in int8.modules() if isinstance(m, Int8Conv)]
+    assert set(kinds) == set(DEFAULT_KINDS)
+    # corr_stem, Ghost-CVE's 1x5x5 agg and the two 1x5x5 convs of each of the three CGFs
+    assert kinds.count("dense3d") == 8
+
+
+def test_close_to_float32(int8, fp32, test_pair):
+    # Measured on this pair (and on 64 scenes at 256 x 512, docs/INT8.md): most pixels move by
+    # hundredths of a pixel, a few near depth edges flip between two modes of the cost.
+    with torch.no_grad():
+        a = fp32(*test_pair)
+        b = int8(*test_pair)
+    d = (a - b).abs()
+    assert torch.isfinite(b).all()
+    assert d.mean().item() < 0.25
+    assert (d > 1).float().mean().item() < 0.05
+    assert not torch.equal(a, b)  # the int8 path did run
+
+
+def test_input_model_untouched(trained, fp32):
+    before_t = {k: v.clone() for k, v in trained.state_dict().items()}
+    before_f = {k: v.clone() for k, v in fp32.state_dict().items()}
+    q = quantize_int8(trained, calibration_pairs(1, size=(64, 128)))
+    assert count_int8(q) > 0
+    assert count_int8(trained) == 0 and count_int8(fp32) == 0
+    for ref, m in ((before_t, trained), (before_f, fp32)):
+        now = m.state_dict()
+        assert now.keys() == ref.keys()
+        assert all(torch.equal(now[k], ref[k]) for k in ref)
+    assert not trained.training
+
+
+def test_deterministic_and_copyable(int8, test_pair):
+    with torch.no_grad():
+        a = int8(*test_pair)
+        b = int8(*test_pair)
+        c = copy.deepcopy(int8)(*test_pair)
+    assert torch.equal(a, b)
+    assert torch.equal(a, c)
+
+
+def test_int8_conv_same_bits_any_thread_count(same_bits_across_thread_counts):
+    gen = torch.Generator().manual_seed(0)
+    conv = torch.nn.Conv3d(8, 8, 3, padding=1).eval()
+    x = torch.randn(1, 8, 12, 24, 40, generator=gen).contiguous(memory_format=torch.channels_last_3d)
+    q = Int8Conv(conv, "leaky_relu", [0.01], *quantize._act_scale(float(x.min()), float(x.max())))
+    with torch.no_grad():
+        ref = torch.nn.functional.leaky_relu(conv(x), 0.01)
+        same_bits_across_thread_counts(lambda: [q(x)])
+        err = (q(x) - ref).abs().max().item()
+    assert 0 < err < 0.05 * ref.abs().max().item()
+
+
+def test_odd_size_through_infer(int8, fp32):
+    rng = np.random.default_rng(3)
+    left = rng.integers(0, 256, (70, 133, 3), dtype=np.uint8)
+    right = np.roll(left, -5, axis=1)
+    a = fp32.infer(left, right)
+    b = int8.infer(left, right)
+    assert b.shape == (70, 133) and b.dtype == np.float32
+    assert np.isfinite(b).all()
+    assert np.abs(a - b).mean() < 0.5
+
+
+def test_bad_arguments(fp32):
+    pairs = calibration_pairs(1, size=(64, 128))
+    with pytest.raises(ValueError, match="kinds"):
+        quantize_int8(fp32, pairs, kinds=("dense4d",))
+    with pytest.raises(ValueError, match="kinds"):
+        quantize_int8(fp32, pairs, kinds="dense3d")
+    with pytest.raises(ValueError, match="pairs"):
+        quantize_int8(fp32, [])
+    with pytest.raises(ValueError, match="pairs"):
+        quantize_int8(fp32, [(pairs[0][0], pairs[0][1][..., :32])])
+    with pytest.raises(ValueError, match="model"):
+        quantize_int8(GhostStereo(GhostStereoConfig()).train(), pairs)
+    with pytest.raises(ValueError, match="size"):
+        calibration_pairs(1, size=(70, 128))
+    with pytest.raises(ValueError, match="n"):
+        calibration_pairs(0)
+
+
+def test_int8_conv_rejects_other_inputs():
+    q = Int8Conv(torch.nn.Conv2d(4, 4, 3, padding=1), "none", [], 0.1, 0)
+    with pytest.raises(ValueError, match="float32"):
+        q(torch.zeros(1, 4, 8, 8, dtype=torch.float64))
+    with pytest.raises(ValueError, match="dims"):
+        q(torch.zeros(1, 4, 8, 8, 8))
+
+
+def test_keep_float(fp32):
+    pairs = calibration_pairs(1, size=(64, 128))
+    all3d = quantize_int8(fp32, pairs, kinds=("dense3d",))
+    kept = quantize_int8(fp32, pairs, kinds=("dense3d",), keep_float=("cve",))
+    names = {n for n, m in kept.named_modules() if isinstance(m, Int8Conv)}
+    assert names and not any(n.startswith("cve.") for n in names)
+    assert count_int8(all3d) == count_int8(kept) + 2  # Ghost-CVE's corr_stem and agg
+
+
+def test_clear_error_without_the_engine(fp32, monkeypatch):
+    monkeypatch.setattr(quantize, "int8_available", lambda: False)
+    with pytest.raises(RuntimeError, match="oneDNN"):
+        quantize_int8(fp32, calibration_pairs(1, size=(64, 128)))
