@@ -20,7 +20,7 @@ from ghoststereo.models.quantize import (
 
 pytestmark = pytest.mark.skipif(not int8_available(), reason="this torch build has no oneDNN int8 convolution")
 
-SIZE = (96, 192)
+SIZE = (128, 256)
 SHIPPED = WEIGHTS_DIR / "ghoststereo_synthetic.safetensors"
 
 
@@ -57,14 +57,15 @@ def test_quantizes_the_default_kinds(int8, fp32):
 
 
 def test_close_to_float32(int8, fp32, test_pair):
-    # Measured on this pair (and on 64 scenes at 256 x 512, docs/INT8.md): most pixels move by
-    # hundredths of a pixel, a few near depth edges flip between two modes of the cost.
+    # Measured on this pair: mean |int8 - float32| 0.075 px, 2.1 % of pixels over 1 px; input noise
+    # of std 0.01 (about half a grey level) moves the float32 output itself by 0.038 px mean, 0.5 %
+    # over 1 px, and on three more seeds int8 moved it 0.7-2x as much as that noise. Bounds: ~2.5x.
     with torch.no_grad():
         a = fp32(*test_pair)
         b = int8(*test_pair)
     d = (a - b).abs()
     assert torch.isfinite(b).all()
-    assert d.mean().item() < 0.25
+    assert d.mean().item() < 0.2
     assert (d > 1).float().mean().item() < 0.05
     assert not torch.equal(a, b)  # the int8 path did run
 
@@ -104,14 +105,14 @@ def test_int8_conv_same_bits_any_thread_count(same_bits_across_thread_counts):
 
 
 def test_odd_size_through_infer(int8, fp32):
-    rng = np.random.default_rng(3)
-    left = rng.integers(0, 256, (70, 133, 3), dtype=np.uint8)
-    right = np.roll(left, -5, axis=1)
-    a = fp32.infer(left, right)
-    b = int8.infer(left, right)
-    assert b.shape == (70, 133) and b.dtype == np.float32
+    from ghoststereo.data.synthetic import SyntheticStereo
+
+    scene = SyntheticStereo(1, size=(101, 203), max_disp=64, seed=5)[0]  # padded to 128 x 224 inside
+    a = fp32.infer(scene["left"], scene["right"])
+    b = int8.infer(scene["left"], scene["right"])
+    assert b.shape == (101, 203) and b.dtype == np.float32
     assert np.isfinite(b).all()
-    assert np.abs(a - b).mean() < 0.5
+    assert np.abs(a - b).mean() < 0.3
 
 
 def test_bad_arguments(fp32):

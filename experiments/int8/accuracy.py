@@ -32,7 +32,12 @@ moto_l, moto_r, moto_gt, _, _ = demo.load_motorcycle()
 
 
 def run_all(model):
-    syn = [model.infer(s["left"], s["right"]) for s in (scenes[i] for i in range(N_SCENES))]
+    syn = []
+    for i in range(N_SCENES):
+        s = scenes[i]
+        syn.append(model.infer(s["left"], s["right"]))
+        if i % 16 == 15:
+            print(f"  {i + 1} scenes, {time.perf_counter() - t0:.0f} s", flush=True)
     return syn, model.infer(moto_l, moto_r)
 
 

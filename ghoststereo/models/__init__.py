@@ -4,6 +4,7 @@ from ghoststereo.models.ghost_stereo import VARIANTS, GhostStereo, GhostStereoCo
 from ghoststereo.models.ghostnet import GhostNetEncoder
 from ghoststereo.models.inference import optimize_for_inference
 from ghoststereo.models.pretrained import load_pretrained, shipped_checkpoint_path
+from ghoststereo.models.quantize import calibration_pairs, quantize_int8
 from ghoststereo.models.serialization import load_model, save_model
 
 __all__ = [
@@ -16,4 +17,6 @@ __all__ = [
     "load_pretrained",
     "shipped_checkpoint_path",
     "optimize_for_inference",
+    "quantize_int8",
+    "calibration_pairs",
 ]
