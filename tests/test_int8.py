@@ -57,16 +57,16 @@ def test_quantizes_the_default_kinds(int8, fp32):
 
 
 def test_close_to_float32(int8, fp32, test_pair):
-    # Measured on this pair: mean |int8 - float32| 0.075 px, 2.1 % of pixels over 1 px; input noise
-    # of std 0.01 (about half a grey level) moves the float32 output itself by 0.038 px mean, 0.5 %
-    # over 1 px, and on three more seeds int8 moved it 0.7-2x as much as that noise. Bounds: ~2.5x.
+    # Measured on this pair with the default kinds: mean |int8 - float32| 0.17 px, 4.5 % of pixels
+    # over 1 px (dense3d alone: 0.075 px, 2.1 %); input noise of std 0.01 (half a grey level) moves
+    # the float32 output itself by 0.038 px mean, 0.5 % over 1 px. Bounds: 2x the measurement.
     with torch.no_grad():
         a = fp32(*test_pair)
         b = int8(*test_pair)
     d = (a - b).abs()
     assert torch.isfinite(b).all()
-    assert d.mean().item() < 0.2
-    assert (d > 1).float().mean().item() < 0.05
+    assert d.mean().item() < 0.35
+    assert (d > 1).float().mean().item() < 0.09
     assert not torch.equal(a, b)  # the int8 path did run
 
 
@@ -108,6 +108,7 @@ def test_odd_size_through_infer(int8, fp32):
     from ghoststereo.data.synthetic import SyntheticStereo
 
     scene = SyntheticStereo(1, size=(101, 203), max_disp=64, seed=5)[0]  # padded to 128 x 224 inside
+    # measured: mean |int8 - float32| 0.10 px
     a = fp32.infer(scene["left"], scene["right"])
     b = int8.infer(scene["left"], scene["right"])
     assert b.shape == (101, 203) and b.dtype == np.float32

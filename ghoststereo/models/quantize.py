@@ -13,9 +13,10 @@ returns a *new* module in which the chosen convolutions run as oneDNN u8 x s8 co
   SE, CGF's gating, the cost volume, regression, upsampling) stays float32, unchanged.
 
 Which convs are quantised is a set of *kinds* (:data:`KINDS`), chosen by measurement
-(docs/INT8.md): by default the dense 3D convs with a spatial kernel (``corr_stem`` 3x3x3, the
-1x5x5 convs of Ghost-CVE and CGF), where int8 runs several times faster than float32 here, and
-the dense 2D 3x3 convs after the first. Integer accumulation is exact, so the result has the same
+(docs/INT8.md): by default the dense convs with a spatial kernel, 3D (``corr_stem`` 3x3x3, the
+1x5x5 convs of Ghost-CVE and CGF) and 2D (the 3x3 convs except those reading the image), which
+int8 runs 1.4-3x faster than float32 on a Zen 4 CPU; not the 1x1(x1) and depthwise convs, which
+are memory-bound and get slower with a quantisation pass in front. Integer accumulation is exact, so the result has the same
 bits for any thread count. Inference only (no autograd), float32 on CPU.
 """
 
@@ -48,7 +49,7 @@ __all__ = [
 # dense2d: groups-1 2D convs with a spatial kernel, except those reading the image;
 # pointwise2d: 1x1 2D convs outside SE; depthwise2d: depthwise 2D convs.
 KINDS = ("dense3d", "pointwise3d", "depthwise3d", "dense2d", "pointwise2d", "depthwise2d")
-DEFAULT_KINDS = ("dense3d",)
+DEFAULT_KINDS = ("dense3d", "dense2d")
 
 # Calibration scenes use their own seed, disjoint from the evaluation seeds in experiments/int8/.
 CALIBRATION_SEED = 2401
