@@ -2,10 +2,11 @@
 
 Usage: python experiments/int8/speed.py OUT.json REPS VARIANT [VARIANT ...]   (VARIANT: kinds as in accuracy.py)
 Times the whole forward and, through hooks, the 3D part (Ghost-CVE + Ghost-CVA) and the 2D parts, at
-384 x 1248 and 544 x 960, with 2 threads and 1 thread, random inputs, batch 1, no grad.
+384 x 1248 and 544 x 960, with 2 threads and 1 thread (INT8_THREADS=2,1), random inputs, batch 1, no grad.
 """
 
 import json
+import os
 import platform
 import statistics
 import sys
@@ -48,7 +49,7 @@ result = {
     "runs": [],
 }
 with torch.no_grad():
-    for threads in (2, 1):
+    for threads in (int(t) for t in os.environ.get("INT8_THREADS", "2,1").split(",")):
         torch.set_num_threads(threads)
         for h, w in ((384, 1248), (544, 960)):
             left, right = torch.randn(1, 3, h, w), torch.randn(1, 3, h, w)
