@@ -158,15 +158,14 @@ _QUANTILES = (0.0, 1e-5, 1e-4, 1e-3)
 def _searched_scale(obs: _Observer) -> Tuple[float, int]:
     """The (scale, zero point) among min/max and a few quantile clips with the least squared error on the sample."""
     sample = torch.cat(obs.samples).to(torch.float64)
+    clips = [q for q in _QUANTILES if q > 0.0]
+    # one sort for every clip: all quantiles in one call
+    levels = torch.tensor(clips + [1 - q for q in clips], dtype=torch.float64)
+    values = torch.quantile(sample[: 1 << 24], levels).tolist()
+    bounds = {0.0: (obs.lo, obs.hi), **{q: (values[i], values[i + len(clips)]) for i, q in enumerate(clips)}}
     best, best_err = _act_scale(obs.lo, obs.hi), None
     for q in _QUANTILES:
-        if q == 0.0:
-            lo, hi = obs.lo, obs.hi
-        else:
-            lo, hi = (
-                float(v) for v in torch.quantile(sample[: 1 << 24], torch.tensor([q, 1 - q], dtype=torch.float64))
-            )
-        scale, zp = _act_scale(lo, hi)
+        scale, zp = _act_scale(*bounds[q])
         deq = (torch.round(sample / scale) + zp).clamp_(0, 255).sub_(zp).mul_(scale)
         err = float(((deq - sample) ** 2).sum())
         if best_err is None or err < best_err:
