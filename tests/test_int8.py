@@ -155,3 +155,64 @@ def test_clear_error_without_the_engine(fp32, monkeypatch):
     monkeypatch.setattr(quantize, "int8_available", lambda: False)
     with pytest.raises(RuntimeError, match="oneDNN"):
         quantize_int8(fp32, calibration_pairs(1, size=(64, 128)))
+
+
+# ---- the command line: predict / evaluate / bench --int8 ------------------------------------------
+
+
+def _cli(argv, capsys):
+    from ghoststereo import cli
+
+    rc = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.fixture
+def quick_calibration(monkeypatch):
+    # one small scene instead of eight at 256 x 512: these tests check the wiring, not the calibration
+    monkeypatch.setattr(quantize, "calibration_pairs", lambda *a, **k: calibration_pairs(1, size=(64, 128)))
+
+
+@pytest.mark.shipped_weights
+def test_predict_int8_writes_a_map_close_to_float32(tmp_path, capsys, quick_calibration):
+    from PIL import Image
+
+    from ghoststereo.data.synthetic import SyntheticStereo
+
+    s = SyntheticStereo(1, size=(96, 160), max_disp=40, seed=5)[0]
+    lp, rp = tmp_path / "l.png", tmp_path / "r.png"
+    Image.fromarray(s["left"]).save(lp)
+    Image.fromarray(s["right"]).save(rp)
+    maps = {}
+    for name, extra in (("f32", []), ("int8", ["--int8"])):
+        rc, _, err = _cli(["predict", lp, rp, "-o", tmp_path / name, "--format", "npy", *extra], capsys)
+        assert rc == 0, err
+        maps[name] = np.load(tmp_path / name / "l.npy")
+        if extra:
+            assert "int8:" in err
+    assert maps["int8"].shape == (96, 160) and np.isfinite(maps["int8"]).all()
+    assert float(np.median(np.abs(maps["int8"] - maps["f32"]))) < 0.5
+
+
+def test_bench_int8_adds_a_same_run_int8_column(capsys, quick_calibration):
+    import json
+
+    rc, out, err = _cli(["bench", "--quick", "--int8", "--json", "--threads", "1"], capsys)
+    assert rc == 0, err
+    rows = json.loads(out)["model"]
+    assert rows and all(r["int8_s"] > 0 and r["float32_s"] > 0 and r["int8_speedup"] > 0 for r in rows)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["predict", "l.png", "r.png", "--int8", "--bf16"],
+        ["predict", "l.png", "r.png", "--int8", "--method", "sgbm"],
+        ["bench", "--int8", "--no-model"],
+    ],
+)
+def test_int8_usage_errors_are_one_line(argv, capsys):
+    rc, _, err = _cli(argv, capsys)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error:") and "int8" in lines[0], err
