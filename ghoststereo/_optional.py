@@ -20,6 +20,7 @@ EXTRAS = {
     "skimage": ("scikit-image", "demo"),
     "onnx": ("onnx", None),
     "onnxruntime": ("onnxruntime", None),
+    "openvino": ("openvino", "openvino"),
 }
 
 

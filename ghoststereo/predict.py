@@ -83,6 +83,7 @@ _SUFFIX = {
     "conf.png16": "_conf.png",
 }
 METHODS = ("ghoststereo", "sgbm")
+BACKENDS = ("torch", "openvino")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 UNTRAINED_SEED = 0
 DEFAULT_MAX_DISP = 192
@@ -460,6 +461,15 @@ def ghoststereo_method(
     return Method(name, fn, model_max_disp(model), notes, conf_fn=conf_fn if isinstance(model, GhostStereo) else None)
 
 
+def openvino_method(checkpoint: Optional[str] = None, max_disp: Optional[int] = None, bf16: bool = False) -> Method:
+    """The network as a Method run by OpenVINO (``openvino_backend.OpenVINONetwork``; no confidence)."""
+    from ghoststereo.openvino_backend import OpenVINONetwork
+
+    net = OpenVINONetwork(checkpoint, max_disp, bf16=bf16)
+    note = f"backend: OpenVINO on the ONNX export ({net.precision}, {net.threads} threads)"
+    return Method("ghoststereo (OpenVINO)", net.infer, net.max_disp, [note])
+
+
 def sgbm_method(
     max_disp: Optional[int] = None,
     log: Callable[[str], None] = None,
@@ -681,6 +691,7 @@ class MethodSpec:
     device: str = "cpu"
     bf16: bool = False
     int8: bool = False
+    backend: str = "torch"
     min_confidence: Optional[float] = None
     block_size: Optional[int] = None
     mode: Optional[str] = None
@@ -707,7 +718,11 @@ class MethodSpec:
             )
             if v is not None
         ]
+        if self.backend not in BACKENDS:
+            return f"backend: expected one of {', '.join(BACKENDS)}, got {self.backend!r}"
         if self.method == "ghoststereo":
+            if self.backend == "openvino":
+                return self._openvino_problem()
             if self.int8 and self.bf16:
                 return "int8: --int8 and --bf16 exclude each other"
             if self.int8 and self.device != "cpu":
@@ -726,6 +741,7 @@ class MethodSpec:
             ("checkpoint", self.checkpoint is not None),
             ("bf16", self.bf16),
             ("int8", self.int8),
+            ("backend", self.backend != "torch"),
             ("min_confidence", self.min_confidence is not None),
         ):
             if given:
@@ -733,6 +749,7 @@ class MethodSpec:
                     "checkpoint": "takes no checkpoint",
                     "bf16": "has no bfloat16 mode",
                     "int8": "has no int8 mode",
+                    "backend": "has no backend choice",
                     "min_confidence": "has no confidence",
                 }[flag]
                 return f"{flag}: --method sgbm {what} (it is the network's option)"
@@ -755,6 +772,17 @@ class MethodSpec:
                 return f"sgbm_p2: expected more than P1 ({p1}), got {p2}"
         return None
 
+    def _openvino_problem(self) -> Optional[str]:
+        for flag, given in (("--int8", self.int8), ("--min-confidence", self.min_confidence is not None)):
+            if given:
+                return f"backend: --backend openvino runs the ONNX graph, which has no {flag}"
+        if self.device != "cpu":
+            return f"backend: --backend openvino runs on the CPU, got --device {self.device}"
+        md = self.max_disp
+        if md is not None and md % 32:
+            return f"max_disp: the network searches a multiple of 32 px, got {md}"
+        return None
+
     def predict_flags(self) -> List[str]:
         """The ``ghoststereo predict`` flags that give this spec."""
         flags = ["--method", self.method]
@@ -762,6 +790,7 @@ class MethodSpec:
             flags += ["--max-disp", str(self.max_disp)]
         for flag, v in (
             ("--checkpoint", self.checkpoint),
+            ("--backend", None if self.backend == "torch" else self.backend),
             ("--min-confidence", self.min_confidence),
             ("--sgbm-block", self.block_size),
             ("--sgbm-mode", self.mode),
@@ -853,6 +882,18 @@ def _add_network_arguments(parser) -> None:
         help="run the dense 2D and 3D convolutions in oneDNN int8, calibrated on synthetic scenes "
         "(CPU; a few seconds of calibration per run; docs/INT8.md gives the speed and accuracy cost)",
     )
+    _add_backend_argument(parser)
+
+
+def _add_backend_argument(parser) -> None:
+    parser.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="torch",
+        help="torch (default: the package's own inference copy with the fused ops) or openvino (the "
+        "ONNX export compiled by OpenVINO, float32, or bf16 with --bf16; needs the [openvino] extra; "
+        "docs/PEERS.md has the speed)",
+    )
 
 
 def _add_sgbm_arguments(parser) -> None:
@@ -893,6 +934,7 @@ def method_spec_from_args(args, method: Optional[str] = None, search_dest: str =
         device=get("device", "cpu"),
         bf16=bool(get("bf16", False)),
         int8=bool(get("int8", False)),
+        backend=get("backend", "torch"),
         min_confidence=get("min_confidence"),
         block_size=get("sgbm_block"),
         mode=get("sgbm_mode"),
@@ -927,6 +969,10 @@ def build_method(
         method = sgbm_method(
             spec.max_disp, log, 5 if spec.block_size is None else spec.block_size, spec.mode or "3way", spec.p1, spec.p2
         )
+    elif spec.backend == "openvino":
+        if adapt is not None:
+            raise ValueError("backend: --adapt trains the network in torch; drop --backend openvino")
+        method = openvino_method(spec.checkpoint, spec.max_disp, bf16=spec.bf16)
     elif adapt is not None:
         from ghoststereo.adapt import AdaptConfig, adapting_method
 

@@ -33,7 +33,7 @@ LAYERS = [
     {"ops", "_C"},
     {"models"},
     {"scoring"},
-    {"train", "evaluate", "predict", "demo", "bench", "export", "adapt", "adapt_cli"},
+    {"train", "evaluate", "predict", "demo", "bench", "export", "adapt", "adapt_cli", "openvino_backend"},
     {"commands"},
     {"cli", "__main__"},
 ]
