@@ -62,9 +62,12 @@ def test_shortcut_in_place_is_exact(dims, stride, cout):
         want = plain(x)
         got = fast(x)
     assert torch.equal(x, before)  # the caller's tensor is never written
-    assert got.shape == want.shape and got.is_contiguous(
-        memory_format=torch.channels_last if dims == 2 else torch.channels_last_3d
-    )
+    # the sum is written into the shortcut conv's output, so it has that layout: channels-last
+    # wherever the convs answer in it (at 1 thread PyTorch's own 3D conv answers in NCDHW)
+    fmt = torch.channels_last if dims == 2 else torch.channels_last_3d
+    with torch.no_grad():
+        shortcut_layout = fast.shortcut(x).is_contiguous(memory_format=fmt)
+    assert got.shape == want.shape and got.is_contiguous(memory_format=fmt) == shortcut_layout
     assert torch.equal(got, want)
     torch.testing.assert_close(got, block(x), rtol=1e-5, atol=1e-5)
 

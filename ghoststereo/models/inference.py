@@ -299,6 +299,7 @@ class InferenceGhostBottleneck(nn.Module):
             and shortcut.shape[1] == self.out_chs
             and shortcut.shape[0] == y1.shape[0]
             and shortcut.shape[2:] == y1.shape[2:]
+            and _same_layout(shortcut, y1)
         ):
             cheap = _plain_conv(self.cheap2)
             if n2 == self.init2:
@@ -315,6 +316,12 @@ class InferenceGhostBottleneck(nn.Module):
         if torch.is_grad_enabled() or y.shape != shortcut.shape or y.dtype != shortcut.dtype:
             return y + shortcut
         return y.add_(shortcut)
+
+
+def _same_layout(a: torch.Tensor, b: torch.Tensor) -> bool:
+    # the sum takes the shortcut's layout: keep it only where that is the layout the rest runs in
+    fmt = torch.channels_last_3d if a.dim() == 5 else torch.channels_last
+    return a.is_contiguous(memory_format=fmt) == b.is_contiguous(memory_format=fmt)
 
 
 def _replace_bottlenecks(model: nn.Module, shortcut_in_place: bool = False, fold_se: bool = False) -> int:
