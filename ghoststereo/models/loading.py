@@ -39,6 +39,7 @@ __all__ = [
     "read_model_file",
     "check_state",
     "apply_state",
+    "apply_rng_state",
     "load",
     "untrained_model",
     "read_training_checkpoint",
@@ -252,19 +253,23 @@ def untrained_model(max_disp: int = 192, use_fused_ops: bool = True, seed: int =
 _RESUME_KEYS = {"model": Mapping, "optimizer": Mapping, "scheduler": Mapping, "step": int, "rng": Mapping}
 
 
+def apply_rng_state(state: Mapping, torch_set, numpy_set, python_set) -> None:
+    """Apply a checkpoint's saved RNG states (``train.state.rng_state``) through the three setters, e.g.
+    ``torch.set_rng_state``, ``np.random.set_state`` and ``random.setstate`` for the global generators."""
+    torch_set(state["torch"])
+    n = state["numpy"]
+    keys = n["keys"]
+    if not isinstance(keys, torch.Tensor) or keys.dtype != torch.int64 or keys.numel() != 624:
+        raise ValueError("numpy keys: expected 624 int64 values")
+    numpy_set((n["kind"], keys.numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    p = state["python"]
+    python_set((p["version"], tuple(p["state"]), p["gauss"]))
+
+
 def _check_rng(rng: Mapping, path: str) -> None:
     """Apply the saved RNG states to throwaway generators: what would fail on resume fails here, by name."""
     try:
-        torch.Generator().set_state(rng["torch"])
-        n = rng["numpy"]
-        keys = n["keys"]
-        if not isinstance(keys, torch.Tensor) or keys.dtype != torch.int64 or keys.numel() != 624:
-            raise ValueError("numpy keys: expected 624 int64 values")
-        np.random.RandomState().set_state(
-            (n["kind"], keys.numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"])
-        )
-        p = rng["python"]
-        random.Random().setstate((p["version"], tuple(p["state"]), p["gauss"]))
+        apply_rng_state(rng, torch.Generator().set_state, np.random.RandomState().set_state, random.Random().setstate)
     except Exception as exc:
         raise CheckpointError(path, f"its 'rng' entry cannot be restored ({_one_line(exc)})") from None
 
