@@ -529,7 +529,8 @@ class _Loop:
         self.net, self.cfg, self.opt, self.params = net, cfg, opt, params
         self.val_pairs, self.sel, self.evaluate, self.callback = val_pairs, sel, evaluate, callback
         self.history: List[Dict[str, float]] = []
-        self.validation: List[Dict[str, float]] = []
+        # the held-out losses, the start's first
+        self.validation: List[Dict[str, float]] = [{"step": 0, "held_out": sel.best_val}] if evaluate else []
         self.step_times: List[float] = []
         self.stopped_early = self.diverged = False
 
@@ -614,10 +615,7 @@ def adapt_with_report(
 
     val_pairs = prepared[:max_val_pairs]
     evaluate = cfg.eval_every > 0 and cfg.holdout_fraction > 0
-    validation: List[Dict[str, float]] = []
     sel = _Selection(_held_out(net, cfg, val_pairs) if evaluate else math.inf)
-    if evaluate:
-        validation.append({"step": 0, "held_out": sel.best_val})
     if callback is not None:
         callback(0, net, sel.best_val if evaluate else None, lambda: _held_out(net, cfg, val_pairs))
     bar = None
@@ -632,7 +630,7 @@ def adapt_with_report(
     finally:
         if bar is not None:
             bar.close()
-    history, validation, step_times = run.history, validation + run.validation, run.step_times
+    history, validation, step_times = run.history, run.validation, run.step_times
     stopped_early, diverged = run.stopped_early, run.diverged
     best_step = sel.best_step
     if sel.best_state is not None:

@@ -9,7 +9,6 @@ precision is always set here). docs/PEERS.md gives the speed of both against the
 from __future__ import annotations
 
 import tempfile
-import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -59,22 +58,10 @@ class OpenVINONetwork:
     def infer(self, left_img, right_img) -> np.ndarray:
         import torch
 
-        from ghoststereo.data.transforms import image_to_tensor, normalize, pad_to_multiple, unpad
-        from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE
+        from ghoststereo.data.transforms import unpad
+        from ghoststereo.models.ghost_stereo import prepare_pair
 
-        left, right = image_to_tensor(left_img), image_to_tensor(right_img)
-        if left.shape != right.shape:
-            raise ValueError(
-                f"right_img: expected the same size as left_img {tuple(left.shape[1:])}, got {tuple(right.shape[1:])}"
-            )
-        if self.max_disp > left.shape[-1]:
-            warnings.warn(
-                f"the search range (0-{self.max_disp} px) exceeds the image width ({left.shape[-1]} px): "
-                f"disparities of {left.shape[-1]} px or more cannot be matched in this pair, so treat them as unknown",
-                UserWarning,
-                stacklevel=2,
-            )
-        pair, pads = pad_to_multiple(normalize(torch.stack([left, right])), SIZE_MULTIPLE)
+        pair, pads = prepare_pair(left_img, right_img, self.max_disp, stacklevel=3)
         out = self.compiled({"left": pair[0:1].numpy(), "right": pair[1:2].numpy()})
         disp = torch.from_numpy(np.asarray(out[self.compiled.output(0)], dtype=np.float32))
         return unpad(disp, pads)[0].numpy().astype(np.float32, copy=False)

@@ -91,3 +91,17 @@ def scores(pred: np.ndarray, gt: np.ndarray) -> dict:
     est = valid & np.isfinite(pred)
     out["coverage"] = float(100 * est.sum() / max(valid.sum(), 1))
     return out
+
+
+def finite_gt_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
+    """Motorcycle's scores: every pixel with finite ground truth (missing estimates count as errors),
+    and the EPE over the estimated ones."""
+    valid = np.isfinite(gt)
+    est = valid & np.isfinite(pred)
+    return {
+        "bad1": float(metrics.bad(pred, gt, valid, 1.0)),
+        "bad2": float(metrics.bad(pred, gt, valid, 2.0)),
+        "epe": float(metrics.epe(pred, gt, valid)),
+        "coverage": float(100 * est.sum() / valid.sum()),
+        "epe_estimated": float(metrics.epe(pred, gt, est)),
+    }

@@ -11,30 +11,17 @@ import sys
 import time
 
 sys.path.insert(0, "experiments/adapt")
-import numpy as np
 import torch
 
 torch.set_num_threads(1)  # 2 OpenMP threads on 2 cores shared with others spin 10x slower
 
 import trajectory
+from common import finite_gt_scores as score  # noqa: E402
 
-from ghoststereo import classical, metrics, ops, predict
+from ghoststereo import classical, ops, predict
 from ghoststereo.adapt import AdaptConfig, _hardware, adapt_with_report
 from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle
 from ghoststereo.models import load_pretrained
-
-
-def score(pred, gt):
-    valid = np.isfinite(gt)
-    est = valid & np.isfinite(pred)
-    return {
-        "bad1": float(metrics.bad(pred, gt, valid, 1.0)),
-        "bad2": float(metrics.bad(pred, gt, valid, 2.0)),
-        "epe": float(metrics.epe(pred, gt, valid)),
-        "coverage": float(100 * est.sum() / valid.sum()),
-        "epe_estimated": float(metrics.epe(pred, gt, est)),
-    }
-
 
 out_path = sys.argv[1]
 left, right, gt, _, _ = load_motorcycle()

@@ -2,11 +2,13 @@
 the seed-1000 evaluation scenes): each candidate is one run with snapshots at 20, 40 and 60 steps
 (trajectory.run applies each N's held-out selection, so every N is what ``adapt`` with steps=N returns).
 
-python experiments/adapt/tune2.py OUT.json FIRST|I,J,.. COUNT CANDIDATE [CANDIDATE ...]
+[CHECKPOINTS=20,60,100] python experiments/adapt/tune2.py OUT.json FIRST|I,J,.. COUNT CANDIDATE [CANDIDATE ...]
+(the third round, experiments/adapt3/tune3_*.json, ran it with CHECKPOINTS=20,60,100)
 CANDIDATE: name=json, e.g. 'p0.3_lr2e-4={"proxy_weight":0.3,"lr":2e-4}'
 """
 
 import json
+import os
 import sys
 import time
 
@@ -26,7 +28,7 @@ out, first, count = sys.argv[1], sys.argv[2], int(sys.argv[3])
 order = [int(i) for i in first.split(",")]  # FIRST may be a comma list of scene indices
 cands = dict(c.split("=", 1) for c in sys.argv[4:])
 cands = {k: json.loads(v) for k, v in cands.items()}
-CHECK = [20, 40, 60]
+CHECK = [int(n) for n in os.environ.get("CHECKPOINTS", "20,40,60").split(",")]
 model = load_pretrained()
 if len(order) == 1:
     order = list(range(order[0], order[0] + count))
@@ -61,7 +63,7 @@ for i in order:
                     **{
                         n: (round(v["epe"], 3), round(v["bad2"], 2), v["selected"])
                         for n, v in row[name].items()
-                        if n in ("20", "40", "60")
+                        if n in {str(c) for c in CHECK}
                     },
                     "t": round(time.perf_counter() - t0, 1),
                 }

@@ -34,6 +34,7 @@ from ghoststereo.models.ghostnet import FEATURE_TAPS, BackboneLoadReport, GhostN
 __all__ = [
     "GhostStereoConfig",
     "GhostStereo",
+    "prepare_pair",
     "UDecoder",
     "BypassStem",
     "Descriptor",
@@ -344,6 +345,27 @@ def _at_least_float32(t: torch.Tensor) -> torch.Tensor:
     return t.float() if t.dtype in (torch.bfloat16, torch.float16) else t
 
 
+def prepare_pair(left_img, right_img, max_disp: int, stacklevel: int = 2):
+    """(pair (2, 3, H', W') normalised and padded to a multiple of 32, pads) of one image pair as
+    ``GhostStereo.infer`` takes it; warns when ``max_disp`` exceeds the width (``stacklevel`` as for
+    ``warnings.warn``, counted from here)."""
+    left = image_to_tensor(left_img)
+    right = image_to_tensor(right_img)
+    if left.shape != right.shape:
+        raise ValueError(
+            f"right_img: expected the same size as left_img {tuple(left.shape[1:])}, got {tuple(right.shape[1:])}"
+        )
+    width = left.shape[-1]
+    if max_disp > width:
+        warnings.warn(
+            f"the search range (0-{max_disp} px) exceeds the image width ({width} px): "
+            f"disparities of {width} px or more cannot be matched in this pair, so treat them as unknown",
+            UserWarning,
+            stacklevel=stacklevel,
+        )
+    return pad_to_multiple(normalize(torch.stack([left, right])), SIZE_MULTIPLE)
+
+
 class GhostStereo(nn.Module):
     """Ghost-Stereo. ``forward(left, right)`` on ImageNet-normalised (B,3,H,W), H and W multiples of 32.
 
@@ -510,27 +532,13 @@ class GhostStereo(nn.Module):
         multiple of 32 (top and right, replicate), normalises, runs in eval mode without grad on
         ``device`` (default: where the parameters are), crops back. Restores the training flag.
         """
-        left = image_to_tensor(left_img)
-        right = image_to_tensor(right_img)
-        if left.shape != right.shape:
-            raise ValueError(
-                f"right_img: expected the same size as left_img {tuple(left.shape[1:])}, got {tuple(right.shape[1:])}"
-            )
-        width = left.shape[-1]
-        if self.config.max_disp > width:
-            warnings.warn(
-                f"the search range (0-{self.config.max_disp} px) exceeds the image width ({width} px): "
-                f"disparities of {width} px or more cannot be matched in this pair, so treat them as unknown",
-                UserWarning,
-                stacklevel=3,
-            )  # past torch.no_grad's wrapper, to the caller
         param_device = next(self.parameters()).device
         device = param_device if device is None else torch.device(device)
         if not _same_device(device, param_device):
             raise ValueError(f"device: expected the model's device {param_device} (move the model first), got {device}")
-        device = param_device
-        pair = normalize(torch.stack([left, right])).to(device)
-        pair, pads = pad_to_multiple(pair, SIZE_MULTIPLE)
+        # stacklevel 4: past prepare_pair and torch.no_grad's wrapper, to the caller
+        pair, pads = prepare_pair(left_img, right_img, self.config.max_disp, stacklevel=4)
+        pair = pair.to(param_device)
         was_training = self.training
         self.eval()
         try:
