@@ -36,7 +36,7 @@ import torch.nn as nn
 from ghoststereo import adapt_losses as L
 from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
 from ghoststereo.data.io import file_sha256
-from ghoststereo.data.transforms import normalize
+from ghoststereo.data.transforms import array_to_tensor, normalize
 from ghoststereo.losses import masked_smooth_l1
 from ghoststereo.models.ghost_stereo import SIZE_MULTIPLE, GhostStereo
 
@@ -353,7 +353,7 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     hp, wp = -(-h // SIZE_MULTIPLE) * SIZE_MULTIPLE, -(-w // SIZE_MULTIPLE) * SIZE_MULTIPLE
 
     def tensor(a):
-        t = torch.from_numpy(a).permute(2, 0, 1).float().div_(255)[None]
+        t = array_to_tensor(a).permute(2, 0, 1).float().div_(255)[None]
         return torch.nn.functional.pad(t, (0, wp - w, 0, hp - h), mode="replicate").to(device)
 
     l01, r01 = tensor(l), tensor(r)

@@ -50,3 +50,26 @@ def test_a_pair_narrower_than_the_search_range_warns_once_in_one_sentence(model)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         model.infer(wide_l, wide_r)  # a range equal to the width: no warning
+
+
+def test_resize_and_adapt_take_read_only_arrays_without_the_pytorch_warning():
+    # PyTorch warns once per process, so a fresh interpreter is the only place where its absence shows
+    code = (
+        "import warnings, numpy as np, torch\n"
+        "warnings.simplefilter('error')\n"
+        "from ghoststereo.adapt import AdaptConfig, adapt\n"
+        "from ghoststereo.data.transforms import resize_image\n"
+        "from ghoststereo.models import GhostStereo, GhostStereoConfig\n"
+        "a = np.random.default_rng(0).integers(0, 256, (64, 96, 3), dtype=np.uint8)\n"
+        "a.flags.writeable = False\n"
+        "assert resize_image(a, (32, 48)).shape == (32, 48, 3)\n"
+        "torch.manual_seed(0)\n"
+        "m = GhostStereo(GhostStereoConfig(max_disp=32)).eval()\n"
+        "adapt(m, [(a, np.ascontiguousarray(a[:, ::-1]))], AdaptConfig(steps=1, proxy='none', eval_every=0))\n"
+        "print('ok')\n"
+    )
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]

@@ -15,11 +15,16 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 Pads = Tuple[int, int, int, int]  # (top, bottom, left, right)
 
 
+def array_to_tensor(array: np.ndarray) -> torch.Tensor:
+    """torch.from_numpy of a C-contiguous copy when needed; a read-only array (np.asarray of a PIL image)
+    is copied, since torch.from_numpy warns on one and a tensor sharing it could be written."""
+    return torch.from_numpy(np.ascontiguousarray(array) if array.flags.writeable else np.array(array))
+
+
 def image_to_tensor(image) -> torch.Tensor:
     """uint8 HxWx3 / HxW array or tensor (or float CHW tensor in [0, 1]) -> float32 (3, H, W) in [0, 1]."""
     if isinstance(image, np.ndarray):
-        # a read-only array (np.asarray of a PIL image) is copied: torch.from_numpy warns on one
-        image = torch.from_numpy(np.ascontiguousarray(image) if image.flags.writeable else np.array(image))
+        image = array_to_tensor(image)
     if not isinstance(image, torch.Tensor):
         raise ValueError(f"image: expected a numpy array or torch.Tensor, got {type(image).__name__}")
     if image.dtype == torch.uint8:
@@ -124,7 +129,7 @@ def resize_image(image: np.ndarray, size: Tuple[int, int]) -> np.ndarray:
         raise ValueError(f"size: expected a positive (h, w), got {tuple(size)}")
     if (h, w) == image.shape[:2]:
         return image.copy()
-    t = torch.from_numpy(np.ascontiguousarray(image)).float()
+    t = array_to_tensor(image).float()
     t = t[None, None] if image.ndim == 2 else t.permute(2, 0, 1)[None]
     shrink = h <= image.shape[0] and w <= image.shape[1]
     t = (
