@@ -34,7 +34,7 @@ import torch
 import torch.nn as nn
 
 from ghoststereo import adapt_losses as L
-from ghoststereo.adapt_cli import DEFAULT_STEPS, PARTS
+from ghoststereo.adapt_cli import DEFAULT_FUSE, DEFAULT_STEPS, PARTS
 from ghoststereo.data.io import file_sha256
 from ghoststereo.data.transforms import array_to_tensor, normalize
 from ghoststereo.losses import masked_smooth_l1
@@ -49,8 +49,10 @@ __all__ = [
     "filter_ambiguous",
     "proxy_labels",
     "PARTS",
+    "DEFAULT_FUSE",
     "DEFAULT_STEPS",
     "adapting_method",
+    "fuse_proxy",
     "cmd_adapt",
 ]
 
@@ -340,6 +342,7 @@ class _Pair:
     size: Tuple[int, int]
     proxy_range: int = 0
     proxy_coverage: float = 0.0
+    proxy_kept: Optional[np.ndarray] = None  # the kept labels at the pair's own size, +inf elsewhere
 
 
 def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
@@ -363,7 +366,7 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     blocks = rng.random((bh, bw)) < cfg.holdout_fraction
     hold = torch.from_numpy(np.kron(blocks, np.ones((32, 32), bool))[:hp, :wp].copy())[None].to(device)
     proxy = np.full((hp, wp), np.inf, np.float32)
-    rng_used, coverage = 0, 0.0
+    rng_used, coverage, kept = 0, 0.0, None
     if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
         need_ref = (
             cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None
@@ -377,7 +380,7 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         if cfg.proxy_ambiguity is not None:
             p = filter_ambiguous(p, ref, l01[:, :, :h, :w], r01[:, :, :h, :w], cfg.proxy_ambiguity, cfg.proxy_agree)
         proxy[:h, :w] = p
-        coverage = float(np.isfinite(p).mean())
+        coverage, kept = float(np.isfinite(p).mean()), p
     return _Pair(
         l01,
         r01,
@@ -389,6 +392,7 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         (h, w),
         rng_used,
         coverage,
+        kept,
     )
 
 
@@ -655,6 +659,7 @@ def adapt_with_report(
         "losses": history,
         "validation": validation,
         "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
+        "proxy_labels": [p.proxy_kept for p in prepared],  # arrays (None without a proxy): not for JSON
         "sizes": [list(p.size) for p in prepared],
         "config": cfg.to_dict(),
     }
@@ -672,30 +677,56 @@ def adapt(
 # ---- predict --adapt ---------------------------------------------------------------------------
 
 
-def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True, **method_kw):
+def fuse_proxy(disp: np.ndarray, labels: Optional[np.ndarray]) -> np.ndarray:
+    """``disp`` with the kept proxy labels in place where there is one (finite), the network's disparity
+    elsewhere: the classical matcher's left-right-checked, ambiguity-filtered matches are more exact
+    than the network where they survive, and the network fills what they leave. float32 H x W."""
+    d = np.asarray(disp, dtype=np.float32)
+    if labels is None:
+        return d
+    p = np.asarray(labels, dtype=np.float32)
+    if p.shape != d.shape:
+        raise ValueError(f"labels: expected shape {d.shape} like disp, got {p.shape}")
+    return np.where(np.isfinite(p), p, d).astype(np.float32)
+
+
+def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True, fuse: bool = False, **method_kw):
     """A ``predict.Method`` that adapts a fresh copy of ``model`` to each pair before predicting it
-    (nothing carries from one pair to the next)."""
+    (nothing carries from one pair to the next). ``fuse``: the output takes the kept proxy labels where
+    there are any (:func:`fuse_proxy`); the confidence stays the network's."""
     from ghoststereo import predict
 
     # for its name and notes only: no inference copy, and no int8 calibration
     base = predict.ghoststereo_method(model, optimize=False, **{**method_kw, "int8": False})
+    fuse = fuse and cfg.proxy == "sgbm" and cfg.proxy_weight > 0
 
     def adapted(left, right):
-        return predict.ghoststereo_method(adapt(model, [(left, right)], cfg, progress=progress), **method_kw)
+        net, report = adapt_with_report(model, [(left, right)], cfg, progress=progress)
+        return predict.ghoststereo_method(net, **method_kw), report["proxy_labels"][0]
 
     def fn(left, right):
-        return adapted(left, right).fn(left, right)
+        method, labels = adapted(left, right)
+        d = method.fn(left, right)
+        return fuse_proxy(d, labels) if fuse else d
 
     def conf_fn(left, right):  # --format conf: the adapted network's confidence
-        return adapted(left, right).conf_fn(left, right)
+        method, labels = adapted(left, right)
+        d, c = method.conf_fn(left, right)
+        return (fuse_proxy(d, labels) if fuse else d), c
 
     note = (
         f"adapt: {cfg.steps} self-supervised steps on each pair before predicting it (photometric + "
         f"smoothness + {'SGBM proxy' if cfg.proxy == 'sgbm' and cfg.proxy_weight > 0 else 'no proxy'}), "
         "from the given weights every time"
     )
+    if fuse:
+        note += "; the output keeps the checked SGBM labels where they survive and the network's disparity elsewhere"
     return predict.Method(
-        base.name + f" adapted {cfg.steps} steps", fn, base.max_disp, base.notes + [note], conf_fn=conf_fn
+        base.name + f" adapted {cfg.steps} steps" + (" + fused proxy" if fuse else ""),
+        fn,
+        base.max_disp,
+        base.notes + [note],
+        conf_fn=conf_fn,
     )
 
 

@@ -9,9 +9,11 @@ import argparse
 
 from ghoststereo._cli_util import non_negative_float, non_negative_int, positive_int
 
-__all__ = ["DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_arguments", "run"]
+__all__ = ["DEFAULT_FUSE", "DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_arguments", "run"]
 
 DEFAULT_STEPS = 60
+# predict --adapt's output: the kept proxy labels where they survive, the adapted network elsewhere
+DEFAULT_FUSE = False
 # the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
 PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")
 SIZE_MULTIPLE = 32
@@ -27,6 +29,14 @@ def add_predict_arguments(parser) -> None:
         help=f"adapt the network to each pair for N self-supervised steps before predicting it, "
         f"from the given weights every time (default N {DEFAULT_STEPS}; no ground truth; "
         "see docs/ADAPT.md)",
+    )
+    parser.add_argument(
+        "--adapt-fuse",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --adapt: write the checked SGBM labels the adaptation trained on where they survive and the "
+        f"adapted network's disparity elsewhere (default {'on' if DEFAULT_FUSE else 'off'}; "
+        "--no-adapt-fuse: the network's disparity everywhere)",
     )
 
 

@@ -956,11 +956,13 @@ def build_method(
     warn: Callable[[str], None] = None,
     adapt: Optional[int] = None,
     progress: bool = True,
+    adapt_fuse: Optional[bool] = None,
 ) -> Method:
     """The Method a spec describes, then a left-right check (``lr_check`` px of the input, see
     ``lr_checked_method``), ``scale`` (``scaled_method``) and hole filling, in that order. ``log``
     gets the notes that describe it (default: stderr), ``warn`` the model loader's warnings.
-    ``adapt``: the network adapts to each pair for that many steps first (``adapt.adapting_method``)."""
+    ``adapt``: the network adapts to each pair for that many steps first (``adapt.adapting_method``);
+    ``adapt_fuse``: its output keeps the kept proxy labels (None: ``adapt_cli.DEFAULT_FUSE``)."""
     log = log or (lambda msg: print(msg, file=sys.stderr))
     problem = spec.problem()
     if problem:
@@ -974,12 +976,13 @@ def build_method(
             raise ValueError("backend: --adapt trains the network in torch; drop --backend openvino")
         method = openvino_method(spec.checkpoint, spec.max_disp, bf16=spec.bf16)
     elif adapt is not None:
-        from ghoststereo.adapt import AdaptConfig, adapting_method
+        from ghoststereo.adapt import DEFAULT_FUSE, AdaptConfig, adapting_method
 
         method = adapting_method(
             build_model(spec.checkpoint, spec.max_disp, spec.device, warn=warn or log),
             AdaptConfig(steps=adapt),
             progress=progress,
+            fuse=DEFAULT_FUSE if adapt_fuse is None else bool(adapt_fuse),
             bf16=spec.bf16,
             int8=spec.int8,
             min_confidence=spec.min_confidence,

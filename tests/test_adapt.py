@@ -14,9 +14,11 @@ from ghoststereo.adapt import (
     AdaptConfig,
     adapt,
     adapt_with_report,
+    adapting_method,
     filter_ambiguous,
     filter_disagreement,
     filter_proxy,
+    fuse_proxy,
 )
 
 # ---- loss terms ----------------------------------------------------------------------------------
@@ -197,6 +199,44 @@ def test_config_rejects_bad_fields():
             AdaptConfig(**kw)
 
 
+def test_fuse_proxy_takes_the_finite_labels_and_the_network_elsewhere():
+    disp = np.arange(12, dtype=np.float32).reshape(3, 4)
+    labels = np.full((3, 4), np.inf, np.float32)
+    labels[0, 1], labels[2, 3] = 7.25, 0.5
+    got = fuse_proxy(disp, labels)
+    want = disp.copy()
+    want[0, 1], want[2, 3] = 7.25, 0.5
+    np.testing.assert_array_equal(got, want)
+    assert got.dtype == np.float32 and np.all(disp == np.arange(12).reshape(3, 4))  # the input is not written
+    np.testing.assert_array_equal(fuse_proxy(disp, None), disp)  # no proxy: the network's disparity
+    with pytest.raises(ValueError, match="labels"):
+        fuse_proxy(disp, labels[:, :3])
+
+
+@pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
+def test_predict_adapt_fused_output_is_the_kept_labels_and_the_adapted_network_elsewhere(shipped):
+    left, right, _ = _shifted_pair()
+    cfg = AdaptConfig(steps=2, crop=(64, 128), eval_every=0)
+    net, report = adapt_with_report(shipped, [(left, right)], cfg)  # the same seeded run the method makes
+    labels = report["proxy_labels"][0]
+    assert labels.shape == left.shape[:2] and 0.3 < np.isfinite(labels).mean() < 1.0
+    alone = adapting_method(shipped, cfg, progress=False, fuse=False).fn(left, right)
+    fused = adapting_method(shipped, cfg, progress=False, fuse=True)
+    assert "fused proxy" in fused.name
+    got = fused.fn(left, right)
+    kept = np.isfinite(labels)
+    np.testing.assert_array_equal(got[kept], labels[kept])
+    np.testing.assert_array_equal(got[~kept], alone[~kept])
+    assert np.abs(got - alone)[kept].max() > 0.1  # the labels change something, or this test shows nothing
+    # without a proxy there is nothing to fuse: the network's disparity
+    none = AdaptConfig(steps=2, crop=(64, 128), eval_every=0, proxy="none")
+    np.testing.assert_array_equal(
+        adapting_method(shipped, none, progress=False, fuse=True).fn(left, right),
+        adapting_method(shipped, none, progress=False, fuse=False).fn(left, right),
+    )
+
+
 # ---- adapt ---------------------------------------------------------------------------------------
 
 
@@ -283,8 +323,8 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
     import ghoststereo.adapt as adapt_mod
 
     calls = []
-    real_adapt = adapt_mod.adapt
-    monkeypatch.setattr(adapt_mod, "adapt", lambda *a, **k: calls.append(a[1]) or real_adapt(*a, **k))
+    real_adapt = adapt_mod.adapt_with_report
+    monkeypatch.setattr(adapt_mod, "adapt_with_report", lambda *a, **k: calls.append(a[1]) or real_adapt(*a, **k))
     left, right, _ = _shifted_pair()
     lst = tmp_path / "pairs.txt"
     rows = []
@@ -327,7 +367,14 @@ def test_predict_adapt_on_pairs_of_different_sizes_and_a_grey_pair(tmp_path, cap
 
 
 @pytest.mark.parametrize(
-    "extra, code", [(["--adapt", "0"], 2), (["--adapt", "-3"], 2), (["--method", "sgbm", "--adapt", "2"], 2)]
+    "extra, code",
+    [
+        (["--adapt", "0"], 2),
+        (["--adapt", "-3"], 2),
+        (["--method", "sgbm", "--adapt", "2"], 2),
+        (["--adapt-fuse"], 2),
+        (["--no-adapt-fuse"], 2),
+    ],
 )
 def test_predict_adapt_error_paths(tmp_path, capsys, extra, code):
     left, right, _ = _shifted_pair()

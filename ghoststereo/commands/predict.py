@@ -176,6 +176,8 @@ def check_usage(args):
         )
     if args.adapt is not None and spec.method == "sgbm":
         raise UsageError("adapt: --method sgbm has no weights to adapt (it is the network's option)")
+    if args.adapt_fuse is not None and args.adapt is None:
+        raise UsageError("adapt-fuse: only with --adapt (it fuses the adaptation's proxy labels)")
     return spec
 
 
@@ -215,7 +217,12 @@ def run(args: argparse.Namespace) -> int:
     memory.check_pairs(pairs, *budget, sizes=sizes)
     set_threads(args.threads)
     method = predict.build_method(
-        spec, lr_check=args.lr_check, scale=args.scale, adapt=args.adapt, progress=not args.no_progress
+        spec,
+        lr_check=args.lr_check,
+        scale=args.scale,
+        adapt=args.adapt,
+        progress=not args.no_progress,
+        adapt_fuse=args.adapt_fuse,
     )
     if method.max_disp is not None and int(method.max_disp) > assumed:  # a checkpoint with a wider range
         memory.check_pairs(pairs, args.format, args.method, int(method.max_disp), *budget[3:], sizes=sizes)
