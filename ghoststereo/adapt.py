@@ -108,6 +108,9 @@ class AdaptConfig:
         disparity, keep it only if its photometric error (7 x 7 mean) is below this share of the
         network's; both being good matches means the texture is ambiguous there (None: keep them).
     proxy_agree: px within which a proxy label counts as agreeing with the unadapted network.
+    anchor_weight: weight of a smooth-L1 pull towards the unadapted network's own disparity on the pixels
+        that have no proxy label (occlusions, the left border, what the filters dropped): without it the
+        network drifts where nothing supervises it (0: off).
     holdout_fraction: share of 32 x 32 pixel blocks held out of training for the model selection.
     eval_every: steps between held-out evaluations (0: none; the last weights are returned).
     patience: stop after this many evaluations without a lower held-out loss (0: never stop early).
@@ -135,6 +138,7 @@ class AdaptConfig:
     proxy_max_disagreement: Optional[float] = None
     proxy_ambiguity: Optional[float] = None
     proxy_agree: float = 2.0
+    anchor_weight: float = 0.0
     holdout_fraction: float = 0.1
     eval_every: int = 10
     patience: int = 2
@@ -154,6 +158,7 @@ class AdaptConfig:
             "smoothness_edge",
             "proxy_lr_tau",
             "proxy_agree",
+            "anchor_weight",
             "max_grad_norm",
         ):
             _check_real(self, name, 0)
@@ -343,6 +348,7 @@ class _Pair:
     proxy_range: int = 0
     proxy_coverage: float = 0.0
     proxy_kept: Optional[np.ndarray] = None  # the kept labels at the pair's own size, +inf elsewhere
+    anchor: Optional[torch.Tensor] = None  # (1, Hp, Wp) unadapted disparity (+inf in the padding), or None
 
 
 def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
@@ -366,12 +372,18 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     blocks = rng.random((bh, bw)) < cfg.holdout_fraction
     hold = torch.from_numpy(np.kron(blocks, np.ones((32, 32), bool))[:hp, :wp].copy())[None].to(device)
     proxy = np.full((hp, wp), np.inf, np.float32)
-    rng_used, coverage, kept = 0, 0.0, None
-    if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
-        need_ref = (
-            cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None
-        )
-        ref = _infer_quiet(model, l, r) if need_ref else None  # the unadapted network, run once
+    rng_used, coverage, kept, anchor = 0, 0.0, None, None
+    use_proxy = cfg.proxy == "sgbm" and cfg.proxy_weight > 0
+    need_ref = cfg.anchor_weight > 0 or (
+        use_proxy
+        and (cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None)
+    )
+    ref = _infer_quiet(model, l, r) if need_ref else None  # the unadapted network, run once
+    if cfg.anchor_weight > 0:
+        a = np.full((hp, wp), np.inf, np.float32)
+        a[:h, :w] = ref
+        anchor = torch.from_numpy(a)[None].to(device)
+    if use_proxy:
         rng_used = cfg.proxy_max_disp or _auto_proxy_range(ref)
         rng_used = min(rng_used, model.config.max_disp)
         p = proxy_labels(l, r, cfg, rng_used)
@@ -393,13 +405,16 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         rng_used,
         coverage,
         kept,
+        anchor,
     )
 
 
 # ---- the loop ----------------------------------------------------------------------------------
 
 
-def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int, left_n, right_n, keep, proxy):
+def _objective(
+    net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int, left_n, right_n, keep, proxy, anchor=None
+):
     """Loss terms on one batch; ``right01_rows`` is the right image's full-width rows of the crop."""
     out = net(left_n, right_n)
     disp = out[0] if isinstance(out, tuple) else out
@@ -419,6 +434,12 @@ def _objective(net: GhostStereo, cfg: AdaptConfig, left01, right01_rows, x0: int
         + cfg.smoothness_weight * terms["smooth"]
         + cfg.proxy_weight * terms["proxy"]
     )
+    if anchor is not None:
+        am = keep & ~torch.isfinite(proxy) & torch.isfinite(anchor)
+        terms["anchor"] = masked_smooth_l1(disp, torch.where(am, anchor, torch.zeros_like(anchor)), am)
+        total = total + cfg.anchor_weight * terms["anchor"]
+    else:
+        terms["anchor"] = torch.zeros((), device=disp.device)
     return total, terms
 
 
@@ -439,7 +460,9 @@ def _held_out(net: GhostStereo, cfg: AdaptConfig, pairs: Sequence[_Pair]) -> flo
     net.eval()
     total = 0.0
     for p in pairs:
-        loss, _ = _objective(net, cfg, p.left01, p.right01, 0, p.left_n, p.right_n, p.real & p.holdout, p.proxy)
+        loss, _ = _objective(
+            net, cfg, p.left01, p.right01, 0, p.left_n, p.right_n, p.real & p.holdout, p.proxy, p.anchor
+        )
         total += float(loss)
     _set_mode(net, cfg)
     return total / max(len(pairs), 1)
@@ -485,7 +508,7 @@ def _train_step(net: GhostStereo, cfg: AdaptConfig, opt, params, crops, ch: int,
     """One optimiser step over ``crops``; -> (total loss, {term: value}). Raises _Diverged."""
     opt.zero_grad(set_to_none=True)
     total = 0.0
-    terms_sum = {"photo": 0.0, "smooth": 0.0, "proxy": 0.0}
+    terms_sum = {"photo": 0.0, "smooth": 0.0, "proxy": 0.0, "anchor": 0.0}
     for p, y0, x0 in crops:  # one crop at a time: different x0 need their own right rows
         ys, xs = slice(y0, y0 + ch), slice(x0, x0 + cw)
         keep = (p.real & ~p.holdout)[:, ys, xs]
@@ -499,6 +522,7 @@ def _train_step(net: GhostStereo, cfg: AdaptConfig, opt, params, crops, ch: int,
             p.right_n[:, :, ys, xs],
             keep,
             p.proxy[:, ys, xs],
+            None if p.anchor is None else p.anchor[:, ys, xs],
         )
         if not bool(torch.isfinite(loss)):
             raise _Diverged()
@@ -739,6 +763,7 @@ def _config_from_args(args) -> AdaptConfig:
         "lr",
         "proxy_weight",
         "proxy_ambiguity",
+        "anchor_weight",
         "photometric_weight",
         "smoothness_weight",
         "crop",

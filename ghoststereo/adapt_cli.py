@@ -78,6 +78,12 @@ def add_arguments(ad) -> None:
         help="keep a proxy label that disagrees with the unadapted network only if its photometric error is "
         "below R times the network's (0 < R <= 1; default off)",
     )
+    ad.add_argument(
+        "--anchor-weight",
+        type=non_negative_float,
+        metavar="W",
+        help="pull towards the unadapted network's disparity where there is no proxy label (0: off)",
+    )
     ad.add_argument("--photometric-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--smoothness-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--trainable", metavar="PARTS", help=f"'all' or comma-separated parts of {','.join(PARTS)}")

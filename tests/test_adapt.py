@@ -194,6 +194,7 @@ def test_config_rejects_bad_fields():
         (dict(proxy_max_disagreement=0), "proxy_max_disagreement"),
         (dict(proxy_ambiguity=0), "proxy_ambiguity"),
         (dict(proxy_ambiguity=1.5), "proxy_ambiguity"),
+        (dict(anchor_weight=-0.1), "anchor_weight"),
     ):
         with pytest.raises(ValueError, match=name):
             AdaptConfig(**kw)
@@ -235,6 +236,23 @@ def test_predict_adapt_fused_output_is_the_kept_labels_and_the_adapted_network_e
         adapting_method(shipped, none, progress=False, fuse=True).fn(left, right),
         adapting_method(shipped, none, progress=False, fuse=False).fn(left, right),
     )
+
+
+@pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
+def test_anchor_keeps_the_unsupervised_pixels_near_the_unadapted_disparity(shipped):
+    left, right, _ = _shifted_pair()
+    ref = shipped.infer(left, right)
+    drift = {}
+    for w in (0.0, 10.0):
+        cfg = AdaptConfig(
+            steps=8, crop=(64, 128), eval_every=0, lr=1e-3, proxy="none", trainable="all", anchor_weight=w
+        )
+        net, report = adapt_with_report(shipped, [(left, right)], cfg)
+        drift[w] = float(np.abs(net.infer(left, right) - ref).mean())
+        anchor_terms = [h["anchor"] for h in report["losses"]]
+        assert all(a == 0 for a in anchor_terms) if w == 0 else anchor_terms[-1] > 0
+    assert drift[10.0] < 0.5 * drift[0.0], drift
 
 
 # ---- adapt ---------------------------------------------------------------------------------------
