@@ -1,0 +1,115 @@
+"""Motorcycle, scored once with the defaults fixed in plan4.md, all in one run: the shipped weights
+unadapted (alone and fused with the proxy labels); ``predict --adapt`` as the command runs it (its default
+fused output, and the adapted network alone), timed per pair; snapshots of one default run at N = 5, 20, 50,
+the default N and 200 (trajectory.py); plan3's defaults; OpenCV SGBM_3WAY raw and filled (the demo's
+settings); and the adaptation step time with fused vs reference ops. Ground truth is read by the scorer only.
+
+python experiments/adapt4/motorcycle4.py OUT.json [threads]
+"""
+
+import copy
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, "experiments/adapt")
+import torch
+
+torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 2)
+
+import trajectory  # noqa: E402
+from common import finite_gt_scores as score  # noqa: E402
+
+from ghoststereo import classical, ops, predict  # noqa: E402
+from ghoststereo.adapt import (  # noqa: E402
+    DEFAULT_FUSE,
+    AdaptConfig,
+    _hardware,
+    adapt_with_report,
+    adapting_method,
+    fuse_proxy,
+)
+from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle  # noqa: E402
+from ghoststereo.models import load_pretrained  # noqa: E402
+
+PLAN3 = dict(steps=60, lr=1e-4, proxy_weight=0.1, trainable=("decoder", "descriptor", "cve", "cva", "head"), patience=2)
+
+out_path = sys.argv[1]
+left, right, gt, _, _ = load_motorcycle()
+model = load_pretrained()
+cfg = AdaptConfig()
+res = {
+    "image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT",
+    "hardware": _hardware(),
+    "threads": torch.get_num_threads(),
+    "loadavg_start": os.getloadavg(),
+    "config": cfg.to_dict(),
+    "fuse_default": DEFAULT_FUSE,
+    "rows": {},
+}
+rows = res["rows"]
+
+
+def save():
+    res["loadavg_end"] = os.getloadavg()
+    json.dump(res, open(out_path, "w"), indent=1)
+
+
+def net_fn(n):
+    return predict.ghoststereo_method(n).fn(left, right)
+
+
+t = time.perf_counter()
+unadapted = net_fn(model)
+rows["unadapted"] = dict(score(unadapted, gt), seconds=time.perf_counter() - t)
+t = time.perf_counter()
+sg = classical.sgbm(left, right, max_disp=SGBM_FULL_RES_MAX_DISP, block_size=5, mode="3way")
+t_sg = time.perf_counter() - t
+rows["sgbm_3way_raw"] = dict(score(sg, gt), seconds=t_sg)
+t = time.perf_counter()
+rows["sgbm_3way_filled"] = dict(score(classical.fill_holes(sg), gt), seconds=t_sg + time.perf_counter() - t)
+print(json.dumps(rows), flush=True)
+
+# predict --adapt exactly as the command builds it, timed per pair
+method = adapting_method(model, cfg, progress=False, fuse=DEFAULT_FUSE)
+t = time.perf_counter()
+d = method.fn(left, right)
+rows[f"predict_adapt_default_{cfg.steps}"] = dict(score(d, gt), seconds_pair=time.perf_counter() - t, name=method.name)
+print(json.dumps(rows[f"predict_adapt_default_{cfg.steps}"]), flush=True)
+save()
+
+# one default run with snapshots: the adapted network alone and fused, at each N
+rep, snaps = trajectory.run(model, left, right, cfg, [5, 20, 50, cfg.steps, 200], net_fn)
+labels = rep["proxy_labels"][0]
+rows["unadapted_fused"] = score(fuse_proxy(unadapted, labels), gt)
+for n, e in sorted(snaps.items()):
+    rows[f"adapt_{n}"] = dict(score(e["pred"], gt), selected_step=e["selected_step"], stopped_at=e["stopped_at"])
+    rows[f"adapt_{n}_fused"] = score(fuse_proxy(e["pred"], labels), gt)
+    print(n, json.dumps(rows[f"adapt_{n}"]), json.dumps(rows[f"adapt_{n}_fused"]), flush=True)
+res["proxy"] = rep["proxy"]
+res["seconds_per_step_default_run"] = rep["seconds_per_step"]
+save()
+
+# plan3's defaults, for comparison (not a default any more)
+t = time.perf_counter()
+net, r = adapt_with_report(model, [(left, right)], AdaptConfig(**PLAN3))
+d = net_fn(net)
+rows["plan3_defaults"] = dict(score(d, gt), seconds_pair=time.perf_counter() - t, selected_step=r["selected_step"])
+print("plan3", json.dumps(rows["plan3_defaults"]), flush=True)
+save()
+
+# step time, fused vs reference ops, same run (the default crop and parts, batch 1, no evaluations)
+for name in ("fused", "reference", "fused_again"):
+    m = copy.deepcopy(model)
+    saved = ops._FUSED
+    if name == "reference":
+        m.config.use_fused_ops = False
+        ops._FUSED = False
+    try:
+        _, r = adapt_with_report(m, [(left, right)], AdaptConfig(steps=6, eval_every=0))
+    finally:
+        ops._FUSED = saved
+    res[f"step_{name}"] = [round(s, 3) for s in r["step_seconds"]]
+    print(name, res[f"step_{name}"], flush=True)
+save()
