@@ -119,10 +119,10 @@ class AdaptConfig:
     """
 
     steps: int = DEFAULT_STEPS
-    lr: float = 1e-4
+    lr: float = 1e-3
     photometric_weight: float = 1.0
     smoothness_weight: float = 0.02
-    proxy_weight: float = 0.1
+    proxy_weight: float = 1.0
     ssim_alpha: float = 0.85
     smoothness_edge: float = 10.0
     trainable: Any = ("decoder", "descriptor", "cve", "cva", "head")
@@ -136,12 +136,12 @@ class AdaptConfig:
     proxy_uniqueness: int = 10
     proxy_lr_tau: float = 1.0
     proxy_max_disagreement: Optional[float] = None
-    proxy_ambiguity: Optional[float] = None
+    proxy_ambiguity: Optional[float] = 0.5
     proxy_agree: float = 2.0
-    anchor_weight: float = 0.0
+    anchor_weight: float = 0.3
     holdout_fraction: float = 0.1
     eval_every: int = 10
-    patience: int = 2
+    patience: int = 0
     max_grad_norm: float = 1.0
     seed: int = 0
 
@@ -771,6 +771,8 @@ def _config_from_args(args) -> AdaptConfig:
         "seed",
     )
     given = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+    if given.get("proxy_ambiguity") == 0:  # the flag's way to turn the filter off
+        given["proxy_ambiguity"] = None
     if args.trainable is not None:
         given["trainable"] = (
             "all"

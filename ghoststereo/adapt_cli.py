@@ -13,7 +13,7 @@ __all__ = ["DEFAULT_FUSE", "DEFAULT_STEPS", "PARTS", "add_predict_arguments", "a
 
 DEFAULT_STEPS = 60
 # predict --adapt's output: the kept proxy labels where they survive, the adapted network elsewhere
-DEFAULT_FUSE = False
+DEFAULT_FUSE = True
 # the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
 PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")
 SIZE_MULTIPLE = 32
@@ -64,25 +64,25 @@ def add_arguments(ad) -> None:
     ad.add_argument("-o", "--output", required=True, metavar="FILE", help="output .safetensors file")
     ad.add_argument("--checkpoint", metavar="FILE", help="start weights (default: the shipped weights)")
     ad.add_argument("--steps", type=positive_int, metavar="N", help=f"optimiser steps (default {DEFAULT_STEPS})")
-    ad.add_argument("--lr", type=non_negative_float, metavar="LR", help="Adam learning rate")
+    ad.add_argument("--lr", type=non_negative_float, metavar="LR", help="Adam learning rate (default 1e-3)")
     ad.add_argument(
         "--proxy-weight",
         type=non_negative_float,
         metavar="W",
-        help="weight of the SGBM proxy labels (0: photometric only)",
+        help="weight of the SGBM proxy labels (default 1; 0: photometric only)",
     )
     ad.add_argument(
         "--proxy-ambiguity",
         type=non_negative_float,
         metavar="R",
         help="keep a proxy label that disagrees with the unadapted network only if its photometric error is "
-        "below R times the network's (0 < R <= 1; default off)",
+        "below R times the network's (0 < R <= 1; default 0.5; 0 turns the filter off)",
     )
     ad.add_argument(
         "--anchor-weight",
         type=non_negative_float,
         metavar="W",
-        help="pull towards the unadapted network's disparity where there is no proxy label (0: off)",
+        help="pull towards the unadapted network's disparity where there is no proxy label (default 0.3; 0: off)",
     )
     ad.add_argument("--photometric-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--smoothness-weight", type=non_negative_float, metavar="W")

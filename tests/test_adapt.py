@@ -175,7 +175,9 @@ def test_disagreement_filter_is_applied_to_the_proxy(shipped):
     left, right, _ = _shifted_pair()
     cov = [
         adapt_with_report(
-            shipped, [(left, right)], AdaptConfig(steps=1, eval_every=0, crop=(64, 128), proxy_max_disagreement=t)
+            shipped,
+            [(left, right)],
+            AdaptConfig(steps=1, eval_every=0, crop=(64, 128), proxy_ambiguity=None, proxy_max_disagreement=t),
         )[1]["proxy"][0]["coverage"]
         for t in (None, 1e-3)
     ]
@@ -221,7 +223,7 @@ def test_predict_adapt_fused_output_is_the_kept_labels_and_the_adapted_network_e
     cfg = AdaptConfig(steps=2, crop=(64, 128), eval_every=0)
     net, report = adapt_with_report(shipped, [(left, right)], cfg)  # the same seeded run the method makes
     labels = report["proxy_labels"][0]
-    assert labels.shape == left.shape[:2] and 0.3 < np.isfinite(labels).mean() < 1.0
+    assert labels.shape == left.shape[:2] and 0.1 < np.isfinite(labels).mean() < 1.0
     alone = adapting_method(shipped, cfg, progress=False, fuse=False).fn(left, right)
     fused = adapting_method(shipped, cfg, progress=False, fuse=True)
     assert "fused proxy" in fused.name
@@ -288,7 +290,9 @@ def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
     left, right, gt = _shifted_pair()
     before = {k: v.clone() for k, v in shipped.state_dict().items()}
     epe0 = float(np.abs(shipped.infer(left, right) - gt).mean())
-    cfg = AdaptConfig(steps=12, crop=(64, 128), eval_every=4, patience=0, seed=0)
+    # lr 3e-4: the default 1e-3 (tuned on real pairs of 450 x 375) overshoots on this 64 x 128 pair within
+    # 12 steps, and the held-out selection then returns the start weights (that path has its own test)
+    cfg = AdaptConfig(steps=12, crop=(64, 128), eval_every=4, patience=0, seed=0, lr=3e-4)
     net, report = adapt_with_report(shipped, [(left, right)], cfg)
     epe1 = float(np.abs(net.infer(left, right) - gt).mean())
     assert epe1 < epe0 - 0.15, (epe0, epe1, report["validation"])
