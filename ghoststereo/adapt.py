@@ -1,18 +1,23 @@
 """Self-supervised adaptation of the network to the user's own pairs, without ground truth.
 
 ``adapt(model, pairs, AdaptConfig(...))`` fine-tunes a copy of ``model`` on random crops of the
-pairs with three terms (docs/ADAPT.md gives the method and the measurements behind each default):
+pairs with four terms (docs/ADAPT.md gives the method and the measurements behind each default):
 
 - photometric: the right image warped by the predicted disparity against the left (SSIM + L1),
   on the pixels that have a match (inside the right image, not occluded by a nearer surface);
 - edge-aware smoothness of the disparity;
-- proxy labels: OpenCV SGBM's disparity where its uniqueness check and a left-right check
-  (``geometry.left_right_consistent``) keep it, under smooth-L1.
+- proxy labels: OpenCV SGBM's disparity where its uniqueness check, a left-right check
+  (``geometry.left_right_consistent``) and an ambiguity check against the unadapted network keep it,
+  under smooth-L1;
+- anchor: the unadapted network's own disparity on the pixels without a proxy label, so that what no
+  label supervises does not drift.
 
 Against the known collapse of long adaptation runs, a random set of pixel blocks is held out of the
 training loss; every ``eval_every`` steps the whole objective is measured on those pixels of the full
-pairs, and the weights with the lowest held-out loss (the start weights included) are returned, with
-an early stop after ``patience`` evaluations without improvement. Ground truth is never read.
+pairs, and the weights with the lowest held-out loss (the start weights included) are returned
+(optionally with an early stop after ``patience`` evaluations without improvement). ``predict --adapt``
+then writes the kept proxy labels where they survive and the adapted network's disparity elsewhere
+(``fuse_proxy``). Ground truth is never read.
 """
 
 from __future__ import annotations
