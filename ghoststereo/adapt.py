@@ -53,6 +53,7 @@ __all__ = [
     "filter_disagreement",
     "filter_ambiguous",
     "proxy_labels",
+    "kept_proxy_labels",
     "PARTS",
     "DEFAULT_FUSE",
     "DEFAULT_STEPS",
@@ -351,9 +352,32 @@ class _Pair:
     proxy: torch.Tensor  # (1, Hp, Wp) float, +inf = no label
     size: Tuple[int, int]
     proxy_range: int = 0
-    proxy_coverage: float = 0.0
     proxy_kept: Optional[np.ndarray] = None  # the kept labels at the pair's own size, +inf elsewhere
     anchor: Optional[torch.Tensor] = None  # (1, Hp, Wp) unadapted disparity (+inf in the padding), or None
+
+    @property
+    def proxy_coverage(self) -> float:
+        return 0.0 if self.proxy_kept is None else float(np.isfinite(self.proxy_kept).mean())
+
+
+def kept_proxy_labels(
+    model: GhostStereo, left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, reference: Optional[np.ndarray] = None
+) -> Tuple[np.ndarray, int]:
+    """The proxy labels the adaptation trains on (and ``predict --adapt`` fuses): SGBM on the pair with the
+    left-right check (:func:`proxy_labels`), then the filters ``cfg`` turns on, against ``reference`` (the
+    unadapted network's disparity; computed when needed and not given). ``left``, ``right``: uint8 HxWx3.
+    -> (float32 H x W labels, +inf where none is kept; the SGBM search range used)."""
+    needs_ref = cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None
+    if reference is None and needs_ref:
+        reference = _infer_quiet(model, left, right)
+    rng_used = min(cfg.proxy_max_disp or _auto_proxy_range(reference), model.config.max_disp)
+    p = proxy_labels(left, right, cfg, rng_used)
+    if cfg.proxy_max_disagreement is not None:
+        p = filter_disagreement(p, reference, cfg.proxy_max_disagreement)
+    if cfg.proxy_ambiguity is not None:
+        l01, r01 = (array_to_tensor(a).permute(2, 0, 1).float().div_(255)[None] for a in (left, right))
+        p = filter_ambiguous(p, reference, l01, r01, cfg.proxy_ambiguity, cfg.proxy_agree)
+    return p, rng_used
 
 
 def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
@@ -377,27 +401,15 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     blocks = rng.random((bh, bw)) < cfg.holdout_fraction
     hold = torch.from_numpy(np.kron(blocks, np.ones((32, 32), bool))[:hp, :wp].copy())[None].to(device)
     proxy = np.full((hp, wp), np.inf, np.float32)
-    rng_used, coverage, kept, anchor = 0, 0.0, None, None
-    use_proxy = cfg.proxy == "sgbm" and cfg.proxy_weight > 0
-    need_ref = cfg.anchor_weight > 0 or (
-        use_proxy
-        and (cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None)
-    )
-    ref = _infer_quiet(model, l, r) if need_ref else None  # the unadapted network, run once
+    rng_used, kept, anchor, ref = 0, None, None, None
     if cfg.anchor_weight > 0:
+        ref = _infer_quiet(model, l, r)  # the unadapted network, run once for the anchor and the proxy filters
         a = np.full((hp, wp), np.inf, np.float32)
         a[:h, :w] = ref
         anchor = torch.from_numpy(a)[None].to(device)
-    if use_proxy:
-        rng_used = cfg.proxy_max_disp or _auto_proxy_range(ref)
-        rng_used = min(rng_used, model.config.max_disp)
-        p = proxy_labels(l, r, cfg, rng_used)
-        if cfg.proxy_max_disagreement is not None:
-            p = filter_disagreement(p, ref, cfg.proxy_max_disagreement)
-        if cfg.proxy_ambiguity is not None:
-            p = filter_ambiguous(p, ref, l01[:, :, :h, :w], r01[:, :, :h, :w], cfg.proxy_ambiguity, cfg.proxy_agree)
-        proxy[:h, :w] = p
-        coverage, kept = float(np.isfinite(p).mean()), p
+    if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
+        kept, rng_used = kept_proxy_labels(model, l, r, cfg, reference=ref)
+        proxy[:h, :w] = kept
     return _Pair(
         l01,
         r01,
@@ -408,7 +420,6 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         torch.from_numpy(proxy)[None].to(device),
         (h, w),
         rng_used,
-        coverage,
         kept,
         anchor,
     )

@@ -105,3 +105,26 @@ def finite_gt_scores(pred: np.ndarray, gt: np.ndarray) -> dict:
         "coverage": float(100 * est.sum() / valid.sum()),
         "epe_estimated": float(metrics.epe(pred, gt, est)),
     }
+
+
+def fused_vs_reference_step_seconds(model, left, right, steps: int = 6) -> dict:
+    """Adaptation step times with the fused ops, the reference ops and the fused ops again, in one run
+    (AdaptConfig's crop and parts, batch 1, no held-out evaluations): {"fused": [s, ...], ...}."""
+    import copy
+
+    from ghoststereo import ops
+    from ghoststereo.adapt import AdaptConfig, adapt_with_report
+
+    out = {}
+    for name in ("fused", "reference", "fused_again"):
+        m = copy.deepcopy(model)
+        saved = ops._FUSED
+        if name == "reference":
+            m.config.use_fused_ops = False
+            ops._FUSED = False
+        try:
+            _, r = adapt_with_report(m, [(left, right)], AdaptConfig(steps=steps, eval_every=0))
+        finally:
+            ops._FUSED = saved
+        out[name] = [round(s, 3) for s in r["step_seconds"]]
+    return out

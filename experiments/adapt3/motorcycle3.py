@@ -7,7 +7,6 @@ reference ops. Ground truth is read here only, by the evaluator.
 python experiments/adapt3/motorcycle3.py OUT.json [threads]
 """
 
-import copy
 import json
 import os
 import sys
@@ -20,8 +19,9 @@ torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 2)
 
 import trajectory
 from common import finite_gt_scores as score  # noqa: E402
+from common import fused_vs_reference_step_seconds  # noqa: E402
 
-from ghoststereo import classical, ops, predict
+from ghoststereo import classical, predict
 from ghoststereo.adapt import AdaptConfig, _hardware, adapt_with_report
 from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle
 from ghoststereo.models import load_pretrained
@@ -108,17 +108,8 @@ for name, kw in EXTRA.items():
     print(name, json.dumps(res["rows"][f"extra_{name}"]), flush=True)
     save()
 
-# step time, fused vs reference ops, same run (crop 256 x 512, batch 1, no evaluations)
-for name in ("fused", "reference", "fused_again"):
-    m = copy.deepcopy(model)
-    saved = ops._FUSED
-    if name == "reference":
-        m.config.use_fused_ops = False
-        ops._FUSED = False
-    try:
-        _, r = adapt_with_report(m, [(left, right)], AdaptConfig(steps=6, eval_every=0))
-    finally:
-        ops._FUSED = saved
-    res[f"step_{name}"] = [round(s, 3) for s in r["step_seconds"]]
-    print(name, res[f"step_{name}"], flush=True)
+# step time, fused vs reference ops, same run (the default crop and parts, batch 1, no evaluations)
+for name, times in fused_vs_reference_step_seconds(model, left, right).items():
+    res[f"step_{name}"] = times
+    print(name, times, flush=True)
 save()

@@ -18,7 +18,7 @@ import realpairs  # noqa: E402
 from common import finite_gt_scores as score  # noqa: E402
 
 from ghoststereo import classical  # noqa: E402
-from ghoststereo.adapt import AdaptConfig, _auto_proxy_range, filter_ambiguous, proxy_labels  # noqa: E402
+from ghoststereo.adapt import AdaptConfig, kept_proxy_labels  # noqa: E402
 from ghoststereo.data.transforms import unpad  # noqa: E402
 from ghoststereo.models import load_pretrained  # noqa: E402
 from ghoststereo.models.ghost_stereo import _at_least_float32, prepare_pair  # noqa: E402
@@ -66,11 +66,7 @@ def main():
     variants = [("volume", 10, 1), ("volume", 10, 2), ("volume", 3, 1), ("cost", 5, 1), ("cost", 20, 1), ("cost", 5, 2)]
     for name, (left, right, gt) in realpairs.all_pairs().items():
         ref = model.infer(left, right)
-        rng = min(_auto_proxy_range(ref), model.config.max_disp)
-        p = proxy_labels(left, right, cfg, rng)
-        l01 = torch.from_numpy(left.copy()).permute(2, 0, 1).float()[None] / 255
-        r01 = torch.from_numpy(right.copy()).permute(2, 0, 1).float()[None] / 255
-        p = filter_ambiguous(p, ref, l01, r01, 0.5, 2.0)
+        p, _ = kept_proxy_labels(model, left, right, cfg, reference=ref)
         rows = {"unadapted": score(ref, gt), "hints_only": score(np.where(np.isfinite(p), p, np.nan), gt)}
         rows["replace"] = score(np.where(np.isfinite(p), p, ref), gt)
         sg = classical.sgbm(left, right, max_disp=96, block_size=5, mode="3way")

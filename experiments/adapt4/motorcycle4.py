@@ -7,7 +7,6 @@ settings); and the adaptation step time with fused vs reference ops. Ground trut
 python experiments/adapt4/motorcycle4.py OUT.json [threads]
 """
 
-import copy
 import json
 import os
 import sys
@@ -20,8 +19,9 @@ torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 2)
 
 import trajectory  # noqa: E402
 from common import finite_gt_scores as score  # noqa: E402
+from common import fused_vs_reference_step_seconds  # noqa: E402
 
-from ghoststereo import classical, ops, predict  # noqa: E402
+from ghoststereo import classical, predict  # noqa: E402
 from ghoststereo.adapt import (  # noqa: E402
     DEFAULT_FUSE,
     AdaptConfig,
@@ -100,16 +100,7 @@ print("plan3", json.dumps(rows["plan3_defaults"]), flush=True)
 save()
 
 # step time, fused vs reference ops, same run (the default crop and parts, batch 1, no evaluations)
-for name in ("fused", "reference", "fused_again"):
-    m = copy.deepcopy(model)
-    saved = ops._FUSED
-    if name == "reference":
-        m.config.use_fused_ops = False
-        ops._FUSED = False
-    try:
-        _, r = adapt_with_report(m, [(left, right)], AdaptConfig(steps=6, eval_every=0))
-    finally:
-        ops._FUSED = saved
-    res[f"step_{name}"] = [round(s, 3) for s in r["step_seconds"]]
-    print(name, res[f"step_{name}"], flush=True)
+for name, times in fused_vs_reference_step_seconds(model, left, right).items():
+    res[f"step_{name}"] = times
+    print(name, times, flush=True)
 save()

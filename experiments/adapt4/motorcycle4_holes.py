@@ -11,14 +11,13 @@ import torch
 
 torch.set_num_threads(2)
 from ghoststereo import classical, predict  # noqa: E402
-from ghoststereo.adapt import AdaptConfig, adapt_with_report  # noqa: E402
+from ghoststereo.adapt import AdaptConfig, kept_proxy_labels  # noqa: E402
 from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle  # noqa: E402
 from ghoststereo.models import load_pretrained  # noqa: E402
 
 left, right, gt, _, _ = load_motorcycle()
 model = load_pretrained()
-_, rep = adapt_with_report(model, [(left, right)], AdaptConfig(steps=1, eval_every=0))  # labels only
-labels = rep["proxy_labels"][0]
+labels, _ = kept_proxy_labels(model, left, right, AdaptConfig())
 kept = np.isfinite(labels) & np.isfinite(gt)
 rest = ~np.isfinite(labels) & np.isfinite(gt)
 sg = classical.fill_holes(classical.sgbm(left, right, max_disp=SGBM_FULL_RES_MAX_DISP, block_size=5, mode="3way"))
