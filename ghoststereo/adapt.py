@@ -6,18 +6,18 @@ pairs with four terms (docs/ADAPT.md gives the method and the measurements behin
 - photometric: the right image warped by the predicted disparity against the left (SSIM + L1),
   on the pixels that have a match (inside the right image, not occluded by a nearer surface);
 - edge-aware smoothness of the disparity;
-- proxy labels: OpenCV SGBM's disparity where its uniqueness check, a left-right check
-  (``geometry.left_right_consistent``) and an ambiguity check against the unadapted network keep it,
-  under smooth-L1;
-- anchor: the unadapted network's own disparity on the pixels without a proxy label, so that what no
-  label supervises does not drift.
+- proxy labels: OpenCV SGBM's disparity (its left border searched too) where its uniqueness check and a
+  left-right check (``geometry.left_right_consistent``) keep it, and optional checks against the unadapted
+  network, under smooth-L1;
+- anchor: on the pixels without a proxy label, the labels' background fill (or the unadapted network's
+  own disparity), so that what no label supervises does not drift.
 
 Against the known collapse of long adaptation runs, a random set of pixel blocks is held out of the
 training loss; every ``eval_every`` steps the whole objective is measured on those pixels of the full
 pairs, and the weights with the lowest held-out loss (the start weights included) are returned
 (optionally with an early stop after ``patience`` evaluations without improvement). ``predict --adapt``
-then writes the kept proxy labels where they survive and the adapted network's disparity elsewhere
-(``fuse_proxy``). Ground truth is never read.
+then writes the kept proxy labels where they survive and the adapted network's disparity elsewhere, blended
+with the labels' background fill in short holes (``fuse_proxy``). Ground truth is never read.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, List, NamedTuple, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -54,11 +54,15 @@ __all__ = [
     "filter_ambiguous",
     "proxy_labels",
     "kept_proxy_labels",
+    "proxy_label_sets",
+    "ProxyLabelSets",
     "PARTS",
     "DEFAULT_FUSE",
     "DEFAULT_STEPS",
     "adapting_method",
     "fuse_proxy",
+    "FUSE_HOLES",
+    "BLEND_MAX_RUN",
     "cmd_adapt",
 ]
 
@@ -114,9 +118,15 @@ class AdaptConfig:
         disparity, keep it only if its photometric error (7 x 7 mean) is below this share of the
         network's; both being good matches means the texture is ambiguous there (None: keep them).
     proxy_agree: px within which a proxy label counts as agreeing with the unadapted network.
-    anchor_weight: weight of a smooth-L1 pull towards the unadapted network's own disparity on the pixels
-        that have no proxy label (occlusions, the left border, what the filters dropped): without it the
-        network drifts where nothing supervises it (0: off).
+    output_ambiguity: the same ambiguity check, at this ratio, for the labels ``predict --adapt`` writes into
+        its output (None: every left-right-checked label); milder than the training's, since a wrong label
+        there costs one pixel while in training it spreads.
+    anchor_weight: weight of a smooth-L1 pull, on the pixels that have no proxy label (occlusions, what the
+        checks dropped), towards ``anchor_source``: without it the network drifts where nothing supervises it
+        (0: off).
+    anchor_source: "network", the unadapted network's own disparity; or "fill", the kept labels' background
+        fill (:func:`classical.fill_holes`; without any label, the network's disparity), better on real
+        Middlebury pairs and far worse on the shifted synthetic scenes (docs/ADAPT.md).
     holdout_fraction: share of 32 x 32 pixel blocks held out of training for the model selection.
     eval_every: steps between held-out evaluations (0: none; the last weights are returned).
     patience: stop after this many evaluations without a lower held-out loss (0: never stop early).
@@ -144,7 +154,9 @@ class AdaptConfig:
     proxy_max_disagreement: Optional[float] = None
     proxy_ambiguity: Optional[float] = 0.5
     proxy_agree: float = 2.0
+    output_ambiguity: Optional[float] = 0.8
     anchor_weight: float = 0.3
+    anchor_source: str = "network"
     holdout_fraction: float = 0.1
     eval_every: int = 10
     patience: int = 0
@@ -222,6 +234,10 @@ class AdaptConfig:
             _check_real(self, "proxy_max_disagreement", 0, low_open=True)
         if self.proxy_ambiguity is not None:
             _check_real(self, "proxy_ambiguity", 0, 1, low_open=True)
+        if self.output_ambiguity is not None:
+            _check_real(self, "output_ambiguity", 0, 1, low_open=True)
+        if self.anchor_source not in ("network", "fill"):
+            raise ValueError(f"anchor_source: expected 'network' or 'fill', got {self.anchor_source!r}")
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -250,7 +266,9 @@ def filter_proxy(
 
 def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp: int) -> np.ndarray:
     """SGBM on the pair and on its mirrored, swapped copy (the right view's disparity), then
-    :func:`filter_proxy`; all +inf when the image is too narrow for any search."""
+    :func:`filter_proxy`; all +inf when the image is too narrow for any search. Both runs search their
+    left border too (:func:`geometry.left_border_searched`): OpenCV leaves the first numDisparities columns
+    without an estimate, a strip of 8-21 % of the pixels on the tuning pairs."""
     from ghoststereo import classical
 
     w = left.shape[1]
@@ -258,13 +276,13 @@ def proxy_labels(left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, max_disp
     if num < 16:
         return np.full(left.shape[:2], np.inf, np.float32)
     kw = dict(max_disp=num, block_size=cfg.proxy_block, mode=cfg.proxy_mode, uniqueness=cfg.proxy_uniqueness)
-    from ghoststereo.geometry import right_view_disparity
+    from ghoststereo.geometry import left_border_searched, right_view_disparity
 
     def match(a, b):
         return classical.sgbm(a, b, **kw)
 
     dr = right_view_disparity(match, left, right, border=num)
-    return filter_proxy(match(left, right), dr, cfg.proxy_lr_tau, max_disp=num)
+    return filter_proxy(left_border_searched(match, left, right, num), dr, cfg.proxy_lr_tau, max_disp=num)
 
 
 def filter_disagreement(proxy: np.ndarray, reference: np.ndarray, max_disagreement: float) -> np.ndarray:
@@ -354,30 +372,63 @@ class _Pair:
     proxy_range: int = 0
     proxy_kept: Optional[np.ndarray] = None  # the kept labels at the pair's own size, +inf elsewhere
     anchor: Optional[torch.Tensor] = None  # (1, Hp, Wp) unadapted disparity (+inf in the padding), or None
+    proxy_checked: Optional[np.ndarray] = None  # the left-right-checked labels before the filters, or None
+    proxy_output: Optional[np.ndarray] = None  # the labels predict --adapt fuses, or None
 
     @property
     def proxy_coverage(self) -> float:
         return 0.0 if self.proxy_kept is None else float(np.isfinite(self.proxy_kept).mean())
 
 
-def kept_proxy_labels(
+class ProxyLabelSets(NamedTuple):
+    """The proxy labels of one pair, float32 H x W with +inf where there is none."""
+
+    checked: np.ndarray  # SGBM's left-right-checked labels (:func:`proxy_labels`)
+    kept: np.ndarray  # what the adaptation trains on: ``checked`` after the filters ``proxy_*`` turn on
+    output: np.ndarray  # what ``predict --adapt`` writes: ``checked`` after the filters ``output_ambiguity`` turns on
+    max_disp: int  # the SGBM search range used
+
+
+def proxy_label_sets(
     model: GhostStereo, left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, reference: Optional[np.ndarray] = None
-) -> Tuple[np.ndarray, int]:
-    """The proxy labels the adaptation trains on (and ``predict --adapt`` fuses): SGBM on the pair with the
-    left-right check (:func:`proxy_labels`), then the filters ``cfg`` turns on, against ``reference`` (the
-    unadapted network's disparity; computed when needed and not given). ``left``, ``right``: uint8 HxWx3.
-    -> (float32 H x W labels, +inf where none is kept; the SGBM search range used)."""
-    needs_ref = cfg.proxy_max_disp is None or cfg.proxy_max_disagreement is not None or cfg.proxy_ambiguity is not None
+) -> ProxyLabelSets:
+    """SGBM's left-right-checked labels and the subsets the adaptation trains on and ``predict --adapt`` fuses,
+    after the filters ``cfg`` turns on against ``reference`` (the unadapted network's disparity; computed when
+    needed and not given). ``left``, ``right``: uint8 HxWx3."""
+    needs_ref = (
+        cfg.proxy_max_disp is None
+        or cfg.proxy_max_disagreement is not None
+        or cfg.proxy_ambiguity is not None
+        or cfg.output_ambiguity is not None
+    )
     if reference is None and needs_ref:
         reference = _infer_quiet(model, left, right)
     rng_used = min(cfg.proxy_max_disp or _auto_proxy_range(reference), model.config.max_disp)
-    p = proxy_labels(left, right, cfg, rng_used)
+    checked = proxy_labels(left, right, cfg, rng_used)
     if cfg.proxy_max_disagreement is not None:
-        p = filter_disagreement(p, reference, cfg.proxy_max_disagreement)
-    if cfg.proxy_ambiguity is not None:
+        checked_near = filter_disagreement(checked, reference, cfg.proxy_max_disagreement)
+    else:
+        checked_near = checked
+    l01 = r01 = None
+    if cfg.proxy_ambiguity is not None or cfg.output_ambiguity is not None:
         l01, r01 = (array_to_tensor(a).permute(2, 0, 1).float().div_(255)[None] for a in (left, right))
-        p = filter_ambiguous(p, reference, l01, r01, cfg.proxy_ambiguity, cfg.proxy_agree)
-    return p, rng_used
+
+    def unambiguous(ratio):
+        if ratio is None:
+            return checked_near
+        return filter_ambiguous(checked_near, reference, l01, r01, ratio, cfg.proxy_agree)
+
+    kept = unambiguous(cfg.proxy_ambiguity)
+    output = kept if cfg.output_ambiguity == cfg.proxy_ambiguity else unambiguous(cfg.output_ambiguity)
+    return ProxyLabelSets(checked, kept, output, rng_used)
+
+
+def kept_proxy_labels(
+    model: GhostStereo, left: np.ndarray, right: np.ndarray, cfg: AdaptConfig, reference: Optional[np.ndarray] = None
+) -> Tuple[np.ndarray, int]:
+    """The proxy labels the adaptation trains on: :func:`proxy_label_sets`' kept labels and search range."""
+    sets = proxy_label_sets(model, left, right, cfg, reference)
+    return sets.kept, sets.max_disp
 
 
 def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.Generator, device, index: int) -> _Pair:
@@ -401,15 +452,21 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     blocks = rng.random((bh, bw)) < cfg.holdout_fraction
     hold = torch.from_numpy(np.kron(blocks, np.ones((32, 32), bool))[:hp, :wp].copy())[None].to(device)
     proxy = np.full((hp, wp), np.inf, np.float32)
-    rng_used, kept, anchor, ref = 0, None, None, None
-    if cfg.anchor_weight > 0:
+    rng_used, kept, checked, output, anchor, ref = 0, None, None, None, None, None
+    use_proxy = cfg.proxy == "sgbm" and cfg.proxy_weight > 0
+    if cfg.anchor_weight > 0 or use_proxy:
         ref = _infer_quiet(model, l, r)  # the unadapted network, run once for the anchor and the proxy filters
-        a = np.full((hp, wp), np.inf, np.float32)
-        a[:h, :w] = ref
-        anchor = torch.from_numpy(a)[None].to(device)
-    if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
-        kept, rng_used = kept_proxy_labels(model, l, r, cfg, reference=ref)
+    if use_proxy:
+        checked, kept, output, rng_used = proxy_label_sets(model, l, r, cfg, reference=ref)
         proxy[:h, :w] = kept
+    if cfg.anchor_weight > 0:
+        from ghoststereo.classical import fill_holes
+
+        a = np.full((hp, wp), np.inf, np.float32)
+        # no label to fill from (no proxy, or none survived): the unadapted network's disparity instead
+        use_fill = cfg.anchor_source == "fill" and kept is not None and bool(np.isfinite(kept).any())
+        a[:h, :w] = fill_holes(kept) if use_fill else ref
+        anchor = torch.from_numpy(a)[None].to(device)
     return _Pair(
         l01,
         r01,
@@ -422,6 +479,8 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         rng_used,
         kept,
         anchor,
+        checked,
+        output,
     )
 
 
@@ -700,6 +759,8 @@ def adapt_with_report(
         "validation": validation,
         "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
         "proxy_labels": [p.proxy_kept for p in prepared],  # arrays (None without a proxy): not for JSON
+        "checked_labels": [p.proxy_checked for p in prepared],  # the same before the filters against the network
+        "output_labels": [p.proxy_output for p in prepared],  # what predict --adapt fuses (output_ambiguity)
         "sizes": [list(p.size) for p in prepared],
         "config": cfg.to_dict(),
     }
@@ -717,23 +778,59 @@ def adapt(
 # ---- predict --adapt ---------------------------------------------------------------------------
 
 
-def fuse_proxy(disp: np.ndarray, labels: Optional[np.ndarray]) -> np.ndarray:
-    """``disp`` with the kept proxy labels in place where there is one (finite), the network's disparity
-    elsewhere: the classical matcher's left-right-checked, ambiguity-filtered matches are more exact
-    than the network where they survive, and the network fills what they leave. float32 H x W."""
+FUSE_HOLES = ("blend", "network")
+BLEND_MAX_RUN = 16  # px: a longer run of unlabelled pixels on a row keeps the network (docs/ADAPT.md)
+
+
+def _hole_run_length(have: np.ndarray) -> np.ndarray:
+    """For every pixel, the length of the run of unlabelled pixels on its row that it belongs to (0 on labels)."""
+    h, w = have.shape
+    cols = np.broadcast_to(np.arange(w), (h, w))
+    last = np.maximum.accumulate(np.where(have, cols, -1), axis=1)
+    nxt = np.minimum.accumulate(np.where(have, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    return np.where(have, 0, nxt - last - 1)
+
+
+def fuse_proxy(
+    disp: np.ndarray, labels: Optional[np.ndarray], holes: str = "blend", max_run: int = BLEND_MAX_RUN
+) -> np.ndarray:
+    """``disp`` (the network's disparity) with the proxy labels in place where there is one (finite): the
+    classical matcher's checked matches are more exact than the network where they survive. ``holes`` says
+    what the other pixels get: "network", the network's disparity; "blend" (docs/ADAPT.md measures it), in
+    the runs of at most ``max_run`` unlabelled pixels on a row, the labels' background fill
+    (:func:`classical.fill_holes`) combined with the network: on the pixels the fused map itself marks
+    occluded (:func:`geometry.occluded`) the smaller of the two, since an occluded pixel lies on the farther
+    surface, and elsewhere their mean; longer runs, where a row's fill reaches far from any label, keep the
+    network. float32 H x W."""
     d = np.asarray(disp, dtype=np.float32)
+    if holes not in FUSE_HOLES:
+        raise ValueError(f"holes: expected one of {FUSE_HOLES}, got {holes!r}")
+    if isinstance(max_run, bool) or not isinstance(max_run, numbers.Integral) or max_run < 0:
+        raise ValueError(f"max_run: expected an integer >= 0, got {max_run!r}")
     if labels is None:
         return d
     p = np.asarray(labels, dtype=np.float32)
     if p.shape != d.shape:
         raise ValueError(f"labels: expected shape {d.shape} like disp, got {p.shape}")
-    return np.where(np.isfinite(p), p, d).astype(np.float32)
+    have = np.isfinite(p)
+    fused = np.where(have, p, d).astype(np.float32)
+    if holes == "blend" and have.any():
+        from ghoststereo import classical, geometry
+
+        hidden = geometry.occluded(fused) & ~have
+        bg = classical.fill_holes(p)
+        with np.errstate(invalid="ignore"):
+            blend = np.where(hidden, np.fmin(d, bg), 0.5 * (d + bg))
+        short = ~have & (_hole_run_length(have) <= max_run)
+        fused = np.where(short, blend, fused).astype(np.float32)
+    return fused
 
 
 def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True, fuse: bool = False, **method_kw):
     """A ``predict.Method`` that adapts a fresh copy of ``model`` to each pair before predicting it
-    (nothing carries from one pair to the next). ``fuse``: the output takes the kept proxy labels where
-    there are any (:func:`fuse_proxy`); the confidence stays the network's."""
+    (nothing carries from one pair to the next). ``fuse``: the output takes the kept proxy labels where there
+    are any and the network blended with their background fill in the short holes (:func:`fuse_proxy`); the
+    confidence stays the network's."""
     from ghoststereo import predict
 
     # for its name and notes only: no inference copy, and no int8 calibration
@@ -742,7 +839,7 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
 
     def adapted(left, right):
         net, report = adapt_with_report(model, [(left, right)], cfg, progress=progress)
-        return predict.ghoststereo_method(net, **method_kw), report["proxy_labels"][0]
+        return predict.ghoststereo_method(net, **method_kw), report["output_labels"][0]
 
     def fn(left, right):
         method, labels = adapted(left, right)
@@ -760,7 +857,11 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
         "from the given weights every time"
     )
     if fuse:
-        note += "; the output keeps the checked SGBM labels where they survive and the network's disparity elsewhere"
+        note += (
+            "; the output keeps the checked SGBM labels where they survive and, in short runs without a label, "
+            "blends the network's disparity with their background fill (the farther of the two in occlusions, "
+            "the mean in the rest)"
+        )
     return predict.Method(
         base.name + f" adapted {cfg.steps} steps" + (" + fused proxy" if fuse else ""),
         fn,
@@ -780,6 +881,7 @@ def _config_from_args(args) -> AdaptConfig:
         "proxy_weight",
         "proxy_ambiguity",
         "anchor_weight",
+        "anchor_source",
         "photometric_weight",
         "smoothness_weight",
         "crop",

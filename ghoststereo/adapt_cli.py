@@ -12,7 +12,8 @@ from ghoststereo._cli_util import non_negative_float, non_negative_int, positive
 __all__ = ["DEFAULT_FUSE", "DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_arguments", "run"]
 
 DEFAULT_STEPS = 60
-# predict --adapt's output: the kept proxy labels where they survive, the adapted network elsewhere
+# predict --adapt's output: the kept proxy labels where they survive, the adapted network elsewhere (blended with
+# the labels' background fill in short holes: adapt.fuse_proxy)
 DEFAULT_FUSE = True
 # the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
 PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")
@@ -35,7 +36,8 @@ def add_predict_arguments(parser) -> None:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="with --adapt: write the checked SGBM labels the adaptation trained on where they survive and the "
-        f"adapted network's disparity elsewhere (default {'on' if DEFAULT_FUSE else 'off'}; "
+        "adapted network's disparity elsewhere, blended with the labels' background fill in short holes "
+        f"(default {'on' if DEFAULT_FUSE else 'off'}; "
         "--no-adapt-fuse: the network's disparity everywhere)",
     )
 
@@ -82,7 +84,13 @@ def add_arguments(ad) -> None:
         "--anchor-weight",
         type=non_negative_float,
         metavar="W",
-        help="pull towards the unadapted network's disparity where there is no proxy label (default 0.3; 0: off)",
+        help="pull towards --anchor-source where there is no proxy label (default 0.3; 0: off)",
+    )
+    ad.add_argument(
+        "--anchor-source",
+        choices=("network", "fill"),
+        help="what the anchor pulls towards: the unadapted network's disparity (default) or the proxy labels' "
+        "background fill",
     )
     ad.add_argument("--photometric-weight", type=non_negative_float, metavar="W")
     ad.add_argument("--smoothness-weight", type=non_negative_float, metavar="W")

@@ -26,6 +26,8 @@ __all__ = [
     "calibration_from_kitti",
     "load_calibration",
     "left_right_consistent",
+    "occluded",
+    "left_border_searched",
     "right_view_disparity",
 ]
 
@@ -103,17 +105,28 @@ def disparity_to_depth(disp, focal_px: float, baseline: float, doffs: float = 0.
     return depth.astype(np.float32)
 
 
+def left_border_searched(match, left, right, border: int) -> np.ndarray:
+    """``match(left, right) -> HxW`` run on the pair with ``border`` replicated columns added on the left of
+    both views, and cropped off again: a matcher that leaves its first ``border`` columns unsearched (SGBM)
+    spends them on the copies, so the image's own left columns get an estimate too. Their search reaches the
+    copies of the right view's edge for the disparities that run off it; a left-right check rejects those."""
+    width = ((0, 0), (int(border), 0), (0, 0))  # [:2] for (H, W) images
+    pl, pr = (np.ascontiguousarray(np.pad(im, width[: im.ndim], mode="edge")) for im in (left, right))
+    out = match(pl, pr)
+    if out.shape != pl.shape[:2]:
+        raise RuntimeError(f"the matcher returned shape {out.shape} for a {pl.shape[:2]} image")
+    return out[:, int(border) :]
+
+
 def right_view_disparity(match, left, right, border: int = 0) -> np.ndarray:
     """The right view's disparity from a left-referenced matcher ``match(left, right) -> HxW``: run on
     the mirrored, swapped pair. A matcher that leaves its first ``border`` columns unsearched (SGBM)
-    gets replicated columns to spend there instead, cropped off again, so the image's right edge is
-    searched too."""
-    width = ((0, 0), (int(border), 0), (0, 0))  # [:2] for (H, W) images
-    ml, mr = (np.ascontiguousarray(np.pad(im[:, ::-1], width[: im.ndim], mode="edge")) for im in (right, left))
-    mirrored = match(ml, mr)
-    if mirrored.shape != ml.shape[:2]:
-        raise RuntimeError(f"the matcher returned shape {mirrored.shape} for a {ml.shape[:2]} image")
-    return mirrored[:, int(border) :][:, ::-1]
+    gets replicated columns to spend there instead (:func:`left_border_searched`), so the image's right
+    edge is searched too."""
+    mirrored = left_border_searched(
+        match, np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]), border
+    )
+    return mirrored[:, ::-1]
 
 
 def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray:
@@ -151,6 +164,27 @@ def left_right_consistent(disp_left, disp_right, tau: float = 1.0) -> np.ndarray
         nearer = np.where(t < 0.5, r0, r1)
         at_match = np.where(k0 & k1, both, nearer)
         return inside & np.isfinite(at_match) & (np.abs(dl - at_match) <= tau)
+
+
+def occluded(disp, tol: float = 1.0) -> np.ndarray:
+    """Left-view pixels that ``disp`` itself says the right view cannot see (bool, H x W), by a z-buffer:
+    each pixel x with disparity d lands on right column round(x - d), and it is hidden when another pixel
+    landing on that column has a disparity more than ``tol`` px larger (a nearer surface). Pixels with an
+    unknown (non-finite) disparity, or landing outside the right image, are never flagged and hide nothing."""
+    d = np.asarray(disp, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"disp: expected an (H, W) map, got shape {d.shape}")
+    if not (isinstance(tol, numbers.Real) and not isinstance(tol, bool) and tol >= 0):
+        raise ValueError(f"tol: expected a number >= 0, got {tol!r}")
+    h, w = d.shape
+    known = np.isfinite(d)
+    col = np.rint(np.arange(w)[None, :] - np.where(known, d, 0.0))
+    lands = known & (col >= 0) & (col <= w - 1)
+    flat = (np.arange(h)[:, None] * w + np.clip(col, 0, w - 1)).astype(np.int64)
+    nearest = np.full(h * w, -np.inf)
+    np.maximum.at(nearest, flat[lands], d[lands])
+    with np.errstate(invalid="ignore"):
+        return lands & (d < nearest[flat] - tol)
 
 
 def disparity_to_points(

@@ -19,6 +19,7 @@ from ghoststereo.adapt import (
     filter_disagreement,
     filter_proxy,
     fuse_proxy,
+    proxy_labels,
 )
 
 # ---- loss terms ----------------------------------------------------------------------------------
@@ -202,11 +203,26 @@ def test_config_rejects_bad_fields():
             AdaptConfig(**kw)
 
 
+def test_sgbm_proxy_labels_cover_the_left_border():
+    pytest.importorskip("cv2")
+    from ghoststereo import classical
+
+    rng = np.random.default_rng(5)
+    right = (rng.random((40, 200)) * 255).astype(np.uint8)
+    left = np.ascontiguousarray(np.roll(right, 7, axis=1))  # every left pixel x >= 7 matches right x - 7
+    raw = classical.sgbm(left, right, max_disp=32, block_size=5, mode="3way")
+    assert not np.isfinite(raw[:, :20]).any()  # OpenCV leaves its first numDisparities columns empty
+    labels = proxy_labels(left, right, AdaptConfig(proxy_block=5), 32)
+    strip = labels[5:-5, 8:32]
+    assert np.isfinite(strip).mean() > 0.9 and np.all(np.abs(strip[np.isfinite(strip)] - 7) <= 1)
+    assert not np.isfinite(labels[:, :5]).any()  # their match lies outside the right view: the check drops them
+
+
 def test_fuse_proxy_takes_the_finite_labels_and_the_network_elsewhere():
     disp = np.arange(12, dtype=np.float32).reshape(3, 4)
     labels = np.full((3, 4), np.inf, np.float32)
     labels[0, 1], labels[2, 3] = 7.25, 0.5
-    got = fuse_proxy(disp, labels)
+    got = fuse_proxy(disp, labels, holes="network")
     want = disp.copy()
     want[0, 1], want[2, 3] = 7.25, 0.5
     np.testing.assert_array_equal(got, want)
@@ -216,22 +232,61 @@ def test_fuse_proxy_takes_the_finite_labels_and_the_network_elsewhere():
         fuse_proxy(disp, labels[:, :3])
 
 
+def test_fuse_proxy_blends_the_network_with_the_background_fill_in_the_holes():
+    # background at 2 px, a nearer bar (6 px) at columns 8-10 landing on right columns 2-4. SGBM left columns
+    # 4-6 without a label and the network pulled them towards the bar (3 px): columns 5 and 6 then land on
+    # right columns 2 and 3 under the bar, so they are occluded and take the farther of the network and the
+    # background fill (2 px, the run's farther neighbouring label); column 4 lands on column 1, where nothing
+    # nearer lands, and takes the mean of the two.
+    labels = np.full((2, 14), 2.0, np.float32)
+    labels[:, 8:11] = 6.0
+    labels[:, 4:7] = np.inf
+    net = labels.copy()
+    net[:, 4:7] = 3.0
+    net[1, 5] = 1.5  # an occluded pixel where the network is already farther than the background fill
+    got = fuse_proxy(net, labels)
+    want = labels.copy()
+    want[:, 4] = 2.5
+    want[:, 5:7] = 2.0
+    want[1, 5] = 1.5
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(fuse_proxy(net, labels, holes="network")[:, 4:7], net[:, 4:7])
+    # a run of holes longer than max_run (here 3 > 2) keeps the network: a row's fill reaches too far there
+    np.testing.assert_array_equal(fuse_proxy(net, labels, max_run=2)[:, 4:7], net[:, 4:7])
+    with pytest.raises(ValueError, match="max_run"):
+        fuse_proxy(net, labels, max_run=-1)
+    np.testing.assert_array_equal(fuse_proxy(net, np.full_like(labels, np.inf)), net)  # no label: the network
+    with pytest.raises(ValueError, match="holes"):
+        fuse_proxy(net, labels, holes="background")
+
+
 @pytest.mark.shipped_weights
 @pytest.mark.filterwarnings("ignore:the search range")
 def test_predict_adapt_fused_output_is_the_kept_labels_and_the_adapted_network_elsewhere(shipped):
+    from ghoststereo import geometry
+    from ghoststereo.adapt import BLEND_MAX_RUN, _hole_run_length
+
     left, right, _ = _shifted_pair()
     cfg = AdaptConfig(steps=2, crop=(64, 128), eval_every=0)
     net, report = adapt_with_report(shipped, [(left, right)], cfg)  # the same seeded run the method makes
-    labels = report["proxy_labels"][0]
+    labels, kept, checked = (report[k][0] for k in ("output_labels", "proxy_labels", "checked_labels"))
     assert labels.shape == left.shape[:2] and 0.1 < np.isfinite(labels).mean() < 1.0
+    # the left-right-checked labels, minus what the ambiguity filter dropped: more of them at the output's
+    # milder ratio (0.8) than at the training's (0.5)
+    assert np.all(np.isfinite(checked)[np.isfinite(labels)]) and np.all(np.isfinite(labels)[np.isfinite(kept)])
+    assert np.isfinite(kept).sum() < np.isfinite(labels).sum() <= np.isfinite(checked).sum()
     alone = adapting_method(shipped, cfg, progress=False, fuse=False).fn(left, right)
     fused = adapting_method(shipped, cfg, progress=False, fuse=True)
     assert "fused proxy" in fused.name
     got = fused.fn(left, right)
-    kept = np.isfinite(labels)
-    np.testing.assert_array_equal(got[kept], labels[kept])
-    np.testing.assert_array_equal(got[~kept], alone[~kept])
-    assert np.abs(got - alone)[kept].max() > 0.1  # the labels change something, or this test shows nothing
+    have = np.isfinite(labels)
+    np.testing.assert_array_equal(got[have], labels[have])
+    np.testing.assert_array_equal(got, fuse_proxy(alone, labels))  # the blend of the network alone
+    hidden = geometry.occluded(np.where(have, labels, alone)) & ~have
+    assert np.all(got[hidden] <= alone[hidden])  # occlusions only move towards the background
+    far = ~have & (_hole_run_length(have) > BLEND_MAX_RUN)  # long runs without a label keep the network
+    np.testing.assert_array_equal(got[far], alone[far])
+    assert np.abs(got - alone)[have].max() > 0.1  # the labels change something, or this test shows nothing
     # without a proxy there is nothing to fuse: the network's disparity
     none = AdaptConfig(steps=2, crop=(64, 128), eval_every=0, proxy="none")
     np.testing.assert_array_equal(
@@ -255,6 +310,28 @@ def test_anchor_keeps_the_unsupervised_pixels_near_the_unadapted_disparity(shipp
         anchor_terms = [h["anchor"] for h in report["losses"]]
         assert all(a == 0 for a in anchor_terms) if w == 0 else anchor_terms[-1] > 0
     assert drift[10.0] < 0.5 * drift[0.0], drift
+
+
+@pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
+def test_anchor_source_fill_pulls_the_unlabelled_pixels_towards_the_labels_background_fill(shipped):
+    from ghoststereo.adapt import _prepare
+    from ghoststereo.classical import fill_holes
+
+    left, right, _ = _shifted_pair()
+    h, w = left.shape[:2]
+    pairs = {}
+    for source in ("network", "fill"):
+        cfg = AdaptConfig(anchor_source=source)
+        pairs[source] = _prepare(shipped, left, right, cfg, np.random.default_rng(0), torch.device("cpu"), 0)
+    kept = pairs["fill"].proxy_kept
+    assert 0.1 < np.isfinite(kept).mean() < 1.0
+    np.testing.assert_array_equal(pairs["fill"].anchor[0, :h, :w].numpy(), fill_holes(kept))
+    np.testing.assert_array_equal(pairs["network"].anchor[0, :h, :w].numpy(), shipped.infer(left, right))
+    # without a proxy there is nothing to fill from: the network's disparity
+    cfg = AdaptConfig(anchor_source="fill", proxy="none")
+    none = _prepare(shipped, left, right, cfg, np.random.default_rng(0), torch.device("cpu"), 0)
+    np.testing.assert_array_equal(none.anchor[0, :h, :w].numpy(), shipped.infer(left, right))
 
 
 # ---- adapt ---------------------------------------------------------------------------------------
@@ -291,15 +368,17 @@ def test_adapt_lowers_the_error_and_leaves_the_model_untouched(shipped):
     before = {k: v.clone() for k, v in shipped.state_dict().items()}
     epe0 = float(np.abs(shipped.infer(left, right) - gt).mean())
     # lr 3e-4: the default 1e-3 (tuned on real pairs of 450 x 375) overshoots on this 64 x 128 pair within
-    # 12 steps, and the held-out selection then returns the start weights (that path has its own test)
-    cfg = AdaptConfig(steps=12, crop=(64, 128), eval_every=4, patience=0, seed=0, lr=3e-4)
+    # 12 steps, and the held-out selection then returns the start weights (that path has its own test).
+    # 20 steps, the issue's own example: since the labels cover SGBM's left border (a 32 px strip of this
+    # 128 px wide pair, less exact here than the network), 12 steps reach 1.33 -> 1.30 px only.
+    cfg = AdaptConfig(steps=20, crop=(64, 128), eval_every=4, patience=0, seed=0, lr=3e-4)
     net, report = adapt_with_report(shipped, [(left, right)], cfg)
     epe1 = float(np.abs(net.infer(left, right) - gt).mean())
     assert epe1 < epe0 - 0.15, (epe0, epe1, report["validation"])
     assert not net.training and net is not shipped
     after = shipped.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
-    assert report["steps_run"] == 12 and len(report["losses"]) == 12
+    assert report["steps_run"] == 20 and len(report["losses"]) == 20
 
 
 @pytest.mark.shipped_weights

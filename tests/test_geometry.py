@@ -243,6 +243,23 @@ def test_predict_ply_with_calib_file_and_flags(tmp_path, capsys):
     assert rc == cli.EXIT_USAGE and "go together" in capsys.readouterr().err
 
 
+def test_occluded_by_hand():
+    from ghoststereo.geometry import occluded
+
+    d = np.full((2, 12), 2.0)
+    d[:, 6:9] = 6.0  # a nearer bar lands on right columns 0-2, where left columns 2-4 land too
+    assert np.flatnonzero(occluded(d)[0]).tolist() == [2, 3, 4]
+    assert not occluded(d, tol=4.5).any()  # a 4 px step is no occlusion at a 4.5 px tolerance
+    d[1, 7] = np.inf  # unknown pixels hide nothing: left column 3 lands where column 7 would
+    assert np.flatnonzero(occluded(d)[1]).tolist() == [2, 4]
+    assert not occluded(np.full((3, 5), np.inf)).any()
+    assert not occluded(np.full((1, 6), 9.0)).any()  # everything lands outside the right image
+    with pytest.raises(ValueError, match="disp"):
+        occluded(np.zeros(5))
+    with pytest.raises(ValueError, match="tol"):
+        occluded(d, tol=-1)
+
+
 def test_left_right_consistent_by_hand():
     from ghoststereo.geometry import left_right_consistent
 
@@ -301,3 +318,21 @@ def test_right_view_disparity_runs_the_mirrored_swapped_pair_and_crops_its_borde
     np.testing.assert_array_equal(a[0], [14, 14, 14, 13, 12, 11, 10])  # right mirrored, its new left edge replicated
     np.testing.assert_array_equal(b[0], [4, 4, 4, 3, 2, 1, 0])
     np.testing.assert_array_equal(d[0], [6, 5, 4, 3, 2])  # column x of the result is column border + (W-1-x)
+
+
+def test_left_border_searched_pads_both_views_on_the_left_and_crops():
+    seen = []
+
+    def match(a, b):
+        seen.append((a.copy(), b.copy()))
+        return (a.astype(np.float32) - b.astype(np.float32))[..., 0] + np.arange(a.shape[1])[None, :]
+
+    left = np.arange(4, dtype=np.uint8)[None, :, None].repeat(2, 0).repeat(3, 2)
+    right = left + 5
+    d = geometry.left_border_searched(match, left, right, border=3)
+    ((a, b),) = seen
+    np.testing.assert_array_equal(a[0, :, 0], [0, 0, 0, 0, 1, 2, 3])  # left edge replicated 3 times
+    np.testing.assert_array_equal(b[1, :, 2], [5, 5, 5, 5, 6, 7, 8])
+    np.testing.assert_array_equal(d, np.array([[-2, -1, 0, 1]] * 2, np.float32))  # padded columns 3-6, cropped
+    with pytest.raises(RuntimeError, match="shape"):
+        geometry.left_border_searched(lambda a, b: a[:, 1:, 0], left, right, border=3)

@@ -1,0 +1,95 @@
+"""Motorcycle, scored once with the defaults fixed in plan5.md, all in one run: the shipped weights unadapted
+(alone and fused); ``predict --adapt`` as the command runs it (its default fused output), timed per pair; one
+default run with snapshots at N = 5, 20, 50, the default N and 200 (trajectory.py), each alone and fused;
+round 4's fused output (the trained-on labels, the network in the rest) and the network-free labels + background fill
+as evaluator-side rows; OpenCV SGBM_3WAY raw and filled (the demo's settings); and the adaptation step time with
+fused vs reference ops. Ground truth is read by the scorer only.
+
+python experiments/adapt5/motorcycle5.py OUT.json [threads]
+"""
+
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, "experiments/adapt")
+import torch
+
+torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 2)
+
+import trajectory  # noqa: E402
+from common import finite_gt_scores as score  # noqa: E402
+from common import fused_vs_reference_step_seconds  # noqa: E402
+
+from ghoststereo import classical, predict  # noqa: E402
+from ghoststereo.adapt import DEFAULT_FUSE, AdaptConfig, _hardware, adapting_method, fuse_proxy  # noqa: E402
+from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle  # noqa: E402
+from ghoststereo.models import load_pretrained  # noqa: E402
+
+out_path = sys.argv[1]
+left, right, gt, _, _ = load_motorcycle()
+model = load_pretrained()
+cfg = AdaptConfig()
+res = {
+    "image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT",
+    "hardware": _hardware(),
+    "threads": torch.get_num_threads(),
+    "loadavg_start": os.getloadavg(),
+    "config": cfg.to_dict(),
+    "fuse_default": DEFAULT_FUSE,
+    "rows": {},
+}
+rows = res["rows"]
+
+
+def save():
+    res["loadavg_end"] = os.getloadavg()
+    json.dump(res, open(out_path, "w"), indent=1)
+
+
+def net_fn(n):
+    return predict.ghoststereo_method(n).fn(left, right)
+
+
+t = time.perf_counter()
+unadapted = net_fn(model)
+rows["unadapted"] = dict(score(unadapted, gt), seconds=time.perf_counter() - t)
+t = time.perf_counter()
+sg = classical.sgbm(left, right, max_disp=SGBM_FULL_RES_MAX_DISP, block_size=5, mode="3way")
+t_sg = time.perf_counter() - t
+rows["sgbm_3way_raw"] = dict(score(sg, gt), seconds=t_sg)
+t = time.perf_counter()
+rows["sgbm_3way_filled"] = dict(score(classical.fill_holes(sg), gt), seconds=t_sg + time.perf_counter() - t)
+print(json.dumps(rows), flush=True)
+
+# predict --adapt exactly as the command builds it, timed per pair
+method = adapting_method(model, cfg, progress=False, fuse=DEFAULT_FUSE)
+t = time.perf_counter()
+d = method.fn(left, right)
+rows[f"predict_adapt_default_{cfg.steps}"] = dict(score(d, gt), seconds_pair=time.perf_counter() - t, name=method.name)
+print(json.dumps(rows[f"predict_adapt_default_{cfg.steps}"]), flush=True)
+save()
+
+# one default run with snapshots: the adapted network alone and fused, at each N
+rep, snaps = trajectory.run(model, left, right, cfg, [5, 20, 50, cfg.steps, 200], net_fn)
+checked, trained = rep["checked_labels"][0], rep["proxy_labels"][0]
+rows["unadapted_fused"] = score(fuse_proxy(unadapted, checked), gt)
+for n, e in sorted(snaps.items()):
+    rows[f"adapt_{n}"] = dict(score(e["pred"], gt), selected_step=e["selected_step"], stopped_at=e["stopped_at"])
+    rows[f"adapt_{n}_fused"] = score(fuse_proxy(e["pred"], checked), gt)
+    print(n, json.dumps(rows[f"adapt_{n}"]), json.dumps(rows[f"adapt_{n}_fused"]), flush=True)
+default = snaps[cfg.steps]["pred"]
+rows["round4_fusion_of_the_default_run"] = score(fuse_proxy(default, trained, holes="network"), gt)
+rows["checked_labels_background_fill_no_network"] = score(classical.fill_holes(checked), gt)
+rows["trained_labels_background_fill_no_network"] = score(classical.fill_holes(trained), gt)
+res["proxy"] = rep["proxy"]
+res["checked_coverage"] = float((checked < float("inf")).mean())
+res["seconds_per_step_default_run"] = rep["seconds_per_step"]
+save()
+
+# step time, fused vs reference ops, same run (the default crop and parts, batch 1, no evaluations)
+for name, times in fused_vs_reference_step_seconds(model, left, right).items():
+    res[f"step_{name}"] = times
+    print(name, times, flush=True)
+save()
