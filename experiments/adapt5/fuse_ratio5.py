@@ -39,6 +39,13 @@ def main():
             f"{k:24s} bad2 {a[:, 0].mean():6.2f}  epe {a[:, 1].mean():.3f}  per-scene EPE",
             np.round(a[:, 1], 2).tolist(),
         )
+    base = np.array(tot["unadapted network"])[:, 1]
+    for k in ("adapted network alone", "ratio 0.8, blend16"):  # the second is predict --adapt's default output
+        d = np.array(tot[k])[:, 1] - base
+        print(
+            f"{k}: EPE below the unadapted on {(d < 0).sum()} of {d.size}, mean change {d.mean():+.3f} px "
+            f"(SE {d.std(ddof=1) / np.sqrt(d.size):.3f}), worst {d.max():+.2f} px"
+        )
 
 
 if __name__ == "__main__":
