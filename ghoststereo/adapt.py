@@ -6,18 +6,19 @@ pairs with four terms (docs/ADAPT.md gives the method and the measurements behin
 - photometric: the right image warped by the predicted disparity against the left (SSIM + L1),
   on the pixels that have a match (inside the right image, not occluded by a nearer surface);
 - edge-aware smoothness of the disparity;
-- proxy labels: OpenCV SGBM's disparity (its left border searched too) where its uniqueness check and a
-  left-right check (``geometry.left_right_consistent``) keep it, and optional checks against the unadapted
-  network, under smooth-L1;
-- anchor: on the pixels without a proxy label, the labels' background fill (or the unadapted network's
-  own disparity), so that what no label supervises does not drift.
+- proxy labels: OpenCV SGBM's disparity (its left border searched too) where its uniqueness check, a
+  left-right check (``geometry.left_right_consistent``) and an ambiguity check against the unadapted
+  network keep it, under smooth-L1;
+- anchor: on the pixels without a proxy label, the unadapted network's own disparity (or the labels'
+  background fill), so that what no label supervises does not drift.
 
 Against the known collapse of long adaptation runs, a random set of pixel blocks is held out of the
 training loss; every ``eval_every`` steps the whole objective is measured on those pixels of the full
 pairs, and the weights with the lowest held-out loss (the start weights included) are returned
 (optionally with an early stop after ``patience`` evaluations without improvement). ``predict --adapt``
-then writes the kept proxy labels where they survive and the adapted network's disparity elsewhere, blended
-with the labels' background fill in short holes (``fuse_proxy``). Ground truth is never read.
+then writes the checked proxy labels where they survive (``output_ambiguity``) and the adapted network's
+disparity elsewhere, blended with the labels' background fill in short holes (``fuse_proxy``). Ground truth
+is never read.
 """
 
 from __future__ import annotations
@@ -371,7 +372,7 @@ class _Pair:
     size: Tuple[int, int]
     proxy_range: int = 0
     proxy_kept: Optional[np.ndarray] = None  # the kept labels at the pair's own size, +inf elsewhere
-    anchor: Optional[torch.Tensor] = None  # (1, Hp, Wp) unadapted disparity (+inf in the padding), or None
+    anchor: Optional[torch.Tensor] = None  # (1, Hp, Wp) the anchor's target (+inf in the padding), or None
     proxy_checked: Optional[np.ndarray] = None  # the left-right-checked labels before the filters, or None
     proxy_output: Optional[np.ndarray] = None  # the labels predict --adapt fuses, or None
 
@@ -828,9 +829,9 @@ def fuse_proxy(
 
 def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True, fuse: bool = False, **method_kw):
     """A ``predict.Method`` that adapts a fresh copy of ``model`` to each pair before predicting it
-    (nothing carries from one pair to the next). ``fuse``: the output takes the kept proxy labels where there
-    are any and the network blended with their background fill in the short holes (:func:`fuse_proxy`); the
-    confidence stays the network's."""
+    (nothing carries from one pair to the next). ``fuse``: the output takes the report's ``output_labels``
+    where there are any and the network, blended with their background fill in the short holes, elsewhere
+    (:func:`fuse_proxy`); the confidence stays the network's."""
     from ghoststereo import predict
 
     # for its name and notes only: no inference copy, and no int8 calibration

@@ -35,8 +35,9 @@ def add_predict_arguments(parser) -> None:
         "--adapt-fuse",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="with --adapt: write the checked SGBM labels the adaptation trained on where they survive and the "
-        "adapted network's disparity elsewhere, blended with the labels' background fill in short holes "
+        help="with --adapt: write the checked SGBM labels where they survive (a milder ambiguity check than the "
+        "training's) and the adapted network's disparity elsewhere, blended with the labels' background fill in "
+        "short holes "
         f"(default {'on' if DEFAULT_FUSE else 'off'}; "
         "--no-adapt-fuse: the network's disparity everywhere)",
     )
