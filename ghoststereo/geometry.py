@@ -379,12 +379,12 @@ def load_calibration(path: PathLike) -> Calibration:
     try:
         text = io.read_text(p, "calib")
         if re.search(r"^\s*cam0\s*=", text, flags=re.M):
-            calib = io.read_calib(p)
+            calib = io.read_calib(p, text=text)
             if "baseline" not in calib:
                 raise ValueError("expected a 'baseline' entry (Middlebury/ETH3D calib.txt)")
             return _from_keys(calib, "mm")
         if re.search(r"^\s*(P2|P_rect_02)\s*:", text, flags=re.M):
-            return _from_keys(io.read_kitti_calib(p), "m")
+            return _from_keys(io.read_kitti_calib(p, text=text), "m")
     except io.FormatError as exc:
         raise ValueError(f"calib: {str(path)!r} {exc.problem}") from None
     except ValueError as exc:  # the values parsed but do not make a rig (a zero focal length, ...)

@@ -106,6 +106,19 @@ P3: 7.215377e+02 0.000000e+00 6.095593e+02 -3.395242e+02 0.000000e+00 7.215377e+
 """
 
 
+def test_load_calibration_reads_its_file_once(tmp_path, monkeypatch):
+    from ghoststereo.data import io
+
+    reads = []
+    real = io.read_text
+    monkeypatch.setattr(io, "read_text", lambda path, *a, **k: reads.append(path) or real(path, *a, **k))
+    for name, text in (("calib.txt", MIDDLEBURY), ("000000.txt", KITTI)):
+        (tmp_path / name).write_text(text)
+        reads.clear()
+        geometry.load_calibration(tmp_path / name)
+        assert len(reads) == 1, reads
+
+
 def test_calibration_files(tmp_path):
     (tmp_path / "calib.txt").write_text(MIDDLEBURY)
     c = geometry.load_calibration(tmp_path / "calib.txt")

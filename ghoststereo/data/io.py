@@ -540,7 +540,7 @@ def _parse_matrix(text: str, key: str, path: str) -> np.ndarray:
 
 
 @_reader
-def read_calib(path: PathLike) -> Dict[str, object]:
+def read_calib(path: PathLike, text: Optional[str] = None) -> Dict[str, object]:
     """Parse a Middlebury 2014 / ETH3D two-view ``calib.txt``.
 
     Keys (units: pixels, and the file's baseline unit: millimetres for Middlebury and ETH3D):
@@ -553,11 +553,12 @@ def read_calib(path: PathLike) -> Dict[str, object]:
     - any other ``key=value`` line, as a number when it parses as one, else as the string.
 
     Depth in the baseline's unit: ``Z = baseline * f / (d + doffs)``. The text may be UTF-8 (with or
-    without a byte-order mark) or UTF-16/32 with one (``read_text``).
+    without a byte-order mark) or UTF-16/32 with one (``read_text``); ``text``, when given, is the file's
+    contents already read, and the file is not read again (``path`` then names it in errors).
     """
     path = os.fspath(path)
     out: Dict[str, object] = {}
-    for lineno, line in enumerate(read_text(path).splitlines(), 1):
+    for lineno, line in enumerate((read_text(path) if text is None else text).splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
@@ -607,18 +608,18 @@ def middlebury_calib_keys(values: Dict[str, object]) -> Dict[str, float]:
 
 
 @_reader
-def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3)) -> Dict[str, object]:
+def read_kitti_calib(path: PathLike, cams: Tuple[int, int] = (2, 3), text: Optional[str] = None) -> Dict[str, object]:
     """Parse a KITTI calibration file: ``calib_cam_to_cam.txt`` (``P_rect_02:``) or a per-frame file (``P2:``).
 
     ``cams`` picks the rectified left/right cameras (2, 3 = the colour pair used by the stereo benchmarks).
     Keys: every line as a float64 array (``P_rect_02`` as 3x4 when it has 12 values), plus
     ``P_left``/``P_right`` (3x4), ``f`` (px, fx of the left), ``fy``, ``cx``, ``cy`` (px),
     ``baseline`` (metres, from the projection matrices' x translations), ``doffs`` (px, cx_right - cx_left, 0
-    for KITTI). Depth in metres: ``Z = f * baseline / d``.
+    for KITTI). Depth in metres: ``Z = f * baseline / d``. ``text``: as for :func:`read_calib`.
     """
     path = os.fspath(path)
     raw: Dict[str, np.ndarray] = {}
-    for line in read_text(path).splitlines():
+    for line in (read_text(path) if text is None else text).splitlines():
         if ":" not in line:
             continue
         key, value = line.split(":", 1)
