@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import json
 import math
 import numbers
@@ -832,15 +833,22 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
     (nothing carries from one pair to the next). ``fuse``: the output takes the report's ``output_labels``
     where there are any and the network, blended with their background fill in the short holes, elsewhere
     (:func:`fuse_proxy`); the confidence stays the network's."""
-    from ghoststereo import predict
+    from ghoststereo import geometry, predict
 
     # for its name and notes only: no inference copy, and no int8 calibration
     base = predict.ghoststereo_method(model, optimize=False, **{**method_kw, "int8": False})
     fuse = fuse and cfg.proxy == "sgbm" and cfg.proxy_weight > 0
 
+    last: Dict[str, Any] = {}  # the last pair's adaptation, so its confidence and right view reuse it
+
     def adapted(left, right):
-        net, report = adapt_with_report(model, [(left, right)], cfg, progress=progress)
-        return predict.ghoststereo_method(net, **method_kw), report["output_labels"][0]
+        l, r = np.ascontiguousarray(left), np.ascontiguousarray(right)
+        key = (l.shape, l.dtype.str, r.shape, hashlib.sha256(l).digest(), hashlib.sha256(r).digest())
+        if last.get("key") != key:
+            last.clear()
+            net, report = adapt_with_report(model, [(left, right)], cfg, progress=progress)
+            last.update(key=key, value=(predict.ghoststereo_method(net, **method_kw), report["output_labels"][0]))
+        return last["value"]
 
     def fn(left, right):
         method, labels = adapted(left, right)
@@ -851,6 +859,10 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
         method, labels = adapted(left, right)
         d, c = method.conf_fn(left, right)
         return (fuse_proxy(d, labels) if fuse else d), c
+
+    def right_view_fn(left, right):  # --lr-check: the network adapted to this pair, on the mirrored pair
+        method, _ = adapted(left, right)
+        return geometry.right_view_disparity(method.fn, left, right, method.left_border)
 
     note = (
         f"adapt: {cfg.steps} self-supervised steps on each pair before predicting it (photometric + "
@@ -869,6 +881,7 @@ def adapting_method(model: GhostStereo, cfg: AdaptConfig, progress: bool = True,
         base.max_disp,
         base.notes + [note],
         conf_fn=conf_fn,
+        right_view_fn=right_view_fn,
     )
 
 

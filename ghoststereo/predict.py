@@ -363,6 +363,9 @@ class Method:
     # width -> the Method with the settings a pair of that width gets, for a method whose settings
     # depend on it (a wrapper that changes the width must fix them first)
     for_width: Optional[Callable[[int], Method]] = None
+    # (left, right) -> the right view's disparity, for a method that prepares per pair (adaptation) and whose
+    # left-right check must not prepare again on the mirrored pair; None: ``fn`` on the mirrored pair
+    right_view_fn: Optional[Callable[[np.ndarray, np.ndarray], np.ndarray]] = None
 
     def at_width(self, width: int) -> Method:
         return self if self.for_width is None else self.for_width(int(width))
@@ -567,13 +570,18 @@ def lr_checked_method(method: Method, tau: float = 1.0) -> Method:
     """``method`` with a left-right consistency check: it runs a second time on the mirrored,
     swapped pair, which gives the right view's disparity, and left pixels whose match disagrees by
     more than ``tau`` px (``geometry.left_right_consistent``) become unknown (+inf): mostly
-    occlusions, the image's left border and mismatches. Twice the time."""
+    occlusions, the image's left border and mismatches. Twice the time (a method with a
+    ``right_view_fn``, such as ``predict --adapt``, gets the right view from it: it adapts once)."""
     if isinstance(tau, bool) or not isinstance(tau, numbers.Real) or not tau >= 0:
         raise ValueError(f"lr_check: expected a number of pixels >= 0, got {tau!r}")
     tau = float(tau)
 
     def check(m: Method, left, right, disp):
-        ok = geometry.left_right_consistent(disp, geometry.right_view_disparity(m.fn, left, right, m.left_border), tau)
+        if m.right_view_fn is not None:
+            right_view = m.right_view_fn(left, right)
+        else:
+            right_view = geometry.right_view_disparity(m.fn, left, right, m.left_border)
+        ok = geometry.left_right_consistent(disp, right_view, tau)
         return np.where(ok, disp, np.float32(np.inf)).astype(np.float32, copy=False)
 
     def fn(left, right):
@@ -962,7 +970,7 @@ def build_method(
     ``lr_checked_method``), ``scale`` (``scaled_method``) and hole filling, in that order. ``log``
     gets the notes that describe it (default: stderr), ``warn`` the model loader's warnings.
     ``adapt``: the network adapts to each pair for that many steps first (``adapt.adapting_method``);
-    ``adapt_fuse``: its output keeps the kept proxy labels (None: ``adapt_cli.DEFAULT_FUSE``)."""
+    ``adapt_fuse``: its output keeps the proxy labels (``adapt.fuse_proxy``; None: ``adapt_cli.DEFAULT_FUSE``)."""
     log = log or (lambda msg: print(msg, file=sys.stderr))
     problem = spec.problem()
     if problem:

@@ -297,6 +297,32 @@ def test_predict_adapt_fused_output_is_the_kept_labels_and_the_adapted_network_e
 
 @pytest.mark.shipped_weights
 @pytest.mark.filterwarnings("ignore:the search range")
+def test_predict_adapt_with_the_lr_check_adapts_once_per_pair(shipped, monkeypatch):
+    from ghoststereo import adapt as A
+    from ghoststereo import geometry, predict
+
+    left, right, _ = _shifted_pair()
+    cfg = AdaptConfig(steps=2, crop=(64, 128), eval_every=0)
+    calls = []
+    real = A.adapt_with_report
+    monkeypatch.setattr(A, "adapt_with_report", lambda *a, **k: calls.append(1) or real(*a, **k))
+    method = adapting_method(shipped, cfg, progress=False, fuse=True)
+    got = predict.lr_checked_method(method, 1.0).fn(left, right)
+    assert len(calls) == 1  # not a second adaptation on the mirrored pair
+    net, report = real(shipped, [(left, right)], cfg)
+    plain = predict.ghoststereo_method(net)
+    fused = fuse_proxy(plain.fn(left, right), report["output_labels"][0])
+    ok = geometry.left_right_consistent(fused, geometry.right_view_disparity(plain.fn, left, right, 0), 1.0)
+    np.testing.assert_array_equal(got, np.where(ok, fused, np.inf))
+    assert 0 < np.isinf(got).mean() < 0.5
+    method.fn(left, right)  # the same pair again: the same adaptation, not a new one
+    assert len(calls) == 1
+    method.fn(left[:, ::-1].copy(), right[:, ::-1].copy())  # another pair: adapted from the start weights
+    assert len(calls) == 2
+
+
+@pytest.mark.shipped_weights
+@pytest.mark.filterwarnings("ignore:the search range")
 def test_anchor_keeps_the_unsupervised_pixels_near_the_unadapted_disparity(shipped):
     left, right, _ = _shifted_pair()
     ref = shipped.infer(left, right)
