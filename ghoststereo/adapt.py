@@ -331,6 +331,11 @@ def filter_ambiguous(
     return np.where(finite & keep, p, np.float32(np.inf)).astype(np.float32)
 
 
+def _unit_tensor(img: np.ndarray) -> torch.Tensor:
+    """A uint8 HxWx3 image as a (1, 3, H, W) float tensor in [0, 1]."""
+    return array_to_tensor(img).permute(2, 0, 1).float().div_(255)[None]
+
+
 def _infer_quiet(model: GhostStereo, left: np.ndarray, right: np.ndarray) -> np.ndarray:
     import warnings
 
@@ -361,6 +366,15 @@ def _rgb(img, name: str) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+class ProxyLabelSets(NamedTuple):
+    """The proxy labels of one pair, float32 H x W with +inf where there is none."""
+
+    checked: np.ndarray  # SGBM's left-right-checked labels (:func:`proxy_labels`)
+    kept: np.ndarray  # what the adaptation trains on: ``checked`` after the filters ``proxy_*`` turn on
+    output: np.ndarray  # what ``predict --adapt`` writes: ``checked`` after the filters ``output_ambiguity`` turns on
+    max_disp: int  # the SGBM search range used
+
+
 @dataclass
 class _Pair:
     left01: torch.Tensor  # (1, 3, Hp, Wp) in [0, 1], replicate-padded bottom and right
@@ -371,24 +385,16 @@ class _Pair:
     holdout: torch.Tensor  # (1, Hp, Wp) bool
     proxy: torch.Tensor  # (1, Hp, Wp) float, +inf = no label
     size: Tuple[int, int]
-    proxy_range: int = 0
-    proxy_kept: Optional[np.ndarray] = None  # the kept labels at the pair's own size, +inf elsewhere
     anchor: Optional[torch.Tensor] = None  # (1, Hp, Wp) the anchor's target (+inf in the padding), or None
-    proxy_checked: Optional[np.ndarray] = None  # the left-right-checked labels before the filters, or None
-    proxy_output: Optional[np.ndarray] = None  # the labels predict --adapt fuses, or None
+    labels: Optional[ProxyLabelSets] = None  # at the pair's own size; None without a proxy
+
+    @property
+    def proxy_range(self) -> int:
+        return 0 if self.labels is None else self.labels.max_disp
 
     @property
     def proxy_coverage(self) -> float:
-        return 0.0 if self.proxy_kept is None else float(np.isfinite(self.proxy_kept).mean())
-
-
-class ProxyLabelSets(NamedTuple):
-    """The proxy labels of one pair, float32 H x W with +inf where there is none."""
-
-    checked: np.ndarray  # SGBM's left-right-checked labels (:func:`proxy_labels`)
-    kept: np.ndarray  # what the adaptation trains on: ``checked`` after the filters ``proxy_*`` turn on
-    output: np.ndarray  # what ``predict --adapt`` writes: ``checked`` after the filters ``output_ambiguity`` turns on
-    max_disp: int  # the SGBM search range used
+        return 0.0 if self.labels is None else float(np.isfinite(self.labels.kept).mean())
 
 
 def proxy_label_sets(
@@ -413,7 +419,7 @@ def proxy_label_sets(
         checked_near = checked
     l01 = r01 = None
     if cfg.proxy_ambiguity is not None or cfg.output_ambiguity is not None:
-        l01, r01 = (array_to_tensor(a).permute(2, 0, 1).float().div_(255)[None] for a in (left, right))
+        l01, r01 = _unit_tensor(left), _unit_tensor(right)
 
     def unambiguous(ratio):
         if ratio is None:
@@ -444,7 +450,7 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     hp, wp = -(-h // SIZE_MULTIPLE) * SIZE_MULTIPLE, -(-w // SIZE_MULTIPLE) * SIZE_MULTIPLE
 
     def tensor(a):
-        t = array_to_tensor(a).permute(2, 0, 1).float().div_(255)[None]
+        t = _unit_tensor(a)
         return torch.nn.functional.pad(t, (0, wp - w, 0, hp - h), mode="replicate").to(device)
 
     l01, r01 = tensor(l), tensor(r)
@@ -454,20 +460,20 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
     blocks = rng.random((bh, bw)) < cfg.holdout_fraction
     hold = torch.from_numpy(np.kron(blocks, np.ones((32, 32), bool))[:hp, :wp].copy())[None].to(device)
     proxy = np.full((hp, wp), np.inf, np.float32)
-    rng_used, kept, checked, output, anchor, ref = 0, None, None, None, None, None
-    use_proxy = cfg.proxy == "sgbm" and cfg.proxy_weight > 0
-    if cfg.anchor_weight > 0 or use_proxy:
-        ref = _infer_quiet(model, l, r)  # the unadapted network, run once for the anchor and the proxy filters
-    if use_proxy:
-        checked, kept, output, rng_used = proxy_label_sets(model, l, r, cfg, reference=ref)
-        proxy[:h, :w] = kept
+    labels, anchor = None, None
+    # the unadapted network, run once for the anchor and the proxy filters (proxy_label_sets runs it when
+    # only the filters need it)
+    ref = _infer_quiet(model, l, r) if cfg.anchor_weight > 0 else None
+    if cfg.proxy == "sgbm" and cfg.proxy_weight > 0:
+        labels = proxy_label_sets(model, l, r, cfg, reference=ref)
+        proxy[:h, :w] = labels.kept
     if cfg.anchor_weight > 0:
         from ghoststereo.classical import fill_holes
 
         a = np.full((hp, wp), np.inf, np.float32)
         # no label to fill from (no proxy, or none survived): the unadapted network's disparity instead
-        use_fill = cfg.anchor_source == "fill" and kept is not None and bool(np.isfinite(kept).any())
-        a[:h, :w] = fill_holes(kept) if use_fill else ref
+        use_fill = cfg.anchor_source == "fill" and labels is not None and bool(np.isfinite(labels.kept).any())
+        a[:h, :w] = fill_holes(labels.kept) if use_fill else ref
         anchor = torch.from_numpy(a)[None].to(device)
     return _Pair(
         l01,
@@ -478,11 +484,8 @@ def _prepare(model: GhostStereo, left, right, cfg: AdaptConfig, rng: np.random.G
         hold,
         torch.from_numpy(proxy)[None].to(device),
         (h, w),
-        rng_used,
-        kept,
         anchor,
-        checked,
-        output,
+        labels,
     )
 
 
@@ -760,9 +763,12 @@ def adapt_with_report(
         "losses": history,
         "validation": validation,
         "proxy": [{"max_disp": p.proxy_range, "coverage": p.proxy_coverage} for p in prepared],
-        "proxy_labels": [p.proxy_kept for p in prepared],  # arrays (None without a proxy): not for JSON
-        "checked_labels": [p.proxy_checked for p in prepared],  # the same before the filters against the network
-        "output_labels": [p.proxy_output for p in prepared],  # what predict --adapt fuses (output_ambiguity)
+        # arrays (None without a proxy), not for JSON: the trained-on labels, the same before the filters
+        # against the network, and what predict --adapt fuses (output_ambiguity)
+        **{
+            key: [None if p.labels is None else getattr(p.labels, field) for p in prepared]
+            for key, field in (("proxy_labels", "kept"), ("checked_labels", "checked"), ("output_labels", "output"))
+        },
         "sizes": [list(p.size) for p in prepared],
         "config": cfg.to_dict(),
     }

@@ -12,8 +12,8 @@ from ghoststereo._cli_util import non_negative_float, non_negative_int, positive
 __all__ = ["DEFAULT_FUSE", "DEFAULT_STEPS", "PARTS", "add_predict_arguments", "add_arguments", "run"]
 
 DEFAULT_STEPS = 60
-# predict --adapt's output: the kept proxy labels where they survive, the adapted network elsewhere (blended with
-# the labels' background fill in short holes: adapt.fuse_proxy)
+# predict --adapt's output: the checked proxy labels where they survive (AdaptConfig.output_ambiguity), the adapted
+# network elsewhere, blended with the labels' background fill in short holes (adapt.fuse_proxy)
 DEFAULT_FUSE = True
 # the network's top-level parts, in data-flow order (ghost_stereo.GhostStereo.__init__)
 PARTS = ("encoder", "decoder", "stem", "descriptor", "cve", "cva", "head")

@@ -170,7 +170,9 @@ def occluded(disp, tol: float = 1.0) -> np.ndarray:
     """Left-view pixels that ``disp`` itself says the right view cannot see (bool, H x W), by a z-buffer:
     each pixel x with disparity d lands on right column round(x - d), and it is hidden when another pixel
     landing on that column has a disparity more than ``tol`` px larger (a nearer surface). Pixels with an
-    unknown (non-finite) disparity, or landing outside the right image, are never flagged and hide nothing."""
+    unknown (non-finite) disparity, or landing outside the right image, are never flagged and hide nothing.
+    Unlike the ordering test of ``adapt_losses.occlusion_mask`` (a torch mask for the photometric loss), a pixel
+    behind a thin occluder's far end, which the right view does see, is not flagged."""
     d = np.asarray(disp, dtype=np.float64)
     if d.ndim != 2:
         raise ValueError(f"disp: expected an (H, W) map, got shape {d.shape}")

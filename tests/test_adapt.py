@@ -350,7 +350,7 @@ def test_anchor_source_fill_pulls_the_unlabelled_pixels_towards_the_labels_backg
     for source in ("network", "fill"):
         cfg = AdaptConfig(anchor_source=source)
         pairs[source] = _prepare(shipped, left, right, cfg, np.random.default_rng(0), torch.device("cpu"), 0)
-    kept = pairs["fill"].proxy_kept
+    kept = pairs["fill"].labels.kept
     assert 0.1 < np.isfinite(kept).mean() < 1.0
     np.testing.assert_array_equal(pairs["fill"].anchor[0, :h, :w].numpy(), fill_holes(kept))
     np.testing.assert_array_equal(pairs["network"].anchor[0, :h, :w].numpy(), shipped.infer(left, right))

@@ -128,3 +128,51 @@ def fused_vs_reference_step_seconds(model, left, right, steps: int = 6) -> dict:
             ops._FUSED = saved
         out[name] = [round(s, 3) for s in r["step_seconds"]]
     return out
+
+
+MOTORCYCLE = "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT"
+
+
+def motorcycle_record(cfg, **extra) -> dict:
+    """The header every Motorcycle scoring run writes: the image, hardware, threads, load, settings, ``extra``."""
+    import os
+
+    import torch
+
+    from ghoststereo.adapt import _hardware
+
+    res = {"image": MOTORCYCLE, "hardware": _hardware(), "threads": torch.get_num_threads()}
+    res.update(loadavg_start=os.getloadavg(), config=cfg.to_dict(), **extra)
+    res["rows"] = {}
+    return res
+
+
+def save_record(res: dict, path: str) -> None:
+    import json
+    import os
+
+    res["loadavg_end"] = os.getloadavg()
+    json.dump(res, open(path, "w"), indent=1)
+
+
+def motorcycle_baselines(model, left, right, gt):
+    """The rows every Motorcycle run starts with, timed: the unadapted network and OpenCV SGBM_3WAY raw and
+    filled at the demo's settings. -> (rows, the unadapted disparity)."""
+    import time
+
+    from ghoststereo import classical, predict
+    from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP
+
+    rows = {}
+    t = time.perf_counter()
+    unadapted = predict.ghoststereo_method(model).fn(left, right)
+    rows["unadapted"] = dict(finite_gt_scores(unadapted, gt), seconds=time.perf_counter() - t)
+    t = time.perf_counter()
+    sg = classical.sgbm(left, right, max_disp=SGBM_FULL_RES_MAX_DISP, block_size=5, mode="3way")
+    t_sg = time.perf_counter() - t
+    rows["sgbm_3way_raw"] = dict(finite_gt_scores(sg, gt), seconds=t_sg)
+    t = time.perf_counter()
+    rows["sgbm_3way_filled"] = dict(
+        finite_gt_scores(classical.fill_holes(sg), gt), seconds=t_sg + time.perf_counter() - t
+    )
+    return rows, unadapted

@@ -6,7 +6,6 @@ python experiments/adapt/motorcycle2.py OUT.json [threads]
 """
 
 import json
-import os
 import sys
 import time
 
@@ -17,33 +16,20 @@ torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 1)
 
 
 from common import finite_gt_scores as score  # noqa: E402
+from common import motorcycle_baselines, motorcycle_record, save_record  # noqa: E402
 
-from ghoststereo import classical, predict
-from ghoststereo.adapt import AdaptConfig, _hardware, adapt_with_report
-from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle
+from ghoststereo import predict
+from ghoststereo.adapt import AdaptConfig, adapt_with_report
+from ghoststereo.demo import load_motorcycle
 from ghoststereo.models import load_pretrained
 
 out_path = sys.argv[1]
 left, right, gt, _, _ = load_motorcycle()
 model = load_pretrained()
 cfg = AdaptConfig()
-res = {
-    "image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT",
-    "hardware": _hardware(),
-    "threads": torch.get_num_threads(),
-    "loadavg_start": os.getloadavg(),
-    "config": cfg.to_dict(),
-    "rows": {},
-}
-t = time.perf_counter()
-d = predict.ghoststereo_method(model).fn(left, right)
-res["rows"]["unadapted"] = dict(score(d, gt), seconds=time.perf_counter() - t)
-t = time.perf_counter()
-sg = classical.sgbm(left, right, max_disp=SGBM_FULL_RES_MAX_DISP, block_size=5, mode="3way")
-t_sg = time.perf_counter() - t
-res["rows"]["sgbm_3way_raw"] = dict(score(sg, gt), seconds=t_sg)
-t = time.perf_counter()
-res["rows"]["sgbm_3way_filled"] = dict(score(classical.fill_holes(sg), gt), seconds=t_sg + time.perf_counter() - t)
+res = motorcycle_record(cfg)
+baseline_rows, d = motorcycle_baselines(model, left, right, gt)
+res["rows"].update(baseline_rows)
 print(json.dumps(res["rows"]), flush=True)
 t = time.perf_counter()
 net, rep = adapt_with_report(model, [(left, right)], cfg)
@@ -67,6 +53,5 @@ res["adapt_report"] = {
         "steps_run",
     )
 }
-res["loadavg_end"] = os.getloadavg()
 print(json.dumps(res["rows"][f"adapt_{cfg.steps}"]), flush=True)
-json.dump(res, open(out_path, "w"), indent=1)
+save_record(res, out_path)

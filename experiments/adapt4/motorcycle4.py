@@ -8,7 +8,6 @@ python experiments/adapt4/motorcycle4.py OUT.json [threads]
 """
 
 import json
-import os
 import sys
 import time
 
@@ -19,18 +18,22 @@ torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else 2)
 
 import trajectory  # noqa: E402
 from common import finite_gt_scores as score  # noqa: E402
-from common import fused_vs_reference_step_seconds  # noqa: E402
+from common import (  # noqa: E402
+    fused_vs_reference_step_seconds,
+    motorcycle_baselines,
+    motorcycle_record,
+    save_record,
+)
 
-from ghoststereo import classical, predict  # noqa: E402
+from ghoststereo import predict  # noqa: E402
 from ghoststereo.adapt import (  # noqa: E402
     DEFAULT_FUSE,
     AdaptConfig,
-    _hardware,
     adapt_with_report,
     adapting_method,
     fuse_proxy,
 )
-from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle  # noqa: E402
+from ghoststereo.demo import load_motorcycle  # noqa: E402
 from ghoststereo.models import load_pretrained  # noqa: E402
 
 PLAN3 = dict(steps=60, lr=1e-4, proxy_weight=0.1, trainable=("decoder", "descriptor", "cve", "cva", "head"), patience=2)
@@ -39,37 +42,21 @@ out_path = sys.argv[1]
 left, right, gt, _, _ = load_motorcycle()
 model = load_pretrained()
 cfg = AdaptConfig()
-res = {
-    "image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT",
-    "hardware": _hardware(),
-    "threads": torch.get_num_threads(),
-    "loadavg_start": os.getloadavg(),
-    "config": cfg.to_dict(),
-    "fuse_default": DEFAULT_FUSE,
-    "rows": {},
-}
+res = motorcycle_record(cfg, fuse_default=DEFAULT_FUSE)
 rows = res["rows"]
 
 
 def save():
-    res["loadavg_end"] = os.getloadavg()
-    json.dump(res, open(out_path, "w"), indent=1)
+    save_record(res, out_path)
 
 
 def net_fn(n):
     return predict.ghoststereo_method(n).fn(left, right)
 
 
-t = time.perf_counter()
-unadapted = net_fn(model)
-rows["unadapted"] = dict(score(unadapted, gt), seconds=time.perf_counter() - t)
-t = time.perf_counter()
-sg = classical.sgbm(left, right, max_disp=SGBM_FULL_RES_MAX_DISP, block_size=5, mode="3way")
-t_sg = time.perf_counter() - t
-rows["sgbm_3way_raw"] = dict(score(sg, gt), seconds=t_sg)
-t = time.perf_counter()
-rows["sgbm_3way_filled"] = dict(score(classical.fill_holes(sg), gt), seconds=t_sg + time.perf_counter() - t)
-print(json.dumps(rows), flush=True)
+baseline_rows, unadapted = motorcycle_baselines(model, left, right, gt)
+res["rows"].update(baseline_rows)
+print(json.dumps(res["rows"]), flush=True)
 
 # predict --adapt exactly as the command builds it, timed per pair
 method = adapting_method(model, cfg, progress=False, fuse=DEFAULT_FUSE)
