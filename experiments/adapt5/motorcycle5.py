@@ -61,13 +61,15 @@ save()
 
 # one default run with snapshots: the adapted network alone and fused, at each N
 rep, snaps = trajectory.run(model, left, right, cfg, [5, 20, 50, cfg.steps, 200], net_fn)
-checked, trained = rep["checked_labels"][0], rep["proxy_labels"][0]
-rows["unadapted_fused"] = score(fuse_proxy(unadapted, checked), gt)
+# predict --adapt fuses the output labels (output_ambiguity); the other two sets for the evaluator-side rows
+output, checked, trained = (rep[k][0] for k in ("output_labels", "checked_labels", "proxy_labels"))
+rows["unadapted_fused"] = score(fuse_proxy(unadapted, output), gt)
 for n, e in sorted(snaps.items()):
     rows[f"adapt_{n}"] = dict(score(e["pred"], gt), selected_step=e["selected_step"], stopped_at=e["stopped_at"])
-    rows[f"adapt_{n}_fused"] = score(fuse_proxy(e["pred"], checked), gt)
+    rows[f"adapt_{n}_fused"] = score(fuse_proxy(e["pred"], output), gt)
     print(n, json.dumps(rows[f"adapt_{n}"]), json.dumps(rows[f"adapt_{n}_fused"]), flush=True)
 default = snaps[cfg.steps]["pred"]
+rows["default_run_fused_with_the_unfiltered_checked_labels"] = score(fuse_proxy(default, checked), gt)
 rows["round4_fusion_of_the_default_run"] = score(fuse_proxy(default, trained, holes="network"), gt)
 rows["checked_labels_background_fill_no_network"] = score(classical.fill_holes(checked), gt)
 rows["trained_labels_background_fill_no_network"] = score(classical.fill_holes(trained), gt)
