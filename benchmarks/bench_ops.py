@@ -5,7 +5,9 @@ Sizes are the network's at 1/4 resolution of ``ghoststereo.bench``'s resolutions
 G=8, D=48; top-k k=2 on (1, 48, h, w); upsampling (1,1,h,w) -> (1,9,4h,4w).
 The depthwise conv3d weight gradient (a training-only op: the backward of the Ghost3D cheap
 operations and bottleneck shortcuts, 3x3x3) and training-mode batch norm run at the shapes a
-256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES).
+256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES). The narrow conv3d (an
+inference op) runs at the shapes of the 384x1248 inference pass that the inference copy gives it
+(NARROW_SHAPES), against the reference and against oneDNN's conv + activation, which it replaces.
 ``floor`` is the time to allocate and write the gwc output once (torch.empty(n).fill_(0)).
 
 Both sides of every comparison get the same rounds (ROUNDS, after one warm-up round; the floor
@@ -61,6 +63,28 @@ BN_SHAPES = (
         "stem2-4x32x128x256": ((4, 32, 128, 256), "contiguous"),
     }
 )
+
+# name -> (input shape, C_out, kernel, activation): the convs optimize_for_inference routes to
+# ops.narrow_conv3d in one 384x1248 pass (1/4 resolution, D = 48)
+NARROW_SHAPES = (
+    {"quick-1x8x4x6x20-3x3x3": ((1, 8, 4, 6, 20), 8, (3, 3, 3), "leaky_relu")}
+    if QUICK
+    else {
+        "cve.corr_stem-1x8x48x96x312-3x3x3": ((1, 8, 48, 96, 312), 8, (3, 3, 3), "leaky_relu"),
+        "cve.agg-1x8x48x96x312-1x5x5": ((1, 8, 48, 96, 312), 8, (1, 5, 5), "leaky_relu"),
+        "down1.primary1-1x8x48x96x312-1x1x1": ((1, 8, 48, 96, 312), 8, (1, 1, 1), "relu"),
+        "agg1.primary2-1x32x24x48x156-1x1x1": ((1, 32, 24, 48, 156), 8, (1, 1, 1), "none"),
+        "up1.phase-1x16x24x48x156-3x3x3": ((1, 16, 24, 48, 156), 8, (3, 3, 3), "none"),
+    }
+)
+
+
+def _onednn_conv_act(x, w, b, padding, activation="none", negative_slope=0.01):
+    """What the inference copy ran before ops.narrow_conv3d: oneDNN's conv with its activation post-op."""
+    if activation == "none":
+        return torch.mkldnn_convolution(x, w, b, padding, (1, 1, 1), (1, 1, 1), 1)
+    scalars = [negative_slope] if activation == "leaky_relu" else []
+    return torch.ops.mkldnn._convolution_pointwise(x, w, b, padding, (1, 1, 1), (1, 1, 1), 1, activation, scalars, "")
 
 
 def _run(benchmark, fn, impl, mode, **info):
@@ -251,3 +275,21 @@ def test_gwc_output_floor(benchmark, size, pages):
     benchmark.extra_info["rounds"] = ROUNDS
     # the rounds of the fused forward it is compared with
     benchmark.pedantic(lambda: alloc(n).fill_(0), rounds=ROUNDS, iterations=1, warmup_rounds=1)
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference", "onednn"])
+@pytest.mark.parametrize("size", list(NARROW_SHAPES))
+def test_narrow_conv3d(benchmark, impl, size):
+    """A stride-1 3D conv to 8 channels with its activation, channels_last_3d, no grad (inference)."""
+    if impl == "onednn" and not torch.backends.mkldnn.is_available():
+        pytest.skip("this torch build has no oneDNN")
+    shape, cout, kernel, act = NARROW_SHAPES[size]
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(*shape, generator=g).contiguous(memory_format=torch.channels_last_3d)
+    w = torch.randn(cout, shape[1], *kernel, generator=g).contiguous(memory_format=torch.channels_last_3d)
+    b = torch.randn(cout, generator=g)
+    padding = [k // 2 for k in kernel]
+    fn_op = _onednn_conv_act if impl == "onednn" else IMPLS[impl].narrow_conv3d
+    benchmark.group = f"narrow_conv3d {size}"
+    with torch.no_grad():
+        _run(benchmark, lambda: fn_op(x, w, b, padding, act), impl, "fwd", op="narrow_conv3d", size=size)

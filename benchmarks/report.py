@@ -94,6 +94,20 @@ def table(data: dict, stat: str = "median") -> str:
             f"| {op} | {size} | {dtype} | {_PASSES.get(mode, mode)} | {r['reference']:.2f} | "
             f"{r['fused']:.2f} | {n['reference']} / {n['fused']} | {ratio:.1f}x | {verdict} |"
         )
+    against = [(k, r) for k, r in sorted(rows.items()) if "fused" in r and "onednn" in r]
+    if against:
+        # ops.narrow_conv3d replaces oneDNN's conv in the inference copy: that ratio is the one it is kept for
+        lines += [
+            "",
+            "| op | size | pass | oneDNN ms | fused ms | rounds (oneDNN / fused) | oneDNN / fused |",
+            "|---|---|---|---:|---:|---:|---:|",
+        ]
+        for (op, mode, size, _), r in against:
+            n = rounds[(op, mode, size, _)]
+            lines.append(
+                f"| {op} | {size} | {_PASSES.get(mode, mode)} | {r['onednn']:.2f} | {r['fused']:.2f} | "
+                f"{n['onednn']} / {n['fused']} | {r['onednn'] / r['fused']:.2f}x |"
+            )
     if floors:
         lines += [
             "",

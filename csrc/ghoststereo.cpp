@@ -39,6 +39,10 @@ void define_ops(torch::Library& m) {
   m.def("context_upsample_backward(Tensor grad, Tensor disp, Tensor weights) -> (Tensor, Tensor)");
   // A building block of models' backward passes (stride-1 "same" depthwise conv3d), not differentiable.
   m.def("depthwise_conv3d_weight_grad(Tensor grad, Tensor input, int[3] kernel_size, int[3] padding) -> Tensor");
+  // Inference forward of a dense stride-1 "same" conv3d on few output channels, bias and activation fused.
+  m.def(
+      "narrow_conv3d(Tensor input, Tensor weight, Tensor? bias, int[3] padding, str activation='none', "
+      "float negative_slope=0.01) -> Tensor");
   // Training-mode batch norm with batch statistics: (out, mean, invstd); running statistics are the caller's.
   m.def("batch_norm_train(Tensor input, Tensor? weight, Tensor? bias, float eps) -> (Tensor, Tensor, Tensor)");
   m.def(
@@ -54,6 +58,7 @@ void impl_cpu_ops(torch::Library& m) {
   m.impl("context_upsample", &ghoststereo::context_upsample_cpu);
   m.impl("context_upsample_backward", &ghoststereo::context_upsample_backward_cpu);
   m.impl("depthwise_conv3d_weight_grad", &ghoststereo::depthwise_conv3d_weight_grad_cpu);
+  m.impl("narrow_conv3d", &ghoststereo::narrow_conv3d_cpu);
   m.impl("batch_norm_train", &ghoststereo::batch_norm_train_cpu);
   m.impl("batch_norm_train_backward", &ghoststereo::batch_norm_train_backward_cpu);
 }

@@ -8,6 +8,7 @@
 
 #include <cstdint>
 #include <optional>
+#include <string_view>
 #include <tuple>
 
 // Runtime ISA dispatch for the hot inner loops: GCC compiles each marked function three
@@ -57,5 +58,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> batch_norm_train_backward_cpu(con
 
 at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad, const at::Tensor& input,
                                             at::IntArrayRef kernel_size, at::IntArrayRef padding);
+
+at::Tensor narrow_conv3d_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
+                             at::IntArrayRef padding, std::string_view activation, double negative_slope);
 
 }  // namespace ghoststereo

@@ -6,7 +6,8 @@ C++ kernels of ``ghoststereo._C`` (forward and backward registered as ops of the
 fake kernels for ``torch.compile`` and autograd formulas registered here). On any other
 device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
-training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``.
+training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, and
+one of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ __all__ = [
     "context_upsample",
     "depthwise_conv3d_weight_grad",
     "batch_norm_train",
+    "narrow_conv3d",
     "has_fused",
     "volume_channels_last",
 ]
@@ -114,6 +116,25 @@ def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):
     return torch.ops.ghoststereo.batch_norm_train(input, weight, bias, float(eps))
 
 
+def narrow_conv3d(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    padding,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+) -> torch.Tensor:
+    """``act(conv3d(input, weight, bias, padding))``, stride 1, "same" padding, C_out 8/16/24/32; see
+    reference.narrow_conv3d. An inference kernel (float32, float64; writes channels_last_3d; beats
+    oneDNN here only at C_out = 8, which is where the inference copy uses it): a call that needs
+    a gradient runs the reference, so the result is differentiable as usual."""
+    reference.check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope)
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, weight, bias))
+    if needs_grad or not _on_fused_path(input):
+        return reference.narrow_conv3d(input, weight, bias, padding, activation, negative_slope)
+    return torch.ops.ghoststereo.narrow_conv3d(input, weight, bias, list(padding), activation, float(negative_slope))
+
+
 def _bn_channels_last(t: torch.Tensor):
     """The C++ batch norm's layout rule: the channels-last format when the input is in it (and is
     not also contiguous), else None."""
@@ -192,6 +213,13 @@ if _FUSED:
     def _context_upsample_backward_fake(grad, disp, weights):
         _same_device("disp", disp, weights=weights, grad=grad)
         return disp.new_empty(disp.shape), weights.new_empty(weights.shape)
+
+    @torch.library.register_fake("ghoststereo::narrow_conv3d")
+    def _narrow_conv3d_fake(input, weight, bias, padding, activation="none", negative_slope=0.01):
+        _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
+        n, _, d, h, w = input.shape
+        out = input.new_empty((n, weight.shape[0], d, h, w))
+        return out.contiguous(memory_format=torch.channels_last_3d)
 
     # Autograd: every backward is one registered op, and setup_context saves only inputs and
     # outputs (top-k returns its indices as an extra output for exactly this reason).
@@ -285,4 +313,19 @@ if _FUSED:
 
     torch.library.register_autograd(
         "ghoststereo::batch_norm_train", _batch_norm_train_backward, setup_context=_batch_norm_train_setup
+    )
+
+    def _narrow_conv3d_setup(ctx, inputs, output):
+        pass
+
+    def _narrow_conv3d_backward(ctx, grad):
+        # ops.narrow_conv3d sends every call that needs a gradient to the reference; only a raw
+        # torch.ops call gets here
+        raise RuntimeError(
+            "ghoststereo::narrow_conv3d is an inference kernel without a backward: call "
+            "ghoststereo.ops.narrow_conv3d, which computes calls that need a gradient with the reference"
+        )
+
+    torch.library.register_autograd(
+        "ghoststereo::narrow_conv3d", _narrow_conv3d_backward, setup_context=_narrow_conv3d_setup
     )

@@ -1,5 +1,6 @@
-"""Pure-PyTorch definitions of the fused ops (the three of the network's hot paths and two
-building blocks of its training: a depthwise weight gradient and training-mode batch norm).
+"""Pure-PyTorch definitions of the fused ops (the three of the network's hot paths, two
+building blocks of its training: a depthwise weight gradient and training-mode batch norm, and
+one of its inference: a conv3d to 8-32 output channels with its activation).
 
 Each function here is the readable specification of what the matching op in
 ``ghoststereo.ops`` computes, with the same signature. They run on any device
@@ -40,6 +41,9 @@ __all__ = [
     "check_depthwise_conv3d_weight_grad_args",
     "batch_norm_train",
     "check_batch_norm_train_args",
+    "narrow_conv3d",
+    "check_narrow_conv3d_args",
+    "NARROW_ACTIVATIONS",
     "NORM_EPS",
 ]
 
@@ -245,3 +249,70 @@ def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):
     if bias is not None:
         out = out + bias.reshape(shape)
     return out, mean, invstd
+
+
+NARROW_ACTIVATIONS = ("none", "relu", "leaky_relu")
+
+
+def check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope) -> None:
+    check_float("input", input)
+    check_float("weight", weight)
+    check_dims("input", input, 5, "(N, C_in, D, H, W)")
+    check_dims("weight", weight, 5, "(C_out, C_in, kd, kh, kw)")
+    check_same_dtype("weight", weight, "input", input)
+    check_same_device("weight", weight, "input", input)
+    check_float32_or_64("input", input)  # the order of these checks is the C++ kernel's
+    if weight.shape[1] != input.shape[1]:
+        fail(
+            f"weight: expected C_in = input.size(1) = {input.shape[1]} input channels, got shape "
+            f"{shape_str(weight.shape)} (groups are not supported)"
+        )
+    if weight.shape[0] not in (8, 16, 24, 32):
+        fail(f"weight: expected C_out = 8, 16, 24 or 32, got {weight.shape[0]}")
+    if bias is not None:
+        check_float("bias", bias)
+        check_same_dtype("bias", bias, "input", input)
+        check_same_device("bias", bias, "input", input)
+        check_shape("bias", bias, (weight.shape[0],), "(C_out,)")
+    try:
+        pad = tuple(operator.index(p) for p in padding)
+    except TypeError:
+        raise ValueError(f"padding: expected 3 integers, got {padding!r}") from None
+    if len(pad) != 3:
+        fail(f"padding: expected 3 values, got {len(pad)}")
+    ks = tuple(weight.shape[2:])
+    if any(k % 2 == 0 or p != k // 2 for k, p in zip(ks, pad)):
+        fail(
+            f"padding: expected kernel_size // 2 per axis (odd kernel, stride 1, same size), got kernel "
+            f"{shape_str(ks)} and padding {shape_str(pad)}"
+        )
+    if activation not in NARROW_ACTIVATIONS:
+        fail(f"activation: expected 'none', 'relu' or 'leaky_relu', got {activation!r}")
+    if (
+        isinstance(negative_slope, bool)
+        or not isinstance(negative_slope, (int, float))
+        or not math.isfinite(negative_slope)
+    ):
+        fail(f"negative_slope: expected a finite number, got {negative_slope!r}")
+
+
+def narrow_conv3d(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    padding,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+) -> torch.Tensor:
+    """A dense stride-1 "same" conv3d followed by its activation, (N,C_in,D,H,W) -> (N,C_out,D,H,W).
+
+    ``act(conv3d(input, weight, bias, stride=1, padding))`` with act ``none``, ``relu`` or
+    ``leaky_relu(negative_slope)``; C_out is 8, 16, 24 or 32 (the fused kernel's vector widths).
+    """
+    check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope)
+    y = F.conv3d(input, weight, bias, 1, tuple(padding))
+    if activation == "relu":
+        return F.relu(y)
+    if activation == "leaky_relu":
+        return F.leaky_relu(y, negative_slope)
+    return y

@@ -361,4 +361,67 @@ BATCH_NORM = OpSpec(
     ),
 )
 
-SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM)
+
+# --------------------------------------------------------------------------- narrow_conv3d
+
+
+def _narrow(shape, cout, kernel, bias=True, act="leaky_relu", slope=0.1, lay="contiguous"):
+    def make(dtype, gen):
+        x = layout(_randn(gen, dtype, *shape), lay)
+        w = _randn(gen, dtype, cout, shape[1], *kernel)
+        b = _randn(gen, dtype, cout) if bias else None
+        return x, w, b, [k // 2 for k in kernel], act, slope
+
+    return make
+
+
+_n = lambda: torch.randn(1, 8, 3, 4, 5)  # noqa: E731
+_nw = lambda cout=8, cin=8, k=(3, 3, 3): torch.randn(cout, cin, *k)  # noqa: E731
+
+NARROW = OpSpec(
+    name="narrow_conv3d",
+    samples=(
+        # width 2 < the 5-wide kernel: every voxel is an edge voxel
+        Sample("width_under_kernel", _narrow((2, 3, 4, 3, 2), 8, (1, 5, 5))),
+        Sample("odd_sizes_relu", _narrow((1, 5, 3, 5, 13), 16, (3, 3, 3), act="relu")),
+        Sample("no_bias_no_act", _narrow((2, 8, 2, 3, 11), 24, (3, 1, 5), bias=False, act="none")),
+        Sample("pointwise_32", _narrow((1, 16, 2, 3, 9), 32, (1, 1, 1))),
+        Sample("channels_last_3d", _narrow((1, 8, 3, 4, 19), 8, (3, 3, 3), lay="channels_last")),
+        Sample("strided", _narrow((2, 8, 2, 3, 10), 8, (3, 3, 3), lay="strided")),
+    ),
+    large=(Sample("large", _narrow((2, 8, 6, 9, 40), 8, (3, 3, 3))),),
+    gradcheck=False,  # an inference kernel: ops.narrow_conv3d runs the reference when a gradient is needed
+    bad=(
+        BadInput("rank", lambda: (_n()[0], _nw(), None, [1, 1, 1]), "input: expected a 5-D tensor"),
+        BadInput("weight_rank", lambda: (_n(), _nw()[0], None, [1, 1, 1]), "weight: expected a 5-D tensor"),
+        BadInput("c_in", lambda: (_n(), _nw(cin=4), None, [1, 1, 1]), "weight: expected C_in = input.size"),
+        BadInput("c_out", lambda: (_n(), _nw(cout=12), None, [1, 1, 1]), "weight: expected C_out = 8, 16, 24 or 32"),
+        BadInput(
+            "weight_dtype", lambda: (_n(), _nw().double(), None, [1, 1, 1]), "weight: expected the dtype of input"
+        ),
+        BadInput("half", lambda: (_n().half(), _nw().half(), None, [1, 1, 1]), "input: expected float32 or float64"),
+        BadInput("bias_shape", lambda: (_n(), _nw(), torch.ones(4), [1, 1, 1]), r"bias: expected shape \(C_out,\)"),
+        BadInput(
+            "bias_integer", lambda: (_n(), _nw(), torch.ones(8).int(), [1, 1, 1]), "bias: expected a floating-point"
+        ),
+        BadInput(
+            "even_kernel", lambda: (_n(), _nw(k=(2, 3, 3)), None, [1, 1, 1]), "padding: expected kernel_size // 2"
+        ),
+        BadInput("not_same_padding", lambda: (_n(), _nw(), None, [0, 1, 1]), "padding: expected kernel_size // 2"),
+        BadInput("two_paddings", lambda: (_n(), _nw(), None, [1, 1]), "padding: expected 3 values, got 2"),
+        BadInput("activation", lambda: (_n(), _nw(), None, [1, 1, 1], "gelu"), "activation: expected 'none', 'relu'"),
+        BadInput(
+            "weight_device",
+            lambda: (_n(), _nw().to("meta"), None, [1, 1, 1]),
+            "weight: expected the device of input",
+        ),
+        BadInput(
+            "nan_slope",
+            lambda: (_n(), _nw(), None, [1, 1, 1], "leaky_relu", float("nan")),
+            "negative_slope: expected a finite number",
+            raw=False,
+        ),
+    ),
+)
+
+SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW)

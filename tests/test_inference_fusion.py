@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from ghoststereo import ops
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck
@@ -168,3 +169,68 @@ def test_compile_for_inference_matches_the_eager_copy():
         again = compiled(x)
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-4)
     assert torch.equal(got, again)
+
+
+# ---- narrow 3D convs in C++ -------------------------------------------------------------------
+
+_NARROW_ROUTED = {
+    "cve.corr_stem.conv",  # 3x3x3, 8 -> 8, LeakyReLU
+    "cve.agg.conv",  # 1x5x5, 8 -> 8, LeakyReLU
+    "cva.down1.primary1.0",  # 1x1x1 8 -> 8, ReLU
+    "cva.down1.primary2.0",  # 1x1x1 16 -> 8, linear
+    "cva.agg1.primary2.0",  # 1x1x1 32 -> 8, linear, SE folded into it
+    "cva.up1.conv",  # the last upsampling's phase conv, 16 -> 8 phases
+}
+
+
+def _narrow_routed(model):
+    from ghoststereo.models.inference import ConvAct, NarrowConv3d, PhaseConvTranspose
+
+    return {
+        n
+        for n, m in model.named_modules()
+        if isinstance(m, NarrowConv3d) or (isinstance(m, (ConvAct, PhaseConvTranspose)) and m.narrow)
+    }
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_narrow_conv3d_routing_and_tolerance(monkeypatch):
+    """The stride-1 3D convs to 8 channels, and only they, take ops.narrow_conv3d; the copy's output
+    matches the oneDNN copy's, and the kernel runs (counted) only in no-grad float32 inference."""
+    torch.manual_seed(0)
+    model = _randomize_bn(GhostStereo(GhostStereoConfig(max_disp=96))).eval()
+    fast = optimize_for_inference(model)
+    plain = optimize_for_inference(model, narrow_conv3d=False)
+    assert _narrow_routed(fast) == _NARROW_ROUTED
+    assert _narrow_routed(plain) == set()
+    calls = []
+    real = ops.narrow_conv3d
+    monkeypatch.setattr(ops, "narrow_conv3d", lambda *a, **k: calls.append(a[1].shape) or real(*a, **k))
+    g = torch.Generator().manual_seed(3)
+    left, right = torch.randn(1, 3, 64, 192, generator=g), torch.randn(1, 3, 64, 192, generator=g)
+    with torch.inference_mode():
+        got, want = fast(left, right), plain(left, right)
+    assert len(calls) == len(_NARROW_ROUTED) and all(s[0] == 8 for s in calls)
+    d = (got - want).abs()
+    assert d.max() < 1e-3, d.max()
+    calls.clear()
+    with torch.no_grad():
+        fast.double()(left.double(), right.double())  # float64: oneDNN's guards, the ordinary path
+    assert calls == []
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_narrow_conv3d_face_is_differentiable_through_the_reference():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 5, 3, 4, 6, generator=g, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(8, 5, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
+    f = lambda x, w, b: ops.narrow_conv3d(x, w, b, [1, 1, 1], "leaky_relu", 0.2)  # noqa: E731
+    assert torch.autograd.gradcheck(f, (x, w, b))
+    y = f(x, w, b)
+    assert y.grad_fn is not None
+    # the raw op is the inference kernel: its backward says so instead of returning a wrong gradient
+    raw = torch.ops.ghoststereo.narrow_conv3d(x, w, b, [1, 1, 1], "leaky_relu", 0.2)
+    torch.testing.assert_close(raw, y.detach(), rtol=1e-12, atol=1e-12)
+    with pytest.raises(RuntimeError, match="inference kernel without a backward"):
+        raw.sum().backward()

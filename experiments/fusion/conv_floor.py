@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import time
 
@@ -67,6 +68,7 @@ def main(argv=None):
     ap.add_argument("--sizes", default="384x1248,544x960")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    load = os.getloadavg()
     allocator.reuse_freed_memory()  # as the CLI and the benchmark suites run
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -99,7 +101,8 @@ def main(argv=None):
                 times[k].append(time.perf_counter() - t)
     rates = {k: macs[k] / min(times[k]) / 1e9 for k in fns if not k.startswith("pass_")}
     best = max(rates.values())
-    res = dict(cpu=cpu.cpu_name(), torch=torch.__version__, threads=a.threads, repeat=a.repeat, contended=True)
+    # the load average says how shared the machine was (the first runs, on a busy one, said contended=True)
+    res = dict(cpu=cpu.cpu_name(), torch=torch.__version__, threads=a.threads, repeat=a.repeat, loadavg=load)
     res["dense_gmac_per_s_best_of_runs"] = rates
     res["best_gmac_per_s"] = best
     res["passes"] = {}

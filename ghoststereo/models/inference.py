@@ -29,8 +29,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ghoststereo import ops
 from ghoststereo.models.blocks2d import BasicConv, ConvBnReLU, DeconvBnAct
-from ghoststereo.models.blocks3d import BasicConv3d, DeconvBnAct3d, Ghost3DBottleneck
+from ghoststereo.models.blocks3d import SE3D, BasicConv3d, Conv3d, DeconvBnAct3d, Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck, GhostNetEncoder, SqueezeExcite
 
 __all__ = [
@@ -43,6 +44,8 @@ __all__ = [
     "OneDNNConv2d",
     "PhaseConvTranspose",
     "ConvAct",
+    "NarrowConv3d",
+    "NARROW_CHANNELS",
     "FOLDED_ATTR",
 ]
 
@@ -270,9 +273,13 @@ class InferenceGhostBottleneck(nn.Module):
         ones = (1,) * len(dims)
         fmt = torch.channels_last if len(dims) == 2 else torch.channels_last_3d
         outs = []
+        narrow = isinstance(conv, NarrowConv3d) and _narrow_ready(x)
         for n in range(x.shape[0]):
             w = (conv.weight * gate[n].reshape(1, -1, *ones)).contiguous(memory_format=fmt)
-            outs.append(torch.mkldnn_convolution(x[n : n + 1], w, conv.bias, (0,) * len(dims), ones, ones, 1))
+            if narrow:
+                outs.append(ops.narrow_conv3d(x[n : n + 1], w, conv.bias, (0, 0, 0)))
+            else:
+                outs.append(torch.mkldnn_convolution(x[n : n + 1], w, conv.bias, (0,) * len(dims), ones, ones, 1))
         return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -367,8 +374,10 @@ class OneDNNConv2d(nn.Conv2d):
         return super().forward(x)
 
 
-def _to_onednn_conv2d(conv: nn.Conv2d) -> OneDNNConv2d:
-    new = OneDNNConv2d(
+def _as_class(conv: nn.Module, cls: type) -> nn.Module:
+    """``conv`` as an instance of ``cls`` (a subclass of its conv class): the same geometry, the
+    same parameter tensors (not copies), the same instance switches (``force_onednn``)."""
+    new = cls(
         conv.in_channels,
         conv.out_channels,
         conv.kernel_size,
@@ -380,6 +389,8 @@ def _to_onednn_conv2d(conv: nn.Conv2d) -> OneDNNConv2d:
         device="meta",
     )
     new.weight, new.bias = conv.weight, conv.bias
+    if hasattr(conv, "force_onednn"):
+        new.force_onednn = conv.force_onednn
     return new.train(conv.training)
 
 
@@ -445,10 +456,13 @@ class PhaseConvTranspose(nn.Module):
         bias = deconv.bias.detach().repeat_interleave(s**d) if deconv.bias is not None else None
         self.bias = None if bias is None else nn.Parameter(bias, requires_grad=False)
         self.dims, self.stride, self.radius, self.out_channels = d, s, r, cout
+        self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, s, r = self.dims, self.stride, self.radius
-        if _onednn_ok(x, self.weight):
+        if self.narrow and _narrow_ready(x) and self.weight.dtype == torch.float32:
+            y = ops.narrow_conv3d(x, self.weight, self.bias, (r,) * d)
+        elif _onednn_ok(x, self.weight):
             y = torch.mkldnn_convolution(x, self.weight, self.bias, (r,) * d, (1,) * d, (1,) * d, 1)
         else:
             y = (F.conv2d if d == 2 else F.conv3d)(x, self.weight, self.bias, 1, r)
@@ -471,12 +485,70 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> Non
                 and not isinstance(child.padding, str)
                 and not isinstance(parent, SqueezeExcite)
             ):
-                parent._modules[name] = _to_onednn_conv2d(child)
+                parent._modules[name] = _as_class(child, OneDNNConv2d)
             elif phase_deconv and type(child) in (nn.ConvTranspose2d, nn.ConvTranspose3d) and child.out_channels == 1:
                 try:
                     parent._modules[name] = PhaseConvTranspose(child)
                 except ValueError:
                     pass  # a geometry the phase split does not cover: keep the deconvolution
+
+
+# ---- narrow 3D convolutions in C++ ------------------------------------------------------------
+
+# ops.narrow_conv3d beats oneDNN on this network's stride-1 3D convs to 8 output channels (1.1-1.9x
+# at 1 and 2 threads on a Zen 4, docs/SPEED.md) and loses or ties at 16 and more, so only those.
+NARROW_CHANNELS = 8
+
+
+def _narrow_geometry(conv: nn.Module) -> bool:
+    """Whether ``conv`` is a conv3d that ops.narrow_conv3d computes and that wins there."""
+    return (
+        isinstance(conv, nn.Conv3d)
+        and conv.groups == 1
+        and conv.out_channels == NARROW_CHANNELS
+        and conv.stride == (1, 1, 1)
+        and conv.dilation == (1, 1, 1)
+        and conv.padding_mode == "zeros"
+        and not isinstance(conv.padding, str)
+        and all(k % 2 == 1 and p == k // 2 for k, p in zip(conv.kernel_size, conv.padding))
+    )
+
+
+def _narrow_ready(x: torch.Tensor) -> bool:
+    """Whether this call may take the C++ kernel: compiled extension, no-grad float32 CPU inference."""
+    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() == 5 and _onednn_ok(x, x)
+
+
+class NarrowConv3d(Conv3d):
+    """A stride-1 "same" conv3d to 8 channels run by :func:`ops.narrow_conv3d` in no-grad float32
+    inference (the bias inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _narrow_ready(x) and self.weight.dtype == torch.float32:
+            return ops.narrow_conv3d(x, self.weight, self.bias, self.padding)
+        return super().forward(x)
+
+
+def _route_narrow(model: nn.Module) -> int:
+    """Send every eligible 3D conv (bare, inside a :class:`ConvAct`, or a 3D
+    :class:`PhaseConvTranspose`'s phase conv) to ops.narrow_conv3d; returns how many."""
+    n = 0
+    for parent in list(model.modules()):
+        if isinstance(parent, ConvAct):
+            parent.narrow = _narrow_geometry(parent.conv)
+            n += parent.narrow
+            continue
+        if isinstance(parent, PhaseConvTranspose):
+            parent.narrow = parent.dims == 3 and parent.weight.shape[0] == NARROW_CHANNELS
+            n += parent.narrow
+            continue
+        if isinstance(parent, SE3D):
+            continue  # its convs run on 1x1x1 pooled maps, where no kernel choice matters
+        for name, child in list(parent._modules.items()):
+            if type(child) in (nn.Conv3d, Conv3d) and _narrow_geometry(child):
+                parent._modules[name] = _as_class(child, NarrowConv3d)
+                n += 1
+    return n
 
 
 # ---- activations fused into the convolution ---------------------------------------------------
@@ -521,10 +593,13 @@ class ConvAct(nn.Module):
         self.attr, self.scalars = attr
         self.transposed = isinstance(conv, _DECONVS)
         self._op = _pointwise_op(self.transposed)  # resolved once, not on every forward
+        self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         op = self._op
         c = self.conv
+        if self.narrow and _narrow_ready(x) and c.weight.dtype == torch.float32:
+            return ops.narrow_conv3d(x, c.weight, c.bias, c.padding, self.attr, *self.scalars)
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
                 return op(
@@ -602,6 +677,7 @@ def optimize_for_inference(
     fuse_activations: bool = True,
     shortcut_in_place: bool = True,
     fold_se: bool = True,
+    narrow_conv3d: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -621,6 +697,9 @@ def optimize_for_inference(
         slices in place (no ``cat``; see :class:`InferenceGhostBottleneck`).
     fold_se: with ``rewrite_blocks``, fold each squeeze-excitation gate into the next 1x1 conv's
         weights (no gated map; float rounding differs, see the tests for the tolerance).
+    narrow_conv3d: run the stride-1 3D convs to 8 channels (Ghost-CVE's two convs, the 1x1x1
+        convs to 8 channels, the last upsampling's phase conv) with :func:`ops.narrow_conv3d`
+        (:data:`NARROW_CHANNELS`); float rounding differs from oneDNN's summation order.
     """
     folded = fold_batchnorm(model)
     if rewrite_blocks:
@@ -634,6 +713,8 @@ def optimize_for_inference(
     _replace_convs(folded, onednn_2d, phase_deconv)
     if fuse_activations:
         _fuse_activations(folded)
+    if narrow_conv3d:
+        _route_narrow(folded)
     return folded
 
 

@@ -1,0 +1,247 @@
+// Inference forward of a dense, stride-1 3D convolution on few channels (the 8-channel volumes of
+// Ghost-CVE), with the bias and an optional ReLU / LeakyReLU applied before the store.
+//
+// oneDNN runs these convs at 40-45 % of its large-conv rate here: with 8 channels its blocking
+// fills half a vector. This kernel works in channels-last (a voxel's channels contiguous), keeps
+// XB neighbouring output voxels of one row in registers, one vector of output channels each, and
+// adds for every tap and input channel a broadcast input value times the tap's weight vector.
+// The taps are summed in one fixed order per output voxel (depth, row, column, input channel),
+// whichever thread computes it: the same bits for any thread count.
+#include "../ghoststereo.h"
+#include "checks.h"
+
+#include <algorithm>
+#include <cstring>
+#include <string>
+#include <type_traits>
+
+namespace ghoststereo {
+namespace {
+
+enum class Act { kNone, kRelu, kLeaky };
+
+// 8-lane vectors of T (one AVX register of floats, two of doubles), aligned(sizeof(T)) so that
+// dereferencing a pointer to one is an unaligned load or store.
+template <typename T>
+struct Vec {
+  typedef T type __attribute__((vector_size(8 * sizeof(T)), aligned(sizeof(T))));
+  static constexpr int kLanes = 8;
+};
+
+struct Geometry {
+  int64_t D, H, W, kd, kh, kw, pd, ph, pw;
+};
+
+template <typename T, int NV>
+inline void activate_store(typename Vec<T>::type* acc, T* out, Act act, T slope) {
+  using V = typename Vec<T>::type;
+  for (int v = 0; v < NV; ++v) {
+    V a = acc[v];
+    const V zero = {};
+    if (act == Act::kRelu) {
+      a = a > zero ? a : zero;
+    } else if (act == Act::kLeaky) {
+      a = a > zero ? a : a * slope;
+    }
+    *reinterpret_cast<V*>(out + v * Vec<T>::kLanes) = a;
+  }
+}
+
+// XB output voxels x0 .. x0 + XB - 1 of one output row, all of whose taps lie inside the row.
+// in_row(zi, yi) is the input row's first voxel; w is (kd, kh, kw, CI, CO) contiguous.
+template <typename T, int NV, int XB, int FIXED_CI, int FIXED_KW>
+inline void interior_block(const T* __restrict in, const T* __restrict w, const T* __restrict bias, T* __restrict out,
+                           const Geometry& g, int64_t ci, int64_t n, int64_t z, int64_t y, int64_t x0, Act act,
+                           T slope) {
+  // compile-time channel counts and row widths unroll the inner loops
+  const int64_t CI = FIXED_CI > 0 ? FIXED_CI : ci;
+  const int64_t KW = FIXED_KW > 0 ? FIXED_KW : g.kw;
+  using V = typename Vec<T>::type;
+  constexpr int L = Vec<T>::kLanes;
+  constexpr int64_t CO = NV * L;
+  V acc[XB][NV];
+  for (int xb = 0; xb < XB; ++xb)
+    for (int v = 0; v < NV; ++v) acc[xb][v] = *reinterpret_cast<const V*>(bias + v * L);
+  for (int64_t tz = 0; tz < g.kd; ++tz) {
+    const int64_t zi = z + tz - g.pd;
+    if (zi < 0 || zi >= g.D) continue;
+    for (int64_t ty = 0; ty < g.kh; ++ty) {
+      const int64_t yi = y + ty - g.ph;
+      if (yi < 0 || yi >= g.H) continue;
+      const T* row = in + (((n * g.D + zi) * g.H + yi) * g.W + x0 - g.pw) * CI;
+      const T* wt = w + (tz * g.kh + ty) * KW * CI * CO;
+      for (int64_t tx = 0; tx < KW; ++tx) {
+        const T* r = row + tx * CI;
+        const T* wc = wt + tx * CI * CO;
+        for (int64_t ic = 0; ic < CI; ++ic) {
+          V wv[NV];
+          for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const V*>(wc + ic * CO + v * L);
+          for (int xb = 0; xb < XB; ++xb) {
+            const T s = r[xb * CI + ic];
+            for (int v = 0; v < NV; ++v) acc[xb][v] += s * wv[v];
+          }
+        }
+      }
+    }
+  }
+  T* o = out + (((n * g.D + z) * g.H + y) * g.W + x0) * CO;
+  for (int xb = 0; xb < XB; ++xb) activate_store<T, NV>(acc[xb], o + xb * CO, act, slope);
+}
+
+// One output voxel with bounds on every tap (the row ends and the remainder of XB); the same order
+// of additions as interior_block, the taps outside the input left out (they add zeros there).
+template <typename T, int NV>
+inline void edge_voxel(const T* __restrict in, const T* __restrict w, const T* __restrict bias, T* __restrict out,
+                       const Geometry& g, int64_t CI, int64_t n, int64_t z, int64_t y, int64_t x, Act act, T slope) {
+  using V = typename Vec<T>::type;
+  constexpr int L = Vec<T>::kLanes;
+  constexpr int64_t CO = NV * L;
+  V acc[NV];
+  for (int v = 0; v < NV; ++v) acc[v] = *reinterpret_cast<const V*>(bias + v * L);
+  for (int64_t tz = 0; tz < g.kd; ++tz) {
+    const int64_t zi = z + tz - g.pd;
+    if (zi < 0 || zi >= g.D) continue;
+    for (int64_t ty = 0; ty < g.kh; ++ty) {
+      const int64_t yi = y + ty - g.ph;
+      if (yi < 0 || yi >= g.H) continue;
+      for (int64_t tx = 0; tx < g.kw; ++tx) {
+        const int64_t xi = x + tx - g.pw;
+        if (xi < 0 || xi >= g.W) continue;
+        const T* r = in + (((n * g.D + zi) * g.H + yi) * g.W + xi) * CI;
+        const T* wc = w + ((tz * g.kh + ty) * g.kw + tx) * CI * CO;
+        for (int64_t ic = 0; ic < CI; ++ic)
+          for (int v = 0; v < NV; ++v) acc[v] += r[ic] * *reinterpret_cast<const V*>(wc + ic * CO + v * L);
+      }
+    }
+  }
+  activate_store<T, NV>(acc, out + (((n * g.D + z) * g.H + y) * g.W + x) * CO, act, slope);
+}
+
+// One output row: the edges voxel by voxel, the interior in blocks of XB.
+template <typename T, int NV>
+inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const Geometry& g, int64_t CI, int64_t n,
+                          int64_t z, int64_t y, Act act, T slope) {
+  // XB * NV accumulators: 8 or 12 of the 16 vector registers AVX2 has
+  constexpr int XB = NV == 1 ? 8 : (NV == 2 ? 6 : 3);
+  const int64_t lo = g.pw, hi = g.W - (g.kw - 1 - g.pw);  // output x whose taps all lie in the row
+  int64_t x = 0;
+  for (; x < std::min(lo, g.W); ++x) edge_voxel<T, NV>(in, w, bias, out, g, CI, n, z, y, x, act, slope);
+  const auto blocks = [&](auto fixed_ci, auto fixed_kw) {
+    for (; x + XB <= hi; x += XB)
+      interior_block<T, NV, XB, decltype(fixed_ci)::value, decltype(fixed_kw)::value>(in, w, bias, out, g, CI, n, z, y,
+                                                                                      x, act, slope);
+  };
+  using C0 = std::integral_constant<int, 0>;
+  using C3 = std::integral_constant<int, 3>;
+  using C5 = std::integral_constant<int, 5>;
+  using C8 = std::integral_constant<int, 8>;
+  using C16 = std::integral_constant<int, 16>;
+  if (CI == 8 && g.kw == 3) {
+    blocks(C8(), C3());
+  } else if (CI == 8 && g.kw == 5) {
+    blocks(C8(), C5());
+  } else if (CI == 16 && g.kw == 3) {
+    blocks(C16(), C3());
+  } else if (CI == 16 && g.kw == 5) {
+    blocks(C16(), C5());
+  } else {
+    blocks(C0(), C0());
+  }
+  for (; x < g.W; ++x) edge_voxel<T, NV>(in, w, bias, out, g, CI, n, z, y, x, act, slope);
+}
+
+// Entry points compiled per ISA with the row code inlined into each clone (flatten: without it GCC
+// may keep the templates out of line, leaving every clone a jump to one baseline copy).
+#define GS_NARROW_ROW(T, NV)                                                                                       \
+  GS_CLONES __attribute__((flatten)) void conv_row_##T##_##NV(const T* in, const T* w, const T* bias, T* out,      \
+                                                              const Geometry& g, int64_t CI, int64_t n, int64_t z, \
+                                                              int64_t y, Act act, T slope) {                       \
+    conv_row_impl<T, NV>(in, w, bias, out, g, CI, n, z, y, act, slope);                                            \
+  }
+GS_NARROW_ROW(float, 1)
+GS_NARROW_ROW(float, 2)
+GS_NARROW_ROW(float, 3)
+GS_NARROW_ROW(float, 4)
+GS_NARROW_ROW(double, 1)
+GS_NARROW_ROW(double, 2)
+GS_NARROW_ROW(double, 3)
+GS_NARROW_ROW(double, 4)
+#undef GS_NARROW_ROW
+
+template <typename T>
+using RowFn = void (*)(const T*, const T*, const T*, T*, const Geometry&, int64_t, int64_t, int64_t, int64_t, Act, T);
+RowFn<float> pick_row(float, int64_t nv) {
+  const RowFn<float> rows[4] = {conv_row_float_1, conv_row_float_2, conv_row_float_3, conv_row_float_4};
+  return rows[nv - 1];
+}
+RowFn<double> pick_row(double, int64_t nv) {
+  const RowFn<double> rows[4] = {conv_row_double_1, conv_row_double_2, conv_row_double_3, conv_row_double_4};
+  return rows[nv - 1];
+}
+
+template <typename T, typename Row>
+void conv_rows(Row row, const T* in, const T* w, const T* bias, T* out, const Geometry& g, int64_t N, int64_t CI,
+               Act act, T slope) {
+  at::parallel_for(0, N * g.D * g.H, 4, [&](int64_t begin, int64_t end) {
+    for (int64_t r = begin; r < end; ++r)
+      row(in, w, bias, out, g, CI, r / (g.D * g.H), (r / g.H) % g.D, r % g.H, act, slope);
+  });
+}
+
+Act parse_activation(const std::string& activation) {
+  if (activation == "none") return Act::kNone;
+  if (activation == "relu") return Act::kRelu;
+  if (activation == "leaky_relu") return Act::kLeaky;
+  TORCH_CHECK_VALUE(false, "activation: expected 'none', 'relu' or 'leaky_relu', got '", activation, "'");
+}
+
+}  // namespace
+
+at::Tensor narrow_conv3d_cpu(const at::Tensor& input_in, const at::Tensor& weight_in,
+                             const std::optional<at::Tensor>& bias_in, at::IntArrayRef padding,
+                             std::string_view activation, double negative_slope) {
+  // the checks and their order are reference.check_narrow_conv3d_args's
+  check_float_tensor(input_in, "input");
+  check_float_tensor(weight_in, "weight");
+  check_dims(input_in, "input", 5, "(N, C_in, D, H, W)");
+  check_dims(weight_in, "weight", 5, "(C_out, C_in, kd, kh, kw)");
+  check_same_dtype(weight_in, "weight", input_in, "input");
+  TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
+                    "input: expected float32 or float64, got ", input_in.scalar_type());
+  const int64_t N = input_in.size(0), CI = input_in.size(1), CO = weight_in.size(0);
+  TORCH_CHECK_VALUE(weight_in.size(1) == CI, "weight: expected C_in = input.size(1) = ", CI,
+                    " input channels, got shape ", weight_in.sizes(), " (groups are not supported)");
+  TORCH_CHECK_VALUE(CO == 8 || CO == 16 || CO == 24 || CO == 32, "weight: expected C_out = 8, 16, 24 or 32, got ", CO);
+  const bool has_bias = bias_in.has_value() && bias_in->defined();
+  if (has_bias) {
+    check_float_tensor(*bias_in, "bias");
+    check_same_dtype(*bias_in, "bias", input_in, "input");
+    check_shape(*bias_in, "bias", {CO}, "(C_out,)");
+  }
+  TORCH_CHECK_VALUE(padding.size() == 3, "padding: expected 3 values, got ", padding.size());
+  Geometry g{input_in.size(2),  input_in.size(3), input_in.size(4), weight_in.size(2), weight_in.size(3),
+             weight_in.size(4), padding[0],       padding[1],       padding[2]};
+  const int64_t ks[3] = {g.kd, g.kh, g.kw}, ps[3] = {g.pd, g.ph, g.pw};
+  for (int a = 0; a < 3; ++a)
+    TORCH_CHECK_VALUE(ks[a] % 2 == 1 && ps[a] == ks[a] / 2,
+                      "padding: expected kernel_size // 2 per axis (odd kernel, stride 1, same size), got kernel ",
+                      weight_in.sizes().slice(2), " and padding ", padding);
+  const Act act = parse_activation(std::string(activation));
+  const auto cl = at::MemoryFormat::ChannelsLast3d;
+  at::Tensor out = at::empty({N, CO, g.D, g.H, g.W}, input_in.options().memory_format(cl));
+  if (out.numel() == 0) return out;
+  const at::Tensor input = input_in.contiguous(cl);
+  const at::Tensor w = weight_in.permute({2, 3, 4, 1, 0}).contiguous();  // (kd, kh, kw, C_in, C_out)
+  const at::Tensor bias = has_bias ? bias_in->contiguous() : at::zeros({CO}, input_in.options());
+  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "narrow_conv3d", [&] {
+    const scalar_t* ip = input.const_data_ptr<scalar_t>();
+    const scalar_t* wp = w.const_data_ptr<scalar_t>();
+    const scalar_t* bp = bias.const_data_ptr<scalar_t>();
+    scalar_t* op = out.data_ptr<scalar_t>();
+    const scalar_t slope = static_cast<scalar_t>(negative_slope);
+    conv_rows<scalar_t>(pick_row(scalar_t(0), CO / Vec<scalar_t>::kLanes), ip, wp, bp, op, g, N, CI, act, slope);
+  });
+  return out;
+}
+
+}  // namespace ghoststereo
