@@ -66,6 +66,7 @@ __all__ = [
     "FUSE_HOLES",
     "BLEND_MAX_RUN",
     "cmd_adapt",
+    "hardware_record",
 ]
 
 
@@ -548,7 +549,8 @@ def _held_out(net: GhostStereo, cfg: AdaptConfig, pairs: Sequence[_Pair]) -> flo
     return total / max(len(pairs), 1)
 
 
-def _hardware() -> Dict[str, Any]:
+def hardware_record() -> Dict[str, Any]:
+    """What an adaptation's record says about the machine: CPU, torch and its threads, fused ops, Python."""
     from ghoststereo import ops
     from ghoststereo.cpu import cpu_name
 
@@ -944,7 +946,7 @@ def _provenance(cfg: AdaptConfig, start, out: Path, pairs, report: Dict[str, Any
         "stopped_early": report["stopped_early"],
         "wall_seconds": wall,
         "seconds_per_step": report["seconds_per_step"],
-        "hardware": _hardware(),
+        "hardware": hardware_record(),
         "proxy": report["proxy"],
         "losses": report["losses"],
         "held_out": report["validation"],

@@ -139,9 +139,9 @@ def motorcycle_record(cfg, **extra) -> dict:
 
     import torch
 
-    from ghoststereo.adapt import _hardware
+    from ghoststereo.adapt import hardware_record
 
-    res = {"image": MOTORCYCLE, "hardware": _hardware(), "threads": torch.get_num_threads()}
+    res = {"image": MOTORCYCLE, "hardware": hardware_record(), "threads": torch.get_num_threads()}
     res.update(loadavg_start=os.getloadavg(), config=cfg.to_dict(), **extra)
     res["rows"] = {}
     return res

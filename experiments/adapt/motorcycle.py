@@ -19,7 +19,7 @@ import trajectory
 from common import finite_gt_scores as score  # noqa: E402
 
 from ghoststereo import classical, ops, predict
-from ghoststereo.adapt import AdaptConfig, _hardware, adapt_with_report
+from ghoststereo.adapt import AdaptConfig, adapt_with_report, hardware_record
 from ghoststereo.demo import SGBM_FULL_RES_MAX_DISP, load_motorcycle
 from ghoststereo.models import load_pretrained
 
@@ -28,7 +28,7 @@ left, right, gt, _, _ = load_motorcycle()
 model = load_pretrained()
 res = {
     "image": "Motorcycle (scikit-image copy), 741 x 500, all pixels with finite GT",
-    "hardware": _hardware(),
+    "hardware": hardware_record(),
     "config": AdaptConfig().to_dict(),
     "rows": {},
 }

@@ -15,13 +15,13 @@ import torch
 torch.set_num_threads(int(sys.argv[2]))
 
 from ghoststereo import metrics, ops
-from ghoststereo.adapt import AdaptConfig, _hardware, adapt_with_report, proxy_labels
+from ghoststereo.adapt import AdaptConfig, adapt_with_report, hardware_record, proxy_labels
 from ghoststereo.demo import load_motorcycle
 from ghoststereo.models import load_pretrained
 
 left, right, gt, _, _ = load_motorcycle()
 model = load_pretrained()
-res = {"hardware": _hardware(), "uptime_load": open("/proc/loadavg").read().split()[:3]}
+res = {"hardware": hardware_record(), "uptime_load": open("/proc/loadavg").read().split()[:3]}
 for name in ("fused", "reference", "fused_again"):
     m = copy.deepcopy(model)
     saved = ops._FUSED

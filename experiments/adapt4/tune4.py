@@ -23,7 +23,7 @@ import trajectory  # noqa: E402
 from common import finite_gt_scores as score  # noqa: E402
 
 from ghoststereo import classical, predict  # noqa: E402
-from ghoststereo.adapt import AdaptConfig, _hardware, fuse_proxy  # noqa: E402
+from ghoststereo.adapt import AdaptConfig, fuse_proxy, hardware_record  # noqa: E402
 from ghoststereo.models import load_pretrained  # noqa: E402
 
 SGBM_MAX_DISP = 96  # above every tuning pair's largest disparity (75 px), as a user would pick it
@@ -52,7 +52,7 @@ CANDIDATES = {
 def main():
     out_path, cand = sys.argv[1], sys.argv[2]
     model = load_pretrained()
-    res = {"candidate": cand, "hardware": _hardware(), "threads": torch.get_num_threads(), "pairs": {}}
+    res = {"candidate": cand, "hardware": hardware_record(), "threads": torch.get_num_threads(), "pairs": {}}
     if cand != "baseline":
         res["settings"] = CANDIDATES[cand]
         res["checkpoints"] = CHECKPOINTS

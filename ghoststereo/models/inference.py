@@ -495,7 +495,7 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> Non
 
 # ---- narrow 3D convolutions in C++ ------------------------------------------------------------
 
-# ops.narrow_conv3d beats oneDNN on this network's stride-1 3D convs to 8 output channels (1.1-1.9x
+# ops.narrow_conv3d beats oneDNN on this network's stride-1 3D convs to 8 output channels (1.06-2.0x
 # at 1 and 2 threads on a Zen 4, docs/SPEED.md) and loses or ties at 16 and more, so only those.
 NARROW_CHANNELS = 8
 
