@@ -102,8 +102,9 @@ def table(data: dict, stat: str = "median") -> str:
             "| op | size | pass | oneDNN ms | fused ms | rounds (oneDNN / fused) | oneDNN / fused |",
             "|---|---|---|---:|---:|---:|---:|",
         ]
-        for (op, mode, size, _), r in against:
-            n = rounds[(op, mode, size, _)]
+        for key, r in against:
+            op, mode, size, _ = key
+            n = rounds[key]
             lines.append(
                 f"| {op} | {size} | {_PASSES.get(mode, mode)} | {r['onednn']:.2f} | {r['fused']:.2f} | "
                 f"{n['onednn']} / {n['fused']} | {r['onednn'] / r['fused']:.2f}x |"

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import pathlib
 import warnings
 
 import pytest
@@ -159,3 +160,33 @@ def test_the_suites_and_the_command_share_one_definition_of_shapes():
     assert model_suite.INFER_SIZES == sizes
     train = bench.QUICK_TRAIN_SIZE if model_suite.QUICK else bench.TRAIN_SIZE
     assert (*model_suite.TRAIN_SIZE, model_suite.TRAIN_BATCH) == train
+
+
+def test_report_prints_the_onednn_ratio_of_the_rows_that_have_one():
+    """benchmarks/report.py: a row with a oneDNN side gets its oneDNN / fused ratio; a row without one does not."""
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "report.py"
+    spec = importlib.util.spec_from_file_location("_bench_report_for_test", path)
+    report = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(report)
+
+    def row(impl, op, size, seconds):
+        info = dict(impl=impl, op=op, mode="fwd", size=size)
+        return {"extra_info": info, "stats": {"median": seconds, "min": seconds, "rounds": 5}}
+
+    data = {
+        "machine_info": {},
+        "benchmarks": [
+            row("fused", "narrow_conv3d", "a", 0.010),
+            row("onednn", "narrow_conv3d", "a", 0.015),
+            row("reference", "narrow_conv3d", "a", 0.040),
+            row("fused", "topk_regression", "b", 0.001),
+            row("reference", "topk_regression", "b", 0.004),
+        ],
+    }
+    text = report.table(data, "median")
+    before, onednn_table = text.split("| oneDNN ms |")
+    assert onednn_table.splitlines()[2] == "| narrow_conv3d | a | forward | 15.00 | 10.00 | 5 / 5 | 1.50x |"
+    assert "topk_regression" not in onednn_table
+    # the reference / fused table keeps both ops
+    assert "| narrow_conv3d | a | float32 | forward | 40.00 | 10.00 | 5 / 5 | 4.0x |" in before
+    assert "| topk_regression | b | float32 | forward | 4.00 | 1.00 | 5 / 5 | 4.0x |" in before

@@ -11,8 +11,8 @@
 #include "checks.h"
 
 #include <algorithm>
-#include <cstring>
 #include <string>
+#include <string_view>
 #include <type_traits>
 
 namespace ghoststereo {
@@ -188,11 +188,11 @@ void conv_rows(Row row, const T* in, const T* w, const T* bias, T* out, const Ge
   });
 }
 
-Act parse_activation(const std::string& activation) {
+Act parse_activation(std::string_view activation) {
   if (activation == "none") return Act::kNone;
   if (activation == "relu") return Act::kRelu;
   if (activation == "leaky_relu") return Act::kLeaky;
-  TORCH_CHECK_VALUE(false, "activation: expected 'none', 'relu' or 'leaky_relu', got '", activation, "'");
+  TORCH_CHECK_VALUE(false, "activation: expected 'none', 'relu' or 'leaky_relu', got '", std::string(activation), "'");
 }
 
 }  // namespace
@@ -226,7 +226,7 @@ at::Tensor narrow_conv3d_cpu(const at::Tensor& input_in, const at::Tensor& weigh
     TORCH_CHECK_VALUE(ks[a] % 2 == 1 && ps[a] == ks[a] / 2,
                       "padding: expected kernel_size // 2 per axis (odd kernel, stride 1, same size), got kernel ",
                       weight_in.sizes().slice(2), " and padding ", padding);
-  const Act act = parse_activation(std::string(activation));
+  const Act act = parse_activation(activation);
   const auto cl = at::MemoryFormat::ChannelsLast3d;
   at::Tensor out = at::empty({N, CO, g.D, g.H, g.W}, input_in.options().memory_format(cl));
   if (out.numel() == 0) return out;

@@ -176,3 +176,17 @@ def motorcycle_baselines(model, left, right, gt):
         finite_gt_scores(classical.fill_holes(sg), gt), seconds=t_sg + time.perf_counter() - t
     )
     return rows, unadapted
+
+
+def predict_adapt_row(model, cfg, left, right, gt) -> dict:
+    """``predict --adapt`` exactly as the command builds it (its default fused output), timed on one pair:
+    {"predict_adapt_default_<steps>": scores, seconds, name}."""
+    import time
+
+    from ghoststereo.adapt import DEFAULT_FUSE, adapting_method
+
+    method = adapting_method(model, cfg, progress=False, fuse=DEFAULT_FUSE)
+    t = time.perf_counter()
+    d = method.fn(left, right)
+    row = dict(finite_gt_scores(d, gt), seconds_pair=time.perf_counter() - t, name=method.name)
+    return {f"predict_adapt_default_{cfg.steps}": row}

@@ -22,6 +22,7 @@ from common import (  # noqa: E402
     fused_vs_reference_step_seconds,
     motorcycle_baselines,
     motorcycle_record,
+    predict_adapt_row,
     save_record,
 )
 
@@ -30,7 +31,6 @@ from ghoststereo.adapt import (  # noqa: E402
     DEFAULT_FUSE,
     AdaptConfig,
     adapt_with_report,
-    adapting_method,
     fuse_proxy,
 )
 from ghoststereo.demo import load_motorcycle  # noqa: E402
@@ -58,21 +58,18 @@ baseline_rows, unadapted = motorcycle_baselines(model, left, right, gt)
 res["rows"].update(baseline_rows)
 print(json.dumps(res["rows"]), flush=True)
 
-# predict --adapt exactly as the command builds it, timed per pair
-method = adapting_method(model, cfg, progress=False, fuse=DEFAULT_FUSE)
-t = time.perf_counter()
-d = method.fn(left, right)
-rows[f"predict_adapt_default_{cfg.steps}"] = dict(score(d, gt), seconds_pair=time.perf_counter() - t, name=method.name)
+rows.update(predict_adapt_row(model, cfg, left, right, gt))
 print(json.dumps(rows[f"predict_adapt_default_{cfg.steps}"]), flush=True)
 save()
 
 # one default run with snapshots: the adapted network alone and fused, at each N
 rep, snaps = trajectory.run(model, left, right, cfg, [5, 20, 50, cfg.steps, 200], net_fn)
 labels = rep["proxy_labels"][0]
-rows["unadapted_fused"] = score(fuse_proxy(unadapted, labels), gt)
+# round 4's fusion: the kept labels, the network in every hole (fuse_proxy's default blends since round 5)
+rows["unadapted_fused"] = score(fuse_proxy(unadapted, labels, holes="network"), gt)
 for n, e in sorted(snaps.items()):
     rows[f"adapt_{n}"] = dict(score(e["pred"], gt), selected_step=e["selected_step"], stopped_at=e["stopped_at"])
-    rows[f"adapt_{n}_fused"] = score(fuse_proxy(e["pred"], labels), gt)
+    rows[f"adapt_{n}_fused"] = score(fuse_proxy(e["pred"], labels, holes="network"), gt)
     print(n, json.dumps(rows[f"adapt_{n}"]), json.dumps(rows[f"adapt_{n}_fused"]), flush=True)
 res["proxy"] = rep["proxy"]
 res["seconds_per_step_default_run"] = rep["seconds_per_step"]

@@ -43,8 +43,9 @@ def main():
             selected=rep["selected_step"],
             proxy_coverage=rep["proxy"][0]["coverage"],
         )
-        row["adapted_fused"] = scores(fuse_proxy(d, labels), gt)
-        row["unadapted_fused"] = scores(fuse_proxy(ref, labels), gt)
+        # round 4's fusion: the network in every hole (fuse_proxy's default blends since round 5)
+        row["adapted_fused"] = scores(fuse_proxy(d, labels, holes="network"), gt)
+        row["unadapted_fused"] = scores(fuse_proxy(ref, labels, holes="network"), gt)
         rows.append(row)
         print(json.dumps(row), flush=True)
         json.dump(

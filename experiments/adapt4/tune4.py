@@ -72,8 +72,14 @@ def main():
                 str(n): dict(score(e["pred"], gt), selected_step=e["selected_step"], stopped_at=e["stopped_at"])
                 for n, e in sorted(snaps.items())
             }
-            labels = rep["proxy_labels"][0]  # predict --adapt's fused output: the kept labels, the network elsewhere
-            rows.update({f"{n}_fused": score(fuse_proxy(e["pred"], labels), gt) for n, e in sorted(snaps.items())})
+            # round 4's predict --adapt output: the kept labels, the network in every hole (not round 5's blend)
+            labels = rep["proxy_labels"][0]
+            rows.update(
+                {
+                    f"{n}_fused": score(fuse_proxy(e["pred"], labels, holes="network"), gt)
+                    for n, e in sorted(snaps.items())
+                }
+            )
             rows["proxy"] = rep.get("proxy")
             rows["seconds_per_step"] = rep.get("seconds_per_step")
         rows["seconds"] = time.perf_counter() - t

@@ -10,7 +10,6 @@ python experiments/adapt5/motorcycle5.py OUT.json [threads]
 
 import json
 import sys
-import time
 
 sys.path.insert(0, "experiments/adapt")
 import torch
@@ -23,11 +22,12 @@ from common import (  # noqa: E402
     fused_vs_reference_step_seconds,
     motorcycle_baselines,
     motorcycle_record,
+    predict_adapt_row,
     save_record,
 )
 
 from ghoststereo import classical, predict  # noqa: E402
-from ghoststereo.adapt import DEFAULT_FUSE, AdaptConfig, adapting_method, fuse_proxy  # noqa: E402
+from ghoststereo.adapt import DEFAULT_FUSE, AdaptConfig, fuse_proxy  # noqa: E402
 from ghoststereo.demo import load_motorcycle  # noqa: E402
 from ghoststereo.models import load_pretrained  # noqa: E402
 
@@ -51,11 +51,7 @@ baseline_rows, unadapted = motorcycle_baselines(model, left, right, gt)
 res["rows"].update(baseline_rows)
 print(json.dumps(res["rows"]), flush=True)
 
-# predict --adapt exactly as the command builds it, timed per pair
-method = adapting_method(model, cfg, progress=False, fuse=DEFAULT_FUSE)
-t = time.perf_counter()
-d = method.fn(left, right)
-rows[f"predict_adapt_default_{cfg.steps}"] = dict(score(d, gt), seconds_pair=time.perf_counter() - t, name=method.name)
+rows.update(predict_adapt_row(model, cfg, left, right, gt))
 print(json.dumps(rows[f"predict_adapt_default_{cfg.steps}"]), flush=True)
 save()
 

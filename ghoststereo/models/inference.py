@@ -273,7 +273,7 @@ class InferenceGhostBottleneck(nn.Module):
         ones = (1,) * len(dims)
         fmt = torch.channels_last if len(dims) == 2 else torch.channels_last_3d
         outs = []
-        narrow = isinstance(conv, NarrowConv3d) and _narrow_ready(x)
+        narrow = isinstance(conv, NarrowConv3d) and _narrow_ready(x, conv.weight)
         for n in range(x.shape[0]):
             w = (conv.weight * gate[n].reshape(1, -1, *ones)).contiguous(memory_format=fmt)
             if narrow:
@@ -460,7 +460,7 @@ class PhaseConvTranspose(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, s, r = self.dims, self.stride, self.radius
-        if self.narrow and _narrow_ready(x) and self.weight.dtype == torch.float32:
+        if self.narrow and _narrow_ready(x, self.weight):
             y = ops.narrow_conv3d(x, self.weight, self.bias, (r,) * d)
         elif _onednn_ok(x, self.weight):
             y = torch.mkldnn_convolution(x, self.weight, self.bias, (r,) * d, (1,) * d, (1,) * d, 1)
@@ -514,9 +514,9 @@ def _narrow_geometry(conv: nn.Module) -> bool:
     )
 
 
-def _narrow_ready(x: torch.Tensor) -> bool:
+def _narrow_ready(x: torch.Tensor, weight: torch.Tensor) -> bool:
     """Whether this call may take the C++ kernel: compiled extension, no-grad float32 CPU inference."""
-    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() == 5 and _onednn_ok(x, x)
+    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() == 5 and _onednn_ok(x, weight)
 
 
 class NarrowConv3d(Conv3d):
@@ -524,7 +524,7 @@ class NarrowConv3d(Conv3d):
     inference (the bias inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _narrow_ready(x) and self.weight.dtype == torch.float32:
+        if _narrow_ready(x, self.weight):
             return ops.narrow_conv3d(x, self.weight, self.bias, self.padding)
         return super().forward(x)
 
@@ -598,7 +598,7 @@ class ConvAct(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         op = self._op
         c = self.conv
-        if self.narrow and _narrow_ready(x) and c.weight.dtype == torch.float32:
+        if self.narrow and _narrow_ready(x, c.weight):
             return ops.narrow_conv3d(x, c.weight, c.bias, c.padding, self.attr, *self.scalars)
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
