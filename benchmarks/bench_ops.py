@@ -7,7 +7,8 @@ The depthwise conv3d weight gradient (a training-only op: the backward of the Gh
 operations and bottleneck shortcuts, 3x3x3) and training-mode batch norm run at the shapes a
 256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES). The narrow conv3d (an
 inference op) runs at the shapes of the 384x1248 inference pass that the inference copy gives it
-(NARROW_SHAPES), against the reference and against oneDNN's conv + activation, which it replaces.
+(NARROW_SHAPES), and ops.depthwise_conv at the depthwise convs it takes (DEPTHWISE_SHAPES), against
+the reference and against oneDNN's conv + activation, which they replace.
 ``floor`` is the time to allocate and write the gwc output once (torch.empty(n).fill_(0)).
 
 Both sides of every comparison get the same rounds (ROUNDS, after one warm-up round; the floor
@@ -78,13 +79,29 @@ NARROW_SHAPES = (
     }
 )
 
+# (N, C, spatial), kernel, stride, activation: the depthwise convs the inference copy sends to
+# ops.depthwise_conv in one 384 x 1248 pass (padding kernel // 2)
+DEPTHWISE_SHAPES = (
+    {"quick-1x8x4x6x20-3x3x3": ((1, 8, 4, 6, 20), (3, 3, 3), 1, "relu")}
+    if QUICK
+    else {
+        "down1.cheap1-1x8x48x96x312-3x3x3": ((1, 8, 48, 96, 312), (3, 3, 3), 1, "relu"),
+        "down1.dw_a-1x8x48x96x312-3x3x3-s2": ((1, 8, 48, 96, 312), (3, 3, 3), 2, "none"),
+        "blocks1.dw_a-2x24x192x624-3x3-s2": ((2, 24, 192, 624), (3, 3), 2, "none"),
+        "blocks3.dw_a-2x36x96x312-5x5-s2": ((2, 36, 96, 312), (5, 5), 2, "none"),
+    }
+)
 
-def _onednn_conv_act(x, w, b, padding, activation="none", negative_slope=0.01):
-    """What the inference copy ran before ops.narrow_conv3d: oneDNN's conv with its activation post-op."""
+
+def _onednn_conv_act(x, w, b, padding, activation="none", negative_slope=0.01, stride=None, groups=1):
+    """What the inference copy ran before ops.narrow_conv3d / ops.depthwise_conv: oneDNN's conv with
+    its activation post-op."""
+    ones = [1] * (x.dim() - 2)
+    stride = ones if stride is None else stride
     if activation == "none":
-        return torch.mkldnn_convolution(x, w, b, padding, (1, 1, 1), (1, 1, 1), 1)
+        return torch.mkldnn_convolution(x, w, b, padding, stride, ones, groups)
     scalars = [negative_slope] if activation == "leaky_relu" else []
-    return torch.ops.mkldnn._convolution_pointwise(x, w, b, padding, (1, 1, 1), (1, 1, 1), 1, activation, scalars, "")
+    return torch.ops.mkldnn._convolution_pointwise(x, w, b, padding, stride, ones, groups, activation, scalars, "")
 
 
 def _run(benchmark, fn, impl, mode, **info):
@@ -293,3 +310,25 @@ def test_narrow_conv3d(benchmark, impl, size):
     benchmark.group = f"narrow_conv3d {size}"
     with torch.no_grad():
         _run(benchmark, lambda: fn_op(x, w, b, padding, act), impl, "fwd", op="narrow_conv3d", size=size)
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference", "onednn"])
+@pytest.mark.parametrize("size", list(DEPTHWISE_SHAPES))
+def test_depthwise_conv(benchmark, impl, size):
+    """A depthwise conv with its activation, channels-last, no grad (inference)."""
+    if impl == "onednn" and not torch.backends.mkldnn.is_available():
+        pytest.skip("this torch build has no oneDNN")
+    shape, kernel, s, act = DEPTHWISE_SHAPES[size]
+    fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
+    w = torch.randn(shape[1], 1, *kernel, generator=g).contiguous(memory_format=fmt)
+    b = torch.randn(shape[1], generator=g)
+    padding, stride = [k // 2 for k in kernel], [s] * len(kernel)
+    if impl == "onednn":
+        fn = lambda: _onednn_conv_act(x, w, b, padding, act, stride=stride, groups=shape[1])  # noqa: E731
+    else:
+        fn = lambda: IMPLS[impl].depthwise_conv(x, w, b, stride, padding, act)  # noqa: E731
+    benchmark.group = f"depthwise_conv {size}"
+    with torch.no_grad():
+        _run(benchmark, fn, impl, "fwd", op="depthwise_conv", size=size)

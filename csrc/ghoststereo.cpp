@@ -43,6 +43,10 @@ void define_ops(torch::Library& m) {
   m.def(
       "narrow_conv3d(Tensor input, Tensor weight, Tensor? bias, int[3] padding, str activation='none', "
       "float negative_slope=0.01) -> Tensor");
+  // Inference forward of a depthwise conv2d / conv3d, bias and activation fused.
+  m.def(
+      "depthwise_conv(Tensor input, Tensor weight, Tensor? bias, int[] stride, int[] padding, "
+      "str activation='none', float negative_slope=0.01) -> Tensor");
   // Training-mode batch norm with batch statistics: (out, mean, invstd); running statistics are the caller's.
   m.def("batch_norm_train(Tensor input, Tensor? weight, Tensor? bias, float eps) -> (Tensor, Tensor, Tensor)");
   m.def(
@@ -59,6 +63,7 @@ void impl_cpu_ops(torch::Library& m) {
   m.impl("context_upsample_backward", &ghoststereo::context_upsample_backward_cpu);
   m.impl("depthwise_conv3d_weight_grad", &ghoststereo::depthwise_conv3d_weight_grad_cpu);
   m.impl("narrow_conv3d", &ghoststereo::narrow_conv3d_cpu);
+  m.impl("depthwise_conv", &ghoststereo::depthwise_conv_cpu);
   m.impl("batch_norm_train", &ghoststereo::batch_norm_train_cpu);
   m.impl("batch_norm_train_backward", &ghoststereo::batch_norm_train_backward_cpu);
 }

@@ -62,4 +62,8 @@ at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad, const at::Te
 at::Tensor narrow_conv3d_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
                              at::IntArrayRef padding, std::string_view activation, double negative_slope);
 
+at::Tensor depthwise_conv_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
+                              at::IntArrayRef stride, at::IntArrayRef padding, std::string_view activation,
+                              double negative_slope);
+
 }  // namespace ghoststereo

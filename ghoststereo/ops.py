@@ -7,7 +7,8 @@ fake kernels for ``torch.compile`` and autograd formulas registered here). On an
 device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
 training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, and
-one of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation).
+two of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation) and
+``depthwise_conv`` (a depthwise conv2d / conv3d with its activation).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ __all__ = [
     "depthwise_conv3d_weight_grad",
     "batch_norm_train",
     "narrow_conv3d",
+    "depthwise_conv",
     "has_fused",
     "volume_channels_last",
 ]
@@ -135,6 +137,28 @@ def narrow_conv3d(
     return torch.ops.ghoststereo.narrow_conv3d(input, weight, bias, list(padding), activation, float(negative_slope))
 
 
+def depthwise_conv(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    stride,
+    padding,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+) -> torch.Tensor:
+    """``act(convNd(input, weight, bias, stride, padding, groups=C))`` for a 4-D or 5-D input; see
+    reference.depthwise_conv. An inference kernel (float32, float64; writes channels_last /
+    channels_last_3d; beats oneDNN here at 8 channels and on strided 2D convs to 36 channels,
+    which is where the inference copy uses it): a call that needs a gradient runs the reference."""
+    reference.check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope)
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, weight, bias))
+    if needs_grad or not _on_fused_path(input):
+        return reference.depthwise_conv(input, weight, bias, stride, padding, activation, negative_slope)
+    return torch.ops.ghoststereo.depthwise_conv(
+        input, weight, bias, list(stride), list(padding), activation, float(negative_slope)
+    )
+
+
 def _bn_channels_last(t: torch.Tensor):
     """The C++ batch norm's layout rule: the channels-last format when the input is in it (and is
     not also contiguous), else None."""
@@ -220,6 +244,14 @@ if _FUSED:
         n, _, d, h, w = input.shape
         out = input.new_empty((n, weight.shape[0], d, h, w))
         return out.contiguous(memory_format=torch.channels_last_3d)
+
+    @torch.library.register_fake("ghoststereo::depthwise_conv")
+    def _depthwise_conv_fake(input, weight, bias, stride, padding, activation="none", negative_slope=0.01):
+        _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
+        sizes = [(n + 2 * p - k) // s + 1 for n, k, s, p in zip(input.shape[2:], weight.shape[2:], stride, padding)]
+        out = input.new_empty((input.shape[0], input.shape[1], *sizes))
+        fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
+        return out.contiguous(memory_format=fmt)
 
     # Autograd: every backward is one registered op, and setup_context saves only inputs and
     # outputs (top-k returns its indices as an extra output for exactly this reason).
@@ -315,17 +347,19 @@ if _FUSED:
         "ghoststereo::batch_norm_train", _batch_norm_train_backward, setup_context=_batch_norm_train_setup
     )
 
-    def _narrow_conv3d_setup(ctx, inputs, output):
+    def _no_context(ctx, inputs, output):
         pass
 
-    def _narrow_conv3d_backward(ctx, grad):
-        # ops.narrow_conv3d sends every call that needs a gradient to the reference; only a raw
-        # torch.ops call gets here
-        raise RuntimeError(
-            "ghoststereo::narrow_conv3d is an inference kernel without a backward: call "
-            "ghoststereo.ops.narrow_conv3d, which computes calls that need a gradient with the reference"
-        )
+    def _inference_only(name: str):
+        def backward(ctx, grad):
+            # ops.NAME sends every call that needs a gradient to the reference; only a raw
+            # torch.ops call gets here
+            raise RuntimeError(
+                f"ghoststereo::{name} is an inference kernel without a backward: call "
+                f"ghoststereo.ops.{name}, which computes calls that need a gradient with the reference"
+            )
 
-    torch.library.register_autograd(
-        "ghoststereo::narrow_conv3d", _narrow_conv3d_backward, setup_context=_narrow_conv3d_setup
-    )
+        torch.library.register_autograd(f"ghoststereo::{name}", backward, setup_context=_no_context)
+
+    _inference_only("narrow_conv3d")
+    _inference_only("depthwise_conv")

@@ -44,6 +44,8 @@ __all__ = [
     "narrow_conv3d",
     "check_narrow_conv3d_args",
     "NARROW_ACTIVATIONS",
+    "depthwise_conv",
+    "check_depthwise_conv_args",
     "NORM_EPS",
 ]
 
@@ -286,14 +288,7 @@ def check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_
             f"padding: expected kernel_size // 2 per axis (odd kernel, stride 1, same size), got kernel "
             f"{shape_str(ks)} and padding {shape_str(pad)}"
         )
-    if activation not in NARROW_ACTIVATIONS:
-        fail(f"activation: expected 'none', 'relu' or 'leaky_relu', got {activation!r}")
-    if (
-        isinstance(negative_slope, bool)
-        or not isinstance(negative_slope, (int, float))
-        or not math.isfinite(negative_slope)
-    ):
-        fail(f"negative_slope: expected a finite number, got {negative_slope!r}")
+    _check_activation(activation, negative_slope)
 
 
 def narrow_conv3d(
@@ -311,6 +306,98 @@ def narrow_conv3d(
     """
     check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope)
     y = F.conv3d(input, weight, bias, 1, tuple(padding))
+    if activation == "relu":
+        return F.relu(y)
+    if activation == "leaky_relu":
+        return F.leaky_relu(y, negative_slope)
+    return y
+
+
+def _check_activation(activation, negative_slope) -> None:
+    if activation not in NARROW_ACTIVATIONS:
+        fail(f"activation: expected 'none', 'relu' or 'leaky_relu', got {activation!r}")
+    if (
+        isinstance(negative_slope, bool)
+        or not isinstance(negative_slope, (int, float))
+        or not math.isfinite(negative_slope)
+    ):
+        fail(f"negative_slope: expected a finite number, got {negative_slope!r}")
+
+
+def _int_list(name: str, values, count: int) -> tuple:
+    try:
+        out = tuple(operator.index(v) for v in values)
+    except TypeError:
+        raise ValueError(f"{name}: expected {count} integers, got {values!r}") from None
+    if len(out) != count:
+        fail(f"{name}: expected {count} values, got {len(out)}")
+    return out
+
+
+def check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope) -> None:
+    check_float("input", input)
+    check_float("weight", weight)
+    if input.dim() not in (4, 5):
+        fail(
+            "input: expected a 4-D tensor (N, C, H, W) or a 5-D tensor (N, C, D, H, W), got shape "
+            f"{shape_str(input.shape)}"
+        )
+    layout = "(C, 1, kd, kh, kw)" if input.dim() == 5 else "(C, 1, kh, kw)"
+    check_dims("weight", weight, input.dim(), layout)
+    check_same_dtype("weight", weight, "input", input)
+    check_same_device("weight", weight, "input", input)
+    check_float32_or_64("input", input)  # the order of these checks is the C++ kernel's
+    c = input.shape[1]
+    if weight.shape[0] != c or weight.shape[1] != 1:
+        fail(
+            f"weight: expected shape (C, 1, ...) with C = input.size(1) = {c} (one filter per channel), got "
+            f"{shape_str(weight.shape)}"
+        )
+    if bias is not None:
+        check_float("bias", bias)
+        check_same_dtype("bias", bias, "input", input)
+        check_same_device("bias", bias, "input", input)
+        check_shape("bias", bias, (c,), "(C,)")
+    sp = input.dim() - 2
+    st = _int_list("stride", stride, sp)
+    pad = _int_list("padding", padding, sp)
+    ks = tuple(weight.shape[2:])
+    for a in range(sp):
+        if st[a] < 1:
+            fail(f"stride: expected values >= 1, got {shape_str(st)}")
+        if not 0 <= pad[a] <= ks[a] // 2:
+            fail(
+                f"padding: expected 0 <= padding <= kernel_size // 2 per axis, got kernel {shape_str(ks)} and "
+                f"padding {shape_str(pad)}"
+            )
+        if input.shape[2 + a] + 2 * pad[a] < ks[a]:
+            fail(
+                "input: expected a size of at least kernel_size - 2 * padding per axis, got shape "
+                f"{shape_str(input.shape)} for kernel {shape_str(ks)} and padding {shape_str(pad)}"
+            )
+    if math.prod(ks[:-1]) > 64:
+        fail(f"weight: expected at most 64 kernel rows (kd * kh), got {shape_str(weight.shape)}")
+    _check_activation(activation, negative_slope)
+
+
+def depthwise_conv(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    stride,
+    padding,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+) -> torch.Tensor:
+    """A depthwise conv2d (4-D input) or conv3d (5-D input) followed by its activation.
+
+    ``act(convNd(input, weight, bias, stride, padding, groups=C))`` with weight (C, 1, k...),
+    0 <= padding <= kernel_size // 2 per axis, act ``none``, ``relu`` or
+    ``leaky_relu(negative_slope)``.
+    """
+    check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope)
+    conv = F.conv3d if input.dim() == 5 else F.conv2d
+    y = conv(input, weight, bias, tuple(stride), tuple(padding), 1, input.shape[1])
     if activation == "relu":
         return F.relu(y)
     if activation == "leaky_relu":

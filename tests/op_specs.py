@@ -424,4 +424,86 @@ NARROW = OpSpec(
     ),
 )
 
-SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW)
+
+def _dwf(shape, kernel, stride, padding, bias=True, act="relu", slope=0.1, lay="contiguous"):
+    def make(dtype, gen):
+        x = layout(_randn(gen, dtype, *shape), lay)
+        w = _randn(gen, dtype, shape[1], 1, *kernel)
+        b = _randn(gen, dtype, shape[1]) if bias else None
+        return x, w, b, list(stride), list(padding), act, slope
+
+    return make
+
+
+_d = lambda: torch.randn(1, 8, 3, 4, 5)  # noqa: E731
+_dww = lambda c=8, k=(3, 3, 3): torch.randn(c, 1, *k)  # noqa: E731
+
+DEPTHWISE_FORWARD = OpSpec(
+    name="depthwise_conv",
+    samples=(
+        # every channel path: 16- and 8-wide blocks, a 4-wide one and single channels (C = 31)
+        Sample("channel_tails_3d", _dwf((2, 31, 3, 4, 13), (3, 3, 3), (1, 1, 1), (1, 1, 1))),
+        # width 3 under the 5-wide kernel: every voxel is an edge voxel
+        Sample("width_under_kernel_2d", _dwf((1, 12, 5, 3), (5, 5), (2, 2), (2, 2), act="leaky_relu")),
+        Sample("strided_2d_no_bias", _dwf((2, 24, 9, 21), (3, 3), (2, 2), (1, 1), bias=False, act="none")),
+        Sample("mixed_strides_3d", _dwf((1, 8, 5, 6, 19), (3, 1, 3), (2, 1, 2), (1, 0, 0))),
+        Sample("kernel_7_valid", _dwf((1, 4, 8, 17), (1, 7), (1, 3), (0, 3), act="leaky_relu")),
+        Sample("channels_last_3d", _dwf((1, 16, 3, 4, 19), (3, 3, 3), (1, 1, 1), (1, 1, 1), lay="channels_last")),
+        Sample("strided_view", _dwf((2, 8, 7, 10), (3, 3), (1, 1), (1, 1), lay="strided")),
+    ),
+    large=(Sample("large", _dwf((2, 24, 6, 9, 40), (3, 3, 3), (1, 1, 1), (1, 1, 1))),),
+    gradcheck=False,  # an inference kernel: ops.depthwise_conv runs the reference when a gradient is needed
+    bad=(
+        BadInput("rank", lambda: (_d()[0, 0], _dww(), None, [1, 1, 1], [1, 1, 1]), "input: expected a 4-D tensor"),
+        BadInput("weight_rank", lambda: (_d(), _dww()[0], None, [1, 1, 1], [1, 1, 1]), "weight: expected a 5-D tensor"),
+        BadInput(
+            "groups",
+            lambda: (_d(), torch.randn(8, 2, 3, 3, 3), None, [1, 1, 1], [1, 1, 1]),
+            "weight: expected shape \\(C, 1",
+        ),
+        BadInput("channels", lambda: (_d(), _dww(c=4), None, [1, 1, 1], [1, 1, 1]), "weight: expected shape \\(C, 1"),
+        BadInput(
+            "weight_dtype",
+            lambda: (_d(), _dww().double(), None, [1, 1, 1], [1, 1, 1]),
+            "weight: expected the dtype of input",
+        ),
+        BadInput(
+            "half",
+            lambda: (_d().half(), _dww().half(), None, [1, 1, 1], [1, 1, 1]),
+            "input: expected float32 or float64",
+        ),
+        BadInput(
+            "bias_shape", lambda: (_d(), _dww(), torch.ones(4), [1, 1, 1], [1, 1, 1]), r"bias: expected shape \(C,\)"
+        ),
+        BadInput("stride_count", lambda: (_d(), _dww(), None, [1, 1], [1, 1, 1]), "stride: expected 3 values, got 2"),
+        BadInput("zero_stride", lambda: (_d(), _dww(), None, [1, 0, 1], [1, 1, 1]), "stride: expected values >= 1"),
+        BadInput("padding_count", lambda: (_d(), _dww(), None, [1, 1, 1], [1, 1]), "padding: expected 3 values, got 2"),
+        BadInput("wide_padding", lambda: (_d(), _dww(), None, [1, 1, 1], [2, 1, 1]), "padding: expected 0 <= padding"),
+        BadInput(
+            "negative_padding", lambda: (_d(), _dww(), None, [1, 1, 1], [-1, 1, 1]), "padding: expected 0 <= padding"
+        ),
+        BadInput(
+            "input_under_kernel",
+            lambda: (_d(), _dww(k=(5, 3, 3)), None, [1, 1, 1], [0, 1, 1]),
+            "input: expected a size of at least kernel_size",
+        ),
+        BadInput(
+            "activation",
+            lambda: (_d(), _dww(), None, [1, 1, 1], [1, 1, 1], "gelu"),
+            "activation: expected 'none', 'relu'",
+        ),
+        BadInput(
+            "weight_device",
+            lambda: (_d(), _dww().to("meta"), None, [1, 1, 1], [1, 1, 1]),
+            "weight: expected the device of input",
+        ),
+        BadInput(
+            "nan_slope",
+            lambda: (_d(), _dww(), None, [1, 1, 1], [1, 1, 1], "leaky_relu", float("nan")),
+            "negative_slope: expected a finite number",
+            raw=False,
+        ),
+    ),
+)
+
+SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW, DEPTHWISE_FORWARD)

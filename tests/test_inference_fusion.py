@@ -193,44 +193,97 @@ def _narrow_routed(model):
     }
 
 
-@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-def test_narrow_conv3d_routing_and_tolerance(monkeypatch):
-    """The stride-1 3D convs to 8 channels, and only they, take ops.narrow_conv3d; the copy's output
-    matches the oneDNN copy's, and the kernel runs (counted) only in no-grad float32 inference."""
+def _check_route(monkeypatch, option, routed, expected, op_name):
+    """``option`` routes exactly ``expected`` (by ``routed(model)``), the copy's output matches the
+    copy without it, and ops.``op_name`` runs (counted) only in no-grad float32 inference; returns
+    the weight shapes of the calls."""
     torch.manual_seed(0)
     model = _randomize_bn(GhostStereo(GhostStereoConfig(max_disp=96))).eval()
     fast = optimize_for_inference(model)
-    plain = optimize_for_inference(model, narrow_conv3d=False)
-    assert _narrow_routed(fast) == _NARROW_ROUTED
-    assert _narrow_routed(plain) == set()
+    plain = optimize_for_inference(model, **{option: False})
+    assert routed(fast) == expected
+    assert routed(plain) == set()
     calls = []
-    real = ops.narrow_conv3d
-    monkeypatch.setattr(ops, "narrow_conv3d", lambda *a, **k: calls.append(a[1].shape) or real(*a, **k))
+    real = getattr(ops, op_name)
+    monkeypatch.setattr(ops, op_name, lambda *a, **k: calls.append(a[1].shape) or real(*a, **k))
     g = torch.Generator().manual_seed(3)
     left, right = torch.randn(1, 3, 64, 192, generator=g), torch.randn(1, 3, 64, 192, generator=g)
     with torch.inference_mode():
         got, want = fast(left, right), plain(left, right)
-    assert len(calls) == len(_NARROW_ROUTED) and all(s[0] == 8 for s in calls)
+    shapes = list(calls)
     d = (got - want).abs()
     assert d.max() < 1e-3, d.max()
     calls.clear()
     with torch.no_grad():
         fast.double()(left.double(), right.double())  # float64: oneDNN's guards, the ordinary path
     assert calls == []
+    return shapes
 
 
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-def test_narrow_conv3d_face_is_differentiable_through_the_reference():
+def test_narrow_conv3d_routing_and_tolerance(monkeypatch):
+    """The stride-1 3D convs to 8 channels, and only they, take ops.narrow_conv3d."""
+    calls = _check_route(monkeypatch, "narrow_conv3d", _narrow_routed, _NARROW_ROUTED, "narrow_conv3d")
+    assert len(calls) == len(_NARROW_ROUTED) and all(s[0] == 8 for s in calls)
+
+
+# ---- depthwise convs in C++ -------------------------------------------------------------------
+
+_DEPTHWISE_ROUTED = {
+    "encoder.blocks.1.0.shortcut.0",  # 2D 3x3 stride 2, 16 channels
+    "encoder.blocks.1.0.dw_a",  # 2D 3x3 stride 2, 24 channels (ghost1's primary half)
+    "encoder.blocks.1.0.dw_b",  # ... and its cheap half
+    "encoder.blocks.3.0.shortcut.0",  # 2D 5x5 stride 2, 24 channels
+    "encoder.blocks.3.0.dw_a",  # 2D 5x5 stride 2, 36 channels
+    "encoder.blocks.3.0.dw_b",
+    "cva.down1.shortcut.0",  # 3D 3x3x3 stride 2, 8 channels
+    "cva.down1.cheap1.0",  # 3D 3x3x3, 8 channels, ReLU
+    "cva.down1.dw_a",  # 3D 3x3x3 stride 2, 8 channels
+    "cva.down1.dw_b",
+    "cva.down1.cheap2.0",  # 3D 3x3x3, 8 channels: added in place by oneDNN, so never called
+    "cva.agg1.cheap2.0",  # the same
+}
+_DEPTHWISE_CALLED = len(_DEPTHWISE_ROUTED) - 2
+
+
+def _depthwise_routed(model):
+    from ghoststereo.models.inference import ConvAct, DepthwiseConv2d, DepthwiseConv3d
+
+    return {
+        n
+        for n, m in model.named_modules()
+        if isinstance(m, (DepthwiseConv2d, DepthwiseConv3d)) or (isinstance(m, ConvAct) and m.depthwise)
+    }
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_depthwise_conv_routing_and_tolerance(monkeypatch):
+    """The 3D depthwise convs to 8 channels and the strided 2D ones to 36, and only they, take
+    ops.depthwise_conv."""
+    calls = _check_route(monkeypatch, "depthwise_conv", _depthwise_routed, _DEPTHWISE_ROUTED, "depthwise_conv")
+    assert len(calls) == _DEPTHWISE_CALLED
+    assert all(s[1] == 1 and (len(s) == 5 and s[0] == 8 or len(s) == 4 and s[0] <= 36) for s in calls)
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+@pytest.mark.parametrize("name", ["narrow_conv3d", "depthwise_conv"])
+def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
     g = torch.Generator().manual_seed(0)
     x = torch.randn(1, 5, 3, 4, 6, generator=g, dtype=torch.float64, requires_grad=True)
-    w = torch.randn(8, 5, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
-    b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
-    f = lambda x, w, b: ops.narrow_conv3d(x, w, b, [1, 1, 1], "leaky_relu", 0.2)  # noqa: E731
+    if name == "narrow_conv3d":
+        w = torch.randn(8, 5, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+        b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
+        args = ([1, 1, 1], "leaky_relu", 0.2)
+    else:
+        w = torch.randn(5, 1, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+        b = torch.randn(5, generator=g, dtype=torch.float64, requires_grad=True)
+        args = ([2, 1, 2], [1, 1, 1], "leaky_relu", 0.2)
+    f = lambda x, w, b: getattr(ops, name)(x, w, b, *args)  # noqa: E731
     assert torch.autograd.gradcheck(f, (x, w, b))
     y = f(x, w, b)
     assert y.grad_fn is not None
     # the raw op is the inference kernel: its backward says so instead of returning a wrong gradient
-    raw = torch.ops.ghoststereo.narrow_conv3d(x, w, b, [1, 1, 1], "leaky_relu", 0.2)
+    raw = getattr(torch.ops.ghoststereo, name)(x, w, b, *args)
     torch.testing.assert_close(raw, y.detach(), rtol=1e-12, atol=1e-12)
     with pytest.raises(RuntimeError, match="inference kernel without a backward"):
         raw.sum().backward()

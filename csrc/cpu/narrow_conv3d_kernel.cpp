@@ -9,24 +9,13 @@
 // whichever thread computes it: the same bits for any thread count.
 #include "../ghoststereo.h"
 #include "checks.h"
+#include "vector_act.h"
 
 #include <algorithm>
-#include <string>
-#include <string_view>
 #include <type_traits>
 
 namespace ghoststereo {
 namespace {
-
-enum class Act { kNone, kRelu, kLeaky };
-
-// 8-lane vectors of T (one AVX register of floats, two of doubles), aligned(sizeof(T)) so that
-// dereferencing a pointer to one is an unaligned load or store.
-template <typename T>
-struct Vec {
-  typedef T type __attribute__((vector_size(8 * sizeof(T)), aligned(sizeof(T))));
-  static constexpr int kLanes = 8;
-};
 
 struct Geometry {
   int64_t D, H, W, kd, kh, kw, pd, ph, pw;
@@ -35,16 +24,7 @@ struct Geometry {
 template <typename T, int NV>
 inline void activate_store(typename Vec<T>::type* acc, T* out, Act act, T slope) {
   using V = typename Vec<T>::type;
-  for (int v = 0; v < NV; ++v) {
-    V a = acc[v];
-    const V zero = {};
-    if (act == Act::kRelu) {
-      a = a > zero ? a : zero;
-    } else if (act == Act::kLeaky) {
-      a = a > zero ? a : a * slope;
-    }
-    *reinterpret_cast<V*>(out + v * Vec<T>::kLanes) = a;
-  }
+  for (int v = 0; v < NV; ++v) store_activated<V, T>(acc[v], act, slope, out + v * Vec<T>::kLanes);
 }
 
 // XB output voxels x0 .. x0 + XB - 1 of one output row, all of whose taps lie inside the row.
@@ -186,13 +166,6 @@ void conv_rows(Row row, const T* in, const T* w, const T* bias, T* out, const Ge
     for (int64_t r = begin; r < end; ++r)
       row(in, w, bias, out, g, CI, r / (g.D * g.H), (r / g.H) % g.D, r % g.H, act, slope);
   });
-}
-
-Act parse_activation(std::string_view activation) {
-  if (activation == "none") return Act::kNone;
-  if (activation == "relu") return Act::kRelu;
-  if (activation == "leaky_relu") return Act::kLeaky;
-  TORCH_CHECK_VALUE(false, "activation: expected 'none', 'relu' or 'leaky_relu', got '", std::string(activation), "'");
 }
 
 }  // namespace

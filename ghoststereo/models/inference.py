@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import math
 from typing import Dict, List, Tuple, Type
 
 import torch
@@ -551,6 +552,78 @@ def _route_narrow(model: nn.Module) -> int:
     return n
 
 
+# ---- depthwise convolutions in C++ -----------------------------------------------------------
+
+# ops.depthwise_conv beats oneDNN on this network's 3D depthwise convs to 8 channels (stride 1 and 2:
+# 1.2-1.7x in the pass) and on its strided 2D ones to 16-36 channels (0.9-1.4x, 1.2x overall), at 1
+# and 2 threads on a Zen 4 (docs/SPEED.md); it ties at 8 channels in 2D and loses at 12-480 channels
+# with stride 1, so only those.
+DEPTHWISE_CHANNELS_3D = 8
+DEPTHWISE_STRIDED_2D_CHANNELS = 36
+
+
+def _depthwise_geometry(conv: nn.Module) -> bool:
+    """Whether ``conv`` is a depthwise conv that ops.depthwise_conv computes and that wins there."""
+    if not isinstance(conv, (nn.Conv2d, nn.Conv3d)):
+        return False
+    c = conv.in_channels
+    if not (c > 1 and conv.groups == c == conv.out_channels):
+        return False
+    if conv.padding_mode != "zeros" or isinstance(conv.padding, str) or any(d != 1 for d in conv.dilation):
+        return False
+    if any(p > k // 2 for k, p in zip(conv.kernel_size, conv.padding)) or math.prod(conv.kernel_size[:-1]) > 64:
+        return False
+    if isinstance(conv, nn.Conv3d):
+        return c == DEPTHWISE_CHANNELS_3D
+    return conv.stride == (2, 2) and c <= DEPTHWISE_STRIDED_2D_CHANNELS
+
+
+def _depthwise_ready(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether this call may take the C++ kernel: compiled extension, no-grad float32 CPU inference."""
+    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() in (4, 5) and _onednn_ok(x, weight)
+
+
+class DepthwiseConv3d(Conv3d):
+    """A depthwise conv3d run by :func:`ops.depthwise_conv` in no-grad float32 inference (the bias
+    inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _depthwise_ready(x, self.weight):
+            return ops.depthwise_conv(x, self.weight, self.bias, self.stride, self.padding)
+        return super().forward(x)
+
+
+class DepthwiseConv2d(OneDNNConv2d):
+    """A depthwise conv2d run by :func:`ops.depthwise_conv` in no-grad float32 inference; the
+    :class:`OneDNNConv2d` path elsewhere."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _depthwise_ready(x, self.weight):
+            return ops.depthwise_conv(x, self.weight, self.bias, self.stride, self.padding)
+        return super().forward(x)
+
+
+def _route_depthwise(model: nn.Module) -> int:
+    """Send every eligible depthwise conv (bare, or inside a :class:`ConvAct`) to ops.depthwise_conv;
+    returns how many. Bare 2D convs are routed where they are :class:`OneDNNConv2d` (``onednn_2d``)."""
+    n = 0
+    for parent in list(model.modules()):
+        if isinstance(parent, ConvAct):
+            parent.depthwise = not parent.transposed and _depthwise_geometry(parent.conv)
+            n += parent.depthwise
+            continue
+        if isinstance(parent, (SE3D, SqueezeExcite)):
+            continue  # their convs run on pooled maps, where no kernel choice matters
+        for name, child in list(parent._modules.items()):
+            if type(child) in (nn.Conv3d, Conv3d) and _depthwise_geometry(child):
+                parent._modules[name] = _as_class(child, DepthwiseConv3d)
+                n += 1
+            elif type(child) is OneDNNConv2d and _depthwise_geometry(child):
+                parent._modules[name] = _as_class(child, DepthwiseConv2d)
+                n += 1
+    return n
+
+
 # ---- activations fused into the convolution ---------------------------------------------------
 
 
@@ -594,12 +667,15 @@ class ConvAct(nn.Module):
         self.transposed = isinstance(conv, _DECONVS)
         self._op = _pointwise_op(self.transposed)  # resolved once, not on every forward
         self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
+        self.depthwise = False  # set by optimize_for_inference(depthwise_conv=True) where it pays
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         op = self._op
         c = self.conv
         if self.narrow and _narrow_ready(x, c.weight):
             return ops.narrow_conv3d(x, c.weight, c.bias, c.padding, self.attr, *self.scalars)
+        if self.depthwise and _depthwise_ready(x, c.weight):
+            return ops.depthwise_conv(x, c.weight, c.bias, c.stride, c.padding, self.attr, *self.scalars)
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
                 return op(
@@ -678,6 +754,7 @@ def optimize_for_inference(
     shortcut_in_place: bool = True,
     fold_se: bool = True,
     narrow_conv3d: bool = True,
+    depthwise_conv: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -700,6 +777,10 @@ def optimize_for_inference(
     narrow_conv3d: run the stride-1 3D convs to 8 channels (Ghost-CVE's two convs, the 1x1x1
         convs to 8 channels, the last upsampling's phase conv) with :func:`ops.narrow_conv3d`
         (:data:`NARROW_CHANNELS`); float rounding differs from oneDNN's summation order.
+    depthwise_conv: run the depthwise convs where :func:`ops.depthwise_conv` beats oneDNN (3D
+        ones to :data:`DEPTHWISE_CHANNELS_3D` channels, strided 2D ones to
+        :data:`DEPTHWISE_STRIDED_2D_CHANNELS`) with it; float rounding differs from oneDNN's
+        summation order.
     """
     folded = fold_batchnorm(model)
     if rewrite_blocks:
@@ -715,6 +796,8 @@ def optimize_for_inference(
         _fuse_activations(folded)
     if narrow_conv3d:
         _route_narrow(folded)
+    if depthwise_conv:
+        _route_depthwise(folded)
     return folded
 
 

@@ -1,9 +1,11 @@
-"""The optimize_for_inference copy with and without ops.narrow_conv3d, interleaved in one process.
+"""The optimize_for_inference copy with and without one of its C++ routes, interleaved in one process.
 
-    python experiments/fusion/narrow_pass_ab.py THREADS ROUNDS OUT.json
+    python experiments/fusion/route_pass_ab.py OPTION THREADS ROUNDS OUT.json
 
-Random weights, batch 1, 384 x 1248 and 544 x 960; the two copies alternate which runs first in
-each round; "paired" is the median over rounds of oneDNN-copy time / narrow-copy time.
+OPTION is the optimize_for_inference switch (narrow_conv3d, depthwise_conv); the other copy has it
+False (oneDNN). Random weights, batch 1, 384 x 1248 and 544 x 960; the two copies alternate which
+runs first in each round; "paired" is the median over rounds of oneDNN-copy time / routed-copy time.
+narrow_pass_ab_t{1,2}.json were recorded by this script with OPTION narrow_conv3d (label "narrow").
 """
 
 import json
@@ -19,14 +21,17 @@ from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import optimize_for_inference
 
 allocator.reuse_freed_memory()
-T = int(sys.argv[1])
+OPTION = sys.argv[1]
+LABEL = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise"}[OPTION]
+T = int(sys.argv[2])
 torch.set_num_threads(T)
-R = int(sys.argv[2])
+R = int(sys.argv[3])
 torch.manual_seed(0)
 m = GhostStereo(GhostStereoConfig()).eval()
-a = optimize_for_inference(m, narrow_conv3d=False)
+a = optimize_for_inference(m, **{OPTION: False})
 b = optimize_for_inference(m)
 out = {
+    "option": OPTION,
     "loadavg": os.getloadavg(),
     "cpu": cpu.cpu_name(),
     "torch": torch.__version__,
@@ -41,16 +46,16 @@ for s in ("384x1248", "544x960"):
     with torch.inference_mode():
         a(l, r)
         b(l, r)
-        ts = {"onednn": [], "narrow": []}
+        ts = {"onednn": [], LABEL: []}
         for i in range(R):
-            order = (("onednn", a), ("narrow", b)) if i % 2 == 0 else (("narrow", b), ("onednn", a))
+            order = (("onednn", a), (LABEL, b)) if i % 2 == 0 else ((LABEL, b), ("onednn", a))
             for k, f in order:
                 t = time.perf_counter()
                 f(l, r)
                 ts[k].append(time.perf_counter() - t)
-    paired = statistics.median(x / y for x, y in zip(ts["onednn"], ts["narrow"]))
+    paired = statistics.median(x / y for x, y in zip(ts["onednn"], ts[LABEL]))
     out["sizes"][s] = {k: {"min": min(v), "median": statistics.median(v)} for k, v in ts.items()} | {
-        "paired_onednn_over_narrow": paired
+        f"paired_onednn_over_{LABEL}": paired
     }
     print(
         f"{s} T={T}",
@@ -58,5 +63,5 @@ for s in ("384x1248", "544x960"):
         f"paired {paired:.3f}",
         flush=True,
     )
-with open(sys.argv[3], "w") as f:
+with open(sys.argv[4], "w") as f:
     json.dump(out, f, indent=1)

@@ -1,0 +1,58 @@
+// The vector type and the fused activation shared by the inference conv kernels.
+#pragma once
+
+#include "../ghoststereo.h"
+
+#include <string>
+#include <string_view>
+
+namespace ghoststereo {
+
+enum class Act { kNone, kRelu, kLeaky };
+
+inline Act parse_activation(std::string_view activation) {
+  if (activation == "none") return Act::kNone;
+  if (activation == "relu") return Act::kRelu;
+  if (activation == "leaky_relu") return Act::kLeaky;
+  TORCH_CHECK_VALUE(false, "activation: expected 'none', 'relu' or 'leaky_relu', got '", std::string(activation), "'");
+}
+
+// L-lane vectors of T (8 floats: one AVX register), aligned(sizeof(T)) so that dereferencing a
+// pointer to one is an unaligned load or store.
+template <typename T, int L = 8>
+struct Vec {
+  typedef T type __attribute__((vector_size(L * sizeof(T)), aligned(sizeof(T))));
+  static constexpr int kLanes = L;
+};
+
+// Unaligned loads and stores by copy: GCC may drop the aligned() of a typedef inside a template
+// and emit aligned moves, which fault on a channels-last row whose C is not a multiple of the lanes.
+template <typename V, typename T>
+inline void vload(V& v, const T* p) {
+  __builtin_memcpy(&v, p, sizeof(V));
+}
+template <typename V, typename T>
+inline void vstore(T* p, const V& v) {
+  __builtin_memcpy(p, &v, sizeof(V));
+}
+
+// *dst = act(a): a store, not a returned vector (a vector return changes the baseline clone's ABI)
+template <typename V, typename T>
+inline void store_activated(V a, Act act, T slope, T* dst) {
+  const V zero = {};
+  if (act == Act::kRelu) {
+    a = a > zero ? a : zero;
+  } else if (act == Act::kLeaky) {
+    a = a > zero ? a : a * slope;
+  }
+  vstore(dst, a);
+}
+
+template <typename T>
+inline T activate_scalar(T a, Act act, T slope) {
+  if (act == Act::kRelu) return a > T(0) ? a : T(0);
+  if (act == Act::kLeaky) return a > T(0) ? a : a * slope;
+  return a;
+}
+
+}  // namespace ghoststereo
