@@ -385,7 +385,8 @@ def test_worker_count_and_bf16(tmp_path):
     assert len(emulated) == (0 if cpu.native_bf16() else 1)  # a CPU without bf16 kernels is told so
     assert bf16["losses"] != in_process["losses"]
     assert bf16["losses"][0] == pytest.approx(in_process["losses"][0], rel=0.05)
-    assert math.isfinite(bf16["val"][-1]["epe"])
+    assert all(math.isfinite(v) for v in bf16["losses"]), bf16["losses"]
+    assert math.isfinite(bf16["val"][-1]["epe"]), bf16["val"]
 
 
 class _ConstantDisparity(torch.nn.Module):
