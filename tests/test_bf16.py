@@ -51,16 +51,29 @@ def _poison_freed_heap():
     del junk
 
 
-@pytest.mark.parametrize("shape,stride", [((2, 8, 8), 1), ((2, 16, 40), 1), ((3, 1, 1), 2)])
-def test_bf16_depthwise_conv3d_weight_gradient_is_finite_and_close(shape, stride, one_thread):
-    """PyTorch's own bfloat16 weight gradient of a channels_last_3d depthwise conv3d this shallow
-    reads uninitialised memory (NaN, inf or garbage by heap state); the network's Conv3d runs
-    those convs in float32 under bfloat16 autocast, so its gradient is the float32 one's."""
+@pytest.mark.parametrize(
+    "groups,shape,kernel,stride,channels_last",
+    [
+        (24, (2, 8, 8), 3, 1, True),  # depthwise, 2 deep under a 3-deep kernel
+        (24, (2, 16, 40), 3, 1, True),
+        (24, (3, 1, 1), 3, 2, True),  # depthwise, strided
+        (1, (1, 1, 2), (1, 5, 5), 1, False),  # dense, 1 high under a 5-high kernel (CGF's convs)
+    ],
+)
+def test_bf16_conv3d_weight_gradient_on_small_maps_is_finite_and_close(
+    groups, shape, kernel, stride, channels_last, one_thread
+):
+    """PyTorch's own bfloat16 weight gradient of a conv3d on some maps smaller than its kernel reads
+    uninitialised memory (NaN, inf or garbage by heap state); the network's Conv3d runs those
+    convs in float32 under bfloat16 autocast, so its gradient is the float32 one's."""
     from ghoststereo.models.blocks3d import Conv3d
 
     torch.manual_seed(0)
-    conv = Conv3d(24, 24, 3, stride, 1, groups=24, bias=True)
-    x = torch.randn(2, 24, *shape).contiguous(memory_format=torch.channels_last_3d)
+    kernel = (kernel,) * 3 if isinstance(kernel, int) else kernel
+    conv = Conv3d(24, 24, kernel, stride, [k // 2 for k in kernel], groups=groups, bias=True)
+    x = torch.randn(2, 24, *shape)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last_3d)
     conv(x).sum().backward()
     want = conv.weight.grad.clone()
     for _ in range(3):

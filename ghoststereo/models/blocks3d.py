@@ -121,28 +121,27 @@ class Conv3d(nn.Conv3d):
             and (depthwise or (pointwise and self.stride == _ONES3))
         )
 
-    def _bf16_depthwise_training(self, x: torch.Tensor) -> bool:
-        # PyTorch 2.13's CPU bfloat16 weight gradient of a depthwise conv3d on channels_last_3d maps
-        # reads memory it never wrote when the depth is small (2 deep at stride 1, 3 at stride 2:
-        # the coarse hourglass levels of a small training crop), so the gradient is garbage, NaN
-        # or inf depending on the heap (tests/test_blocks3d.py). Those convs run in float32 instead.
+    def _bf16_small_map_training(self, x: torch.Tensor) -> bool:
+        # PyTorch 2.13's CPU bfloat16 weight gradient of a conv3d reads memory it never wrote on
+        # some maps smaller than the kernel (depth 2 under a 3-deep kernel, height 1 under a 5-high
+        # one: the coarse hourglass levels of a small training crop), so the gradient is garbage,
+        # NaN or inf by heap state (tests/test_bf16.py). Those convs run in float32 instead; at
+        # a realistic crop (256 x 512, max_disp 192) no conv of the network sees such a map.
         return (
             x.device.type == "cpu"
             and torch.is_autocast_enabled("cpu")
             and torch.get_autocast_dtype("cpu") == torch.bfloat16
             and torch.is_grad_enabled()
-            and self.groups == self.in_channels == self.out_channels
-            and self.groups > 1
-            and self.padding_mode == "zeros"
             and self.weight.dtype == torch.float32
-            and self._own_backward()
+            and x.dim() == 5
+            and any(n < k for n, k in zip(x.shape[2:], self.kernel_size))
             and not torch.compiler.is_compiling()
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self._bf16_depthwise_training(x):
+        if self._bf16_small_map_training(x):
             with torch.autocast("cpu", enabled=False):
-                y = _OneDNNConv3d.apply(x.float(), self.weight, self.bias, self.padding, self.groups, self.stride)
+                y = super().forward(x.float())
             return y.to(torch.bfloat16)
         if (
             self.force_onednn
