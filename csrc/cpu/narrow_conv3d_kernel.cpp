@@ -4,8 +4,9 @@
 // oneDNN runs these convs at 40-45 % of its large-conv rate here: with 8 channels its blocking
 // fills half a vector. This kernel works in channels-last (a voxel's channels contiguous), keeps
 // XB neighbouring output voxels of one row in registers, one vector of output channels each, and
-// adds for every tap and input channel a broadcast input value times the tap's weight vector.
-// The taps are summed in one fixed order per output voxel (depth, row, column, input channel),
+// adds for every tap and input channel a broadcast input value times the tap's weight vector;
+// each broadcast value serves every output voxel of the block whose column taps reach it.
+// The taps are summed in one fixed order per output voxel (depth, row, input channel, column),
 // whichever thread computes it: the same bits for any thread count.
 #include "../ghoststereo.h"
 #include "checks.h"
@@ -28,7 +29,8 @@ inline void activate_store(typename Vec<T>::type* acc, T* out, Act act, T slope)
 }
 
 // XB output voxels x0 .. x0 + XB - 1 of one output row, all of whose taps lie inside the row.
-// in_row(zi, yi) is the input row's first voxel; w is (kd, kh, kw, CI, CO) contiguous.
+// w is (kd, kh, kw, CI, CO) contiguous. Every output voxel sums bias, then over (depth, row) taps,
+// input channels and column taps in that order, here and in edge_voxel alike.
 template <typename T, int NV, int XB, int FIXED_CI, int FIXED_KW>
 inline void interior_block(const T* __restrict in, const T* __restrict w, const T* __restrict bias, T* __restrict out,
                            const Geometry& g, int64_t ci, int64_t n, int64_t z, int64_t y, int64_t x0, Act act,
@@ -50,15 +52,31 @@ inline void interior_block(const T* __restrict in, const T* __restrict w, const 
       if (yi < 0 || yi >= g.H) continue;
       const T* row = in + (((n * g.D + zi) * g.H + yi) * g.W + x0 - g.pw) * CI;
       const T* wt = w + (tz * g.kh + ty) * KW * CI * CO;
-      for (int64_t tx = 0; tx < KW; ++tx) {
-        const T* r = row + tx * CI;
-        const T* wc = wt + tx * CI * CO;
-        for (int64_t ic = 0; ic < CI; ++ic) {
-          V wv[NV];
-          for (int v = 0; v < NV; ++v) wv[v] = *reinterpret_cast<const V*>(wc + ic * CO + v * L);
-          for (int xb = 0; xb < XB; ++xb) {
-            const T s = r[xb * CI + ic];
-            for (int v = 0; v < NV; ++v) acc[xb][v] += s * wv[v];
+      for (int64_t ic = 0; ic < CI; ++ic) {
+        if constexpr (FIXED_KW > 0) {
+          // one broadcast input value feeds all the output voxels whose taps reach it, with the
+          // row's KW weight vectors in registers: 1 load per KW multiply-adds, not 1 per one
+          V wv[FIXED_KW][NV];
+          for (int tx = 0; tx < FIXED_KW; ++tx)
+            for (int v = 0; v < NV; ++v) vload(wv[tx][v], wt + (tx * CI + ic) * CO + v * L);
+#pragma GCC unroll 32
+          for (int xi = 0; xi < XB + FIXED_KW - 1; ++xi) {
+            const T s = row[xi * CI + ic];
+#pragma GCC unroll 8
+            for (int tx = FIXED_KW - 1; tx >= 0; --tx) {
+              const int xb = xi - tx;
+              if (xb < 0 || xb >= XB) continue;
+              for (int v = 0; v < NV; ++v) acc[xb][v] += s * wv[tx][v];
+            }
+          }
+        } else {  // a kernel width without its own code: one column tap at a time, the same order
+          for (int64_t tx = 0; tx < KW; ++tx) {
+            V wv[NV];
+            for (int v = 0; v < NV; ++v) vload(wv[v], wt + (tx * CI + ic) * CO + v * L);
+            for (int xb = 0; xb < XB; ++xb) {
+              const T s = row[(xb + tx) * CI + ic];
+              for (int v = 0; v < NV; ++v) acc[xb][v] += s * wv[v];
+            }
           }
         }
       }
@@ -84,14 +102,18 @@ inline void edge_voxel(const T* __restrict in, const T* __restrict w, const T* _
     for (int64_t ty = 0; ty < g.kh; ++ty) {
       const int64_t yi = y + ty - g.ph;
       if (yi < 0 || yi >= g.H) continue;
-      for (int64_t tx = 0; tx < g.kw; ++tx) {
-        const int64_t xi = x + tx - g.pw;
-        if (xi < 0 || xi >= g.W) continue;
-        const T* r = in + (((n * g.D + zi) * g.H + yi) * g.W + xi) * CI;
-        const T* wc = w + ((tz * g.kh + ty) * g.kw + tx) * CI * CO;
-        for (int64_t ic = 0; ic < CI; ++ic)
-          for (int v = 0; v < NV; ++v) acc[v] += r[ic] * *reinterpret_cast<const V*>(wc + ic * CO + v * L);
-      }
+      for (int64_t ic = 0; ic < CI; ++ic)
+        for (int64_t tx = 0; tx < g.kw; ++tx) {
+          const int64_t xi = x + tx - g.pw;
+          if (xi < 0 || xi >= g.W) continue;
+          const T s = in[(((n * g.D + zi) * g.H + yi) * g.W + xi) * CI + ic];
+          const T* wc = w + (((tz * g.kh + ty) * g.kw + tx) * CI + ic) * CO;
+          for (int v = 0; v < NV; ++v) {
+            V wv;
+            vload(wv, wc + v * L);
+            acc[v] += s * wv;
+          }
+        }
     }
   }
   activate_store<T, NV>(acc, out + (((n * g.D + z) * g.H + y) * g.W + x) * CO, act, slope);
