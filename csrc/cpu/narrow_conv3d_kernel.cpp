@@ -134,20 +134,28 @@ inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const 
                                                                                       x, act, slope);
   };
   using C0 = std::integral_constant<int, 0>;
+  using C1 = std::integral_constant<int, 1>;
   using C3 = std::integral_constant<int, 3>;
   using C5 = std::integral_constant<int, 5>;
   using C8 = std::integral_constant<int, 8>;
   using C16 = std::integral_constant<int, 16>;
-  if (CI == 8 && g.kw == 3) {
-    blocks(C8(), C3());
-  } else if (CI == 8 && g.kw == 5) {
-    blocks(C8(), C5());
-  } else if (CI == 16 && g.kw == 3) {
-    blocks(C16(), C3());
-  } else if (CI == 16 && g.kw == 5) {
-    blocks(C16(), C5());
+  const auto widths = [&](auto fixed_ci) {
+    if (g.kw == 1) {
+      blocks(fixed_ci, C1());
+    } else if (g.kw == 3) {
+      blocks(fixed_ci, C3());
+    } else if (g.kw == 5) {
+      blocks(fixed_ci, C5());
+    } else {
+      blocks(fixed_ci, C0());
+    }
+  };
+  if (CI == 8) {
+    widths(C8());
+  } else if (CI == 16) {
+    widths(C16());
   } else {
-    blocks(C0(), C0());
+    widths(C0());
   }
   for (; x < g.W; ++x) edge_voxel<T, NV>(in, w, bias, out, g, CI, n, z, y, x, act, slope);
 }

@@ -2,8 +2,8 @@
 
     python experiments/fusion/route_pass_ab.py OPTION THREADS ROUNDS OUT.json
 
-OPTION is the optimize_for_inference switch (narrow_conv3d, depthwise_conv); the other copy has it
-False (oneDNN). Random weights, batch 1, 384 x 1248 and 544 x 960; the two copies alternate which
+OPTION is the optimize_for_inference switch (narrow_conv3d, depthwise_conv) or several, comma
+separated (label "cpp"); the other copy has them False (oneDNN). Random weights, batch 1, 384 x 1248 and 544 x 960; the two copies alternate which
 runs first in each round; "paired" is the median over rounds of oneDNN-copy time / routed-copy time.
 narrow_pass_ab_t{1,2}.json were recorded by this script with OPTION narrow_conv3d (label "narrow").
 """
@@ -22,13 +22,13 @@ from ghoststereo.models.inference import optimize_for_inference
 
 allocator.reuse_freed_memory()
 OPTION = sys.argv[1]
-LABEL = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise"}[OPTION]
+LABEL = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise"}.get(OPTION, "cpp")
 T = int(sys.argv[2])
 torch.set_num_threads(T)
 R = int(sys.argv[3])
 torch.manual_seed(0)
 m = GhostStereo(GhostStereoConfig()).eval()
-a = optimize_for_inference(m, **{OPTION: False})
+a = optimize_for_inference(m, **{o: False for o in OPTION.split(",")})
 b = optimize_for_inference(m)
 out = {
     "option": OPTION,
