@@ -264,7 +264,8 @@ def test_optimized_model_routes_2d_convs_to_onednn_and_has_one_phase_deconv(one_
     fast = optimize_for_inference(_model())
     in_se = {id(c) for se in fast.modules() if isinstance(se, SqueezeExcite) for c in se.modules()}
     convs = [m for m in fast.modules() if isinstance(m, nn.Conv2d)]
-    assert len(in_se) > 10 and all((type(m) is OneDNNConv2d) == (id(m) not in in_se) for m in convs)
+    # OneDNNConv2d or its depthwise subclass (the C++ kernel where it wins, oneDNN elsewhere)
+    assert len(in_se) > 10 and all(isinstance(m, OneDNNConv2d) == (id(m) not in in_se) for m in convs)
     phases = [m for m in fast.modules() if isinstance(m, PhaseConvTranspose)]
     assert len(phases) == 1 and fast.cva.up1.conv is phases[0]  # the 16 -> 1 deconv; wider ones stay
     with (
