@@ -388,6 +388,8 @@ NARROW = OpSpec(
         Sample("pointwise_32", _narrow((1, 16, 2, 3, 9), 32, (1, 1, 1))),
         Sample("channels_last_3d", _narrow((1, 8, 3, 4, 19), 8, (3, 3, 3), lay="channels_last")),
         Sample("strided", _narrow((2, 8, 2, 3, 10), 8, (3, 3, 3), lay="strided")),
+        # an interior of 14 voxels: one block of 8, then the float path's blocks of 4 and 2
+        Sample("interior_tails", _narrow((1, 8, 2, 3, 16), 8, (3, 3, 3))),
     ),
     large=(Sample("large", _narrow((2, 8, 6, 9, 40), 8, (3, 3, 3))),),
     gradcheck=False,  # an inference kernel: ops.narrow_conv3d runs the reference when a gradient is needed
@@ -450,6 +452,8 @@ DEPTHWISE_FORWARD = OpSpec(
         Sample("kernel_7_valid", _dwf((1, 4, 8, 17), (1, 7), (1, 3), (0, 3), act="leaky_relu")),
         Sample("channels_last_3d", _dwf((1, 16, 3, 4, 19), (3, 3, 3), (1, 1, 1), (1, 1, 1), lay="channels_last")),
         Sample("strided_view", _dwf((2, 8, 7, 10), (3, 3), (1, 1), (1, 1), lay="strided")),
+        # an interior of 12 voxels: one block of 8, then the float path's block of 4
+        Sample("interior_tails", _dwf((1, 16, 3, 5, 14), (3, 3, 3), (1, 1, 1), (1, 1, 1))),
     ),
     large=(Sample("large", _dwf((2, 24, 6, 9, 40), (3, 3, 3), (1, 1, 1), (1, 1, 1))),),
     gradcheck=False,  # an inference kernel: ops.depthwise_conv runs the reference when a gradient is needed

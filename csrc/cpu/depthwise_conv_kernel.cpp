@@ -13,6 +13,7 @@
 #include "vector_act.h"
 
 #include <algorithm>
+#include <type_traits>
 #include <vector>
 
 namespace ghoststereo {
@@ -136,6 +137,10 @@ inline void vector_row(const T* const* rows, int64_t nrows, const T* w, const T*
   int64_t x = 0;
   for (; x < lo; ++x) edge_voxels<T>(rows, nrows, w, bias, out, g, x, act, slope);
   for (; x + XB <= hi; x += XB) interior_voxels<T, XB, KW, SW>(rows, nrows, w, bias, out, g, x, act, slope);
+  // the interior's remainder in a smaller block, not voxel by voxel (float only: a short build)
+  if constexpr (std::is_same_v<T, float>) {
+    if (x + 4 <= hi) interior_voxels<T, 4, KW, SW>(rows, nrows, w, bias, out, g, x, act, slope), x += 4;
+  }
   for (; x < g.Wo; ++x) edge_voxels<T>(rows, nrows, w, bias, out, g, x, act, slope);
 }
 

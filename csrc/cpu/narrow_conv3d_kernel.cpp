@@ -129,9 +129,14 @@ inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const 
   int64_t x = 0;
   for (; x < std::min(lo, g.W); ++x) edge_voxel<T, NV>(in, w, bias, out, g, CI, n, z, y, x, act, slope);
   const auto blocks = [&](auto fixed_ci, auto fixed_kw) {
-    for (; x + XB <= hi; x += XB)
-      interior_block<T, NV, XB, decltype(fixed_ci)::value, decltype(fixed_kw)::value>(in, w, bias, out, g, CI, n, z, y,
-                                                                                      x, act, slope);
+    constexpr int FCI = decltype(fixed_ci)::value, FKW = decltype(fixed_kw)::value;
+    for (; x + XB <= hi; x += XB) interior_block<T, NV, XB, FCI, FKW>(in, w, bias, out, g, CI, n, z, y, x, act, slope);
+    // the interior's remainder in smaller blocks, not voxel by voxel (a row of 312 leaves 6 here);
+    // only where the inference copy calls it (float, 8 channels out), to keep the build short
+    if constexpr (NV == 1 && std::is_same_v<T, float> && FKW > 0) {
+      if (x + 4 <= hi) interior_block<T, NV, 4, FCI, FKW>(in, w, bias, out, g, CI, n, z, y, x, act, slope), x += 4;
+      if (x + 2 <= hi) interior_block<T, NV, 2, FCI, FKW>(in, w, bias, out, g, CI, n, z, y, x, act, slope), x += 2;
+    }
   };
   using C0 = std::integral_constant<int, 0>;
   using C1 = std::integral_constant<int, 1>;
