@@ -390,6 +390,7 @@ NARROW = OpSpec(
         Sample("strided", _narrow((2, 8, 2, 3, 10), 8, (3, 3, 3), lay="strided")),
         # an interior of 14 voxels: one block of 8, then the float path's blocks of 4 and 2
         Sample("interior_tails", _narrow((1, 8, 2, 3, 16), 8, (3, 3, 3))),
+        Sample("unaligned_input", _narrow((1, 8, 2, 3, 13), 8, (3, 3, 3), lay="channels_last_offset")),
     ),
     large=(Sample("large", _narrow((2, 8, 6, 9, 40), 8, (3, 3, 3))),),
     gradcheck=False,  # an inference kernel: ops.narrow_conv3d runs the reference when a gradient is needed
@@ -454,6 +455,8 @@ DEPTHWISE_FORWARD = OpSpec(
         Sample("strided_view", _dwf((2, 8, 7, 10), (3, 3), (1, 1), (1, 1), lay="strided")),
         # an interior of 12 voxels: one block of 8, then the float path's block of 4
         Sample("interior_tails", _dwf((1, 16, 3, 5, 14), (3, 3, 3), (1, 1, 1), (1, 1, 1))),
+        # read in place one element off: vector loads at every alignment (aligned moves would fault)
+        Sample("unaligned_input", _dwf((1, 12, 5, 13), (3, 3), (1, 1), (1, 1), lay="channels_last_offset")),
     ),
     large=(Sample("large", _dwf((2, 24, 6, 9, 40), (3, 3, 3), (1, 1, 1), (1, 1, 1))),),
     gradcheck=False,  # an inference kernel: ops.depthwise_conv runs the reference when a gradient is needed
