@@ -276,12 +276,7 @@ def check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_
         check_same_dtype("bias", bias, "input", input)
         check_same_device("bias", bias, "input", input)
         check_shape("bias", bias, (weight.shape[0],), "(C_out,)")
-    try:
-        pad = tuple(operator.index(p) for p in padding)
-    except TypeError:
-        raise ValueError(f"padding: expected 3 integers, got {padding!r}") from None
-    if len(pad) != 3:
-        fail(f"padding: expected 3 values, got {len(pad)}")
+    pad = _int_list("padding", padding, 3)
     ks = tuple(weight.shape[2:])
     if any(k % 2 == 0 or p != k // 2 for k, p in zip(ks, pad)):
         fail(

@@ -59,8 +59,9 @@ inline void interior_block(const T* const* __restrict rows, int64_t nrows, const
     for (int v = 0; v < NV; ++v) store_activated<V, T>(acc[xb][v], act, slope, out + (x0 + xb) * C + c + v * L);
 }
 
-// One output voxel, channels c .. c + L - 1, with bounds on the column taps; the same order of
-// additions as interior_block, the taps outside the input left out (they add zeros there).
+// One output voxel, channels c .. c + L - 1 (L = 1: one channel), with bounds on the column taps;
+// the same order of additions as interior_block, the taps outside the input left out (they add
+// zeros there).
 template <typename T, int L>
 inline void edge_voxel(const T* const* __restrict rows, int64_t nrows, const T* __restrict w, const T* __restrict bias,
                        T* __restrict out, const Geometry& g, int64_t c, int64_t x, Act act, T slope) {
@@ -83,29 +84,8 @@ inline void edge_voxel(const T* const* __restrict rows, int64_t nrows, const T* 
   store_activated<V, T>(acc, act, slope, out + x * C + c);
 }
 
-// Channels that fill no 4-lane vector (C % 4 of them), one at a time in the same order.
-template <typename T>
-inline void scalar_channel(const T* const* __restrict rows, int64_t nrows, const T* __restrict w,
-                           const T* __restrict bias, T* __restrict out, const Geometry& g, int64_t c, Act act,
-                           T slope) {
-  const int64_t C = g.C;
-  for (int64_t x = 0; x < g.Wo; ++x) {
-    T acc = bias[c];
-    for (int64_t r = 0; r < nrows; ++r) {
-      const T* row = rows[r];
-      if (row == nullptr) continue;
-      for (int64_t tx = 0; tx < g.kw; ++tx) {
-        const int64_t xi = x * g.sw - g.pw + tx;
-        if (xi < 0 || xi >= g.W) continue;
-        acc += row[xi * C + c] * w[(r * g.kw + tx) * C + c];
-      }
-    }
-    out[x * C + c] = activate_scalar(acc, act, slope);
-  }
-}
-
-// All channels of XB output voxels from x0 on: blocks of 16, then 8, then 4 channels (C % 4 goes
-// to scalar_channel), so that a voxel's channels are read in one contiguous sweep.
+// All channels of XB output voxels from x0 on: blocks of 16, then 8, then 4 channels (the C % 4
+// others go voxel by voxel, conv_row_impl), so that a voxel's channels are read in one contiguous sweep.
 template <typename T, int XB, int KW, int SW>
 inline void interior_voxels(const T* const* rows, int64_t nrows, const T* w, const T* bias, T* out, const Geometry& g,
                             int64_t x0, Act act, T slope) {
@@ -171,7 +151,8 @@ inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const 
   } else {
     for (int64_t x = 0; x < g.Wo; ++x) edge_voxels<T>(rows, nrows, w, bias, o, g, x, act, slope);
   }
-  for (int64_t c = g.C - g.C % 4; c < g.C; ++c) scalar_channel<T>(rows, nrows, w, bias, o, g, c, act, slope);
+  for (int64_t x = 0; x < g.Wo; ++x)
+    for (int64_t c = g.C - g.C % 4; c < g.C; ++c) edge_voxel<T, 1>(rows, nrows, w, bias, o, g, c, x, act, slope);
 }
 
 // Entry points compiled per ISA with the row code inlined into each clone (flatten: without it GCC

@@ -43,7 +43,7 @@ inline void interior_block(const T* __restrict in, const T* __restrict w, const 
   constexpr int64_t CO = NV * L;
   V acc[XB][NV];
   for (int xb = 0; xb < XB; ++xb)
-    for (int v = 0; v < NV; ++v) acc[xb][v] = *reinterpret_cast<const V*>(bias + v * L);
+    for (int v = 0; v < NV; ++v) vload(acc[xb][v], bias + v * L);
   for (int64_t tz = 0; tz < g.kd; ++tz) {
     const int64_t zi = z + tz - g.pd;
     if (zi < 0 || zi >= g.D) continue;
@@ -95,7 +95,7 @@ inline void edge_voxel(const T* __restrict in, const T* __restrict w, const T* _
   constexpr int L = Vec<T>::kLanes;
   constexpr int64_t CO = NV * L;
   V acc[NV];
-  for (int v = 0; v < NV; ++v) acc[v] = *reinterpret_cast<const V*>(bias + v * L);
+  for (int v = 0; v < NV; ++v) vload(acc[v], bias + v * L);
   for (int64_t tz = 0; tz < g.kd; ++tz) {
     const int64_t zi = z + tz - g.pd;
     if (zi < 0 || zi >= g.D) continue;

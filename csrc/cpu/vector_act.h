@@ -17,16 +17,22 @@ inline Act parse_activation(std::string_view activation) {
   TORCH_CHECK_VALUE(false, "activation: expected 'none', 'relu' or 'leaky_relu', got '", std::string(activation), "'");
 }
 
-// L-lane vectors of T (8 floats: one AVX register), aligned(sizeof(T)) so that dereferencing a
-// pointer to one is an unaligned load or store.
+// L-lane vectors of T (8 floats: one AVX register), read and written only through vload / vstore;
+// one lane is T itself, so a kernel's scalar tail is the same template as its vector code.
 template <typename T, int L = 8>
 struct Vec {
-  typedef T type __attribute__((vector_size(L * sizeof(T)), aligned(sizeof(T))));
+  typedef T type __attribute__((vector_size(L * sizeof(T))));
   static constexpr int kLanes = L;
 };
+template <typename T>
+struct Vec<T, 1> {
+  typedef T type;
+  static constexpr int kLanes = 1;
+};
 
-// Unaligned loads and stores by copy: GCC may drop the aligned() of a typedef inside a template
-// and emit aligned moves, which fault on a channels-last row whose C is not a multiple of the lanes.
+// Unaligned loads and stores by copy: a dereferenced vector pointer is an aligned move (GCC drops an
+// aligned() attribute on a typedef inside a template), which faults on a channels-last row whose C
+// is not a multiple of the lanes.
 template <typename V, typename T>
 inline void vload(V& v, const T* p) {
   __builtin_memcpy(&v, p, sizeof(V));
@@ -46,13 +52,6 @@ inline void store_activated(V a, Act act, T slope, T* dst) {
     a = a > zero ? a : a * slope;
   }
   vstore(dst, a);
-}
-
-template <typename T>
-inline T activate_scalar(T a, Act act, T slope) {
-  if (act == Act::kRelu) return a > T(0) ? a : T(0);
-  if (act == Act::kLeaky) return a > T(0) ? a : a * slope;
-  return a;
 }
 
 }  // namespace ghoststereo

@@ -274,7 +274,7 @@ class InferenceGhostBottleneck(nn.Module):
         ones = (1,) * len(dims)
         fmt = torch.channels_last if len(dims) == 2 else torch.channels_last_3d
         outs = []
-        narrow = isinstance(conv, NarrowConv3d) and _narrow_ready(x, conv.weight)
+        narrow = isinstance(conv, NarrowConv3d) and _cpp_ready(x, conv.weight)
         for n in range(x.shape[0]):
             w = (conv.weight * gate[n].reshape(1, -1, *ones)).contiguous(memory_format=fmt)
             if narrow:
@@ -461,7 +461,7 @@ class PhaseConvTranspose(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, s, r = self.dims, self.stride, self.radius
-        if self.narrow and _narrow_ready(x, self.weight):
+        if self.narrow and _cpp_ready(x, self.weight):
             y = ops.narrow_conv3d(x, self.weight, self.bias, (r,) * d)
         elif _onednn_ok(x, self.weight):
             y = torch.mkldnn_convolution(x, self.weight, self.bias, (r,) * d, (1,) * d, (1,) * d, 1)
@@ -515,9 +515,10 @@ def _narrow_geometry(conv: nn.Module) -> bool:
     )
 
 
-def _narrow_ready(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """Whether this call may take the C++ kernel: compiled extension, no-grad float32 CPU inference."""
-    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() == 5 and _onednn_ok(x, weight)
+def _cpp_ready(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether this call may take a C++ inference kernel (ops.narrow_conv3d, ops.depthwise_conv):
+    compiled extension, no-grad float32 CPU inference, an input of the weight's rank."""
+    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() == weight.dim() and _onednn_ok(x, weight)
 
 
 class NarrowConv3d(Conv3d):
@@ -525,7 +526,7 @@ class NarrowConv3d(Conv3d):
     inference (the bias inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _narrow_ready(x, self.weight):
+        if _cpp_ready(x, self.weight):
             return ops.narrow_conv3d(x, self.weight, self.bias, self.padding)
         return super().forward(x)
 
@@ -578,17 +579,12 @@ def _depthwise_geometry(conv: nn.Module) -> bool:
     return conv.stride == (2, 2) and c <= DEPTHWISE_STRIDED_2D_CHANNELS
 
 
-def _depthwise_ready(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """Whether this call may take the C++ kernel: compiled extension, no-grad float32 CPU inference."""
-    return ops.has_fused() and not torch.is_grad_enabled() and x.dim() in (4, 5) and _onednn_ok(x, weight)
-
-
 class DepthwiseConv3d(Conv3d):
     """A depthwise conv3d run by :func:`ops.depthwise_conv` in no-grad float32 inference (the bias
     inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _depthwise_ready(x, self.weight):
+        if _cpp_ready(x, self.weight):
             return ops.depthwise_conv(x, self.weight, self.bias, self.stride, self.padding)
         return super().forward(x)
 
@@ -598,7 +594,7 @@ class DepthwiseConv2d(OneDNNConv2d):
     :class:`OneDNNConv2d` path elsewhere."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if _depthwise_ready(x, self.weight):
+        if _cpp_ready(x, self.weight):
             return ops.depthwise_conv(x, self.weight, self.bias, self.stride, self.padding)
         return super().forward(x)
 
@@ -672,9 +668,9 @@ class ConvAct(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         op = self._op
         c = self.conv
-        if self.narrow and _narrow_ready(x, c.weight):
+        if self.narrow and _cpp_ready(x, c.weight):
             return ops.narrow_conv3d(x, c.weight, c.bias, c.padding, self.attr, *self.scalars)
-        if self.depthwise and _depthwise_ready(x, c.weight):
+        if self.depthwise and _cpp_ready(x, c.weight):
             return ops.depthwise_conv(x, c.weight, c.bias, c.stride, c.padding, self.attr, *self.scalars)
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
