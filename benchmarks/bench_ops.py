@@ -7,8 +7,10 @@ The depthwise conv3d weight gradient (a training-only op: the backward of the Gh
 operations and bottleneck shortcuts, 3x3x3) and training-mode batch norm run at the shapes a
 256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES). The narrow conv3d (an
 inference op) runs at the shapes of the 384x1248 inference pass that the inference copy gives it
-(NARROW_SHAPES), and ops.depthwise_conv at the depthwise convs it takes (DEPTHWISE_SHAPES), against
-the reference and against oneDNN's conv + activation, which they replace.
+(NARROW_SHAPES), ops.depthwise_conv at the depthwise convs it takes (DEPTHWISE_SHAPES), against
+the reference and against oneDNN's conv + activation, which they replace; ops.conv_transpose_x2 at
+Ghost-CVA's last deconv and the head's (CONV_TRANSPOSE_X2_SHAPES) against the reference, oneDNN's
+deconvolution and (16 -> 1) the phase conv on ops.narrow_conv3d that the inference copy ran before.
 ``floor`` is the time to allocate and write the gwc output once (torch.empty(n).fill_(0)).
 
 Both sides of every comparison get the same rounds (ROUNDS, after one warm-up round; the floor
@@ -89,6 +91,16 @@ DEPTHWISE_SHAPES = (
         "down1.dw_a-1x8x48x96x312-3x3x3-s2": ((1, 8, 48, 96, 312), (3, 3, 3), 2, "none"),
         "blocks1.dw_a-2x24x192x624-3x3-s2": ((2, 24, 192, 624), (3, 3), 2, "none"),
         "blocks3.dw_a-2x36x96x312-5x5-s2": ((2, 36, 96, 312), (5, 5), 2, "none"),
+    }
+)
+
+CONV_TRANSPOSE_X2_SHAPES = (
+    {"quick-1x16x3x6x20-to1": ((1, 16, 3, 6, 20), 1)}
+    if QUICK
+    else {
+        "cva.up1-1x16x24x48x156-to1": ((1, 16, 24, 48, 156), 1),
+        # not routed: oneDNN wins or ties at 9 output channels
+        "head.spx-1x64x192x624-to9": ((1, 64, 192, 624), 9),
     }
 )
 
@@ -332,3 +344,33 @@ def test_depthwise_conv(benchmark, impl, size):
     benchmark.group = f"depthwise_conv {size}"
     with torch.no_grad():
         _run(benchmark, fn, impl, "fwd", op="depthwise_conv", size=size)
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference", "onednn", "phase"])
+@pytest.mark.parametrize("size", list(CONV_TRANSPOSE_X2_SHAPES))
+def test_conv_transpose_x2(benchmark, impl, size):
+    """The 2x transposed conv (kernel 4, stride 2, padding 1), channels-last input, no grad (inference)."""
+    from ghoststereo.models.inference import PhaseConvTranspose
+
+    shape, cout = CONV_TRANSPOSE_X2_SHAPES[size]
+    if impl == "onednn" and not torch.backends.mkldnn.is_available():
+        pytest.skip("this torch build has no oneDNN")
+    if impl == "phase" and (cout != 1 or len(shape) != 5):
+        pytest.skip("the phase conv on ops.narrow_conv3d replaced only the 16 -> 1 deconv")
+    fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
+    deconv = (torch.nn.ConvTranspose3d if len(shape) == 5 else torch.nn.ConvTranspose2d)(shape[1], cout, 4, 2, 1)
+    deconv.weight.data = deconv.weight.data.contiguous(memory_format=fmt)
+    w, b = deconv.weight.detach(), deconv.bias.detach()
+    if impl == "onednn":
+        fn = lambda: deconv(x)  # noqa: E731
+    elif impl == "phase":
+        phase = PhaseConvTranspose(deconv)
+        phase.narrow = True  # what optimize_for_inference(conv_transpose_x2=False) sets on it
+        fn = lambda: phase(x)  # noqa: E731
+    else:
+        fn = lambda: IMPLS[impl].conv_transpose_x2(x, w, b, "none", 0.01, cout == 1)  # noqa: E731
+    benchmark.group = f"conv_transpose_x2 {size}"
+    with torch.no_grad():
+        _run(benchmark, fn, impl, "fwd", op="conv_transpose_x2", size=size)

@@ -66,4 +66,8 @@ at::Tensor depthwise_conv_cpu(const at::Tensor& input, const at::Tensor& weight,
                               at::IntArrayRef stride, at::IntArrayRef padding, std::string_view activation,
                               double negative_slope);
 
+at::Tensor conv_transpose_x2_cpu(const at::Tensor& input, const at::Tensor& weight,
+                                 const std::optional<at::Tensor>& bias, std::string_view activation,
+                                 double negative_slope, bool channels_last);
+
 }  // namespace ghoststereo

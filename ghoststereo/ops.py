@@ -7,8 +7,9 @@ fake kernels for ``torch.compile`` and autograd formulas registered here). On an
 device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
 training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, and
-two of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation) and
-``depthwise_conv`` (a depthwise conv2d / conv3d with its activation).
+three of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
+``depthwise_conv`` (a depthwise conv2d / conv3d with its activation) and ``conv_transpose_x2``
+(the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ __all__ = [
     "batch_norm_train",
     "narrow_conv3d",
     "depthwise_conv",
+    "conv_transpose_x2",
     "has_fused",
     "volume_channels_last",
 ]
@@ -159,6 +161,27 @@ def depthwise_conv(
     )
 
 
+def conv_transpose_x2(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+    channels_last: bool = True,
+) -> torch.Tensor:
+    """``act(conv_transposeNd(input, weight, bias, stride=2, padding=1))`` for a 4-D or 5-D input and a
+    kernel of 4; see reference.conv_transpose_x2. An inference kernel (float32, float64; beats oneDNN
+    here on deconvs to one output channel, which is where the inference copy uses it): a call that
+    needs a gradient runs the reference."""
+    reference.check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last)
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, weight, bias))
+    if needs_grad or not _on_fused_path(input):
+        return reference.conv_transpose_x2(input, weight, bias, activation, negative_slope, channels_last)
+    return torch.ops.ghoststereo.conv_transpose_x2(
+        input, weight, bias, activation, float(negative_slope), channels_last
+    )
+
+
 def _bn_channels_last(t: torch.Tensor):
     """The C++ batch norm's layout rule: the channels-last format when the input is in it (and is
     not also contiguous), else None."""
@@ -252,6 +275,13 @@ if _FUSED:
         out = input.new_empty((input.shape[0], input.shape[1], *sizes))
         fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
         return out.contiguous(memory_format=fmt)
+
+    @torch.library.register_fake("ghoststereo::conv_transpose_x2")
+    def _conv_transpose_x2_fake(input, weight, bias, activation="none", negative_slope=0.01, channels_last=True):
+        _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
+        out = input.new_empty((input.shape[0], weight.shape[1], *(2 * n for n in input.shape[2:])))
+        fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
+        return out.contiguous(memory_format=fmt) if channels_last else out
 
     # Autograd: every backward is one registered op, and setup_context saves only inputs and
     # outputs (top-k returns its indices as an extra output for exactly this reason).
@@ -363,3 +393,4 @@ if _FUSED:
 
     _inference_only("narrow_conv3d")
     _inference_only("depthwise_conv")
+    _inference_only("conv_transpose_x2")

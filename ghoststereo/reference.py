@@ -271,11 +271,7 @@ def check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_
         )
     if weight.shape[0] not in (8, 16, 24, 32):
         fail(f"weight: expected C_out = 8, 16, 24 or 32, got {weight.shape[0]}")
-    if bias is not None:
-        check_float("bias", bias)
-        check_same_dtype("bias", bias, "input", input)
-        check_same_device("bias", bias, "input", input)
-        check_shape("bias", bias, (weight.shape[0],), "(C_out,)")
+    _check_bias(bias, input, weight.shape[0], "(C_out,)")
     pad = _int_list("padding", padding, 3)
     ks = tuple(weight.shape[2:])
     if any(k % 2 == 0 or p != k // 2 for k, p in zip(ks, pad)):
@@ -306,6 +302,15 @@ def narrow_conv3d(
     if activation == "leaky_relu":
         return F.leaky_relu(y, negative_slope)
     return y
+
+
+def _check_bias(bias, input, channels: int, layout: str) -> None:
+    """An inference conv's optional bias: a float tensor of ``channels`` values, input's dtype and device."""
+    if bias is not None:
+        check_float("bias", bias)
+        check_same_dtype("bias", bias, "input", input)
+        check_same_device("bias", bias, "input", input)
+        check_shape("bias", bias, (channels,), layout)
 
 
 def _check_activation(activation, negative_slope) -> None:
@@ -348,11 +353,7 @@ def check_depthwise_conv_args(input, weight, bias, stride, padding, activation, 
             f"weight: expected shape (C, 1, ...) with C = input.size(1) = {c} (one filter per channel), got "
             f"{shape_str(weight.shape)}"
         )
-    if bias is not None:
-        check_float("bias", bias)
-        check_same_dtype("bias", bias, "input", input)
-        check_same_device("bias", bias, "input", input)
-        check_shape("bias", bias, (c,), "(C,)")
+    _check_bias(bias, input, c, "(C,)")
     sp = input.dim() - 2
     st = _int_list("stride", stride, sp)
     pad = _int_list("padding", padding, sp)
@@ -398,3 +399,52 @@ def depthwise_conv(
     if activation == "leaky_relu":
         return F.leaky_relu(y, negative_slope)
     return y
+
+
+def check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last) -> None:
+    check_float("input", input)
+    check_float("weight", weight)
+    if input.dim() not in (4, 5):
+        fail(
+            "input: expected a 4-D tensor (N, C_in, H, W) or a 5-D tensor (N, C_in, D, H, W), got shape "
+            f"{shape_str(input.shape)}"
+        )
+    check_dims("weight", weight, input.dim(), "(C_in, C_out, 4, 4, 4)" if input.dim() == 5 else "(C_in, C_out, 4, 4)")
+    check_same_dtype("weight", weight, "input", input)
+    check_same_device("weight", weight, "input", input)
+    check_float32_or_64("input", input)  # the order of these checks is the C++ kernel's
+    ci = input.shape[1]
+    if weight.shape[0] != ci or ci < 1 or weight.shape[1] < 1 or any(k != 4 for k in weight.shape[2:]):
+        fail(
+            f"weight: expected shape (C_in, C_out, 4, ...) with C_in = input.size(1) = {ci}, C_out >= 1 and a "
+            f"kernel of 4 per axis, got {shape_str(weight.shape)}"
+        )
+    _check_bias(bias, input, weight.shape[1], "(C_out,)")
+    _check_activation(activation, negative_slope)
+    if not isinstance(channels_last, bool):
+        fail(f"channels_last: expected True or False, got {channels_last!r}")
+
+
+def conv_transpose_x2(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+    channels_last: bool = True,
+) -> torch.Tensor:
+    """The 2x upsampling transposed conv2d (4-D input) or conv3d (5-D input) followed by its activation.
+
+    ``act(conv_transposeNd(input, weight, bias, stride=2, padding=1))`` with weight (C_in, C_out, 4, ...),
+    (N, C_in, *S) -> (N, C_out, *2S), act ``none``, ``relu`` or ``leaky_relu(negative_slope)``; the
+    result is channels-last (``channels_last=True``) or contiguous.
+    """
+    check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last)
+    deconv = F.conv_transpose3d if input.dim() == 5 else F.conv_transpose2d
+    y = deconv(input, weight, bias, 2, 1)
+    if activation == "relu":
+        y = F.relu(y)
+    elif activation == "leaky_relu":
+        y = F.leaky_relu(y, negative_slope)
+    fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
+    return y.contiguous(memory_format=fmt if channels_last else torch.contiguous_format)

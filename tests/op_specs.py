@@ -513,4 +513,62 @@ DEPTHWISE_FORWARD = OpSpec(
     ),
 )
 
-SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW, DEPTHWISE_FORWARD)
+
+def _ctx2(shape, cout, bias=True, act="none", slope=0.1, lay="contiguous", channels_last=True):
+    def make(dtype, gen):
+        x = layout(_randn(gen, dtype, *shape), lay)
+        w = _randn(gen, dtype, shape[1], cout, *(4,) * (len(shape) - 2))
+        b = _randn(gen, dtype, cout) if bias else None
+        return x, w, b, act, slope, channels_last
+
+    return make
+
+
+_u = lambda: torch.randn(1, 16, 3, 4, 5)  # noqa: E731
+_uw = lambda cin=16, cout=1, k=(4, 4, 4): torch.randn(cin, cout, *k)  # noqa: E731
+
+CONV_TRANSPOSE_X2 = OpSpec(
+    name="conv_transpose_x2",
+    samples=(
+        # Ghost-CVA's last deconv (16 -> 1) with its 16 input channels' compile-time path, odd sizes
+        Sample("one_channel_3d", _ctx2((2, 16, 3, 5, 11), 1, bias=False)),
+        # C_in 13: one vector and a tail of 5; C_out 9: two blocks of 4 and a single channel
+        Sample("channel_tails_2d", _ctx2((1, 13, 5, 19), 9, act="leaky_relu", channels_last=False)),
+        # width 1: every voxel is an edge voxel (both column taps of one phase fall outside)
+        Sample("width_one_3d", _ctx2((1, 16, 2, 3, 1), 5, act="relu")),
+        Sample("single_pixel_2d", _ctx2((2, 3, 1, 1), 4)),
+        Sample("contiguous_out_3d", _ctx2((1, 8, 2, 3, 10), 6, channels_last=False)),
+        Sample("channels_last_in", _ctx2((1, 16, 2, 4, 13), 1, lay="channels_last")),
+        Sample("strided_in", _ctx2((2, 24, 5, 9), 8, act="relu", lay="strided")),
+        Sample("unaligned_input", _ctx2((1, 16, 2, 3, 13), 1, lay="channels_last_offset")),
+    ),
+    large=(Sample("large", _ctx2((2, 16, 6, 9, 40), 1)),),
+    gradcheck=False,  # an inference kernel: ops.conv_transpose_x2 runs the reference when a gradient is needed
+    bad=(
+        BadInput("rank", lambda: (_u()[0, 0], _uw(), None), "input: expected a 4-D tensor"),
+        BadInput("weight_rank", lambda: (_u(), _uw()[0], None), "weight: expected a 5-D tensor"),
+        BadInput("c_in", lambda: (_u(), _uw(cin=8), None), r"weight: expected shape \(C_in, C_out, 4"),
+        BadInput("kernel_3", lambda: (_u(), _uw(k=(4, 3, 4)), None), r"weight: expected shape \(C_in, C_out, 4"),
+        BadInput("no_outputs", lambda: (_u(), _uw(cout=0), None), r"weight: expected shape \(C_in, C_out, 4"),
+        BadInput("weight_dtype", lambda: (_u(), _uw().double(), None), "weight: expected the dtype of input"),
+        BadInput("half", lambda: (_u().half(), _uw().half(), None), "input: expected float32 or float64"),
+        BadInput("bias_shape", lambda: (_u(), _uw(), torch.ones(4)), r"bias: expected shape \(C_out,\)"),
+        BadInput("bias_integer", lambda: (_u(), _uw(), torch.ones(1).int()), "bias: expected a floating-point"),
+        BadInput("activation", lambda: (_u(), _uw(), None, "gelu"), "activation: expected 'none', 'relu'"),
+        BadInput("weight_device", lambda: (_u(), _uw().to("meta"), None), "weight: expected the device of input"),
+        BadInput(
+            "nan_slope",
+            lambda: (_u(), _uw(), None, "leaky_relu", float("nan")),
+            "negative_slope: expected a finite number",
+            raw=False,
+        ),
+        BadInput(
+            "channels_last_not_bool",
+            lambda: (_u(), _uw(), None, "none", 0.01, 1),
+            "channels_last: expected True or False",
+            raw=False,
+        ),
+    ),
+)
+
+SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW, DEPTHWISE_FORWARD, CONV_TRANSPOSE_X2)
