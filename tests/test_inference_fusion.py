@@ -4,6 +4,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn as nn
 
 from ghoststereo import ops
 from ghoststereo.models import GhostStereo, GhostStereoConfig
@@ -179,8 +180,9 @@ _NARROW_ROUTED = {
     "cva.down1.primary1.0",  # 1x1x1 8 -> 8, ReLU
     "cva.down1.primary2.0",  # 1x1x1 16 -> 8, linear
     "cva.agg1.primary2.0",  # 1x1x1 32 -> 8, linear, SE folded into it
-    "cva.up1.conv",  # the last upsampling's phase conv, 16 -> 8 phases
 }
+# with conv_transpose_x2=False the last upsampling is a phase conv, 16 -> 8 phases, routed too
+_NARROW_ROUTED_PHASE = _NARROW_ROUTED | {"cva.up1.conv"}
 
 
 def _narrow_routed(model):
@@ -225,6 +227,8 @@ def test_narrow_conv3d_routing_and_tolerance(monkeypatch):
     """The stride-1 3D convs to 8 channels, and only they, take ops.narrow_conv3d."""
     calls = _check_route(monkeypatch, "narrow_conv3d", _narrow_routed, _NARROW_ROUTED, "narrow_conv3d")
     assert len(calls) == len(_NARROW_ROUTED) and all(s[0] == 8 for s in calls)
+    model = GhostStereo(GhostStereoConfig(max_disp=96)).eval()
+    assert _narrow_routed(optimize_for_inference(model, conv_transpose_x2=False)) == _NARROW_ROUTED_PHASE
 
 
 # ---- depthwise convs in C++ -------------------------------------------------------------------
@@ -265,8 +269,54 @@ def test_depthwise_conv_routing_and_tolerance(monkeypatch):
     assert all(s[1] == 1 and (len(s) == 5 and s[0] == 8 or len(s) == 4 and s[0] <= 36) for s in calls)
 
 
+# ---- the single-channel 2x transposed conv in C++ ---------------------------------------------
+
+
+def _conv_transpose_x2_routed(model):
+    from ghoststereo.models.inference import ConvTransposeX2
+
+    return {n for n, m in model.named_modules() if isinstance(m, ConvTransposeX2)}
+
+
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-@pytest.mark.parametrize("name", ["narrow_conv3d", "depthwise_conv"])
+def test_conv_transpose_x2_routing_and_tolerance(monkeypatch):
+    """Ghost-CVA's last upsampling (16 -> 1, kernel 4, stride 2), and only it, takes ops.conv_transpose_x2;
+    without the option it is the phase conv."""
+    from ghoststereo.models.inference import PhaseConvTranspose
+
+    calls = _check_route(
+        monkeypatch, "conv_transpose_x2", _conv_transpose_x2_routed, {"cva.up1.conv"}, "conv_transpose_x2"
+    )
+    assert calls == [torch.Size([16, 1, 4, 4, 4])]
+    plain = optimize_for_inference(GhostStereo(GhostStereoConfig(max_disp=96)).eval(), conv_transpose_x2=False)
+    assert isinstance(plain.cva.up1.conv, PhaseConvTranspose)
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+@pytest.mark.parametrize("bias", [True, False])
+@pytest.mark.parametrize("dims", [2, 3])
+def test_conv_transpose_x2_module_matches_its_deconv(dims, bias):
+    """ConvTransposeX2 computes its deconv on the C++ path (float32 no-grad), and through autograd
+    (gradients equal the deconv's) and in float64 on the ordinary one."""
+    from ghoststereo.models.inference import ConvTransposeX2
+
+    torch.manual_seed(0)
+    deconv = (nn.ConvTranspose2d if dims == 2 else nn.ConvTranspose3d)(6, 1, 4, 2, 1, bias=bias)
+    fast = ConvTransposeX2(deconv)
+    x = torch.randn(2, 6, *(3, 5, 7)[3 - dims :])
+    with torch.no_grad():
+        torch.testing.assert_close(fast(x), deconv(x), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(fast.double()(x.double()), deconv.double()(x.double()), rtol=1e-12, atol=1e-12)
+    xg = x.double().requires_grad_()
+    fast(xg).square().sum().backward()
+    want = torch.autograd.grad(deconv(xg).square().sum(), xg)[0]
+    torch.testing.assert_close(xg.grad, want)
+    with pytest.raises(ValueError, match="deconv: expected a groups=1 transposed conv with kernel 4"):
+        ConvTransposeX2(nn.ConvTranspose3d(6, 1, 3, 2, 1))
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+@pytest.mark.parametrize("name", ["narrow_conv3d", "depthwise_conv", "conv_transpose_x2"])
 def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
     g = torch.Generator().manual_seed(0)
     x = torch.randn(1, 5, 3, 4, 6, generator=g, dtype=torch.float64, requires_grad=True)
@@ -274,6 +324,10 @@ def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
         w = torch.randn(8, 5, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
         b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
         args = ([1, 1, 1], "leaky_relu", 0.2)
+    elif name == "conv_transpose_x2":
+        w = torch.randn(5, 3, 4, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
+        b = torch.randn(3, generator=g, dtype=torch.float64, requires_grad=True)
+        args = ("leaky_relu", 0.2, False)
     else:
         w = torch.randn(5, 1, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
         b = torch.randn(5, generator=g, dtype=torch.float64, requires_grad=True)

@@ -5,12 +5,14 @@ import pytest
 import torch
 import torch.nn as nn
 
+from ghoststereo import ops
 from ghoststereo.models import VARIANTS, GhostStereo, GhostStereoConfig
 from ghoststereo.models.blocks3d import Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck, SqueezeExcite
 from ghoststereo.models.inference import (
     FOLDED_ATTR,
     ConvAct,
+    ConvTransposeX2,
     InferenceGhostBottleneck,
     OneDNNConv2d,
     PhaseConvTranspose,
@@ -266,8 +268,12 @@ def test_optimized_model_routes_2d_convs_to_onednn_and_has_one_phase_deconv(one_
     convs = [m for m in fast.modules() if isinstance(m, nn.Conv2d)]
     # OneDNNConv2d or its depthwise subclass (the C++ kernel where it wins, oneDNN elsewhere)
     assert len(in_se) > 10 and all(isinstance(m, OneDNNConv2d) == (id(m) not in in_se) for m in convs)
-    phases = [m for m in fast.modules() if isinstance(m, PhaseConvTranspose)]
-    assert len(phases) == 1 and fast.cva.up1.conv is phases[0]  # the 16 -> 1 deconv; wider ones stay
+    # the 16 -> 1 deconv: the phase conv, or ops.conv_transpose_x2 where built; wider ones stay
+    phased = optimize_for_inference(_model(), conv_transpose_x2=False)
+    phases = [m for m in phased.modules() if isinstance(m, PhaseConvTranspose)]
+    assert len(phases) == 1 and phased.cva.up1.conv is phases[0]
+    ctx2 = [m for m in fast.modules() if isinstance(m, ConvTransposeX2)]
+    assert ctx2 == ([fast.cva.up1.conv] if ops.has_fused() else [])
     with (
         torch.no_grad(),
         torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU], record_shapes=True) as prof,

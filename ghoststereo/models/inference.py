@@ -44,6 +44,7 @@ __all__ = [
     "InferenceGhostBottleneck",
     "OneDNNConv2d",
     "PhaseConvTranspose",
+    "ConvTransposeX2",
     "ConvAct",
     "NarrowConv3d",
     "NARROW_CHANNELS",
@@ -418,6 +419,7 @@ class PhaseConvTranspose(nn.Module):
     pixel shuffle interleaves them. Exact up to float summation order. Worth it only where oneDNN's
     deconvolution is poor: with a single output channel (Ghost-CVA's last ``up1``, 16 -> 1 at 1/4:
     about 2x faster here); with 9 or more output channels the extra zero taps cost more than they save.
+    :class:`ConvTransposeX2` takes ``up1`` instead where the extension is built (1.4-1.9x faster again).
     """
 
     def __init__(self, deconv: nn.Module):
@@ -474,7 +476,48 @@ class PhaseConvTranspose(nn.Module):
         return y.permute(order).reshape(b, self.out_channels, *(n * s for n in sizes))
 
 
-def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> None:
+class ConvTransposeX2(nn.Module):
+    """A 2x upsampling transposed conv (kernel 4, stride 2, padding 1) run by
+    :func:`ops.conv_transpose_x2` in no-grad float32 inference; ``conv_transpose{2,3}d`` elsewhere.
+
+    Holds the deconv's weight and bias itself (no child module for the other rewrites to replace).
+    Worth it where oneDNN's deconvolution is poor: with a single output channel (Ghost-CVA's last
+    ``up1``, 16 -> 1 at 1/4). With 9 or more output channels oneDNN wins or ties (docs/SPEED.md).
+    """
+
+    def __init__(self, deconv: nn.Module):
+        super().__init__()
+        if not _conv_transpose_x2_geometry(deconv):
+            raise ValueError(
+                "deconv: expected a groups=1 transposed conv with kernel 4, stride 2 and padding 1 per axis, "
+                "no dilation and no output_padding"
+            )
+        self.weight = nn.Parameter(deconv.weight.detach(), requires_grad=False)
+        self.bias = None if deconv.bias is None else nn.Parameter(deconv.bias.detach(), requires_grad=False)
+        self.dims = deconv.weight.dim() - 2
+        self.out_channels = deconv.out_channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _cpp_ready(x, self.weight):
+            return ops.conv_transpose_x2(x, self.weight, self.bias)
+        return (F.conv_transpose2d if self.dims == 2 else F.conv_transpose3d)(x, self.weight, self.bias, 2, 1)
+
+
+def _conv_transpose_x2_geometry(deconv: nn.Module) -> bool:
+    d = getattr(deconv, "weight", torch.empty(0)).dim() - 2
+    return (
+        type(deconv) in (nn.ConvTranspose2d, nn.ConvTranspose3d)
+        and deconv.groups == 1
+        and deconv.padding_mode == "zeros"
+        and deconv.kernel_size == (4,) * d
+        and deconv.stride == (2,) * d
+        and deconv.padding == (1,) * d
+        and deconv.output_padding == (0,) * d
+        and deconv.dilation == (1,) * d
+    )
+
+
+def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool, conv_transpose_x2: bool = False) -> None:
     for parent in list(model.modules()):
         for name, child in list(parent._modules.items()):
             # Not the SE convs: on their 1x1 pooled maps the slow path's lower call overhead wins
@@ -487,11 +530,24 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool) -> Non
                 and not isinstance(parent, SqueezeExcite)
             ):
                 parent._modules[name] = _as_class(child, OneDNNConv2d)
+            elif (
+                conv_transpose_x2
+                and ops.has_fused()
+                and _conv_transpose_x2_geometry(child)
+                and child.out_channels == CONV_TRANSPOSE_X2_CHANNELS
+            ):
+                parent._modules[name] = ConvTransposeX2(child)
             elif phase_deconv and type(child) in (nn.ConvTranspose2d, nn.ConvTranspose3d) and child.out_channels == 1:
                 try:
                     parent._modules[name] = PhaseConvTranspose(child)
                 except ValueError:
                     pass  # a geometry the phase split does not cover: keep the deconvolution
+
+
+# ops.conv_transpose_x2 beats both oneDNN's deconvolution (3-4x) and the phase conv on
+# ops.narrow_conv3d (1.4x) on the network's 16 -> 1 deconv at 1/4 resolution, and loses to oneDNN
+# (0.5-0.9x) on its deconvs to 9-112 channels (docs/SPEED.md), so only single-channel ones.
+CONV_TRANSPOSE_X2_CHANNELS = 1
 
 
 # ---- narrow 3D convolutions in C++ ------------------------------------------------------------
@@ -751,6 +807,7 @@ def optimize_for_inference(
     fold_se: bool = True,
     narrow_conv3d: bool = True,
     depthwise_conv: bool = True,
+    conv_transpose_x2: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -771,12 +828,15 @@ def optimize_for_inference(
     fold_se: with ``rewrite_blocks``, fold each squeeze-excitation gate into the next 1x1 conv's
         weights (no gated map; float rounding differs, see the tests for the tolerance).
     narrow_conv3d: run the stride-1 3D convs to 8 channels (Ghost-CVE's two convs, the 1x1x1
-        convs to 8 channels, the last upsampling's phase conv) with :func:`ops.narrow_conv3d`
+        convs to 8 channels, the last upsampling's phase conv where ``conv_transpose_x2`` is off) with :func:`ops.narrow_conv3d`
         (:data:`NARROW_CHANNELS`); float rounding differs from oneDNN's summation order.
     depthwise_conv: run the depthwise convs where :func:`ops.depthwise_conv` beats oneDNN (3D
         ones to :data:`DEPTHWISE_CHANNELS_3D` channels, strided 2D ones to
         :data:`DEPTHWISE_STRIDED_2D_CHANNELS`) with it; float rounding differs from oneDNN's
         summation order.
+    conv_transpose_x2: run the single-output-channel 2x transposed convs (Ghost-CVA's last
+        upsampling) with :func:`ops.conv_transpose_x2` instead of ``phase_deconv``'s phase conv;
+        float rounding differs.
     """
     folded = fold_batchnorm(model)
     if rewrite_blocks:
@@ -787,7 +847,7 @@ def optimize_for_inference(
         if channels_last_3d and isinstance(m, (nn.Conv3d, nn.ConvTranspose3d)):
             m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
     # after the layout pass: the phase conv inherits the deconv weight's memory format
-    _replace_convs(folded, onednn_2d, phase_deconv)
+    _replace_convs(folded, onednn_2d, phase_deconv, conv_transpose_x2)
     if fuse_activations:
         _fuse_activations(folded)
     if narrow_conv3d:
