@@ -2,11 +2,13 @@
 
     python experiments/fusion/route_layers.py OPTION THREADS ROUNDS OUT.json
 
-OPTION: narrow_conv3d or depthwise_conv. Two copies of one random-weight network at 384 x 1248,
-one with OPTION=False (oneDNN); forward hooks time each routed conv in both, the copies
+OPTION: narrow_conv3d, depthwise_conv or conv_transpose_x2. Two copies of one random-weight network
+at 384 x 1248, one with OPTION=False (oneDNN; for conv_transpose_x2 the phase conv on
+ops.narrow_conv3d that it replaces, still labelled "onednn"); forward hooks time each routed conv in both, the copies
 alternating which runs first in each round. Per conv: minimum and median over rounds; the
 totals add the minimums. (The SE-gated 1x1x1 convs run inside their bottleneck, not as module
-calls, and are not timed here.) depthwise_layers_t{1,2}.json were recorded with depthwise_conv.
+calls, and are not timed here.) depthwise_layers_t{1,2}.json were recorded with depthwise_conv,
+conv_transpose_x2_layers_t{1,2}.json with conv_transpose_x2.
 """
 
 import json
@@ -22,6 +24,7 @@ from ghoststereo import allocator, cpu
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import (
     ConvAct,
+    ConvTransposeX2,
     DepthwiseConv2d,
     DepthwiseConv3d,
     NarrowConv3d,
@@ -31,6 +34,8 @@ from ghoststereo.models.inference import (
 
 
 def _routed(option, m):
+    if option == "conv_transpose_x2":
+        return isinstance(m, ConvTransposeX2)
     if option == "depthwise_conv":
         return isinstance(m, (DepthwiseConv2d, DepthwiseConv3d)) or (isinstance(m, ConvAct) and m.depthwise)
     return isinstance(m, NarrowConv3d) or (isinstance(m, (ConvAct, PhaseConvTranspose)) and m.narrow)
@@ -38,7 +43,7 @@ def _routed(option, m):
 
 def main():
     option, threads, rounds, out_path = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-    label = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise"}[option]
+    label = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise", "conv_transpose_x2": "ctx2"}[option]
     allocator.reuse_freed_memory()
     torch.set_num_threads(threads)
     torch.manual_seed(0)

@@ -2,10 +2,12 @@
 
     python experiments/fusion/route_pass_ab.py OPTION THREADS ROUNDS OUT.json
 
-OPTION is the optimize_for_inference switch (narrow_conv3d, depthwise_conv) or several, comma
-separated (label "cpp"); the other copy has them False (oneDNN). Random weights, batch 1, 384 x 1248 and 544 x 960; the two copies alternate which
+OPTION is the optimize_for_inference switch (narrow_conv3d, depthwise_conv, conv_transpose_x2) or
+several, comma separated (label "cpp"); the other copy has them False (oneDNN; for conv_transpose_x2
+the phase conv on ops.narrow_conv3d). Random weights, batch 1, 384 x 1248 and 544 x 960; the two copies alternate which
 runs first in each round; "paired" is the median over rounds of oneDNN-copy time / routed-copy time.
-narrow_pass_ab_t{1,2}.json were recorded by this script with OPTION narrow_conv3d (label "narrow").
+narrow_pass_ab_t{1,2}.json were recorded by this script with OPTION narrow_conv3d (label "narrow"),
+conv_transpose_x2_pass_ab_t{1,2}.json with conv_transpose_x2.
 """
 
 import json
@@ -22,7 +24,7 @@ from ghoststereo.models.inference import optimize_for_inference
 
 allocator.reuse_freed_memory()
 OPTION = sys.argv[1]
-LABEL = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise"}.get(OPTION, "cpp")
+LABEL = {"narrow_conv3d": "narrow", "depthwise_conv": "depthwise", "conv_transpose_x2": "ctx2"}.get(OPTION, "cpp")
 T = int(sys.argv[2])
 torch.set_num_threads(T)
 R = int(sys.argv[3])
