@@ -104,6 +104,8 @@ CONV_TRANSPOSE_X2_SHAPES = (
     }
 )
 
+_CHANNELS_LAST = {4: torch.channels_last, 5: torch.channels_last_3d}  # by rank
+
 
 def _onednn_conv_act(x, w, b, padding, activation="none", negative_slope=0.01, stride=None, groups=1):
     """What the inference copy ran before ops.narrow_conv3d / ops.depthwise_conv: oneDNN's conv with
@@ -331,7 +333,7 @@ def test_depthwise_conv(benchmark, impl, size):
     if impl == "onednn" and not torch.backends.mkldnn.is_available():
         pytest.skip("this torch build has no oneDNN")
     shape, kernel, s, act = DEPTHWISE_SHAPES[size]
-    fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    fmt = _CHANNELS_LAST[len(shape)]
     g = torch.Generator().manual_seed(5)
     x = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
     w = torch.randn(shape[1], 1, *kernel, generator=g).contiguous(memory_format=fmt)
@@ -357,7 +359,7 @@ def test_conv_transpose_x2(benchmark, impl, size):
         pytest.skip("this torch build has no oneDNN")
     if impl == "phase" and (cout != 1 or len(shape) != 5):
         pytest.skip("the phase conv on ops.narrow_conv3d replaced only the 16 -> 1 deconv")
-    fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    fmt = _CHANNELS_LAST[len(shape)]
     g = torch.Generator().manual_seed(5)
     x = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
     deconv = (torch.nn.ConvTranspose3d if len(shape) == 5 else torch.nn.ConvTranspose2d)(shape[1], cout, 4, 2, 1)

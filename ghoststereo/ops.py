@@ -58,6 +58,13 @@ def _on_fused_path(t: torch.Tensor) -> bool:
     return _FUSED and t.device.type == "cpu"
 
 
+def _reference_path(input: torch.Tensor, *tensors) -> bool:
+    """Whether an inference kernel's face runs the reference: a gradient is needed, or the fused
+    path is off for input (see ``_on_fused_path``)."""
+    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, *tensors))
+    return needs_grad or not _on_fused_path(input)
+
+
 def volume_channels_last(left: torch.Tensor) -> bool:
     """Whether the fused gwc_volume returns its volume channels_last_3d: when ``left`` is
     channels_last (and not also contiguous), as a convolution's output follows its input."""
@@ -133,8 +140,7 @@ def narrow_conv3d(
     oneDNN here only at C_out = 8, which is where the inference copy uses it): a call that needs
     a gradient runs the reference, so the result is differentiable as usual."""
     reference.check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope)
-    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, weight, bias))
-    if needs_grad or not _on_fused_path(input):
+    if _reference_path(input, weight, bias):
         return reference.narrow_conv3d(input, weight, bias, padding, activation, negative_slope)
     return torch.ops.ghoststereo.narrow_conv3d(input, weight, bias, list(padding), activation, float(negative_slope))
 
@@ -153,8 +159,7 @@ def depthwise_conv(
     channels_last_3d; beats oneDNN here at 8 channels and on strided 2D convs to 36 channels,
     which is where the inference copy uses it): a call that needs a gradient runs the reference."""
     reference.check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope)
-    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, weight, bias))
-    if needs_grad or not _on_fused_path(input):
+    if _reference_path(input, weight, bias):
         return reference.depthwise_conv(input, weight, bias, stride, padding, activation, negative_slope)
     return torch.ops.ghoststereo.depthwise_conv(
         input, weight, bias, list(stride), list(padding), activation, float(negative_slope)
@@ -174,18 +179,21 @@ def conv_transpose_x2(
     here on deconvs to one output channel, which is where the inference copy uses it): a call that
     needs a gradient runs the reference."""
     reference.check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last)
-    needs_grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (input, weight, bias))
-    if needs_grad or not _on_fused_path(input):
+    if _reference_path(input, weight, bias):
         return reference.conv_transpose_x2(input, weight, bias, activation, negative_slope, channels_last)
     return torch.ops.ghoststereo.conv_transpose_x2(
         input, weight, bias, activation, float(negative_slope), channels_last
     )
 
 
+# the channels-last memory format of a 4-D / 5-D tensor
+_CHANNELS_LAST = {4: torch.channels_last, 5: torch.channels_last_3d}
+
+
 def _bn_channels_last(t: torch.Tensor):
     """The C++ batch norm's layout rule: the channels-last format when the input is in it (and is
     not also contiguous), else None."""
-    fmt = {4: torch.channels_last, 5: torch.channels_last_3d}.get(t.dim())
+    fmt = _CHANNELS_LAST.get(t.dim())
     return fmt if fmt is not None and not t.is_contiguous() and t.is_contiguous(memory_format=fmt) else None
 
 
@@ -273,15 +281,13 @@ if _FUSED:
         _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
         sizes = [(n + 2 * p - k) // s + 1 for n, k, s, p in zip(input.shape[2:], weight.shape[2:], stride, padding)]
         out = input.new_empty((input.shape[0], input.shape[1], *sizes))
-        fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
-        return out.contiguous(memory_format=fmt)
+        return out.contiguous(memory_format=_CHANNELS_LAST[input.dim()])
 
     @torch.library.register_fake("ghoststereo::conv_transpose_x2")
     def _conv_transpose_x2_fake(input, weight, bias, activation="none", negative_slope=0.01, channels_last=True):
         _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
         out = input.new_empty((input.shape[0], weight.shape[1], *(2 * n for n in input.shape[2:])))
-        fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
-        return out.contiguous(memory_format=fmt) if channels_last else out
+        return out.contiguous(memory_format=_CHANNELS_LAST[input.dim()]) if channels_last else out
 
     # Autograd: every backward is one registered op, and setup_context saves only inputs and
     # outputs (top-k returns its indices as an extra output for exactly this reason).

@@ -46,6 +46,8 @@ __all__ = [
     "NARROW_ACTIVATIONS",
     "depthwise_conv",
     "check_depthwise_conv_args",
+    "conv_transpose_x2",
+    "check_conv_transpose_x2_args",
     "NORM_EPS",
 ]
 
@@ -296,7 +298,11 @@ def narrow_conv3d(
     ``leaky_relu(negative_slope)``; C_out is 8, 16, 24 or 32 (the fused kernel's vector widths).
     """
     check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope)
-    y = F.conv3d(input, weight, bias, 1, tuple(padding))
+    return _activate(F.conv3d(input, weight, bias, 1, tuple(padding)), activation, negative_slope)
+
+
+def _activate(y: torch.Tensor, activation: str, negative_slope: float) -> torch.Tensor:
+    """The inference convs' fused activation: ``none``, ``relu`` or ``leaky_relu(negative_slope)``."""
     if activation == "relu":
         return F.relu(y)
     if activation == "leaky_relu":
@@ -324,6 +330,15 @@ def _check_activation(activation, negative_slope) -> None:
         fail(f"negative_slope: expected a finite number, got {negative_slope!r}")
 
 
+def _check_2d_or_3d(input, channels: str) -> None:
+    """A conv2d / conv3d input: 4-D or 5-D, its channel axis named ``channels`` in the message."""
+    if input.dim() not in (4, 5):
+        fail(
+            f"input: expected a 4-D tensor (N, {channels}, H, W) or a 5-D tensor (N, {channels}, D, H, W), got "
+            f"shape {shape_str(input.shape)}"
+        )
+
+
 def _int_list(name: str, values, count: int) -> tuple:
     try:
         out = tuple(operator.index(v) for v in values)
@@ -337,11 +352,7 @@ def _int_list(name: str, values, count: int) -> tuple:
 def check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope) -> None:
     check_float("input", input)
     check_float("weight", weight)
-    if input.dim() not in (4, 5):
-        fail(
-            "input: expected a 4-D tensor (N, C, H, W) or a 5-D tensor (N, C, D, H, W), got shape "
-            f"{shape_str(input.shape)}"
-        )
+    _check_2d_or_3d(input, "C")
     layout = "(C, 1, kd, kh, kw)" if input.dim() == 5 else "(C, 1, kh, kw)"
     check_dims("weight", weight, input.dim(), layout)
     check_same_dtype("weight", weight, "input", input)
@@ -393,22 +404,15 @@ def depthwise_conv(
     """
     check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope)
     conv = F.conv3d if input.dim() == 5 else F.conv2d
-    y = conv(input, weight, bias, tuple(stride), tuple(padding), 1, input.shape[1])
-    if activation == "relu":
-        return F.relu(y)
-    if activation == "leaky_relu":
-        return F.leaky_relu(y, negative_slope)
-    return y
+    return _activate(
+        conv(input, weight, bias, tuple(stride), tuple(padding), 1, input.shape[1]), activation, negative_slope
+    )
 
 
 def check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last) -> None:
     check_float("input", input)
     check_float("weight", weight)
-    if input.dim() not in (4, 5):
-        fail(
-            "input: expected a 4-D tensor (N, C_in, H, W) or a 5-D tensor (N, C_in, D, H, W), got shape "
-            f"{shape_str(input.shape)}"
-        )
+    _check_2d_or_3d(input, "C_in")
     check_dims("weight", weight, input.dim(), "(C_in, C_out, 4, 4, 4)" if input.dim() == 5 else "(C_in, C_out, 4, 4)")
     check_same_dtype("weight", weight, "input", input)
     check_same_device("weight", weight, "input", input)
@@ -441,10 +445,6 @@ def conv_transpose_x2(
     """
     check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last)
     deconv = F.conv_transpose3d if input.dim() == 5 else F.conv_transpose2d
-    y = deconv(input, weight, bias, 2, 1)
-    if activation == "relu":
-        y = F.relu(y)
-    elif activation == "leaky_relu":
-        y = F.leaky_relu(y, negative_slope)
+    y = _activate(deconv(input, weight, bias, 2, 1), activation, negative_slope)
     fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
     return y.contiguous(memory_format=fmt if channels_last else torch.contiguous_format)

@@ -22,6 +22,9 @@ def load_tool(name: str):
     return sys.modules[key]
 
 
+_CHANNELS_LAST = {4: torch.channels_last, 5: torch.channels_last_3d}
+
+
 def layout(x: torch.Tensor, name: str) -> torch.Tensor:
     """``x`` as contiguous, channels-last (3-D for a 5-D tensor), channels-last one element into its
     storage (``channels_last_offset``: no vector alignment for a kernel that reads it in place) or
@@ -29,14 +32,14 @@ def layout(x: torch.Tensor, name: str) -> torch.Tensor:
     if name == "contiguous":
         return x
     if name == "channels_last":
-        fmt = {4: torch.channels_last, 5: torch.channels_last_3d}.get(x.dim())
+        fmt = _CHANNELS_LAST.get(x.dim())
         return x.contiguous(memory_format=fmt) if fmt is not None else x
     if name == "channels_last_offset":
         cl = layout(x, "channels_last")
         storage = torch.full((cl.numel() + 1,), float("nan"), dtype=x.dtype)
         view = storage[1:].as_strided(cl.shape, cl.stride())
         view.copy_(cl)
-        assert view.storage_offset() == 1 and view.is_contiguous(memory_format=_cl_format(x))
+        assert view.storage_offset() == 1 and view.is_contiguous(memory_format=_CHANNELS_LAST[x.dim()])
         return view
     if name == "strided":  # every other element of the last dim of a twice-as-wide tensor
         wide = torch.repeat_interleave(x, 2, dim=x.dim() - 1).clone()
@@ -46,10 +49,6 @@ def layout(x: torch.Tensor, name: str) -> torch.Tensor:
         assert not view.is_contiguous() or x.shape[-1] <= 1
         return view
     raise AssertionError(name)
-
-
-def _cl_format(x: torch.Tensor):
-    return {4: torch.channels_last, 5: torch.channels_last_3d}[x.dim()]
 
 
 def tied_free_cost(b, d, h, w, dtype, gen):

@@ -295,22 +295,27 @@ def test_conv_transpose_x2_routing_and_tolerance(monkeypatch):
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
 @pytest.mark.parametrize("bias", [True, False])
 @pytest.mark.parametrize("dims", [2, 3])
-def test_conv_transpose_x2_module_matches_its_deconv(dims, bias):
-    """ConvTransposeX2 computes its deconv on the C++ path (float32 no-grad), and through autograd
-    (gradients equal the deconv's) and in float64 on the ordinary one."""
+def test_conv_transpose_x2_module_matches_its_deconv(monkeypatch, dims, bias):
+    """ConvTransposeX2 computes its deconv on the C++ path (float32 no-grad, where ops.conv_transpose_x2
+    runs), and through autograd (gradients equal the deconv's) and in float64 on the ordinary one."""
     from ghoststereo.models.inference import ConvTransposeX2
 
+    calls = []
+    real = ops.conv_transpose_x2
+    monkeypatch.setattr(ops, "conv_transpose_x2", lambda *a, **k: calls.append(a[0].dtype) or real(*a, **k))
     torch.manual_seed(0)
     deconv = (nn.ConvTranspose2d if dims == 2 else nn.ConvTranspose3d)(6, 1, 4, 2, 1, bias=bias)
     fast = ConvTransposeX2(deconv)
     x = torch.randn(2, 6, *(3, 5, 7)[3 - dims :])
     with torch.no_grad():
         torch.testing.assert_close(fast(x), deconv(x), rtol=1e-5, atol=1e-5)
+        assert calls == [torch.float32]
         torch.testing.assert_close(fast.double()(x.double()), deconv.double()(x.double()), rtol=1e-12, atol=1e-12)
     xg = x.double().requires_grad_()
     fast(xg).square().sum().backward()
     want = torch.autograd.grad(deconv(xg).square().sum(), xg)[0]
     torch.testing.assert_close(xg.grad, want)
+    assert calls == [torch.float32]  # float64 and the gradient took conv_transpose{2,3}d
     with pytest.raises(ValueError, match="deconv: expected a groups=1 transposed conv with kernel 4"):
         ConvTransposeX2(nn.ConvTranspose3d(6, 1, 3, 2, 1))
 

@@ -269,8 +269,7 @@ Layout layout_of(const at::Tensor& x, bool channels_last) {
 
 void check_input(const at::Tensor& input) {
   check_float_tensor(input, "input");
-  TORCH_CHECK_VALUE(input.scalar_type() == at::kFloat || input.scalar_type() == at::kDouble,
-                    "input: expected float32 or float64, got ", input.scalar_type());
+  check_float32_or_64(input, "input");
   TORCH_CHECK_VALUE(input.dim() >= 2, "input: expected a tensor (N, C, ...) of at least 2 dimensions, got shape ",
                     input.sizes());
   TORCH_CHECK_VALUE(input.size(1) >= 1, "input: expected at least one channel, got shape ", input.sizes());

@@ -31,4 +31,20 @@ inline void check_shape(const at::Tensor& t, const char* name, at::IntArrayRef e
   TORCH_CHECK_VALUE(t.sizes() == expected, name, ": expected shape ", layout, " = ", expected, ", got ", t.sizes());
 }
 
+inline void check_float32_or_64(const at::Tensor& t, const char* name) {
+  TORCH_CHECK_VALUE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, name,
+                    ": expected float32 or float64, got ", t.scalar_type());
+}
+
+// An inference conv's optional bias, checked against input (dtype) and its channel count: the bias
+// contiguous, or zeros where there is none, so the kernels always add one.
+inline at::Tensor checked_bias(const std::optional<at::Tensor>& bias, const at::Tensor& input, int64_t channels,
+                               const char* layout) {
+  if (!bias.has_value() || !bias->defined()) return at::zeros({channels}, input.options());
+  check_float_tensor(*bias, "bias");
+  check_same_dtype(*bias, "bias", input, "input");
+  check_shape(*bias, "bias", {channels}, layout);
+  return bias->contiguous();
+}
+
 }  // namespace ghoststereo

@@ -41,23 +41,15 @@ inline int axis_taps(int64_t o, int64_t n, int64_t* idx, int64_t* k) {
   return t;
 }
 
-// The lanes of v summed in one fixed tree: ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7)).
-template <typename T, typename V>
-inline T lane_sum(const V& v) {
-  static_assert(sizeof(V) == 8 * sizeof(T), "lane_sum is written for 8 lanes");
-  T l[8];
-  vstore(l, v);
-  return ((l[0] + l[1]) + (l[2] + l[3])) + ((l[4] + l[5]) + (l[6] + l[7]));
-}
-
-// One step of lane_sum's tree for two vectors: lanes 0-3 of out are a's adjacent pairs summed, 4-7 b's.
+// One step of lane_sums8's tree for two vectors: lanes 0-3 of out are a's adjacent pairs summed, 4-7 b's.
 template <typename V>
 inline void pair_sums(const V& a, const V& b, V* out) {
   *out = V(__builtin_shufflevector(a, b, 0, 2, 4, 6, 8, 10, 12, 14)) +
          V(__builtin_shufflevector(a, b, 1, 3, 5, 7, 9, 11, 13, 15));
 }
 
-// Eight vectors' lane sums as one vector (lane i: lane_sum of v[i], in the same tree).
+// Eight vectors' lane sums as one vector, lane i the sum of v[i]'s lanes in one fixed tree:
+// ((0 + 1) + (2 + 3)) + ((4 + 5) + (6 + 7)).
 template <typename V>
 inline void lane_sums8(const V* v, V* out) {
   V t[4], u[2];
@@ -67,16 +59,17 @@ inline void lane_sums8(const V* v, V* out) {
   pair_sums(u[0], u[1], out);
 }
 
+template <typename T>
 struct RowTaps {
-  const void* rows[4];  // the input rows of the (depth, row) taps
-  int64_t wrow[4];      // their (kd, kh) offsets into the weight, in units of 4 columns
+  const T* rows[4];  // the input rows of the (depth, row) taps
+  int64_t wrow[4];   // their (kd, kh) offsets into the weight, in units of 4 columns
   int n;
 };
 
 // XB output voxels of one phase (x = 2 * (m0 + j) + phase, j < XB) and output channels c0 .. c0 + CB - 1.
 // With EDGE the column taps are bounds-checked (the row ends; XB is 1 there).
 template <typename T, int XB, int CB, int NCH, bool EDGE>
-inline void out_block(const RowTaps& rt, const T* __restrict w, const T* __restrict bias, T* __restrict out,
+inline void out_block(const RowTaps<T>& rt, const T* __restrict w, const T* __restrict bias, T* __restrict out,
                       const UpGeometry& g, int64_t m0, int phase, int64_t c0, int64_t out_row, int64_t plane, Act act,
                       T slope) {
   using V = typename Vec<T>::type;
@@ -92,7 +85,7 @@ inline void out_block(const RowTaps& rt, const T* __restrict w, const T* __restr
   for (int j = 0; j < XB; ++j)
     for (int cb = 0; cb < CB; ++cb) acc[j][cb] = V{}, tail[j][cb] = T(0);
   for (int r = 0; r < rt.n; ++r) {
-    const T* row = static_cast<const T*>(rt.rows[r]);
+    const T* row = rt.rows[r];
     for (int c = 0; c < 2; ++c) {
       if (EDGE) {
         const int64_t xi = m0 + dx[c];
@@ -117,28 +110,21 @@ inline void out_block(const RowTaps& rt, const T* __restrict w, const T* __restr
           for (int cb = 0; cb < CB; ++cb) tail[j][cb] += x[j * CI + ci] * wt[cb * CI + ci];
     }
   }
-  // sums[j * CB + cb] = lanes + tail + bias, activated: voxel j, channel c0 + cb
-  T sums[XB * CB];
-  if constexpr (XB * CB == 8) {
-    V r, t, b;
-    lane_sums8(&acc[0][0], &r);
-    vload(t, &tail[0][0]);
-    for (int j = 0; j < XB; ++j)
-      for (int cb = 0; cb < CB; ++cb) sums[j * CB + cb] = bias[c0 + cb];
-    vload(b, sums);
-    store_activated<V, T>((r + t) + b, act, slope, sums);
-  } else {
-    for (int j = 0; j < XB; ++j)
-      for (int cb = 0; cb < CB; ++cb) {
-        T v = (lane_sum<T>(acc[j][cb]) + tail[j][cb]) + bias[c0 + cb];
-        if (act == Act::kRelu) {
-          v = v > T(0) ? v : T(0);
-        } else if (act == Act::kLeaky) {
-          v = v > T(0) ? v : v * slope;
-        }
-        sums[j * CB + cb] = v;
-      }
-  }
+  // sums[j * CB + cb] = lanes + tail + bias, activated: voxel j, channel c0 + cb (a block of fewer
+  // than 8 accumulators is padded with zeros, so every output goes through the same tree)
+  static_assert(XB * CB <= 8 && Vec<T>::kLanes == 8, "a block sums at most one vector of 8 accumulators");
+  V all[8] = {}, r, t, b;
+  T sums[8] = {}, extra[8] = {};
+  for (int j = 0; j < XB; ++j)
+    for (int cb = 0; cb < CB; ++cb) {
+      all[j * CB + cb] = acc[j][cb];
+      extra[j * CB + cb] = tail[j][cb];
+      sums[j * CB + cb] = bias[c0 + cb];
+    }
+  lane_sums8(all, &r);
+  vload(t, extra);
+  vload(b, sums);
+  store_activated<V, T>((r + t) + b, act, slope, sums);
   const int64_t Wo = 2 * g.W;
   for (int j = 0; j < XB; ++j) {
     const int64_t xo = 2 * (m0 + j) + phase;
@@ -155,7 +141,7 @@ inline void out_block(const RowTaps& rt, const T* __restrict w, const T* __restr
 // blocks of XB voxels, the two row ends (and what is left of XB) voxel by voxel with their taps
 // checked. The channel blocks are the innermost loop, so a block of voxels' input stays in L1.
 template <typename T, int XB, int CB, int NCH>
-inline void channel_blocks(const RowTaps& rt, const T* w, const T* bias, T* out, const UpGeometry& g, int64_t c0,
+inline void channel_blocks(const RowTaps<T>& rt, const T* w, const T* bias, T* out, const UpGeometry& g, int64_t c0,
                            int64_t c1, int64_t out_row, int64_t plane, Act act, T slope) {
   for (int phase = 0; phase < 2; ++phase) {
     int64_t m = 0;
@@ -179,7 +165,7 @@ inline void up_row_impl(const T* in, const T* w, const T* bias, T* out, const Up
   int64_t zi[2] = {0, 0}, kz[2] = {0, 0}, yi[2], ky[2];
   const int nz = g.three_d ? axis_taps(zo, g.D, zi, kz) : 1;
   const int ny = axis_taps(yo, g.H, yi, ky);
-  RowTaps rt{};
+  RowTaps<T> rt{};
   for (int a = 0; a < nz; ++a)
     for (int b = 0; b < ny; ++b) {
       rt.rows[rt.n] = in + ((n * g.D + zi[a]) * g.H + yi[b]) * g.W * CI;
@@ -234,19 +220,13 @@ at::Tensor conv_transpose_x2_cpu(const at::Tensor& input_in, const at::Tensor& w
                     input_in.sizes());
   check_dims(weight_in, "weight", dims, dims == 5 ? "(C_in, C_out, 4, 4, 4)" : "(C_in, C_out, 4, 4)");
   check_same_dtype(weight_in, "weight", input_in, "input");
-  TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
-                    "input: expected float32 or float64, got ", input_in.scalar_type());
+  check_float32_or_64(input_in, "input");
   const int64_t N = input_in.size(0), CI = input_in.size(1), CO = weight_in.size(1);
   bool kernel4 = weight_in.size(0) == CI && CI >= 1 && CO >= 1;
   for (int64_t a = 2; a < dims; ++a) kernel4 = kernel4 && weight_in.size(a) == 4;
   TORCH_CHECK_VALUE(kernel4, "weight: expected shape (C_in, C_out, 4, ...) with C_in = input.size(1) = ", CI,
                     ", C_out >= 1 and a kernel of 4 per axis, got ", weight_in.sizes());
-  const bool has_bias = bias_in.has_value() && bias_in->defined();
-  if (has_bias) {
-    check_float_tensor(*bias_in, "bias");
-    check_same_dtype(*bias_in, "bias", input_in, "input");
-    check_shape(*bias_in, "bias", {CO}, "(C_out,)");
-  }
+  const at::Tensor bias = checked_bias(bias_in, input_in, CO, "(C_out,)");
   const Act act = parse_activation(activation);
   const bool three = dims == 5;
   const UpGeometry g{
@@ -261,7 +241,6 @@ at::Tensor conv_transpose_x2_cpu(const at::Tensor& input_in, const at::Tensor& w
   // (kd, kh, kw, C_out, C_in): a tap's weights of one output channel over the input channels are adjacent
   const at::Tensor w =
       three ? weight_in.permute({2, 3, 4, 1, 0}).contiguous() : weight_in.permute({2, 3, 1, 0}).contiguous();
-  const at::Tensor bias = has_bias ? bias_in->contiguous() : at::zeros({CO}, input_in.options());
   AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "conv_transpose_x2", [&] {
     const scalar_t* ip = input.const_data_ptr<scalar_t>();
     const scalar_t* wp = w.const_data_ptr<scalar_t>();

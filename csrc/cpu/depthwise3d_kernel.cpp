@@ -112,8 +112,7 @@ at::Tensor depthwise_conv3d_weight_grad_cpu(const at::Tensor& grad_in, const at:
   check_dims(input_in, "input", 5, "(N, C, D, H, W)");
   check_same_shape(grad_in, "grad", input_in, "input");  // stride 1, same padding
   check_same_dtype(grad_in, "grad", input_in, "input");
-  TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
-                    "input: expected float32 or float64, got ", input_in.scalar_type());
+  check_float32_or_64(input_in, "input");
   TORCH_CHECK_VALUE(kernel_size.size() == 3 && padding.size() == 3,
                     "kernel_size, padding: expected 3 values each, got ", kernel_size.size(), " and ", padding.size());
   for (int a = 0; a < 3; ++a) {

@@ -191,18 +191,12 @@ at::Tensor depthwise_conv_cpu(const at::Tensor& input_in, const at::Tensor& weig
   TORCH_CHECK_VALUE(weight_in.dim() == dims, "weight: expected a ", dims, "-D tensor (C, 1, ",
                     dims == 5 ? "kd, kh, kw" : "kh, kw", "), got shape ", weight_in.sizes());
   check_same_dtype(weight_in, "weight", input_in, "input");
-  TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
-                    "input: expected float32 or float64, got ", input_in.scalar_type());
+  check_float32_or_64(input_in, "input");
   const int64_t N = input_in.size(0), C = input_in.size(1);
   TORCH_CHECK_VALUE(weight_in.size(0) == C && weight_in.size(1) == 1,
                     "weight: expected shape (C, 1, ...) with C = ", "input.size(1) = ", C,
                     " (one filter per channel), got ", weight_in.sizes());
-  const bool has_bias = bias_in.has_value() && bias_in->defined();
-  if (has_bias) {
-    check_float_tensor(*bias_in, "bias");
-    check_same_dtype(*bias_in, "bias", input_in, "input");
-    check_shape(*bias_in, "bias", {C}, "(C,)");
-  }
+  const at::Tensor bias = checked_bias(bias_in, input_in, C, "(C,)");
   const int64_t sp = dims - 2;
   TORCH_CHECK_VALUE(static_cast<int64_t>(stride.size()) == sp, "stride: expected ", sp, " values, got ", stride.size());
   TORCH_CHECK_VALUE(static_cast<int64_t>(padding.size()) == sp, "padding: expected ", sp, " values, got ",
@@ -247,7 +241,6 @@ at::Tensor depthwise_conv_cpu(const at::Tensor& input_in, const at::Tensor& weig
   // (kd, kh, kw, C): a tap's weights for consecutive channels are contiguous
   const at::Tensor w = three ? weight_in.select(1, 0).permute({1, 2, 3, 0}).contiguous()
                              : weight_in.select(1, 0).permute({1, 2, 0}).contiguous();
-  const at::Tensor bias = has_bias ? bias_in->contiguous() : at::zeros({C}, input_in.options());
   AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "depthwise_conv", [&] {
     const scalar_t* ip = input.const_data_ptr<scalar_t>();
     const scalar_t* wp = w.const_data_ptr<scalar_t>();

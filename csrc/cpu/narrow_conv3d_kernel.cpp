@@ -214,18 +214,12 @@ at::Tensor narrow_conv3d_cpu(const at::Tensor& input_in, const at::Tensor& weigh
   check_dims(input_in, "input", 5, "(N, C_in, D, H, W)");
   check_dims(weight_in, "weight", 5, "(C_out, C_in, kd, kh, kw)");
   check_same_dtype(weight_in, "weight", input_in, "input");
-  TORCH_CHECK_VALUE(input_in.scalar_type() == at::kFloat || input_in.scalar_type() == at::kDouble,
-                    "input: expected float32 or float64, got ", input_in.scalar_type());
+  check_float32_or_64(input_in, "input");
   const int64_t N = input_in.size(0), CI = input_in.size(1), CO = weight_in.size(0);
   TORCH_CHECK_VALUE(weight_in.size(1) == CI, "weight: expected C_in = input.size(1) = ", CI,
                     " input channels, got shape ", weight_in.sizes(), " (groups are not supported)");
   TORCH_CHECK_VALUE(CO == 8 || CO == 16 || CO == 24 || CO == 32, "weight: expected C_out = 8, 16, 24 or 32, got ", CO);
-  const bool has_bias = bias_in.has_value() && bias_in->defined();
-  if (has_bias) {
-    check_float_tensor(*bias_in, "bias");
-    check_same_dtype(*bias_in, "bias", input_in, "input");
-    check_shape(*bias_in, "bias", {CO}, "(C_out,)");
-  }
+  const at::Tensor bias = checked_bias(bias_in, input_in, CO, "(C_out,)");
   TORCH_CHECK_VALUE(padding.size() == 3, "padding: expected 3 values, got ", padding.size());
   Geometry g{input_in.size(2),  input_in.size(3), input_in.size(4), weight_in.size(2), weight_in.size(3),
              weight_in.size(4), padding[0],       padding[1],       padding[2]};
@@ -240,7 +234,6 @@ at::Tensor narrow_conv3d_cpu(const at::Tensor& input_in, const at::Tensor& weigh
   if (out.numel() == 0) return out;
   const at::Tensor input = input_in.contiguous(cl);
   const at::Tensor w = weight_in.permute({2, 3, 4, 1, 0}).contiguous();  // (kd, kh, kw, C_in, C_out)
-  const at::Tensor bias = has_bias ? bias_in->contiguous() : at::zeros({CO}, input_in.options());
   AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "narrow_conv3d", [&] {
     const scalar_t* ip = input.const_data_ptr<scalar_t>();
     const scalar_t* wp = w.const_data_ptr<scalar_t>();

@@ -476,6 +476,12 @@ class PhaseConvTranspose(nn.Module):
         return y.permute(order).reshape(b, self.out_channels, *(n * s for n in sizes))
 
 
+# ops.conv_transpose_x2 beats both oneDNN's deconvolution (3-6x) and the phase conv on
+# ops.narrow_conv3d (1.4-1.9x in the pass) on the network's 16 -> 1 deconv at 1/4 resolution, and
+# loses to oneDNN (0.5-0.9x) on deconvs to 9-112 channels (docs/SPEED.md), so only single-channel ones.
+CONV_TRANSPOSE_X2_CHANNELS = 1
+
+
 class ConvTransposeX2(nn.Module):
     """A 2x upsampling transposed conv (kernel 4, stride 2, padding 1) run by
     :func:`ops.conv_transpose_x2` in no-grad float32 inference; ``conv_transpose{2,3}d`` elsewhere.
@@ -504,10 +510,12 @@ class ConvTransposeX2(nn.Module):
 
 
 def _conv_transpose_x2_geometry(deconv: nn.Module) -> bool:
-    d = getattr(deconv, "weight", torch.empty(0)).dim() - 2
+    """Whether ``deconv`` is a transposed conv that ops.conv_transpose_x2 computes."""
+    if type(deconv) not in (nn.ConvTranspose2d, nn.ConvTranspose3d):
+        return False
+    d = deconv.weight.dim() - 2
     return (
-        type(deconv) in (nn.ConvTranspose2d, nn.ConvTranspose3d)
-        and deconv.groups == 1
+        deconv.groups == 1
         and deconv.padding_mode == "zeros"
         and deconv.kernel_size == (4,) * d
         and deconv.stride == (2,) * d
@@ -517,7 +525,7 @@ def _conv_transpose_x2_geometry(deconv: nn.Module) -> bool:
     )
 
 
-def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool, conv_transpose_x2: bool = False) -> None:
+def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool, conv_transpose_x2: bool) -> None:
     for parent in list(model.modules()):
         for name, child in list(parent._modules.items()):
             # Not the SE convs: on their 1x1 pooled maps the slow path's lower call overhead wins
@@ -532,7 +540,7 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool, conv_t
                 parent._modules[name] = _as_class(child, OneDNNConv2d)
             elif (
                 conv_transpose_x2
-                and ops.has_fused()
+                and ops.has_fused()  # without the extension the phase conv below is the faster fallback
                 and _conv_transpose_x2_geometry(child)
                 and child.out_channels == CONV_TRANSPOSE_X2_CHANNELS
             ):
@@ -542,12 +550,6 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool, conv_t
                     parent._modules[name] = PhaseConvTranspose(child)
                 except ValueError:
                     pass  # a geometry the phase split does not cover: keep the deconvolution
-
-
-# ops.conv_transpose_x2 beats both oneDNN's deconvolution (3-4x) and the phase conv on
-# ops.narrow_conv3d (1.4x) on the network's 16 -> 1 deconv at 1/4 resolution, and loses to oneDNN
-# (0.5-0.9x) on its deconvs to 9-112 channels (docs/SPEED.md), so only single-channel ones.
-CONV_TRANSPOSE_X2_CHANNELS = 1
 
 
 # ---- narrow 3D convolutions in C++ ------------------------------------------------------------
@@ -572,7 +574,7 @@ def _narrow_geometry(conv: nn.Module) -> bool:
 
 
 def _cpp_ready(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """Whether this call may take a C++ inference kernel (ops.narrow_conv3d, ops.depthwise_conv):
+    """Whether this call may take a C++ inference kernel (ops.narrow_conv3d, depthwise_conv, conv_transpose_x2):
     compiled extension, no-grad float32 CPU inference, an input of the weight's rank."""
     return ops.has_fused() and not torch.is_grad_enabled() and x.dim() == weight.dim() and _onednn_ok(x, weight)
 
@@ -828,8 +830,9 @@ def optimize_for_inference(
     fold_se: with ``rewrite_blocks``, fold each squeeze-excitation gate into the next 1x1 conv's
         weights (no gated map; float rounding differs, see the tests for the tolerance).
     narrow_conv3d: run the stride-1 3D convs to 8 channels (Ghost-CVE's two convs, the 1x1x1
-        convs to 8 channels, the last upsampling's phase conv where ``conv_transpose_x2`` is off) with :func:`ops.narrow_conv3d`
-        (:data:`NARROW_CHANNELS`); float rounding differs from oneDNN's summation order.
+        convs to 8 channels, the last upsampling's phase conv where ``conv_transpose_x2`` is off)
+        with :func:`ops.narrow_conv3d` (:data:`NARROW_CHANNELS`); float rounding differs from
+        oneDNN's summation order.
     depthwise_conv: run the depthwise convs where :func:`ops.depthwise_conv` beats oneDNN (3D
         ones to :data:`DEPTHWISE_CHANNELS_3D` channels, strided 2D ones to
         :data:`DEPTHWISE_STRIDED_2D_CHANNELS`) with it; float rounding differs from oneDNN's
