@@ -37,6 +37,9 @@ void define_ops(torch::Library& m) {
   m.def("topk_regression_backward(Tensor grad, Tensor cost, Tensor out, Tensor indices) -> Tensor");
   m.def("context_upsample(Tensor disp, Tensor weights) -> Tensor");
   m.def("context_upsample_backward(Tensor grad, Tensor disp, Tensor weights) -> (Tensor, Tensor)");
+  // context_upsample(disp, softmax(logits, dim=1)); the forward never writes the weights.
+  m.def("softmax_context_upsample(Tensor disp, Tensor logits) -> Tensor");
+  m.def("softmax_context_upsample_backward(Tensor grad, Tensor disp, Tensor logits) -> (Tensor, Tensor)");
   // A building block of models' backward passes (stride-1 "same" depthwise conv3d), not differentiable.
   m.def("depthwise_conv3d_weight_grad(Tensor grad, Tensor input, int[3] kernel_size, int[3] padding) -> Tensor");
   // Inference forward of a dense stride-1 "same" conv3d on few output channels, bias and activation fused.
@@ -66,6 +69,8 @@ void impl_cpu_ops(torch::Library& m) {
   m.impl("topk_regression_backward", &ghoststereo::topk_regression_backward_cpu);
   m.impl("context_upsample", &ghoststereo::context_upsample_cpu);
   m.impl("context_upsample_backward", &ghoststereo::context_upsample_backward_cpu);
+  m.impl("softmax_context_upsample", &ghoststereo::softmax_context_upsample_cpu);
+  m.impl("softmax_context_upsample_backward", &ghoststereo::softmax_context_upsample_backward_cpu);
   m.impl("depthwise_conv3d_weight_grad", &ghoststereo::depthwise_conv3d_weight_grad_cpu);
   m.impl("narrow_conv3d", &ghoststereo::narrow_conv3d_cpu);
   m.impl("depthwise_conv", &ghoststereo::depthwise_conv_cpu);

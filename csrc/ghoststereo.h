@@ -44,6 +44,9 @@ at::Tensor topk_regression_backward_cpu(const at::Tensor& grad, const at::Tensor
                                         const at::Tensor& indices);
 
 at::Tensor context_upsample_cpu(const at::Tensor& disp, const at::Tensor& weights);
+at::Tensor softmax_context_upsample_cpu(const at::Tensor& disp, const at::Tensor& logits);
+std::tuple<at::Tensor, at::Tensor> softmax_context_upsample_backward_cpu(const at::Tensor& grad, const at::Tensor& disp,
+                                                                         const at::Tensor& logits);
 std::tuple<at::Tensor, at::Tensor> context_upsample_backward_cpu(const at::Tensor& grad, const at::Tensor& disp,
                                                                  const at::Tensor& weights);
 

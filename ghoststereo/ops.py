@@ -6,7 +6,8 @@ C++ kernels of ``ghoststereo._C`` (forward and backward registered as ops of the
 fake kernels for ``torch.compile`` and autograd formulas registered here). On any other
 device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
-training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, and
+training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, as does
+``softmax_context_upsample`` (``context_upsample`` of the weights' logits, what the network calls), and
 three of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
 ``depthwise_conv`` (a depthwise conv2d / conv3d with its activation) and ``conv_transpose_x2``
 (the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1).
@@ -25,6 +26,7 @@ __all__ = [
     "gwc_volume",
     "topk_regression",
     "context_upsample",
+    "softmax_context_upsample",
     "depthwise_conv3d_weight_grad",
     "batch_norm_train",
     "narrow_conv3d",
@@ -102,6 +104,17 @@ def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     if not _on_fused_path(disp):
         return reference.context_upsample(disp, weights)
     return torch.ops.ghoststereo.context_upsample(disp, weights)
+
+
+def softmax_context_upsample(disp: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """``context_upsample(disp, softmax(logits, dim=1))``, (B,1,h,w), (B,9,sh,sw) -> (B,1,sh,sw); see
+    reference.softmax_context_upsample. The softmax is taken per pixel in cache, so the forward never
+    writes the weights (logits of any layout); the backward (C++ as well) is context_upsample's
+    through the softmax's Jacobian. The same bits with or without a gradient."""
+    reference.check_softmax_context_upsample_args(disp, logits)
+    if not _on_fused_path(disp):
+        return reference.softmax_context_upsample(disp, logits)
+    return torch.ops.ghoststereo.softmax_context_upsample(disp, logits)
 
 
 def depthwise_conv3d_weight_grad(grad: torch.Tensor, input: torch.Tensor, kernel_size, padding) -> torch.Tensor:
@@ -264,6 +277,17 @@ if _FUSED:
         b, _, big_h, big_w = weights.shape
         return disp.new_empty((b, 1, big_h, big_w))
 
+    @torch.library.register_fake("ghoststereo::softmax_context_upsample")
+    def _softmax_context_upsample_fake(disp, logits):
+        _same_device("disp", disp, logits=logits)
+        b, _, big_h, big_w = logits.shape
+        return disp.new_empty((b, 1, big_h, big_w))
+
+    @torch.library.register_fake("ghoststereo::softmax_context_upsample_backward")
+    def _softmax_context_upsample_backward_fake(grad, disp, logits):
+        _same_device("disp", disp, logits=logits, grad=grad)
+        return disp.new_empty(disp.shape), logits.new_empty(logits.shape)
+
     @torch.library.register_fake("ghoststereo::context_upsample_backward")
     def _context_upsample_backward_fake(grad, disp, weights):
         _same_device("disp", disp, weights=weights, grad=grad)
@@ -356,6 +380,21 @@ if _FUSED:
 
     torch.library.register_autograd(
         "ghoststereo::context_upsample", _context_upsample_backward, setup_context=_context_upsample_setup
+    )
+
+    def _softmax_context_upsample_backward(ctx, grad):
+        disp, logits = ctx.saved_tensors
+        if torch.is_grad_enabled():
+            return tuple(
+                _reference_vjp(reference.softmax_context_upsample, (disp, logits), ctx.needs_input_grad[:2], grad)
+            )
+        grad_disp, grad_logits = torch.ops.ghoststereo.softmax_context_upsample_backward(grad, disp, logits)
+        return (grad_disp if ctx.needs_input_grad[0] else None, grad_logits if ctx.needs_input_grad[1] else None)
+
+    torch.library.register_autograd(
+        "ghoststereo::softmax_context_upsample",
+        _softmax_context_upsample_backward,
+        setup_context=_context_upsample_setup,
     )
 
     def _batch_norm_train_setup(ctx, inputs, output):

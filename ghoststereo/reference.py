@@ -83,28 +83,32 @@ def check_topk_regression_args(cost, k) -> None:
         raise ValueError(f"k: expected an integer in [1, D={depth}], got {k!r}")
 
 
-def check_context_upsample_args(disp, weights) -> int:
-    """Validate and return the integer upsampling factor s."""
+def check_context_upsample_args(disp, weights, name: str = "weights") -> int:
+    """Validate and return the integer upsampling factor s; ``name`` is the second argument's in messages."""
     check_float("disp", disp)
-    check_float("weights", weights)
+    check_float(name, weights)
     check_dims("disp", disp, 4, "(B, 1, h, w)")
-    check_dims("weights", weights, 4, "(B, 9, s*h, s*w)")
+    check_dims(name, weights, 4, "(B, 9, s*h, s*w)")
     if disp.shape[1] != 1:
         fail(f"disp: expected 1 channel (B, 1, h, w), got shape {shape_str(disp.shape)}")
     if weights.shape[1] != 9:
-        fail(f"weights: expected 9 channels (B, 9, s*h, s*w), got shape {shape_str(weights.shape)}")
+        fail(f"{name}: expected 9 channels (B, 9, s*h, s*w), got shape {shape_str(weights.shape)}")
     if weights.shape[0] != disp.shape[0]:
-        raise ValueError(f"weights: expected batch size {disp.shape[0]} like disp, got {weights.shape[0]}")
-    check_same_dtype("weights", weights, "disp", disp)
-    check_same_device("weights", weights, "disp", disp)
+        raise ValueError(f"{name}: expected batch size {disp.shape[0]} like disp, got {weights.shape[0]}")
+    check_same_dtype(name, weights, "disp", disp)
+    check_same_device(name, weights, "disp", disp)
     h, w = disp.shape[2], disp.shape[3]
     big_h, big_w = weights.shape[2], weights.shape[3]
     if h < 1 or w < 1 or big_h % h != 0 or big_w % w != 0 or big_h // h != big_w // w or big_h // h < 1:
         raise ValueError(
-            "weights: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size "
+            f"{name}: expected spatial size (s*h, s*w) for one integer s >= 1 with disp of size "
             f"(h, w) = ({h}, {w}), got ({big_h}, {big_w})"
         )
     return big_h // h
+
+
+def check_softmax_context_upsample_args(disp, logits) -> int:
+    return check_context_upsample_args(disp, logits, "logits")
 
 
 def _normalize_groups(x: torch.Tensor, num_groups: int) -> torch.Tensor:
@@ -182,6 +186,12 @@ def context_upsample(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
     # repeat_interleave is the exact Y -> Y // s mapping; interpolate's float scale is not.
     taps = taps.repeat_interleave(s, dim=2).repeat_interleave(s, dim=3)
     return (taps * weights).sum(dim=1, keepdim=True)
+
+
+def softmax_context_upsample(disp: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    """context_upsample(disp, softmax(logits, dim=1)): the upsampling weights from their logits."""
+    check_softmax_context_upsample_args(disp, logits)
+    return context_upsample(disp, torch.softmax(logits, dim=1))
 
 
 def check_depthwise_conv3d_weight_grad_args(grad, input, kernel_size, padding) -> None:

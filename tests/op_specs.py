@@ -78,6 +78,7 @@ GWC = OpSpec(
         Sample("one_channel_per_group", _gwc((2, 6, 3, 5), 3, 6, True)),
         Sample("one_group_one_row", _gwc((1, 5, 1, 9), 4, 1, False)),
         Sample("channels_last", _gwc((1, 6, 2, 5), 7, 2, True, "channels_last")),
+        Sample("channels_last_group_vectors", _gwc((2, 16, 2, 37), 9, 8, True, "channels_last")),
         Sample("strided", _gwc((1, 4, 2, 6), 3, 2, True, "strided")),
     ),
     large=(
@@ -222,6 +223,57 @@ UPSAMPLE = OpSpec(
             "device_mismatch",
             lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")),
             r"weights: expected the device of disp \(cpu\), got meta",
+        ),
+    ),
+)
+
+
+def _softmax_upsample(b, h, w, s, lay="contiguous", scale=3.0, masked=False):
+    def make(dtype, gen):
+        logits = _randn(gen, dtype, b, 9, s * h, s * w) * scale
+        if masked:  # some taps ruled out entirely, and logits far below the max (exp underflows)
+            logits[:, ::4] = float("-inf")
+            logits[:, 1] -= 200.0
+        return _randn(gen, dtype, b, 1, h, w), layout(logits, lay)
+
+    return make
+
+
+SOFTMAX_UPSAMPLE = OpSpec(
+    name="softmax_context_upsample",
+    samples=(
+        Sample("factor_1", _softmax_upsample(2, 3, 2, 1)),
+        Sample("factor_4", _softmax_upsample(1, 3, 2, 4)),
+        Sample("one_pixel", _softmax_upsample(1, 1, 1, 3)),
+        # the network's case: the head's NHWC conv output; and a row long enough for full vectors
+        Sample("channels_last_logits", _softmax_upsample(2, 2, 9, 4, "channels_last")),
+        Sample("strided_logits", _softmax_upsample(1, 2, 3, 2, "strided")),
+        Sample("unaligned_logits", _softmax_upsample(1, 2, 5, 2, "channels_last_offset")),
+        Sample("peaked_and_masked", _softmax_upsample(1, 3, 7, 2, scale=30.0, masked=True)),
+    ),
+    large=(Sample("large", _softmax_upsample(2, 19, 37, 4, "channels_last")),),
+    differentiable=(0, 1),
+    backward_args=_upsample_backward,  # (grad, disp, logits)
+    bad=(
+        BadInput("logits_not_9_channels", lambda: (_x(1, 1, 3, 4), _x(1, 8, 6, 8)), "logits: expected 9 channels"),
+        BadInput("not_an_integer_factor", lambda: (_x(1, 1, 3, 4), _x(1, 9, 7, 8)), "logits: expected spatial size"),
+        BadInput("disp_channels", lambda: (_x(1, 2, 3, 4), _x(1, 9, 6, 8)), "disp: expected 1 channel"),
+        BadInput("logits_rank", lambda: (_x(1, 1, 3, 4), _x(9, 6, 8)), "logits: expected a 4-D tensor"),
+        BadInput(
+            "dtype_mismatch",
+            lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).double()),
+            r"logits: expected the dtype of disp \(Float\), got Double",
+        ),
+        BadInput(
+            "integer_dtype",
+            lambda: (_x(1, 1, 3, 4), _x(1, 9, 6, 8).long()),
+            "logits: expected a floating-point tensor",
+        ),
+        BadInput("batch_mismatch", lambda: (_x(2, 1, 3, 4), _x(1, 9, 6, 8)), "logits: expected batch size 2"),
+        BadInput(
+            "device_mismatch",
+            lambda: (_x(1, 1, 2, 2), _x(1, 9, 4, 4).to("meta")),
+            r"logits: expected the device of disp \(cpu\), got meta",
         ),
     ),
 )
@@ -571,4 +623,4 @@ CONV_TRANSPOSE_X2 = OpSpec(
     ),
 )
 
-SPECS = (GWC, TOPK, UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW, DEPTHWISE_FORWARD, CONV_TRANSPOSE_X2)
+SPECS = (GWC, TOPK, UPSAMPLE, SOFTMAX_UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW, DEPTHWISE_FORWARD, CONV_TRANSPOSE_X2)

@@ -12,6 +12,7 @@ from ghoststereo.models.blocks3d import Ghost3DBottleneck
 from ghoststereo.models.ghostnet import GhostBottleneck
 from ghoststereo.models.inference import (
     InferenceGhostBottleneck,
+    SoftmaxUpsampleHead,
     compile_for_inference,
     fold_batchnorm,
     optimize_for_inference,
@@ -346,3 +347,28 @@ def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
     torch.testing.assert_close(raw, y.detach(), rtol=1e-12, atol=1e-12)
     with pytest.raises(RuntimeError, match="inference kernel without a backward"):
         raw.sum().backward()
+
+
+# ---- the upsampling weights' softmax inside the upsampling -------------------------------------
+
+
+def test_softmax_upsample_head(monkeypatch):
+    """softmax_upsample=True (the default) swaps the head for SoftmaxUpsampleHead (the same children and
+    state-dict keys), whose upsampling is one ops.softmax_context_upsample call; the disparity and the
+    confidence agree with the copy without it, which softmaxes with torch as the model does."""
+    torch.manual_seed(0)
+    model = _randomize_bn(GhostStereo(GhostStereoConfig(max_disp=96))).eval()
+    fast, plain = optimize_for_inference(model), optimize_for_inference(model, softmax_upsample=False)
+    assert type(fast.head) is SoftmaxUpsampleHead and type(plain.head) is type(model.head)
+    assert fast.state_dict().keys() == plain.state_dict().keys()
+    calls = []
+    real = ops.softmax_context_upsample
+    monkeypatch.setattr(ops, "softmax_context_upsample", lambda *a: calls.append(a[1].shape) or real(*a))
+    g = torch.Generator().manual_seed(3)
+    left, right = torch.randn(1, 3, 64, 192, generator=g), torch.randn(1, 3, 64, 192, generator=g)
+    with torch.inference_mode():
+        got, got_conf = fast(left, right, return_confidence=True)
+        want, want_conf = plain(left, right, return_confidence=True)
+    assert calls == [(1, 9, 64, 192)]
+    assert (got - want).abs().max() < 1e-3
+    assert (got_conf - want_conf).abs().max() < 1e-5

@@ -54,7 +54,8 @@ def _run_with_cost(model, left, right, seen=None):
     seen = {} if seen is None else seen
     handles = [
         model.cva.register_forward_hook(lambda mod, inp, out: seen.update(cost=out.squeeze(1))),
-        model.head.register_forward_hook(lambda mod, inp, out: seen.update(weights=out)),
+        # the head returns the logits; the weights are their softmax over the 9
+        model.head.register_forward_hook(lambda mod, inp, out: seen.update(weights=torch.softmax(out, 1))),
     ]
     try:
         with torch.no_grad():

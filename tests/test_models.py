@@ -232,7 +232,7 @@ def test_shapes_at_every_stage(full_model):
         assert tuple(d3.shape) == (b, 48, d // 8, h4 // 8, w4 // 8)
         cost = cva(vol, [x[:1] for x in dec])
         assert tuple(cost.shape) == (b, 1, d, h4, w4)
-        w9 = m.head(fused[:1], s2[:1])
+        w9 = torch.softmax(m.head(fused[:1], s2[:1]), 1)  # the head gives the upsampling weights' logits
         assert tuple(w9.shape) == (b, 9, H, W)
         torch.testing.assert_close(w9.sum(1), torch.ones(b, H, W))
         out = m(left, right)
@@ -292,7 +292,7 @@ def test_eval_confidence_is_the_regressed_bins_softmax_mass_upsampled():
         feats = {}
         hooks = [
             fused.cva.register_forward_hook(lambda m, i, o: feats.setdefault("cost", o.squeeze(1))),
-            fused.head.register_forward_hook(lambda m, i, o: feats.setdefault("weights", o)),
+            fused.head.register_forward_hook(lambda m, i, o: feats.setdefault("weights", torch.softmax(o, 1))),
         ]
         fused(left, right)
         for h in hooks:

@@ -42,6 +42,10 @@ GWC_CASES = [
     (1, 48, 2, 7, 4, 5),  # C/G = 12
     (1, 32, 2, 6, 2, 9),  # C/G = 16, W < D
     (2, 48, 3, 77, 8, 24),
+    # channels-last with G a multiple of 8: the pixel-major loop, two vectors of groups per pixel,
+    # a row longer than its pixel block (32) with a tail, and d >= W
+    (2, 32, 2, 41, 16, 7),
+    (1, 16, 2, 5, 8, 9),
 ]
 
 
@@ -102,6 +106,11 @@ def test_gwc_volume_layout_rule():
     assert got.is_contiguous(memory_format=torch.channels_last_3d)
     assert torch.equal(got, ops.gwc_volume(x, x, 5, 4, True))
     assert ops.gwc_volume(x, cl, 5, 4, True).is_contiguous()
+    # the same with 8 groups (the pixel-major loop), right read through its plain strides
+    x8 = torch.randn(1, 16, 3, 35)
+    got = ops.gwc_volume(x8.contiguous(memory_format=torch.channels_last), x8.flip(0), 6, 8, True)
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.equal(got, ops.gwc_volume(x8, x8.flip(0), 6, 8, True))
 
 
 def test_gwc_volume_layout_rule_holds_on_the_reference_fallback():
@@ -238,6 +247,69 @@ def test_context_upsample_matches_reference(dtype, case, layout):
     reference.context_upsample(d_ref, w_ref).backward(grad)
     torch.testing.assert_close(d_ops.grad, d_ref.grad, **TOL[dtype])
     torch.testing.assert_close(w_ops.grad, w_ref.grad, **TOL[dtype])
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("case", UP_CASES)
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last", "strided"])
+def test_softmax_context_upsample_matches_softmax_then_upsample(dtype, case, layout):
+    b, h, w, s = case
+    gen = torch.Generator().manual_seed(_seed(case, layout, "softmax"))
+    disp = torch.randn(b, 1, h, w, generator=gen, dtype=dtype)
+    logits = 4 * torch.randn(b, 9, s * h, s * w, generator=gen, dtype=dtype)
+    with torch.no_grad():
+        got = ops.softmax_context_upsample(disp, _layout(logits, layout))
+        assert got.shape == (b, 1, s * h, s * w) and got.dtype == dtype and got.is_contiguous()
+        torch.testing.assert_close(got, reference.softmax_context_upsample(disp, logits), **TOL[dtype])
+        # the logits' layout changes where they are read from, not one bit of the result
+        assert torch.equal(got, ops.softmax_context_upsample(disp, logits))
+
+
+def test_softmax_context_upsample_extreme_logits():
+    """Logits far apart (exp underflows), -inf (a tap ruled out) and NaN (propagates, never hidden)."""
+    gen = torch.Generator().manual_seed(5)
+    disp = 50 * torch.rand(1, 1, 3, 4, generator=gen)
+    logits = torch.randn(1, 9, 6, 8, generator=gen)
+    logits[:, 0] += 300.0
+    logits[:, 3] = float("-inf")
+    logits[:, 5] -= 1e4
+    with torch.no_grad():
+        got = ops.softmax_context_upsample(disp, logits)
+        torch.testing.assert_close(got, reference.softmax_context_upsample(disp, logits), rtol=1e-6, atol=1e-5)
+        logits[0, 2, 1, 1] = float("nan")
+        got = ops.softmax_context_upsample(disp, logits)
+    assert torch.isnan(got[0, 0, 1, 1]) and torch.isfinite(got).sum() == got.numel() - 1
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_softmax_context_upsample_low_precision(dtype):
+    gen = torch.Generator().manual_seed(6)
+    disp = torch.randn(1, 1, 4, 5, generator=gen).to(dtype)
+    logits = torch.randn(1, 9, 8, 10, generator=gen).to(dtype)
+    with torch.no_grad():
+        got = ops.softmax_context_upsample(disp, logits)
+    assert got.dtype == dtype
+    want = reference.softmax_context_upsample(disp.float(), logits.float())
+    torch.testing.assert_close(got.float(), want, rtol=2**-7, atol=1e-3)
+
+
+def test_softmax_context_upsample_same_bits_with_and_without_a_gradient():
+    """The forward is the same kernel whether autograd records it or not (the network's training and
+    inference disparities agree to the bit); the gradients match softmax + context_upsample."""
+    gen = torch.Generator().manual_seed(7)
+    disp = torch.randn(2, 1, 3, 5, generator=gen)
+    logits = 3 * torch.randn(2, 9, 12, 20, generator=gen)
+    with torch.no_grad():
+        plain = ops.softmax_context_upsample(disp, logits)
+    d, lg = disp.clone().requires_grad_(), logits.clone().requires_grad_()
+    got = ops.softmax_context_upsample(d, lg)
+    assert got.grad_fn is not None and torch.equal(got.detach(), plain)
+    cot = torch.randn(got.shape, generator=gen)
+    got.backward(cot)
+    d_ref, l_ref = disp.clone().requires_grad_(), logits.clone().requires_grad_()
+    reference.softmax_context_upsample(d_ref, l_ref).backward(cot)
+    torch.testing.assert_close(d.grad, d_ref.grad, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(lg.grad, l_ref.grad, rtol=1e-5, atol=1e-6)
 
 
 # ------------------------------------------------------------------- double backward

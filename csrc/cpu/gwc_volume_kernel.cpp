@@ -9,6 +9,7 @@
 // any thread count.
 #include "../ghoststereo.h"
 #include "checks.h"
+#include "vector_act.h"
 
 #include <algorithm>
 #include <cmath>
@@ -18,6 +19,11 @@ namespace ghoststereo {
 namespace {
 
 // ---- hot loops (opmath types only, cloned per ISA) ------------------------------------
+
+// The forward's loops never fuse a multiply and an add: the plain and the channels-last volume
+// (two loop nests) then hold the same bits on every CPU and in every clone, FMA or not.
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
 
 // out[x] = inv * sum_c l[c][x + d] * r[c][x] for x < w - d, c ascending. The common group
 // sizes get a fixed-size channel loop, so that each x vector keeps its sum in a register and
@@ -89,6 +95,82 @@ GS_CLONES void normalize_cols(float* v, int64_t cpg, int64_t w, float* nrm) {
 GS_CLONES void normalize_cols(double* v, int64_t cpg, int64_t w, double* nrm) {
   normalize_cols_impl(v, cpg, w, nrm);
 }
+
+// The channels-last forward's layout of one image row: p[x][c][g] = v[g * cpg + c] at pixel x,
+// so that the G groups of one pixel and channel are one vector (kGroupLanes lanes at a time).
+constexpr int64_t kGroupLanes = 8;
+
+// Each pixel's G groups of p[x] divided by (their norm + eps), as normalize_cols does to columns.
+template <typename T>
+inline void normalize_pixels_impl(T* __restrict p, int64_t cpg, int64_t G, int64_t w) {
+  using V = typename Vec<T, kGroupLanes>::type;
+  const V eps = V{} + static_cast<T>(kNormEps);
+  for (int64_t x = 0; x < w; ++x) {
+    T* px = p + x * cpg * G;
+    for (int64_t g = 0; g < G; g += kGroupLanes) {
+      V v, n;
+      vload(v, px + g);
+      n = v * v;
+      for (int64_t c = 1; c < cpg; ++c) {
+        vload(v, px + c * G + g);
+        n = n + v * v;
+      }
+      for (int i = 0; i < kGroupLanes; ++i) n[i] = std::sqrt(n[i]);
+      const V den = n + eps;
+      for (int64_t c = 0; c < cpg; ++c) {
+        vload(v, px + c * G + g);
+        vstore(px + c * G + g, v / den);
+      }
+    }
+  }
+}
+GS_CLONES __attribute__((flatten)) void normalize_pixels(float* p, int64_t cpg, int64_t G, int64_t w) {
+  normalize_pixels_impl(p, cpg, G, w);
+}
+GS_CLONES __attribute__((flatten)) void normalize_pixels(double* p, int64_t cpg, int64_t G, int64_t w) {
+  normalize_pixels_impl(p, cpg, G, w);
+}
+
+// out[i][g] = inv * sum_c l[x][c][g] * r[x - d][c][g] for the n pixels x = x0 + i (0 where x < d),
+// c ascending: corr_row's arithmetic, G groups per vector instead of W pixels.
+template <typename T>
+inline void corr_pixels_impl(const T* __restrict l, const T* __restrict r, int64_t cpg, int64_t G, int64_t x0,
+                             int64_t n, int64_t d, T inv, T* __restrict out) {
+  using V = typename Vec<T, kGroupLanes>::type;
+  const int64_t C = cpg * G;
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t x = x0 + i;
+    T* o = out + i * G;
+    if (x < d) {
+      for (int64_t g = 0; g < G; ++g) o[g] = T(0);
+      continue;
+    }
+    const T* lx = l + x * C;
+    const T* rx = r + (x - d) * C;
+    for (int64_t g = 0; g < G; g += kGroupLanes) {
+      V a, b;
+      vload(a, lx + g);
+      vload(b, rx + g);
+      V s = a * b;
+      for (int64_t c = 1; c < cpg; ++c) {
+        vload(a, lx + c * G + g);
+        vload(b, rx + c * G + g);
+        s = s + a * b;
+      }
+      vstore(o + g, s * inv);
+    }
+  }
+}
+GS_CLONES __attribute__((flatten)) void corr_pixels(const float* l, const float* r, int64_t cpg, int64_t G, int64_t x0,
+                                                    int64_t n, int64_t d, float inv, float* out) {
+  corr_pixels_impl(l, r, cpg, G, x0, n, d, inv, out);
+}
+GS_CLONES __attribute__((flatten)) void corr_pixels(const double* l, const double* r, int64_t cpg, int64_t G,
+                                                    int64_t x0, int64_t n, int64_t d, double inv, double* out) {
+  corr_pixels_impl(l, r, cpg, G, x0, n, d, inv, out);
+}
+
+#pragma GCC pop_options
 
 // dl[c][x] = sum_d g[d][x] r[c][x - d],  dr[c][x] = sum_d g[d][x + d] l[c][x + d]; d ascending.
 template <typename T>
@@ -170,6 +252,29 @@ inline void load_rows(const scalar_t* base, const int64_t* st, int64_t b, int64_
   }
 }
 
+// dst[x][c][g] = src[b, g * cpg + c, y, x] as opmath: one image row in corr_pixels' layout.
+template <typename scalar_t, typename T>
+inline void load_pixels(const scalar_t* base, const int64_t* st, int64_t b, int64_t y, int64_t w, int64_t cpg,
+                        int64_t G, T* dst) {
+  const scalar_t* row = base + b * st[0] + y * st[2];
+  for (int64_t x = 0; x < w; ++x) {
+    const scalar_t* px = row + x * st[3];
+    T* out = dst + x * cpg * G;
+    for (int64_t g = 0; g < G; ++g)
+      for (int64_t c = 0; c < cpg; ++c) out[c * G + g] = static_cast<T>(px[(g * cpg + c) * st[1]]);
+  }
+}
+
+// out[i] = src[i] for n values, streamed when no conversion is needed.
+template <typename scalar_t, typename T>
+inline void store_out(scalar_t* o, const T* src, int64_t n) {
+  if constexpr (std::is_same_v<scalar_t, T>) {
+    stream_store(o, src, n);
+  } else {
+    for (int64_t i = 0; i < n; ++i) o[i] = static_cast<scalar_t>(src[i]);
+  }
+}
+
 struct GwcShape {
   int64_t B, C, H, W, G, D, cpg;
 };
@@ -240,22 +345,23 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
           for (int64_t x = 0; x < nz; ++x) row[x] = T(0);
           if (d < W) corr_row(lb + r * cw, rb + r * cw, cpg, W, d, inv, acc, row + d);
         }
-        scalar_t* o = obase + d * HW;
-        if constexpr (std::is_same_v<scalar_t, T>) {
-          stream_store(o, rows, ny * W);
-        } else {
-          for (int64_t i = 0; i < ny * W; ++i) o[i] = static_cast<scalar_t>(rows[i]);
-        }
+        store_out(obase + d * HW, rows, ny * W);
       }
     }
     stream_fence();
   });
 }
 
+// Pixels of one row that a channels-last forward item correlates at every disparity before it
+// moves on: their left values and the right ones they meet (kPixelBlock + D pixels) stay in L1.
+constexpr int64_t kPixelBlock = 32;
+
 // Channels-last volume: memory (B, D, H, W, G), what oneDNN's 3D convs read. Work item = one
 // (batch, image row) with all G groups, so that each (d, row) block of W * G outputs is
-// contiguous: the G rows of one plane are computed by the same corr_row as above (the same
-// bits as the (B, G, D, H, W) layout), interleaved to (x, g) in L1 and streamed out.
+// contiguous. When G is a multiple of the vector's lanes the row is gathered pixel-major
+// (load_pixels) and corr_pixels writes the (x, g) blocks directly; otherwise the G rows of one
+// plane come from corr_row and are interleaved in L1. Both give the bits of the (B, G, D, H, W)
+// layout.
 template <typename scalar_t>
 void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
                          bool normalize) {
@@ -267,6 +373,34 @@ void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Te
   const scalar_t* rp = right.const_data_ptr<scalar_t>();
   scalar_t* op = out.data_ptr<scalar_t>();
   const T inv = T(1) / static_cast<T>(cpg);
+  if (G % kGroupLanes == 0) {
+    at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
+      std::vector<T> buf(2 * C * W + kPixelBlock * G);
+      T* lb = buf.data();
+      T* rb = lb + C * W;
+      T* block = rb + C * W;
+      for (int64_t item = begin; item < end; ++item) {
+        const int64_t y = item % H;
+        const int64_t b = item / H;
+        load_pixels(lp, ls, b, y, W, cpg, G, lb);
+        load_pixels(rp, rs, b, y, W, cpg, G, rb);
+        if (normalize) {
+          normalize_pixels(lb, cpg, G, W);
+          normalize_pixels(rb, cpg, G, W);
+        }
+        scalar_t* obase = op + (b * D * H + y) * W * G;
+        for (int64_t x0 = 0; x0 < W; x0 += kPixelBlock) {
+          const int64_t n = std::min(kPixelBlock, W - x0);
+          for (int64_t d = 0; d < D; ++d) {
+            corr_pixels(lb, rb, cpg, G, x0, n, d, inv, block);
+            store_out(obase + d * H * W * G + x0 * G, block, n * G);
+          }
+        }
+      }
+      stream_fence();
+    });
+    return;
+  }
   at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
     const int64_t cw = C * W;
     std::vector<T> buf(2 * cw + 2 * W + 2 * G * W);
@@ -297,12 +431,7 @@ void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Te
         }
         for (int64_t x = 0; x < W; ++x)
           for (int64_t g = 0; g < G; ++g) block[x * G + g] = planes[g * W + x];
-        scalar_t* o = obase + d * H * W * G;
-        if constexpr (std::is_same_v<scalar_t, T>) {
-          stream_store(o, block, W * G);
-        } else {
-          for (int64_t i = 0; i < W * G; ++i) o[i] = static_cast<scalar_t>(block[i]);
-        }
+        store_out(obase + d * H * W * G, block, W * G);
       }
     }
     stream_fence();

@@ -9,7 +9,7 @@ Data flow (B = batch, D = max_disp / 4 bins, h x w = H/4 x W/4):
     fused = cat(f4, stem4)             @1/4
     V = gwc_volume(desc(fusedL), desc(fusedR), D, G, normalize=True)   (B,G,D,h,w)
     Ghost-CVE (or a plain 3x3x3 volume stem) -> Ghost-CVA (or a plain hourglass) -> cost (B,D,h,w)
-    disp4 = topk_regression(cost, k); disp = 4 * context_upsample(disp4, head(fusedL, stem2L))
+    disp4 = topk_regression(cost, k); disp = 4 * context_upsample(disp4, softmax(head(fusedL, stem2L)))
 """
 
 from __future__ import annotations
@@ -316,7 +316,8 @@ class PlainHourglass(nn.Module):
 
 
 class UpsampleHead(nn.Module):
-    """Per-pixel 3x3 upsampling weights at full resolution: softmax over 9 of spx(spx2(spx4(fusedL), stem2L))."""
+    """Per-pixel 3x3 upsampling logits at full resolution, spx(spx2(spx4(fusedL), stem2L)); the weights
+    are their softmax over the 9, which :meth:`upsample` applies."""
 
     def __init__(self, fused_chs: int = 96, stem2_chs: int = 32, chs: int = 32):
         super().__init__()
@@ -326,7 +327,12 @@ class UpsampleHead(nn.Module):
 
     def forward(self, fused_left: torch.Tensor, stem2_left: torch.Tensor) -> torch.Tensor:
         x = self.spx2(self.spx4(fused_left), stem2_left)
-        return torch.softmax(self.spx(x), dim=1)
+        return self.spx(x)
+
+    def upsample(self, disp4: torch.Tensor, logits: torch.Tensor, f=ops) -> torch.Tensor:
+        """``context_upsample(disp4, softmax(logits))`` with the op module ``f`` (ops or reference): the
+        softmax in the logits' dtype, as trained (an inference copy may fuse the two)."""
+        return f.context_upsample(disp4, _at_least_float32(torch.softmax(logits, dim=1)))
 
 
 def _same_device(requested: torch.device, actual: torch.device) -> bool:
@@ -509,8 +515,8 @@ class GhostStereo(nn.Module):
         volume = self.cve(volume, fused_left)
         cost = self.cva(volume, left_feats).squeeze(1).contiguous()
         disp4 = f.topk_regression(_at_least_float32(cost), self.config.k)
-        weights = _at_least_float32(self.head(fused_left, stem2[:b]))
-        full = f.context_upsample(disp4, weights).squeeze(1) * 4
+        logits = self.head(fused_left, stem2[:b])
+        full = self.head.upsample(disp4, logits, f).squeeze(1) * 4
         if self.training:
             if return_cost:
                 return full, disp4.squeeze(1) * 4, cost
@@ -518,6 +524,7 @@ class GhostStereo(nn.Module):
         if return_confidence:
             # the regression's own bins: its top k of the cost, which softmax over all bins weighs
             top = torch.softmax(_at_least_float32(cost), 1).topk(self.config.k, dim=1).values.sum(1, keepdim=True)
+            weights = _at_least_float32(torch.softmax(logits, dim=1))
             confidence = f.context_upsample(top, weights).squeeze(1).clamp(0, 1)
             return full, confidence
         return full

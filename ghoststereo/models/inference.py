@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from ghoststereo import ops
 from ghoststereo.models.blocks2d import BasicConv, ConvBnReLU, DeconvBnAct
 from ghoststereo.models.blocks3d import SE3D, BasicConv3d, Conv3d, DeconvBnAct3d, Ghost3DBottleneck
+from ghoststereo.models.ghost_stereo import UpsampleHead, _at_least_float32
 from ghoststereo.models.ghostnet import GhostBottleneck, GhostNetEncoder, SqueezeExcite
 
 __all__ = [
@@ -45,6 +46,7 @@ __all__ = [
     "OneDNNConv2d",
     "PhaseConvTranspose",
     "ConvTransposeX2",
+    "SoftmaxUpsampleHead",
     "ConvAct",
     "NarrowConv3d",
     "NARROW_CHANNELS",
@@ -339,6 +341,30 @@ def _replace_bottlenecks(model: nn.Module, shortcut_in_place: bool = False, fold
         for name, child in list(parent._modules.items()):
             if type(child) in (GhostBottleneck, Ghost3DBottleneck):
                 parent._modules[name] = InferenceGhostBottleneck(child, shortcut_in_place, fold_se)
+                n += 1
+    return n
+
+
+class SoftmaxUpsampleHead(UpsampleHead):
+    """An :class:`UpsampleHead` whose :meth:`upsample` is ``softmax_context_upsample``: the softmax over
+    the 9 logits is taken per pixel inside the upsampling, so the full-resolution weights are never
+    written (nor the copy that ``torch.softmax`` makes of the NHWC deconv output). The softmax runs in
+    float32 and its exponential is the C++ kernel's: float rounding differs from ``torch.softmax``."""
+
+    def __init__(self, head: UpsampleHead):
+        nn.Module.__init__(self)  # the same children (and state-dict keys) as the head it replaces
+        self.spx4, self.spx2, self.spx = head.spx4, head.spx2, head.spx
+
+    def upsample(self, disp4: torch.Tensor, logits: torch.Tensor, f=ops) -> torch.Tensor:
+        return f.softmax_context_upsample(disp4, _at_least_float32(logits))
+
+
+def _replace_heads(model: nn.Module) -> int:
+    n = 0
+    for parent in list(model.modules()):
+        for name, child in list(parent._modules.items()):
+            if type(child) is UpsampleHead:
+                parent._modules[name] = SoftmaxUpsampleHead(child)
                 n += 1
     return n
 
@@ -810,6 +836,7 @@ def optimize_for_inference(
     narrow_conv3d: bool = True,
     depthwise_conv: bool = True,
     conv_transpose_x2: bool = True,
+    softmax_upsample: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -840,8 +867,12 @@ def optimize_for_inference(
     conv_transpose_x2: run the single-output-channel 2x transposed convs (Ghost-CVA's last
         upsampling) with :func:`ops.conv_transpose_x2` instead of ``phase_deconv``'s phase conv;
         float rounding differs.
+    softmax_upsample: take the upsampling weights' softmax inside the upsampling
+        (:class:`SoftmaxUpsampleHead`, :func:`ops.softmax_context_upsample`); float rounding differs.
     """
     folded = fold_batchnorm(model)
+    if softmax_upsample:
+        _replace_heads(folded)
     if rewrite_blocks:
         _replace_bottlenecks(folded, shortcut_in_place, fold_se)
     for m in folded.modules():
