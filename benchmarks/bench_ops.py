@@ -230,6 +230,32 @@ def test_context_upsample(benchmark, impl, mode, size):
     )
 
 
+@pytest.mark.parametrize("impl", list(IMPLS) + ["composed"])
+@pytest.mark.parametrize("size", list(SIZES))
+@pytest.mark.parametrize("mode", ["fwd", "fwdbwd"])
+def test_softmax_context_upsample(benchmark, impl, mode, size):
+    """The head's upsampling from its NHWC logits (what the network's deconv writes); ``composed`` is
+    torch.softmax then the fused context_upsample, what the model runs without the fused op."""
+    h, w = SIZES[size]
+    g = torch.Generator().manual_seed(2)
+    disp = torch.rand(1, 1, h, w, generator=g) * D
+    logits = (3 * torch.randn(1, 9, S * h, S * w, generator=g)).contiguous(memory_format=torch.channels_last)
+    if impl == "composed":
+        fn_op = lambda d, lg: ops.context_upsample(d, torch.softmax(lg, dim=1))  # noqa: E731
+    else:
+        fn_op = IMPLS[impl].softmax_context_upsample
+    benchmark.group = f"softmax_context_upsample {mode} {size}"
+    op = "softmax_context_upsample (x4, NHWC logits)"
+    if mode == "fwd":
+        with torch.no_grad():
+            _run(benchmark, lambda: fn_op(disp, logits), impl, mode, op=op, size=size)
+        return
+    disp.requires_grad_()
+    logits.requires_grad_()
+    grad = torch.randn(1, 1, S * h, S * w, generator=g)
+    _run(benchmark, lambda: _grad_step(fn_op(disp, logits), grad, (disp, logits)), impl, mode, op=op, size=size)
+
+
 @pytest.mark.parametrize("impl", list(IMPLS))
 @pytest.mark.parametrize("size", list(DW_SHAPES))
 def test_depthwise_conv3d_weight_grad(benchmark, impl, size):
