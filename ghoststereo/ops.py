@@ -7,8 +7,8 @@ fake kernels for ``torch.compile`` and autograd formulas registered here). On an
 device (CUDA, meta), or when the compiled extension cannot be loaded, they run the
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
 training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, as does
-``softmax_context_upsample`` (``context_upsample`` of the weights' logits, what the network calls), and
-three of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
+``softmax_context_upsample`` (``context_upsample`` of the weights' logits; the inference copy's head
+calls it), and three of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
 ``depthwise_conv`` (a depthwise conv2d / conv3d with its activation) and ``conv_transpose_x2``
 (the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1).
 """

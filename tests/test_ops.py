@@ -107,10 +107,11 @@ def test_gwc_volume_layout_rule():
     assert torch.equal(got, ops.gwc_volume(x, x, 5, 4, True))
     assert ops.gwc_volume(x, cl, 5, 4, True).is_contiguous()
     # the same with 8 groups (the pixel-major loop), right read through its plain strides
-    x8 = torch.randn(1, 16, 3, 35)
-    got = ops.gwc_volume(x8.contiguous(memory_format=torch.channels_last), x8.flip(0), 6, 8, True)
+    x8, y8 = torch.randn(2, 2, 16, 3, 35).unbind(0)
+    got = ops.gwc_volume(x8.contiguous(memory_format=torch.channels_last), y8, 6, 8, True)
     assert got.is_contiguous(memory_format=torch.channels_last_3d)
-    assert torch.equal(got, ops.gwc_volume(x8, x8.flip(0), 6, 8, True))
+    assert torch.equal(got, ops.gwc_volume(x8, y8, 6, 8, True))
+    torch.testing.assert_close(got, reference.gwc_volume(x8, y8, 6, 8, True), rtol=1e-5, atol=1e-6)
 
 
 def test_gwc_volume_layout_rule_holds_on_the_reference_fallback():
@@ -262,7 +263,8 @@ def test_softmax_context_upsample_matches_softmax_then_upsample(dtype, case, lay
         assert got.shape == (b, 1, s * h, s * w) and got.dtype == dtype and got.is_contiguous()
         torch.testing.assert_close(got, reference.softmax_context_upsample(disp, logits), **TOL[dtype])
         # the logits' layout changes where they are read from, not one bit of the result
-        assert torch.equal(got, ops.softmax_context_upsample(disp, logits))
+        if layout != "contiguous":
+            assert torch.equal(got, ops.softmax_context_upsample(disp, logits))
 
 
 def test_softmax_context_upsample_extreme_logits():
@@ -291,11 +293,21 @@ def test_softmax_context_upsample_low_precision(dtype):
     assert got.dtype == dtype
     want = reference.softmax_context_upsample(disp.float(), logits.float())
     torch.testing.assert_close(got.float(), want, rtol=2**-7, atol=1e-3)
+    # the backward in the same precision scheme: 16-bit weights and products, float32 sums
+    d16, l16 = disp.clone().requires_grad_(), logits.clone().requires_grad_()
+    d32, l32 = disp.float().requires_grad_(), logits.float().requires_grad_()
+    cot = torch.randn(got.shape, generator=gen)
+    ops.softmax_context_upsample(d16, l16).backward(cot.to(dtype))
+    reference.softmax_context_upsample(d32, l32).backward(cot)
+    assert d16.grad.dtype == l16.grad.dtype == dtype
+    torch.testing.assert_close(d16.grad.float(), d32.grad, rtol=2**-6, atol=1e-2)
+    torch.testing.assert_close(l16.grad.float(), l32.grad, rtol=2**-6, atol=1e-2)
 
 
 def test_softmax_context_upsample_same_bits_with_and_without_a_gradient():
-    """The forward is the same kernel whether autograd records it or not (the network's training and
-    inference disparities agree to the bit); the gradients match softmax + context_upsample."""
+    """The forward is the same kernel whether autograd records it or not (a face that sent calls with a
+    gradient to torch.softmax + context_upsample would differ in the last bits); the gradients match
+    softmax + context_upsample."""
     gen = torch.Generator().manual_seed(7)
     disp = torch.randn(2, 1, 3, 5, generator=gen)
     logits = 3 * torch.randn(2, 9, 12, 20, generator=gen)

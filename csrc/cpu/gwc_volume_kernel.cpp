@@ -20,8 +20,8 @@ namespace {
 
 // ---- hot loops (opmath types only, cloned per ISA) ------------------------------------
 
-// The forward's loops never fuse a multiply and an add: the plain and the channels-last volume
-// (two loop nests) then hold the same bits on every CPU and in every clone, FMA or not.
+// The forward's loops never fuse a multiply and an add (a GCC pragma): the plain and the channels-last
+// volume (two loop nests) then hold the same bits on every CPU and in every clone, FMA or not.
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
 

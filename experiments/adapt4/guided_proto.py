@@ -55,8 +55,7 @@ def guided_forward(m, left, right, valid4, h4, where, k, w):
     if where == "cost":
         cost = cost + vmask * k * (g - 1)
     disp4 = f.topk_regression(_at_least_float32(cost), m.config.k)
-    weights = _at_least_float32(m.head(fl, stem2[:b]))
-    return f.context_upsample(disp4, weights).squeeze(1) * 4
+    return m.head.upsample(disp4, m.head(fl, stem2[:b]), f).squeeze(1) * 4
 
 
 def main():

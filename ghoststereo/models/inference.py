@@ -347,8 +347,9 @@ def _replace_bottlenecks(model: nn.Module, shortcut_in_place: bool = False, fold
 
 class SoftmaxUpsampleHead(UpsampleHead):
     """An :class:`UpsampleHead` whose :meth:`upsample` is ``softmax_context_upsample``: the softmax over
-    the 9 logits is taken per pixel inside the upsampling, so the full-resolution weights are never
-    written (nor the copy that ``torch.softmax`` makes of the NHWC deconv output). The softmax runs in
+    the 9 logits is taken per pixel inside the upsampling, so the disparity's full-resolution weights
+    are never written (nor the copy that ``torch.softmax`` makes of the NHWC deconv output; with
+    ``return_confidence`` the model still computes them once, for the confidence). The softmax runs in
     float32 and its exponential is the C++ kernel's: float rounding differs from ``torch.softmax``."""
 
     def __init__(self, head: UpsampleHead):
