@@ -371,31 +371,25 @@ if _FUSED:
         disp, weights = inputs
         ctx.save_for_backward(disp, weights)
 
-    def _context_upsample_backward(ctx, grad):
-        disp, weights = ctx.saved_tensors
-        if torch.is_grad_enabled():
-            return tuple(_reference_vjp(reference.context_upsample, (disp, weights), ctx.needs_input_grad[:2], grad))
-        grad_disp, grad_weights = torch.ops.ghoststereo.context_upsample_backward(grad, disp, weights)
-        return (grad_disp if ctx.needs_input_grad[0] else None, grad_weights if ctx.needs_input_grad[1] else None)
+    def _upsample_backward(name: str):
+        """The autograd formula of ``name`` (context_upsample or softmax_context_upsample): its C++
+        backward op, or the reference's VJP when the backward itself must be differentiable."""
+        ref, backward_op = getattr(reference, name), getattr(torch.ops.ghoststereo, name + "_backward")
 
-    torch.library.register_autograd(
-        "ghoststereo::context_upsample", _context_upsample_backward, setup_context=_context_upsample_setup
-    )
+        def backward(ctx, grad):
+            disp, second = ctx.saved_tensors
+            needs = ctx.needs_input_grad[:2]
+            if torch.is_grad_enabled():
+                return tuple(_reference_vjp(ref, (disp, second), needs, grad))
+            grad_disp, grad_second = backward_op(grad, disp, second)
+            return (grad_disp if needs[0] else None, grad_second if needs[1] else None)
 
-    def _softmax_context_upsample_backward(ctx, grad):
-        disp, logits = ctx.saved_tensors
-        if torch.is_grad_enabled():
-            return tuple(
-                _reference_vjp(reference.softmax_context_upsample, (disp, logits), ctx.needs_input_grad[:2], grad)
-            )
-        grad_disp, grad_logits = torch.ops.ghoststereo.softmax_context_upsample_backward(grad, disp, logits)
-        return (grad_disp if ctx.needs_input_grad[0] else None, grad_logits if ctx.needs_input_grad[1] else None)
+        return backward
 
-    torch.library.register_autograd(
-        "ghoststereo::softmax_context_upsample",
-        _softmax_context_upsample_backward,
-        setup_context=_context_upsample_setup,
-    )
+    for _name in ("context_upsample", "softmax_context_upsample"):
+        torch.library.register_autograd(
+            f"ghoststereo::{_name}", _upsample_backward(_name), setup_context=_context_upsample_setup
+        )
 
     def _batch_norm_train_setup(ctx, inputs, output):
         input, weight, bias, eps = inputs

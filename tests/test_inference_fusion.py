@@ -354,8 +354,8 @@ def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
 
 def test_softmax_upsample_head(monkeypatch):
     """softmax_upsample=True (the default) swaps the head for SoftmaxUpsampleHead (the same children and
-    state-dict keys), whose upsampling is one ops.softmax_context_upsample call; the disparity and the
-    confidence agree with the copy without it, which softmaxes with torch as the model does."""
+    state-dict keys), whose upsamplings are ops.softmax_context_upsample calls (the disparity's and the
+    confidence's); both agree with the copy without it, which softmaxes once with torch as the model does."""
     torch.manual_seed(0)
     model = _randomize_bn(GhostStereo(GhostStereoConfig(max_disp=96))).eval()
     fast, plain = optimize_for_inference(model), optimize_for_inference(model, softmax_upsample=False)
@@ -369,6 +369,6 @@ def test_softmax_upsample_head(monkeypatch):
     with torch.inference_mode():
         got, got_conf = fast(left, right, return_confidence=True)
         want, want_conf = plain(left, right, return_confidence=True)
-    assert calls == [(1, 9, 64, 192)]
+    assert calls == [(1, 9, 64, 192)] * 2
     assert (got - want).abs().max() < 1e-3
     assert (got_conf - want_conf).abs().max() < 1e-5

@@ -7,8 +7,8 @@
 // second pass gathers the nine neighbours' block sums into grad_disp: no atomics, a fixed
 // summation order, and nothing larger than the weights' own gradient.
 //
-// softmax_context_upsample (inference) takes the weights' logits instead: the softmax over the nine
-// is taken per pixel on the row in L1, so the (B, 9, H, W) weights are never written.
+// softmax_context_upsample takes the weights' logits instead: its forward takes the softmax over the
+// nine per pixel on the row in L1, so the (B, 9, H, W) weights are never written.
 #include "../ghoststereo.h"
 #include "checks.h"
 
@@ -87,12 +87,7 @@ template <typename T>
 inline void softmax_weighted9_impl(T* __restrict l, int64_t ldl, const T* __restrict tap, int64_t ldt, int64_t n,
                                    T* __restrict m, T* __restrict sum, T* __restrict out) {
   softmax9_exp_impl(l, ldl, n, m, sum);
-  for (int64_t x = 0; x < n; ++x) out[x] = l[x] * tap[x];
-  for (int64_t k = 1; k < 9; ++k) {
-    const T* lk = l + k * ldl;
-    const T* tk = tap + k * ldt;
-    for (int64_t x = 0; x < n; ++x) out[x] += lk[x] * tk[x];
-  }
+  weighted9_impl(l, ldl, tap, ldt, n, out);
   for (int64_t x = 0; x < n; ++x) out[x] /= sum[x];
 }
 
@@ -208,24 +203,27 @@ inline void gather_row9(const scalar_t* row, const int64_t* ws, int64_t bw, T* d
   }
 }
 
-// Weights are read with their own strides: the network's head hands over the softmax of an
-// NHWC conv (9 weights of a pixel adjacent), and a row of them de-interleaved in L1 is cheaper
-// than a full copy to (B, 9, H, W). Either way weighted9 sees the same values in the same order.
-template <typename scalar_t>
+// Weights are read with their own strides: the network's head hands over an NHWC conv's output
+// (9 values of a pixel adjacent), and a row of them de-interleaved in L1 is cheaper than a full
+// copy to (B, 9, H, W). Either way weighted9 sees the same values in the same order. kSoftmax: the
+// second input holds logits, and each row's softmax is taken there (softmax_weighted9).
+template <typename scalar_t, bool kSoftmax>
 void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at::Tensor& out, const UpShape& u) {
   using T = at::opmath_type<scalar_t>;
   const int64_t h = u.h, w = u.w, s = u.s, bh = s * h, bw = s * w;
   const int64_t plane = bh * bw;
   const int64_t ws[4] = {weights.stride(0), weights.stride(1), weights.stride(2), weights.stride(3)};
-  const bool direct = std::is_same_v<scalar_t, T> && ws[3] == 1 && ws[1] == plane && ws[2] == bw;
+  const bool direct = !kSoftmax && std::is_same_v<scalar_t, T> && ws[3] == 1 && ws[1] == plane && ws[2] == bw;
   const scalar_t* dp = disp.const_data_ptr<scalar_t>();
   const scalar_t* wp = weights.const_data_ptr<scalar_t>();
   scalar_t* op = out.data_ptr<scalar_t>();
   at::parallel_for(0, u.B * h, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> buf(9 * bw + (direct ? 0 : 10 * bw));
+    std::vector<T> buf(9 * bw + (direct ? 0 : 10 * bw) + (kSoftmax ? 2 * bw : 0));
     T* tap = buf.data();
     T* wconv = tap + 9 * bw;
     T* acc = wconv + 9 * bw;
+    T* m = acc + bw;  // the softmax's scratch rows
+    T* sum = m + bw;
     for (int64_t item = begin; item < end; ++item) {
       const int64_t b = item / h;
       const int64_t y0 = item % h;
@@ -240,47 +238,14 @@ void upsample_forward_impl(const at::Tensor& disp, const at::Tensor& weights, at
           }
         }
         gather_row9(wrow, ws, bw, wconv);
-        if constexpr (std::is_same_v<scalar_t, T>) {
-          weighted9(wconv, bw, tap, bw, bw, orow);
+        T* dst = acc;
+        if constexpr (std::is_same_v<scalar_t, T>) dst = orow;
+        if constexpr (kSoftmax) {
+          softmax_weighted9(wconv, bw, tap, bw, bw, m, sum, dst);
         } else {
-          weighted9(wconv, bw, tap, bw, bw, acc);
-          for (int64_t X = 0; X < bw; ++X) orow[X] = static_cast<scalar_t>(acc[X]);
+          weighted9(wconv, bw, tap, bw, bw, dst);
         }
-      }
-    }
-  });
-}
-
-// The same work items with logits: each row's logits gathered planar in L1 (any strides), then
-// softmax_weighted9. Float32 and float64 write straight to the output row.
-template <typename scalar_t>
-void softmax_upsample_forward_impl(const at::Tensor& disp, const at::Tensor& logits, at::Tensor& out,
-                                   const UpShape& u) {
-  using T = at::opmath_type<scalar_t>;
-  const int64_t h = u.h, w = u.w, s = u.s, bh = s * h, bw = s * w;
-  const int64_t plane = bh * bw;
-  const int64_t ls[4] = {logits.stride(0), logits.stride(1), logits.stride(2), logits.stride(3)};
-  const scalar_t* dp = disp.const_data_ptr<scalar_t>();
-  const scalar_t* lp = logits.const_data_ptr<scalar_t>();
-  scalar_t* op = out.data_ptr<scalar_t>();
-  at::parallel_for(0, u.B * h, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> buf(21 * bw);
-    T* tap = buf.data();
-    T* lrow = tap + 9 * bw;
-    T* m = lrow + 9 * bw;
-    T* sum = m + bw;
-    T* acc = sum + bw;
-    for (int64_t item = begin; item < end; ++item) {
-      const int64_t b = item / h;
-      const int64_t y0 = item % h;
-      expand_taps(dp + b * h * w, h, w, s, y0, tap);
-      for (int64_t Y = y0 * s; Y < y0 * s + s; ++Y) {
-        gather_row9(lp + b * ls[0] + Y * ls[2], ls, bw, lrow);
-        scalar_t* orow = op + b * plane + Y * bw;
-        if constexpr (std::is_same_v<scalar_t, T>) {
-          softmax_weighted9(lrow, bw, tap, bw, bw, m, sum, orow);
-        } else {
-          softmax_weighted9(lrow, bw, tap, bw, bw, m, sum, acc);
+        if constexpr (!std::is_same_v<scalar_t, T>) {
           for (int64_t X = 0; X < bw; ++X) orow[X] = static_cast<scalar_t>(acc[X]);
         }
       }
@@ -402,22 +367,27 @@ void softmax_upsample_backward_impl(const at::Tensor& grad, const at::Tensor& di
   });
   upsample_backward_impl<scalar_t>(grad, disp, weights, gd, gl, u);
   scalar_t* gp = gl.data_ptr<scalar_t>();
+  constexpr bool kDirect = std::is_same_v<scalar_t, T>;  // float32 / float64: in place, no row copies
   at::parallel_for(0, u.B * bh, 1, [&](int64_t begin, int64_t end) {
-    std::vector<T> buf(19 * bw);
-    T* wr = buf.data();
+    std::vector<T> buf(kDirect ? bw : 19 * bw);
+    T* dot = buf.data();
+    T* wr = dot + bw;
     T* gr = wr + 9 * bw;
-    T* dot = gr + 9 * bw;
     for (int64_t item = begin; item < end; ++item) {
       const int64_t b = item / bh, Y = item % bh;
       const int64_t off = b * 9 * plane + Y * bw;
-      for (int64_t k = 0; k < 9; ++k)
-        for (int64_t X = 0; X < bw; ++X) {
-          wr[k * bw + X] = static_cast<T>(wp[off + k * plane + X]);
-          gr[k * bw + X] = static_cast<T>(gp[off + k * plane + X]);
-        }
-      softmax9_backward(wr, gr, bw, bw, dot);
-      for (int64_t k = 0; k < 9; ++k)
-        for (int64_t X = 0; X < bw; ++X) gp[off + k * plane + X] = static_cast<scalar_t>(gr[k * bw + X]);
+      if constexpr (kDirect) {
+        softmax9_backward(wp + off, gp + off, plane, bw, dot);
+      } else {
+        for (int64_t k = 0; k < 9; ++k)
+          for (int64_t X = 0; X < bw; ++X) {
+            wr[k * bw + X] = static_cast<T>(wp[off + k * plane + X]);
+            gr[k * bw + X] = static_cast<T>(gp[off + k * plane + X]);
+          }
+        softmax9_backward(wr, gr, bw, bw, dot);
+        for (int64_t k = 0; k < 9; ++k)
+          for (int64_t X = 0; X < bw; ++X) gp[off + k * plane + X] = static_cast<scalar_t>(gr[k * bw + X]);
+      }
     }
   });
 }
@@ -430,7 +400,7 @@ at::Tensor context_upsample_cpu(const at::Tensor& disp_in, const at::Tensor& wei
   at::Tensor out = at::empty({u.B, 1, u.s * u.h, u.s * u.w}, disp.options());
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "context_upsample",
-                                  [&] { upsample_forward_impl<scalar_t>(disp, weights_in, out, u); });
+                                  [&] { upsample_forward_impl<scalar_t, false>(disp, weights_in, out, u); });
   return out;
 }
 
@@ -440,7 +410,7 @@ at::Tensor softmax_context_upsample_cpu(const at::Tensor& disp_in, const at::Ten
   at::Tensor out = at::empty({u.B, 1, u.s * u.h, u.s * u.w}, disp.options());
   if (out.numel() == 0) return out;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, disp.scalar_type(), "softmax_context_upsample",
-                                  [&] { softmax_upsample_forward_impl<scalar_t>(disp, logits, out, u); });
+                                  [&] { upsample_forward_impl<scalar_t, true>(disp, logits, out, u); });
   return out;
 }
 

@@ -356,12 +356,50 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
 // moves on: their left values and the right ones they meet (kPixelBlock + D pixels) stay in L1.
 constexpr int64_t kPixelBlock = 32;
 
+// Channels-last volume with G a multiple of the vector's lanes: the same work items as below, each
+// row gathered pixel-major (load_pixels) so that corr_pixels writes the (x, g) blocks directly.
+template <typename scalar_t>
+void gwc_forward_pixels_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
+                             bool normalize) {
+  using T = at::opmath_type<scalar_t>;
+  const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg, C = s.C;
+  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
+  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
+  const scalar_t* lp = left.const_data_ptr<scalar_t>();
+  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  scalar_t* op = out.data_ptr<scalar_t>();
+  const T inv = T(1) / static_cast<T>(cpg);
+  at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
+    std::vector<T> buf(2 * C * W + kPixelBlock * G);
+    T* lb = buf.data();
+    T* rb = lb + C * W;
+    T* block = rb + C * W;
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t y = item % H;
+      const int64_t b = item / H;
+      load_pixels(lp, ls, b, y, W, cpg, G, lb);
+      load_pixels(rp, rs, b, y, W, cpg, G, rb);
+      if (normalize) {
+        normalize_pixels(lb, cpg, G, W);
+        normalize_pixels(rb, cpg, G, W);
+      }
+      scalar_t* obase = op + (b * D * H + y) * W * G;
+      for (int64_t x0 = 0; x0 < W; x0 += kPixelBlock) {
+        const int64_t n = std::min(kPixelBlock, W - x0);
+        for (int64_t d = 0; d < D; ++d) {
+          corr_pixels(lb, rb, cpg, G, x0, n, d, inv, block);
+          store_out(obase + d * H * W * G + x0 * G, block, n * G);
+        }
+      }
+    }
+    stream_fence();
+  });
+}
+
 // Channels-last volume: memory (B, D, H, W, G), what oneDNN's 3D convs read. Work item = one
 // (batch, image row) with all G groups, so that each (d, row) block of W * G outputs is
-// contiguous. When G is a multiple of the vector's lanes the row is gathered pixel-major
-// (load_pixels) and corr_pixels writes the (x, g) blocks directly; otherwise the G rows of one
-// plane come from corr_row and are interleaved in L1. Both give the bits of the (B, G, D, H, W)
-// layout.
+// contiguous: the G rows of one plane come from corr_row and are interleaved to (x, g) in L1.
+// This and gwc_forward_pixels_impl give the bits of the (B, G, D, H, W) layout.
 template <typename scalar_t>
 void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Tensor& out, const GwcShape& s,
                          bool normalize) {
@@ -373,34 +411,6 @@ void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Te
   const scalar_t* rp = right.const_data_ptr<scalar_t>();
   scalar_t* op = out.data_ptr<scalar_t>();
   const T inv = T(1) / static_cast<T>(cpg);
-  if (G % kGroupLanes == 0) {
-    at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
-      std::vector<T> buf(2 * C * W + kPixelBlock * G);
-      T* lb = buf.data();
-      T* rb = lb + C * W;
-      T* block = rb + C * W;
-      for (int64_t item = begin; item < end; ++item) {
-        const int64_t y = item % H;
-        const int64_t b = item / H;
-        load_pixels(lp, ls, b, y, W, cpg, G, lb);
-        load_pixels(rp, rs, b, y, W, cpg, G, rb);
-        if (normalize) {
-          normalize_pixels(lb, cpg, G, W);
-          normalize_pixels(rb, cpg, G, W);
-        }
-        scalar_t* obase = op + (b * D * H + y) * W * G;
-        for (int64_t x0 = 0; x0 < W; x0 += kPixelBlock) {
-          const int64_t n = std::min(kPixelBlock, W - x0);
-          for (int64_t d = 0; d < D; ++d) {
-            corr_pixels(lb, rb, cpg, G, x0, n, d, inv, block);
-            store_out(obase + d * H * W * G + x0 * G, block, n * G);
-          }
-        }
-      }
-      stream_fence();
-    });
-    return;
-  }
   at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
     const int64_t cw = C * W;
     std::vector<T> buf(2 * cw + 2 * W + 2 * G * W);
@@ -531,7 +541,9 @@ at::Tensor gwc_volume_cpu(const at::Tensor& left, const at::Tensor& right, int64
   if (out.numel() == 0) return out;
   advise_huge_pages(out);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kBFloat16, at::kHalf, left.scalar_type(), "gwc_volume", [&] {
-    if (cl) {
+    if (cl && s.G % kGroupLanes == 0) {
+      gwc_forward_pixels_impl<scalar_t>(left, right, out, s, normalize);
+    } else if (cl) {
       gwc_forward_cl_impl<scalar_t>(left, right, out, s, normalize);
     } else {
       gwc_forward_impl<scalar_t>(left, right, out, s, normalize);

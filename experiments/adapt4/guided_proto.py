@@ -55,7 +55,7 @@ def guided_forward(m, left, right, valid4, h4, where, k, w):
     if where == "cost":
         cost = cost + vmask * k * (g - 1)
     disp4 = f.topk_regression(_at_least_float32(cost), m.config.k)
-    return m.head.upsample(disp4, m.head(fl, stem2[:b]), f).squeeze(1) * 4
+    return m.head.upsample(m.head(fl, stem2[:b]), (disp4,), f)[0].squeeze(1) * 4
 
 
 def main():

@@ -329,10 +329,12 @@ class UpsampleHead(nn.Module):
         x = self.spx2(self.spx4(fused_left), stem2_left)
         return self.spx(x)
 
-    def upsample(self, disp4: torch.Tensor, logits: torch.Tensor, f=ops) -> torch.Tensor:
-        """``context_upsample(disp4, softmax(logits))`` with the op module ``f`` (ops or reference): the
-        softmax in the logits' dtype, as trained (an inference copy may fuse the two)."""
-        return f.context_upsample(disp4, _at_least_float32(torch.softmax(logits, dim=1)))
+    def upsample(self, logits: torch.Tensor, maps: Sequence[torch.Tensor], f=ops) -> List[torch.Tensor]:
+        """``context_upsample(m, softmax(logits))`` for each (B, 1, h, w) map m, with the op module ``f``
+        (ops or reference): one softmax, in the logits' dtype as trained (an inference copy may fuse
+        it into each upsampling instead)."""
+        weights = _at_least_float32(torch.softmax(logits, dim=1))
+        return [f.context_upsample(m, weights) for m in maps]
 
 
 def _same_device(requested: torch.device, actual: torch.device) -> bool:
@@ -516,17 +518,16 @@ class GhostStereo(nn.Module):
         cost = self.cva(volume, left_feats).squeeze(1).contiguous()
         disp4 = f.topk_regression(_at_least_float32(cost), self.config.k)
         logits = self.head(fused_left, stem2[:b])
-        full = self.head.upsample(disp4, logits, f).squeeze(1) * 4
+        if return_confidence:
+            # the regression's own bins: its top k of the cost, which softmax over all bins weighs
+            top = torch.softmax(_at_least_float32(cost), 1).topk(self.config.k, dim=1).values.sum(1, keepdim=True)
+            full, confidence = self.head.upsample(logits, (disp4, top), f)
+            return full.squeeze(1) * 4, confidence.squeeze(1).clamp(0, 1)
+        full = self.head.upsample(logits, (disp4,), f)[0].squeeze(1) * 4
         if self.training:
             if return_cost:
                 return full, disp4.squeeze(1) * 4, cost
             return full, disp4.squeeze(1) * 4
-        if return_confidence:
-            # the regression's own bins: its top k of the cost, which softmax over all bins weighs
-            top = torch.softmax(_at_least_float32(cost), 1).topk(self.config.k, dim=1).values.sum(1, keepdim=True)
-            weights = _at_least_float32(torch.softmax(logits, dim=1))
-            confidence = f.context_upsample(top, weights).squeeze(1).clamp(0, 1)
-            return full, confidence
         return full
 
     @torch.no_grad()

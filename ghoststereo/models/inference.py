@@ -335,39 +335,41 @@ def _same_layout(a: torch.Tensor, b: torch.Tensor) -> bool:
     return a.is_contiguous(memory_format=fmt) == b.is_contiguous(memory_format=fmt)
 
 
-def _replace_bottlenecks(model: nn.Module, shortcut_in_place: bool = False, fold_se: bool = False) -> int:
+def _replace_by_type(model: nn.Module, types: tuple, build) -> int:
+    """Replace every submodule whose exact type is in ``types`` by ``build(child)``; returns how many."""
     n = 0
     for parent in list(model.modules()):
         for name, child in list(parent._modules.items()):
-            if type(child) in (GhostBottleneck, Ghost3DBottleneck):
-                parent._modules[name] = InferenceGhostBottleneck(child, shortcut_in_place, fold_se)
+            if type(child) in types:
+                parent._modules[name] = build(child)
                 n += 1
     return n
 
 
+def _replace_bottlenecks(model: nn.Module, shortcut_in_place: bool = False, fold_se: bool = False) -> int:
+    return _replace_by_type(
+        model, (GhostBottleneck, Ghost3DBottleneck), lambda b: InferenceGhostBottleneck(b, shortcut_in_place, fold_se)
+    )
+
+
 class SoftmaxUpsampleHead(UpsampleHead):
     """An :class:`UpsampleHead` whose :meth:`upsample` is ``softmax_context_upsample``: the softmax over
-    the 9 logits is taken per pixel inside the upsampling, so the disparity's full-resolution weights
-    are never written (nor the copy that ``torch.softmax`` makes of the NHWC deconv output; with
-    ``return_confidence`` the model still computes them once, for the confidence). The softmax runs in
-    float32 and its exponential is the C++ kernel's: float rounding differs from ``torch.softmax``."""
+    the 9 logits is taken per pixel inside each upsampling (the disparity's, and the confidence's when
+    asked), so the full-resolution weights are never written, nor the copy that ``torch.softmax``
+    makes of the NHWC deconv output. The softmax runs in float32 and its exponential is the C++
+    kernel's: float rounding differs from ``torch.softmax``."""
 
     def __init__(self, head: UpsampleHead):
         nn.Module.__init__(self)  # the same children (and state-dict keys) as the head it replaces
         self.spx4, self.spx2, self.spx = head.spx4, head.spx2, head.spx
 
-    def upsample(self, disp4: torch.Tensor, logits: torch.Tensor, f=ops) -> torch.Tensor:
-        return f.softmax_context_upsample(disp4, _at_least_float32(logits))
+    def upsample(self, logits: torch.Tensor, maps, f=ops) -> List[torch.Tensor]:
+        logits = _at_least_float32(logits)
+        return [f.softmax_context_upsample(m, logits) for m in maps]
 
 
 def _replace_heads(model: nn.Module) -> int:
-    n = 0
-    for parent in list(model.modules()):
-        for name, child in list(parent._modules.items()):
-            if type(child) is UpsampleHead:
-                parent._modules[name] = SoftmaxUpsampleHead(child)
-                n += 1
-    return n
+    return _replace_by_type(model, (UpsampleHead,), SoftmaxUpsampleHead)
 
 
 # ---- convolution routing ---------------------------------------------------------------------
