@@ -237,12 +237,21 @@ GS_CLONES void normalize_backward(double* dy, const double* v, const double* nrm
 
 // ---- gathers and stores (any dtype, any strides) ---------------------------------------
 
+// One input of the volume as its loaders read it: the data and the four strides (any layout).
+template <typename scalar_t>
+struct Source {
+  const scalar_t* data;
+  int64_t st[4];
+  explicit Source(const at::Tensor& t)
+      : data(t.const_data_ptr<scalar_t>()), st{t.stride(0), t.stride(1), t.stride(2), t.stride(3)} {}
+};
+
 // dst[c][x] = src[b, c0 + c, y, x] as opmath.
 template <typename scalar_t, typename T>
-inline void load_rows(const scalar_t* base, const int64_t* st, int64_t b, int64_t c0, int64_t nc, int64_t y, int64_t w,
-                      T* dst) {
+inline void load_rows(const Source<scalar_t>& in, int64_t b, int64_t c0, int64_t nc, int64_t y, int64_t w, T* dst) {
+  const int64_t* st = in.st;
   for (int64_t c = 0; c < nc; ++c) {
-    const scalar_t* src = base + b * st[0] + (c0 + c) * st[1] + y * st[2];
+    const scalar_t* src = in.data + b * st[0] + (c0 + c) * st[1] + y * st[2];
     T* out = dst + c * w;
     if (st[3] == 1) {
       for (int64_t x = 0; x < w; ++x) out[x] = static_cast<T>(src[x]);
@@ -254,9 +263,9 @@ inline void load_rows(const scalar_t* base, const int64_t* st, int64_t b, int64_
 
 // dst[x][c][g] = src[b, g * cpg + c, y, x] as opmath: one image row in corr_pixels' layout.
 template <typename scalar_t, typename T>
-inline void load_pixels(const scalar_t* base, const int64_t* st, int64_t b, int64_t y, int64_t w, int64_t cpg,
-                        int64_t G, T* dst) {
-  const scalar_t* row = base + b * st[0] + y * st[2];
+inline void load_pixels(const Source<scalar_t>& in, int64_t b, int64_t y, int64_t w, int64_t cpg, int64_t G, T* dst) {
+  const int64_t* st = in.st;
+  const scalar_t* row = in.data + b * st[0] + y * st[2];
   for (int64_t x = 0; x < w; ++x) {
     const scalar_t* px = row + x * st[3];
     T* out = dst + x * cpg * G;
@@ -308,10 +317,7 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
   const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg;
   const int64_t HW = H * W;
   const int64_t nblk = (H + kRowBlock - 1) / kRowBlock;
-  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
-  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
-  const scalar_t* lp = left.const_data_ptr<scalar_t>();
-  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  const Source<scalar_t> L(left), R(right);
   scalar_t* op = out.data_ptr<scalar_t>();
   const T inv = T(1) / static_cast<T>(cpg);  // the mean's 1/cpg
   at::parallel_for(0, s.B * G * nblk, 1, [&](int64_t begin, int64_t end) {
@@ -330,8 +336,8 @@ void gwc_forward_impl(const at::Tensor& left, const at::Tensor& right, at::Tenso
       const int64_t y0 = blk * kRowBlock;
       const int64_t ny = std::min(kRowBlock, H - y0);
       for (int64_t r = 0; r < ny; ++r) {
-        load_rows(lp, ls, b, g * cpg, cpg, y0 + r, W, lb + r * cw);
-        load_rows(rp, rs, b, g * cpg, cpg, y0 + r, W, rb + r * cw);
+        load_rows(L, b, g * cpg, cpg, y0 + r, W, lb + r * cw);
+        load_rows(R, b, g * cpg, cpg, y0 + r, W, rb + r * cw);
         if (normalize) {
           normalize_cols(lb + r * cw, cpg, W, nrm);
           normalize_cols(rb + r * cw, cpg, W, nrm);
@@ -363,10 +369,7 @@ void gwc_forward_pixels_impl(const at::Tensor& left, const at::Tensor& right, at
                              bool normalize) {
   using T = at::opmath_type<scalar_t>;
   const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg, C = s.C;
-  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
-  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
-  const scalar_t* lp = left.const_data_ptr<scalar_t>();
-  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  const Source<scalar_t> L(left), R(right);
   scalar_t* op = out.data_ptr<scalar_t>();
   const T inv = T(1) / static_cast<T>(cpg);
   at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
@@ -377,8 +380,8 @@ void gwc_forward_pixels_impl(const at::Tensor& left, const at::Tensor& right, at
     for (int64_t item = begin; item < end; ++item) {
       const int64_t y = item % H;
       const int64_t b = item / H;
-      load_pixels(lp, ls, b, y, W, cpg, G, lb);
-      load_pixels(rp, rs, b, y, W, cpg, G, rb);
+      load_pixels(L, b, y, W, cpg, G, lb);
+      load_pixels(R, b, y, W, cpg, G, rb);
       if (normalize) {
         normalize_pixels(lb, cpg, G, W);
         normalize_pixels(rb, cpg, G, W);
@@ -405,10 +408,7 @@ void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Te
                          bool normalize) {
   using T = at::opmath_type<scalar_t>;
   const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg, C = s.C;
-  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
-  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
-  const scalar_t* lp = left.const_data_ptr<scalar_t>();
-  const scalar_t* rp = right.const_data_ptr<scalar_t>();
+  const Source<scalar_t> L(left), R(right);
   scalar_t* op = out.data_ptr<scalar_t>();
   const T inv = T(1) / static_cast<T>(cpg);
   at::parallel_for(0, s.B * H, 1, [&](int64_t begin, int64_t end) {
@@ -423,8 +423,8 @@ void gwc_forward_cl_impl(const at::Tensor& left, const at::Tensor& right, at::Te
     for (int64_t item = begin; item < end; ++item) {
       const int64_t y = item % H;
       const int64_t b = item / H;
-      load_rows(lp, ls, b, 0, C, y, W, lb);
-      load_rows(rp, rs, b, 0, C, y, W, rb);
+      load_rows(L, b, 0, C, y, W, lb);
+      load_rows(R, b, 0, C, y, W, rb);
       if (normalize) {
         for (int64_t g = 0; g < G; ++g) {
           normalize_cols(lb + g * cpg * W, cpg, W, nrm);
@@ -454,11 +454,8 @@ void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at:
   using T = at::opmath_type<scalar_t>;
   const int64_t H = s.H, W = s.W, G = s.G, D = s.D, cpg = s.cpg, C = s.C;
   const int64_t nd = std::min(D, W);  // rows d >= W of the volume are constant zero
-  const int64_t ls[4] = {left.stride(0), left.stride(1), left.stride(2), left.stride(3)};
-  const int64_t rs[4] = {right.stride(0), right.stride(1), right.stride(2), right.stride(3)};
+  const Source<scalar_t> L(left), R(right);
   const int64_t gs[5] = {grad.stride(0), grad.stride(1), grad.stride(2), grad.stride(3), grad.stride(4)};
-  const scalar_t* lp = left.const_data_ptr<scalar_t>();
-  const scalar_t* rp = right.const_data_ptr<scalar_t>();
   const scalar_t* gp = grad.const_data_ptr<scalar_t>();
   scalar_t* glp = gl.data_ptr<scalar_t>();
   scalar_t* grp = gr.data_ptr<scalar_t>();
@@ -481,8 +478,8 @@ void gwc_backward_impl(const at::Tensor& grad, const at::Tensor& left, const at:
       const int64_t bg = item / H;
       const int64_t g = bg % G;
       const int64_t b = bg / G;
-      load_rows(lp, ls, b, g * cpg, cpg, y, W, lraw);
-      load_rows(rp, rs, b, g * cpg, cpg, y, W, rraw);
+      load_rows(L, b, g * cpg, cpg, y, W, lraw);
+      load_rows(R, b, g * cpg, cpg, y, W, rraw);
       const T* lu = lraw;
       const T* ru = rraw;
       if (normalize) {
