@@ -8,7 +8,9 @@ operations and bottleneck shortcuts, 3x3x3) and training-mode batch norm run at 
 256x512, batch-2 training crop gives them (see DW_SHAPES and BN_SHAPES). The narrow conv3d (an
 inference op) runs at the shapes of the 384x1248 inference pass that the inference copy gives it
 (NARROW_SHAPES), ops.depthwise_conv at the depthwise convs it takes (DEPTHWISE_SHAPES), against
-the reference and against oneDNN's conv + activation, which they replace; ops.conv_transpose_x2 at
+the reference and against oneDNN's conv + activation, which they replace; ops.ghost_cheap_cat at
+Ghost modules of the pass (GHOST_CHEAP_CAT_SHAPES) against oneDNN's depthwise conv + torch.cat;
+ops.conv_transpose_x2 at
 Ghost-CVA's last deconv and the head's (CONV_TRANSPOSE_X2_SHAPES) against the reference, oneDNN's
 deconvolution and (16 -> 1) the phase conv on ops.narrow_conv3d that the inference copy ran before.
 ``floor`` is the time to allocate and write the gwc output once (torch.empty(n).fill_(0)).
@@ -91,6 +93,21 @@ DEPTHWISE_SHAPES = (
         "down1.dw_a-1x8x48x96x312-3x3x3-s2": ((1, 8, 48, 96, 312), (3, 3, 3), 2, "none"),
         "blocks1.dw_a-2x24x192x624-3x3-s2": ((2, 24, 192, 624), (3, 3), 2, "none"),
         "blocks3.dw_a-2x36x96x312-5x5-s2": ((2, 36, 96, 312), (5, 5), 2, "none"),
+    }
+)
+
+# (N, C, spatial), ghost channels C2, kernel, activation: Ghost modules whose cheap operation +
+# cat the inference copy sends to ops.ghost_cheap_cat in one 384 x 1248 pass, and (not routed) a
+# 3D one of the hourglass
+GHOST_CHEAP_CAT_SHAPES = (
+    {"quick-1x8x6x20-3x3": ((1, 8, 6, 20), 8, (3, 3), "relu")}
+    if QUICK
+    else {
+        "blocks0.ghost1-2x8x192x624": ((2, 8, 192, 624), 8, (3, 3), "relu"),
+        "blocks2.ghost1-2x36x96x312": ((2, 36, 96, 312), 36, (3, 3), "relu"),
+        "blocks6.4.ghost1-2x336x24x78": ((2, 336, 24, 78), 336, (3, 3), "relu"),
+        # not routed: faster in isolation, no difference resolved inside the pass (docs/SPEED.md)
+        "agg1.ghost1-1x16x24x48x156-3d": ((1, 16, 24, 48, 156), 16, (3, 3, 3), "relu"),
     }
 )
 
@@ -372,6 +389,29 @@ def test_depthwise_conv(benchmark, impl, size):
     benchmark.group = f"depthwise_conv {size}"
     with torch.no_grad():
         _run(benchmark, fn, impl, "fwd", op="depthwise_conv", size=size)
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference", "onednn"])
+@pytest.mark.parametrize("size", list(GHOST_CHEAP_CAT_SHAPES))
+def test_ghost_cheap_cat(benchmark, impl, size):
+    """A Ghost module's cat(primary, act(depthwise(primary))), channels-last, no grad (inference);
+    ``onednn`` is what the inference copy ran before: oneDNN's depthwise conv + torch.cat."""
+    if impl == "onednn" and not torch.backends.mkldnn.is_available():
+        pytest.skip("this torch build has no oneDNN")
+    shape, c2, kernel, act = GHOST_CHEAP_CAT_SHAPES[size]
+    fmt = _CHANNELS_LAST[len(shape)]
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(*shape, generator=g).contiguous(memory_format=fmt)
+    w = torch.randn(c2, 1, *kernel, generator=g).contiguous(memory_format=fmt)
+    b = torch.randn(c2, generator=g)
+    padding = [k // 2 for k in kernel]
+    if impl == "onednn":
+        fn = lambda: torch.cat([x, _onednn_conv_act(x[:, :c2], w, b, padding, act, groups=c2)], 1)  # noqa: E731
+    else:
+        fn = lambda: IMPLS[impl].ghost_cheap_cat(x, w, b, act)  # noqa: E731
+    benchmark.group = f"ghost_cheap_cat {size}"
+    with torch.no_grad():
+        _run(benchmark, fn, impl, "fwd", op="ghost_cheap_cat", size=size)
 
 
 @pytest.mark.parametrize("impl", ["fused", "reference", "onednn", "phase"])

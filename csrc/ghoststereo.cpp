@@ -50,6 +50,11 @@ void define_ops(torch::Library& m) {
   m.def(
       "depthwise_conv(Tensor input, Tensor weight, Tensor? bias, int[] stride, int[] padding, "
       "str activation='none', float negative_slope=0.01) -> Tensor");
+  // A Ghost module's output: cat(input, act(depthwise conv of input's first C2 channels)) along the
+  // channels, stride 1, "same" padding, written channels-last in one pass.
+  m.def(
+      "ghost_cheap_cat(Tensor input, Tensor weight, Tensor? bias, str activation='none', "
+      "float negative_slope=0.01) -> Tensor");
   // Inference forward of the 2x upsampling transposed conv2d / conv3d (kernel 4, stride 2, padding 1),
   // bias and activation fused; channels_last=False writes a contiguous map.
   m.def(
@@ -74,6 +79,7 @@ void impl_cpu_ops(torch::Library& m) {
   m.impl("depthwise_conv3d_weight_grad", &ghoststereo::depthwise_conv3d_weight_grad_cpu);
   m.impl("narrow_conv3d", &ghoststereo::narrow_conv3d_cpu);
   m.impl("depthwise_conv", &ghoststereo::depthwise_conv_cpu);
+  m.impl("ghost_cheap_cat", &ghoststereo::ghost_cheap_cat_cpu);
   m.impl("conv_transpose_x2", &ghoststereo::conv_transpose_x2_cpu);
   m.impl("batch_norm_train", &ghoststereo::batch_norm_train_cpu);
   m.impl("batch_norm_train_backward", &ghoststereo::batch_norm_train_backward_cpu);

@@ -16,11 +16,23 @@
 // so one build is fast here and still runs on an older x86-64. Elsewhere: plain -O3 code.
 #if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && !defined(GHOSTSTEREO_NO_CLONES)
 #define GS_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#define GS_HAS_CLONES 1
 #else
 #define GS_CLONES
 #endif
 
 namespace ghoststereo {
+
+// Whether the AVX-512 clone is the one that runs: a kernel may then keep 16-lane vectors in its
+// 32 vector registers (in the other clones they would spill).
+inline bool has_avx512() {
+#ifdef GS_HAS_CLONES
+  static const bool yes = __builtin_cpu_supports("x86-64-v4");
+  return yes;
+#else
+  return false;
+#endif
+}
 
 // CGI-Stereo's convention: v / (||v|| + eps), eps outside the root.
 constexpr double kNormEps = 1e-5;
@@ -68,6 +80,8 @@ at::Tensor narrow_conv3d_cpu(const at::Tensor& input, const at::Tensor& weight, 
 at::Tensor depthwise_conv_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
                               at::IntArrayRef stride, at::IntArrayRef padding, std::string_view activation,
                               double negative_slope);
+at::Tensor ghost_cheap_cat_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
+                               std::string_view activation, double negative_slope);
 
 at::Tensor conv_transpose_x2_cpu(const at::Tensor& input, const at::Tensor& weight,
                                  const std::optional<at::Tensor>& bias, std::string_view activation,

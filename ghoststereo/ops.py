@@ -8,8 +8,9 @@ device (CUDA, meta), or when the compiled extension cannot be loaded, they run t
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
 training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, as does
 ``softmax_context_upsample`` (``context_upsample`` of the weights' logits; the inference copy's head
-calls it), and three of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
-``depthwise_conv`` (a depthwise conv2d / conv3d with its activation) and ``conv_transpose_x2``
+calls it), and four of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
+``depthwise_conv`` (a depthwise conv2d / conv3d with its activation), ``ghost_cheap_cat`` (a Ghost
+module's concatenation of its primary maps and their depthwise "cheap" conv) and ``conv_transpose_x2``
 (the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1).
 """
 
@@ -31,6 +32,7 @@ __all__ = [
     "batch_norm_train",
     "narrow_conv3d",
     "depthwise_conv",
+    "ghost_cheap_cat",
     "conv_transpose_x2",
     "has_fused",
     "volume_channels_last",
@@ -179,6 +181,19 @@ def depthwise_conv(
     )
 
 
+def ghost_cheap_cat(
+    input: torch.Tensor, weight: torch.Tensor, bias, activation: str = "none", negative_slope: float = 0.01
+) -> torch.Tensor:
+    """A Ghost module's output ``cat([input, act(dwconv(input[:, :C2]))], 1)`` (the cheap operation a
+    stride-1 "same" depthwise conv of the first ``C2 = weight.size(0)`` channels) in one pass; see
+    reference.ghost_cheap_cat. An inference kernel (float32, float64; writes channels_last /
+    channels_last_3d): a call that needs a gradient runs the reference."""
+    reference.check_ghost_cheap_cat_args(input, weight, bias, activation, negative_slope)
+    if _reference_path(input, weight, bias):
+        return reference.ghost_cheap_cat(input, weight, bias, activation, negative_slope)
+    return torch.ops.ghoststereo.ghost_cheap_cat(input, weight, bias, activation, float(negative_slope))
+
+
 def conv_transpose_x2(
     input: torch.Tensor,
     weight: torch.Tensor,
@@ -307,6 +322,12 @@ if _FUSED:
         out = input.new_empty((input.shape[0], input.shape[1], *sizes))
         return out.contiguous(memory_format=_CHANNELS_LAST[input.dim()])
 
+    @torch.library.register_fake("ghoststereo::ghost_cheap_cat")
+    def _ghost_cheap_cat_fake(input, weight, bias, activation="none", negative_slope=0.01):
+        _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
+        out = input.new_empty((input.shape[0], input.shape[1] + weight.shape[0], *input.shape[2:]))
+        return out.contiguous(memory_format=_CHANNELS_LAST[input.dim()])
+
     @torch.library.register_fake("ghoststereo::conv_transpose_x2")
     def _conv_transpose_x2_fake(input, weight, bias, activation="none", negative_slope=0.01, channels_last=True):
         _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
@@ -432,4 +453,5 @@ if _FUSED:
 
     _inference_only("narrow_conv3d")
     _inference_only("depthwise_conv")
+    _inference_only("ghost_cheap_cat")
     _inference_only("conv_transpose_x2")

@@ -41,6 +41,8 @@ __all__ = [
     "check_softmax_context_upsample_args",
     "depthwise_conv3d_weight_grad",
     "check_depthwise_conv3d_weight_grad_args",
+    "ghost_cheap_cat",
+    "check_ghost_cheap_cat_args",
     "batch_norm_train",
     "check_batch_norm_train_args",
     "narrow_conv3d",
@@ -361,15 +363,21 @@ def _int_list(name: str, values, count: int) -> tuple:
     return out
 
 
-def check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope) -> None:
+def _check_depthwise_tensors(input, weight, filters: str) -> None:
+    """A depthwise conv's input and weight: float, 4-D / 5-D, weight ``(filters, 1, k...)`` of input's
+    rank, dtype and device, float32 or float64 (the order of the C++ kernels' checks)."""
     check_float("input", input)
     check_float("weight", weight)
     _check_2d_or_3d(input, "C")
-    layout = "(C, 1, kd, kh, kw)" if input.dim() == 5 else "(C, 1, kh, kw)"
+    layout = f"({filters}, 1, kd, kh, kw)" if input.dim() == 5 else f"({filters}, 1, kh, kw)"
     check_dims("weight", weight, input.dim(), layout)
     check_same_dtype("weight", weight, "input", input)
     check_same_device("weight", weight, "input", input)
-    check_float32_or_64("input", input)  # the order of these checks is the C++ kernel's
+    check_float32_or_64("input", input)
+
+
+def check_depthwise_conv_args(input, weight, bias, stride, padding, activation, negative_slope) -> None:
+    _check_depthwise_tensors(input, weight, "C")
     c = input.shape[1]
     if weight.shape[0] != c or weight.shape[1] != 1:
         fail(
@@ -419,6 +427,41 @@ def depthwise_conv(
     return _activate(
         conv(input, weight, bias, tuple(stride), tuple(padding), 1, input.shape[1]), activation, negative_slope
     )
+
+
+def check_ghost_cheap_cat_args(input, weight, bias, activation, negative_slope) -> None:
+    _check_depthwise_tensors(input, weight, "C2")
+    c, c2 = input.shape[1], weight.shape[0]
+    if not 1 <= c2 <= c or weight.shape[1] != 1:
+        fail(
+            f"weight: expected shape (C2, 1, ...) with 1 <= C2 <= input.size(1) = {c} (one filter per ghost "
+            f"channel), got {shape_str(weight.shape)}"
+        )
+    _check_bias(bias, input, c2, "(C2,)")
+    if any(k % 2 == 0 for k in weight.shape[2:]):
+        fail(f'weight: expected an odd kernel size per axis ("same" padding), got {shape_str(weight.shape)}')
+    if math.prod(weight.shape[2:-1]) > 64:
+        fail(f"weight: expected at most 64 kernel rows (kd * kh), got {shape_str(weight.shape)}")
+    _check_activation(activation, negative_slope)
+
+
+def ghost_cheap_cat(
+    input: torch.Tensor, weight: torch.Tensor, bias, activation: str = "none", negative_slope: float = 0.01
+) -> torch.Tensor:
+    """A Ghost module's output from its primary maps: ``cat([input, act(dwconv(input[:, :C2]))], 1)``.
+
+    The cheap operation is a depthwise conv2d / conv3d, stride 1, "same" padding (odd kernels),
+    of the first ``C2 = weight.size(0)`` channels (1 <= C2 <= C), weight (C2, 1, k...), act
+    ``none``, ``relu`` or ``leaky_relu(negative_slope)``. Output (N, C + C2, ...), channels-last.
+    """
+    check_ghost_cheap_cat_args(input, weight, bias, activation, negative_slope)
+    c2 = weight.shape[0]
+    sp = input.dim() - 2
+    cheap = depthwise_conv(
+        input[:, :c2], weight, bias, (1,) * sp, tuple(k // 2 for k in weight.shape[2:]), activation, negative_slope
+    )
+    fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
+    return torch.cat([input, cheap], 1).contiguous(memory_format=fmt)
 
 
 def check_conv_transpose_x2_args(input, weight, bias, activation, negative_slope, channels_last) -> None:

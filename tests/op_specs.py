@@ -566,6 +566,66 @@ DEPTHWISE_FORWARD = OpSpec(
 )
 
 
+def _gcc(shape, c2, kernel, bias=True, act="relu", slope=0.1, lay="contiguous"):
+    def make(dtype, gen):
+        x = layout(_randn(gen, dtype, *shape), lay)
+        w = _randn(gen, dtype, c2, 1, *kernel)
+        b = _randn(gen, dtype, c2) if bias else None
+        return x, w, b, act, slope
+
+    return make
+
+
+_g = lambda: torch.randn(1, 8, 3, 4, 5)  # noqa: E731
+_gw = lambda c2=8, k=(3, 3, 3): torch.randn(c2, 1, *k)  # noqa: E731
+
+GHOST_CHEAP_CAT = OpSpec(
+    name="ghost_cheap_cat",
+    samples=(
+        # every channel path of the cheap half (16-, 8-, 4-wide blocks and single channels: C2 = 31)
+        # and a copy of 33 channels (8-wide vectors and a tail)
+        Sample("channel_tails_3d", _gcc((2, 33, 3, 4, 13), 31, (3, 3, 3))),
+        # an odd Ghost module: C2 = C - 1, as GhostNet's ceil(out / 2) primary maps give
+        Sample("odd_module_2d", _gcc((2, 13, 9, 21), 12, (3, 3), act="none")),
+        Sample("one_ghost_channel", _gcc((1, 5, 4, 11), 1, (3, 3), bias=False)),
+        # width 3 under the 5-wide kernel: every pixel is an edge pixel
+        Sample("width_under_kernel", _gcc((1, 12, 5, 3), 12, (5, 5), act="leaky_relu")),
+        Sample("kernel_1x7", _gcc((1, 4, 6, 17), 4, (1, 7), act="leaky_relu")),
+        Sample("channels_last_3d", _gcc((1, 16, 3, 4, 19), 16, (3, 3, 3), lay="channels_last")),
+        Sample("strided_view", _gcc((2, 8, 7, 10), 6, (3, 3), lay="strided")),
+        # an interior of 12 pixels: one block of 8, then the float path's block of 4
+        Sample("interior_tails", _gcc((1, 24, 5, 14), 24, (3, 3))),
+        # read in place one element off: vector loads at every alignment (aligned moves would fault)
+        Sample("unaligned_input", _gcc((1, 12, 5, 13), 12, (3, 3), lay="channels_last_offset")),
+    ),
+    large=(
+        Sample("large", _gcc((2, 40, 9, 47), 40, (3, 3))),
+        Sample("large_3d", _gcc((2, 16, 6, 9, 40), 15, (3, 3, 3))),
+    ),
+    gradcheck=False,  # an inference kernel: ops.ghost_cheap_cat runs the reference when a gradient is needed
+    bad=(
+        BadInput("rank", lambda: (_g()[0, 0], _gw(), None), "input: expected a 4-D tensor"),
+        BadInput("weight_rank", lambda: (_g(), _gw()[0], None), "weight: expected a 5-D tensor"),
+        BadInput("groups", lambda: (_g(), torch.randn(8, 2, 3, 3, 3), None), r"weight: expected shape \(C2, 1"),
+        BadInput("too_many_ghosts", lambda: (_g(), _gw(c2=9), None), r"weight: expected shape \(C2, 1"),
+        BadInput("no_ghosts", lambda: (_g(), _gw(c2=0), None), r"weight: expected shape \(C2, 1"),
+        BadInput("weight_dtype", lambda: (_g(), _gw().double(), None), "weight: expected the dtype of input"),
+        BadInput("half", lambda: (_g().half(), _gw().half(), None), "input: expected float32 or float64"),
+        BadInput("bias_shape", lambda: (_g(), _gw(), torch.ones(4)), r"bias: expected shape \(C2,\)"),
+        BadInput("even_kernel", lambda: (_g(), _gw(k=(3, 2, 3)), None), "weight: expected an odd kernel size"),
+        BadInput("kernel_rows", lambda: (_g(), _gw(k=(9, 9, 3)), None), "weight: expected at most 64 kernel rows"),
+        BadInput("activation", lambda: (_g(), _gw(), None, "gelu"), "activation: expected 'none', 'relu'"),
+        BadInput("weight_device", lambda: (_g(), _gw().to("meta"), None), "weight: expected the device of input"),
+        BadInput(
+            "nan_slope",
+            lambda: (_g(), _gw(), None, "leaky_relu", float("nan")),
+            "negative_slope: expected a finite number",
+            raw=False,
+        ),
+    ),
+)
+
+
 def _ctx2(shape, cout, bias=True, act="none", slope=0.1, lay="contiguous", channels_last=True):
     def make(dtype, gen):
         x = layout(_randn(gen, dtype, *shape), lay)
@@ -623,4 +683,15 @@ CONV_TRANSPOSE_X2 = OpSpec(
     ),
 )
 
-SPECS = (GWC, TOPK, UPSAMPLE, SOFTMAX_UPSAMPLE, DEPTHWISE, BATCH_NORM, NARROW, DEPTHWISE_FORWARD, CONV_TRANSPOSE_X2)
+SPECS = (
+    GWC,
+    TOPK,
+    UPSAMPLE,
+    SOFTMAX_UPSAMPLE,
+    DEPTHWISE,
+    BATCH_NORM,
+    NARROW,
+    DEPTHWISE_FORWARD,
+    GHOST_CHEAP_CAT,
+    CONV_TRANSPOSE_X2,
+)

@@ -270,6 +270,38 @@ def test_depthwise_conv_routing_and_tolerance(monkeypatch):
     assert all(s[1] == 1 and (len(s) == 5 and s[0] == 8 or len(s) == 4 and s[0] <= 36) for s in calls)
 
 
+# ---- a Ghost module's cheap operation and concatenation in one pass -----------------------------
+
+# GhostNet-1.0x's bottlenecks (blocks.i.j); the strided ones take the split depthwise path after
+# ghost1 (no stride-1 cat there), those with a conv shortcut add ghost2's halves into it in place
+_GHOST_BLOCKS = ("0.0", "1.0", "2.0", "3.0", "4.0", "5.0", "6.0", "6.1", "6.2", "6.3", "6.4", "7.0", "8.0", "8.1")
+_GHOST_BLOCKS += ("8.2", "8.3")
+_GHOST_STRIDED = {"1.0", "3.0", "5.0", "7.0"}
+_GHOST_CONV_SHORTCUT = _GHOST_STRIDED | {"6.3"}
+_GHOST_CAT_ROUTED = {f"encoder.blocks.{b}.cheap1" for b in _GHOST_BLOCKS if b not in _GHOST_STRIDED} | {
+    f"encoder.blocks.{b}.cheap2" for b in _GHOST_BLOCKS
+}
+
+
+def _ghost_cat_routed(model):
+    from ghoststereo.models.inference import InferenceGhostBottleneck
+
+    out = set()
+    for n, m in model.named_modules():
+        if isinstance(m, InferenceGhostBottleneck):
+            out |= {f"{n}.{which}" for which in ("cheap1", "cheap2") if getattr(m, f"cheap_cat{which[-1]}") is not None}
+    return out
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_ghost_cheap_cat_routing_and_tolerance(monkeypatch):
+    """The encoder's 2D Ghost modules with a stride-1 cat, and no 3D one, take ops.ghost_cheap_cat;
+    the calls are those not added into a conv shortcut in place."""
+    calls = _check_route(monkeypatch, "ghost_cheap_cat", _ghost_cat_routed, _GHOST_CAT_ROUTED, "ghost_cheap_cat")
+    assert len(calls) == len(_GHOST_CAT_ROUTED) - len(_GHOST_CONV_SHORTCUT)
+    assert all(len(s) == 4 and s[1] == 1 for s in calls)
+
+
 # ---- the single-channel 2x transposed conv in C++ ---------------------------------------------
 
 
@@ -322,7 +354,7 @@ def test_conv_transpose_x2_module_matches_its_deconv(monkeypatch, dims, bias):
 
 
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-@pytest.mark.parametrize("name", ["narrow_conv3d", "depthwise_conv", "conv_transpose_x2"])
+@pytest.mark.parametrize("name", ["narrow_conv3d", "depthwise_conv", "ghost_cheap_cat", "conv_transpose_x2"])
 def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
     g = torch.Generator().manual_seed(0)
     x = torch.randn(1, 5, 3, 4, 6, generator=g, dtype=torch.float64, requires_grad=True)
@@ -334,6 +366,10 @@ def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
         w = torch.randn(5, 3, 4, 4, 4, generator=g, dtype=torch.float64, requires_grad=True)
         b = torch.randn(3, generator=g, dtype=torch.float64, requires_grad=True)
         args = ("leaky_relu", 0.2, False)
+    elif name == "ghost_cheap_cat":
+        w = torch.randn(4, 1, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+        b = torch.randn(4, generator=g, dtype=torch.float64, requires_grad=True)
+        args = ("leaky_relu", 0.2)
     else:
         w = torch.randn(5, 1, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
         b = torch.randn(5, generator=g, dtype=torch.float64, requires_grad=True)

@@ -1,6 +1,8 @@
 // Inference forward of a depthwise conv2d / conv3d (the Ghost modules' cheap operation and the
 // bottlenecks' strided depthwise convs), with the bias and an optional ReLU / LeakyReLU applied
-// before the store.
+// before the store; and ghost_cheap_cat, a Ghost module's output cat(primary, cheap(primary)) in
+// one pass: each output row copies its primary pixels while they are in cache for the conv, so
+// the cheap half is never a map of its own and the concatenation never reads it back.
 //
 // oneDNN runs these at 2-10 GMAC/s here, below the memory bound of a pass over their input and
 // output. In channels-last a voxel's channels are contiguous, so a depthwise tap is one vector
@@ -20,11 +22,16 @@ namespace ghoststereo {
 namespace {
 
 struct Geometry {
-  int64_t C, D, H, W;  // input
+  int64_t C, D, H, W;  // input; C: the channels convolved (the weights' channel stride)
   int64_t Do, Ho, Wo;  // output
   int64_t kd, kh, kw;  // kernel
   int64_t sd, sh, sw;  // stride
   int64_t pd, ph, pw;  // padding
+  bool wide;           // 16-lane vectors: the CPU has AVX-512 (32 vector registers)
+  // elements from one pixel to the next in the input and the output (C for a plain conv), the
+  // output channel of the conv's channel 0, and how many input channels each output pixel starts
+  // with (ghost_cheap_cat's copy of its primary maps; 0 for a plain conv)
+  int64_t in_px, out_px, out_c0, copy;
 };
 
 // XB output voxels x0 .. x0 + XB - 1 of one output row whose column taps all lie inside the row,
@@ -43,20 +50,55 @@ inline void interior_block(const T* const* __restrict rows, int64_t nrows, const
     const T* row = rows[r];
     if (row == nullptr) continue;
     const T* wr = w + r * KW * C + c;
-    row += xi0 * C + c;
+    row += xi0 * g.in_px + c;
     for (int tx = 0; tx < KW; ++tx) {
       V wv[NV];
       for (int v = 0; v < NV; ++v) vload(wv[v], wr + tx * C + v * L);
       for (int xb = 0; xb < XB; ++xb)
         for (int v = 0; v < NV; ++v) {
           V a;
-          vload(a, row + (xb * SW + tx) * C + v * L);
+          vload(a, row + (xb * SW + tx) * g.in_px + v * L);
           acc[xb][v] += a * wv[v];
         }
     }
   }
   for (int xb = 0; xb < XB; ++xb)
-    for (int v = 0; v < NV; ++v) store_activated<V, T>(acc[xb][v], act, slope, out + (x0 + xb) * C + c + v * L);
+    for (int v = 0; v < NV; ++v) store_activated<V, T>(acc[xb][v], act, slope, out + (x0 + xb) * g.out_px + c + v * L);
+}
+
+// The stride-1 form of interior_block, XB voxels x L channels: each input vector of a row is loaded
+// once and feeds the KW output voxels whose taps reach it, with the row's KW weight vectors in
+// registers (1 input load per KW multiply-adds, not 1 per one). Every output still sums the bias,
+// then the rows in order and each row's column taps in ascending order: interior_block's order.
+template <typename T, int L, int XB, int KW>
+inline void interior_block_s1(const T* const* __restrict rows, int64_t nrows, const T* __restrict w,
+                              const T* __restrict bias, T* __restrict out, const Geometry& g, int64_t c, int64_t x0,
+                              Act act, T slope) {
+  using V = typename Vec<T, L>::type;
+  const int64_t C = g.C;
+  V acc[XB];
+  for (int xb = 0; xb < XB; ++xb) vload(acc[xb], bias + c);
+  const int64_t xi0 = x0 - g.pw;
+  for (int64_t r = 0; r < nrows; ++r) {
+    const T* row = rows[r];
+    if (row == nullptr) continue;
+    const T* wr = w + r * KW * C + c;
+    row += xi0 * g.in_px + c;
+    V wv[KW];
+    for (int tx = 0; tx < KW; ++tx) vload(wv[tx], wr + tx * C);
+#pragma GCC unroll 32
+    for (int xi = 0; xi < XB + KW - 1; ++xi) {
+      V a;
+      vload(a, row + xi * g.in_px);
+#pragma GCC unroll 8
+      for (int tx = KW - 1; tx >= 0; --tx) {
+        const int xb = xi - tx;
+        if (xb < 0 || xb >= XB) continue;
+        acc[xb] += a * wv[tx];
+      }
+    }
+  }
+  for (int xb = 0; xb < XB; ++xb) store_activated<V, T>(acc[xb], act, slope, out + (x0 + xb) * g.out_px + c);
 }
 
 // One output voxel, channels c .. c + L - 1 (L = 1: one channel), with bounds on the column taps;
@@ -76,12 +118,12 @@ inline void edge_voxel(const T* const* __restrict rows, int64_t nrows, const T* 
       const int64_t xi = x * g.sw - g.pw + tx;
       if (xi < 0 || xi >= g.W) continue;
       V a, wv;
-      vload(a, row + xi * C + c);
+      vload(a, row + xi * g.in_px + c);
       vload(wv, w + (r * g.kw + tx) * C + c);
       acc += a * wv;
     }
   }
-  store_activated<V, T>(acc, act, slope, out + x * C + c);
+  store_activated<V, T>(acc, act, slope, out + x * g.out_px + c);
 }
 
 // All channels of XB output voxels from x0 on: blocks of 16, then 8, then 4 channels (the C % 4
@@ -90,6 +132,13 @@ template <typename T, int XB, int KW, int SW>
 inline void interior_voxels(const T* const* rows, int64_t nrows, const T* w, const T* bias, T* out, const Geometry& g,
                             int64_t x0, Act act, T slope) {
   int64_t c = 0;
+  if constexpr (SW == 1) {
+    if (g.wide)
+      for (; c + 16 <= g.C; c += 16) interior_block_s1<T, 16, XB, KW>(rows, nrows, w, bias, out, g, c, x0, act, slope);
+    for (; c + 8 <= g.C; c += 8) interior_block_s1<T, 8, XB, KW>(rows, nrows, w, bias, out, g, c, x0, act, slope);
+    for (; c + 4 <= g.C; c += 4) interior_block_s1<T, 4, XB, KW>(rows, nrows, w, bias, out, g, c, x0, act, slope);
+    return;
+  }
   for (; c + 16 <= g.C; c += 16)
     interior_block<T, 8, 2, XB / 2, KW, SW>(rows, nrows, w, bias, out, g, c, x0, act, slope),
         interior_block<T, 8, 2, XB / 2, KW, SW>(rows, nrows, w, bias, out, g, c, x0 + XB / 2, act, slope);
@@ -124,6 +173,24 @@ inline void vector_row(const T* const* rows, int64_t nrows, const T* w, const T*
   for (; x < g.Wo; ++x) edge_voxels<T>(rows, nrows, w, bias, out, g, x, act, slope);
 }
 
+// ghost_cheap_cat's primary maps: the first g.copy channels of each pixel of an input row into
+// the output row (the same row: stride 1, "same" padding), while the row is in cache for the conv.
+template <typename T>
+inline void copy_row(const T* in, T* out, const Geometry& g) {
+  using V = typename Vec<T, 8>::type;
+  for (int64_t x = 0; x < g.W; ++x) {
+    const T* src = in + x * g.in_px;
+    T* dst = out + x * g.out_px;
+    int64_t c = 0;
+    for (; c + 8 <= g.copy; c += 8) {
+      V v;
+      vload(v, src + c);
+      vstore(dst + c, v);
+    }
+    for (; c < g.copy; ++c) dst[c] = src[c];
+  }
+}
+
 // One output row (n, z, y), all channels. The network's column kernels and strides get
 // compile-time loops; others take the edge path.
 template <typename T>
@@ -136,10 +203,12 @@ inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const 
     for (int64_t ty = 0; ty < g.kh; ++ty) {
       const int64_t yi = y * g.sh - g.ph + ty;
       const bool inside = zi >= 0 && zi < g.D && yi >= 0 && yi < g.H;
-      rows[nrows++] = inside ? in + ((n * g.D + zi) * g.H + yi) * g.W * g.C : nullptr;
+      rows[nrows++] = inside ? in + ((n * g.D + zi) * g.H + yi) * g.W * g.in_px : nullptr;
     }
   }
-  T* o = out + ((n * g.Do + z) * g.Ho + y) * g.Wo * g.C;
+  T* const pixels = out + ((n * g.Do + z) * g.Ho + y) * g.Wo * g.out_px;
+  if (g.copy > 0) copy_row(in + ((n * g.D + z) * g.H + y) * g.W * g.in_px, pixels, g);
+  T* o = pixels + g.out_c0;
   if (g.kw == 3 && g.sw == 1) {
     vector_row<T, 3, 1>(rows, nrows, w, bias, o, g, act, slope);
   } else if (g.kw == 3 && g.sw == 2) {
@@ -176,23 +245,94 @@ void conv_row(const double* in, const double* w, const double* bias, double* out
   conv_row_double(in, w, bias, out, g, n, z, y, act, slope);
 }
 
+// The geometry of a conv of input (N, C, [D,] H, W) with weight (C', 1, [kd,] kh, kw), the pixel
+// strides left to the caller.
+Geometry make_geometry(const at::Tensor& input, const at::Tensor& weight, at::IntArrayRef stride,
+                       at::IntArrayRef padding) {
+  const int64_t dims = input.dim(), sp = dims - 2;
+  const bool three = dims == 5;
+  Geometry g{};
+  g.C = weight.size(0);
+  g.D = three ? input.size(2) : 1;
+  g.H = input.size(dims - 2);
+  g.W = input.size(dims - 1);
+  g.kd = three ? weight.size(2) : 1;
+  g.kh = weight.size(dims - 2);
+  g.kw = weight.size(dims - 1);
+  g.sd = three ? stride[0] : 1;
+  g.sh = stride[sp - 2];
+  g.sw = stride[sp - 1];
+  g.pd = three ? padding[0] : 0;
+  g.ph = padding[sp - 2];
+  g.pw = padding[sp - 1];
+  g.Do = (g.D + 2 * g.pd - g.kd) / g.sd + 1;
+  g.Ho = (g.H + 2 * g.ph - g.kh) / g.sh + 1;
+  g.Wo = (g.W + 2 * g.pw - g.kw) / g.sw + 1;
+  g.wide = has_avx512();
+  return g;
+}
+
+at::MemoryFormat channels_last_of(int64_t dims) {
+  return dims == 5 ? at::MemoryFormat::ChannelsLast3d : at::MemoryFormat::ChannelsLast;
+}
+
+// Every output row of the conv of input (channels-last) with weight, written into out (channels-last).
+void conv_rows(const at::Tensor& input, const at::Tensor& weight, const at::Tensor& bias, at::Tensor& out,
+               const Geometry& g, Act act, double negative_slope) {
+  // (kd, kh, kw, C): a tap's weights for consecutive channels are contiguous
+  const at::Tensor w = input.dim() == 5 ? weight.select(1, 0).permute({1, 2, 3, 0}).contiguous()
+                                        : weight.select(1, 0).permute({1, 2, 0}).contiguous();
+  const int64_t N = input.size(0);
+  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "depthwise_conv", [&] {
+    const scalar_t* ip = input.const_data_ptr<scalar_t>();
+    const scalar_t* wp = w.const_data_ptr<scalar_t>();
+    const scalar_t* bp = bias.const_data_ptr<scalar_t>();
+    scalar_t* op = out.data_ptr<scalar_t>();
+    const scalar_t slope = static_cast<scalar_t>(negative_slope);
+    const int64_t rows = N * g.Do * g.Ho;
+    // a row of a wide map is a few microseconds: take several per task
+    const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, g.Wo * g.out_px));
+    at::parallel_for(0, rows, grain, [&](int64_t begin, int64_t end) {
+      for (int64_t r = begin; r < end; ++r)
+        conv_row(ip, wp, bp, op, g, r / (g.Do * g.Ho), (r / g.Ho) % g.Do, r % g.Ho, act, slope);
+    });
+  });
+}
+
+void check_rank(const at::Tensor& input, const at::Tensor& weight, const char* channels) {
+  const int64_t dims = input.dim();
+  TORCH_CHECK_VALUE(dims == 4 || dims == 5,
+                    "input: expected a 4-D tensor (N, C, H, W) or a 5-D tensor (N, C, D, H, W), ", "got shape ",
+                    input.sizes());
+  TORCH_CHECK_VALUE(weight.dim() == dims, "weight: expected a ", dims, "-D tensor (", channels, ", 1, ",
+                    dims == 5 ? "kd, kh, kw" : "kh, kw", "), got shape ", weight.sizes());
+}
+
+// A depthwise conv's input and weight: float, 4-D / 5-D, weight (filters, 1, k...) of input's rank
+// and dtype, float32 or float64.
+void check_tensors(const at::Tensor& input, const at::Tensor& weight, const char* filters) {
+  check_float_tensor(input, "input");
+  check_float_tensor(weight, "weight");
+  check_rank(input, weight, filters);
+  check_same_dtype(weight, "weight", input, "input");
+  check_float32_or_64(input, "input");
+}
+
+void check_kernel_rows(const at::Tensor& weight) {
+  const int64_t dims = weight.dim();
+  const int64_t kd = dims == 5 ? weight.size(2) : 1;
+  TORCH_CHECK_VALUE(kd * weight.size(dims - 2) <= 64, "weight: expected at most 64 kernel rows (kd * kh), got ",
+                    weight.sizes());
+}
+
 }  // namespace
 
 at::Tensor depthwise_conv_cpu(const at::Tensor& input_in, const at::Tensor& weight_in,
                               const std::optional<at::Tensor>& bias_in, at::IntArrayRef stride, at::IntArrayRef padding,
                               std::string_view activation, double negative_slope) {
   // the checks and their order are reference.check_depthwise_conv_args's
-  check_float_tensor(input_in, "input");
-  check_float_tensor(weight_in, "weight");
-  const int64_t dims = input_in.dim();
-  TORCH_CHECK_VALUE(dims == 4 || dims == 5,
-                    "input: expected a 4-D tensor (N, C, H, W) or a 5-D tensor (N, C, D, H, W), ", "got shape ",
-                    input_in.sizes());
-  TORCH_CHECK_VALUE(weight_in.dim() == dims, "weight: expected a ", dims, "-D tensor (C, 1, ",
-                    dims == 5 ? "kd, kh, kw" : "kh, kw", "), got shape ", weight_in.sizes());
-  check_same_dtype(weight_in, "weight", input_in, "input");
-  check_float32_or_64(input_in, "input");
-  const int64_t N = input_in.size(0), C = input_in.size(1);
+  check_tensors(input_in, weight_in, "C");
+  const int64_t dims = input_in.dim(), N = input_in.size(0), C = input_in.size(1);
   TORCH_CHECK_VALUE(weight_in.size(0) == C && weight_in.size(1) == 1,
                     "weight: expected shape (C, 1, ...) with C = ", "input.size(1) = ", C,
                     " (one filter per channel), got ", weight_in.sizes());
@@ -210,51 +350,44 @@ at::Tensor depthwise_conv_cpu(const at::Tensor& input_in, const at::Tensor& weig
     TORCH_CHECK_VALUE(extent >= 0, "input: expected a size of at least kernel_size - 2 * padding per axis, got shape ",
                       input_in.sizes(), " for kernel ", weight_in.sizes().slice(2), " and padding ", padding);
   }
-  const bool three = dims == 5;
-  const int64_t kd = three ? weight_in.size(2) : 1;
-  TORCH_CHECK_VALUE(kd * weight_in.size(dims - 2) <= 64, "weight: expected at most 64 kernel rows (kd * kh), got ",
-                    weight_in.sizes());
+  check_kernel_rows(weight_in);
   const Act act = parse_activation(activation);
-  Geometry g{};
-  g.C = C;
-  g.D = three ? input_in.size(2) : 1;
-  g.H = input_in.size(dims - 2);
-  g.W = input_in.size(dims - 1);
-  g.kd = kd;
-  g.kh = weight_in.size(dims - 2);
-  g.kw = weight_in.size(dims - 1);
-  g.sd = three ? stride[0] : 1;
-  g.sh = stride[sp - 2];
-  g.sw = stride[sp - 1];
-  g.pd = three ? padding[0] : 0;
-  g.ph = padding[sp - 2];
-  g.pw = padding[sp - 1];
-  g.Do = (g.D + 2 * g.pd - g.kd) / g.sd + 1;
-  g.Ho = (g.H + 2 * g.ph - g.kh) / g.sh + 1;
-  g.Wo = (g.W + 2 * g.pw - g.kw) / g.sw + 1;
-  const auto cl = three ? at::MemoryFormat::ChannelsLast3d : at::MemoryFormat::ChannelsLast;
+  Geometry g = make_geometry(input_in, weight_in, stride, padding);
+  g.in_px = g.out_px = C;
   std::vector<int64_t> out_shape =
-      three ? std::vector<int64_t>{N, C, g.Do, g.Ho, g.Wo} : std::vector<int64_t>{N, C, g.Ho, g.Wo};
-  at::Tensor out = at::empty(out_shape, input_in.options().memory_format(cl));
+      dims == 5 ? std::vector<int64_t>{N, C, g.Do, g.Ho, g.Wo} : std::vector<int64_t>{N, C, g.Ho, g.Wo};
+  at::Tensor out = at::empty(out_shape, input_in.options().memory_format(channels_last_of(dims)));
   if (out.numel() == 0) return out;
-  const at::Tensor input = input_in.contiguous(cl);
-  // (kd, kh, kw, C): a tap's weights for consecutive channels are contiguous
-  const at::Tensor w = three ? weight_in.select(1, 0).permute({1, 2, 3, 0}).contiguous()
-                             : weight_in.select(1, 0).permute({1, 2, 0}).contiguous();
-  AT_DISPATCH_FLOATING_TYPES(input.scalar_type(), "depthwise_conv", [&] {
-    const scalar_t* ip = input.const_data_ptr<scalar_t>();
-    const scalar_t* wp = w.const_data_ptr<scalar_t>();
-    const scalar_t* bp = bias.const_data_ptr<scalar_t>();
-    scalar_t* op = out.data_ptr<scalar_t>();
-    const scalar_t slope = static_cast<scalar_t>(negative_slope);
-    const int64_t rows = N * g.Do * g.Ho;
-    // a row of a wide map is a few microseconds: take several per task
-    const int64_t grain = std::max<int64_t>(1, 4096 / std::max<int64_t>(1, g.Wo * C));
-    at::parallel_for(0, rows, grain, [&](int64_t begin, int64_t end) {
-      for (int64_t r = begin; r < end; ++r)
-        conv_row(ip, wp, bp, op, g, r / (g.Do * g.Ho), (r / g.Ho) % g.Do, r % g.Ho, act, slope);
-    });
-  });
+  conv_rows(input_in.contiguous(channels_last_of(dims)), weight_in, bias, out, g, act, negative_slope);
+  return out;
+}
+
+at::Tensor ghost_cheap_cat_cpu(const at::Tensor& input_in, const at::Tensor& weight_in,
+                               const std::optional<at::Tensor>& bias_in, std::string_view activation,
+                               double negative_slope) {
+  // the checks and their order are reference.check_ghost_cheap_cat_args's
+  check_tensors(input_in, weight_in, "C2");
+  const int64_t dims = input_in.dim(), C = input_in.size(1), C2 = weight_in.size(0);
+  TORCH_CHECK_VALUE(C2 >= 1 && C2 <= C && weight_in.size(1) == 1,
+                    "weight: expected shape (C2, 1, ...) with 1 <= C2 <= input.size(1) = ", C,
+                    " (one filter per ghost channel), got ", weight_in.sizes());
+  const at::Tensor bias = checked_bias(bias_in, input_in, C2, "(C2,)");
+  for (int64_t a = 2; a < dims; ++a)
+    TORCH_CHECK_VALUE(weight_in.size(a) % 2 == 1,
+                      "weight: expected an odd kernel size per axis (\"same\" padding), got ", weight_in.sizes());
+  check_kernel_rows(weight_in);
+  const Act act = parse_activation(activation);
+  std::vector<int64_t> ones(dims - 2, 1), pads;
+  for (int64_t a = 2; a < dims; ++a) pads.push_back(weight_in.size(a) / 2);
+  Geometry g = make_geometry(input_in, weight_in, ones, pads);
+  g.in_px = C;
+  g.out_px = C + C2;
+  g.out_c0 = g.copy = C;
+  std::vector<int64_t> out_shape(input_in.sizes().begin(), input_in.sizes().end());
+  out_shape[1] = C + C2;
+  at::Tensor out = at::empty(out_shape, input_in.options().memory_format(channels_last_of(dims)));
+  if (out.numel() == 0) return out;
+  conv_rows(input_in.contiguous(channels_last_of(dims)), weight_in, bias, out, g, act, negative_slope);
   return out;
 }
 

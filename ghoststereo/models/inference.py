@@ -264,6 +264,9 @@ class InferenceGhostBottleneck(nn.Module):
             and all(v == 0 for v in pw.padding)
         )
         self.fold_se = bool(fold_se) and onednn and self.se is not None and pointwise
+        # each Ghost module's (conv, activation, scalars) for ops.ghost_cheap_cat, set by
+        # optimize_for_inference(ghost_cheap_cat=True) once the activations are fused
+        self.cheap_cat1 = self.cheap_cat2 = None
 
     def _fast(self, x: torch.Tensor, weight: torch.Tensor) -> bool:
         return not torch.is_grad_enabled() and _onednn_ok(x, weight)
@@ -286,16 +289,26 @@ class InferenceGhostBottleneck(nn.Module):
                 outs.append(torch.mkldnn_convolution(x[n : n + 1], w, conv.bias, (0,) * len(dims), ones, ones, 1))
         return outs[0] if len(outs) == 1 else torch.cat(outs, 0)
 
+    @staticmethod
+    def _ghost_cat(spec, x1: torch.Tensor, cheap: nn.Module, out_chs: int) -> torch.Tensor:
+        """``cat([x1, cheap(x1)], 1)[:, :out_chs]``: one ops.ghost_cheap_cat pass where ``spec`` routes it."""
+        if spec is not None and _cpp_ready(x1, spec[0].weight):
+            conv, attr, scalars = spec
+            n2 = out_chs - x1.shape[1]
+            if 1 <= n2 <= x1.shape[1]:
+                bias = None if conv.bias is None else conv.bias[:n2]
+                return ops.ghost_cheap_cat(x1, conv.weight[:n2], bias, attr, *scalars)
+        x = torch.cat([x1, cheap(x1)], dim=1)
+        return x if x.shape[1] == out_chs else x[:, :out_chs]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shortcut = self.shortcut(x)
         x1 = self.primary1(x)
-        x2 = self.cheap1(x1)
         if self.dw_a is not None:
+            x2 = self.cheap1(x1)
             x = torch.cat([self.dw_a(x1), self.dw_b(x2[:, : self.mid_chs - self.split])], dim=1)
         else:
-            x = torch.cat([x1, x2], dim=1)
-            if x.shape[1] != self.mid_chs:
-                x = x[:, : self.mid_chs]
+            x = self._ghost_cat(self.cheap_cat1, x1, self.cheap1, self.mid_chs)
         if self.fold_se and self._fast(x, _plain_conv(self.primary2).weight):
             y1 = self._gated_primary2(x)
         else:
@@ -319,9 +332,7 @@ class InferenceGhostBottleneck(nn.Module):
                 shortcut[:, self.init2 :].add_(self.cheap2(y1)[:, :n2])
             shortcut[:, : self.init2].add_(y1)
             return shortcut
-        y2 = self.cheap2(y1)
-        y = torch.cat([y1, y2], dim=1)
-        y = y if y.shape[1] == self.out_chs else y[:, : self.out_chs]
+        y = self._ghost_cat(self.cheap_cat2, y1, self.cheap2, self.out_chs)
         # y is this call's own fresh buffer: add in place (no third full-size map) unless autograd
         # needs it, or the sum must broadcast or promote
         if torch.is_grad_enabled() or y.shape != shortcut.shape or y.dtype != shortcut.dtype:
@@ -644,8 +655,8 @@ def _route_narrow(model: nn.Module) -> int:
 
 # ops.depthwise_conv beats oneDNN on this network's 3D depthwise convs to 8 channels (stride 1 and 2:
 # 1.2-1.7x in the pass) and on its strided 2D ones to 16-36 channels (0.9-1.4x, 1.2x overall), at 1
-# and 2 threads on a Zen 4 (docs/SPEED.md); it ties at 8 channels in 2D and loses at 12-480 channels
-# with stride 1, so only those.
+# and 2 threads on a Zen 4 (docs/SPEED.md); at stride 1 on 12-480 channels it ties oneDNN (fifth
+# round), so those stay there unless their Ghost module's cat comes with them (ghost_cheap_cat).
 DEPTHWISE_CHANNELS_3D = 8
 DEPTHWISE_STRIDED_2D_CHANNELS = 36
 
@@ -704,6 +715,45 @@ def _route_depthwise(model: nn.Module) -> int:
             elif type(child) is OneDNNConv2d and _depthwise_geometry(child):
                 parent._modules[name] = _as_class(child, DepthwiseConv2d)
                 n += 1
+    return n
+
+
+# ---- a Ghost module's cheap operation and concatenation in one pass ---------------------------
+
+# ops.ghost_cheap_cat beats oneDNN's depthwise conv + torch.cat on the encoder's 2D Ghost modules
+# (8-336 channels: 1.1-1.9x per module at 1 and 2 threads, Zen 4, and the same bits); on the
+# hourglass's two 3D ones (16-32 channels) it is 1.1-1.2x in isolation, but no difference was
+# resolved inside the pass, so only 2D (docs/SPEED.md, fifth round).
+GHOST_CHEAP_CAT_DIMS = (2,)
+
+
+def _cheap_cat_spec(cheap: nn.Module):
+    """(conv, activation, scalars) of a Ghost module's cheap operation that ops.ghost_cheap_cat computes, or None."""
+    if not isinstance(cheap, nn.Sequential) or len(cheap) == 0:
+        return None
+    if not all(isinstance(m, nn.Identity) for m in list(cheap)[1:]):
+        return None
+    first = cheap[0]
+    conv, attr, scalars = (first.conv, first.attr, first.scalars) if isinstance(first, ConvAct) else (first, "none", [])
+    if not isinstance(conv, (nn.Conv2d, nn.Conv3d)) or conv.weight.dim() - 2 not in GHOST_CHEAP_CAT_DIMS:
+        return None
+    c = conv.in_channels
+    if not (conv.groups == c == conv.out_channels) or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+        return None
+    same = all(k % 2 == 1 and p == k // 2 for k, p in zip(conv.kernel_size, conv.padding))
+    if not same or any(v != 1 for v in (*conv.stride, *conv.dilation)) or math.prod(conv.kernel_size[:-1]) > 64:
+        return None
+    return conv, attr, list(scalars)
+
+
+def _route_ghost_cheap_cat(model: nn.Module) -> int:
+    """Send each eligible Ghost module's cheap operation + cat to ops.ghost_cheap_cat; returns how many."""
+    n = 0
+    for m in model.modules():
+        if isinstance(m, InferenceGhostBottleneck):
+            m.cheap_cat1 = None if m.dw_a is not None else _cheap_cat_spec(m.cheap1)
+            m.cheap_cat2 = _cheap_cat_spec(m.cheap2)
+            n += (m.cheap_cat1 is not None) + (m.cheap_cat2 is not None)
     return n
 
 
@@ -840,6 +890,7 @@ def optimize_for_inference(
     depthwise_conv: bool = True,
     conv_transpose_x2: bool = True,
     softmax_upsample: bool = True,
+    ghost_cheap_cat: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -872,6 +923,10 @@ def optimize_for_inference(
         float rounding differs.
     softmax_upsample: take the upsampling weights' softmax inside the upsampling
         (:class:`SoftmaxUpsampleHead`, :func:`ops.softmax_context_upsample`); float rounding differs.
+    ghost_cheap_cat: with ``rewrite_blocks``, compute the 2D Ghost modules' cheap operation and
+        concatenation as one :func:`ops.ghost_cheap_cat` pass (:data:`GHOST_CHEAP_CAT_DIMS`), so the
+        cheap half is never a map of its own; the same summation order as oneDNN's depthwise conv on
+        the Zen 4 of docs/SPEED.md (the same bits there), tested within 1e-3 px.
     """
     folded = fold_batchnorm(model)
     if softmax_upsample:
@@ -891,6 +946,8 @@ def optimize_for_inference(
         _route_narrow(folded)
     if depthwise_conv:
         _route_depthwise(folded)
+    if ghost_cheap_cat and rewrite_blocks:
+        _route_ghost_cheap_cat(folded)
     return folded
 
 
