@@ -7,6 +7,7 @@
 #include <c10/util/Exception.h>
 
 #include <cstdint>
+#include <cstdlib>
 #include <optional>
 #include <string_view>
 #include <tuple>
@@ -24,10 +25,11 @@
 namespace ghoststereo {
 
 // Whether the AVX-512 clone is the one that runs: a kernel may then keep 16-lane vectors in its
-// 32 vector registers (in the other clones they would spill).
+// 32 vector registers (in the other clones they would spill). GHOSTSTEREO_NO_AVX512=1 says no, so
+// that the tests can check that both widths give the same bits on one machine.
 inline bool has_avx512() {
 #ifdef GS_HAS_CLONES
-  static const bool yes = __builtin_cpu_supports("x86-64-v4");
+  static const bool yes = __builtin_cpu_supports("x86-64-v4") && std::getenv("GHOSTSTEREO_NO_AVX512") == nullptr;
   return yes;
 #else
   return false;

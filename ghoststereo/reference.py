@@ -457,9 +457,11 @@ def ghost_cheap_cat(
     check_ghost_cheap_cat_args(input, weight, bias, activation, negative_slope)
     c2 = weight.shape[0]
     sp = input.dim() - 2
-    cheap = depthwise_conv(
-        input[:, :c2], weight, bias, (1,) * sp, tuple(k // 2 for k in weight.shape[2:]), activation, negative_slope
-    )
+    if input.numel() == 0:  # an empty map: nothing to convolve (the conv itself would refuse a zero size)
+        cheap = input.new_zeros((input.shape[0], c2, *input.shape[2:]))
+    else:
+        pads = tuple(k // 2 for k in weight.shape[2:])
+        cheap = depthwise_conv(input[:, :c2], weight, bias, (1,) * sp, pads, activation, negative_slope)
     fmt = torch.channels_last_3d if input.dim() == 5 else torch.channels_last
     return torch.cat([input, cheap], 1).contiguous(memory_format=fmt)
 

@@ -509,6 +509,9 @@ DEPTHWISE_FORWARD = OpSpec(
         Sample("interior_tails", _dwf((1, 16, 3, 5, 14), (3, 3, 3), (1, 1, 1), (1, 1, 1))),
         # read in place one element off: vector loads at every alignment (aligned moves would fault)
         Sample("unaligned_input", _dwf((1, 12, 5, 13), (3, 3), (1, 1), (1, 1), lay="channels_last_offset")),
+        # the stride-1 interior block with a 5-wide kernel, and with no padding
+        Sample("stride1_interior_5x5", _dwf((1, 20, 6, 21), (5, 5), (1, 1), (2, 2))),
+        Sample("stride1_valid", _dwf((1, 12, 6, 21), (3, 3), (1, 1), (0, 0), act="none")),
     ),
     large=(Sample("large", _dwf((2, 24, 6, 9, 40), (3, 3, 3), (1, 1, 1), (1, 1, 1))),),
     gradcheck=False,  # an inference kernel: ops.depthwise_conv runs the reference when a gradient is needed
@@ -595,6 +598,8 @@ GHOST_CHEAP_CAT = OpSpec(
         Sample("strided_view", _gcc((2, 8, 7, 10), 6, (3, 3), lay="strided")),
         # an interior of 12 pixels: one block of 8, then the float path's block of 4
         Sample("interior_tails", _gcc((1, 24, 5, 14), 24, (3, 3))),
+        Sample("interior_5x5", _gcc((1, 20, 6, 21), 20, (5, 5), act="leaky_relu")),
+        Sample("empty_map", _gcc((1, 6, 0, 9), 5, (3, 3))),
         # read in place one element off: vector loads at every alignment (aligned moves would fault)
         Sample("unaligned_input", _gcc((1, 12, 5, 13), 12, (3, 3), lay="channels_last_offset")),
     ),

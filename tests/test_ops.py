@@ -554,3 +554,74 @@ def test_depthwise_conv3d_weight_grad_reference_by_hand():
     # tap (i, j, k) = (1, 1, 2): input at x + 1
     assert w[0, 0, 1, 1, 2].item() == pytest.approx((grad[..., :-1] * x[..., 1:]).sum().item())
     assert w[0, 0, 0, 0, 0].item() == pytest.approx((grad[:, :, 1:, 1:, 1:] * x[:, :, :-1, :-1, :-1]).sum().item())
+
+
+# ------------------------------------------------- the depthwise kernel's paths agree bit for bit
+
+_CL = {4: torch.channels_last, 5: torch.channels_last_3d}
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+@pytest.mark.parametrize("channels", [24, 27])  # 16- and 8-wide blocks; then 8 + 4 + 3 single channels
+@pytest.mark.parametrize("kernel,stride", [((3, 3), 1), ((5, 5), 1), ((3, 3), 2), ((3, 3, 3), 1), ((1, 5, 5), 1)])
+def test_depthwise_interior_and_edge_paths_sum_in_one_order(channels, kernel, stride):
+    """An interior output column (computed in register blocks) equals the same column computed alone
+    from a crop of its input taps (the edge path, one voxel at a time): the same bits, so the kernel
+    sums every output in one order whichever path computes it."""
+    gen = torch.Generator().manual_seed(7)
+    sp = len(kernel)
+    shape = (1, channels, *([4] * (sp - 2)), 5, 37)
+    x = torch.randn(shape, generator=gen).contiguous(memory_format=_CL[len(shape)])
+    w = torch.randn(channels, 1, *kernel, generator=gen)
+    b = torch.randn(channels, generator=gen)
+    pad = [k // 2 for k in kernel]
+    strides = [1] * (sp - 1) + [stride]
+    with torch.no_grad():
+        full = ops.depthwise_conv(x, w, b, strides, pad, "leaky_relu", 0.1)
+        p = pad[-1]
+        for j in range(1, full.shape[-1] - 1):
+            lo = j * stride - p
+            if lo < 0 or lo + kernel[-1] > shape[-1]:
+                continue
+            crop = x[..., lo : lo + kernel[-1]].contiguous(memory_format=_CL[len(shape)])
+            one = ops.depthwise_conv(crop, w, b, strides, pad[:-1] + [0], "leaky_relu", 0.1)
+            assert one.shape[-1] == 1
+            assert torch.equal(one[..., 0], full[..., j]), j
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_depthwise_vector_widths_give_the_same_bits():
+    """The 16-lane channel blocks (where the AVX-512 clone runs) and the 8-lane ones
+    (GHOSTSTEREO_NO_AVX512=1, as on an AVX2 CPU) sum in the same order: the same bits."""
+    script = textwrap.dedent(
+        """
+        import sys, torch
+        from ghoststereo import ops
+        g = torch.Generator().manual_seed(3)
+        outs = []
+        for shape, k in (((2, 40, 9, 47), (3, 3)), ((1, 16, 4, 6, 29), (3, 3, 3)), ((1, 36, 7, 30), (5, 5))):
+            cl = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+            x = torch.randn(shape, generator=g).contiguous(memory_format=cl)
+            w = torch.randn(shape[1], 1, *k, generator=g)
+            b = torch.randn(shape[1], generator=g)
+            pad = [n // 2 for n in k]
+            with torch.no_grad():
+                outs.append(ops.depthwise_conv(x, w, b, [1] * len(k), pad, "relu"))
+                outs.append(ops.ghost_cheap_cat(x, w[: shape[1] - 1], b[: shape[1] - 1], "none"))
+        torch.save(outs, sys.argv[1])
+        """
+    )
+    runs = []
+    for flag in (None, "1"):
+        env = dict(os.environ)
+        env.pop("GHOSTSTEREO_NO_AVX512", None)
+        if flag is not None:
+            env["GHOSTSTEREO_NO_AVX512"] = flag
+        path = os.path.join(os.environ.get("PYTEST_TMPDIR", "/tmp"), f"gs_widths_{os.getpid()}_{flag}.pt")
+        res = subprocess.run([sys.executable, "-c", script, path], capture_output=True, text=True, env=env, timeout=120)
+        assert res.returncode == 0, res.stderr
+        runs.append(torch.load(path, weights_only=True))
+        os.remove(path)
+    assert len(runs[0]) == len(runs[1]) == 6
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)

@@ -8,8 +8,9 @@
 // output. In channels-last a voxel's channels are contiguous, so a depthwise tap is one vector
 // multiply-add per 8 channels with no broadcast: this kernel keeps XB neighbouring output voxels of
 // one row in registers per block of channels and loads each tap's weight vector once per block.
-// Every output sums bias, then the taps in (depth, row, column) order, whichever thread computes
-// it: the same bits for any thread count. A 2D conv is the 3D one with depth 1.
+// Every output sums its taps in (depth, row, column) order and then adds the bias (oneDNN's order),
+// whichever thread computes it: the same bits for any thread count. A 2D conv is the 3D one with
+// depth 1.
 #include "../ghoststereo.h"
 #include "checks.h"
 #include "vector_act.h"
@@ -44,7 +45,7 @@ inline void interior_block(const T* const* __restrict rows, int64_t nrows, const
   const int64_t C = g.C;
   V acc[XB][NV];
   for (int xb = 0; xb < XB; ++xb)
-    for (int v = 0; v < NV; ++v) vload(acc[xb][v], bias + c + v * L);
+    for (int v = 0; v < NV; ++v) acc[xb][v] = V{};
   const int64_t xi0 = x0 * SW - g.pw;
   for (int64_t r = 0; r < nrows; ++r) {
     const T* row = rows[r];
@@ -63,13 +64,17 @@ inline void interior_block(const T* const* __restrict rows, int64_t nrows, const
     }
   }
   for (int xb = 0; xb < XB; ++xb)
-    for (int v = 0; v < NV; ++v) store_activated<V, T>(acc[xb][v], act, slope, out + (x0 + xb) * g.out_px + c + v * L);
+    for (int v = 0; v < NV; ++v) {
+      V b;
+      vload(b, bias + c + v * L);
+      store_activated<V, T>(acc[xb][v] + b, act, slope, out + (x0 + xb) * g.out_px + c + v * L);
+    }
 }
 
 // The stride-1 form of interior_block, XB voxels x L channels: each input vector of a row is loaded
 // once and feeds the KW output voxels whose taps reach it, with the row's KW weight vectors in
-// registers (1 input load per KW multiply-adds, not 1 per one). Every output still sums the bias,
-// then the rows in order and each row's column taps in ascending order: interior_block's order.
+// registers (1 input load per KW multiply-adds, not 1 per one). Every output still sums the rows in
+// order and each row's column taps in ascending order, then the bias: interior_block's order.
 template <typename T, int L, int XB, int KW>
 inline void interior_block_s1(const T* const* __restrict rows, int64_t nrows, const T* __restrict w,
                               const T* __restrict bias, T* __restrict out, const Geometry& g, int64_t c, int64_t x0,
@@ -77,7 +82,7 @@ inline void interior_block_s1(const T* const* __restrict rows, int64_t nrows, co
   using V = typename Vec<T, L>::type;
   const int64_t C = g.C;
   V acc[XB];
-  for (int xb = 0; xb < XB; ++xb) vload(acc[xb], bias + c);
+  for (int xb = 0; xb < XB; ++xb) acc[xb] = V{};
   const int64_t xi0 = x0 - g.pw;
   for (int64_t r = 0; r < nrows; ++r) {
     const T* row = rows[r];
@@ -98,7 +103,9 @@ inline void interior_block_s1(const T* const* __restrict rows, int64_t nrows, co
       }
     }
   }
-  for (int xb = 0; xb < XB; ++xb) store_activated<V, T>(acc[xb], act, slope, out + (x0 + xb) * g.out_px + c);
+  V b;
+  vload(b, bias + c);
+  for (int xb = 0; xb < XB; ++xb) store_activated<V, T>(acc[xb] + b, act, slope, out + (x0 + xb) * g.out_px + c);
 }
 
 // One output voxel, channels c .. c + L - 1 (L = 1: one channel), with bounds on the column taps;
@@ -110,7 +117,9 @@ inline void edge_voxel(const T* const* __restrict rows, int64_t nrows, const T* 
   using V = typename Vec<T, L>::type;
   const int64_t C = g.C;
   V acc;
-  vload(acc, bias + c);
+  V acc_bias;
+  vload(acc_bias, bias + c);
+  acc = V{};
   for (int64_t r = 0; r < nrows; ++r) {
     const T* row = rows[r];
     if (row == nullptr) continue;
@@ -123,7 +132,7 @@ inline void edge_voxel(const T* const* __restrict rows, int64_t nrows, const T* 
       acc += a * wv;
     }
   }
-  store_activated<V, T>(acc, act, slope, out + x * g.out_px + c);
+  store_activated<V, T>(acc + acc_bias, act, slope, out + x * g.out_px + c);
 }
 
 // All channels of XB output voxels from x0 on: blocks of 16, then 8, then 4 channels (the C % 4

@@ -1,5 +1,6 @@
-"""ops.depthwise_conv at depthwise convs of the 384 x 1248 pass (min of 21 calls, ms), to compare two
-builds: run it with each build's tree on PYTHONPATH in alternating processes (docs/SPEED.md, fifth round).
+"""ops.depthwise_conv at depthwise convs of the 384 x 1248 pass (min of 21 calls, ms), and oneDNN's conv
+with the same post-op interleaved call by call (key "onednn"). To compare two builds, run it with each
+build's tree on PYTHONPATH in alternating processes (docs/SPEED.md, fifth round).
 
     python experiments/fusion/depthwise_one.py THREADS
 """
@@ -22,25 +23,36 @@ CASES = {
 }
 
 
+def measure(shape, kernel, stride, act, gen, calls=21):
+    fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
+    x = torch.randn(shape, generator=gen).contiguous(memory_format=fmt)
+    w = torch.randn(shape[1], 1, *kernel, generator=gen)
+    b = torch.randn(shape[1], generator=gen)
+    strides, pads = [stride] * len(kernel), [k // 2 for k in kernel]
+    wcl, ones = w.contiguous(memory_format=fmt), [1] * len(kernel)
+    conv = torch.ops.mkldnn._convolution_pointwise
+
+    def ours():
+        return ops.depthwise_conv(x, w, b, strides, pads, act)
+
+    def onednn():
+        return conv(x, wcl, b, pads, strides, ones, shape[1], act, [], "")
+
+    ts = {"ours": [], "onednn": []}
+    for _ in range(calls):
+        for name, fn in (("ours", ours), ("onednn", onednn)):
+            t = time.perf_counter()
+            fn()
+            ts[name].append(time.perf_counter() - t)
+    return {k: round(min(v) * 1e3, 3) for k, v in ts.items()}
+
+
 def main(argv):
     allocator.reuse_freed_memory()
     torch.set_num_threads(int(argv[1]))
     gen = torch.Generator().manual_seed(0)
-    res = {}
     with torch.inference_mode():
-        for name, (shape, kernel, stride, act) in CASES.items():
-            fmt = torch.channels_last_3d if len(shape) == 5 else torch.channels_last
-            x = torch.randn(shape, generator=gen).contiguous(memory_format=fmt)
-            w = torch.randn(shape[1], 1, *kernel, generator=gen)
-            b = torch.randn(shape[1], generator=gen)
-            strides, pads = [stride] * len(kernel), [k // 2 for k in kernel]
-            ts = []
-            for _ in range(21):
-                t = time.perf_counter()
-                ops.depthwise_conv(x, w, b, strides, pads, act)
-                ts.append(time.perf_counter() - t)
-            res[name] = round(min(ts) * 1e3, 3)
-    print(json.dumps(res))
+        print(json.dumps({name: measure(*case, gen) for name, case in CASES.items()}))
 
 
 if __name__ == "__main__":

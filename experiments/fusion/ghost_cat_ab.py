@@ -3,10 +3,11 @@ interleaved in one process.
 
     python experiments/fusion/ghost_cat_ab.py THREADS ROUNDS [SIZE]
 
-Two optimize_for_inference copies of one random-weight model, ``ghost_cheap_cat=False`` (oneDNN's
+Two optimize_for_inference copies of one random-weight model (random batch-norm statistics), ``ghost_cheap_cat=False`` (oneDNN's
 depthwise conv + torch.cat, as before) and the default; they alternate which runs first in each
-round. Forward hooks time the encoder (its calls in a pass summed); the pass is timed around the call. Prints one
-JSON line: mins, medians and the median over rounds of the paired ratio off / on.
+round. Forward hooks time the encoder (its calls in a pass summed); the pass is timed around the call;
+then the encoder alone runs 2 x ROUNDS times on the input it got, the copies interleaved call by call.
+Prints one JSON line: mins, medians and the median over rounds of the paired ratio off / on.
 """
 
 import json
@@ -21,13 +22,28 @@ from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import optimize_for_inference
 
 
+def random_batch_norm(model, seed=1):
+    """Random running statistics and affine terms, so the folded convs have nonzero biases (a fresh
+    model's are all zero, which would hide a difference in where a kernel adds its bias)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                n = m.num_features
+                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
+                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                m.bias.copy_((torch.rand(n, generator=g) - 0.5) * 0.4)
+    return model
+
+
 def main(argv):
     threads, rounds = int(argv[1]), int(argv[2])
     h, w = (int(v) for v in (argv[3] if len(argv) > 3 else "384x1248").split("x"))
     allocator.reuse_freed_memory()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    model = GhostStereo(GhostStereoConfig()).eval()
+    model = random_batch_norm(GhostStereo(GhostStereoConfig()).eval())
     copies = {"off": optimize_for_inference(model, ghost_cheap_cat=False), "on": optimize_for_inference(model)}
     enc = {k: [] for k in copies}  # per pass: the encoder's calls (one per view, or one for both) summed
     whole = {k: [] for k in copies}
@@ -36,8 +52,15 @@ def main(argv):
     def stop(k):
         acc[k] += time.perf_counter() - start[k]
 
+    enc_input = []
+
+    def begin(k, inputs):
+        start[k] = time.perf_counter()
+        if not enc_input:
+            enc_input.append(inputs[0])
+
     for k, net in copies.items():
-        net.encoder.register_forward_pre_hook(lambda m, i, k=k: start.__setitem__(k, time.perf_counter()))
+        net.encoder.register_forward_pre_hook(lambda m, i, k=k: begin(k, i))
         net.encoder.register_forward_hook(lambda m, i, o, k=k: stop(k))
     g = torch.Generator().manual_seed(0)
     left, right = torch.randn(1, 3, h, w, generator=g), torch.randn(1, 3, h, w, generator=g)
@@ -60,6 +83,14 @@ def main(argv):
     def paired(times):
         return round(statistics.median(a / b for a, b in zip(times["off"], times["on"])), 3)
 
+    # the encoder alone on the input it got in the pass, interleaved call by call (less noise than passes)
+    alone = {k: [] for k in copies}
+    with torch.inference_mode():
+        for r in range(2 * rounds):
+            for k in ("off", "on") if r % 2 else ("on", "off"):
+                t = time.perf_counter()
+                copies[k].encoder(enc_input[0])
+                alone[k].append(time.perf_counter() - t)
     print(
         json.dumps(
             {
@@ -70,6 +101,8 @@ def main(argv):
                 "max_abs_diff_px": diff,
                 "encoder": summary(enc),
                 "encoder_paired_off_over_on": paired(enc),
+                "encoder_alone": summary(alone),
+                "encoder_alone_paired_off_over_on": paired(alone),
                 "pass": summary(whole),
                 "pass_paired_off_over_on": paired(whole),
             }

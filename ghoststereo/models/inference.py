@@ -721,9 +721,10 @@ def _route_depthwise(model: nn.Module) -> int:
 # ---- a Ghost module's cheap operation and concatenation in one pass ---------------------------
 
 # ops.ghost_cheap_cat beats oneDNN's depthwise conv + torch.cat on the encoder's 2D Ghost modules
-# (8-336 channels: 1.1-1.9x per module at 1 and 2 threads, Zen 4, and the same bits); on the
-# hourglass's two 3D ones (16-32 channels) it is 1.1-1.2x in isolation, but no difference was
-# resolved inside the pass, so only 2D (docs/SPEED.md, fifth round).
+# (8-336 channels: 1.2-1.9x per module in isolation, the encoder's bottlenecks 1.05x, at 1 and 2
+# threads on a Zen 4, with the same bits); on the hourglass's two 3D ones (16-32 channels) it is
+# 1.1-1.2x in isolation, but no difference was resolved inside the pass, so only 2D (docs/SPEED.md,
+# fifth round).
 GHOST_CHEAP_CAT_DIMS = (2,)
 
 
@@ -925,8 +926,8 @@ def optimize_for_inference(
         (:class:`SoftmaxUpsampleHead`, :func:`ops.softmax_context_upsample`); float rounding differs.
     ghost_cheap_cat: with ``rewrite_blocks``, compute the 2D Ghost modules' cheap operation and
         concatenation as one :func:`ops.ghost_cheap_cat` pass (:data:`GHOST_CHEAP_CAT_DIMS`), so the
-        cheap half is never a map of its own; the same summation order as oneDNN's depthwise conv on
-        the Zen 4 of docs/SPEED.md (the same bits there), tested within 1e-3 px.
+        cheap half is never a map of its own; the same summation order as oneDNN's depthwise conv
+        (taps, then bias: the same bits on the Zen 4 of docs/SPEED.md), tested within 1e-3 px.
     """
     folded = fold_batchnorm(model)
     if softmax_upsample:
