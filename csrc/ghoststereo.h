@@ -25,11 +25,15 @@
 namespace ghoststereo {
 
 // Whether the AVX-512 clone is the one that runs: a kernel may then keep 16-lane vectors in its
-// 32 vector registers (in the other clones they would spill). GHOSTSTEREO_NO_AVX512=1 says no, so
-// that the tests can check that both widths give the same bits on one machine.
+// 32 vector registers (in the other clones they would spill). GHOSTSTEREO_NO_AVX512 set to anything
+// but "" or "0" says no, so that the tests can check that both widths give the same bits on one machine.
+inline bool avx512_switched_off() {
+  const char* v = std::getenv("GHOSTSTEREO_NO_AVX512");
+  return v != nullptr && v[0] != '\0' && !(v[0] == '0' && v[1] == '\0');
+}
 inline bool has_avx512() {
 #ifdef GS_HAS_CLONES
-  static const bool yes = __builtin_cpu_supports("x86-64-v4") && std::getenv("GHOSTSTEREO_NO_AVX512") == nullptr;
+  static const bool yes = __builtin_cpu_supports("x86-64-v4") && !avx512_switched_off();
   return yes;
 #else
   return false;

@@ -576,6 +576,7 @@ def test_depthwise_interior_and_edge_paths_sum_in_one_order(channels, kernel, st
     b = torch.randn(channels, generator=gen)
     pad = [k // 2 for k in kernel]
     strides = [1] * (sp - 1) + [stride]
+    compared = 0
     with torch.no_grad():
         full = ops.depthwise_conv(x, w, b, strides, pad, "leaky_relu", 0.1)
         p = pad[-1]
@@ -587,10 +588,15 @@ def test_depthwise_interior_and_edge_paths_sum_in_one_order(channels, kernel, st
             one = ops.depthwise_conv(crop, w, b, strides, pad[:-1] + [0], "leaky_relu", 0.1)
             assert one.shape[-1] == 1
             assert torch.equal(one[..., 0], full[..., j]), j
+            compared += 1
+    assert compared >= full.shape[-1] // 2  # most columns, the block paths' among them
 
 
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-def test_depthwise_vector_widths_give_the_same_bits():
+@pytest.mark.skipif(
+    torch.backends.cpu.get_cpu_capability() != "AVX512", reason="no AVX-512 here: only the 8-lane blocks run"
+)
+def test_depthwise_vector_widths_give_the_same_bits(tmp_path):
     """The 16-lane channel blocks (where the AVX-512 clone runs) and the 8-lane ones
     (GHOSTSTEREO_NO_AVX512=1, as on an AVX2 CPU) sum in the same order: the same bits."""
     script = textwrap.dedent(
@@ -612,16 +618,14 @@ def test_depthwise_vector_widths_give_the_same_bits():
         """
     )
     runs = []
-    for flag in (None, "1"):
-        env = dict(os.environ)
-        env.pop("GHOSTSTEREO_NO_AVX512", None)
-        if flag is not None:
-            env["GHOSTSTEREO_NO_AVX512"] = flag
-        path = os.path.join(os.environ.get("PYTEST_TMPDIR", "/tmp"), f"gs_widths_{os.getpid()}_{flag}.pt")
-        res = subprocess.run([sys.executable, "-c", script, path], capture_output=True, text=True, env=env, timeout=120)
+    for flag in ("0", "1"):  # "0" leaves the 16-lane blocks on
+        env = dict(os.environ, GHOSTSTEREO_NO_AVX512=flag)
+        path = tmp_path / f"widths_{flag}.pt"
+        res = subprocess.run(
+            [sys.executable, "-c", script, str(path)], capture_output=True, text=True, env=env, timeout=120
+        )
         assert res.returncode == 0, res.stderr
         runs.append(torch.load(path, weights_only=True))
-        os.remove(path)
     assert len(runs[0]) == len(runs[1]) == 6
     for a, b in zip(*runs):
         assert torch.equal(a, b)
