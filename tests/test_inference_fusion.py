@@ -19,18 +19,7 @@ from ghoststereo.models.inference import (
 )
 from ghoststereo.models.pretrained import load_pretrained, shipped_checkpoint_path
 
-
-def _randomize_bn(model, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                n = m.num_features
-                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
-                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
-                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
-                m.bias.copy_((torch.rand(n, generator=g) - 0.5) * 0.4)
-    return model
+from helpers import randomize_bn as _randomize_bn
 
 
 def _block(dims, stride, mid, se, cin=8, cout=10):

@@ -21,21 +21,9 @@ from ghoststereo.models.inference import (
     optimize_for_inference,
 )
 
+from helpers import randomize_bn as _randomize_bn
+
 H, W = 64, 128
-
-
-def _randomize_bn(model: nn.Module, seed: int = 1) -> nn.Module:
-    """Non-trivial BN statistics and affine terms, so that a fold that ignores any of them fails."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                n = m.num_features
-                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
-                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
-                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
-                m.bias.copy_((torch.rand(n, generator=g) - 0.5) * 0.4)
-    return model
 
 
 def _model(variant="full", fused=True) -> GhostStereo:

@@ -29,10 +29,10 @@ struct Geometry {
   int64_t sd, sh, sw;  // stride
   int64_t pd, ph, pw;  // padding
   bool wide;           // 16-lane vectors: the CPU has AVX-512 (32 vector registers)
-  // elements from one pixel to the next in the input and the output (C for a plain conv), the
-  // output channel of the conv's channel 0, and how many input channels each output pixel starts
-  // with (ghost_cheap_cat's copy of its primary maps; 0 for a plain conv)
-  int64_t in_px, out_px, out_c0, copy;
+  // elements from one pixel to the next in the input and the output (C for a plain conv), and how
+  // many input channels each output pixel starts with (ghost_cheap_cat's copy of its primary maps,
+  // after which the conv's channels follow; 0 for a plain conv)
+  int64_t in_px, out_px, copy;
 };
 
 // XB output voxels x0 .. x0 + XB - 1 of one output row whose column taps all lie inside the row,
@@ -217,7 +217,7 @@ inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const 
   }
   T* const pixels = out + ((n * g.Do + z) * g.Ho + y) * g.Wo * g.out_px;
   if (g.copy > 0) copy_row(in + ((n * g.D + z) * g.H + y) * g.W * g.in_px, pixels, g);
-  T* o = pixels + g.out_c0;
+  T* o = pixels + g.copy;
   if (g.kw == 3 && g.sw == 1) {
     vector_row<T, 3, 1>(rows, nrows, w, bias, o, g, act, slope);
   } else if (g.kw == 3 && g.sw == 2) {
@@ -308,21 +308,17 @@ void conv_rows(const at::Tensor& input, const at::Tensor& weight, const at::Tens
   });
 }
 
-void check_rank(const at::Tensor& input, const at::Tensor& weight, const char* channels) {
-  const int64_t dims = input.dim();
-  TORCH_CHECK_VALUE(dims == 4 || dims == 5,
-                    "input: expected a 4-D tensor (N, C, H, W) or a 5-D tensor (N, C, D, H, W), ", "got shape ",
-                    input.sizes());
-  TORCH_CHECK_VALUE(weight.dim() == dims, "weight: expected a ", dims, "-D tensor (", channels, ", 1, ",
-                    dims == 5 ? "kd, kh, kw" : "kh, kw", "), got shape ", weight.sizes());
-}
-
 // A depthwise conv's input and weight: float, 4-D / 5-D, weight (filters, 1, k...) of input's rank
 // and dtype, float32 or float64.
 void check_tensors(const at::Tensor& input, const at::Tensor& weight, const char* filters) {
   check_float_tensor(input, "input");
   check_float_tensor(weight, "weight");
-  check_rank(input, weight, filters);
+  const int64_t dims = input.dim();
+  TORCH_CHECK_VALUE(dims == 4 || dims == 5,
+                    "input: expected a 4-D tensor (N, C, H, W) or a 5-D tensor (N, C, D, H, W), ", "got shape ",
+                    input.sizes());
+  TORCH_CHECK_VALUE(weight.dim() == dims, "weight: expected a ", dims, "-D tensor (", filters, ", 1, ",
+                    dims == 5 ? "kd, kh, kw" : "kh, kw", "), got shape ", weight.sizes());
   check_same_dtype(weight, "weight", input, "input");
   check_float32_or_64(input, "input");
 }
@@ -391,7 +387,7 @@ at::Tensor ghost_cheap_cat_cpu(const at::Tensor& input_in, const at::Tensor& wei
   Geometry g = make_geometry(input_in, weight_in, ones, pads);
   g.in_px = C;
   g.out_px = C + C2;
-  g.out_c0 = g.copy = C;
+  g.copy = C;
   std::vector<int64_t> out_shape(input_in.sizes().begin(), input_in.sizes().end());
   out_shape[1] = C + C2;
   at::Tensor out = at::empty(out_shape, input_in.options().memory_format(channels_last_of(dims)));

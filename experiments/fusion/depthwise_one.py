@@ -7,11 +7,13 @@ build's tree on PYTHONPATH in alternating processes (docs/SPEED.md, fifth round)
 
 import json
 import sys
-import time
 
 import torch
 
 from ghoststereo import allocator, ops
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from interleave import interleaved_times  # noqa: E402
 
 # name -> (input shape, kernel, stride, activation)
 CASES = {
@@ -38,12 +40,7 @@ def measure(shape, kernel, stride, act, gen, calls=21):
     def onednn():
         return conv(x, wcl, b, pads, strides, ones, shape[1], act, [], "")
 
-    ts = {"ours": [], "onednn": []}
-    for _ in range(calls):
-        for name, fn in (("ours", ours), ("onednn", onednn)):
-            t = time.perf_counter()
-            fn()
-            ts[name].append(time.perf_counter() - t)
+    ts = interleaved_times({"ours": ours, "onednn": onednn}, calls)
     return {k: round(min(v) * 1e3, 3) for k, v in ts.items()}
 
 

@@ -14,6 +14,7 @@ import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -21,20 +22,10 @@ from ghoststereo import allocator, cpu
 from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import optimize_for_inference
 
-
-def random_batch_norm(model, seed=1):
-    """Random running statistics and affine terms, so the folded convs have nonzero biases (a fresh
-    model's are all zero, which would hide a difference in where a kernel adds its bias)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-                n = m.num_features
-                m.running_mean.copy_(torch.rand(n, generator=g) - 0.5)
-                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
-                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
-                m.bias.copy_((torch.rand(n, generator=g) - 0.5) * 0.4)
-    return model
+# random batch-norm statistics, so the folded convs have nonzero biases (a fresh model's are all zero,
+# which would hide a difference in where a kernel adds its bias): the tests' helper
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+from helpers import randomize_bn  # noqa: E402
 
 
 def main(argv):
@@ -43,7 +34,7 @@ def main(argv):
     allocator.reuse_freed_memory()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    model = random_batch_norm(GhostStereo(GhostStereoConfig()).eval())
+    model = randomize_bn(GhostStereo(GhostStereoConfig()).eval())
     copies = {"off": optimize_for_inference(model, ghost_cheap_cat=False), "on": optimize_for_inference(model)}
     enc = {k: [] for k in copies}  # per pass: the encoder's calls (one per view, or one for both) summed
     whole = {k: [] for k in copies}

@@ -20,7 +20,7 @@ from ghoststereo.models import GhostStereo, GhostStereoConfig
 from ghoststereo.models.inference import InferenceGhostBottleneck, optimize_for_inference
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from ghost_cat_ab import random_batch_norm  # noqa: E402
+from ghost_cat_ab import randomize_bn  # noqa: E402
 
 
 def main(argv):
@@ -28,7 +28,7 @@ def main(argv):
     allocator.reuse_freed_memory()
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    model = random_batch_norm(GhostStereo(GhostStereoConfig()).eval())
+    model = randomize_bn(GhostStereo(GhostStereoConfig()).eval())
     copies = {"off": optimize_for_inference(model, ghost_cheap_cat=False), "on": optimize_for_inference(model)}
     blocks = {
         k: {n: b for n, b in net.named_modules() if isinstance(b, InferenceGhostBottleneck)}

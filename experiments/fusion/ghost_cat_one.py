@@ -7,11 +7,13 @@ interleaved call by call in one process (15 calls each; min and median, ms).
 import json
 import statistics
 import sys
-import time
 
 import torch
 
 from ghoststereo import allocator, ops
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from interleave import interleaved_times  # noqa: E402
 
 # name -> (input shape, ghost channels C2, kernel)
 CASES = {
@@ -36,12 +38,7 @@ def measure(shape, c2, kernel, gen, calls=15):
     def onednn_cat():
         return torch.cat([x, conv(x[:, :c2], w, b, pad, ones, ones, c2, "relu", [], "")], 1)
 
-    times = {"fused": [], "onednn_cat": []}
-    for _ in range(calls):
-        for name, fn in (("fused", fused), ("onednn_cat", onednn_cat)):
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
+    times = interleaved_times({"fused": fused, "onednn_cat": onednn_cat}, calls)
     out = {}
     for name, ts in times.items():
         out[f"{name}_min"] = round(min(ts) * 1e3, 3)

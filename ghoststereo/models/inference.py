@@ -661,17 +661,23 @@ DEPTHWISE_CHANNELS_3D = 8
 DEPTHWISE_STRIDED_2D_CHANNELS = 36
 
 
-def _depthwise_geometry(conv: nn.Module) -> bool:
-    """Whether ``conv`` is a depthwise conv that ops.depthwise_conv computes and that wins there."""
+def _depthwise_kernel_ok(conv: nn.Module) -> bool:
+    """Whether ``conv`` is a depthwise conv2d / conv3d that the C++ depthwise kernel computes (zero
+    padding of at most kernel // 2, dilation 1, at most 64 kernel rows)."""
     if not isinstance(conv, (nn.Conv2d, nn.Conv3d)):
         return False
-    c = conv.in_channels
-    if not (c > 1 and conv.groups == c == conv.out_channels):
+    if not (conv.groups == conv.in_channels == conv.out_channels):
         return False
     if conv.padding_mode != "zeros" or isinstance(conv.padding, str) or any(d != 1 for d in conv.dilation):
         return False
-    if any(p > k // 2 for k, p in zip(conv.kernel_size, conv.padding)) or math.prod(conv.kernel_size[:-1]) > 64:
+    return all(p <= k // 2 for k, p in zip(conv.kernel_size, conv.padding)) and math.prod(conv.kernel_size[:-1]) <= 64
+
+
+def _depthwise_geometry(conv: nn.Module) -> bool:
+    """Whether ``conv`` is a depthwise conv that ops.depthwise_conv computes and that wins there."""
+    if not _depthwise_kernel_ok(conv) or conv.in_channels < 2:
         return False
+    c = conv.in_channels
     if isinstance(conv, nn.Conv3d):
         return c == DEPTHWISE_CHANNELS_3D
     return conv.stride == (2, 2) and c <= DEPTHWISE_STRIDED_2D_CHANNELS
@@ -736,13 +742,10 @@ def _cheap_cat_spec(cheap: nn.Module):
         return None
     first = cheap[0]
     conv, attr, scalars = (first.conv, first.attr, first.scalars) if isinstance(first, ConvAct) else (first, "none", [])
-    if not isinstance(conv, (nn.Conv2d, nn.Conv3d)) or conv.weight.dim() - 2 not in GHOST_CHEAP_CAT_DIMS:
-        return None
-    c = conv.in_channels
-    if not (conv.groups == c == conv.out_channels) or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
+    if not _depthwise_kernel_ok(conv) or conv.weight.dim() - 2 not in GHOST_CHEAP_CAT_DIMS:
         return None
     same = all(k % 2 == 1 and p == k // 2 for k, p in zip(conv.kernel_size, conv.padding))
-    if not same or any(v != 1 for v in (*conv.stride, *conv.dilation)) or math.prod(conv.kernel_size[:-1]) > 64:
+    if not same or any(s != 1 for s in conv.stride):
         return None
     return conv, attr, list(scalars)
 
