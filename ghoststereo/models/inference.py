@@ -655,8 +655,9 @@ def _route_narrow(model: nn.Module) -> int:
 
 # ops.depthwise_conv beats oneDNN on this network's 3D depthwise convs to 8 channels (stride 1 and 2:
 # 1.2-1.7x in the pass) and on its strided 2D ones to 16-36 channels (0.9-1.4x, 1.2x overall), at 1
-# and 2 threads on a Zen 4 (docs/SPEED.md); at stride 1 on 12-480 channels it ties oneDNN (fifth
-# round), so those stay there unless their Ghost module's cat comes with them (ghost_cheap_cat).
+# and 2 threads on a Zen 4 (docs/SPEED.md); at stride 1 on 12-480 channels it takes 0.88-1.23x
+# oneDNN's time (fifth round), so those stay there unless their Ghost module's cat comes with them
+# (ghost_cheap_cat).
 DEPTHWISE_CHANNELS_3D = 8
 DEPTHWISE_STRIDED_2D_CHANNELS = 36
 
