@@ -10,9 +10,10 @@ inference op) runs at the shapes of the 384x1248 inference pass that the inferen
 (NARROW_SHAPES), ops.depthwise_conv at the depthwise convs it takes (DEPTHWISE_SHAPES), against
 the reference and against oneDNN's conv + activation, which they replace; ops.ghost_cheap_cat at
 Ghost modules of the pass (GHOST_CHEAP_CAT_SHAPES) against oneDNN's depthwise conv + torch.cat;
-ops.conv_transpose_x2 at
-Ghost-CVA's last deconv and the head's (CONV_TRANSPOSE_X2_SHAPES) against the reference, oneDNN's
-deconvolution and (16 -> 1) the phase conv on ops.narrow_conv3d that the inference copy ran before.
+ops.winograd_conv2d at four of the pass's dense 3x3 convs (WINOGRAD_SHAPES) against oneDNN's
+direct conv; ops.conv_transpose_x2 at Ghost-CVA's last deconv and the head's
+(CONV_TRANSPOSE_X2_SHAPES) against the reference, oneDNN's deconvolution and (16 -> 1) the phase
+conv on ops.narrow_conv3d that the inference copy ran before.
 ``floor`` is the time to allocate and write the gwc output once (torch.empty(n).fill_(0)).
 
 Both sides of every comparison get the same rounds (ROUNDS, after one warm-up round; the floor
@@ -108,6 +109,17 @@ GHOST_CHEAP_CAT_SHAPES = (
         "blocks6.4.ghost1-2x336x24x78": ((2, 336, 24, 78), 336, (3, 3), "relu"),
         # not routed: faster in isolation, no difference resolved inside the pass (docs/SPEED.md)
         "agg1.ghost1-1x16x24x48x156-3d": ((1, 16, 24, 48, 156), 16, (3, 3, 3), "relu"),
+    }
+)
+
+WINOGRAD_SHAPES = (
+    {"quick-1x16x9x21-to24": ((1, 16, 9, 21), 24, "relu")}
+    if QUICK
+    else {
+        "head.spx2-1x64x192x624-to64": ((1, 64, 192, 624), 64, "relu"),
+        "descriptor-2x96x96x312-to48": ((2, 96, 96, 312), 48, "leaky_relu"),
+        "decoder.up16_8-2x80x48x156-to80": ((2, 80, 48, 156), 80, "leaky_relu"),
+        "decoder.up32_16-2x224x24x78-to224": ((2, 224, 24, 78), 224, "leaky_relu"),
     }
 )
 
@@ -412,6 +424,29 @@ def test_ghost_cheap_cat(benchmark, impl, size):
     benchmark.group = f"ghost_cheap_cat {size}"
     with torch.no_grad():
         _run(benchmark, fn, impl, "fwd", op="ghost_cheap_cat", size=size)
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference", "onednn"])
+@pytest.mark.parametrize("size", list(WINOGRAD_SHAPES))
+def test_winograd_conv2d(benchmark, impl, size):
+    """A dense 3x3 conv2d with its activation, channels-last, no grad (inference); ``onednn`` is what
+    the inference copy ran before: oneDNN's direct conv with its activation post-op."""
+    if impl == "onednn" and not torch.backends.mkldnn.is_available():
+        pytest.skip("this torch build has no oneDNN")
+    shape, cout, act = WINOGRAD_SHAPES[size]
+    g = torch.Generator().manual_seed(7)
+    x = torch.randn(*shape, generator=g).contiguous(memory_format=torch.channels_last)
+    w = (torch.randn(cout, shape[1], 3, 3, generator=g) / (9 * shape[1]) ** 0.5).contiguous(
+        memory_format=torch.channels_last
+    )
+    b = torch.randn(cout, generator=g)
+    if impl == "onednn":
+        fn = lambda: _onednn_conv_act(x, w, b, [1, 1], act, 0.1)  # noqa: E731
+    else:
+        fn = lambda: IMPLS[impl].winograd_conv2d(x, w, b, act, 0.1)  # noqa: E731
+    benchmark.group = f"winograd_conv2d {size}"
+    with torch.no_grad():
+        _run(benchmark, fn, impl, "fwd", op="winograd_conv2d", size=size)
 
 
 @pytest.mark.parametrize("impl", ["fused", "reference", "onednn", "phase"])

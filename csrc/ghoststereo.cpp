@@ -60,6 +60,11 @@ void define_ops(torch::Library& m) {
   m.def(
       "conv_transpose_x2(Tensor input, Tensor weight, Tensor? bias, str activation='none', "
       "float negative_slope=0.01, bool channels_last=True) -> Tensor");
+  // Inference forward of a dense 3x3 / 5x5 conv2d, stride 1, "same" padding, by Winograd F(4x4, 3x3) /
+  // F(2x2, 5x5), bias and activation fused, channels-last out.
+  m.def(
+      "winograd_conv2d(Tensor input, Tensor weight, Tensor? bias, str activation='none', "
+      "float negative_slope=0.01) -> Tensor");
   // Training-mode batch norm with batch statistics: (out, mean, invstd); running statistics are the caller's.
   m.def("batch_norm_train(Tensor input, Tensor? weight, Tensor? bias, float eps) -> (Tensor, Tensor, Tensor)");
   m.def(
@@ -81,6 +86,7 @@ void impl_cpu_ops(torch::Library& m) {
   m.impl("depthwise_conv", &ghoststereo::depthwise_conv_cpu);
   m.impl("ghost_cheap_cat", &ghoststereo::ghost_cheap_cat_cpu);
   m.impl("conv_transpose_x2", &ghoststereo::conv_transpose_x2_cpu);
+  m.impl("winograd_conv2d", &ghoststereo::winograd_conv2d_cpu);
   m.impl("batch_norm_train", &ghoststereo::batch_norm_train_cpu);
   m.impl("batch_norm_train_backward", &ghoststereo::batch_norm_train_backward_cpu);
 }

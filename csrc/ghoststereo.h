@@ -93,4 +93,7 @@ at::Tensor conv_transpose_x2_cpu(const at::Tensor& input, const at::Tensor& weig
                                  const std::optional<at::Tensor>& bias, std::string_view activation,
                                  double negative_slope, bool channels_last);
 
+at::Tensor winograd_conv2d_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
+                               std::string_view activation, double negative_slope);
+
 }  // namespace ghoststereo

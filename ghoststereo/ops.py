@@ -8,10 +8,11 @@ device (CUDA, meta), or when the compiled extension cannot be loaded, they run t
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
 training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, as does
 ``softmax_context_upsample`` (``context_upsample`` of the weights' logits; the inference copy's head
-calls it), and four of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
+calls it), and five of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
 ``depthwise_conv`` (a depthwise conv2d / conv3d with its activation), ``ghost_cheap_cat`` (a Ghost
-module's concatenation of its primary maps and their depthwise "cheap" conv) and ``conv_transpose_x2``
-(the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1).
+module's concatenation of its primary maps and their depthwise "cheap" conv), ``conv_transpose_x2``
+(the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1) and ``winograd_conv2d``
+(a dense 3x3 or 5x5 conv2d with its activation, by Winograd's minimal filtering).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ __all__ = [
     "depthwise_conv",
     "ghost_cheap_cat",
     "conv_transpose_x2",
+    "winograd_conv2d",
     "has_fused",
     "volume_channels_last",
 ]
@@ -158,6 +160,24 @@ def narrow_conv3d(
     if _reference_path(input, weight, bias):
         return reference.narrow_conv3d(input, weight, bias, padding, activation, negative_slope)
     return torch.ops.ghoststereo.narrow_conv3d(input, weight, bias, list(padding), activation, float(negative_slope))
+
+
+def winograd_conv2d(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+) -> torch.Tensor:
+    """``act(conv2d(input, weight, bias, stride=1, padding=k // 2))`` for a dense 3x3 or 5x5 kernel; see
+    reference.winograd_conv2d. An inference kernel (float32, float64; writes channels_last) that
+    computes the conv by Winograd's F(4x4, 3x3) or F(2x2, 5x5): a quarter or 36 % of the direct
+    conv's multiply-adds, float32 results within a few 1e-6 of the output's magnitude of the direct
+    conv's. A call that needs a gradient runs the reference, so the result is differentiable as usual."""
+    reference.check_winograd_conv2d_args(input, weight, bias, activation, negative_slope)
+    if _reference_path(input, weight, bias):
+        return reference.winograd_conv2d(input, weight, bias, activation, negative_slope)
+    return torch.ops.ghoststereo.winograd_conv2d(input, weight, bias, activation, float(negative_slope))
 
 
 def depthwise_conv(
@@ -315,6 +335,12 @@ if _FUSED:
         out = input.new_empty((n, weight.shape[0], d, h, w))
         return out.contiguous(memory_format=torch.channels_last_3d)
 
+    @torch.library.register_fake("ghoststereo::winograd_conv2d")
+    def _winograd_conv2d_fake(input, weight, bias, activation="none", negative_slope=0.01):
+        _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
+        n, _, h, w = input.shape
+        return input.new_empty((n, weight.shape[0], h, w)).contiguous(memory_format=torch.channels_last)
+
     @torch.library.register_fake("ghoststereo::depthwise_conv")
     def _depthwise_conv_fake(input, weight, bias, stride, padding, activation="none", negative_slope=0.01):
         _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
@@ -455,3 +481,4 @@ if _FUSED:
     _inference_only("depthwise_conv")
     _inference_only("ghost_cheap_cat")
     _inference_only("conv_transpose_x2")
+    _inference_only("winograd_conv2d")

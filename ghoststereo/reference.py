@@ -52,6 +52,8 @@ __all__ = [
     "check_depthwise_conv_args",
     "conv_transpose_x2",
     "check_conv_transpose_x2_args",
+    "winograd_conv2d",
+    "check_winograd_conv2d_args",
     "NORM_EPS",
 ]
 
@@ -272,19 +274,25 @@ def batch_norm_train(input: torch.Tensor, weight, bias, eps: float = 1e-5):
 NARROW_ACTIVATIONS = ("none", "relu", "leaky_relu")
 
 
-def check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope) -> None:
+def _check_dense_conv_tensors(input, weight, dims: int, layout: str, weight_layout: str) -> None:
+    """An inference conv's input and dense (groups 1) weight: float, ``dims``-D, one dtype and device,
+    float32 or float64, C_in = input's channels; in the C++ kernels' order."""
     check_float("input", input)
     check_float("weight", weight)
-    check_dims("input", input, 5, "(N, C_in, D, H, W)")
-    check_dims("weight", weight, 5, "(C_out, C_in, kd, kh, kw)")
+    check_dims("input", input, dims, layout)
+    check_dims("weight", weight, dims, weight_layout)
     check_same_dtype("weight", weight, "input", input)
     check_same_device("weight", weight, "input", input)
-    check_float32_or_64("input", input)  # the order of these checks is the C++ kernel's
+    check_float32_or_64("input", input)
     if weight.shape[1] != input.shape[1]:
         fail(
             f"weight: expected C_in = input.size(1) = {input.shape[1]} input channels, got shape "
             f"{shape_str(weight.shape)} (groups are not supported)"
         )
+
+
+def check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope) -> None:
+    _check_dense_conv_tensors(input, weight, 5, "(N, C_in, D, H, W)", "(C_out, C_in, kd, kh, kw)")
     if weight.shape[0] not in (8, 16, 24, 32):
         fail(f"weight: expected C_out = 8, 16, 24 or 32, got {weight.shape[0]}")
     _check_bias(bias, input, weight.shape[0], "(C_out,)")
@@ -313,6 +321,34 @@ def narrow_conv3d(
     """
     check_narrow_conv3d_args(input, weight, bias, padding, activation, negative_slope)
     return _activate(F.conv3d(input, weight, bias, 1, tuple(padding)), activation, negative_slope)
+
+
+def check_winograd_conv2d_args(input, weight, bias, activation, negative_slope) -> None:
+    _check_dense_conv_tensors(input, weight, 4, "(N, C_in, H, W)", "(C_out, C_in, k, k)")
+    if tuple(weight.shape[2:]) not in ((3, 3), (5, 5)):
+        fail(f"weight: expected a 3 x 3 or 5 x 5 kernel, got shape {shape_str(weight.shape)}")
+    _check_bias(bias, input, weight.shape[0], "(C_out,)")
+    _check_activation(activation, negative_slope)
+
+
+def winograd_conv2d(
+    input: torch.Tensor,
+    weight: torch.Tensor,
+    bias,
+    activation: str = "none",
+    negative_slope: float = 0.01,
+) -> torch.Tensor:
+    """A dense 3x3 or 5x5 conv2d, stride 1, "same" padding, then its activation, (N,C_in,H,W) -> (N,C_out,H,W).
+
+    ``act(conv2d(input, weight, bias, stride=1, padding=k // 2))`` with act ``none``, ``relu`` or
+    ``leaky_relu(negative_slope)``. The fused kernel computes it by Winograd's F(4x4, 3x3) or
+    F(2x2, 5x5), so its float32 results differ from this direct conv by a few 1e-6 of the output's
+    magnitude.
+    """
+    check_winograd_conv2d_args(input, weight, bias, activation, negative_slope)
+    if input.shape[2] == 0 or input.shape[3] == 0:  # F.conv2d refuses a map the padded kernel overhangs
+        return input.new_empty((input.shape[0], weight.shape[0], *input.shape[2:]))
+    return _activate(F.conv2d(input, weight, bias, 1, weight.shape[2] // 2), activation, negative_slope)
 
 
 def _activate(y: torch.Tensor, activation: str, negative_slope: float) -> torch.Tensor:

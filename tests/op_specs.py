@@ -688,6 +688,69 @@ CONV_TRANSPOSE_X2 = OpSpec(
     ),
 )
 
+# ------------------------------------------------------------------------- winograd_conv2d
+
+
+def _wino(shape, cout, bias=True, act="relu", slope=0.1, lay="contiguous", k=3):
+    def make(dtype, gen):
+        x = layout(_randn(gen, dtype, *shape), lay)
+        # weights scaled as a trained conv's (unit-variance outputs), so the tolerance is relative to 1
+        w = _randn(gen, dtype, cout, shape[1], k, k) / (k * k * max(shape[1], 1)) ** 0.5
+        b = _randn(gen, dtype, cout) if bias else None
+        return x, w, b, act, slope
+
+    return make
+
+
+_wx = lambda c=8: torch.randn(1, c, 5, 6)  # noqa: E731
+_ww = lambda cout=8, cin=8, k=(3, 3): torch.randn(cout, cin, *k)  # noqa: E731
+
+WINOGRAD = OpSpec(
+    name="winograd_conv2d",
+    samples=(
+        # a 3 x 2 map: one tile, most of it outside the map (the zero padding and the cropped stores)
+        Sample("map_under_tile", _wino((2, 5, 3, 2), 7)),
+        # 19 input and 33 output channels: vector blocks and single-channel tails on both sides
+        Sample("channel_tails", _wino((1, 19, 9, 10), 33, act="leaky_relu")),
+        Sample("one_row", _wino((1, 8, 1, 13), 16, bias=False, act="none")),
+        Sample("one_input_channel", _wino((2, 1, 7, 5), 3)),
+        Sample("channels_last", _wino((1, 16, 6, 11), 64, lay="channels_last")),
+        Sample("strided_view", _wino((2, 8, 7, 10), 24, lay="strided")),
+        # 80 output channels: product blocks of 4 vectors and a remainder
+        Sample("many_outputs", _wino((1, 12, 5, 9), 80, act="leaky_relu")),
+        Sample("empty_map", _wino((1, 6, 0, 9), 5)),
+        Sample("unaligned_input", _wino((1, 12, 5, 13), 12, lay="channels_last_offset")),
+        # 5 x 5 by F(2x2, 5x5): a map under one tile, odd sizes and channel tails, a strided view
+        Sample("5x5_map_under_kernel", _wino((2, 3, 1, 3), 5, k=5)),
+        Sample("5x5_channel_tails", _wino((1, 19, 9, 11), 33, act="leaky_relu", k=5)),
+        Sample("5x5_strided_view", _wino((2, 16, 6, 7), 16, bias=False, act="none", lay="strided", k=5)),
+    ),
+    # more tiles than one block holds: several blocks, and a last one of a few tiles
+    large=(Sample("large", _wino((2, 16, 37, 50), 32)), Sample("large_5x5", _wino((2, 16, 19, 25), 16, k=5))),
+    gradcheck=False,  # an inference kernel: ops.winograd_conv2d runs the reference when a gradient is needed
+    bad=(
+        BadInput("rank", lambda: (_wx()[0], _ww(), None), "input: expected a 4-D tensor"),
+        BadInput("weight_rank", lambda: (_wx(), _ww()[0], None), "weight: expected a 4-D tensor"),
+        BadInput("c_in", lambda: (_wx(), _ww(cin=4), None), "weight: expected C_in = input.size"),
+        BadInput("kernel_7x7", lambda: (_wx(), _ww(k=(7, 7)), None), "weight: expected a 3 x 3 or 5 x 5 kernel"),
+        BadInput("kernel_1x3", lambda: (_wx(), _ww(k=(1, 3)), None), "weight: expected a 3 x 3 or 5 x 5 kernel"),
+        BadInput("kernel_3x5", lambda: (_wx(), _ww(k=(3, 5)), None), "weight: expected a 3 x 3 or 5 x 5 kernel"),
+        BadInput("weight_dtype", lambda: (_wx(), _ww().double(), None), "weight: expected the dtype of input"),
+        BadInput("half", lambda: (_wx().half(), _ww().half(), None), "input: expected float32 or float64"),
+        BadInput("integer", lambda: (_wx().int(), _ww().int(), None), "input: expected a floating-point tensor"),
+        BadInput("bias_shape", lambda: (_wx(), _ww(), torch.ones(4)), r"bias: expected shape \(C_out,\)"),
+        BadInput("bias_dtype", lambda: (_wx(), _ww(), torch.ones(8).double()), "bias: expected the dtype of input"),
+        BadInput("activation", lambda: (_wx(), _ww(), None, "gelu"), "activation: expected 'none', 'relu'"),
+        BadInput("weight_device", lambda: (_wx(), _ww().to("meta"), None), "weight: expected the device of input"),
+        BadInput(
+            "nan_slope",
+            lambda: (_wx(), _ww(), None, "leaky_relu", float("nan")),
+            "negative_slope: expected a finite number",
+            raw=False,
+        ),
+    ),
+)
+
 SPECS = (
     GWC,
     TOPK,
@@ -699,4 +762,5 @@ SPECS = (
     DEPTHWISE_FORWARD,
     GHOST_CHEAP_CAT,
     CONV_TRANSPOSE_X2,
+    WINOGRAD,
 )

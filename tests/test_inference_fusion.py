@@ -291,6 +291,114 @@ def test_ghost_cheap_cat_routing_and_tolerance(monkeypatch):
     assert all(len(s) == 4 and s[1] == 1 for s in calls)
 
 
+# ---- dense 3x3 convs by Winograd's F(4x4, 3x3) ---------------------------------------------------
+
+# every dense 3x3 stride-1 conv2d of the network: the decoder's, the stem's stride-1 ones, the
+# descriptor's, Ghost-CVE's semantic conv and the upsampling head's three
+_WINOGRAD_ROUTED = {
+    "decoder.up32_16.conv.conv",  # 224 -> 224 at 1/32
+    "decoder.up16_8.conv.conv",
+    "decoder.up8_4.conv.conv",
+    "decoder.conv4.conv",
+    "stem.stem2.1.conv",  # 32 -> 32 at 1/2
+    "stem.stem4.1.conv",
+    "descriptor.conv.conv",  # 96 -> 48 at 1/4
+    "cve.semantic.0.conv",
+    "head.spx4.0.conv",
+    "head.spx4.1.conv",
+    "head.spx2.conv.conv",  # 64 -> 64 at 1/2
+    # the 2x transposed convs to at most 24 channels, as their phase conv + pixel shuffle
+    "decoder.up8_4.up.conv",  # 80 -> 24 at 1/8 -> 1/4, LeakyReLU
+    "head.spx",  # 64 -> 9 at 1/2 -> 1/1
+    # the hourglass's 1x5x5 conv3ds of 16-48 channels, a 5x5 conv2d of each depth slice (F(2x2, 5x5))
+    *(f"cva.cgf{s}.{m}.conv" for s in (8, 16, 32) for m in ("att.0", "agg")),
+}
+
+
+def _winograd_routed(model):
+    from ghoststereo.models.inference import ConvAct, PhaseConvTranspose, WinogradConv2d, WinogradConv3d
+
+    return {
+        n
+        for n, m in model.named_modules()
+        if isinstance(m, (WinogradConv2d, WinogradConv3d))
+        or (isinstance(m, (ConvAct, PhaseConvTranspose)) and m.winograd)
+    }
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_winograd_routing_and_tolerance(monkeypatch):
+    """The dense 3x3 stride-1 conv2ds and the 2x transposed conv2ds to at most 24 channels (as their
+    phase conv: 4 x C_out phases), and only they, take ops.winograd_conv2d."""
+    calls = _check_route(monkeypatch, "winograd", _winograd_routed, _WINOGRAD_ROUTED, "winograd_conv2d")
+    assert len(calls) == len(_WINOGRAD_ROUTED)
+    assert all(tuple(s[2:]) in ((3, 3), (5, 5)) and s[1] >= 16 for s in calls)
+    assert sorted(s[0] for s in calls if s[0] in (36, 96)) == [36, 96]  # the head's 9 and the decoder's 24
+    assert sum(tuple(s[2:]) == (5, 5) for s in calls) == 6  # the depth slices' 5x5 kernels
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_winograd_depth_slices_match_the_conv3d():
+    """A 1x5x5 conv3d (with its activation, in a ConvAct) as ops.winograd_conv2d over the depth
+    slices: the conv3d's values within the float32 tolerance, channels_last_3d out; batch 2, odd sizes."""
+    from ghoststereo.models.inference import ConvAct, _route_winograd
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv3d(16, 24, (1, 5, 5), padding=(0, 2, 2)).eval()
+    holder = torch.nn.Sequential(ConvAct(conv, torch.nn.ReLU()))
+    assert _route_winograd(holder) == 1 and holder[0].winograd
+    x = torch.randn(2, 16, 3, 7, 13).contiguous(memory_format=torch.channels_last_3d)
+    want = torch.relu(torch.nn.functional.conv3d(x.double(), conv.weight.double(), conv.bias.double(), 1, (0, 2, 2)))
+    with torch.no_grad():
+        got = holder(x)
+    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+@pytest.mark.parametrize("act", [None, torch.nn.LeakyReLU(0.1)], ids=["bare", "leaky_relu"])
+def test_winograd_phase_deconv_matches_the_deconv(act):
+    """A 2x transposed conv2d as its phase conv on ops.winograd_conv2d + pixel shuffle: bare (a
+    PhaseConvTranspose) or with its activation (a ConvAct); odd sizes, batch 2."""
+    from ghoststereo.models.inference import ConvAct, PhaseConvTranspose, _route_winograd
+
+    torch.manual_seed(0)
+    deconv = torch.nn.ConvTranspose2d(16, 9, 4, 2, 1).eval()
+    holder = torch.nn.Sequential(deconv if act is None else ConvAct(deconv, act))
+    assert _route_winograd(holder) == 1
+    routed = holder[0]
+    assert isinstance(routed, PhaseConvTranspose if act is None else ConvAct) and routed.winograd
+    x = torch.randn(2, 16, 7, 11).contiguous(memory_format=torch.channels_last)
+    want = torch.nn.functional.conv_transpose2d(x.double(), deconv.weight.double(), deconv.bias.double(), 2, 1)
+    if act is not None:
+        want = act(want)
+    with torch.no_grad():
+        got = routed(x)
+    assert got.shape == (2, 9, 14, 22)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_winograd_module_keeps_the_onednn_path_elsewhere():
+    """A bare WinogradConv2d computes its conv in C++ only in no-grad float32 inference; with a
+    gradient or in float64 it is the ordinary conv, and the C++ result is the conv's within the
+    stated float32 tolerance."""
+    from ghoststereo.models.inference import WinogradConv2d, _as_class
+
+    torch.manual_seed(0)
+    conv = _as_class(torch.nn.Conv2d(24, 40, 3, padding=1), WinogradConv2d).eval()
+    x = torch.randn(2, 24, 13, 30).contiguous(memory_format=torch.channels_last)
+    want = torch.nn.functional.conv2d(x.double(), conv.weight.double(), conv.bias.double(), padding=1)
+    with torch.no_grad():
+        got = conv(x)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+    y = conv(x.requires_grad_())
+    assert y.grad_fn is not None
+    y.sum().backward()
+    assert x.grad is not None and conv.weight.grad is not None
+
+
 # ---- the single-channel 2x transposed conv in C++ ---------------------------------------------
 
 
@@ -343,11 +451,18 @@ def test_conv_transpose_x2_module_matches_its_deconv(monkeypatch, dims, bias):
 
 
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-@pytest.mark.parametrize("name", ["narrow_conv3d", "depthwise_conv", "ghost_cheap_cat", "conv_transpose_x2"])
+@pytest.mark.parametrize(
+    "name", ["narrow_conv3d", "depthwise_conv", "ghost_cheap_cat", "conv_transpose_x2", "winograd_conv2d"]
+)
 def test_inference_kernel_faces_are_differentiable_through_the_reference(name):
     g = torch.Generator().manual_seed(0)
     x = torch.randn(1, 5, 3, 4, 6, generator=g, dtype=torch.float64, requires_grad=True)
-    if name == "narrow_conv3d":
+    if name == "winograd_conv2d":
+        x = torch.randn(1, 5, 4, 6, generator=g, dtype=torch.float64, requires_grad=True)
+        w = torch.randn(3, 5, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
+        b = torch.randn(3, generator=g, dtype=torch.float64, requires_grad=True)
+        args = ("leaky_relu", 0.2)
+    elif name == "narrow_conv3d":
         w = torch.randn(8, 5, 3, 3, 3, generator=g, dtype=torch.float64, requires_grad=True)
         b = torch.randn(8, generator=g, dtype=torch.float64, requires_grad=True)
         args = ([1, 1, 1], "leaky_relu", 0.2)

@@ -258,7 +258,8 @@ def test_optimized_model_routes_2d_convs_to_onednn_and_has_one_phase_deconv(one_
     # OneDNNConv2d or its depthwise subclass (the C++ kernel where it wins, oneDNN elsewhere)
     assert len(in_se) > 10 and all(isinstance(m, OneDNNConv2d) == (id(m) not in in_se) for m in convs)
     # the 16 -> 1 deconv: the phase conv, or ops.conv_transpose_x2 where built; wider ones stay
-    phased = optimize_for_inference(_model(), conv_transpose_x2=False)
+    # (unless winograd runs their phase conv: tests/test_inference_fusion.py)
+    phased = optimize_for_inference(_model(), conv_transpose_x2=False, winograd=False)
     phases = [m for m in phased.modules() if isinstance(m, PhaseConvTranspose)]
     assert len(phases) == 1 and phased.cva.up1.conv is phases[0]
     ctx2 = [m for m in fast.modules() if isinstance(m, ConvTransposeX2)]

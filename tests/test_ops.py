@@ -596,9 +596,10 @@ def test_depthwise_interior_and_edge_paths_sum_in_one_order(channels, kernel, st
 @pytest.mark.skipif(
     torch.backends.cpu.get_cpu_capability() != "AVX512", reason="no AVX-512 here: only the 8-lane blocks run"
 )
-def test_depthwise_vector_widths_give_the_same_bits(tmp_path):
-    """The 16-lane channel blocks (where the AVX-512 clone runs) and the 8-lane ones
-    (GHOSTSTEREO_NO_AVX512=1, as on an AVX2 CPU) sum in the same order: the same bits."""
+def test_vector_widths_give_the_same_bits(tmp_path):
+    """The depthwise kernels' and winograd_conv2d's 16-lane channel blocks (where the AVX-512 clone
+    runs) and their 8-lane ones (GHOSTSTEREO_NO_AVX512=1, as on an AVX2 CPU) sum in the same order:
+    the same bits."""
     script = textwrap.dedent(
         """
         import sys, torch
@@ -614,6 +615,12 @@ def test_depthwise_vector_widths_give_the_same_bits(tmp_path):
             with torch.no_grad():
                 outs.append(ops.depthwise_conv(x, w, b, [1] * len(k), pad, "relu"))
                 outs.append(ops.ghost_cheap_cat(x, w[: shape[1] - 1], b[: shape[1] - 1], "none"))
+        # input and output channel counts with tails at both widths, and a product remainder
+        for n, c, k, h, w, r in ((2, 19, 33, 13, 22, 3), (1, 40, 48, 9, 47, 3), (1, 17, 24, 11, 14, 5)):
+            x = torch.randn(n, c, h, w, generator=g).contiguous(memory_format=torch.channels_last)
+            wt = torch.randn(k, c, r, r, generator=g)
+            with torch.no_grad():
+                outs.append(ops.winograd_conv2d(x, wt, torch.randn(k, generator=g), "leaky_relu", 0.1))
         torch.save(outs, sys.argv[1])
         """
     )
@@ -626,6 +633,6 @@ def test_depthwise_vector_widths_give_the_same_bits(tmp_path):
         )
         assert res.returncode == 0, res.stderr
         runs.append(torch.load(path, weights_only=True))
-    assert len(runs[0]) == len(runs[1]) == 6
+    assert len(runs[0]) == len(runs[1]) == 9
     for a, b in zip(*runs):
         assert torch.equal(a, b)

@@ -46,6 +46,8 @@ __all__ = [
     "OneDNNConv2d",
     "PhaseConvTranspose",
     "ConvTransposeX2",
+    "WinogradConv2d",
+    "WinogradConv3d",
     "SoftmaxUpsampleHead",
     "ConvAct",
     "NarrowConv3d",
@@ -500,9 +502,13 @@ class PhaseConvTranspose(nn.Module):
         self.bias = None if bias is None else nn.Parameter(bias, requires_grad=False)
         self.dims, self.stride, self.radius, self.out_channels = d, s, r, cout
         self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
+        self.winograd = False  # set by optimize_for_inference(winograd=True) where it pays
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, s, r = self.dims, self.stride, self.radius
+        if self.winograd and _cpp_ready(x, self.weight):
+            # the phase channels are ordered (out, s, s), pixel_shuffle's order
+            return F.pixel_shuffle(ops.winograd_conv2d(x, self.weight, self.bias), s)
         if self.narrow and _cpp_ready(x, self.weight):
             y = ops.narrow_conv3d(x, self.weight, self.bias, (r,) * d)
         elif _onednn_ok(x, self.weight):
@@ -762,6 +768,107 @@ def _route_ghost_cheap_cat(model: nn.Module) -> int:
     return n
 
 
+# ---- dense 3x3 convolutions by Winograd's F(4x4, 3x3) ------------------------------------------
+
+# ops.winograd_conv2d beats oneDNN's direct conv on every dense 3x3 stride-1 conv2d of this network
+# (32-224 channels, 1/2 to 1/32 resolution: 1.3-2.4x per conv at 1 and 2 threads on a Zen 4) and on
+# the hourglass's 1x5x5 conv3ds of 16-48 channels as a 5x5 conv2d of each depth slice (1.1-1.5x;
+# docs/SPEED.md, sixth round); its float32 results differ from the direct conv by a few 1e-6 of
+# the output's magnitude. With fewer than 16 input channels (one AVX-512 vector) its input transform
+# runs channel by channel and oneDNN wins (0.5-0.8x at 3-12 channels, 1.6x at 16).
+WINOGRAD_MIN_CHANNELS = 16
+# A 2x transposed conv (kernel 4, stride 2, padding 1) is a 3x3 conv to 4 x out phase channels +
+# pixel shuffle (PhaseConvTranspose); on ops.winograd_conv2d that beats oneDNN's deconvolution
+# with 9 and 24 output channels (1.3x at 1 thread, 1.0-1.1x at 2) and loses with 32 or more, whose
+# zero taps cost more than Winograd saves.
+WINOGRAD_DECONV_MAX_CHANNELS = 24
+
+
+def _winograd_deconv_geometry(deconv: nn.Module) -> bool:
+    """Whether ``deconv`` is a 2x conv_transpose2d that the phase conv on ops.winograd_conv2d computes and wins on."""
+    return (
+        ops.has_fused()  # without the extension the phase conv runs on oneDNN, slower than its deconvolution
+        and isinstance(deconv, nn.ConvTranspose2d)
+        and _conv_transpose_x2_geometry(deconv)
+        and deconv.in_channels >= WINOGRAD_MIN_CHANNELS
+        and deconv.out_channels <= WINOGRAD_DECONV_MAX_CHANNELS
+    )
+
+
+def _winograd_geometry(conv: nn.Module) -> bool:
+    """Whether ``conv`` is a dense stride-1 conv that ops.winograd_conv2d computes and wins on: a 3x3
+    conv2d with padding 1, or a 1x5x5 conv3d with padding (0, 2, 2) (a 5x5 conv2d of each depth slice)."""
+    if isinstance(conv, nn.Conv3d):
+        shape = conv.kernel_size == (1, 5, 5) and conv.padding == (0, 2, 2)
+    else:
+        shape = isinstance(conv, nn.Conv2d) and conv.kernel_size == (3, 3) and conv.padding == (1, 1)
+    return (
+        shape
+        and conv.groups == 1
+        and all(v == 1 for v in conv.stride + conv.dilation)
+        and conv.padding_mode == "zeros"
+        and conv.in_channels >= WINOGRAD_MIN_CHANNELS
+    )
+
+
+def _winograd_depth_slices(x: torch.Tensor, weight: torch.Tensor, bias, attr: str, scalars) -> torch.Tensor:
+    """A 1 x k x k conv3d as ops.winograd_conv2d over the N * D depth slices of ``x``: for a
+    channels_last_3d volume the slices are a channels-last batch without a copy, and so is the result."""
+    n, c, d, h, w = x.shape
+    y = ops.winograd_conv2d(x.transpose(1, 2).reshape(n * d, c, h, w), weight[:, :, 0], bias, attr, *scalars)
+    return y.reshape(n, d, y.shape[1], h, w).transpose(1, 2)
+
+
+class WinogradConv2d(OneDNNConv2d):
+    """A dense 3x3 conv2d run by :func:`ops.winograd_conv2d` in no-grad float32 inference (the bias
+    inside the kernel); the :class:`OneDNNConv2d` path elsewhere."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _cpp_ready(x, self.weight):
+            return ops.winograd_conv2d(x, self.weight, self.bias)
+        return super().forward(x)
+
+
+class WinogradConv3d(Conv3d):
+    """A 1x5x5 conv3d run by :func:`ops.winograd_conv2d` over its depth slices in no-grad float32
+    inference (the bias inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _cpp_ready(x, self.weight):
+            return _winograd_depth_slices(x, self.weight, self.bias, "none", [])
+        return super().forward(x)
+
+
+def _route_winograd(model: nn.Module) -> int:
+    """Send every eligible dense 3x3 conv2d and 1x5x5 conv3d (bare, or inside a :class:`ConvAct`) to
+    ops.winograd_conv2d, and every eligible 2x conv_transpose2d as its phase conv; returns how many."""
+    n = 0
+    for parent in list(model.modules()):
+        if isinstance(parent, ConvAct):
+            if parent.transposed:
+                parent.winograd = _winograd_deconv_geometry(parent.conv)
+                parent.phase = PhaseConvTranspose(parent.conv) if parent.winograd else None
+            else:
+                parent.winograd = _winograd_geometry(parent.conv)
+            n += parent.winograd
+            continue
+        if isinstance(parent, (SE3D, SqueezeExcite)):
+            continue
+        for name, child in list(parent._modules.items()):
+            if type(child) is OneDNNConv2d and _winograd_geometry(child):
+                parent._modules[name] = _as_class(child, WinogradConv2d)
+                n += 1
+            elif type(child) in (nn.Conv3d, Conv3d) and _winograd_geometry(child):
+                parent._modules[name] = _as_class(child, WinogradConv3d)
+                n += 1
+            elif type(child) is nn.ConvTranspose2d and _winograd_deconv_geometry(child):
+                phase = PhaseConvTranspose(child)
+                phase.winograd = True
+                parent._modules[name] = phase
+                n += 1
+    return n
+
+
 # ---- activations fused into the convolution ---------------------------------------------------
 
 
@@ -806,6 +913,8 @@ class ConvAct(nn.Module):
         self._op = _pointwise_op(self.transposed)  # resolved once, not on every forward
         self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
         self.depthwise = False  # set by optimize_for_inference(depthwise_conv=True) where it pays
+        self.winograd = False  # set by optimize_for_inference(winograd=True) where it pays
+        self.phase = None  # a transposed conv's PhaseConvTranspose, where winograd runs it
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         op = self._op
@@ -814,6 +923,14 @@ class ConvAct(nn.Module):
             return ops.narrow_conv3d(x, c.weight, c.bias, c.padding, self.attr, *self.scalars)
         if self.depthwise and _cpp_ready(x, c.weight):
             return ops.depthwise_conv(x, c.weight, c.bias, c.stride, c.padding, self.attr, *self.scalars)
+        if self.winograd and _cpp_ready(x, c.weight):
+            if self.transposed:  # act commutes with the pixel shuffle
+                ph = self.phase
+                y = ops.winograd_conv2d(x, ph.weight, ph.bias, self.attr, *self.scalars)
+                return F.pixel_shuffle(y, ph.stride)
+            if x.dim() == 5:
+                return _winograd_depth_slices(x, c.weight, c.bias, self.attr, self.scalars)
+            return ops.winograd_conv2d(x, c.weight, c.bias, self.attr, *self.scalars)
         if op is not None and _onednn_ok(x, c.weight) and not torch.is_grad_enabled():
             if self.transposed:
                 return op(
@@ -896,6 +1013,7 @@ def optimize_for_inference(
     conv_transpose_x2: bool = True,
     softmax_upsample: bool = True,
     ghost_cheap_cat: bool = True,
+    winograd: bool = True,
 ) -> nn.Module:
     """:func:`fold_batchnorm`, then exact layout and data-movement rewrites (all on the copy).
 
@@ -932,6 +1050,12 @@ def optimize_for_inference(
         concatenation as one :func:`ops.ghost_cheap_cat` pass (:data:`GHOST_CHEAP_CAT_DIMS`), so the
         cheap half is never a map of its own; the same summation order as oneDNN's depthwise conv
         (taps, then bias: the same bits on the Zen 4 of docs/SPEED.md), tested within 1e-3 px.
+    winograd: run the dense 3x3 stride-1 conv2ds of at least :data:`WINOGRAD_MIN_CHANNELS` input
+        channels with :func:`ops.winograd_conv2d` (Winograd's F(4x4, 3x3)), the 1x5x5 conv3ds of as
+        many as a 5x5 conv2d of each depth slice (F(2x2, 5x5)), and the 2x transposed
+        conv2ds to at most :data:`WINOGRAD_DECONV_MAX_CHANNELS` channels (the head's 9, the
+        decoder's 24) as their phase conv on it + pixel shuffle; float32 results differ from
+        oneDNN's by a few 1e-6 of each output's magnitude.
     """
     folded = fold_batchnorm(model)
     if softmax_upsample:
@@ -953,6 +1077,8 @@ def optimize_for_inference(
         _route_depthwise(folded)
     if ghost_cheap_cat and rewrite_blocks:
         _route_ghost_cheap_cat(folded)
+    if winograd:
+        _route_winograd(folded)
     return folded
 
 
