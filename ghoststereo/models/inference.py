@@ -1050,12 +1050,9 @@ def optimize_for_inference(
         concatenation as one :func:`ops.ghost_cheap_cat` pass (:data:`GHOST_CHEAP_CAT_DIMS`), so the
         cheap half is never a map of its own; the same summation order as oneDNN's depthwise conv
         (taps, then bias: the same bits on the Zen 4 of docs/SPEED.md), tested within 1e-3 px.
-    winograd: run the dense 3x3 stride-1 conv2ds of at least :data:`WINOGRAD_MIN_CHANNELS` input
-        channels with :func:`ops.winograd_conv2d` (Winograd's F(4x4, 3x3)), the 1x5x5 conv3ds of as
-        many as a 5x5 conv2d of each depth slice (F(2x2, 5x5)), and the 2x transposed
-        conv2ds to at most :data:`WINOGRAD_DECONV_MAX_CHANNELS` channels (the head's 9, the
-        decoder's 24) as their phase conv on it + pixel shuffle; float32 results differ from
-        oneDNN's by a few 1e-6 of each output's magnitude.
+    winograd: run with :func:`ops.winograd_conv2d` the dense 3x3 conv2ds and 1x5x5 conv3ds (per depth
+        slice) of at least :data:`WINOGRAD_MIN_CHANNELS` input channels and, as phase conv + pixel
+        shuffle, the 2x deconvs to at most :data:`WINOGRAD_DECONV_MAX_CHANNELS`; float rounding differs.
     """
     folded = fold_batchnorm(model)
     if softmax_upsample:
