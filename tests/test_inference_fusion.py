@@ -296,7 +296,7 @@ def test_ghost_cheap_cat_routing_and_tolerance(monkeypatch):
 # every dense 3x3 stride-1 conv2d of the network: the decoder's, the stem's stride-1 ones, the
 # descriptor's, Ghost-CVE's semantic conv and the upsampling head's three
 _WINOGRAD_ROUTED = {
-    "decoder.up32_16.conv.conv",  # 224 -> 224 at 1/32
+    "decoder.up32_16.conv.conv",  # 224 -> 224 at 1/16
     "decoder.up16_8.conv.conv",
     "decoder.up8_4.conv.conv",
     "decoder.conv4.conv",
@@ -316,13 +316,12 @@ _WINOGRAD_ROUTED = {
 
 
 def _winograd_routed(model):
-    from ghoststereo.models.inference import ConvAct, PhaseConvTranspose, WinogradConv2d, WinogradConv3d
+    from ghoststereo.models.inference import ConvAct, WinogradConv2d, WinogradConv3d, WinogradDeconv2d
 
     return {
         n
         for n, m in model.named_modules()
-        if isinstance(m, (WinogradConv2d, WinogradConv3d))
-        or (isinstance(m, (ConvAct, PhaseConvTranspose)) and m.winograd)
+        if isinstance(m, (WinogradConv2d, WinogradConv3d, WinogradDeconv2d)) or (isinstance(m, ConvAct) and m.winograd)
     }
 
 
@@ -337,8 +336,56 @@ def test_winograd_routing_and_tolerance(monkeypatch):
     assert sum(tuple(s[2:]) == (5, 5) for s in calls) == 6  # the depth slices' 5x5 kernels
 
 
+def _count_winograd(monkeypatch):
+    calls = []
+    real = ops.winograd_conv2d
+    monkeypatch.setattr(ops, "winograd_conv2d", lambda *a, **k: calls.append(tuple(a[1].shape)) or real(*a, **k))
+    return calls
+
+
+def _as_onednn(conv):
+    from ghoststereo.models.inference import OneDNNConv2d, _as_class
+
+    return _as_class(conv, OneDNNConv2d)
+
+
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-def test_winograd_depth_slices_match_the_conv3d():
+@pytest.mark.parametrize("dims", [2, 3])
+def test_winograd_modules_call_the_kernel_only_in_float32_inference(monkeypatch, dims):
+    """A bare WinogradConv2d (3x3) / WinogradConv3d (1x5x5, per depth slice) calls the C++ kernel in
+    no-grad float32 inference, within the float32 tolerance of the conv and in the channels-last
+    layout; with a gradient or in float64 it is the ordinary conv."""
+    from ghoststereo.models.inference import WinogradConv2d, WinogradConv3d, _route_winograd
+
+    torch.manual_seed(0)
+    if dims == 2:
+        conv = torch.nn.Conv2d(24, 40, 3, padding=1).eval()
+        x = torch.randn(2, 24, 13, 30).contiguous(memory_format=torch.channels_last)
+        fmt, f, cls = torch.channels_last, torch.nn.functional.conv2d, WinogradConv2d
+        holder = torch.nn.Sequential(_as_onednn(conv))
+    else:
+        conv = torch.nn.Conv3d(16, 24, (1, 5, 5), padding=(0, 2, 2)).eval()
+        x = torch.randn(2, 16, 3, 7, 13).contiguous(memory_format=torch.channels_last_3d)
+        fmt, f, cls = torch.channels_last_3d, torch.nn.functional.conv3d, WinogradConv3d
+        holder = torch.nn.Sequential(conv)
+    assert _route_winograd(holder) == 1 and isinstance(holder[0], cls)
+    want = f(x.double(), conv.weight.double(), conv.bias.double(), 1, conv.padding)
+    calls = _count_winograd(monkeypatch)
+    with torch.no_grad():
+        got = holder(x)
+    assert len(calls) == 1 and got.is_contiguous(memory_format=fmt)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+    calls.clear()
+    with torch.no_grad():
+        torch.testing.assert_close(holder.double()(x.double()), want, rtol=1e-10, atol=1e-10)
+    y = holder.float()(x.requires_grad_())
+    assert calls == [] and y.grad_fn is not None
+    y.sum().backward()
+    assert x.grad is not None and holder[0].weight.grad is not None
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
+def test_winograd_depth_slices_match_the_conv3d(monkeypatch):
     """A 1x5x5 conv3d (with its activation, in a ConvAct) as ops.winograd_conv2d over the depth
     slices: the conv3d's values within the float32 tolerance, channels_last_3d out; batch 2, odd sizes."""
     from ghoststereo.models.inference import ConvAct, _route_winograd
@@ -349,54 +396,42 @@ def test_winograd_depth_slices_match_the_conv3d():
     assert _route_winograd(holder) == 1 and holder[0].winograd
     x = torch.randn(2, 16, 3, 7, 13).contiguous(memory_format=torch.channels_last_3d)
     want = torch.relu(torch.nn.functional.conv3d(x.double(), conv.weight.double(), conv.bias.double(), 1, (0, 2, 2)))
+    calls = _count_winograd(monkeypatch)
     with torch.no_grad():
         got = holder(x)
-    assert got.is_contiguous(memory_format=torch.channels_last_3d)
+    assert calls == [(24, 16, 5, 5)] and got.is_contiguous(memory_format=torch.channels_last_3d)
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
 
 
 @pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
 @pytest.mark.parametrize("act", [None, torch.nn.LeakyReLU(0.1)], ids=["bare", "leaky_relu"])
-def test_winograd_phase_deconv_matches_the_deconv(act):
+def test_winograd_phase_deconv_matches_the_deconv(monkeypatch, act):
     """A 2x transposed conv2d as its phase conv on ops.winograd_conv2d + pixel shuffle: bare (a
-    PhaseConvTranspose) or with its activation (a ConvAct); odd sizes, batch 2."""
-    from ghoststereo.models.inference import ConvAct, PhaseConvTranspose, _route_winograd
+    WinogradDeconv2d) or with its activation (a ConvAct); odd sizes, batch 2. The state-dict keys stay
+    the deconv's, and in float64 it is the deconvolution itself."""
+    from ghoststereo.models.inference import ConvAct, WinogradDeconv2d, _route_winograd
 
     torch.manual_seed(0)
     deconv = torch.nn.ConvTranspose2d(16, 9, 4, 2, 1).eval()
     holder = torch.nn.Sequential(deconv if act is None else ConvAct(deconv, act))
+    keys = set(holder.state_dict())
     assert _route_winograd(holder) == 1
     routed = holder[0]
-    assert isinstance(routed, PhaseConvTranspose if act is None else ConvAct) and routed.winograd
+    assert isinstance(routed, WinogradDeconv2d) if act is None else (isinstance(routed, ConvAct) and routed.winograd)
+    assert set(holder.state_dict()) == keys
     x = torch.randn(2, 16, 7, 11).contiguous(memory_format=torch.channels_last)
     want = torch.nn.functional.conv_transpose2d(x.double(), deconv.weight.double(), deconv.bias.double(), 2, 1)
     if act is not None:
         want = act(want)
+    calls = _count_winograd(monkeypatch)
     with torch.no_grad():
         got = routed(x)
-    assert got.shape == (2, 9, 14, 22)
+    assert calls == [(36, 16, 3, 3)] and got.shape == (2, 9, 14, 22)
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
-
-
-@pytest.mark.skipif(not ops.has_fused(), reason="ghoststereo._C is not built")
-def test_winograd_module_keeps_the_onednn_path_elsewhere():
-    """A bare WinogradConv2d computes its conv in C++ only in no-grad float32 inference; with a
-    gradient or in float64 it is the ordinary conv, and the C++ result is the conv's within the
-    stated float32 tolerance."""
-    from ghoststereo.models.inference import WinogradConv2d, _as_class
-
-    torch.manual_seed(0)
-    conv = _as_class(torch.nn.Conv2d(24, 40, 3, padding=1), WinogradConv2d).eval()
-    x = torch.randn(2, 24, 13, 30).contiguous(memory_format=torch.channels_last)
-    want = torch.nn.functional.conv2d(x.double(), conv.weight.double(), conv.bias.double(), padding=1)
+    calls.clear()
     with torch.no_grad():
-        got = conv(x)
-    assert got.is_contiguous(memory_format=torch.channels_last)
-    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
-    y = conv(x.requires_grad_())
-    assert y.grad_fn is not None
-    y.sum().backward()
-    assert x.grad is not None and conv.weight.grad is not None
+        torch.testing.assert_close(routed.double()(x.double()), want, rtol=1e-10, atol=1e-10)
+    assert calls == []
 
 
 # ---- the single-channel 2x transposed conv in C++ ---------------------------------------------

@@ -48,6 +48,7 @@ __all__ = [
     "ConvTransposeX2",
     "WinogradConv2d",
     "WinogradConv3d",
+    "WinogradDeconv2d",
     "SoftmaxUpsampleHead",
     "ConvAct",
     "NarrowConv3d",
@@ -502,13 +503,9 @@ class PhaseConvTranspose(nn.Module):
         self.bias = None if bias is None else nn.Parameter(bias, requires_grad=False)
         self.dims, self.stride, self.radius, self.out_channels = d, s, r, cout
         self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
-        self.winograd = False  # set by optimize_for_inference(winograd=True) where it pays
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         d, s, r = self.dims, self.stride, self.radius
-        if self.winograd and _cpp_ready(x, self.weight):
-            # the phase channels are ordered (out, s, s), pixel_shuffle's order
-            return F.pixel_shuffle(ops.winograd_conv2d(x, self.weight, self.bias), s)
         if self.narrow and _cpp_ready(x, self.weight):
             y = ops.narrow_conv3d(x, self.weight, self.bias, (r,) * d)
         elif _onednn_ok(x, self.weight):
@@ -771,23 +768,23 @@ def _route_ghost_cheap_cat(model: nn.Module) -> int:
 # ---- dense 3x3 convolutions by Winograd's F(4x4, 3x3) ------------------------------------------
 
 # ops.winograd_conv2d beats oneDNN's direct conv on every dense 3x3 stride-1 conv2d of this network
-# (32-224 channels, 1/2 to 1/32 resolution: 1.3-2.4x per conv at 1 and 2 threads on a Zen 4) and on
-# the hourglass's 1x5x5 conv3ds of 16-48 channels as a 5x5 conv2d of each depth slice (1.1-1.5x;
+# (32-224 channels, 1/2 to 1/16 resolution: 1.20-2.34x per conv at 1 and 2 threads on a Zen 4) and on
+# the hourglass's 1x5x5 conv3ds of 16-48 channels as a 5x5 conv2d of each depth slice (1.06-1.44x;
 # docs/SPEED.md, sixth round); its float32 results differ from the direct conv by a few 1e-6 of
 # the output's magnitude. With fewer than 16 input channels (one AVX-512 vector) its input transform
 # runs channel by channel and oneDNN wins (0.5-0.8x at 3-12 channels, 1.6x at 16).
 WINOGRAD_MIN_CHANNELS = 16
 # A 2x transposed conv (kernel 4, stride 2, padding 1) is a 3x3 conv to 4 x out phase channels +
 # pixel shuffle (PhaseConvTranspose); on ops.winograd_conv2d that beats oneDNN's deconvolution
-# with 9 and 24 output channels (1.3x at 1 thread, 1.0-1.1x at 2) and loses with 32 or more, whose
-# zero taps cost more than Winograd saves.
+# with 9 and 24 output channels (1.21-1.37x at 1 thread, 1.12-1.21x at 2) and loses with 32 or
+# more (0.19-0.85x), whose zero taps cost more than Winograd saves.
 WINOGRAD_DECONV_MAX_CHANNELS = 24
 
 
 def _winograd_deconv_geometry(deconv: nn.Module) -> bool:
     """Whether ``deconv`` is a 2x conv_transpose2d that the phase conv on ops.winograd_conv2d computes and wins on."""
     return (
-        ops.has_fused()  # without the extension the phase conv runs on oneDNN, slower than its deconvolution
+        ops.has_fused()
         and isinstance(deconv, nn.ConvTranspose2d)
         and _conv_transpose_x2_geometry(deconv)
         and deconv.in_channels >= WINOGRAD_MIN_CHANNELS
@@ -803,7 +800,8 @@ def _winograd_geometry(conv: nn.Module) -> bool:
     else:
         shape = isinstance(conv, nn.Conv2d) and conv.kernel_size == (3, 3) and conv.padding == (1, 1)
     return (
-        shape
+        ops.has_fused()
+        and shape
         and conv.groups == 1
         and all(v == 1 for v in conv.stride + conv.dilation)
         and conv.padding_mode == "zeros"
@@ -829,6 +827,38 @@ class WinogradConv2d(OneDNNConv2d):
         return super().forward(x)
 
 
+def _phase_buffers(module: nn.Module, deconv: nn.Module) -> None:
+    """PhaseConvTranspose's weights of ``deconv`` as non-persistent buffers of ``module`` (no state-dict
+    keys; a snapshot of the inference copy's fixed weights)."""
+    phase = PhaseConvTranspose(deconv)
+    module.register_buffer("phase_weight", phase.weight.detach(), persistent=False)
+    module.register_buffer("phase_bias", None if phase.bias is None else phase.bias.detach(), persistent=False)
+
+
+def _winograd_phase_deconv(x: torch.Tensor, module: nn.Module, attr: str, scalars) -> torch.Tensor:
+    # the phase channels are ordered (out, 2, 2), pixel_shuffle's order; act commutes with the shuffle
+    return F.pixel_shuffle(ops.winograd_conv2d(x, module.phase_weight, module.phase_bias, attr, *scalars), 2)
+
+
+class WinogradDeconv2d(nn.Module):
+    """A 2x transposed conv2d (kernel 4, stride 2, padding 1) run as its 3x3 phase conv on
+    :func:`ops.winograd_conv2d` + ``pixel_shuffle`` in no-grad float32 inference, and as the
+    deconvolution itself elsewhere (``torch.compile``, float64, gradients). Keeps the deconv's
+    weight and bias under their names; the phase weights are non-persistent buffers."""
+
+    def __init__(self, deconv: nn.Module):
+        super().__init__()
+        if not _conv_transpose_x2_geometry(deconv) or deconv.weight.dim() != 4:
+            raise ValueError("deconv: expected a 2D transposed conv with kernel 4, stride 2 and padding 1")
+        self.weight, self.bias = deconv.weight, deconv.bias
+        _phase_buffers(self, deconv)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if _cpp_ready(x, self.phase_weight):
+            return _winograd_phase_deconv(x, self, "none", [])
+        return F.conv_transpose2d(x, self.weight, self.bias, 2, 1)
+
+
 class WinogradConv3d(Conv3d):
     """A 1x5x5 conv3d run by :func:`ops.winograd_conv2d` over its depth slices in no-grad float32
     inference (the bias inside the kernel); the ordinary :class:`blocks3d.Conv3d` path elsewhere."""
@@ -847,7 +877,8 @@ def _route_winograd(model: nn.Module) -> int:
         if isinstance(parent, ConvAct):
             if parent.transposed:
                 parent.winograd = _winograd_deconv_geometry(parent.conv)
-                parent.phase = PhaseConvTranspose(parent.conv) if parent.winograd else None
+                if parent.winograd:
+                    _phase_buffers(parent, parent.conv)
             else:
                 parent.winograd = _winograd_geometry(parent.conv)
             n += parent.winograd
@@ -862,9 +893,7 @@ def _route_winograd(model: nn.Module) -> int:
                 parent._modules[name] = _as_class(child, WinogradConv3d)
                 n += 1
             elif type(child) is nn.ConvTranspose2d and _winograd_deconv_geometry(child):
-                phase = PhaseConvTranspose(child)
-                phase.winograd = True
-                parent._modules[name] = phase
+                parent._modules[name] = WinogradDeconv2d(child)
                 n += 1
     return n
 
@@ -914,7 +943,9 @@ class ConvAct(nn.Module):
         self.narrow = False  # set by optimize_for_inference(narrow_conv3d=True) where it pays
         self.depthwise = False  # set by optimize_for_inference(depthwise_conv=True) where it pays
         self.winograd = False  # set by optimize_for_inference(winograd=True) where it pays
-        self.phase = None  # a transposed conv's PhaseConvTranspose, where winograd runs it
+        # a transposed conv's phase weights where winograd runs it (_phase_buffers)
+        self.register_buffer("phase_weight", None, persistent=False)
+        self.register_buffer("phase_bias", None, persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         op = self._op
@@ -924,10 +955,8 @@ class ConvAct(nn.Module):
         if self.depthwise and _cpp_ready(x, c.weight):
             return ops.depthwise_conv(x, c.weight, c.bias, c.stride, c.padding, self.attr, *self.scalars)
         if self.winograd and _cpp_ready(x, c.weight):
-            if self.transposed:  # act commutes with the pixel shuffle
-                ph = self.phase
-                y = ops.winograd_conv2d(x, ph.weight, ph.bias, self.attr, *self.scalars)
-                return F.pixel_shuffle(y, ph.stride)
+            if self.transposed:
+                return _winograd_phase_deconv(x, self, self.attr, self.scalars)
             if x.dim() == 5:
                 return _winograd_depth_slices(x, c.weight, c.bias, self.attr, self.scalars)
             return ops.winograd_conv2d(x, c.weight, c.bias, self.attr, *self.scalars)
