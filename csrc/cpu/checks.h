@@ -36,6 +36,20 @@ inline void check_float32_or_64(const at::Tensor& t, const char* name) {
                     ": expected float32 or float64, got ", t.scalar_type());
 }
 
+// An inference conv's input and dense (groups 1) weight: float, `dims`-D, one dtype, float32 or
+// float64, C_in = the input's channels (reference._check_dense_conv_tensors's order).
+inline void check_dense_conv_tensors(const at::Tensor& input, const at::Tensor& weight, int64_t dims,
+                                     const char* layout, const char* weight_layout) {
+  check_float_tensor(input, "input");
+  check_float_tensor(weight, "weight");
+  check_dims(input, "input", dims, layout);
+  check_dims(weight, "weight", dims, weight_layout);
+  check_same_dtype(weight, "weight", input, "input");
+  check_float32_or_64(input, "input");
+  TORCH_CHECK_VALUE(weight.size(1) == input.size(1), "weight: expected C_in = input.size(1) = ", input.size(1),
+                    " input channels, got shape ", weight.sizes(), " (groups are not supported)");
+}
+
 // An inference conv's optional bias, checked against input (dtype) and its channel count: the bias
 // contiguous, or zeros where there is none, so the kernels always add one.
 inline at::Tensor checked_bias(const std::optional<at::Tensor>& bias, const at::Tensor& input, int64_t channels,

@@ -209,15 +209,8 @@ at::Tensor narrow_conv3d_cpu(const at::Tensor& input_in, const at::Tensor& weigh
                              const std::optional<at::Tensor>& bias_in, at::IntArrayRef padding,
                              std::string_view activation, double negative_slope) {
   // the checks and their order are reference.check_narrow_conv3d_args's
-  check_float_tensor(input_in, "input");
-  check_float_tensor(weight_in, "weight");
-  check_dims(input_in, "input", 5, "(N, C_in, D, H, W)");
-  check_dims(weight_in, "weight", 5, "(C_out, C_in, kd, kh, kw)");
-  check_same_dtype(weight_in, "weight", input_in, "input");
-  check_float32_or_64(input_in, "input");
+  check_dense_conv_tensors(input_in, weight_in, 5, "(N, C_in, D, H, W)", "(C_out, C_in, kd, kh, kw)");
   const int64_t N = input_in.size(0), CI = input_in.size(1), CO = weight_in.size(0);
-  TORCH_CHECK_VALUE(weight_in.size(1) == CI, "weight: expected C_in = input.size(1) = ", CI,
-                    " input channels, got shape ", weight_in.sizes(), " (groups are not supported)");
   TORCH_CHECK_VALUE(CO == 8 || CO == 16 || CO == 24 || CO == 32, "weight: expected C_out = 8, 16, 24 or 32, got ", CO);
   const at::Tensor bias = checked_bias(bias_in, input_in, CO, "(C_out,)");
   TORCH_CHECK_VALUE(padding.size() == 3, "padding: expected 3 values, got ", padding.size());

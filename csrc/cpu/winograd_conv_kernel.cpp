@@ -236,9 +236,11 @@ void transform_weight(const T* w, T* u, int64_t K, int64_t C, int64_t R, int64_t
     for (int j = 0; j < R; ++j, power *= points[i]) G[i][j] = scale[i] * power;
   }
   G[kAlpha - 1][R - 1] = 1.0;
-  at::parallel_for(0, Kp, 8, [&](int64_t k0, int64_t k1) {
-    for (int64_t k = k0; k < k1; ++k)
-      for (int64_t c = 0; c < C; ++c) {
+  // one input channel a task and its output channels innermost, so that each of the 36 rows
+  // u[q][c][:] is written in order (by output channel the writes scatter over all of u)
+  at::parallel_for(0, C, 4, [&](int64_t c0, int64_t c1) {
+    for (int64_t c = c0; c < c1; ++c)
+      for (int64_t k = 0; k < Kp; ++k) {
         if (k >= K) {
           for (int q = 0; q < kPoints; ++q) u[(q * C + c) * Kp + k] = T(0);
           continue;
@@ -275,15 +277,8 @@ at::Tensor winograd_conv2d_cpu(const at::Tensor& input_in, const at::Tensor& wei
                                const std::optional<at::Tensor>& bias_in, std::string_view activation,
                                double negative_slope) {
   // the checks and their order are reference.check_winograd_conv2d_args's
-  check_float_tensor(input_in, "input");
-  check_float_tensor(weight_in, "weight");
-  check_dims(input_in, "input", 4, "(N, C_in, H, W)");
-  check_dims(weight_in, "weight", 4, "(C_out, C_in, k, k)");
-  check_same_dtype(weight_in, "weight", input_in, "input");
-  check_float32_or_64(input_in, "input");
+  check_dense_conv_tensors(input_in, weight_in, 4, "(N, C_in, H, W)", "(C_out, C_in, k, k)");
   const int64_t N = input_in.size(0), C = input_in.size(1), K = weight_in.size(0);
-  TORCH_CHECK_VALUE(weight_in.size(1) == C, "weight: expected C_in = input.size(1) = ", C,
-                    " input channels, got shape ", weight_in.sizes(), " (groups are not supported)");
   const int64_t R = weight_in.size(2);
   TORCH_CHECK_VALUE((R == 3 || R == 5) && weight_in.size(3) == R,
                     "weight: expected a 3 x 3 or 5 x 5 kernel, got shape ", weight_in.sizes());

@@ -602,6 +602,13 @@ def _replace_convs(model: nn.Module, onednn_2d: bool, phase_deconv: bool, conv_t
 NARROW_CHANNELS = 8
 
 
+def _same_odd_padding(conv: nn.Module) -> bool:
+    """Whether every axis of ``conv`` has an odd kernel and padding kernel // 2 (a stride-1 "same" size)."""
+    return not isinstance(conv.padding, str) and all(
+        k % 2 == 1 and p == k // 2 for k, p in zip(conv.kernel_size, conv.padding)
+    )
+
+
 def _narrow_geometry(conv: nn.Module) -> bool:
     """Whether ``conv`` is a conv3d that ops.narrow_conv3d computes and that wins there."""
     return (
@@ -611,8 +618,7 @@ def _narrow_geometry(conv: nn.Module) -> bool:
         and conv.stride == (1, 1, 1)
         and conv.dilation == (1, 1, 1)
         and conv.padding_mode == "zeros"
-        and not isinstance(conv.padding, str)
-        and all(k % 2 == 1 and p == k // 2 for k, p in zip(conv.kernel_size, conv.padding))
+        and _same_odd_padding(conv)
     )
 
 
@@ -748,8 +754,7 @@ def _cheap_cat_spec(cheap: nn.Module):
     conv, attr, scalars = (first.conv, first.attr, first.scalars) if isinstance(first, ConvAct) else (first, "none", [])
     if not _depthwise_kernel_ok(conv) or conv.weight.dim() - 2 not in GHOST_CHEAP_CAT_DIMS:
         return None
-    same = all(k % 2 == 1 and p == k // 2 for k, p in zip(conv.kernel_size, conv.padding))
-    if not same or any(s != 1 for s in conv.stride):
+    if not _same_odd_padding(conv) or any(s != 1 for s in conv.stride):
         return None
     return conv, attr, list(scalars)
 
