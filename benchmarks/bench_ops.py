@@ -112,6 +112,16 @@ GHOST_CHEAP_CAT_SHAPES = (
     }
 )
 
+# the int8 copy's conv inputs: Ghost-CVE's volume at 1/4 of 384 x 1248 and the head's 1/2 map
+QUANTIZE_SHAPES = (
+    {"quick-1x8x4x6x20-cl": (1, 8, 4, 6, 20)}
+    if QUICK
+    else {
+        "cve-1x8x48x96x312-cl": (1, 8, 48, 96, 312),
+        "head.spx2-1x64x192x624-cl": (1, 64, 192, 624),
+    }
+)
+
 WINOGRAD_SHAPES = (
     {"quick-1x16x9x21-to24": ((1, 16, 9, 21), 24, "relu")}
     if QUICK
@@ -447,6 +457,19 @@ def test_winograd_conv2d(benchmark, impl, size):
     benchmark.group = f"winograd_conv2d {size}"
     with torch.no_grad():
         _run(benchmark, fn, impl, "fwd", op="winograd_conv2d", size=size)
+
+
+@pytest.mark.parametrize("impl", ["fused", "reference"])
+@pytest.mark.parametrize("size", list(QUANTIZE_SHAPES))
+def test_quantize_u8(benchmark, impl, size):
+    """float32 -> uint8 of a channels-last activation (an int8 conv's input); ``reference`` is what
+    the int8 copy ran before: quantize_per_tensor(...).int_repr()."""
+    shape = QUANTIZE_SHAPES[size]
+    fmt = _CHANNELS_LAST[len(shape)]
+    x = torch.randn(*shape, generator=torch.Generator().manual_seed(8)).contiguous(memory_format=fmt)
+    fn = lambda: IMPLS[impl].quantize_u8(x, 0.013, 60)  # noqa: E731
+    benchmark.group = f"quantize_u8 {size}"
+    _run(benchmark, fn, impl, "fwd", op="quantize_u8", size=size)
 
 
 @pytest.mark.parametrize("impl", ["fused", "reference", "onednn", "phase"])

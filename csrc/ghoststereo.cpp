@@ -65,6 +65,9 @@ void define_ops(torch::Library& m) {
   m.def(
       "winograd_conv2d(Tensor input, Tensor weight, Tensor? bias, str activation='none', "
       "float negative_slope=0.01) -> Tensor");
+  // float32 -> uint8: clamp(round-half-even(fma(x, 1 / scale, zero_point)), 0, 255), what
+  // quantize_per_tensor(...).int_repr() gives, in one pass and in the input's layout (an int8 conv's input).
+  m.def("quantize_u8(Tensor input, float scale, int zero_point) -> Tensor");
   // Training-mode batch norm with batch statistics: (out, mean, invstd); running statistics are the caller's.
   m.def("batch_norm_train(Tensor input, Tensor? weight, Tensor? bias, float eps) -> (Tensor, Tensor, Tensor)");
   m.def(
@@ -87,6 +90,7 @@ void impl_cpu_ops(torch::Library& m) {
   m.impl("ghost_cheap_cat", &ghoststereo::ghost_cheap_cat_cpu);
   m.impl("conv_transpose_x2", &ghoststereo::conv_transpose_x2_cpu);
   m.impl("winograd_conv2d", &ghoststereo::winograd_conv2d_cpu);
+  m.impl("quantize_u8", &ghoststereo::quantize_u8_cpu);
   m.impl("batch_norm_train", &ghoststereo::batch_norm_train_cpu);
   m.impl("batch_norm_train_backward", &ghoststereo::batch_norm_train_backward_cpu);
 }

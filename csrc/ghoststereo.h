@@ -96,4 +96,6 @@ at::Tensor conv_transpose_x2_cpu(const at::Tensor& input, const at::Tensor& weig
 at::Tensor winograd_conv2d_cpu(const at::Tensor& input, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
                                std::string_view activation, double negative_slope);
 
+at::Tensor quantize_u8_cpu(const at::Tensor& input, double scale, int64_t zero_point);
+
 }  // namespace ghoststereo

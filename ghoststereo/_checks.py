@@ -8,6 +8,8 @@ c10 names (``Float``, ``Double``), numbers as a C++ stream does. Every message h
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = [
@@ -67,6 +69,8 @@ def dtype_str(dtype: torch.dtype) -> str:
 
 def number_str(x) -> str:
     """A number as a C++ ostream prints a double (six significant digits): -1.0 -> ``-1``, 1e-5 -> ``1e-05``."""
+    if isinstance(x, float) and math.isnan(x) and math.copysign(1.0, x) < 0:
+        return "-nan"  # glibc's printf shows the sign of a NaN (x86's inf - inf is negative)
     return f"{x:g}" if isinstance(x, (int, float)) and not isinstance(x, bool) else repr(x)
 
 

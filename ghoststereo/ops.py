@@ -8,11 +8,12 @@ device (CUDA, meta), or when the compiled extension cannot be loaded, they run t
 reference; :func:`has_fused` tells which path is active. Two building blocks of the network's
 training follow the same pattern: ``depthwise_conv3d_weight_grad`` and ``batch_norm_train``, as does
 ``softmax_context_upsample`` (``context_upsample`` of the weights' logits; the inference copy's head
-calls it), and five of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
+calls it), and six of its inference: ``narrow_conv3d`` (a conv3d to 8-32 channels with its activation),
 ``depthwise_conv`` (a depthwise conv2d / conv3d with its activation), ``ghost_cheap_cat`` (a Ghost
 module's concatenation of its primary maps and their depthwise "cheap" conv), ``conv_transpose_x2``
-(the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1) and ``winograd_conv2d``
-(a dense 3x3 or 5x5 conv2d with its activation, by Winograd's minimal filtering).
+(the 2x upsampling transposed conv2d / conv3d, kernel 4, stride 2, padding 1), ``winograd_conv2d``
+(a dense 3x3 or 5x5 conv2d with its activation, by Winograd's minimal filtering) and ``quantize_u8``
+(float32 -> uint8, an int8 conv's input, in one pass).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ __all__ = [
     "ghost_cheap_cat",
     "conv_transpose_x2",
     "winograd_conv2d",
+    "quantize_u8",
     "has_fused",
     "volume_channels_last",
 ]
@@ -178,6 +180,16 @@ def winograd_conv2d(
     if _reference_path(input, weight, bias):
         return reference.winograd_conv2d(input, weight, bias, activation, negative_slope)
     return torch.ops.ghoststereo.winograd_conv2d(input, weight, bias, activation, float(negative_slope))
+
+
+def quantize_u8(input: torch.Tensor, scale: float, zero_point: int) -> torch.Tensor:
+    """float32 -> uint8, ``quantize_per_tensor(input, scale, zero_point, quint8).int_repr()`` bit for bit;
+    see reference.quantize_u8. One pass that keeps a dense input's layout (an int8 conv's input),
+    where PyTorch's route writes a quantised tensor and then copies it. Not differentiable."""
+    reference.check_quantize_u8_args(input, scale, zero_point)
+    if not _on_fused_path(input):
+        return reference.quantize_u8(input, scale, zero_point)
+    return torch.ops.ghoststereo.quantize_u8(input, float(scale), zero_point)
 
 
 def depthwise_conv(
@@ -340,6 +352,10 @@ if _FUSED:
         _same_device("input", input, weight=weight, **({} if bias is None else {"bias": bias}))
         n, _, h, w = input.shape
         return input.new_empty((n, weight.shape[0], h, w)).contiguous(memory_format=torch.channels_last)
+
+    @torch.library.register_fake("ghoststereo::quantize_u8")
+    def _quantize_u8_fake(input, scale, zero_point):
+        return torch.empty_like(input, dtype=torch.uint8)  # a dense input's strides, as the kernel keeps
 
     @torch.library.register_fake("ghoststereo::depthwise_conv")
     def _depthwise_conv_fake(input, weight, bias, stride, padding, activation="none", negative_slope=0.01):

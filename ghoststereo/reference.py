@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import operator
+import warnings
 
 import torch
 import torch.nn.functional as F
@@ -25,6 +26,7 @@ from ghoststereo._checks import (
     check_same_dtype,
     check_same_shape,
     check_shape,
+    dtype_str,
     fail,
     number_str,
     shape_str,
@@ -54,6 +56,8 @@ __all__ = [
     "check_conv_transpose_x2_args",
     "winograd_conv2d",
     "check_winograd_conv2d_args",
+    "quantize_u8",
+    "check_quantize_u8_args",
     "NORM_EPS",
 ]
 
@@ -349,6 +353,37 @@ def winograd_conv2d(
     if input.shape[2] == 0 or input.shape[3] == 0:  # F.conv2d refuses a map the padded kernel overhangs
         return input.new_empty((input.shape[0], weight.shape[0], *input.shape[2:]))
     return _activate(F.conv2d(input, weight, bias, 1, weight.shape[2] // 2), activation, negative_slope)
+
+
+def check_quantize_u8_args(input, scale, zero_point) -> None:
+    check_float("input", input)
+    if input.dtype != torch.float32:
+        fail(f"input: expected float32, got {dtype_str(input.dtype)}")
+    ok = isinstance(scale, (int, float)) and not isinstance(scale, bool) and math.isfinite(scale)
+    if ok:
+        scale_f = torch.tensor(float(scale), dtype=torch.float32)
+        ok = bool(torch.isfinite(scale_f)) and bool(scale_f > 0) and bool(torch.isfinite(scale_f.reciprocal()))
+    if not ok:
+        fail(f"scale: expected a positive finite float32 whose inverse is finite, got {number_str(scale)}")
+    if isinstance(zero_point, bool) or not isinstance(zero_point, int) or not 0 <= zero_point <= 255:
+        fail(f"zero_point: expected an integer in [0, 255], got {zero_point!r}")
+
+
+def quantize_u8(input: torch.Tensor, scale: float, zero_point: int) -> torch.Tensor:
+    """float32 -> uint8 affine quantisation, any shape: ``clamp(input / scale + zero_point, 0, 255)`` rounded.
+
+    Defined as PyTorch's ``quantize_per_tensor(input, scale, zero_point, quint8).int_repr()``: on x86
+    (fbgemm, AVX2 + FMA) that is ``round_half_even(fma(input, 1 / float32(scale), zero_point))`` in
+    float32, clamped, NaN giving 255 (rounding ``input / scale`` before adding zero_point differs
+    from it). The fused kernel computes exactly that, bit for bit, in one pass that keeps input's
+    layout. Where PyTorch rounds otherwise (no FMA, other CPUs) the two can differ in the last step.
+    """
+    check_quantize_u8_args(input, scale, zero_point)
+    if input.device.type == "meta":  # quantize_per_tensor has no meta kernel
+        return torch.empty_like(input, dtype=torch.uint8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # the quantised tensor lives for one line
+        return torch.quantize_per_tensor(input, float(scale), zero_point, torch.quint8).int_repr()
 
 
 def _activate(y: torch.Tensor, activation: str, negative_slope: float) -> torch.Tensor:

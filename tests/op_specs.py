@@ -8,6 +8,7 @@ its backward op's inputs; and bad inputs with the argument their error must name
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable, Optional, Tuple
 
@@ -41,6 +42,9 @@ class OpSpec:
     backward_args: Optional[Callable] = None  # (args, raw result, generator) -> NAME_backward's arguments
     large: Tuple[Sample, ...] = ()  # big enough to split over threads (determinism)
     gradcheck: bool = True
+    # the input dtypes it takes; a float32-only op is checked against its reference in float32, bit for bit
+    dtypes: Tuple[torch.dtype, ...] = (torch.float64, torch.float32)
+    out_dtype: Optional[torch.dtype] = None  # None: the input's
 
 
 def _randn(gen, dtype, *shape):
@@ -751,6 +755,64 @@ WINOGRAD = OpSpec(
     ),
 )
 
+# ----------------------------------------------------------------------------- quantize_u8
+
+
+def _quant(shape, scale, zp, lay="contiguous", special=False):
+    def make(dtype, gen):
+        x = _randn(gen, dtype, *shape) * (scale * 90)  # about a third of the values clamp at 0 or 255
+        flat = x.view(-1)
+        n = flat.numel()
+        # exact ties between two integers (round half to even), and the clamped extremes
+        flat[: n // 4] = (torch.randint(-300, 300, (n // 4,), generator=gen).to(dtype) + 0.5) * scale
+        if special:
+            flat[:6] = torch.tensor([float("nan"), float("inf"), -float("inf"), 0.0, -0.0, 3e38], dtype=dtype)
+        return layout(x, lay), scale, zp
+
+    return make
+
+
+QUANTIZE = OpSpec(
+    name="quantize_u8",
+    samples=(
+        Sample("odd_sizes", _quant((3, 5, 7), 0.0123456789, 17)),
+        Sample("channels_last", _quant((2, 16, 5, 9), 0.02, 128, lay="channels_last")),
+        Sample("channels_last_3d", _quant((1, 8, 3, 4, 13), 7.7e-4, 3, lay="channels_last")),
+        Sample("unaligned_input", _quant((1, 12, 5, 13), 0.1, 0, lay="channels_last_offset")),
+        Sample("strided_view", _quant((2, 3, 4, 10), 1 / 3, 255, lay="strided")),
+        Sample("nan_inf_zero", _quant((1, 37), 0.05, 100, special=True)),
+        Sample("empty", _quant((2, 0, 3), 0.1, 5)),
+        # a million values: rounding x / scale + zero_point twice instead of once (no fma) differs
+        # from PyTorch's at tens to hundreds of them
+        Sample("million_values", _quant((4, 8, 50, 625), 0.0123456789, 17, lay="channels_last")),
+    ),
+    large=(Sample("large", _quant((1, 8, 9, 40, 100), 0.013, 60, lay="channels_last")),),
+    gradcheck=False,  # an integer output
+    dtypes=(torch.float32,),
+    out_dtype=torch.uint8,
+    bad=(
+        BadInput("double", lambda: (torch.randn(4).double(), 0.1, 0), "input: expected float32, got Double"),
+        BadInput("integer", lambda: (torch.ones(4).int(), 0.1, 0), "input: expected a floating-point tensor"),
+        BadInput("zero_scale", lambda: (torch.randn(4), 0.0, 0), "scale: expected a positive finite float32"),
+        BadInput("negative_scale", lambda: (torch.randn(4), -0.5, 0), "scale: expected a positive finite float32"),
+        BadInput("nan_scale", lambda: (torch.randn(4), float("nan"), 0), "scale: expected a positive finite float32"),
+        # NaN from inf - inf has its sign bit set on x86: C++ prints it "-nan"
+        BadInput(
+            "negative_nan_scale",
+            lambda: (torch.randn(4), math.inf - math.inf, 0),
+            "scale: expected a positive finite float32 whose inverse is finite, got -nan",
+        ),
+        # 1e39 is finite in double, infinite in float32
+        BadInput("scale_over_float32", lambda: (torch.randn(4), 1e39, 0), "scale: expected a positive finite float32"),
+        # 1e-39 is a float32 denormal: its inverse overflows
+        BadInput("tiny_scale", lambda: (torch.randn(4), 1e-39, 0), "scale: expected a positive finite float32"),
+        BadInput(
+            "zero_point_high", lambda: (torch.randn(4), 0.1, 256), r"zero_point: expected an integer in \[0, 255\]"
+        ),
+        BadInput("zero_point_low", lambda: (torch.randn(4), 0.1, -1), r"zero_point: expected an integer in \[0, 255\]"),
+    ),
+)
+
 SPECS = (
     GWC,
     TOPK,
@@ -763,4 +825,5 @@ SPECS = (
     GHOST_CHEAP_CAT,
     CONV_TRANSPOSE_X2,
     WINOGRAD,
+    QUANTIZE,
 )

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from ghoststereo import ops, reference
 from ghoststereo.models import optimize_for_inference, quantize
 from ghoststereo.models.ghost_stereo import GhostStereo, GhostStereoConfig
 from ghoststereo.models.pretrained import WEIGHTS_DIR, load_pretrained
@@ -51,9 +52,34 @@ def test_quantizes_the_default_kinds(int8, fp32):
     assert n > 0
     assert count_int8(fp32) == 0
     kinds = [m.kind for m in int8.modules() if isinstance(m, Int8Conv)]
-    assert set(kinds) == set(DEFAULT_KINDS)
+    # without the extension no deconv is routed to Winograd, so there are no phase convs to quantise
+    assert set(kinds) == set(DEFAULT_KINDS) - (set() if ops.has_fused() else {"phase2d"})
     # corr_stem, Ghost-CVE's 1x5x5 agg and the two 1x5x5 convs of each of the three CGFs
     assert kinds.count("dense3d") == 8
+    if not ops.has_fused():
+        return
+    # the phase convs of the head's 64 -> 9 and the decoder's 80 -> 24 deconvs, pixel-shuffled back
+    assert kinds.count("phase2d") == 2
+    names = {n for n, m in int8.named_modules() if isinstance(m, Int8Conv) and m.kind == "phase2d"}
+    assert names == {"head.spx", "decoder.up8_4.up.conv"}
+
+
+@pytest.mark.skipif(not ops.has_fused(), reason="the phase convs exist where the extension routes deconvs to Winograd")
+def test_phase_convs_stand_for_their_deconvs(int8, fp32):
+    """A phase2d Int8Conv is the 2x deconv it replaces (its 3x3 phase conv, pixel-shuffled back) up to
+    the int8 rounding, on inputs inside its calibrated range."""
+    gen = torch.Generator().manual_seed(2)
+    qm, fm = dict(int8.named_modules()), dict(fp32.named_modules())
+    for name in ("head.spx", "decoder.up8_4.up.conv"):
+        q, f = qm[name], fm[name]
+        lo, hi = -q.x_scale * q.x_zp, q.x_scale * (255 - q.x_zp)
+        x = lo + (hi - lo) * torch.rand(1, q.in_channels, 9, 14, generator=gen)
+        x = x.contiguous(memory_format=torch.channels_last)
+        with torch.no_grad():
+            got, want = q(x), f(x)
+        assert got.shape == want.shape == (1, q.out_channels // 4, 18, 28), name
+        err = (got - want).abs().max().item()
+        assert 0 < err < 0.03 * want.abs().max().item(), (name, err)
 
 
 def test_close_to_float32(int8, fp32, test_pair):
@@ -102,6 +128,27 @@ def test_int8_conv_same_bits_any_thread_count(same_bits_across_thread_counts):
         same_bits_across_thread_counts(lambda: [q(x)])
         err = (q(x) - ref).abs().max().item()
     assert 0 < err < 0.05 * ref.abs().max().item()
+
+
+def test_int8_conv_input_is_pytorchs_quantisation(monkeypatch):
+    """Int8Conv quantises its input with ops.quantize_u8 (one pass); its output is bitwise the one that
+    PyTorch's quantize_per_tensor(...).int_repr() input gives, in 2D and 3D."""
+    gen = torch.Generator().manual_seed(1)
+    cases = (
+        (torch.nn.Conv3d(8, 8, (1, 5, 5), padding=(0, 2, 2)), (1, 8, 5, 12, 33), torch.channels_last_3d),
+        (torch.nn.Conv2d(16, 24, 3, padding=1), (2, 16, 13, 21), torch.channels_last),
+    )
+    real = quantize.ops.quantize_u8
+    for conv, shape, fmt in cases:
+        x = torch.randn(*shape, generator=gen).contiguous(memory_format=fmt)
+        q = Int8Conv(conv.eval(), "relu", [], *quantize._act_scale(float(x.min()), float(x.max())))
+        calls = []
+        monkeypatch.setattr(quantize.ops, "quantize_u8", lambda *a, calls=calls: calls.append(a) or real(*a))
+        with torch.no_grad():
+            got = q(x)
+            monkeypatch.setattr(quantize.ops, "quantize_u8", reference.quantize_u8)
+            want = q(x)
+        assert len(calls) == 1 and torch.equal(got, want)
 
 
 def test_odd_size_through_infer(int8, fp32):

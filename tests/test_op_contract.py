@@ -32,6 +32,12 @@ def _params(what):
 
 
 SAMPLES = _params(lambda s: s.samples)
+SAMPLES_BY_DTYPE = [
+    pytest.param(spec, sample, dtype, id=f"{spec.name}-{sample.id}-{str(dtype).removeprefix('torch.')}")
+    for spec in SPECS
+    for sample in spec.samples
+    for dtype in spec.dtypes
+]
 DIFF_SAMPLES = _params(lambda s: s.samples if s.gradcheck else ())
 BAD = _params(lambda s: s.bad)
 
@@ -68,18 +74,22 @@ def test_every_registered_op_has_a_spec():
         assert hasattr(ops, spec.name) and hasattr(reference, spec.name)
 
 
-@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-@pytest.mark.parametrize("spec,sample", SAMPLES)
+@pytest.mark.parametrize("spec,sample,dtype", SAMPLES_BY_DTYPE)
 def test_reference_parity(spec, sample, dtype):
-    """ops.NAME against reference.NAME in float64 (the truth for both dtypes), forward and backward."""
+    """ops.NAME against reference.NAME in float64 (the truth for both dtypes), forward and backward;
+    an op that takes float32 only against its reference in float32, bit for bit."""
     gen = _gen(spec.name, sample.id, str(dtype))
     args = _with_grad(sample.make(dtype, gen), spec.differentiable)
-    ref_args = _with_grad(_as_float64(args), spec.differentiable)
+    exact = torch.float64 not in spec.dtypes
+    ref_args = args if exact else _with_grad(_as_float64(args), spec.differentiable)
     got, want = spec.outputs(getattr(ops, spec.name)(*args)), spec.outputs(getattr(reference, spec.name)(*ref_args))
     assert len(got) == len(want)
     for i, (g, w) in enumerate(zip(got, want)):
-        assert g.dtype == dtype and g.shape == w.shape
-        _close(g, w.detach(), dtype, f"output {i}")
+        assert g.dtype == (spec.out_dtype or dtype) and g.shape == w.shape
+        if exact:
+            assert torch.equal(g, w), f"output {i}: {int((g != w).sum())} of {g.numel()} elements differ"
+        else:
+            _close(g, w.detach(), dtype, f"output {i}")
     if not spec.differentiable:
         return
     cot = torch.randn(want[0].shape, generator=gen, dtype=torch.float64)

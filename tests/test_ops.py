@@ -598,8 +598,8 @@ def test_depthwise_interior_and_edge_paths_sum_in_one_order(channels, kernel, st
 )
 def test_vector_widths_give_the_same_bits(tmp_path):
     """The depthwise kernels' and winograd_conv2d's 16-lane channel blocks (where the AVX-512 clone
-    runs) and their 8-lane ones (GHOSTSTEREO_NO_AVX512=1, as on an AVX2 CPU) sum in the same order:
-    the same bits."""
+    runs) and their 8-lane ones (GHOSTSTEREO_NO_AVX512=1, as on an AVX2 CPU), and narrow_conv3d's
+    blocks of 16 and of 8 output voxels, sum in the same order: the same bits."""
     script = textwrap.dedent(
         """
         import sys, torch
@@ -621,6 +621,13 @@ def test_vector_widths_give_the_same_bits(tmp_path):
             wt = torch.randn(k, c, r, r, generator=g)
             with torch.no_grad():
                 outs.append(ops.winograd_conv2d(x, wt, torch.randn(k, generator=g), "leaky_relu", 0.1))
+        # interiors of 46 voxels: blocks of 16, 16, 8, 4 and 2 (8 x 5 + 4 + 2 at the narrow width),
+        # then single edge voxels; 8, 16 and 12 input channels (unrolled for 8 and 16, generic for 12)
+        for cin, k, w in ((8, (3, 3, 3), 48), (8, (1, 5, 5), 50), (16, (3, 3, 3), 48), (12, (1, 5, 5), 50)):
+            x = torch.randn(1, cin, 3, 4, w, generator=g).contiguous(memory_format=torch.channels_last_3d)
+            wt = torch.randn(8, cin, *k, generator=g)
+            with torch.no_grad():
+                outs.append(ops.narrow_conv3d(x, wt, torch.randn(8, generator=g), [n // 2 for n in k], "relu"))
         torch.save(outs, sys.argv[1])
         """
     )
@@ -633,6 +640,6 @@ def test_vector_widths_give_the_same_bits(tmp_path):
         )
         assert res.returncode == 0, res.stderr
         runs.append(torch.load(path, weights_only=True))
-    assert len(runs[0]) == len(runs[1]) == 9
+    assert len(runs[0]) == len(runs[1]) == 13
     for a, b in zip(*runs):
         assert torch.equal(a, b)

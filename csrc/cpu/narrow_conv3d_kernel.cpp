@@ -120,11 +120,13 @@ inline void edge_voxel(const T* __restrict in, const T* __restrict w, const T* _
 }
 
 // One output row: the edges voxel by voxel, the interior in blocks of XB.
-template <typename T, int NV>
+template <typename T, int NV, bool WIDE = false>
 inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const Geometry& g, int64_t CI, int64_t n,
                           int64_t z, int64_t y, Act act, T slope) {
-  // XB * NV accumulators: 8 or 12 of the 16 vector registers AVX2 has
-  constexpr int XB = NV == 1 ? 8 : (NV == 2 ? 6 : 3);
+  // XB * NV accumulators: 8 or 12 of the 16 vector registers AVX2 has. With AVX-512's 32 (WIDE),
+  // 8 output channels take 16 accumulators: each output's chain of dependent multiply-adds then
+  // waits on the adder's latency half as often (the order of each output's additions is unchanged).
+  constexpr int XB = NV == 1 ? (WIDE ? 16 : 8) : (NV == 2 ? 6 : 3);
   const int64_t lo = g.pw, hi = g.W - (g.kw - 1 - g.pw);  // output x whose taps all lie in the row
   int64_t x = 0;
   for (; x < std::min(lo, g.W); ++x) edge_voxel<T, NV>(in, w, bias, out, g, CI, n, z, y, x, act, slope);
@@ -134,6 +136,8 @@ inline void conv_row_impl(const T* in, const T* w, const T* bias, T* out, const 
     // the interior's remainder in smaller blocks, not voxel by voxel (a row of 312 leaves 6 here);
     // only where the inference copy calls it (float, 8 channels out), to keep the build short
     if constexpr (NV == 1 && std::is_same_v<T, float> && FKW > 0) {
+      if constexpr (XB > 8)
+        if (x + 8 <= hi) interior_block<T, NV, 8, FCI, FKW>(in, w, bias, out, g, CI, n, z, y, x, act, slope), x += 8;
       if (x + 4 <= hi) interior_block<T, NV, 4, FCI, FKW>(in, w, bias, out, g, CI, n, z, y, x, act, slope), x += 4;
       if (x + 2 <= hi) interior_block<T, NV, 2, FCI, FKW>(in, w, bias, out, g, CI, n, z, y, x, act, slope), x += 2;
     }
@@ -183,9 +187,17 @@ GS_NARROW_ROW(double, 3)
 GS_NARROW_ROW(double, 4)
 #undef GS_NARROW_ROW
 
+// 8 float output channels with 16 accumulators: called only where the AVX-512 clone runs.
+GS_CLONES __attribute__((flatten)) void conv_row_float_1_wide(const float* in, const float* w, const float* bias,
+                                                              float* out, const Geometry& g, int64_t CI, int64_t n,
+                                                              int64_t z, int64_t y, Act act, float slope) {
+  conv_row_impl<float, 1, true>(in, w, bias, out, g, CI, n, z, y, act, slope);
+}
+
 template <typename T>
 using RowFn = void (*)(const T*, const T*, const T*, T*, const Geometry&, int64_t, int64_t, int64_t, int64_t, Act, T);
 RowFn<float> pick_row(float, int64_t nv) {
+  if (nv == 1 && has_avx512()) return conv_row_float_1_wide;
   const RowFn<float> rows[4] = {conv_row_float_1, conv_row_float_2, conv_row_float_3, conv_row_float_4};
   return rows[nv - 1];
 }

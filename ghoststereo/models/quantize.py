@@ -8,31 +8,33 @@ returns a *new* module in which the chosen convolutions run as oneDNN u8 x s8 co
 - weights: int8, symmetric, one scale per output channel (max |w| / 127), BN already folded in;
 - activations: uint8, one static (scale, zero point) per conv input, from the minimum and maximum
   that conv saw on the calibration pairs (the range always contains 0);
-- each quantised conv reads a float32 tensor, quantises it, and writes float32 (oneDNN applies the
-  output scales and the bias), so everything between convs (the Ghost modules' concatenations,
-  SE, CGF's gating, the cost volume, regression, upsampling) stays float32, unchanged.
+- each quantised conv reads a float32 tensor, quantises it (:func:`ghoststereo.ops.quantize_u8`, one
+  pass), and writes float32 (oneDNN applies the output scales and the bias), so everything between
+  convs (the Ghost modules' concatenations, SE, CGF's gating, the cost volume, regression,
+  upsampling) stays float32, unchanged.
 
 Which convs are quantised is a set of *kinds* (:data:`KINDS`), chosen by measurement
 (docs/INT8.md): by default the dense convs with a spatial kernel, 3D (``corr_stem`` 3x3x3, the
-1x5x5 convs of Ghost-CVE and CGF) and 2D (the 3x3 convs except those reading the image), which
-int8 runs 1.4-3x faster than float32 on a Zen 4 CPU; not the 1x1(x1) and depthwise convs, which
-are memory-bound and get slower with a quantisation pass in front. Integer accumulation is exact, so the result has the same
-bits for any thread count. Inference only (no autograd), float32 on CPU.
+1x5x5 convs of Ghost-CVE and CGF) and 2D (the 3x3 convs except those reading the image, and the
+3x3 phase convs of the two 2x deconvs that the float copy runs on Winograd), which int8 runs
+1.4-3x faster than float32 on a Zen 4 CPU; not the 1x1(x1) and depthwise convs, which are
+memory-bound and get slower with a quantisation pass in front. Integer accumulation is exact, so
+the result has the same bits for any thread count. Inference only (no autograd), float32 on CPU.
 """
 
 from __future__ import annotations
 
 import copy
-import warnings
 from typing import Iterable, List, Sequence, Tuple
 
 import torch
 import torch.nn as nn
 
+from ghoststereo import ops
 from ghoststereo.data.synthetic import SyntheticStereo
 from ghoststereo.data.transforms import image_to_tensor, normalize
 from ghoststereo.models.ghostnet import SqueezeExcite
-from ghoststereo.models.inference import FOLDED_ATTR, ConvAct, optimize_for_inference
+from ghoststereo.models.inference import FOLDED_ATTR, ConvAct, WinogradDeconv2d, optimize_for_inference
 
 __all__ = [
     "KINDS",
@@ -47,9 +49,11 @@ __all__ = [
 # dense3d: groups 1, kernel volume > 1 (corr_stem, Ghost-CVE's and CGF's 1x5x5 convs);
 # pointwise3d: 1x1x1 convs outside SE; depthwise3d: depthwise 3D convs;
 # dense2d: groups-1 2D convs with a spatial kernel, except those reading the image;
-# pointwise2d: 1x1 2D convs outside SE; depthwise2d: depthwise 2D convs.
-KINDS = ("dense3d", "pointwise3d", "depthwise3d", "dense2d", "pointwise2d", "depthwise2d")
-DEFAULT_KINDS = ("dense3d", "dense2d")
+# pointwise2d: 1x1 2D convs outside SE; depthwise2d: depthwise 2D convs;
+# phase2d: the 3x3 phase convs of the 2x deconvs that the float copy runs on Winograd (the head's
+# 64 -> 9 and the decoder's 80 -> 24), pixel-shuffled back.
+KINDS = ("dense3d", "pointwise3d", "depthwise3d", "dense2d", "pointwise2d", "depthwise2d", "phase2d")
+DEFAULT_KINDS = ("dense3d", "dense2d", "phase2d")
 
 # Calibration scenes use their own seed, disjoint from the evaluation seeds in experiments/int8/.
 CALIBRATION_SEED = 2401
@@ -92,18 +96,39 @@ def calibration_pairs(
     return pairs
 
 
+def _phase_conv(module: nn.Module) -> nn.Module | None:
+    """The 3x3 phase conv that a 2x transposed conv2d routed to Winograd runs (a ConvAct or a
+    WinogradDeconv2d with phase buffers) as a plain Conv2d, else None."""
+    w, b = getattr(module, "phase_weight", None), getattr(module, "phase_bias", None)
+    if w is None or w.dim() != 4:
+        return None
+    conv = nn.Conv2d(w.shape[1], w.shape[0], tuple(w.shape[2:]), padding=w.shape[2] // 2, bias=b is not None)
+    with torch.no_grad():
+        conv.weight.copy_(w)
+        if b is not None:
+            conv.bias.copy_(b)
+    conv.phase = True  # its output is pixel-shuffled back into the deconv's (_kind: "phase2d")
+    return conv
+
+
 def _conv_of(module: nn.Module):
-    """(conv, attr, scalars) of a ConvAct or a plain conv module, else None."""
+    """(conv, attr, scalars) of a ConvAct, a plain conv or a Winograd-routed 2x deconv, else None."""
     if isinstance(module, ConvAct):
         if module.transposed:
-            return None
+            conv = _phase_conv(module) if module.winograd else None
+            return None if conv is None else (conv, module.attr, list(module.scalars))
         return module.conv, module.attr, list(module.scalars)
+    if isinstance(module, WinogradDeconv2d):
+        conv = _phase_conv(module)
+        return None if conv is None else (conv, "none", [])
     if isinstance(module, (nn.Conv2d, nn.Conv3d)):
         return module, "none", []
     return None
 
 
 def _kind(conv: nn.Module) -> str | None:
+    if getattr(conv, "phase", False):
+        return "phase2d"
     if not isinstance(conv, (nn.Conv2d, nn.Conv3d)) or isinstance(conv, (nn.ConvTranspose2d, nn.ConvTranspose3d)):
         return None
     if conv.padding_mode != "zeros" or isinstance(conv.padding, str) or any(d != 1 for d in conv.dilation):
@@ -176,9 +201,9 @@ def _searched_scale(obs: _Observer) -> Tuple[float, int]:
 class Int8Conv(nn.Module):
     """A float32 -> float32 conv (+ ReLU / LeakyReLU) computed by oneDNN in u8 x s8 with static scales.
 
-    Input quantisation: ``q = clamp(round(x / x_scale) + x_zp, 0, 255)``; the int32 sums are
-    rescaled per output channel to float32 and the bias added inside oneDNN, then the activation
-    (if any) runs in place on that float32 output.
+    Input quantisation (ops.quantize_u8): ``q = clamp(round_half_even(fma(x, 1 / x_scale, x_zp)), 0,
+    255)``; the int32 sums are rescaled per output channel to float32 and the bias added inside
+    oneDNN, then the activation (if any) runs in place on that float32 output.
     """
 
     def __init__(self, conv: nn.Module, attr: str, scalars: Sequence[float], x_scale: float, x_zp: int):
@@ -250,12 +275,10 @@ class Int8Conv(nn.Module):
         if torch.is_grad_enabled() and x.requires_grad:
             raise ValueError("x: an int8 conv is inference-only (run it under torch.no_grad())")
         fmt = torch.channels_last if self.dims == 2 else torch.channels_last_3d
-        with warnings.catch_warnings():
-            # the quantised tensor lives for one line: int_repr() hands oneDNN its plain uint8 copy
-            warnings.simplefilter("ignore", UserWarning)
-            xq = torch.quantize_per_tensor(x.contiguous(memory_format=fmt), self.x_scale, self.x_zp, torch.quint8)
+        # oneDNN takes the plain uint8 values: quantize_per_tensor(...).int_repr() in one pass
+        xq = ops.quantize_u8(x.contiguous(memory_format=fmt), self.x_scale, self.x_zp)
         y = torch.ops.onednn.qconv_pointwise(
-            xq.int_repr(),
+            xq,
             self.x_scale,
             self.x_zp,
             self._packed,
@@ -277,7 +300,8 @@ class Int8Conv(nn.Module):
             y = y.relu_()
         elif self.attr == "leaky_relu":
             y = torch.nn.functional.leaky_relu_(y, self.scalars[0])
-        return y
+        # a phase conv's channels are ordered (out, 2, 2), pixel_shuffle's; the activation commutes with it
+        return torch.nn.functional.pixel_shuffle(y, 2) if self.kind == "phase2d" else y
 
 
 def _targets(model: nn.Module, kinds: Iterable[str], keep_float: Iterable[str]):
